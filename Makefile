@@ -1,0 +1,43 @@
+# The two set-up commands: `make demo` and `make test`. Both create .venv/ when missing or
+# stale (pyproject.toml newer than the install stamp) and install navtest editable with dev extras.
+PY ?= python3
+VENV := .venv
+STAMP := $(VENV)/.installed
+BIN := $(VENV)/bin
+DEMO_ARGS ?=
+
+.PHONY: demo test test-fast test-all lint typecheck bench clean browser-deps
+
+$(STAMP): pyproject.toml
+	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[dev]'
+	@touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/navtest demo $(DEMO_ARGS)
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+typecheck: $(STAMP)
+	$(BIN)/mypy
+
+browser-deps: $(STAMP)
+	@bash scripts/install-browser.sh
+
+# Everything CI runs: lint, types, the whole suite (slow soak/fault tests included).
+test: lint typecheck browser-deps
+	$(BIN)/python -m pytest -q -m "not slow" tests
+	$(BIN)/python -m pytest -q -m "slow" tests
+
+# The fast default run while developing.
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow" tests
+
+bench: $(STAMP)
+	@for b in bench/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
+
+clean:
+	rm -rf $(VENV) build *.egg-info .mypy_cache .ruff_cache .pytest_cache

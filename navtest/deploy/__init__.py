@@ -1,0 +1,1 @@
+"""Deployment helpers: Zenoh router, certificates, access control."""

@@ -1,0 +1,11 @@
+"""Subcommands `navtest router`, `navtest certs`, `navtest acl` (registered by navtest_cli.main)."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+
+def register(sub: Any) -> None:
+    """Add the deployment subcommands to the `navtest` parser."""
+    _ = (sub, argparse)

@@ -1,0 +1,1 @@
+"""Receiver log and trajectory readers: bytes in, FixArray out."""

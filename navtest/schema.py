@@ -1,0 +1,424 @@
+"""Every wire message, defined once (the one schema module).
+
+Each message is a msgpack map with two envelope keys, ``"type"`` (the message type name) and
+``"v"`` (its schema version), plus the message's own fields by name. Times are integer
+nanoseconds since the Unix epoch, angles in degrees, distances in metres. Optional fields may
+be absent or nil. Unknown extra keys are ignored (forward compatible); a missing, mistyped or
+out-of-range field raises `SchemaError` whose message names the field and what was expected,
+and whose `reason` is a short counter key.
+
+Outsiders need nothing of ours: ``msgpack.unpackb(payload)`` gives a plain dict.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, TypeVar, Union, get_args, get_origin
+
+import msgpack
+
+from navtest.errors import SchemaError
+
+ENCODING = "application/msgpack"
+
+M = TypeVar("M", bound="Message")
+
+_REGISTRY: dict[str, type[Message]] = {}
+
+
+def _finite(v: float) -> str | None:
+    return None if math.isfinite(v) else "a finite number"
+
+
+def _range(lo: float, hi: float) -> Callable[[Any], str | None]:
+    def check(v: Any) -> str | None:
+        return None if lo <= v <= hi else f"a value in [{lo}, {hi}]"
+
+    return check
+
+
+def _nonneg(v: Any) -> str | None:
+    return None if v >= 0 else "a value >= 0"
+
+
+def _one_of(*choices: str) -> Callable[[Any], str | None]:
+    def check(v: Any) -> str | None:
+        return None if v in choices else "one of " + " | ".join(choices)
+
+    return check
+
+
+def check(fn: Callable[[Any], str | None], default: Any = dataclasses.MISSING) -> Any:
+    """A dataclass field with an extra value check (returns the expectation when violated)."""
+    if default is dataclasses.MISSING:
+        return field(metadata={"check": fn})
+    return field(default=default, metadata={"check": fn})
+
+
+@dataclass(frozen=True, slots=True)
+class Message:
+    """Base of every wire message. Subclasses set TYPE and VERSION."""
+
+    TYPE: ClassVar[str] = ""
+    VERSION: ClassVar[int] = 1
+    _SPEC: ClassVar[
+        tuple[tuple[str, Any, bool, Callable[[Any], str | None] | None, bool], ...]
+    ] = ()
+
+    def encode(self) -> bytes:
+        """msgpack bytes of this message with its envelope."""
+        d: dict[str, Any] = {"type": self.TYPE, "v": self.VERSION}
+        for f in dataclasses.fields(self):
+            d[f.name] = getattr(self, f.name)
+        return msgpack.packb(d, use_bin_type=True)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict with the envelope (what a msgpack reader would see)."""
+        d: dict[str, Any] = {"type": self.TYPE, "v": self.VERSION}
+        for f in dataclasses.fields(self):
+            d[f.name] = getattr(self, f.name)
+        return d
+
+
+def register(cls: type[M]) -> type[M]:
+    """Class decorator: compute the validation spec and register the message type."""
+    hints = typing.get_type_hints(cls)
+    spec = []
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        optional = False
+        origin = get_origin(tp)
+        if origin in (Union, types.UnionType):
+            args = [a for a in get_args(tp) if a is not type(None)]
+            optional = len(args) < len(get_args(tp))
+            tp = args[0] if len(args) == 1 else tp
+        has_default = (
+            f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
+        )
+        spec.append((f.name, tp, optional, f.metadata.get("check"), has_default))
+    cls._SPEC = tuple(spec)
+    if cls.TYPE in _REGISTRY:
+        raise RuntimeError(f"duplicate message type {cls.TYPE}")
+    _REGISTRY[cls.TYPE] = cls
+    return cls
+
+
+def _type_ok(tp: Any, v: Any) -> tuple[bool, Any]:
+    """(ok, converted value) for a value against a field type."""
+    if tp is float:
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            return False, v
+        return True, float(v)
+    if tp is int:
+        return (isinstance(v, int) and not isinstance(v, bool)), v
+    if tp is bool:
+        return isinstance(v, bool), v
+    if tp is str:
+        return isinstance(v, str), v
+    if tp is bytes:
+        return isinstance(v, bytes), v
+    origin = get_origin(tp)
+    if origin is list or origin is tuple:
+        if not isinstance(v, list | tuple):
+            return False, v
+        (inner, *_rest) = get_args(tp)
+        out = []
+        for x in v:
+            ok, cx = _type_ok(inner, x)
+            if not ok:
+                return False, v
+            out.append(cx)
+        return True, tuple(out) if origin is tuple else out
+    if origin is dict or tp is dict:
+        if not isinstance(v, dict):
+            return False, v
+        args = get_args(tp)
+        if args:
+            kt, vt = args
+            out_d = {}
+            for k, x in v.items():
+                ok_k, ck = _type_ok(kt, k)
+                ok_v, cx = (True, x) if vt is Any else _type_ok(vt, x)
+                if not (ok_k and ok_v):
+                    return False, v
+                out_d[ck] = cx
+            return True, out_d
+        return True, v
+    if tp is Any:
+        return True, v
+    return isinstance(v, tp), v
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def from_dict(d: Any, expect: type[M] | None = None) -> M:
+    """Validate a decoded map into a message (of type `expect` when given)."""
+    if not isinstance(d, dict):
+        raise SchemaError("not_a_map", f"expected a msgpack map, got {type(d).__name__}")
+    tname = d.get("type")
+    cls = _REGISTRY.get(tname) if isinstance(tname, str) else None
+    if cls is None:
+        raise SchemaError(
+            "unknown_type", f"field 'type': got {tname!r}, expected one of {sorted(_REGISTRY)}"
+        )
+    if expect is not None and cls is not expect:
+        raise SchemaError("wrong_type", f"field 'type': got {tname!r}, expected {expect.TYPE!r}")
+    ver = d.get("v")
+    if ver != cls.VERSION:
+        raise SchemaError("bad_version", f"{tname}: field 'v': got {ver!r}, expected {cls.VERSION}")
+    kwargs: dict[str, Any] = {}
+    for name, tp, optional, chk, has_default in cls._SPEC:
+        if name not in d or d[name] is None:
+            if optional or has_default:
+                if name in d and not optional:
+                    raise SchemaError(
+                        "bad_field", f"{tname}: field {name!r}: got nil, expected {_type_name(tp)}"
+                    )
+                continue
+            raise SchemaError(
+                "missing_field", f"{tname}: field {name!r} is missing (expected {_type_name(tp)})"
+            )
+        v = d[name]
+        ok, cv = _type_ok(tp, v)
+        if not ok:
+            raise SchemaError(
+                "bad_field",
+                f"{tname}: field {name!r}: got {type(v).__name__} {v!r:.60}, expected {_type_name(tp)}",
+            )
+        if isinstance(cv, float):
+            why = _finite(cv)
+            if why:
+                raise SchemaError(
+                    "bad_field", f"{tname}: field {name!r}: got {cv!r}, expected {why}"
+                )
+        if chk is not None:
+            why = chk(cv)
+            if why:
+                raise SchemaError(
+                    "bad_field", f"{tname}: field {name!r}: got {cv!r:.60}, expected {why}"
+                )
+        kwargs[name] = cv
+    return cls(**kwargs)  # type: ignore[return-value]
+
+
+def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = None) -> M:
+    """Decode and validate msgpack bytes; raises SchemaError with a reason and a clear message."""
+    try:
+        d = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=False)
+    except Exception as e:  # msgpack raises several unrelated types for bad input
+        raise SchemaError(
+            "not_msgpack", f"payload of {len(payload)} bytes is not msgpack: {e}"
+        ) from e
+    return from_dict(d, expect)
+
+
+def message_types() -> dict[str, type[Message]]:
+    """Every registered message type by name (for tests, the recorder's schemas, the README)."""
+    return dict(_REGISTRY)
+
+
+def json_schema(cls: type[Message]) -> dict[str, Any]:
+    """A JSON Schema of a message type (the recorder stores it beside msgpack channels)."""
+
+    def js(tp: Any) -> dict[str, Any]:
+        if tp is float:
+            return {"type": "number"}
+        if tp is int:
+            return {"type": "integer"}
+        if tp is bool:
+            return {"type": "boolean"}
+        if tp is str:
+            return {"type": "string"}
+        if tp is bytes:
+            return {"type": "string", "contentEncoding": "binary"}
+        o = get_origin(tp)
+        if o in (list, tuple):
+            return {"type": "array", "items": js(get_args(tp)[0])}
+        return {"type": "object"}
+
+    props: dict[str, Any] = {"type": {"const": cls.TYPE}, "v": {"const": cls.VERSION}}
+    required = ["type", "v"]
+    for name, tp, optional, _chk, has_default in cls._SPEC:
+        s = js(tp)
+        if optional:
+            s = {"anyOf": [s, {"type": "null"}]}
+        props[name] = s
+        if not (optional or has_default):
+            required.append(name)
+    return {
+        "title": f"navtest.{cls.TYPE}",
+        "type": "object",
+        "properties": props,
+        "required": required,
+    }
+
+
+# ------------------------------------------------------------------------- the messages
+
+
+@register
+@dataclass(frozen=True, slots=True)
+class RtcmCorrection(Message):
+    """RTCM3 frames of one epoch from a base, each byte-exact as received (CRC included)."""
+
+    TYPE: ClassVar[str] = "rtcm"
+    base: str
+    seq: int = check(_nonneg)
+    t_pub_ns: int = check(_nonneg)
+    frames: list[bytes] = field(default_factory=list)
+    #: RTCM message number of each frame, same order
+    msg_types: list[int] = field(default_factory=list)
+
+
+@register
+@dataclass(frozen=True, slots=True)
+class Fix(Message):
+    """One position fix of a rover (one receiver epoch)."""
+
+    TYPE: ClassVar[str] = "fix"
+    rover: str
+    seq: int = check(_nonneg)
+    t_gnss_ns: int = check(_nonneg)
+    t_pub_ns: int = check(_nonneg)
+    lat_deg: float = check(_range(-90.0, 90.0))
+    lon_deg: float = check(_range(-180.0, 360.0))
+    h_m: float = 0.0
+    #: NMEA GGA quality: 0 invalid, 1 single, 2 DGPS, 4 RTK fixed, 5 RTK float, 6 DR
+    quality: int = check(_range(0, 9), 0)
+    sats: int | None = None
+    hdop: float | None = None
+    h_acc_m: float | None = None
+    speed_mps: float | None = None
+    course_deg: float | None = None
+    corr_age_s: float | None = None
+    base: str | None = None
+
+
+@register
+@dataclass(frozen=True, slots=True)
+class FixBatch(Message):
+    """Several fixes of one rover at once (journal backfill); each item is a Fix map."""
+
+    TYPE: ClassVar[str] = "fix_batch"
+    rover: str
+    t_pub_ns: int = check(_nonneg)
+    fixes: list[dict[str, Any]] = field(default_factory=list)
+
+
+@register
+@dataclass(frozen=True, slots=True)
+class BaseStatus(Message):
+    """Base station status, about once a second."""
+
+    TYPE: ClassVar[str] = "base_status"
+    base: str
+    t_pub_ns: int = check(_nonneg)
+    source: str = ""
+    #: connected | reconnecting | stopped | sim
+    state: str = check(
+        _one_of("connected", "reconnecting", "stopped", "sim", "starting"), "starting"
+    )
+    antenna_lat_deg: float | None = None
+    antenna_lon_deg: float | None = None
+    antenna_h_m: float | None = None
+    #: RTCM message number (as a string) -> frames per second over the last window
+    msg_rates_hz: dict[str, float] = field(default_factory=dict)
+    bytes_per_s: float = 0.0
+    frames_ok: int = 0
+    frames_dropped: int = 0
+    #: error reason -> count since start
+    errors: dict[str, int] = field(default_factory=dict)
+    detail: str = ""
+    #: true while the demo's scripted outage holds corrections back
+    outage: bool = False
+
+
+@register
+@dataclass(frozen=True, slots=True)
+class RoverStatus(Message):
+    """Rover agent status, about once a second."""
+
+    TYPE: ClassVar[str] = "rover_status"
+    rover: str
+    t_pub_ns: int = check(_nonneg)
+    source: str = ""
+    #: receiver link: connected | reconnecting | sim | stopped
+    link_state: str = "connected"
+    #: correction stream: fresh | stale | none
+    corrections: str = check(_one_of("fresh", "stale", "none"), "none")
+    corr_age_s: float | None = None
+    base: str | None = None
+    #: solution type name -> fixes since start
+    counts: dict[str, int] = field(default_factory=dict)
+    #: reject reason -> count since start
+    rejects: dict[str, int] = field(default_factory=dict)
+    fixes_published: int = 0
+    last_seq: int = -1
+    journal: str | None = None
+
+
+@register
+@dataclass(frozen=True, slots=True)
+class Control(Message):
+    """Run control request for one rover (from `navtest run` or the viewer)."""
+
+    TYPE: ClassVar[str] = "control"
+    rover: str
+    action: str = check(_one_of("start", "stop"))
+    t_pub_ns: int = check(_nonneg)
+    sender: str = ""
+
+
+@register
+@dataclass(frozen=True, slots=True)
+class LiveMetrics(Message):
+    """Live metrics of a rover's current (or last) run, at least twice a second."""
+
+    TYPE: ClassVar[str] = "live"
+    rover: str
+    run: int
+    #: idle | running | finished
+    state: str = check(_one_of("idle", "running", "finished"))
+    t_pub_ns: int = check(_nonneg)
+    #: the run report as far as it goes (same keys as a final run report)
+    metrics: dict[str, Any] = field(default_factory=dict)
+    last_fix_t_ns: int | None = None
+    last_seq: int | None = None
+    #: latest position in the trial ENU frame and its signed error (m), for viewers
+    east_m: float | None = None
+    north_m: float | None = None
+    error_m: float | None = None
+
+
+@register
+@dataclass(frozen=True, slots=True)
+class FinalReport(Message):
+    """The final report of one finished run (`report` is the JSON run object)."""
+
+    TYPE: ClassVar[str] = "final"
+    rover: str
+    run: int
+    t_pub_ns: int = check(_nonneg)
+    report: dict[str, Any] = field(default_factory=dict)
+
+
+@register
+@dataclass(frozen=True, slots=True)
+class EvaluatorStatus(Message):
+    """Evaluator process status: rovers seen, unknown rovers, rejects."""
+
+    TYPE: ClassVar[str] = "evaluator_status"
+    evaluator: str
+    t_pub_ns: int = check(_nonneg)
+    rovers: list[str] = field(default_factory=list)
+    unknown_rovers: list[str] = field(default_factory=list)
+    rejects: dict[str, int] = field(default_factory=dict)
+    fixes_total: int = 0
+    fixes_per_s: float = 0.0

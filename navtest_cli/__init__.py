@@ -1,0 +1,1 @@
+"""The `navtest` command: one entry point, a subcommand per process."""
