@@ -1,10 +1,308 @@
-"""Subcommand registration (filled in by the component's owner)."""
+"""`navtest evaluator`, `navtest run start|stop`, `navtest record`, `navtest replay`.
+
+Thin wrappers: each handler parses flags and calls a library function (evaluator.live,
+evaluator.recorder, evaluator.replay) that tests and notebooks call too.
+"""
 
 from __future__ import annotations
 
+import argparse
+import logging
+import signal
+import sys
+import time
+from pathlib import Path
 from typing import Any
+
+from navtest.errors import ConfigError, TrialError
+from navtest.zconf import add_zenoh_args, options_from_args
+
+log = logging.getLogger("navtest.evaluator")
+
+
+def _trial_arg(p: argparse.ArgumentParser, required_file: bool) -> None:
+    p.add_argument(
+        "--trial",
+        default="demo",
+        help="trial file (TOML)"
+        + ("" if required_file else " or bare trial name")
+        + " (default: demo, the embedded demo trial)",
+    )
+
+
+def load_trial_arg(arg: str) -> Any:
+    """A Trial from --trial: a file, or "demo" for the embedded demo trial."""
+    import navtest
+    from navtest.trial import load_trial, trial_or_name
+
+    t = trial_or_name(arg)
+    if isinstance(t, str):
+        if t == "demo":
+            return load_trial(Path(navtest.__file__).resolve().parent / "data" / "demo.toml")
+        raise TrialError(
+            f"--trial {arg!r}: the evaluator needs a trial file (planned paths), not a bare name"
+        )
+    return t
+
+
+def trial_name_arg(arg: str) -> str:
+    """The trial name from --trial (file or bare name)."""
+    from navtest.trial import trial_or_name
+
+    t = trial_or_name(arg)
+    return t if isinstance(t, str) else t.name
+
+
+def _install_signals(stop: Any) -> None:
+    def handler(_sig: int, _frm: Any) -> None:
+        stop()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+# ---------------------------------------------------------------------------- evaluator
+
+
+def _cmd_evaluator(ns: argparse.Namespace) -> int:
+    from evaluator.live import EvaluatorConfig, LiveEvaluator
+
+    if ns.live_hz < 2.0:
+        raise ConfigError(f"--live-hz {ns.live_hz}: expected at least 2 (the live contract)")
+    trial = load_trial_arg(ns.trial)
+    if ns.runs:
+        import dataclasses
+
+        trial = dataclasses.replace(trial, runs=dataclasses.replace(trial.runs, mode=ns.runs))
+    cfg = EvaluatorConfig(
+        trial=trial,
+        zenoh=options_from_args(ns),
+        evaluator_id=ns.id,
+        rovers=ns.rovers,
+        out_dir=Path(ns.out) if ns.out else None,
+        live_hz=ns.live_hz,
+        reorder_s=ns.reorder_s,
+        grace_s=ns.grace_s,
+        evaluate_unknown=not ns.ignore_unknown,
+    )
+    ev = LiveEvaluator(cfg)
+    _install_signals(ev.stop)
+    rc = ev.run()
+    if cfg.out_dir is not None:
+        print(f"navtest evaluator: reports in {cfg.out_dir}", file=sys.stderr)
+    return rc
+
+
+# ---------------------------------------------------------------------------- run
+
+
+def send_control(
+    opts: Any,
+    trial: str,
+    rover: str,
+    action: str,
+    *,
+    sender: str = "navtest-run",
+    wait_s: float = 3.0,
+) -> bool:
+    """Publish one Control for a rover; waits up to wait_s for a subscriber (an evaluator)
+    so the message is not sent into the void. Returns whether one was there."""
+    from navtest import keys, schema
+    from navtest.zconf import open_session, publisher_fix
+
+    key = keys.control(trial, rover)
+    session = open_session(opts)
+    try:
+        pub = publisher_fix(session, key)
+        t_end = time.monotonic() + wait_s
+        while not pub.matching_status and time.monotonic() < t_end:
+            time.sleep(0.02)
+        matched = bool(pub.matching_status)
+        msg = schema.Control(rover=rover, action=action, t_pub_ns=time.time_ns(), sender=sender)
+        pub.put(msg.encode())
+        time.sleep(0.1)  # let the reliable message leave before the session closes
+        pub.undeclare()
+        return matched
+    finally:
+        session.close()
+
+
+def _cmd_run(ns: argparse.Namespace) -> int:
+    from navtest.keys import control
+
+    trial = trial_name_arg(ns.trial)
+    key = control(trial, ns.rover)
+    matched = send_control(
+        options_from_args(ns), trial, ns.rover, ns.action, sender=ns.sender, wait_s=ns.wait
+    )
+    if not matched:
+        print(
+            f"navtest run: warning: no evaluator subscribed to {key} within {ns.wait:g} s; "
+            "the request was published anyway",
+            file=sys.stderr,
+        )
+        return 1
+    print(f"navtest run: {ns.action} sent for rover {ns.rover} on {key}")
+    return 0
+
+
+# ---------------------------------------------------------------------------- record
+
+
+def _cmd_record(ns: argparse.Namespace) -> int:
+    from evaluator.recorder import Recorder, RecorderConfig
+
+    cfg = RecorderConfig(
+        trial=trial_name_arg(ns.trial),
+        output=Path(ns.output),
+        zenoh=options_from_args(ns),
+        compression=ns.compression,
+        chunk_size=ns.chunk_kib * 1024,
+        flush_s=ns.flush_s,
+        rotate_bytes=int(ns.rotate_mb * 1024 * 1024) if ns.rotate_mb else None,
+        rotate_s=ns.rotate_min * 60.0 if ns.rotate_min else None,
+        location_fix=not ns.no_location_fix,
+    )
+    rec = Recorder(cfg)
+    _install_signals(rec.stop)
+    rc = rec.run()
+    print(
+        f"navtest record: {rec.messages} messages in {', '.join(str(p) for p in rec.files)}",
+        file=sys.stderr,
+    )
+    return rc
+
+
+# ---------------------------------------------------------------------------- replay
+
+
+def _cmd_replay(ns: argparse.Namespace) -> int:
+    from evaluator.replay import ReplayConfig, replay
+
+    if ns.rate < 0:
+        raise ConfigError(f"--rate {ns.rate}: expected >= 0 (0 = as fast as possible)")
+    cfg = ReplayConfig(
+        paths=[Path(p) for p in ns.recording],
+        zenoh=options_from_args(ns),
+        rate=ns.rate,
+        trial=ns.trial,
+        include_eval=ns.include_eval,
+        wait_s=ns.wait,
+    )
+    st = replay(cfg)
+    print(
+        f"navtest replay: {st.published} messages republished in {st.wall_s:.1f} s "
+        f"({st.skipped} skipped)",
+        file=sys.stderr,
+    )
+    return 0
+
+
+# ---------------------------------------------------------------------------- registration
 
 
 def register(sub: Any) -> None:
-    """Add subcommands to the `navtest` parser."""
-    _ = sub
+    """Add `evaluator`, `run`, `record` and `replay` to the `navtest` parser."""
+    p = sub.add_parser(
+        "evaluator",
+        help="live evaluator: metrics of every rover while it drives, final reports",
+        description="Subscribe to every rover of the trial (one wildcard subscription), "
+        "segment runs (control messages or automatically), publish live metrics on "
+        "navtest/<trial>/eval/<rover>/live at >= 2 Hz, final reports on .../final (and "
+        "--out DIR), answer `get` on navtest/<trial>/eval/**.",
+    )
+    _trial_arg(p, True)
+    p.add_argument("--id", default="eval1", help="this evaluator's id (status key; default eval1)")
+    p.add_argument(
+        "--rovers",
+        default="*",
+        metavar="KEYEXPR",
+        help="which rovers this process evaluates: a rover-id chunk in Zenoh key-expression "
+        "syntax (e.g. 'a$*' for ids starting with a) or a whole key expression; several "
+        "evaluators share a trial's rovers this way (default: all)",
+    )
+    p.add_argument("--out", default=None, metavar="DIR", help="write each run's report here")
+    p.add_argument(
+        "--runs",
+        choices=("auto", "control", "whole"),
+        default=None,
+        help="override the trial's run mode",
+    )
+    p.add_argument("--live-hz", type=float, default=2.5, help="live metrics rate per rover")
+    p.add_argument(
+        "--reorder-s",
+        type=float,
+        default=1.0,
+        help="how long a fix after a sequence gap waits for the missing ones (s)",
+    )
+    p.add_argument(
+        "--grace-s",
+        type=float,
+        default=2.0,
+        help="how long a control waits for the rover's fixes to pass its time (s)",
+    )
+    p.add_argument(
+        "--ignore-unknown",
+        action="store_true",
+        help="list rovers the trial does not name, but do not evaluate them",
+    )
+    add_zenoh_args(p)
+    p.set_defaults(func=_cmd_evaluator)
+
+    p = sub.add_parser(
+        "run",
+        help="start or stop a rover's run (control message to the evaluator)",
+        description="Publish a run control (navtest/<trial>/control/<rover>).",
+    )
+    p.add_argument("action", choices=("start", "stop"))
+    p.add_argument("--rover", required=True, help="rover id")
+    _trial_arg(p, False)
+    p.add_argument("--sender", default="navtest-run", help="who asks (logged)")
+    p.add_argument(
+        "--wait", type=float, default=3.0, help="seconds to wait for an evaluator to listen"
+    )
+    add_zenoh_args(p)
+    p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser(
+        "record",
+        help="record every sample of a trial to MCAP",
+        description="Record everything on navtest/<trial>/** into MCAP (one channel per key, "
+        "msgpack with schemas, plus a Foxglove LocationFix channel per rover). Chunks are "
+        "flushed every --flush-s so a crash loses at most that much.",
+    )
+    _trial_arg(p, False)
+    p.add_argument("-o", "--output", required=True, metavar="FILE.mcap")
+    p.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
+    p.add_argument("--chunk-kib", type=int, default=256, help="chunk size (KiB)")
+    p.add_argument("--flush-s", type=float, default=1.0, help="close a chunk at least this often")
+    p.add_argument(
+        "--rotate-mb", type=float, default=None, help="start a new file after this many MB"
+    )
+    p.add_argument(
+        "--rotate-min", type=float, default=None, help="start a new file after this many minutes"
+    )
+    p.add_argument(
+        "--no-location-fix", action="store_true", help="no Foxglove LocationFix channels"
+    )
+    add_zenoh_args(p)
+    p.set_defaults(func=_cmd_record)
+
+    p = sub.add_parser(
+        "replay",
+        help="republish a recording onto Zenoh at its recorded pace (or faster)",
+        description="Republish the messages of a recording (payloads unchanged) on their keys "
+        "at recorded pace x --rate; the evaluator's own output (eval/**, evaluator/**) is left "
+        "out unless --include-eval.",
+    )
+    p.add_argument("recording", nargs="+", metavar="FILE.mcap")
+    p.add_argument("--rate", type=float, default=1.0, help="speed factor (0: as fast as possible)")
+    p.add_argument(
+        "--trial", default=None, help="republish under this trial name instead of the recorded one"
+    )
+    p.add_argument("--include-eval", action="store_true", help="also republish eval/** messages")
+    p.add_argument(
+        "--wait", type=float, default=2.0, help="seconds to wait for a subscriber before starting"
+    )
+    add_zenoh_args(p)
+    p.set_defaults(func=_cmd_replay)

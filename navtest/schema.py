@@ -395,6 +395,10 @@ class LiveMetrics(Message):
     east_m: float | None = None
     north_m: float | None = None
     error_m: float | None = None
+    #: optional: signed error (m) of every fix evaluated since the previous LiveMetrics of this
+    #: rover, as parallel lists of fix seq and error, so a viewer colours each fix exactly
+    recent_seq: list[int] | None = None
+    recent_error_m: list[float] | None = None
 
 
 @register

@@ -1,11 +1,222 @@
-"""Subcommands of rover_agent (registered by navtest_cli.main)."""
+"""Subcommands of rover_agent (registered by navtest_cli.main): `navtest rover`."""
 
 from __future__ import annotations
 
 import argparse
+import logging
+import signal
+import threading
+from pathlib import Path
 from typing import Any
+
+log = logging.getLogger("navtest.rover")
 
 
 def register(sub: Any) -> None:
-    """Add this component's subcommands to the `navtest` parser."""
-    _ = (sub, argparse)
+    """Add `navtest rover` to the `navtest` parser."""
+    from navtest import zconf
+
+    p = sub.add_parser(
+        "rover",
+        help="rover agent: fixes from a receiver (or the simulator) to Zenoh, corrections back",
+        description="Parse a receiver's NMEA/UBX into fixes, publish each on "
+        "navtest/<trial>/rover/<id>/fix (reliable) and journal it to MCAP; write the base's "
+        "RTCM3 corrections to the receiver unchanged. --sim drives a simulated robot along the "
+        "rover's planned path of the trial file.",
+    )
+    p.add_argument("--id", required=True, help="rover id (as in the trial file)")
+    p.add_argument(
+        "--trial",
+        default="demo",
+        help="trial file (TOML) or bare trial name (default: demo, the embedded trial)",
+    )
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--sim", action="store_true", help="simulated robot + receiver")
+    src.add_argument("--serial", metavar="DEV", help="serial port of the receiver")
+    src.add_argument("--tcp", metavar="HOST:PORT", help="receiver's TCP port")
+    src.add_argument("--file", metavar="F", help="replay a receiver log (NMEA/UBX)")
+    p.add_argument("--baud", type=int, default=115200, help="serial baud rate (default 115200)")
+    p.add_argument(
+        "--rate",
+        type=float,
+        default=1.0,
+        help="--file: replay speed factor (default 1 = recorded pace; 0 = as fast as possible)",
+    )
+    p.add_argument("--exit-at-eof", action="store_true", help="--file: exit at the end")
+    p.add_argument("--base", default=None, help="take corrections only from this base id (default: any)")
+    p.add_argument(
+        "--journal",
+        default=None,
+        metavar="DIR",
+        help="MCAP journal directory (default: $XDG_DATA_HOME/navtest/journal, i.e. "
+        "~/.local/share/navtest/journal)",
+    )
+    p.add_argument("--no-journal", action="store_true", help="keep no local journal")
+    p.add_argument(
+        "--journal-rotate",
+        choices=("run", "hour"),
+        default="run",
+        help="one journal file per process run (default) or per UTC hour",
+    )
+    g = p.add_argument_group("simulator (--sim)")
+    g.add_argument("--sim-rate", type=float, default=None, help="fix rate in Hz (default: trial sim.rate_hz)")
+    g.add_argument("--sim-seed", type=int, default=None, help="random seed (default: from the rover id)")
+    g.add_argument("--sim-float-after", type=float, default=5.0, help="corrections older than this (s) -> RTK float")
+    g.add_argument("--sim-single-after", type=float, default=30.0, help="older than this (s) -> single")
+    g.add_argument("--sim-ttf", type=float, default=8.0, help="median time to re-fix (s) after corrections return")
+    p.add_argument("--status-period", type=float, default=1.0, help="seconds between status messages")
+    zconf.add_zenoh_args(p)
+    p.set_defaults(func=cmd_rover)
+
+
+def resolve_trial(arg: str) -> tuple[Any, str]:
+    """(Trial or None, trial name) for `--trial`: a file, the embedded demo, or a bare name."""
+    import navtest
+    from navtest.trial import load_trial, trial_or_name
+
+    t = trial_or_name(arg)
+    if isinstance(t, str):
+        if t == "demo":
+            demo = load_trial(Path(navtest.__file__).parent / "data" / "demo.toml")
+            return demo, demo.name
+        return None, t
+    return t, t.name
+
+
+def stop_event() -> threading.Event:
+    """An Event set by SIGINT or SIGTERM (clean shutdown: journal closed, exit 0)."""
+    ev = threading.Event()
+
+    def handler(signum: int, _frame: Any) -> None:
+        log.info("signal %d: stopping", signum)
+        ev.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return ev
+
+
+def nmea_schedule(data: bytes) -> list[tuple[int, float]]:
+    """Replay schedule of an NMEA log: (offset of the first sentence of each new UTC time,
+    seconds of day) from GGA/RMC time fields; empty when the log has none (UBX-only logs are
+    then paced by bytes)."""
+    import re
+
+    sched: list[tuple[int, float]] = []
+    last: float | None = None
+    day = 0.0
+    for m in re.finditer(rb"\$[A-Z]{2}(?:GGA|RMC|GNS),(\d{2})(\d{2})(\d{2}(?:\.\d+)?),", data):
+        t = int(m.group(1)) * 3600 + int(m.group(2)) * 60 + float(m.group(3)) + day
+        if last is not None and t < last - 43200:
+            day += 86400.0
+            t += 86400.0
+        if last is None or abs(t - last) > 1e-6:
+            sched.append((m.start(), t))
+            last = t
+    return sched
+
+
+def build_sim(ns: argparse.Namespace, trial: Any, rover_id: str) -> Any:
+    """The SimReceiver for `--sim`: robot on the rover's planned path, receiver model."""
+    import zlib
+
+    import numpy as np
+
+    from navtest.errors import ConfigError
+    from rover_agent.path import mission
+    from rover_agent.robot import Robot, RobotParams, RobotState
+    from rover_agent.simrx import RxParams, SimReceiver
+
+    if trial is None:
+        raise ConfigError("--sim needs a trial file (--trial T.toml) with this rover's path")
+    spec = trial.rover(rover_id)
+    if spec is None:
+        ids = ", ".join(r.id for r in trial.rovers) or "none"
+        raise ConfigError(f"--id {rover_id!r}: not a rover of trial {trial.source} (rovers: {ids})")
+    sim = spec.sim
+    rate = ns.sim_rate if ns.sim_rate is not None else sim.rate_hz
+    if not 0.1 <= rate <= 20:
+        raise ConfigError(f"--sim-rate {rate}: expected 0.1..20 Hz")
+    if not 0 < ns.sim_float_after < ns.sim_single_after:
+        raise ConfigError("--sim-float-after must be > 0 and < --sim-single-after")
+    seed = ns.sim_seed if ns.sim_seed is not None else zlib.crc32(rover_id.encode())
+    start, yaw, legs = mission(
+        spec.path, spec.static, loops=sim.loops, visits=sim.visits, dwell_s=sim.dwell_s
+    )
+    # robots wait a few seconds at the start so the receiver gets corrections and a fix
+    from rover_agent.path import Leg
+
+    legs = [Leg(None, 3.0), *legs]
+    robot = Robot(
+        RobotParams(cruise_mps=sim.speed_mps, tracking_error_m=sim.tracking_error_m),
+        RobotState(start[0], start[1], yaw),
+        legs,
+        np.random.default_rng(seed),
+    )
+    params = RxParams(
+        float_after_s=ns.sim_float_after,
+        single_after_s=ns.sim_single_after,
+        ttf_median_s=max(0.1, ns.sim_ttf),
+    )
+    return SimReceiver(robot, trial.frame(), rate_hz=rate, params=params, seed=seed + 1)
+
+
+def cmd_rover(ns: argparse.Namespace) -> int:
+    """Run the rover agent until SIGINT/SIGTERM (or the end of a --file with --exit-at-eof)."""
+    from navtest import sources, zconf
+    from navtest.errors import ConfigError
+    from navtest.journal import Journal, default_journal_dir
+    from navtest.trial import ID_RE
+    from rover_agent.agent import RoverAgent
+
+    trial, trial_name = resolve_trial(ns.trial)
+    if not ID_RE.match(ns.id):
+        raise ConfigError(f"--id {ns.id!r}: expected letters, digits, '_', '-', '.'")
+    if ns.base is not None and not ID_RE.match(ns.base):
+        raise ConfigError(f"--base {ns.base!r}: expected letters, digits, '_', '-', '.'")
+    source: sources.ByteSource
+    if ns.serial:
+        source = sources.SerialSource(ns.serial, ns.baud)
+    elif ns.tcp:
+        host, port = sources.parse_host_port(ns.tcp)
+        source = sources.TcpSource(host, port)
+    elif ns.file:
+        source = sources.FileSource(ns.file, rate=ns.rate, schedule=nmea_schedule)
+    else:
+        source = build_sim(ns, trial, ns.id)
+    journal = None
+    if not ns.no_journal:
+        jdir = Path(ns.journal) if ns.journal else default_journal_dir()
+        journal = Journal(jdir, trial_name, ns.id, rotate=ns.journal_rotate)
+    session = zconf.open_session(zconf.options_from_args(ns))
+    stop = stop_event()
+    agent = RoverAgent(
+        session,
+        trial_name,
+        ns.id,
+        source,
+        base=ns.base,
+        journal=journal,
+        status_period_s=max(0.1, ns.status_period),
+    )
+    log.info(
+        "rover %s of trial %s: %s -> %s (corrections from %s; journal %s)",
+        ns.id,
+        trial_name,
+        source.name,
+        agent.key_fix,
+        agent.key_rtcm,
+        journal.dir if journal else "off",
+    )
+    try:
+        agent.run(stop, exit_on_eof=bool(ns.exit_at_eof))
+    finally:
+        log.info(
+            "rover %s stopped: %d fixes published %s, rejects %s",
+            ns.id,
+            agent.published,
+            dict(agent.counts),
+            agent.status().rejects or "none",
+        )
+        session.close()
+    return 0

@@ -1,11 +1,162 @@
-"""Subcommands of viewer (registered by navtest_cli.main)."""
+"""`navtest viewer`: the browser viewer of a trial (live over Zenoh, or a recording)."""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import logging
+import signal
+import threading
+from pathlib import Path
 from typing import Any
+
+from navtest.errors import ConfigError, TrialError
+
+log = logging.getLogger("navtest.viewer")
+
+#: the embedded default trial (what `--trial demo` means)
+DEMO_TRIAL = Path(__file__).resolve().parent.parent / "navtest" / "data" / "demo.toml"
 
 
 def register(sub: Any) -> None:
-    """Add this component's subcommands to the `navtest` parser."""
-    _ = (sub, argparse)
+    """Add `navtest viewer` to the `navtest` parser."""
+    from navtest.zconf import add_zenoh_args
+
+    p = sub.add_parser(
+        "viewer",
+        help="browser viewer (viser): paths, errors, metrics, run control, replay",
+        description="Serve a 3D browser view of a trial: planned paths, each rover's track "
+        "coloured by the evaluator's signed error, markers with heading, the base station, "
+        "per-rover panels (solution, correction age, run state with Start/Stop, the paper's "
+        "metric table, error distribution, speed and heading). Live over Zenoh, or a "
+        "recording with a timeline (--recording). Binds 127.0.0.1 by default: viser has no "
+        "authentication; see docs/viewer.md for remote access (SSH tunnel or an "
+        "authenticating reverse proxy).",
+    )
+    p.add_argument(
+        "--trial",
+        default="demo",
+        help="trial file (TOML) whose paths to draw; 'demo' = the embedded demo trial",
+    )
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to serve on (default 127.0.0.1; 0.0.0.0 exposes an unauthenticated page)",
+    )
+    p.add_argument(
+        "--port",
+        type=int,
+        default=8080,
+        help="HTTP/websocket port (default 8080; the next "
+        "free port is used when it is taken, and the URL printed says which)",
+    )
+    p.add_argument(
+        "--recording",
+        metavar="FILE.mcap",
+        default=None,
+        help="replay this recording with a timeline instead of subscribing live",
+    )
+    p.add_argument(
+        "--error-range-m",
+        type=float,
+        default=0.3,
+        help="the track colour scale spans ±this signed error in metres (default 0.3; "
+        "changeable in the page)",
+    )
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        help="exit after this many seconds (scripts, tests)",
+    )
+    add_zenoh_args(p)
+    p.set_defaults(func=run)
+
+
+def load_viewer_trial(arg: str) -> Any:
+    """The Trial to draw: a trial file, or the embedded demo for 'demo'."""
+    from navtest.trial import load_trial, trial_or_name
+
+    if arg == "demo":
+        return load_trial(DEMO_TRIAL)
+    t = trial_or_name(arg)
+    if isinstance(t, str):
+        raise TrialError(
+            f"--trial {arg!r}: the viewer needs the trial file (its planned paths), not only a name"
+        )
+    return t
+
+
+def run(ns: argparse.Namespace) -> int:
+    """Serve the viewer until Ctrl-C / SIGTERM (or --duration); returns the exit code."""
+    from viewer.app import (
+        ViewerApp,
+        ViewerOptions,
+        control_sender,
+        query_history,
+        subscribe,
+    )
+
+    if not 0 < ns.port < 65536:
+        raise ConfigError(f"--port {ns.port}: expected 1..65535")
+    if not ns.error_range_m > 0:
+        raise ConfigError(f"--error-range-m {ns.error_range_m}: expected a number > 0")
+    trial = load_viewer_trial(ns.trial)
+    opts = ViewerOptions(error_limit_m=ns.error_range_m)
+    stop = threading.Event()
+
+    def on_signal(_sig: int, _frame: Any) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+
+    session = None
+    if ns.recording:
+        from viewer.replay import Replayer, load_recording
+
+        rec = load_recording(ns.recording, trial.name)
+        app = ViewerApp(trial, host=ns.host, port=ns.port, options=opts, replay_mode=True)
+        replayer = Replayer(app, rec)
+        step = replayer.step
+        print(
+            f"navtest viewer: replaying {ns.recording} ({len(rec)} messages, "
+            f"{rec.duration_s:.0f} s) at {app.url}",
+            flush=True,
+        )
+    else:
+        from navtest.zconf import open_session, options_from_args
+
+        session = open_session(options_from_args(ns))
+        app = ViewerApp(
+            trial,
+            host=ns.host,
+            port=ns.port,
+            options=opts,
+            send_control=control_sender(session, trial.name, "viewer"),
+        )
+        subs = subscribe(app, session, trial.name)
+        threading.Thread(target=query_history, args=(app, session, trial.name), daemon=True).start()
+        step = None
+        print(f"navtest viewer: trial {trial.name} at {app.url}", flush=True)
+    if ns.host not in ("127.0.0.1", "localhost", "::1"):
+        log.warning(
+            "serving on %s: anyone who can reach this address can see the trial and start/stop "
+            "runs (viser has no authentication); prefer an SSH tunnel, see docs/viewer.md",
+            ns.host,
+        )
+    t = threading.Thread(target=app.run_forever, args=(step,), daemon=True)
+    t.start()
+    try:
+        stop.wait(ns.duration)
+    finally:
+        app.stop()
+        t.join(timeout=5.0)
+        if session is not None:
+            for s in subs:
+                with contextlib.suppress(Exception):
+                    s.undeclare()
+            session.close()
+    if app.rejects:
+        log.info("rejected messages by reason: %s", app.rejects)
+    return 0

@@ -1,0 +1,152 @@
+"""Streaming-friendly kinematic helpers shared by the run metrics, static test and segmenter.
+
+Each class keeps only the few past points it needs, so feeding the data in any chunks gives the
+same per-point results as feeding it at once.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import numpy.typing as npt
+
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+
+#: points closer than this (m) to the previous one are skipped for curvature and course
+#: (about the precision of an RTK fix: closer points give curvature and bearing of pure noise)
+MIN_STEP_M = 0.01
+
+
+class WindowSpeed:
+    """Speed (m/s) of each point from its displacement over at least `window_s` seconds.
+
+    For point i: the latest earlier point j with t_j <= t_i - window; when there is none yet,
+    the first point. NaN for the first point and for zero time differences. Averaging over a
+    window keeps receiver noise (about 1 cm per fix) from looking like motion at 5-20 Hz.
+    """
+
+    def __init__(self, window_s: float = 1.0) -> None:
+        self.window_ns = round(window_s * 1e9)
+        self._t = np.empty(0, dtype=np.int64)
+        self._e = np.empty(0)
+        self._n = np.empty(0)
+        self._first: tuple[int, float, float] | None = None
+
+    def update(self, t_ns: I64, east_m: F64, north_m: F64) -> F64:
+        """Speeds (m/s) of the new points, which follow the previous ones in time."""
+        if t_ns.size == 0:
+            return np.empty(0)
+        if self._first is None:
+            self._first = (int(t_ns[0]), float(east_m[0]), float(north_m[0]))
+        tt = np.concatenate([self._t, t_ns])
+        ee = np.concatenate([self._e, east_m])
+        nn = np.concatenate([self._n, north_m])
+        j = np.searchsorted(tt, t_ns - self.window_ns, side="right") - 1
+        has = j >= 0
+        jc = np.where(has, j, 0)
+        t0, e0, n0 = self._first
+        jt = np.where(has, tt[jc], t0)
+        je = np.where(has, ee[jc], e0)
+        jn = np.where(has, nn[jc], n0)
+        dt_s = (t_ns - jt).astype(np.float64) * 1e-9
+        dist = np.hypot(east_m - je, north_m - jn)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            v = np.where(dt_s > 0, dist / dt_s, np.nan)
+        keep = max(0, int(np.searchsorted(tt, tt[-1] - self.window_ns, side="right")) - 1)
+        self._t, self._e, self._n = tt[keep:], ee[keep:], nn[keep:]
+        return np.asarray(v, dtype=np.float64)
+
+
+class Curvature:
+    """Running sum of squared three-point curvature k = 1 / circumradius (signed, 1/m).
+
+    Points closer than `min_step_m` to the previous raw point are skipped; a triple of
+    consecutive kept points counts only when both of its chords are at least `min_step_m`.
+    k = 2 * cross(b - a, c - b) / (|b - a| |c - b| |c - a|), positive for a left turn.
+    """
+
+    def __init__(self, min_step_m: float = MIN_STEP_M) -> None:
+        self.min_step_m = min_step_m
+        self._kx = np.empty(0)
+        self._ky = np.empty(0)
+        self.sum_k2 = 0.0
+        self.n = 0
+
+    def update(self, x: F64, y: F64) -> None:
+        """Add kept points (already thinned by the caller, or resampled ones)."""
+        if x.size == 0:
+            return
+        kx = np.concatenate([self._kx, x])
+        ky = np.concatenate([self._ky, y])
+        if kx.size >= 3:
+            ax, bx, cx = kx[:-2], kx[1:-1], kx[2:]
+            ay, by, cy = ky[:-2], ky[1:-1], ky[2:]
+            ab = np.hypot(bx - ax, by - ay)
+            bc = np.hypot(cx - bx, cy - by)
+            ac = np.hypot(cx - ax, cy - ay)
+            ok = (ab >= self.min_step_m) & (bc >= self.min_step_m) & (ac > 0)
+            cross = (bx - ax) * (cy - by) - (by - ay) * (cx - bx)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                k = 2.0 * cross / (ab * bc * ac)
+            k = k[ok]
+            self.sum_k2 += float(np.sum(k * k))
+            self.n += int(k.size)
+        self._kx, self._ky = kx[-2:], ky[-2:]
+
+    def energy(self) -> float | None:
+        """B_E = mean(k^2) (1/m^2), None without any valid triple."""
+        return self.sum_k2 / self.n if self.n else None
+
+
+class Resampler:
+    """Points every `spacing_m` of arc length along a polyline fed in pieces.
+
+    The cumulative arc length is one sequential sum, continued exactly across pieces, so the
+    resampled points do not depend on how the input was split.
+    """
+
+    def __init__(self, spacing_m: float) -> None:
+        if not spacing_m > 0 or not math.isfinite(spacing_m):
+            raise ValueError(
+                f"resample spacing must be a positive number of metres, got {spacing_m}"
+            )
+        self.spacing_m = spacing_m
+        self._last: tuple[float, float] | None = None
+        self._s_end = 0.0
+        self._next_j = 0
+
+    def update(self, x: F64, y: F64) -> tuple[F64, F64]:
+        """The resampled points reached by these new polyline vertices."""
+        if x.size == 0:
+            return np.empty(0), np.empty(0)
+        if self._last is None:
+            xx, yy = x, y
+            s = np.cumsum(np.concatenate([[0.0], np.hypot(np.diff(x), np.diff(y))]))
+        else:
+            xx = np.concatenate([[self._last[0]], x])
+            yy = np.concatenate([[self._last[1]], y])
+            s = np.cumsum(np.concatenate([[self._s_end], np.hypot(np.diff(xx), np.diff(yy))]))
+        s_end = float(s[-1])
+        j_hi = math.floor(s_end / self.spacing_m) + 1
+        j = np.arange(self._next_j, max(self._next_j, j_hi + 1), dtype=np.float64)
+        tgt = j * self.spacing_m
+        tgt = tgt[tgt <= s_end]
+        self._next_j += int(tgt.size)
+        self._last = (float(xx[-1]), float(yy[-1]))
+        self._s_end = s_end
+        if tgt.size == 0:
+            return np.empty(0), np.empty(0)
+        idx = np.searchsorted(s, tgt, side="left")
+        at0 = idx == 0
+        i1 = np.maximum(idx, 1)
+        s0, s1 = s[i1 - 1], s[i1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            f = np.where(at0, 0.0, (tgt - s0) / (s1 - s0))
+        f = np.where(at0, 0.0, f)
+        base = np.where(at0, 0, i1 - 1)
+        nxt = np.where(at0, 0, i1)
+        rx = xx[base] + f * (xx[nxt] - xx[base])
+        ry = yy[base] + f * (yy[nxt] - yy[base])
+        return rx, ry

@@ -1,0 +1,673 @@
+"""The live evaluator service: one wildcard subscription to every rover's fixes, runs decided
+by control messages or automatically (evaluator.live_runs), live metrics from the engine's
+streaming form, final reports at each run's end, a queryable for all of it, and a status.
+
+Threading: one main loop owns all state. It polls the fix and control FifoChannels (faster
+than callbacks), releases fixes in GNSS-time order through a small per-rover reorder buffer,
+and publishes what is due. The queryable's callback only reads a dict of ready-encoded
+payloads (`_cache`), so it never touches the state. Report files are written by a worker
+thread so figures never stall the main loop.
+
+Ordering and duplicates: per rover, a fix already seen (same GNSS epoch) is a duplicate and
+dropped (counted). A fix whose seq follows the last released one passes at once; otherwise it
+waits in the reorder buffer up to `reorder_s` for the missing ones, then the buffer releases
+in GNSS-time order (a lasting gap is noted in the run's `sequence` report). A fix older than
+what was already released is "late": it still joins its run (the live accumulator is rebuilt
+once; the final report is computed from the run's fixes in time order anyway).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import heapq
+import json
+import logging
+import math
+import queue
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from evaluator import live_engine
+from evaluator.live_runs import (
+    RECENT_ROWS,
+    RunSlice,
+    RunTracker,
+    assemble_report,
+    control_boundary_ns,
+    rows_to_fixes,
+    run_item,
+)
+from navtest import keys, schema
+from navtest.errors import NavtestError, SchemaError
+from navtest.fixes import FixArray
+from navtest.trial import RoverSpec, Trial
+from navtest.zconf import ZenohOptions, open_session, publisher_fix, publisher_lossy
+
+log = logging.getLogger("navtest.evaluator")
+
+_FIX_FIELDS = (
+    "t_gnss_ns", "lat_deg", "lon_deg", "h_m", "quality", "sats", "hdop", "h_acc_m",
+    "speed_mps", "course_deg", "corr_age_s", "seq",
+)  # fmt: skip
+
+
+def fix_row(f: schema.Fix) -> tuple[Any, ...]:
+    """A validated fix as a row tuple (FixArray column order, then t_pub_ns)."""
+    return (
+        f.t_gnss_ns,
+        f.lat_deg,
+        f.lon_deg,
+        f.h_m,
+        f.quality,
+        -1 if f.sats is None else f.sats,
+        math.nan if f.hdop is None else f.hdop,
+        math.nan if f.h_acc_m is None else f.h_acc_m,
+        math.nan if f.speed_mps is None else f.speed_mps,
+        math.nan if f.course_deg is None else f.course_deg,
+        math.nan if f.corr_age_s is None else f.corr_age_s,
+        f.seq,
+        f.t_pub_ns,
+    )
+
+
+@dataclass
+class EvaluatorConfig:
+    """Options of the live evaluator."""
+
+    trial: Trial
+    zenoh: ZenohOptions = field(default_factory=ZenohOptions)
+    evaluator_id: str = "eval1"
+    #: rover id chunk (zenoh key-expression syntax: `*`, `a$*`) or a whole key expression
+    rovers: str = "*"
+    out_dir: Path | None = None
+    live_hz: float = 2.5
+    reorder_s: float = 1.0
+    #: how long a control waits for the rover's fixes to pass its time
+    grace_s: float = 2.0
+    #: evaluate rovers the trial does not list (against no path) instead of only listing them
+    evaluate_unknown: bool = True
+    status_period_s: float = 1.0
+    #: per-fix errors in LiveMetrics (recent_seq / recent_error_m) for viewers
+    recent_errors: bool = True
+
+
+class RoverLive:
+    """Live state of one rover: dedupe, reorder buffer, run tracker, counters."""
+
+    def __init__(
+        self,
+        rover_id: str,
+        spec: RoverSpec | None,
+        trial: Trial,
+        evaluate: bool,
+        reorder_s: float = 1.0,
+        locate: Callable[[str, FixArray], tuple[Any, Any, Any]] | None = None,
+    ) -> None:
+        self.id = rover_id
+        self.reorder_s = reorder_s
+        self.locate = locate
+        self.last_enu: tuple[float | None, float | None, float | None] = (None, None, None)
+        self.spec = spec
+        self.evaluate = evaluate
+        self.tracker: RunTracker | None = (
+            RunTracker(rover_id, spec, trial, live=True) if evaluate else None
+        )
+        self.seen_new: set[int] = set()
+        self.seen_old: set[int] = set()
+        self.heap: list[tuple[int, int, float, tuple[Any, ...]]] = []
+        self.last_seq = -1
+        self.last_t = -(1 << 62)
+        self.released: list[tuple[Any, ...]] = []  # released, not yet fed to the tracker
+        self.recent: deque[tuple[int, int]] = deque(maxlen=RECENT_ROWS)  # (t_gnss, t_pub)
+        self.controls: deque[tuple[str, int, float, str]] = deque()
+        self.counts: Counter[str] = Counter()
+        self.last_pub = 0.0
+        self.dirty = True
+        self.last_row: tuple[Any, ...] | None = None
+        self.recent_err: list[tuple[int, float]] = []
+        self.state_published = ""
+
+    # ------------------------------------------------------------------ arrival
+    def arrive(self, row: tuple[Any, ...], now: float) -> None:
+        """One validated fix row arrives."""
+        t = row[0]
+        if t in self.seen_new or t in self.seen_old:
+            self.counts["duplicates"] += 1
+            return
+        self.seen_new.add(t)
+        self.counts["received"] += 1
+        if t <= self.last_t:
+            self.counts["late"] += 1
+            if self.tracker is not None:
+                fx, tp = rows_to_fixes([row])
+                if not self.tracker.insert_late(fx, tp):
+                    self.counts["late_outside_run"] += 1
+            self.dirty = True
+            return
+        if self.heap or (self.last_seq >= 0 and row[11] != self.last_seq + 1):
+            if self.last_seq >= 0 and row[11] < self.last_seq + 1:
+                self.counts["reordered"] += 1
+            heapq.heappush(self.heap, (t, row[11], now, row))
+            self.release(now, self.reorder_s)
+        else:
+            self._release(row)
+
+    def _release(self, row: tuple[Any, ...]) -> None:
+        self.last_t = row[0]
+        self.last_seq = row[11]
+        self.released.append(row)
+        self.recent.append((row[0], row[12]))
+        self.last_row = row
+        self.dirty = True
+
+    def release(self, now: float, reorder_s: float = 1.0) -> None:
+        """Release held fixes that are next in sequence or have waited long enough."""
+        h = self.heap
+        while h:
+            t, seq, arr, row = h[0]
+            if t <= self.last_t:  # overtaken by a timeout release: late
+                heapq.heappop(h)
+                self.counts["late"] += 1
+                if self.tracker is not None:
+                    fx, tp = rows_to_fixes([row])
+                    self.tracker.insert_late(fx, tp)
+                continue
+            if seq == self.last_seq + 1 or self.last_seq < 0 or now - arr >= reorder_s:
+                heapq.heappop(h)
+                self._release(row)
+            else:
+                break
+
+    def rotate_seen(self) -> None:
+        """Forget the oldest dedupe generation (bounded memory)."""
+        self.seen_old = self.seen_new
+        self.seen_new = set()
+
+    # ------------------------------------------------------------------ feeding
+    def flush(self, limit_t_pub: int | None = None) -> list[RunSlice]:
+        """Feed released fixes to the tracker (only those published before `limit_t_pub`
+        while a control waits)."""
+        if not self.released:
+            return []
+        if limit_t_pub is None:
+            rows, self.released = self.released, []
+        else:
+            rows = [r for r in self.released if r[12] < limit_t_pub]
+            if not rows:
+                return []
+            self.released = [r for r in self.released if r[12] >= limit_t_pub]
+        fx, tp = rows_to_fixes(rows)
+        return self._feed(fx, tp)
+
+    def _feed(self, fx: FixArray, tp: Any) -> list[RunSlice]:
+        if self.locate is not None and len(fx):
+            # ENU and signed error of each fix, for viewers (the engine's path model)
+            east, north, err = self.locate(self.id, fx)
+            e_last = None if err is None else float(err[-1])
+            self.last_enu = (
+                float(east[-1]),
+                float(north[-1]),
+                e_last if e_last is not None and math.isfinite(e_last) else None,
+            )
+            if err is not None:
+                self.recent_err.extend(
+                    (int(s), float(x)) for s, x in zip(fx.seq, err, strict=True) if math.isfinite(x)
+                )
+                del self.recent_err[:-2000]
+        if self.tracker is None:
+            return []
+        return self.tracker.feed(fx, tp)
+
+    def boundary(self, t_c: int) -> int:
+        """The GNSS-time boundary of a control sent at t_c (see live_runs)."""
+        if not self.recent:
+            return int(t_c)
+        arr = np.array(self.recent, dtype=np.int64)
+        return control_boundary_ns(arr[:, 0], arr[:, 1], t_c)
+
+    def control_ready(self, t_c: int, arrived: float, now: float, grace_s: float) -> bool:
+        """A control can take effect once the rover's released fixes passed its time (and
+        nothing older waits in the reorder buffer), or after the grace time."""
+        if now - arrived >= grace_s:
+            return True
+        if self.last_row is None or self.last_row[12] < t_c:
+            return False
+        return not any(r[3][12] <= t_c for r in self.heap)
+
+    def apply_control(self, action: str, t_c: int) -> list[RunSlice]:
+        """Apply a control at its boundary (fixes before it fed first)."""
+        if self.tracker is None:
+            return []
+        b = self.boundary(t_c)
+        before = [r for r in self.released if r[0] < b]
+        self.released = [r for r in self.released if r[0] >= b]
+        out = []
+        if before:
+            fx, tp = rows_to_fixes(before)
+            out += self._feed(fx, tp)
+        out += self.tracker.control(action, b)
+        self.dirty = True
+        return out
+
+
+class LiveEvaluator:
+    """The service (see module doc). `run()` blocks until `stop()`; tests call both."""
+
+    def __init__(self, cfg: EvaluatorConfig) -> None:
+        self.cfg = cfg
+        self.trial = cfg.trial
+        self.name = cfg.trial.name
+        self.rovers: dict[str, RoverLive] = {}
+        self.rejects: Counter[str] = Counter()
+        self.reject_log_t: dict[str, float] = {}
+        self.fixes_total = 0
+        self._stop = threading.Event()
+        self._cache: dict[str, bytes] = {}
+        self._finished: list[tuple[RoverSpec | None, dict[str, Any]]] = []
+        self._pubs: dict[str, Any] = {}
+        self._writer_q: queue.Queue[tuple[str, Any] | None] = queue.Queue()
+        self._writer: threading.Thread | None = None
+        self.session: Any = None
+        self.ready = threading.Event()
+        self._rate_n = 0
+        self._rate_t = time.monotonic()
+        self.fixes_per_s = 0.0
+        self.on_final: Callable[[dict[str, Any]], None] | None = None
+        if cfg.rovers and "/" in cfg.rovers:
+            self.fix_key = cfg.rovers
+            self.control_key = keys.control_all(self.name)
+        else:
+            chunk = cfg.rovers or "*"
+            self.fix_key = f"{keys.trial_root(self.name)}/rover/{chunk}/fix"
+            self.control_key = f"{keys.trial_root(self.name)}/control/{chunk}"
+        from evaluator.paths import path_model
+
+        self._frame = self.trial.frame()
+        self._models = {s.id: path_model(s.path) for s in self.trial.rovers if s.path is not None}
+        for spec in self.trial.rovers:
+            self._rover(spec.id, create_only_if_mine=True)
+
+    # ------------------------------------------------------------------ helpers
+    def _mine(self, rover_id: str) -> bool:
+        import zenoh
+
+        try:
+            return bool(zenoh.KeyExpr(self.fix_key).intersects(keys.rover_fix(self.name, rover_id)))
+        except Exception:
+            return False
+
+    def _rover(self, rover_id: str, create_only_if_mine: bool = False) -> RoverLive | None:
+        r = self.rovers.get(rover_id)
+        if r is not None:
+            return r
+        if create_only_if_mine and not self._mine(rover_id):
+            return None
+        spec = self.trial.rover(rover_id)
+        evaluate = spec is not None or self.cfg.evaluate_unknown
+        r = RoverLive(rover_id, spec, self.trial, evaluate, self.cfg.reorder_s, self._locate)
+        self.rovers[rover_id] = r
+        if spec is None:
+            log.warning(
+                "rover %r is not in trial %s: %s",
+                rover_id,
+                self.trial.source,
+                "evaluated against no path" if evaluate else "listed only",
+            )
+        return r
+
+    def _reject(self, reason: str, detail: str) -> None:
+        self.rejects[reason] += 1
+        now = time.monotonic()
+        if now - self.reject_log_t.get(reason, 0.0) > 5.0:  # one line per reason per 5 s
+            self.reject_log_t[reason] = now
+            log.warning("rejected (%s, %d so far): %s", reason, self.rejects[reason], detail)
+
+    def _pub(self, key: str, reliable: bool = False) -> Any:
+        p = self._pubs.get(key)
+        if p is None:
+            p = publisher_fix(self.session, key) if reliable else publisher_lossy(self.session, key)
+            self._pubs[key] = p
+        return p
+
+    # ------------------------------------------------------------------ inputs
+    def on_fix_sample(self, key: str, payload: bytes, now: float) -> None:
+        """Decode and route one sample from a rover's fix key."""
+        parts = key.split("/")
+        key_rover = parts[3] if len(parts) > 4 else ""
+        try:
+            msg: schema.Message = schema.decode(payload)
+        except SchemaError as e:
+            self._reject(e.reason, f"{key}: {e}")
+            return
+        fixes: list[schema.Fix]
+        if isinstance(msg, schema.Fix):
+            fixes = [msg]
+        elif isinstance(msg, schema.FixBatch):
+            fixes = []
+            for i, item in enumerate(msg.fixes):
+                try:
+                    fixes.append(schema.from_dict(item, schema.Fix))
+                except SchemaError as e:
+                    self._reject(f"batch_{e.reason}", f"{key}: item {i}: {e}")
+        else:
+            self._reject("wrong_type", f"{key}: got a {msg.TYPE!r} message, expected 'fix'")
+            return
+        for f in fixes:
+            if f.rover != key_rover:
+                self._reject(
+                    "rover_mismatch", f"{key}: fix of rover {f.rover!r} on the key of {key_rover!r}"
+                )
+                continue
+            r = self._rover(f.rover)
+            assert r is not None
+            self.fixes_total += 1
+            self._rate_n += 1
+            r.arrive(fix_row(f), now)
+
+    def on_control_sample(self, key: str, payload: bytes, now: float) -> None:
+        """A run control request."""
+        try:
+            c = schema.decode(payload, schema.Control)
+        except SchemaError as e:
+            self._reject(f"control_{e.reason}", f"{key}: {e}")
+            return
+        if not key.endswith("/" + c.rover):
+            self._reject("control_rover_mismatch", f"{key}: control for rover {c.rover!r}")
+            return
+        r = self._rover(c.rover)
+        assert r is not None
+        log.info("control %s for %s from %r", c.action, c.rover, c.sender or "?")
+        r.controls.append((c.action, c.t_pub_ns, now, c.sender))
+
+    # ------------------------------------------------------------------ periodic
+    def step(self, now: float) -> None:
+        """Release held fixes, apply due controls, publish what is due."""
+        period = 1.0 / self.cfg.live_hz
+        for r in self.rovers.values():
+            if r.heap:
+                r.release(now, self.cfg.reorder_s)
+            while r.controls:
+                action, t_c, arrived, _sender = r.controls[0]
+                if not r.control_ready(t_c, arrived, now, self.cfg.grace_s):
+                    break
+                r.controls.popleft()
+                for sl in r.apply_control(action, t_c):
+                    self._finalize(r, sl)
+            if now - r.last_pub >= period and (r.dirty or now - r.last_pub >= 2 * period):
+                limit = r.controls[0][1] if r.controls else None
+                for sl in r.flush(limit):
+                    self._finalize(r, sl)
+                self._publish_live(r, now)
+
+    def _publish_live(self, r: RoverLive, now: float) -> None:
+        r.last_pub = now
+        r.dirty = False
+        tr = r.tracker
+        metrics: dict[str, Any] = {}
+        if tr is not None and tr.state == "running":
+            state = "running"
+            try:
+                metrics = tr.snapshot() or {}
+            except NavtestError as e:
+                metrics = {"error": str(e)}
+        elif tr is not None and tr.last_final is not None:
+            state = "finished"
+            metrics = tr.last_final
+        else:
+            state = "idle"
+        run = tr.run_no if tr is not None else 0
+        rseq: list[int] | None = None
+        rerr: list[float] | None = None
+        east, north, err = r.last_enu
+        if self.cfg.recent_errors and r.recent_err:
+            rseq = [s for s, _ in r.recent_err]
+            rerr = [e for _, e in r.recent_err]
+            r.recent_err = []
+        lm = schema.LiveMetrics(
+            rover=r.id,
+            run=run,
+            state=state,
+            t_pub_ns=time.time_ns(),
+            metrics=_jsonable(metrics),
+            last_fix_t_ns=None if r.last_row is None else int(r.last_row[0]),
+            last_seq=None if r.last_row is None else int(r.last_row[11]),
+            east_m=east,
+            north_m=north,
+            error_m=err,
+            recent_seq=rseq,
+            recent_error_m=rerr,
+        )
+        payload = lm.encode()
+        key = keys.eval_live(self.name, r.id)
+        self._cache[key] = payload
+        try:
+            self._pub(key).put(payload)
+        except Exception as e:  # a closing session must not kill the loop
+            log.debug("live publish failed: %s", e)
+
+    def _locate(self, rover_id: str, fx: FixArray) -> tuple[Any, Any, Any]:
+        """ENU (m) of fixes and their signed error against the rover's path (None: no path)."""
+        e, n, _u = self._frame.to_enu(fx.lat_deg, fx.lon_deg, fx.h_m)
+        model = self._models.get(rover_id)
+        err = None if model is None else model.match(np.asarray(e), np.asarray(n)).error_m
+        return e, n, err
+
+    def _finalize(self, r: RoverLive, sl: RunSlice) -> None:
+        tr = r.tracker
+        if len(sl.fixes) == 0:
+            log.info("%s run %d ended (%s) with no fixes: no report", r.id, sl.run, sl.ended_by)
+            return
+        try:
+            item = run_item(sl, r.spec, self.trial)
+        except NavtestError as e:
+            log.warning("%s run %d: cannot evaluate: %s", r.id, sl.run, e)
+            return
+        item["live"] = {k: int(v) for k, v in sorted(r.counts.items())}
+        item = _jsonable(item)
+        if tr is not None:
+            tr.last_final = item
+        fr = schema.FinalReport(rover=r.id, run=sl.run, t_pub_ns=time.time_ns(), report=item)
+        payload = fr.encode()
+        self._cache[keys.eval_final_run(self.name, r.id, sl.run)] = payload
+        self._cache[keys.eval_final(self.name, r.id)] = payload
+        try:
+            self._pub(keys.eval_final(self.name, r.id), reliable=True).put(payload)
+        except Exception as e:
+            log.warning("final publish failed: %s", e)
+        self._finished.append((r.spec, item))
+        log.info(
+            "%s run %d finished (%s -> %s): %d fixes",
+            r.id,
+            sl.run,
+            sl.started_by,
+            sl.ended_by,
+            len(sl.fixes),
+        )
+        if self.cfg.out_dir is not None:
+            self._writer_q.put(("run", (r.spec, item)))
+        if self.on_final is not None:
+            self.on_final(item)
+        r.dirty = True
+
+    def _publish_status(self) -> None:
+        now = time.monotonic()
+        dt = now - self._rate_t
+        if dt > 0:
+            self.fixes_per_s = self._rate_n / dt
+        self._rate_n = 0
+        self._rate_t = now
+        st = schema.EvaluatorStatus(
+            evaluator=self.cfg.evaluator_id,
+            t_pub_ns=time.time_ns(),
+            rovers=sorted(self.rovers),
+            unknown_rovers=sorted(k for k, r in self.rovers.items() if r.spec is None),
+            rejects=dict(self.rejects),
+            fixes_total=self.fixes_total,
+            fixes_per_s=round(self.fixes_per_s, 1),
+        )
+        payload = st.encode()
+        key = keys.evaluator_status(self.name, self.cfg.evaluator_id)
+        self._cache[key] = payload
+        try:
+            self._pub(key).put(payload)
+        except Exception as e:
+            log.debug("status publish failed: %s", e)
+
+    # ------------------------------------------------------------------ queries
+    def _on_query(self, q: Any) -> None:
+        import zenoh
+
+        try:
+            qk = zenoh.KeyExpr(str(q.key_expr))
+            for k, payload in list(self._cache.items()):
+                if qk.intersects(k):
+                    q.reply(k, payload, encoding=zenoh.Encoding("application/msgpack"))
+        except Exception as e:  # never let a query kill the Zenoh thread
+            log.warning("query %s failed: %s", q.key_expr, e)
+
+    # ------------------------------------------------------------------ disk
+    def _writer_loop(self) -> None:
+        assert self.cfg.out_dir is not None
+        out = self.cfg.out_dir
+        while True:
+            job = self._writer_q.get()
+            if job is None:
+                return
+            kind, arg = job
+            try:
+                if kind == "run":
+                    spec, item = arg
+                    rep = assemble_report(self.trial, [(spec, item)])
+                    d = out / f"{item['rover']}-run{int(item['run']):03d}"
+                    d.mkdir(parents=True, exist_ok=True)
+                    try:
+                        live_engine.write_report(rep, d)
+                    except NavtestError as e:
+                        log.warning("report files for %s: %s", d, e)
+                        (d / "report.json").write_text(json.dumps(rep, indent=2))
+                    self._write_summary()
+            except Exception as e:  # a full disk must not stop the evaluator
+                log.error("writing reports to %s failed: %s", out, e)
+
+    def _write_summary(self) -> None:
+        assert self.cfg.out_dir is not None
+        rep = assemble_report(self.trial, list(self._finished))
+        tmp = self.cfg.out_dir / "report.json.tmp"
+        tmp.write_text(json.dumps(rep, indent=2))
+        tmp.replace(self.cfg.out_dir / "report.json")
+
+    # ------------------------------------------------------------------ main
+    def stop(self) -> None:
+        """Ask the main loop to finish (open runs end and are reported)."""
+        self._stop.set()
+
+    def run(self) -> int:
+        """Run until stop(); returns an exit code."""
+        import zenoh
+
+        if self.cfg.out_dir is not None:
+            self.cfg.out_dir.mkdir(parents=True, exist_ok=True)
+            self._writer = threading.Thread(
+                target=self._writer_loop, name="report-writer", daemon=True
+            )
+            self._writer.start()
+        self.session = open_session(self.cfg.zenoh)
+        try:
+            sub = self.session.declare_subscriber(self.fix_key, zenoh.handlers.FifoChannel(1 << 16))
+            csub = self.session.declare_subscriber(
+                self.control_key, zenoh.handlers.FifoChannel(1024)
+            )
+            qbl = self.session.declare_queryable(keys.eval_all(self.name), self._on_query)
+            log.info(
+                "evaluator %s: trial %s, fixes on %s, controls on %s, queryable %s, runs %s",
+                self.cfg.evaluator_id,
+                self.name,
+                self.fix_key,
+                self.control_key,
+                keys.eval_all(self.name),
+                self.trial.runs.mode,
+            )
+            self.ready.set()
+            self._loop(sub, csub)
+            self._shutdown()
+            for x in (sub, csub, qbl):
+                with contextlib.suppress(Exception):
+                    x.undeclare()
+        finally:
+            with contextlib.suppress(Exception):
+                self.session.close()
+            if self._writer is not None:
+                self._writer_q.put(None)
+                self._writer.join(timeout=60)
+        return 0
+
+    def _loop(self, sub: Any, csub: Any) -> None:
+        next_status = time.monotonic()
+        next_rotate = time.monotonic() + 300.0
+        next_step = 0.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            n = 0
+            while n < 4096:
+                s = sub.try_recv()
+                if s is None:
+                    break
+                self.on_fix_sample(str(s.key_expr), s.payload.to_bytes(), now)
+                n += 1
+            while True:
+                c = csub.try_recv()
+                if c is None:
+                    break
+                self.on_control_sample(str(c.key_expr), c.payload.to_bytes(), now)
+            now = time.monotonic()
+            if now >= next_step or n:
+                self.step(now)
+                next_step = now + 0.01
+            if now >= next_status:
+                self._publish_status()
+                next_status = now + self.cfg.status_period_s
+            if now >= next_rotate:
+                for r in self.rovers.values():
+                    r.rotate_seen()
+                next_rotate = now + 300.0
+            if n == 0:
+                time.sleep(0.002)
+
+    def _shutdown(self) -> None:
+        now = time.monotonic() + 1e6  # everything held is released, every control applied
+        for r in self.rovers.values():
+            r.release(now, 0.0)
+            while r.controls:
+                action, t_c, _arr, _s = r.controls.popleft()
+                for sl in r.apply_control(action, t_c):
+                    self._finalize(r, sl)
+            for sl in r.flush():
+                self._finalize(r, sl)
+            if r.tracker is not None:
+                for sl in r.tracker.finish():
+                    self._finalize(r, sl)
+            self._publish_live(r, time.monotonic())
+        self._publish_status()
+        time.sleep(0.2)  # let the last finals leave before the session closes
+
+
+def _jsonable(x: Any) -> Any:
+    """Plain JSON/msgpack types (numpy scalars/arrays converted, NaN/inf -> None)."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return [_jsonable(v) for v in x.tolist()]
+    if isinstance(x, np.generic):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x

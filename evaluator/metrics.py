@@ -1,0 +1,368 @@
+"""Run metrics of METRICS.md: one definition, batch (`evaluate_run`) and streaming
+(`RunAccumulator`).
+
+`evaluate_run(fixes, rover, trial)` is exactly `RunAccumulator(rover, trial)` fed all the
+fixes at once; feeding them in any chunks (down to one fix) gives the same report up to
+floating-point summation order (~1e-12 relative), which a property test checks. Each fix is
+processed once (vectorised per chunk, with a few carried points); the cloud-model samples sit
+in sorted runs so a snapshot costs O(log^2 n), not a pass over the history.
+
+Per run of a path rover (all in the trial ENU frame, metres, seconds, degrees):
+- used fixes: quality rank >= trial.min_quality, finite lat/lon;
+- length_m: sum of horizontal distances between consecutive used fixes;
+- duration_s: GNSS time of the last used fix minus the first;
+- speeds: receiver speed over ground when every used fix has it, else distance / time between
+  consecutive used fixes; max and min over the used fixes; avg = length_m / duration_s;
+- curvature_energy: mean k^2 of three-point curvature over consecutive used fixes, skipping
+  points closer than MIN_STEP_M; curvature_energy_resampled: the same on the track resampled
+  every `resample_m` metres of arc length;
+- error_m: signed error to the planned path (see evaluator.paths) with max |e|, mean |e| and
+  the cloud model Ex, En, He; distribution: 9 bins + 2 tails;
+- heading_error_deg: course (receiver course over ground when the fix has it and is moving,
+  else the bearing from the previous used fix) minus the path tangent at the matched point,
+  wrapped to (-180, 180].
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from evaluator.cloud import CloudAccumulator
+from evaluator.kinematics import MIN_STEP_M, Curvature, Resampler
+from evaluator.paths import PathModel, bearing_deg, path_model, wrap_deg
+from evaluator.static import StaticCore
+from navtest.fixes import FixArray
+from navtest.quality import count_by_quality, rank_of
+from navtest.trial import RoverSpec, Trial
+
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+
+#: arc-length spacing (m) of the resampled track for `curvature_energy_resampled`
+DEFAULT_RESAMPLE_M = 0.5
+#: receiver course over ground is ignored below this speed over ground (m/s): at a standstill
+#: receivers report a course of noise (or hold the last one)
+COG_MIN_SPEED_MPS = 0.01
+#: pending fixes are processed in one vectorised pass once this many have queued up
+_PENDING_MAX = 4096
+
+SCHEMA = "navtest.report/1"
+
+
+def _f(x: float | None) -> float | None:
+    """A JSON-safe float: None for None, NaN or infinity."""
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+class PathCore:
+    """Streaming metrics of a run along a planned path (or of a bare track when path is None)."""
+
+    def __init__(self, model: PathModel | None, resample_m: float) -> None:
+        self.model = model
+        self.resample_m = resample_m
+        self.n_used = 0
+        self.t_first_ns: int | None = None
+        self.t_last_ns: int | None = None
+        self._last_e = math.nan
+        self._last_n = math.nan
+        self.length_m = 0.0
+        self.sog_all = True
+        self.sog_max = -math.inf
+        self.sog_min = math.inf
+        self.pos_max = -math.inf
+        self.pos_min = math.inf
+        self.curv = Curvature(MIN_STEP_M)
+        self.curv_rs = Curvature(MIN_STEP_M)
+        self.resampler = Resampler(resample_m)
+        self.err = CloudAccumulator()
+        self.head = CloudAccumulator()
+        self.n_head_receiver = 0
+        self.n_head_positions = 0
+        self.last_error_m: float | None = None
+        self.last_s_m: float | None = None
+
+    def update(self, t_ns: I64, e: F64, n: F64, sog: F64, cog: F64) -> None:
+        """Add used fixes in GNSS-time order: times (ns), ENU (m), SOG (m/s), COG (deg)."""
+        m = int(t_ns.size)
+        if m == 0:
+            return
+        first = self.n_used == 0
+        if first:
+            self.t_first_ns = int(t_ns[0])
+            pe = np.concatenate([[e[0]], e])
+            pn = np.concatenate([[n[0]], n])
+            pt = np.concatenate([[t_ns[0]], t_ns])
+        else:
+            assert self.t_last_ns is not None
+            pe = np.concatenate([[self._last_e], e])
+            pn = np.concatenate([[self._last_n], n])
+            pt = np.concatenate([[self.t_last_ns], t_ns])
+        de, dn = np.diff(pe), np.diff(pn)
+        step = np.hypot(de, dn)
+        dt_s = np.diff(pt).astype(np.float64) * 1e-9
+        has_prev = np.ones(m, dtype=bool)
+        if first:
+            has_prev[0] = False
+        self.length_m += float(np.sum(step[has_prev]))
+        # speeds from positions: pairs of consecutive used fixes with a positive time step
+        okv = has_prev & (dt_s > 0)
+        if np.any(okv):
+            v = step[okv] / dt_s[okv]
+            self.pos_max = max(self.pos_max, float(np.max(v)))
+            self.pos_min = min(self.pos_min, float(np.min(v)))
+        fin = np.isfinite(sog)
+        if not np.all(fin):
+            self.sog_all = False
+        if np.any(fin):
+            self.sog_max = max(self.sog_max, float(np.max(sog[fin])))
+            self.sog_min = min(self.sog_min, float(np.min(sog[fin])))
+        # curvature on the thinned track, and on the resampled one
+        keep = (step >= MIN_STEP_M) | ~has_prev
+        self.curv.update(e[keep], n[keep])
+        rx, ry = self.resampler.update(e, n)
+        self.curv_rs.update(rx, ry)
+        if self.model is not None:
+            mt = self.model.match(e, n)
+            self.err.add(mt.error_m)
+            # course: receiver COG while moving, else the bearing from the previous used fix
+            use_cog = np.isfinite(cog) & ~(np.isfinite(sog) & (sog < COG_MIN_SPEED_MPS))
+            pos_ok = has_prev & (step >= MIN_STEP_M)
+            course = np.where(use_cog, cog, np.where(pos_ok, bearing_deg(de, dn), np.nan))
+            ok = np.isfinite(course)
+            self.n_head_receiver += int(np.count_nonzero(use_cog))
+            self.n_head_positions += int(np.count_nonzero(ok & ~use_cog))
+            self.head.add(wrap_deg(course[ok] - mt.tangent_deg[ok]))
+            self.last_error_m = float(mt.error_m[-1])
+            self.last_s_m = float(mt.s_m[-1])
+        self.n_used += m
+        self.t_last_ns = int(t_ns[-1])
+        self._last_e, self._last_n = float(e[-1]), float(n[-1])
+
+    def heading_source(self) -> str | None:
+        """'receiver', 'positions', 'mixed', or None without heading samples."""
+        r, p = self.n_head_receiver, self.n_head_positions
+        if r + p == 0:
+            return None
+        if p == 0:
+            return "receiver"
+        return "positions" if r == 0 else "mixed"
+
+    def result(self, bin_width_m: float | None) -> dict[str, Any]:
+        """The metric part of a run report item (see module doc)."""
+        duration = None
+        if self.t_first_ns is not None and self.t_last_ns is not None:
+            duration = (self.t_last_ns - self.t_first_ns) * 1e-9
+        receiver = self.n_used > 0 and self.sog_all
+        vmax, vmin = (self.sog_max, self.sog_min) if receiver else (self.pos_max, self.pos_min)
+        avg = self.length_m / duration if duration else None
+        speed_mps = {"max": _f(vmax), "min": _f(vmin), "avg": _f(avg)}
+        speed_kmh = {k: (None if v is None else v * 3.6) for k, v in speed_mps.items()}
+        out: dict[str, Any] = {
+            "t_start_ns": self.t_first_ns,
+            "t_end_ns": self.t_last_ns,
+            "speed_source": "receiver" if receiver else "positions",
+            "heading_source": self.heading_source(),
+            "duration_s": duration,
+            "length_m": self.length_m,
+            "speed_kmh": speed_kmh,
+            "speed_mps": speed_mps,
+            "curvature_energy": self.curv.energy(),
+            "curvature_energy_resampled": self.curv_rs.energy(),
+            "curvature_resample_m": self.resample_m,
+        }
+        es = self.err.stats()
+        out["error_m"] = {
+            "n": es["n"],
+            "max": es["max_abs"],
+            "mean_abs": es["mean_abs"],
+            "ex": es["ex"],
+            "en": es["en"],
+            "he": es["he"],
+            "he_clamped": es["he_clamped"],
+        }
+        hs = self.head.stats()
+        out["heading_error_deg"] = {
+            "n": hs["n"],
+            "max_abs": hs["max_abs"],
+            "mean_abs": hs["mean_abs"],
+            "ex": hs["ex"],
+            "en": hs["en"],
+            "he": hs["he"],
+            "he_clamped": hs["he_clamped"],
+        }
+        out["distribution"] = self.err.distribution(bin_width_m)
+        return out
+
+
+class RunAccumulator:
+    """Streaming evaluation of one run of one rover; `snapshot()` == `evaluate_run` so far.
+
+    `update(fixes)` takes fixes in GNSS-time order, any chunk size. Work is deferred until a
+    snapshot, an accessor, or 4096 pending fixes, then done in one vectorised pass, so feeding
+    single fixes stays cheap. A path rover gives a report["runs"] item, a static rover a
+    report["static"] item, a rover with neither (unknown to the trial) a track-only runs item.
+    """
+
+    def __init__(
+        self,
+        rover: RoverSpec,
+        trial: Trial,
+        *,
+        run: int = 1,
+        resample_m: float = DEFAULT_RESAMPLE_M,
+        bin_width_m: float | None = None,
+        min_quality: str | None = None,
+    ) -> None:
+        self.rover = rover
+        self.trial = trial
+        self.run = run
+        self.min_quality = min_quality or trial.min_quality
+        from navtest.quality import RANK_BY_NAME
+
+        self.min_rank = RANK_BY_NAME[self.min_quality]
+        self.bin_width_m = bin_width_m if bin_width_m is not None else trial.bin_width_m
+        self.frame = trial.frame()
+        self.model = path_model(rover.path) if rover.path is not None else None
+        self.kind = "static" if rover.static is not None else "path"
+        self._path = PathCore(self.model, resample_m) if rover.static is None else None
+        self._static = StaticCore(rover.static) if rover.static is not None else None
+        self._pending: list[FixArray] = []
+        self._n_pending = 0
+        self.total = 0
+        self._by_q = {"rtk_fixed": 0, "rtk_float": 0, "dgps": 0, "single": 0, "invalid": 0}
+        self.last_t_ns: int | None = None
+        self.last_seq: int | None = None
+        self.last_east_m: float | None = None
+        self.last_north_m: float | None = None
+        self.seq_gaps = 0
+        self._prev_seq: int | None = None
+
+    # ---------------------------------------------------------------- feeding
+    def update(self, fixes: FixArray) -> None:
+        """Queue fixes (GNSS-time order after any already given)."""
+        if len(fixes) == 0:
+            return
+        self._pending.append(fixes)
+        self._n_pending += len(fixes)
+        if self._n_pending >= _PENDING_MAX:
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self._pending:
+            return
+        fx = self._pending[0] if len(self._pending) == 1 else FixArray.concat(self._pending)
+        self._pending = []
+        self._n_pending = 0
+        self.total += len(fx)
+        for k, v in count_by_quality(fx.quality).items():
+            self._by_q[k] += v
+        seq = fx.seq[fx.seq >= 0]
+        if seq.size:
+            chain = np.concatenate([[self._prev_seq], seq]) if self._prev_seq is not None else seq
+            self.seq_gaps += int(np.sum(np.maximum(np.diff(chain) - 1, 0)))
+            self._prev_seq = int(seq[-1])
+            self.last_seq = int(seq[-1])
+        self.last_t_ns = int(fx.t_ns[-1])
+        used = (
+            (rank_of(fx.quality) >= self.min_rank)
+            & np.isfinite(fx.lat_deg)
+            & np.isfinite(fx.lon_deg)
+        )
+        if not np.any(used):
+            return
+        u = fx.take(used) if not np.all(used) else fx
+        e, n, _up = self.frame.to_enu(u.lat_deg, u.lon_deg, u.h_m)
+        if self._path is not None:
+            self._path.update(u.t_ns, e, n, u.speed_mps, u.course_deg)
+        if self._static is not None:
+            self._static.update(u.t_ns, e, n, u.speed_mps)
+        self.last_east_m, self.last_north_m = float(e[-1]), float(n[-1])
+
+    # ---------------------------------------------------------------- reading
+    @property
+    def last_error_m(self) -> float | None:
+        """Signed error (m) of the latest used fix against the planned path (None if none)."""
+        self._flush()
+        return self._path.last_error_m if self._path is not None else None
+
+    @property
+    def last_point_m(self) -> tuple[float, float] | None:
+        """ENU (east_m, north_m) of the latest used fix."""
+        self._flush()
+        if self.last_east_m is None or self.last_north_m is None:
+            return None
+        return (self.last_east_m, self.last_north_m)
+
+    @property
+    def n_used(self) -> int:
+        """Fixes used so far (at or above the quality threshold)."""
+        self._flush()
+        if self._path is not None:
+            return self._path.n_used
+        assert self._static is not None
+        return self._static.n_used
+
+    def snapshot(self) -> dict[str, Any]:
+        """The report item of the fixes so far (runs item, or static item for static rovers)."""
+        self._flush()
+        by_q = dict(self._by_q)
+        used = self._path.n_used if self._path is not None else 0
+        if self._static is not None:
+            used = self._static.n_used
+        fixes = {
+            "total": self.total,
+            "used": used,
+            "left_out": self.total - used,
+            "min_quality": self.min_quality,
+            "by_quality": by_q,
+            "seq_gaps": self.seq_gaps,
+        }
+        item: dict[str, Any] = {"rover": self.rover.id, "run": self.run}
+        if self._static is not None:
+            item["fixes"] = fixes
+            item.update(self._static.result())
+            return item
+        assert self._path is not None
+        item["path"] = self.model.describe() if self.model is not None else None
+        item["fixes"] = fixes
+        item.update(self._path.result(self.bin_width_m))
+        notes: list[str] = []
+        if self.model is None:
+            notes.append("rover not in the trial file: track metrics only, no path errors")
+        if used == 0:
+            notes.append(f"no fix at or above min_quality {self.min_quality}")
+        if self.seq_gaps:
+            notes.append(f"{self.seq_gaps} fixes missing by sequence number")
+        item["notes"] = notes
+        return item
+
+
+def evaluate_run(
+    fixes: FixArray,
+    rover: RoverSpec,
+    trial: Trial,
+    *,
+    run: int = 1,
+    resample_m: float = DEFAULT_RESAMPLE_M,
+    bin_width_m: float | None = None,
+    min_quality: str | None = None,
+) -> dict[str, Any]:
+    """Evaluate one run: a path rover -> one report["runs"] item, a static rover -> one
+    report["static"] item (see module doc for every figure and its units)."""
+    acc = RunAccumulator(
+        rover,
+        trial,
+        run=run,
+        resample_m=resample_m,
+        bin_width_m=bin_width_m,
+        min_quality=min_quality,
+    )
+    acc.update(fixes)
+    return acc.snapshot()

@@ -1,0 +1,201 @@
+"""Offline evaluation: receiver logs and recordings in, a trial report out (`navtest evaluate`).
+
+Library functions only; `evaluator/offline_cli.py` is the thin command-line wrapper.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import math
+import tomllib
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from evaluator.report import Split, build_report
+from navtest.errors import ConfigError, NavtestError, SourceError
+from navtest.fixes import FixArray
+from navtest.trial import Trial
+
+MCAP_MAGIC = b"\x89MCAP"
+
+
+@dataclass
+class RecordingInput:
+    """Report of one MCAP input (same keys as an InputReport's JSON where they apply)."""
+
+    source: str
+    format: str = "mcap"
+    epochs: int = 0
+    messages: dict[str, int] = field(default_factory=dict)
+    errors: dict[str, int] = field(default_factory=dict)
+    error_examples: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON form, like navtest.logio.InputReport.to_json()."""
+        return {
+            "source": self.source,
+            "format": self.format,
+            "epochs": self.epochs,
+            "messages": dict(self.messages),
+            "errors": dict(self.errors),
+            "error_examples": list(self.error_examples),
+            "notes": list(self.notes),
+        }
+
+
+def parse_log_arg(arg: str) -> tuple[str, Path]:
+    """`ROVER=FILE` -> (rover id, path); raises ConfigError naming the argument."""
+    rover, sep, path = arg.partition("=")
+    if not sep or not rover or not path:
+        raise ConfigError(f"--log {arg!r}: expected ROVER=FILE (e.g. --log r1=rover1.nmea)")
+    return rover, Path(path)
+
+
+def _time_ns(text: str, what: str) -> int:
+    """ISO 8601 (UTC unless an offset is given) or Unix seconds -> ns since the epoch."""
+    try:
+        return round(float(text) * 1e9)
+    except ValueError:
+        pass
+    try:
+        t = dt.datetime.fromisoformat(text.replace("Z", "+00:00"))
+    except ValueError as e:
+        raise ConfigError(
+            f"--split: {what} {text!r} is neither Unix seconds nor an ISO 8601 time"
+        ) from e
+    if t.tzinfo is None:
+        t = t.replace(tzinfo=dt.UTC)
+    return round(t.timestamp() * 1e9)
+
+
+def parse_split(text: str) -> Split:
+    """`whole`, `auto`, or comma-separated time windows `START/END` (ISO 8601 or Unix s)."""
+    if text in ("whole", "auto"):
+        return text
+    windows: list[tuple[int, int]] = []
+    for part in text.split(","):
+        a, sep, b = part.strip().partition("/")
+        if not sep:
+            raise ConfigError(
+                f"--split {text!r}: expected whole, auto, or windows START/END[,START/END...] "
+                "(ISO 8601 UTC or Unix seconds)"
+            )
+        ta, tb = _time_ns(a.strip(), "start"), _time_ns(b.strip(), "end")
+        if tb <= ta:
+            raise ConfigError(f"--split window {part.strip()!r}: end is not after start")
+        windows.append((ta, tb))
+    return windows
+
+
+def default_split(trial: Trial) -> tuple[Split, list[str]]:
+    """Offline each log is one run unless the trial FILE itself sets `[runs] mode = "auto"`
+    (the parsed Trial defaults to auto for the live service even when the file says nothing)."""
+    notes: list[str] = []
+    src = Path(trial.source)
+    mode = None
+    if src.is_file():
+        try:
+            data = tomllib.loads(src.read_text("utf-8"))
+            runs = data.get("runs")
+            if isinstance(runs, dict):
+                mode = runs.get("mode")
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+            mode = None
+    if mode == "auto":
+        return "auto", notes
+    if mode == "control":
+        notes.append("trial runs.mode is 'control': offline each log is evaluated as one run")
+    return "whole", notes
+
+
+def _is_mcap(path: Path) -> bool:
+    try:
+        with path.open("rb") as f:
+            return f.read(5) == MCAP_MAGIC
+    except OSError as e:
+        raise SourceError(f"{path}: cannot read: {e.strerror or e}") from e
+
+
+def read_input(path: Path, trial: Trial) -> tuple[FixArray, Any]:
+    """One receiver log (format found from the content) -> (fixes, InputReport)."""
+    if not path.is_file():
+        raise SourceError(f"{path}: no such file")
+    try:
+        from navtest.logio import read_log  # type: ignore[attr-defined]
+    except ImportError as e:
+        raise NavtestError(f"{path}: the log readers (navtest.logio.read_log) are not available") from e
+    fixes, rep = read_log(path, frame=trial.frame())
+    return fixes, rep
+
+
+def read_recording_items(path: Path) -> list[tuple[str, FixArray, Any]]:
+    """An MCAP recording or rover journal -> (rover, fixes, input report) per rover."""
+    try:
+        from navtest import mcapio
+    except ImportError as e:
+        raise NavtestError(f"{path}: MCAP reading (navtest.mcapio) is not available") from e
+    fixes_by_rover = mcapio.read_fixes(path)
+    items: list[tuple[str, FixArray, Any]] = []
+    for rover, fx in sorted(fixes_by_rover.items()):
+        inp = RecordingInput(source=str(path), epochs=len(fx), messages={"fix": len(fx)})
+        items.append((rover, fx, inp))
+    return items
+
+
+def evaluate_inputs(
+    trial: Trial,
+    logs: Sequence[tuple[str, Path]] = (),
+    recordings: Sequence[Path] = (),
+    *,
+    split: Split | None = None,
+    min_quality: str | None = None,
+    bin_width_m: float | None = None,
+    series: bool = True,
+) -> dict[str, Any]:
+    """Read every log (`(rover, path)`) and recording and build the trial report.
+
+    `split` None means the default (`default_split`). Malformed input is counted per file and
+    reason in report["input"]; raises NavtestError only for unreadable files.
+    """
+    if bin_width_m is not None and not (bin_width_m > 0 and math.isfinite(bin_width_m)):
+        raise ConfigError(f"--bin-width {bin_width_m}: expected a positive number of metres")
+    notes: list[str] = []
+    if split is None:
+        split, notes = default_split(trial)
+    items: list[tuple[str, FixArray, Any]] = []
+    for rec in recordings:
+        if not rec.is_file():
+            raise SourceError(f"{rec}: no such file")
+        if not _is_mcap(rec):
+            raise SourceError(
+                f"{rec}: not an MCAP recording (no MCAP magic); give receiver logs as --log ROVER=FILE"
+            )
+        items += read_recording_items(rec)
+    for rover, path in logs:
+        if _is_mcap(path) if path.is_file() else False:
+            for r, fx, inp in read_recording_items(path):
+                if r == rover:
+                    items.append((rover, fx, inp))
+            continue
+        fx, inp = read_input(path, trial)
+        items.append((rover, fx, inp))
+    report = build_report(
+        trial, items, split=split, min_quality=min_quality, bin_width_m=bin_width_m, series=series
+    )
+    report["split"] = split if isinstance(split, str) else [list(w) for w in split]
+    report["notes"] = notes + report["notes"]
+    return report
+
+
+def input_error_lines(report: dict[str, Any]) -> list[str]:
+    """One line per input file with malformed input: 'ROVER=SOURCE: N reason, ...'."""
+    out = []
+    for inp in report.get("input", []):
+        errs = inp.get("errors") or {}
+        if errs:
+            parts = ", ".join(f"{v} {k}" for k, v in sorted(errs.items()))
+            out.append(f"{inp.get('rover')}={inp.get('source')}: malformed input: {parts}")
+    return out

@@ -1,0 +1,469 @@
+"""Planned-path models (pure numpy): signed error, tangent and arc-length position of points.
+
+Every model works in the trial's ENU frame (metres, x east, y north) and is vectorised over
+points. Sign conventions (METRICS.md):
+
+- circle: e = |p - c| - r, positive outside;
+- line: the paper's formula (8), positive left of the driving direction P1 -> P2 (the infinite
+  line through P1 and P2, exactly as the paper; the arc position is clamped to the segment);
+- polygon and closed polyline: signed distance to the boundary, positive outside whatever the
+  driving direction;
+- open polyline: distance to the nearest segment, positive left of the driving direction;
+- sine: true perpendicular (closest-point) distance, positive left of the driving direction
+  (default), or the paper's vertical offset (`error = "vertical"`), any baseline heading.
+
+Tangents are compass bearings (degrees clockwise from north, [0, 360)) of the path's own
+driving direction at the matched point; arc positions `s_m` run from the path start in the
+driving direction, in [0, length_m].
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from navtest.trial import CirclePath, LinePath, PathSpec, PolygonPath, PolylinePath, SinePath
+
+F64 = npt.NDArray[np.float64]
+TWO_PI = 2.0 * math.pi
+
+# Points are matched against polyline segments in blocks of this many, so the
+# (points x segments) temporaries stay a few MB however long the log is.
+_BLOCK = 1 << 16
+
+
+@dataclass(frozen=True)
+class Match:
+    """Points matched to a path: signed error (m), tangent bearing (deg), arc position (m)."""
+
+    error_m: F64
+    tangent_deg: F64
+    s_m: F64
+
+
+def bearing_deg(d_east: F64 | float, d_north: F64 | float) -> F64:
+    """Compass bearing (deg in [0, 360), 0 north, 90 east) of ENU direction vectors."""
+    b = np.degrees(np.arctan2(d_east, d_north))
+    return np.asarray(np.where(b < 0.0, b + 360.0, b), dtype=np.float64)
+
+
+def wrap_deg(x: F64) -> F64:
+    """Angles wrapped to (-180, 180] degrees."""
+    return np.asarray(x - 360.0 * np.ceil((x - 180.0) / 360.0), dtype=np.float64)
+
+
+class PathModel:
+    """Base class: a planned path in ENU metres. Subclasses implement the geometry."""
+
+    kind: str = "path"
+    closed: bool = False
+    length_m: float = 0.0
+    #: multiply a signed offset along the LEFT normal by this to get the signed error
+    left_sign: float = 1.0
+
+    def match(self, east_m: F64, north_m: F64) -> Match:
+        """Signed error, tangent bearing and arc position of each point."""
+        raise NotImplementedError
+
+    def point_at(self, s_m: F64) -> tuple[F64, F64]:
+        """ENU (east_m, north_m) of the path points at arc positions `s_m` (m)."""
+        raise NotImplementedError
+
+    def tangent_at(self, s_m: F64) -> F64:
+        """Tangent compass bearing (deg) at arc positions `s_m`."""
+        raise NotImplementedError
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-ready description of the path (kind, parameters, length_m)."""
+        raise NotImplementedError
+
+    @property
+    def start_m(self) -> tuple[float, float]:
+        """ENU start point of the path."""
+        e, n = self.point_at(np.zeros(1))
+        return (float(e[0]), float(n[0]))
+
+    @property
+    def end_m(self) -> tuple[float, float]:
+        """ENU end point (the start again for a closed path)."""
+        e, n = self.point_at(np.full(1, self.length_m))
+        return (float(e[0]), float(n[0]))
+
+    def offset_points(self, s_m: F64, left_m: F64) -> tuple[F64, F64]:
+        """Points placed `left_m` metres left of the path at arc positions `s_m`."""
+        e, n = self.point_at(s_m)
+        b = np.radians(self.tangent_at(s_m))
+        # left normal of a compass direction (sin b, cos b) is (-cos b, sin b)
+        return e - left_m * np.cos(b), n + left_m * np.sin(b)
+
+    def sample(self, spacing_m: float = 0.1) -> tuple[F64, F64]:
+        """The path drawn as points every `spacing_m` metres (for figures and viewers)."""
+        k = max(2, math.ceil(self.length_m / spacing_m) + 1)
+        return self.point_at(np.linspace(0.0, self.length_m, k))
+
+
+def _pts(a: tuple[float, float]) -> list[float]:
+    return [float(a[0]), float(a[1])]
+
+
+class CircleModel(PathModel):
+    """Circle of centre c and radius r, driven ccw or cw from `start_bearing_deg`."""
+
+    kind = "circle"
+    closed = True
+
+    def __init__(self, spec: CirclePath) -> None:
+        self.spec = spec
+        self.cx, self.cy = float(spec.center_m[0]), float(spec.center_m[1])
+        self.r = float(spec.radius_m)
+        self.dir = 1.0 if spec.direction == "ccw" else -1.0
+        # maths angle (rad, from east, ccw) of the start point
+        self.theta0 = math.radians(90.0 - spec.start_bearing_deg)
+        self.length_m = TWO_PI * self.r
+        # left of a ccw circle is its inside, where the error is negative
+        self.left_sign = -self.dir
+
+    def match(self, east_m: F64, north_m: F64) -> Match:
+        dx = np.asarray(east_m, dtype=np.float64) - self.cx
+        dy = np.asarray(north_m, dtype=np.float64) - self.cy
+        err = np.hypot(dx, dy) - self.r
+        theta = np.arctan2(dy, dx)
+        s = self.r * np.mod(self.dir * (theta - self.theta0), TWO_PI)
+        # motion direction: dir * (-sin t, cos t)
+        tan = bearing_deg(-self.dir * np.sin(theta), self.dir * np.cos(theta))
+        return Match(err, tan, s)
+
+    def point_at(self, s_m: F64) -> tuple[F64, F64]:
+        t = self.theta0 + self.dir * np.asarray(s_m, dtype=np.float64) / self.r
+        return self.cx + self.r * np.cos(t), self.cy + self.r * np.sin(t)
+
+    def tangent_at(self, s_m: F64) -> F64:
+        t = self.theta0 + self.dir * np.asarray(s_m, dtype=np.float64) / self.r
+        return bearing_deg(-self.dir * np.sin(t), self.dir * np.cos(t))
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "kind": "circle",
+            "center_m": [self.cx, self.cy],
+            "radius_m": self.r,
+            "direction": self.spec.direction,
+            "start_bearing_deg": self.spec.start_bearing_deg,
+            "length_m": self.length_m,
+        }
+
+
+class LineModel(PathModel):
+    """Straight line P1 -> P2 with the paper's signed distance (formula 8)."""
+
+    kind = "line"
+
+    def __init__(self, spec: LinePath) -> None:
+        self.spec = spec
+        self.x1, self.y1 = float(spec.from_m[0]), float(spec.from_m[1])
+        self.x2, self.y2 = float(spec.to_m[0]), float(spec.to_m[1])
+        self.length_m = math.hypot(self.x2 - self.x1, self.y2 - self.y1)
+        self.ux = (self.x2 - self.x1) / self.length_m
+        self.uy = (self.y2 - self.y1) / self.length_m
+        self.tangent = float(bearing_deg(self.ux, self.uy))
+
+    def match(self, east_m: F64, north_m: F64) -> Match:
+        x = np.asarray(east_m, dtype=np.float64)
+        y = np.asarray(north_m, dtype=np.float64)
+        x1, y1, x2, y2 = self.x1, self.y1, self.x2, self.y2
+        # formula (8) of the paper, verbatim: positive left of P1 -> P2
+        d = -((y2 - y1) * x + (x1 - x2) * y + (x2 * y1 - x1 * y2)) / math.hypot(y2 - y1, x1 - x2)
+        s = np.clip((x - x1) * self.ux + (y - y1) * self.uy, 0.0, self.length_m)
+        return Match(d, np.full_like(x, self.tangent), s)
+
+    def point_at(self, s_m: F64) -> tuple[F64, F64]:
+        s = np.asarray(s_m, dtype=np.float64)
+        return self.x1 + s * self.ux, self.y1 + s * self.uy
+
+    def tangent_at(self, s_m: F64) -> F64:
+        return np.full_like(np.asarray(s_m, dtype=np.float64), self.tangent)
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "kind": "line",
+            "from_m": _pts(self.spec.from_m),
+            "to_m": _pts(self.spec.to_m),
+            "length_m": self.length_m,
+        }
+
+
+class PolylineModel(PathModel):
+    """Polyline of waypoints (vertex order = driving direction), open or closed.
+
+    Each point is given to its nearest segment (the edge it lies along); the error is the
+    distance to that segment, signed positive left of the driving direction for an open
+    polyline and positive outside (point-in-polygon, even-odd) for a closed one.
+    """
+
+    def __init__(self, vertices: tuple[tuple[float, float], ...], closed: bool, kind: str) -> None:
+        v = np.asarray(vertices, dtype=np.float64)
+        if closed:
+            v = np.vstack([v, v[:1]])
+        self.kind = kind
+        self.closed = closed
+        self.vertices = v[:-1] if closed else v
+        self.ax, self.ay = v[:-1, 0].copy(), v[:-1, 1].copy()
+        self.dx, self.dy = np.diff(v[:, 0]), np.diff(v[:, 1])
+        self.seg_len = np.hypot(self.dx, self.dy)
+        self.len2 = self.seg_len**2
+        self.cum = np.concatenate([[0.0], np.cumsum(self.seg_len)])
+        self.length_m = float(self.cum[-1])
+        self.seg_bearing = bearing_deg(self.dx, self.dy)
+        if closed:
+            # signed area > 0: vertices counter-clockwise, so left is inside (error < 0)
+            area = 0.5 * float(
+                np.sum(self.ax * (self.ay + self.dy) - (self.ax + self.dx) * self.ay)
+            )
+            self.left_sign = -1.0 if area > 0 else 1.0
+        else:
+            self.left_sign = 1.0
+
+    def _match_block(self, x: F64, y: F64) -> tuple[F64, F64, F64]:
+        px = x[:, None] - self.ax[None, :]
+        py = y[:, None] - self.ay[None, :]
+        t = np.clip((px * self.dx + py * self.dy) / self.len2, 0.0, 1.0)
+        qx = px - t * self.dx
+        qy = py - t * self.dy
+        d2 = qx * qx + qy * qy
+        k = np.argmin(d2, axis=1)
+        rows = np.arange(x.shape[0])
+        dist = np.sqrt(d2[rows, k])
+        tk = t[rows, k]
+        s = self.cum[k] + tk * self.seg_len[k]
+        if self.closed:
+            # even-odd crossing test: robust for any simple (also non-convex) polygon
+            ay, by = self.ay[None, :], (self.ay + self.dy)[None, :]
+            yy = y[:, None]
+            cond = (ay > yy) != (by > yy)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                xint = self.ax[None, :] + (yy - ay) * self.dx[None, :] / (by - ay)
+            inside = (np.count_nonzero(cond & (x[:, None] < xint), axis=1) % 2) == 1
+            err = np.where(inside, -dist, dist)
+        else:
+            cross = self.dx[k] * py[rows, k] - self.dy[k] * px[rows, k]
+            err = np.sign(cross) * dist
+        return err, self.seg_bearing[k], s
+
+    def match(self, east_m: F64, north_m: F64) -> Match:
+        x = np.asarray(east_m, dtype=np.float64)
+        y = np.asarray(north_m, dtype=np.float64)
+        n = x.shape[0]
+        err = np.empty(n)
+        tan = np.empty(n)
+        s = np.empty(n)
+        for i in range(0, n, _BLOCK):
+            j = min(n, i + _BLOCK)
+            err[i:j], tan[i:j], s[i:j] = self._match_block(x[i:j], y[i:j])
+        return Match(err, tan, s)
+
+    def _seg_of(self, s_m: F64) -> tuple[npt.NDArray[np.intp], F64]:
+        s = np.clip(np.asarray(s_m, dtype=np.float64), 0.0, self.length_m)
+        k = np.clip(np.searchsorted(self.cum, s, side="right") - 1, 0, self.dx.shape[0] - 1)
+        return k, (s - self.cum[k]) / self.seg_len[k]
+
+    def point_at(self, s_m: F64) -> tuple[F64, F64]:
+        k, t = self._seg_of(s_m)
+        return self.ax[k] + t * self.dx[k], self.ay[k] + t * self.dy[k]
+
+    def tangent_at(self, s_m: F64) -> F64:
+        k, _t = self._seg_of(s_m)
+        return np.asarray(self.seg_bearing[k], dtype=np.float64)
+
+    def describe(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "kind": self.kind,
+            "vertices_m": [[float(a), float(b)] for a, b in self.vertices],
+            "length_m": self.length_m,
+        }
+        if self.kind == "polyline":
+            out["closed"] = self.closed
+        return out
+
+
+class SineModel(PathModel):
+    """v = a*sin(pi*u/b) along a baseline from `start_m` at compass `heading_deg`, 0 <= u <= L.
+
+    (u, v) are baseline coordinates: u along the heading, v to its left. The default error is
+    the perpendicular (closest-point) distance, positive left of the driving direction; the
+    paper's mode (`error = "vertical"`) is v - a*sin(pi*u/b) at the point's own u.
+    """
+
+    kind = "sine"
+    _TABLE = 4097
+
+    def __init__(self, spec: SinePath) -> None:
+        self.spec = spec
+        self.x0, self.y0 = float(spec.start_m[0]), float(spec.start_m[1])
+        self.a = float(spec.amplitude_m)
+        self.b = float(spec.half_period_m)
+        self.k = math.pi / self.b
+        self.base_len = float(spec.length_m)
+        h = math.radians(spec.heading_deg)
+        self.ux, self.uy = math.sin(h), math.cos(h)
+        self.nx, self.ny = -math.cos(h), math.sin(h)
+        self.vertical = spec.error == "vertical"
+        # Arc length: the integrand sqrt(1 + (a k cos ku)^2) has period b, so one table over a
+        # half period (cumulative trapezoid, 4096 steps) gives arc(u) for any u.
+        u = np.linspace(0.0, self.b, self._TABLE)
+        f = np.sqrt(1.0 + (self.a * self.k * np.cos(self.k * u)) ** 2)
+        arc = np.concatenate([[0.0], np.cumsum(0.5 * (f[1:] + f[:-1]) * np.diff(u))])
+        self._u_tab, self._arc_tab = u, arc
+        self._arc_b = float(arc[-1])
+        self.length_m = float(self.arc(np.array([self.base_len]))[0])
+        # Within this distance of the curve the closest point is unique (below the reach:
+        # min radius of curvature 1/(a k^2), and half of the ~b spacing of opposite lobes), so
+        # Newton from the linearised foot point finds it; farther points get a global search.
+        rmin = math.inf if self.a == 0 else 1.0 / (abs(self.a) * self.k**2)
+        self._safe_m = 0.45 * min(rmin, 0.5 * self.b)
+
+    # -- baseline <-> ENU
+    def _to_uv(self, x: F64, y: F64) -> tuple[F64, F64]:
+        dx, dy = x - self.x0, y - self.y0
+        return dx * self.ux + dy * self.uy, dx * self.nx + dy * self.ny
+
+    def _to_en(self, u: F64, v: F64) -> tuple[F64, F64]:
+        return self.x0 + u * self.ux + v * self.nx, self.y0 + u * self.uy + v * self.ny
+
+    def arc(self, u: F64) -> F64:
+        """Arc length (m) of the curve from u = 0 to u (clamped to [0, L])."""
+        uc = np.clip(u, 0.0, self.base_len)
+        q = np.floor(uc / self.b)
+        return np.asarray(
+            q * self._arc_b + np.interp(uc - q * self.b, self._u_tab, self._arc_tab),
+            dtype=np.float64,
+        )
+
+    def u_of_arc(self, s: F64) -> F64:
+        """Baseline coordinate u of the curve point at arc length s (inverse of `arc`)."""
+        sc = np.clip(np.asarray(s, dtype=np.float64), 0.0, self.length_m)
+        q = np.floor(sc / self._arc_b)
+        return np.asarray(
+            q * self.b + np.interp(sc - q * self._arc_b, self._arc_tab, self._u_tab),
+            dtype=np.float64,
+        )
+
+    def _tangent_u(self, w: F64) -> F64:
+        slope = self.a * self.k * np.cos(self.k * w)
+        return bearing_deg(self.ux + slope * self.nx, self.uy + slope * self.ny)
+
+    def _newton(self, u: F64, v: F64, w: F64, lo: F64, hi: F64, iters: int) -> F64:
+        a, k = self.a, self.k
+        for _ in range(iters):
+            sk, ck = np.sin(k * w), np.cos(k * w)
+            r = a * sk - v
+            g1 = (w - u) + r * a * k * ck
+            g2 = 1.0 + (a * k * ck) ** 2 - r * a * k * k * sk
+            # Gauss-Newton denominator where the Hessian is not positive: still a descent step
+            g2 = np.where(g2 > 1e-12, g2, 1.0 + (a * k * ck) ** 2)
+            w = np.clip(w - g1 / g2, lo, hi)
+        return w
+
+    def _closest(self, u: F64, v: F64) -> tuple[F64, F64]:
+        """Closest curve parameter w and distance for points (u, v) in baseline coordinates."""
+        a, k, L = self.a, self.k, self.base_len
+        uc = np.clip(u, 0.0, L)
+        dv = v - a * np.sin(k * uc)
+        # The closest point is no farther than the vertical foot point (uc, f(uc)), so its
+        # parameter lies within that distance of u.
+        r0 = np.hypot(u - uc, dv)
+        lo = np.clip(u - r0, 0.0, L)
+        hi = np.clip(u + r0, 0.0, L)
+        slope = a * k * np.cos(k * uc)
+        w0 = np.clip(uc + dv * slope / (1.0 + slope * slope), lo, hi)
+        w = self._newton(u, v, w0, lo, hi, 6)
+        d = np.hypot(w - u, a * np.sin(k * w) - v)
+        # endpoints are candidates too (a point beyond the ends, or near them)
+        for end in (0.0, L):
+            de = np.hypot(end - u, a * math.sin(k * end) - v)
+            better = de < d
+            w = np.where(better, end, w)
+            d = np.where(better, de, d)
+        bad = np.flatnonzero(d > self._safe_m)
+        if bad.size:
+            wb, db = self._global(u[bad], v[bad], lo[bad], hi[bad])
+            better = db < d[bad]
+            w[bad] = np.where(better, wb, w[bad])
+            d[bad] = np.where(better, db, d[bad])
+        return w, d
+
+    def _global(self, u: F64, v: F64, lo: F64, hi: F64) -> tuple[F64, F64]:
+        """Closest point by a dense search over the whole admissible window, then Newton."""
+        a, k = self.a, self.k
+        step = self.b / 32.0
+        w_best = np.empty_like(u)
+        d_best = np.empty_like(u)
+        # group by the number of grid points needed, so each group is one vectorised search
+        m = np.maximum(3, np.ceil((hi - lo) / step).astype(np.int64) + 1)
+        for count in np.unique(m):
+            idx = np.flatnonzero(m == count)
+            for j in range(0, idx.size, max(1, 4_000_000 // int(count))):
+                sel = idx[j : j + max(1, 4_000_000 // int(count))]
+                grid = lo[sel, None] + (hi[sel] - lo[sel])[:, None] * np.linspace(0.0, 1.0, count)
+                dg = np.hypot(grid - u[sel, None], a * np.sin(k * grid) - v[sel, None])
+                best = np.argmin(dg, axis=1)
+                w0 = grid[np.arange(sel.size), best]
+                half = (hi[sel] - lo[sel]) / (count - 1)
+                wl = np.maximum(lo[sel], w0 - half)
+                wh = np.minimum(hi[sel], w0 + half)
+                w = self._newton(u[sel], v[sel], w0, wl, wh, 8)
+                d = np.hypot(w - u[sel], a * np.sin(k * w) - v[sel])
+                keep = dg[np.arange(sel.size), best] < d
+                w_best[sel] = np.where(keep, w0, w)
+                d_best[sel] = np.where(keep, dg[np.arange(sel.size), best], d)
+        return w_best, d_best
+
+    def match(self, east_m: F64, north_m: F64) -> Match:
+        x = np.asarray(east_m, dtype=np.float64)
+        y = np.asarray(north_m, dtype=np.float64)
+        u, v = self._to_uv(x, y)
+        if self.vertical:
+            uc = np.clip(u, 0.0, self.base_len)
+            err = v - self.a * np.sin(self.k * u)
+            return Match(err, self._tangent_u(uc), self.arc(uc))
+        w, d = self._closest(u, v)
+        # side: cross product of the curve tangent (1, f'(w)) with the offset (u - w, v - f(w))
+        slope = self.a * self.k * np.cos(self.k * w)
+        cross = (v - self.a * np.sin(self.k * w)) - slope * (u - w)
+        return Match(np.sign(cross) * d, self._tangent_u(w), self.arc(w))
+
+    def point_at(self, s_m: F64) -> tuple[F64, F64]:
+        w = self.u_of_arc(s_m)
+        return self._to_en(w, self.a * np.sin(self.k * w))
+
+    def tangent_at(self, s_m: F64) -> F64:
+        return self._tangent_u(self.u_of_arc(s_m))
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "kind": "sine",
+            "start_m": _pts(self.spec.start_m),
+            "amplitude_m": self.a,
+            "half_period_m": self.b,
+            "baseline_length_m": self.base_len,
+            "heading_deg": self.spec.heading_deg,
+            "error": self.spec.error,
+            "length_m": self.length_m,
+        }
+
+
+def path_model(spec: PathSpec) -> PathModel:
+    """The model of a trial path spec (circle, line, polygon, polyline or sine)."""
+    if isinstance(spec, CirclePath):
+        return CircleModel(spec)
+    if isinstance(spec, LinePath):
+        return LineModel(spec)
+    if isinstance(spec, PolygonPath):
+        return PolylineModel(spec.vertices_m, True, "polygon")
+    if isinstance(spec, PolylinePath):
+        return PolylineModel(spec.vertices_m, spec.closed, "polyline")
+    if isinstance(spec, SinePath):
+        return SineModel(spec)
+    raise TypeError(f"unknown path spec {spec!r}")

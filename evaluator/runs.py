@@ -1,0 +1,244 @@
+"""Splitting a rover's fixes into runs: whole, automatic (`trial.runs.mode == "auto"`), or
+by time windows. The automatic rule (also used live, through `RunSegmenter`):
+
+- only fixes with a valid position (quality not invalid, finite lat/lon) take part;
+- a fix is *moving* when its speed (receiver SOG, else displacement over >= 1 s) exceeds
+  `trial.runs.moving_speed_mps`; *at the start* when within `trial.runs.start_radius_m` of the
+  path's start point;
+- a run STARTS when the rover leaves the start moving: at the first fix outside the start zone
+  that is moving and whose previous valid fix was inside it. The run begins at the last
+  stationary fix in the start zone before the rover set off (the start of the streak of moving
+  fixes inside the zone that led out of it), so no metre of the path is lost;
+- an open path (line, sine, open polyline) run ENDS at the first fix whose matched arc
+  position reaches the path's end, or, once the rover came within the start radius of the end
+  point (past half the path), at the first fix there that stops or that leaves that zone;
+- a closed path (circle, polygon, closed polyline) run ENDS after one full loop: at the first
+  fix where the progress along the path since the run's start (arc-position steps wrapped to
+  +-half the length, summed) reaches the path length, or where the rover stops in the start
+  zone with less than a start radius of the loop to go;
+- the end fix belongs to the run; the next run can start at the fix after it at the earliest.
+
+A static rover, and modes "whole" and "control" (offline there are no control messages), give
+one run of everything.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from evaluator.kinematics import WindowSpeed
+from evaluator.paths import PathModel, path_model
+from navtest.errors import EvaluationError
+from navtest.fixes import FixArray
+from navtest.quality import rank_of
+from navtest.trial import RoverSpec, Trial
+
+F64 = npt.NDArray[np.float64]
+
+
+_NEXT = -1
+
+
+@dataclass(frozen=True)
+class RunEvent:
+    """A run boundary: kind "start" (first fix of the run) or "end" (last fix of the run);
+    `index` counts every fix given to the segmenter since it was made, from 0."""
+
+    kind: str
+    index: int
+    t_ns: int
+
+
+class RunSegmenter:
+    """Streaming automatic run segmentation of one path rover (rule in the module doc).
+
+    `update(fixes)` returns the boundaries found in this chunk (a start may point back to a
+    fix of an earlier chunk: keep fixes from `keep_from` on to be able to build the run).
+    """
+
+    def __init__(self, rover: RoverSpec, trial: Trial) -> None:
+        if rover.path is None:
+            raise EvaluationError(f"rover {rover.id!r}: automatic runs need a planned path")
+        self.model: PathModel = path_model(rover.path)
+        self.frame = trial.frame()
+        self.start_radius_m = trial.runs.start_radius_m
+        self.moving_mps = trial.runs.moving_speed_mps
+        self._start = self.model.start_m
+        self._end = self.model.end_m
+        self._speed = WindowSpeed(1.0)
+        self.n_seen = 0
+        self.running = False
+        self.run_start: int | None = None
+        # idle state: was the previous valid fix in the start zone; the candidate start of a
+        # run (global index and arc position), _NEXT meaning "the next valid fix"
+        self._prev_in_start = False
+        self._cand: int = _NEXT
+        self._cand_s = 0.0
+        self._cand_t_ns = 0
+        # running state
+        self._progress = 0.0
+        self._prev_s: float | None = None
+        self._entered_end = False
+        self._min_next_start = 0
+
+    @property
+    def keep_from(self) -> int:
+        """Earliest fix index a future "start" event may name (keep fixes from here on)."""
+        if self.running and self.run_start is not None:
+            return self.run_start
+        if self._cand == _NEXT:
+            return self.n_seen
+        return max(self._min_next_start, self._cand)
+
+    def update(self, fixes: FixArray) -> list[RunEvent]:
+        """Feed fixes in GNSS-time order; returns the run starts and ends they reveal."""
+        m = len(fixes)
+        base = self.n_seen
+        self.n_seen += m
+        idx = np.flatnonzero(_valid_mask(fixes))
+        if idx.size == 0:
+            return []
+        t = fixes.t_ns[idx]
+        e, n, _u = self.frame.to_enu(fixes.lat_deg[idx], fixes.lon_deg[idx], fixes.h_m[idx])
+        sog = fixes.speed_mps[idx]
+        v_pos = self._speed.update(t, e, n)
+        moving = np.where(np.isfinite(sog), sog, v_pos) > self.moving_mps
+        in_start = np.hypot(e - self._start[0], n - self._start[1]) <= self.start_radius_m
+        in_end = np.hypot(e - self._end[0], n - self._end[1]) <= self.start_radius_m
+        s = self.model.match(e, n).s_m
+        gidx = idx + base
+        events: list[RunEvent] = []
+        length = self.model.length_m
+        i = 0
+        k = int(idx.size)
+        while i < k:
+            if not self.running:
+                prev_in = np.concatenate([[self._prev_in_start], in_start[:-1]])[i:]
+                exits = np.flatnonzero(prev_in & ~in_start[i:] & moving[i:])
+                j = k if exits.size == 0 else i + int(exits[0])
+                if j > i:
+                    # the candidate start: the last stationary in-zone fix before the streak
+                    # of moving in-zone fixes (or the streak's first fix if it drove in)
+                    bad = np.flatnonzero(~(in_start[i:j] & moving[i:j]))
+                    if bad.size:
+                        g = i + int(bad[-1])
+                        if in_start[g]:
+                            self._set_cand(int(gidx[g]), float(s[g]), int(t[g]))
+                        elif g + 1 < k:
+                            self._set_cand(int(gidx[g + 1]), float(s[g + 1]), int(t[g + 1]))
+                        else:
+                            self._cand = _NEXT
+                    elif self._cand == _NEXT:
+                        self._set_cand(int(gidx[i]), float(s[i]), int(t[i]))
+                    self._prev_in_start = bool(in_start[j - 1])
+                if exits.size == 0:
+                    break
+                if self._cand == _NEXT:
+                    self._set_cand(int(gidx[j]), float(s[j]), int(t[j]))
+                # the candidate always follows the previous run's end fix (reset there)
+                start = self._cand
+                self.running = True
+                self.run_start = start
+                self._progress = 0.0
+                self._prev_s = self._cand_s
+                self._entered_end = False
+                events.append(RunEvent("start", start, self._cand_t_ns))
+                i = j
+                continue
+            off = self._find_end(s[i:], in_end[i:], moving[i:], length)
+            if off is None:
+                self._prev_in_start = bool(in_start[k - 1])
+                break
+            j = i + off
+            events.append(RunEvent("end", int(gidx[j]), int(t[j])))
+            self.running = False
+            self.run_start = None
+            self._min_next_start = int(gidx[j]) + 1
+            self._cand = _NEXT
+            self._prev_in_start = bool(in_start[j])
+            i = j + 1
+        return events
+
+    def _set_cand(self, index: int, s_m: float, t_ns: int) -> None:
+        self._cand, self._cand_s, self._cand_t_ns = index, s_m, t_ns
+
+    def _find_end(
+        self, s: F64, in_end: npt.NDArray[np.bool_], moving: npt.NDArray[np.bool_], L: float
+    ) -> int | None:
+        """Offset of the end fix in these running-state arrays, or None (state is updated)."""
+        if self.model.closed:
+            prev = self._prev_s if self._prev_s is not None else float(s[0])
+            ds = np.diff(np.concatenate([[prev], s]))
+            ds = ds - L * np.round(ds / L)
+            prog = self._progress + np.cumsum(ds)
+            # a loop is done at the first fix past the start point, or when the rover stops
+            # back in the start zone less than a start radius short of it (noise near the
+            # start point must not push the end past a dwell there)
+            hit = np.flatnonzero(
+                (prog >= L) | ((prog >= L - self.start_radius_m) & in_end & ~moving)
+            )
+            if hit.size:
+                return int(hit[0])
+            self._progress = float(prog[-1])
+            self._prev_s = float(s[-1])
+            return None
+        reached = np.flatnonzero(s >= L - 1e-6)
+        first_reach = int(reached[0]) if reached.size else None
+        zone = in_end & (s >= 0.5 * L)
+        first_zone = 0 if self._entered_end else None
+        if first_zone is None:
+            z = np.flatnonzero(zone)
+            first_zone = int(z[0]) if z.size else None
+        first_leave = None
+        if first_zone is not None:
+            cond = ~(in_end & moving)
+            c = np.flatnonzero(cond[first_zone:])
+            first_leave = first_zone + int(c[0]) if c.size else None
+            self._entered_end = True
+        cands = [x for x in (first_reach, first_leave) if x is not None]
+        if cands:
+            return min(cands)
+        return None
+
+
+def _valid_mask(fixes: FixArray) -> npt.NDArray[np.bool_]:
+    return np.asarray(
+        (rank_of(fixes.quality) >= 1) & np.isfinite(fixes.lat_deg) & np.isfinite(fixes.lon_deg)
+    )
+
+
+def segment_runs(
+    fixes: FixArray, rover: RoverSpec, trial: Trial, mode: str | None = None
+) -> list[slice]:
+    """Runs of one rover's fixes (GNSS-time order) as slices: `mode` (default
+    trial.runs.mode) "auto" uses the automatic rule for path rovers; otherwise (and for
+    static rovers) one slice of everything. Auto mode with no complete run gives []."""
+    n = len(fixes)
+    mode = mode or trial.runs.mode
+    if n == 0:
+        return []
+    if mode != "auto" or rover.path is None:
+        return [slice(0, n)]
+    seg = RunSegmenter(rover, trial)
+    out: list[slice] = []
+    start: int | None = None
+    for ev in seg.update(fixes):
+        if ev.kind == "start":
+            start = ev.index
+        elif start is not None:
+            out.append(slice(start, ev.index + 1))
+            start = None
+    return out
+
+
+def split_by_windows(fixes: FixArray, windows_ns: list[tuple[int, int]]) -> list[slice]:
+    """Slices of fixes (GNSS-time order) with t_start <= t_ns < t_end for each window."""
+    out = []
+    for a, b in windows_ns:
+        i = int(np.searchsorted(fixes.t_ns, a, side="left"))
+        j = int(np.searchsorted(fixes.t_ns, b, side="left"))
+        out.append(slice(i, j))
+    return out

@@ -1,0 +1,192 @@
+"""Known-truth synthetic trajectories for tests, benchmarks and the offline example.
+
+A simulated rover drives a planned path at a given speed, with a known lateral offset from the
+path (constant bias + smooth wander), and reports fixes with receiver noise at a given rate.
+Because the true offset of every fix is known, the expected signed error is known too
+(`truth_error_m`), and metrics computed by the engine can be checked against it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from evaluator.paths import PathModel, bearing_deg, path_model
+from navtest.fixes import FixArray
+from navtest.trial import PathSpec, RoverSpec, Trial
+
+F64 = npt.NDArray[np.float64]
+
+#: 2026-06-01T00:00:00Z: a fixed default start so synthetic logs are reproducible
+T0_NS = 1_780_272_000_000_000_000
+
+
+@dataclass(frozen=True)
+class SyntheticRun:
+    """Simulated fixes plus the truth behind them."""
+
+    fixes: FixArray
+    #: true (noise-free) ENU positions (m)
+    east_m: F64
+    north_m: F64
+    #: arc position (m) along the path and true offset to the LEFT of the path (m)
+    s_m: F64
+    left_m: F64
+    #: the signed error the engine should report for a noise-free fix (m)
+    truth_error_m: F64
+    #: receiver noise actually added (m), per axis
+    noise_e_m: F64
+    noise_n_m: F64
+
+
+def _wander(s: F64, std_m: float, rng: np.random.Generator, scale_m: float = 15.0) -> F64:
+    """Smooth lateral wander (m) with standard deviation ~std_m: a few random sinusoids in s."""
+    if std_m <= 0:
+        return np.zeros_like(s)
+    out = np.zeros_like(s)
+    for _ in range(4):
+        wl = scale_m * rng.uniform(0.5, 2.0)
+        out += np.sin(2 * math.pi * s / wl + rng.uniform(0, 2 * math.pi))
+    return np.asarray(out * std_m / math.sqrt(2.0), dtype=np.float64)
+
+
+def _to_fixes(
+    trial: Trial,
+    t_ns: npt.NDArray[np.int64],
+    e: F64,
+    n: F64,
+    speed: F64 | None,
+    course: F64 | None,
+    quality: int | npt.NDArray[np.int8],
+    noise_m: float,
+    rng: np.random.Generator,
+) -> tuple[FixArray, F64, F64]:
+    ne = rng.normal(0.0, noise_m, e.shape) if noise_m > 0 else np.zeros_like(e)
+    nn = rng.normal(0.0, noise_m, e.shape) if noise_m > 0 else np.zeros_like(e)
+    lat, lon, h = trial.frame().to_geodetic(e + ne, n + nn, np.zeros_like(e))
+    q = np.broadcast_to(np.asarray(quality, dtype=np.int8), e.shape).copy()
+    fx = FixArray.from_columns(
+        t_ns=t_ns,
+        lat_deg=lat,
+        lon_deg=lon,
+        h_m=h,
+        quality=q,
+        sats=np.full(e.shape, 18, dtype=np.int16),
+        hdop=np.full(e.shape, 0.7),
+        h_acc_m=np.full(e.shape, max(noise_m, 0.01)),
+        speed_mps=speed,
+        course_deg=course,
+        corr_age_s=np.full(e.shape, 1.0),
+        seq=np.arange(e.shape[0], dtype=np.int64),
+    )
+    return fx, ne, nn
+
+
+def simulate_path_run(
+    trial: Trial,
+    rover: RoverSpec | PathModel,
+    *,
+    speed_mps: float = 1.5,
+    rate_hz: float = 5.0,
+    loops: float = 1.0,
+    bias_m: float = 0.0,
+    tracking_error_m: float = 0.0,
+    noise_m: float = 0.0,
+    receiver_speed: bool = True,
+    receiver_course: bool = True,
+    quality: int = 4,
+    t0_ns: int = T0_NS,
+    seed: int = 0,
+    n_fixes: int | None = None,
+) -> SyntheticRun:
+    """Drive `loops` times along a path (closed) or once start-to-end (open).
+
+    The rover holds `bias_m` + smooth wander (std `tracking_error_m`) to the LEFT of the path;
+    fixes at `rate_hz` carry Gaussian noise of `noise_m` per axis, receiver SOG/COG of the true
+    motion when asked, and GGA quality `quality`. `n_fixes` overrides the count (then the
+    speed is kept and the path is repeated as needed: for benchmarks).
+    """
+    model = rover if isinstance(rover, PathModel) else path_model(_need_path(rover))
+    rng = np.random.default_rng(seed)
+    total = model.length_m * (loops if model.closed else 1.0)
+    dt = 1.0 / rate_hz
+    count = n_fixes if n_fixes is not None else math.floor(total / (speed_mps * dt)) + 1
+    dist = np.arange(count, dtype=np.float64) * speed_mps * dt
+    if model.closed:
+        s = np.mod(dist, model.length_m)
+    elif n_fixes is not None:
+        # bounce back and forth along an open path
+        ph = np.mod(dist, 2 * model.length_m)
+        s = np.where(ph <= model.length_m, ph, 2 * model.length_m - ph)
+    else:
+        s = np.minimum(dist, model.length_m)
+    left = bias_m + _wander(dist, tracking_error_m, rng)
+    e, n = model.offset_points(s, left)
+    t_ns = t0_ns + np.round(np.arange(count) * dt * 1e9).astype(np.int64)
+    de = np.gradient(e) if count > 1 else np.zeros(count)
+    dn = np.gradient(n) if count > 1 else np.zeros(count)
+    speed = np.hypot(de, dn) / dt if receiver_speed else None
+    course = bearing_deg(de, dn) if receiver_course else None
+    fx, ne, nn = _to_fixes(trial, t_ns, e, n, speed, course, quality, noise_m, rng)
+    truth = model.left_sign * left
+    return SyntheticRun(fx, e, n, s, left, np.asarray(truth, dtype=np.float64), ne, nn)
+
+
+def _need_path(rover: RoverSpec) -> PathSpec:
+    if rover.path is None:
+        raise ValueError(f"rover {rover.id!r} has no planned path")
+    return rover.path
+
+
+def simulate_static(
+    trial: Trial,
+    rover: RoverSpec,
+    *,
+    visits: int = 5,
+    dwell_s: float = 6.0,
+    approach_m: float = 6.0,
+    speed_mps: float = 1.0,
+    rate_hz: float = 5.0,
+    arrival_error_m: float = 0.05,
+    noise_m: float = 0.01,
+    receiver_speed: bool = True,
+    quality: int = 4,
+    t0_ns: int = T0_NS,
+    seed: int = 0,
+) -> tuple[SyntheticRun, F64]:
+    """A static test: `visits` approaches from `approach_m` away, each dwelling `dwell_s` at
+    the target with a random arrival error (std `arrival_error_m` per axis). Returns the run
+    and the true arrival positions (visits x 2, ENU m)."""
+    if rover.static is None:
+        raise ValueError(f"rover {rover.id!r} has no static target")
+    rng = np.random.default_rng(seed)
+    tx, ty = rover.static.target_m
+    dt = 1.0 / rate_hz
+    es: list[F64] = []
+    ns: list[F64] = []
+    vs: list[F64] = []
+    arrivals = np.empty((visits, 2))
+    for k in range(visits):
+        b = math.radians(360.0 * k / visits + 20.0)
+        ax, ay = tx + approach_m * math.sin(b), ty + approach_m * math.cos(b)
+        px = tx + rng.normal(0.0, arrival_error_m)
+        py = ty + rng.normal(0.0, arrival_error_m)
+        arrivals[k] = (px, py)
+        m = max(2, math.ceil(math.hypot(px - ax, py - ay) / (speed_mps * dt)))
+        f = np.linspace(0.0, 1.0, m, endpoint=False)
+        es += [ax + f * (px - ax), np.full(int(dwell_s / dt) + 1, px), px + f * (ax - px)]
+        ns += [ay + f * (py - ay), np.full(int(dwell_s / dt) + 1, py), py + f * (ay - py)]
+        vs += [np.full(m, speed_mps), np.zeros(int(dwell_s / dt) + 1), np.full(m, speed_mps)]
+    e = np.concatenate(es)
+    n = np.concatenate(ns)
+    v = np.concatenate(vs)
+    t_ns = t0_ns + np.round(np.arange(e.size) * dt * 1e9).astype(np.int64)
+    course = bearing_deg(np.gradient(e), np.gradient(n))
+    fx, ne, nn = _to_fixes(
+        trial, t_ns, e, n, v if receiver_speed else None, course, quality, noise_m, rng
+    )
+    zero = np.zeros_like(e)
+    return SyntheticRun(fx, e, n, zero, zero, zero, ne, nn), arrivals

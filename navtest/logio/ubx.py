@@ -1,0 +1,168 @@
+"""u-blox UBX frames: checksum and NAV-PVT decoding into records.
+
+Frame: 0xB5 0x62, class, id, little-endian uint16 payload length, payload, CK_A, CK_B
+(8-bit Fletcher over class..payload). Only NAV-PVT (0x01 0x07, 92 bytes) yields fixes; other
+messages are counted by name.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+
+from navtest.logio.records import K_PVT, NO_TIME, NS_PER_DAY, Record, day_of
+
+SYNC = b"\xb5\x62"
+#: the longest payload we accept; real receivers stay far below (bigger = a corrupt header)
+MAX_PAYLOAD = 8192
+
+NAMES = {
+    (0x01, 0x01): "UBX-NAV-POSECEF",
+    (0x01, 0x02): "UBX-NAV-POSLLH",
+    (0x01, 0x03): "UBX-NAV-STATUS",
+    (0x01, 0x04): "UBX-NAV-DOP",
+    (0x01, 0x07): "UBX-NAV-PVT",
+    (0x01, 0x11): "UBX-NAV-VELECEF",
+    (0x01, 0x12): "UBX-NAV-VELNED",
+    (0x01, 0x13): "UBX-NAV-HPPOSECEF",
+    (0x01, 0x14): "UBX-NAV-HPPOSLLH",
+    (0x01, 0x20): "UBX-NAV-TIMEGPS",
+    (0x01, 0x21): "UBX-NAV-TIMEUTC",
+    (0x01, 0x22): "UBX-NAV-CLOCK",
+    (0x01, 0x26): "UBX-NAV-TIMELS",
+    (0x01, 0x35): "UBX-NAV-SAT",
+    (0x01, 0x36): "UBX-NAV-COV",
+    (0x01, 0x3B): "UBX-NAV-SVIN",
+    (0x01, 0x3C): "UBX-NAV-RELPOSNED",
+    (0x01, 0x43): "UBX-NAV-SIG",
+    (0x01, 0x61): "UBX-NAV-EOE",
+    (0x02, 0x13): "UBX-RXM-SFRBX",
+    (0x02, 0x15): "UBX-RXM-RAWX",
+    (0x02, 0x32): "UBX-RXM-RTCM",
+    (0x05, 0x00): "UBX-ACK-NAK",
+    (0x05, 0x01): "UBX-ACK-ACK",
+    (0x06, 0x8A): "UBX-CFG-VALSET",
+    (0x06, 0x8B): "UBX-CFG-VALGET",
+    (0x0A, 0x04): "UBX-MON-VER",
+    (0x0A, 0x09): "UBX-MON-HW",
+    (0x0A, 0x36): "UBX-MON-COMMS",
+    (0x0A, 0x38): "UBX-MON-RF",
+    (0x0D, 0x01): "UBX-TIM-TP",
+    (0x10, 0x02): "UBX-ESF-MEAS",
+    (0x10, 0x03): "UBX-ESF-RAW",
+    (0x10, 0x10): "UBX-ESF-STATUS",
+    (0x10, 0x15): "UBX-ESF-INS",
+    (0x28, 0x01): "UBX-HNR-PVT",
+}
+
+_PVT = struct.Struct("<IHBBBBBBIiBBBBiiiiIIiiiiiIIHBBBBBBi")
+
+
+def checksum(body: bytes) -> bytes:
+    """The two UBX checksum bytes (CK_A, CK_B) of class + id + length + payload."""
+    a = b = 0
+    for byte in body:
+        a = (a + byte) & 0xFF
+        b = (b + a) & 0xFF
+    return bytes((a, b))
+
+
+def name_of(cls: int, mid: int) -> str:
+    """Message name, e.g. "UBX-NAV-PVT", or "UBX-0x01-0x07" when unknown."""
+    return NAMES.get((cls, mid), f"UBX-0x{cls:02X}-0x{mid:02X}")
+
+
+def pvt_quality(fix_type: int, flags: int) -> int:
+    """GGA quality code of a NAV-PVT solution.
+
+    carrSoln 2 (fixed) -> 4, 1 (float) -> 5, diffSoln -> 2, 2D/3D/GNSS+DR -> 1,
+    dead reckoning only -> 6, no fix / time only / gnssFixOK clear -> 0.
+    """
+    if fix_type == 1:
+        return 6
+    if fix_type not in (2, 3, 4) or not flags & 0x01:
+        return 0
+    carr = (flags >> 6) & 0x03
+    if carr == 2:
+        return 4
+    if carr == 1:
+        return 5
+    if flags & 0x02:
+        return 2
+    return 1
+
+
+def parse_nav_pvt(payload: bytes) -> Record | None:
+    """A record from a NAV-PVT payload (92 bytes; longer is accepted, shorter raises
+    ValueError). None when the receiver has no valid UTC time of day yet."""
+    if len(payload) < 92:
+        raise ValueError(f"NAV-PVT payload of {len(payload)} bytes, expected 92")
+    (
+        _itow,
+        year,
+        month,
+        day,
+        hour,
+        minute,
+        sec,
+        valid,
+        _tacc,
+        nano,
+        fix_type,
+        flags,
+        _flags2,
+        num_sv,
+        lon,
+        lat,
+        height,
+        _hmsl,
+        h_acc,
+        _v_acc,
+        _vel_n,
+        _vel_e,
+        _vel_d,
+        g_speed,
+        head_mot,
+        _s_acc,
+        _head_acc,
+        _pdop,
+        _flags3,
+        *_rest,
+    ) = _PVT.unpack_from(payload)
+    valid_date = bool(valid & 0x01)
+    valid_time = bool(valid & 0x02)
+    if not valid_time or hour > 23 or minute > 59 or sec > 60:
+        return None
+    tod_ns = ((hour * 60 + minute) * 60 + sec) * 1_000_000_000 + nano
+    tod_ms = round(tod_ns / 1e6)
+    if valid_date and 1 <= month <= 12 and 1 <= day <= 31 and year >= 1980:
+        dday = day_of(year, month, day)
+        t_ns = dday * NS_PER_DAY + tod_ns
+        # nano may be negative (time rounded up to the next second); keep the day consistent
+        rec_day = dday
+    else:
+        rec_day = -1
+        t_ns = NO_TIME
+    tod_ms %= 86_400_000
+    q = pvt_quality(fix_type, flags)
+    has_pos = fix_type in (2, 3, 4) and bool(flags & 0x01)
+    lat_deg = lat * 1e-7 if has_pos else math.nan
+    lon_deg = lon * 1e-7 if has_pos else math.nan
+    # ellipsoidal height (not hMSL): FixArray.h_m is the WGS84 height, like GGA alt + sep
+    h_m = height * 1e-3 if has_pos else math.nan
+    return (
+        K_PVT,
+        tod_ms,
+        rec_day,
+        t_ns,
+        lat_deg,
+        lon_deg,
+        h_m,
+        q,
+        num_sv,
+        math.nan,
+        h_acc * 1e-3,
+        g_speed * 1e-3,
+        head_mot * 1e-5,
+        math.nan,
+    )

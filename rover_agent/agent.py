@@ -1,0 +1,271 @@
+"""The rover agent service: receiver bytes -> navtest.logio.StreamDecoder -> one
+`schema.Fix` per epoch on `keys.rover_fix` (reliable, congestion control BLOCK) and into the
+local MCAP journal; `schema.RoverStatus` about once a second on `keys.rover_status`; RTCM
+corrections from the base (`keys.base_rtcm`) written unchanged to the receiver.
+
+The same code runs for real receivers (serial, TCP, file) and the simulated one (which is a
+ByteSource speaking NMEA too), so the simulator exercises the real parsing path.
+
+Base selection: `--base ID` takes only that base; by default ("any") the rover follows the
+first base it hears and switches only after that base has been silent for `switch_after_s`
+(mixing two bases' observations would break a receiver's RTK).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import Counter
+from typing import Any
+
+from navtest import keys, schema
+from navtest.errors import SchemaError
+from navtest.journal import Journal
+from navtest.quality import name_of
+from navtest.sources import ByteSource
+
+log = logging.getLogger("navtest.rover")
+
+#: corrections older than this are "stale" in the status
+STALE_AFTER_S = 5.0
+
+
+def fix_from_record(
+    rec: dict[str, Any], rover: str, seq: int, t_pub_ns: int, base: str | None, agent_age_s: float | None
+) -> schema.Fix:
+    """The wire fix of one decoded epoch (StreamDecoder record with FixArray column names).
+    Raises SchemaError("no_position"/"no_time") when the epoch has no usable position/time.
+    The correction age is the receiver's own (GGA) when it reports one, else the agent's."""
+
+    def num(k: str) -> float | None:
+        v = rec.get(k)
+        if v is None:
+            return None
+        f = float(v)
+        return f if math.isfinite(f) else None
+
+    lat, lon = num("lat_deg"), num("lon_deg")
+    if lat is None or lon is None:
+        raise SchemaError("no_position", "epoch without latitude/longitude")
+    t = rec.get("t_ns")
+    if not isinstance(t, int) or t <= 0:
+        raise SchemaError("no_time", f"epoch without a GNSS time (t_ns={t!r})")
+    sats = rec.get("sats")
+    age = num("corr_age_s")
+    q = int(rec.get("quality") or 0)
+    return schema.Fix(
+        rover=rover,
+        seq=seq,
+        t_gnss_ns=int(t),
+        t_pub_ns=t_pub_ns,
+        lat_deg=lat,
+        lon_deg=lon,
+        h_m=num("h_m") or 0.0,
+        quality=q if 0 <= q <= 9 else 0,
+        sats=int(sats) if isinstance(sats, int) and sats >= 0 else None,
+        hdop=num("hdop"),
+        h_acc_m=num("h_acc_m"),
+        speed_mps=num("speed_mps"),
+        course_deg=num("course_deg"),
+        corr_age_s=age if age is not None else agent_age_s,
+        base=base,
+    )
+
+
+class RoverAgent:
+    """One rover: publishes its receiver's fixes, forwards corrections to it."""
+
+    def __init__(
+        self,
+        session: Any,
+        trial: str,
+        rover_id: str,
+        source: ByteSource,
+        *,
+        base: str | None = None,
+        journal: Journal | None = None,
+        status_period_s: float = 1.0,
+        switch_after_s: float = 10.0,
+    ) -> None:
+        from navtest.logio import StreamDecoder
+
+        self.session = session
+        self.trial = trial
+        self.rover_id = rover_id
+        self.source = source
+        self.base_filter = base
+        self.journal = journal
+        self.status_period_s = status_period_s
+        self.switch_after_s = switch_after_s
+        self.decoder = StreamDecoder(source.name)
+        self.key_fix = keys.rover_fix(trial, rover_id)
+        self.key_status = keys.rover_status(trial, rover_id)
+        self.key_rtcm = keys.base_rtcm(trial, base or "*")
+        self.seq = 0
+        self.published = 0
+        self.counts: Counter[str] = Counter()
+        self.rejects: Counter[str] = Counter()
+        self.rejects_by_key: Counter[str] = Counter()
+        self.corrections_in = 0
+        self.correction_bytes = 0
+        self.active_base: str | None = base
+        self._last_corr_t: float | None = None  # monotonic
+        self._mx = threading.Lock()
+        self._pub_fix: Any = None
+        self._pub_status: Any = None
+        self._sub: Any = None
+        self._last_reject_log: dict[str, float] = {}
+        #: latency samples (s) base publish -> receipt, for the benchmark
+        self.corr_latency_s: list[float] = []
+        self.keep_latency = False
+
+    # ------------------------------------------------------------------ corrections in
+
+    def _reject(self, reason: str, key: str, message: str) -> None:
+        with self._mx:
+            self.rejects[reason] += 1
+            self.rejects_by_key[f"{reason}@{key}"] += 1
+        now = time.monotonic()
+        if now - self._last_reject_log.get(reason, -1e9) >= 5.0:
+            # one line per reason every 5 s at most: a flood of junk must not flood the log
+            self._last_reject_log[reason] = now
+            log.warning("rejected sample on %s (%s): %s", key, reason, message)
+
+    def on_correction(self, key: str, payload: bytes) -> None:
+        """Handle one sample from the rtcm key: validate, pick the base, write to receiver."""
+        t_rx = time.time_ns()
+        try:
+            msg = schema.decode(payload, schema.RtcmCorrection)
+        except SchemaError as e:
+            self._reject(e.reason, key, str(e))
+            return
+        for fr in msg.frames:
+            n = len(fr)
+            if n < 6 or fr[0] != 0xD3 or (((fr[1] & 0x03) << 8) | fr[2]) + 6 != n:
+                self._reject("bad_frame", key, f"frame of {n} bytes is not one RTCM3 frame")
+                return
+        now = time.monotonic()
+        with self._mx:
+            if self.base_filter is None:
+                silent = self._last_corr_t is None or now - self._last_corr_t > self.switch_after_s
+                if self.active_base != msg.base:
+                    if self.active_base is not None and not silent:
+                        self.rejects["other_base"] += 1
+                        return
+                    log.info("following corrections of base %s", msg.base)
+                    self.active_base = msg.base
+            self._last_corr_t = now
+            self.corrections_in += 1
+            if self.keep_latency:
+                self.corr_latency_s.append((t_rx - msg.t_pub_ns) / 1e9)
+        data = b"".join(msg.frames)
+        self.correction_bytes += len(data)
+        self.source.write(data)
+
+    def corr_age_s(self) -> float | None:
+        """Seconds since the last accepted correction (None if none yet)."""
+        with self._mx:
+            last = self._last_corr_t
+        return None if last is None else time.monotonic() - last
+
+    # ------------------------------------------------------------------ fixes out
+
+    def publish_record(self, rec: dict[str, Any]) -> schema.Fix | None:
+        """Publish one decoded epoch (and journal it); None when it was rejected."""
+        t_pub = time.time_ns()
+        try:
+            fix = fix_from_record(rec, self.rover_id, self.seq, t_pub, self.active_base, self.corr_age_s())
+        except (SchemaError, ValueError, TypeError) as e:
+            self._reject(getattr(e, "reason", "bad_fix"), self.source.name, str(e))
+            return None
+        payload = fix.encode()
+        self._pub_fix.put(payload)
+        if self.journal is not None:
+            self.journal.write(
+                self.key_fix,
+                schema.Fix,
+                payload,
+                log_time_ns=t_pub,
+                publish_time_ns=t_pub,
+                sequence=fix.seq,
+            )
+        self.seq += 1
+        self.published += 1
+        self.counts[name_of(fix.quality)] += 1
+        return fix
+
+    def status(self) -> schema.RoverStatus:
+        """The current RoverStatus."""
+        age = self.corr_age_s()
+        corr = "none" if age is None else ("fresh" if age <= STALE_AFTER_S else "stale")
+        state = self.source.state
+        link = {"eof": "stopped", "starting": "reconnecting"}.get(state, state)
+        if self.source.kind == "sim" and state == "connected":
+            link = "sim"
+        rej: Counter[str] = Counter()
+        with self._mx:
+            rej.update(self.rejects)
+        rej.update(self.decoder.errors)
+        rej.update({f"source_{k}": v for k, v in self.source.errors.items()})
+        return schema.RoverStatus(
+            rover=self.rover_id,
+            t_pub_ns=time.time_ns(),
+            source=self.source.name,
+            link_state=link,
+            corrections=corr,
+            corr_age_s=age,
+            base=self.active_base,
+            counts=dict(self.counts),
+            rejects=dict(rej),
+            fixes_published=self.published,
+            last_seq=self.seq - 1,
+            journal=str(self.journal.path) if self.journal and self.journal.path else None,
+        )
+
+    def start(self) -> None:
+        """Declare publishers and the corrections subscriber."""
+        from navtest import zconf
+
+        self._pub_fix = zconf.publisher_fix(self.session, self.key_fix)
+        self._pub_status = zconf.publisher_lossy(self.session, self.key_status, express=False)
+
+        def cb(sample: Any) -> None:
+            try:
+                self.on_correction(str(sample.key_expr), sample.payload.to_bytes())
+            except Exception as e:  # a Zenoh callback must never die on bad input
+                self._reject("internal", str(sample.key_expr), repr(e))
+
+        self._sub = self.session.declare_subscriber(self.key_rtcm, cb)
+
+    def run(self, stop: threading.Event, *, exit_on_eof: bool = False) -> None:
+        """Read, decode, publish until `stop` (or the end of a file with exit_on_eof)."""
+        self.start()
+        next_status = time.monotonic()
+        try:
+            while not stop.is_set():
+                data = self.source.read(timeout_s=0.1)
+                if data:
+                    for rec in self.decoder.feed(data):
+                        self.publish_record(rec)
+                elif self.source.eof:
+                    for rec in self.decoder.flush():
+                        self.publish_record(rec)
+                    if exit_on_eof:
+                        break
+                now = time.monotonic()
+                if now >= next_status:
+                    self._pub_status.put(self.status().encode())
+                    next_status = now + self.status_period_s
+                if self.journal is not None:
+                    self.journal.maybe_flush()
+        finally:
+            if self._sub is not None:
+                self._sub.undeclare()
+            for rec in self.decoder.flush():
+                self.publish_record(rec)
+            self.source.close()
+            if self.journal is not None:
+                self.journal.close()
+            self._pub_status.put(self.status().encode())

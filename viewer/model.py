@@ -1,0 +1,496 @@
+"""The viewer's pure state: what it has heard about each rover, base and run, and the batching
+of tracks into scene nodes. No viser, no Zenoh: messages in (already decoded and validated by
+navtest.schema), plain data out, so the live path and the replay of a recording share it and
+tests need no browser.
+
+The viewer computes no metric: errors, run states and reports come from the evaluator's
+LiveMetrics / FinalReport. It only converts fix positions to the trial's ENU frame for drawing.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from navtest import schema
+from navtest.errors import SchemaError
+from navtest.frame import LocalFrame
+from navtest.quality import name_of, rank_of
+from navtest.trial import Trial
+from viewer import geometry
+
+F64 = npt.NDArray[np.float64]
+
+#: consecutive fixes further apart than this in GNSS time are not joined by a track segment
+GAP_S = 3.0
+
+
+class _Grow:
+    """A growable float64/int64 column (amortised O(1) append)."""
+
+    def __init__(self, dtype: type[np.generic], fill: float | int) -> None:
+        self._a = np.full(256, fill, dtype=dtype)
+        self._n = 0
+        self._fill = fill
+
+    def extend(self, values: npt.ArrayLike) -> None:
+        v = np.asarray(values, dtype=self._a.dtype)
+        need = self._n + v.shape[0]
+        if need > self._a.shape[0]:
+            cap = max(need, 2 * self._a.shape[0])
+            b = np.full(cap, self._fill, dtype=self._a.dtype)
+            b[: self._n] = self._a[: self._n]
+            self._a = b
+        self._a[self._n : need] = v
+        self._n = need
+
+    @property
+    def view(self) -> npt.NDArray[Any]:
+        return self._a[: self._n]
+
+    @property
+    def raw(self) -> npt.NDArray[Any]:
+        """The whole backing array (writes to [:n] change the column)."""
+        return self._a
+
+    def __len__(self) -> int:
+        return self._n
+
+
+class Track:
+    """A rover's fixes in arrival order, in ENU metres, with the evaluator's per-fix errors.
+
+    Columns: t_ns (GNSS time, ns), seq, east_m, north_m, up_m, quality (GGA code), speed_mps,
+    course_deg (NaN when the receiver gave none), error_m (NaN until the evaluator publishes it).
+    """
+
+    def __init__(self) -> None:
+        self.t_ns = _Grow(np.int64, 0)
+        self.seq = _Grow(np.int64, -1)
+        self.east_m = _Grow(np.float64, np.nan)
+        self.north_m = _Grow(np.float64, np.nan)
+        self.up_m = _Grow(np.float64, np.nan)
+        self.quality = _Grow(np.int64, 0)
+        self.speed_mps = _Grow(np.float64, np.nan)
+        self.course_deg = _Grow(np.float64, np.nan)
+        self.error_m = _Grow(np.float64, np.nan)
+        #: when each fix arrived (ns, wall clock or recording log time)
+        self.rx_ns = _Grow(np.int64, 0)
+        self._idx_by_seq: dict[int, int] = {}
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+    def append(self, fixes: list[schema.Fix], frame: LocalFrame, rx_ns: int = 0) -> int:
+        """Append fixes (duplicates by seq are ignored); returns how many were new."""
+        new = [f for f in fixes if f.seq not in self._idx_by_seq]
+        if not new:
+            return 0
+        e, n, u = frame.to_enu(
+            [f.lat_deg for f in new], [f.lon_deg for f in new], [f.h_m for f in new]
+        )
+        base = len(self)
+        for i, f in enumerate(new):
+            self._idx_by_seq[f.seq] = base + i
+        self.t_ns.extend([f.t_gnss_ns for f in new])
+        self.seq.extend([f.seq for f in new])
+        self.east_m.extend(e)
+        self.north_m.extend(n)
+        self.up_m.extend(u)
+        self.quality.extend([f.quality for f in new])
+        self.speed_mps.extend([np.nan if f.speed_mps is None else f.speed_mps for f in new])
+        self.course_deg.extend([np.nan if f.course_deg is None else f.course_deg for f in new])
+        self.error_m.extend(np.full(len(new), np.nan))
+        self.rx_ns.extend(np.full(len(new), rx_ns))
+        return len(new)
+
+    def set_errors(self, seqs: Iterable[int], errors_m: Iterable[float]) -> int:
+        """Record the evaluator's signed error of fixes by seq; returns how many matched."""
+        raw = self.error_m.raw
+        k = 0
+        for s, err in zip(seqs, errors_m, strict=False):
+            i = self._idx_by_seq.get(int(s))
+            if i is not None and math.isfinite(err):
+                raw[i] = err
+                k += 1
+        return k
+
+    def index_of(self, seq: int) -> int | None:
+        """Index of the fix with this seq, or None."""
+        return self._idx_by_seq.get(seq)
+
+    def display_errors(self, upto: int) -> F64:
+        """Errors of fixes [0, upto) for colouring: the evaluator's own value where published,
+        linearly interpolated (by index) between published ones when the evaluator sent only
+        the latest fix's error, held after the last one; NaN before the first."""
+        err = self.error_m.view[:upto].copy()
+        known = np.flatnonzero(np.isfinite(err))
+        if known.size == 0:
+            return err
+        idx = np.arange(upto)
+        fill = np.interp(idx, known, err[known])
+        fill[idx < known[0]] = np.nan
+        return np.asarray(fill, dtype=np.float64)
+
+
+@dataclass
+class RunInfo:
+    """What the viewer knows of one run of a rover (bookkeeping, not metrics)."""
+
+    run: int
+    first_seq: int | None = None
+    last_seq: int | None = None
+    report: dict[str, Any] | None = None
+    t_final_ns: int | None = None
+
+
+@dataclass
+class RoverView:
+    """Everything shown for one rover."""
+
+    id: str
+    track: Track = field(default_factory=Track)
+    last_fix: schema.Fix | None = None
+    last_fix_rx_ns: int | None = None
+    status: schema.RoverStatus | None = None
+    live: schema.LiveMetrics | None = None
+    runs: dict[int, RunInfo] = field(default_factory=dict)
+    #: heading of the marker (compass deg): receiver course, else from the last displacement
+    heading_deg: float = 0.0
+    #: a Start/Stop the user clicked, until the evaluator's state shows it (action, t_ns)
+    pending: tuple[str, int] | None = None
+    listed: bool = True
+
+    def run_info(self, run: int) -> RunInfo:
+        """The RunInfo of a run number (created on first mention)."""
+        ri = self.runs.get(run)
+        if ri is None:
+            ri = self.runs[run] = RunInfo(run)
+        return ri
+
+
+@dataclass
+class BaseView:
+    """A base station as its status reports it."""
+
+    id: str
+    status: schema.BaseStatus | None = None
+    rx_ns: int | None = None
+    east_m: float | None = None
+    north_m: float | None = None
+
+
+class ViewerModel:
+    """State of the whole trial as heard on the wire. `handle()` takes any decoded message;
+    the viewer app reads the state at its own pace."""
+
+    def __init__(self, trial: Trial) -> None:
+        self.trial = trial
+        self.frame = trial.frame()
+        self.min_rank = trial.min_rank
+        self.rovers: dict[str, RoverView] = {r.id: RoverView(r.id) for r in trial.rovers}
+        self.bases: dict[str, BaseView] = {}
+        self.finals: list[tuple[str, int]] = []
+        self.counts: dict[str, int] = {}
+        #: evaluator's EvaluatorStatus, if any
+        self.evaluator: schema.EvaluatorStatus | None = None
+
+    def rover(self, rid: str) -> RoverView:
+        """The view of a rover; a rover the trial does not list is added (and marked)."""
+        rv = self.rovers.get(rid)
+        if rv is None:
+            rv = self.rovers[rid] = RoverView(rid, listed=False)
+        return rv
+
+    def _count(self, what: str) -> None:
+        self.counts[what] = self.counts.get(what, 0) + 1
+
+    def handle(self, msg: schema.Message, rx_ns: int) -> None:
+        """Apply one message received at rx_ns (ns since epoch, wall clock or recording time)."""
+        if isinstance(msg, schema.Fix):
+            self.add_fixes(msg.rover, [msg], rx_ns)
+        elif isinstance(msg, schema.FixBatch):
+            fixes: list[schema.Fix] = []
+            for d in msg.fixes:
+                try:
+                    fixes.append(schema.from_dict(d, schema.Fix))
+                except SchemaError as e:
+                    self._count(f"fix_batch_item:{e.reason}")
+            self.add_fixes(msg.rover, fixes, rx_ns)
+        elif isinstance(msg, schema.LiveMetrics):
+            self.on_live(msg)
+        elif isinstance(msg, schema.FinalReport):
+            self.on_final(msg)
+        elif isinstance(msg, schema.RoverStatus):
+            self.rover(msg.rover).status = msg
+        elif isinstance(msg, schema.BaseStatus):
+            self.on_base(msg, rx_ns)
+        elif isinstance(msg, schema.EvaluatorStatus):
+            self.evaluator = msg
+        else:
+            self._count(f"ignored:{msg.TYPE}")
+
+    def add_fixes(self, rid: str, fixes: list[schema.Fix], rx_ns: int) -> None:
+        """Append fixes of a rover; the marker follows the newest by GNSS time."""
+        if not fixes:
+            return
+        rv = self.rover(rid)
+        rv.track.append(fixes, self.frame, rx_ns)
+        newest = max(fixes, key=lambda f: f.t_gnss_ns)
+        prev = rv.last_fix
+        if prev is not None and newest.t_gnss_ns < prev.t_gnss_ns:
+            return  # a late or backfilled fix: drawn in the track, the marker stays
+        rv.last_fix = newest
+        rv.last_fix_rx_ns = rx_ns
+        if newest.course_deg is not None:
+            rv.heading_deg = newest.course_deg
+        else:
+            # No receiver course: point the marker along the last displacement (drawing only).
+            tr = rv.track
+            n = len(tr)
+            if n >= 2:
+                de = tr.east_m.view[n - 1] - tr.east_m.view[n - 2]
+                dn = tr.north_m.view[n - 1] - tr.north_m.view[n - 2]
+                if de * de + dn * dn > 0.01**2:
+                    rv.heading_deg = math.degrees(math.atan2(de, dn)) % 360.0
+
+    def on_live(self, m: schema.LiveMetrics) -> None:
+        """Live metrics: the run state, per-fix errors, and run bookkeeping."""
+        rv = self.rover(m.rover)
+        rv.live = m
+        if m.recent_seq is not None and m.recent_error_m is not None:
+            rv.track.set_errors(m.recent_seq, m.recent_error_m)
+        if m.last_seq is not None and m.error_m is not None:
+            rv.track.set_errors([m.last_seq], [m.error_m])
+        if m.state in ("running", "finished") and m.run > 0:
+            ri = rv.run_info(m.run)
+            if m.last_seq is not None:
+                if ri.first_seq is None and m.state == "running":
+                    ri.first_seq = m.last_seq
+                ri.last_seq = m.last_seq
+        if rv.pending is not None:
+            action, _t = rv.pending
+            if (action == "start" and m.state == "running") or (
+                action == "stop" and m.state != "running"
+            ):
+                rv.pending = None
+
+    def on_final(self, m: schema.FinalReport) -> None:
+        """A finished run's report (listed, can be shown again)."""
+        rv = self.rover(m.rover)
+        ri = rv.run_info(m.run)
+        new = ri.report is None
+        ri.report = m.report
+        ri.t_final_ns = m.t_pub_ns
+        if new:
+            self.finals.append((m.rover, m.run))
+
+    def on_base(self, m: schema.BaseStatus, rx_ns: int) -> None:
+        """Base status: state and antenna position (drawn where 1005/1006 puts it)."""
+        bv = self.bases.get(m.base)
+        if bv is None:
+            bv = self.bases[m.base] = BaseView(m.base)
+        bv.status = m
+        bv.rx_ns = rx_ns
+        if m.antenna_lat_deg is not None and m.antenna_lon_deg is not None:
+            e, n, _u = self.frame.to_enu([m.antenna_lat_deg], [m.antenna_lon_deg], None)
+            bv.east_m, bv.north_m = float(e[0]), float(n[0])
+
+    def run_fix_range(self, rid: str, run: int) -> tuple[int, int] | None:
+        """Index range [i0, i1) of a run's fixes in the rover's track: from the report's own
+        time span when it carries one, else from the live messages' seq bookkeeping."""
+        rv = self.rovers.get(rid)
+        if rv is None or run not in rv.runs:
+            return None
+        ri = rv.runs[run]
+        tr = rv.track
+        rep = ri.report or {}
+        t0 = _first_int(rep, ("t_start_ns", "start_t_ns", "t0_ns"))
+        t1 = _first_int(rep, ("t_end_ns", "end_t_ns", "t1_ns"))
+        if t0 is not None and t1 is not None and len(tr):
+            t = tr.t_ns.view
+            sel = np.flatnonzero((t >= t0) & (t <= t1))
+            return (int(sel[0]), int(sel[-1]) + 1) if sel.size else None
+        if ri.first_seq is None or ri.last_seq is None:
+            return None
+        i0 = tr.index_of(ri.first_seq)
+        i1 = tr.index_of(ri.last_seq)
+        if i0 is None or i1 is None or i1 < i0:
+            return None
+        return (i0, i1 + 1)
+
+
+def _first_int(d: dict[str, Any], names: tuple[str, ...]) -> int | None:
+    for k in names:
+        v = d.get(k)
+        if isinstance(v, int) and not isinstance(v, bool):
+            return v
+    return None
+
+
+# ------------------------------------------------------------------------- track batching
+
+
+@dataclass(frozen=True)
+class NodeOp:
+    """A scene change for a track: add a line-segment node, or remove one."""
+
+    op: str  # "add" | "remove"
+    name: str
+    points: npt.NDArray[np.float32] | None = None
+    colors: npt.NDArray[np.uint8] | None = None
+
+
+@dataclass
+class _Chunk:
+    name: str
+    i0: int
+    i1: int  # exclusive
+
+
+class TrackLayers:
+    """Batches a growing track into scene nodes so the browser never receives a whole
+    polyline again: every flush adds one small node with the new segments (level 0); when
+    `fanout` nodes of a level exist they are merged into one node of the next level, decimated
+    to that level's spacing (and recoloured with the errors known by then). Nodes per rover
+    stay O(fanout x levels); the bytes resent by merges shrink geometrically with the level."""
+
+    def __init__(
+        self,
+        prefix: str,
+        *,
+        fanout: int = 16,
+        steps_m: tuple[float, ...] = (0.0, 0.03, 0.15, 0.6),
+        z_m: float = 0.03,
+    ) -> None:
+        self.prefix = prefix
+        self.fanout = fanout
+        self.steps_m = steps_m
+        self.z_m = z_m
+        self.levels: list[list[_Chunk]] = [[] for _ in steps_m]
+        self.drawn_upto = 0  # fixes [0, drawn_upto) are in nodes
+        self._serial = 0
+        self.bytes_sent = 0
+
+    def _name(self, level: int) -> str:
+        self._serial += 1
+        return f"{self.prefix}/L{level}_{self._serial:06d}"
+
+    def node_count(self) -> int:
+        """Scene nodes currently used by this track."""
+        return sum(len(lv) for lv in self.levels)
+
+    def reset(self) -> list[NodeOp]:
+        """Remove every node (before a rebuild, e.g. after a replay scrub)."""
+        ops = [NodeOp("remove", c.name) for lv in self.levels for c in lv]
+        self.levels = [[] for _ in self.steps_m]
+        self.drawn_upto = 0
+        return ops
+
+    def _geometry(
+        self, track: Track, i0: int, i1: int, step_m: float, min_rank: int, limit_m: float
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.uint8]] | None:
+        # Include the fix before i0 so consecutive nodes join without a gap.
+        a = max(0, i0 - 1)
+        e = track.east_m.view[a:i1]
+        n = track.north_m.view[a:i1]
+        t = track.t_ns.view[a:i1]
+        q = track.quality.view[a:i1]
+        err = track.display_errors(i1)[a:i1]
+        evaluated = rank_of(q) >= min_rank
+        rgb = geometry.track_colors(err, evaluated, limit_m)
+        if e.shape[0] < 2:
+            return None
+        # keep every change of colour class so quality transitions survive decimation
+        cls = np.where(~evaluated, 0, np.where(np.isfinite(err), 1, 2))
+        keep = np.zeros(cls.shape[0], dtype=bool)
+        keep[1:] = cls[1:] != cls[:-1]
+        keep[:-1] |= keep[1:]
+        dt = np.diff(t) / 1e9
+        gap = np.zeros(cls.shape[0], dtype=bool)
+        gap[1:] = dt > GAP_S
+        keep |= gap
+        keep[:-1] |= gap[1:]
+        idx = geometry.decimate(e, n, step_m, keep)
+        pe, pn = e[idx], n[idx]
+        prgb = rgb[idx]
+        ok = np.ones(idx.shape[0] - 1, dtype=bool)
+        if gap.any():
+            # a segment across a gap of GNSS time is not drawn
+            tt = t[idx]
+            ok = (np.diff(tt) / 1e9) <= GAP_S
+        pts = np.empty((idx.shape[0] - 1, 2, 3), dtype=np.float32)
+        pts[:, 0, 0], pts[:, 0, 1] = pe[:-1], pn[:-1]
+        pts[:, 1, 0], pts[:, 1, 1] = pe[1:], pn[1:]
+        pts[:, :, 2] = self.z_m
+        cols = np.empty((idx.shape[0] - 1, 2, 3), dtype=np.uint8)
+        cols[:, 0], cols[:, 1] = prgb[:-1], prgb[1:]
+        pts, cols = pts[ok], cols[ok]
+        if pts.shape[0] == 0:
+            return None
+        return pts, cols
+
+    def _add(
+        self, level: int, track: Track, i0: int, i1: int, min_rank: int, limit_m: float
+    ) -> list[NodeOp]:
+        name = self._name(level)
+        self.levels[level].append(_Chunk(name, i0, i1))
+        g = self._geometry(track, i0, i1, self.steps_m[level], min_rank, limit_m)
+        if g is None:
+            return []  # the chunk exists (covers its fixes) but draws nothing
+        self.bytes_sent += g[0].nbytes + g[1].nbytes
+        return [NodeOp("add", name, g[0], g[1])]
+
+    def update(
+        self, track: Track, upto: int, min_rank: int, limit_m: float, *, min_new: int = 1
+    ) -> list[NodeOp]:
+        """Scene ops to draw fixes up to index `upto` (exclusive): one new level-0 node for the
+        new fixes (when at least min_new), then any merges that became due."""
+        ops: list[NodeOp] = []
+        if upto - self.drawn_upto < max(1, min_new):
+            return ops
+        ops += self._add(0, track, self.drawn_upto, upto, min_rank, limit_m)
+        self.drawn_upto = upto
+        for level in range(len(self.levels) - 1):
+            lv = self.levels[level]
+            if len(lv) < self.fanout:
+                break
+            i0, i1 = lv[0].i0, lv[-1].i1
+            ops += [NodeOp("remove", c.name) for c in lv]
+            self.levels[level] = []
+            ops += self._add(level + 1, track, i0, i1, min_rank, limit_m)
+        return ops
+
+    def rebuild(self, track: Track, upto: int, min_rank: int, limit_m: float) -> list[NodeOp]:
+        """Remove everything and draw fixes [0, upto) as one node of the coarsest level."""
+        ops = self.reset()
+        if upto > 0:
+            top = len(self.levels) - 1
+            ops += self._add(top, track, 0, upto, min_rank, limit_m)
+            self.drawn_upto = upto
+        return ops
+
+
+def drawable_upto(track: Track, now_rx_ns: int, settle_s: float) -> int:
+    """How many fixes to draw now: every fix up to the newest one whose error the evaluator
+    has published, and every fix that arrived at least settle_s ago (drawn with the last known
+    error, or as 'unknown' when the evaluator is silent), whichever reaches further."""
+    n = len(track)
+    if n == 0:
+        return 0
+    known = np.flatnonzero(np.isfinite(track.error_m.view))
+    upto = int(known[-1]) + 1 if known.size else 0
+    old = np.flatnonzero(track.rx_ns.view <= now_rx_ns - int(settle_s * 1e9))
+    if old.size:
+        upto = max(upto, int(old[-1]) + 1)
+    return upto
+
+
+def solution_name(code: int | None) -> str:
+    """Report name of a GGA quality code, or "none"."""
+    return "none" if code is None else name_of(code)
