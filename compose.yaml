@@ -34,7 +34,8 @@ x-navtest: &navtest
   networks: [trial]
   depends_on:
     router:
-      condition: service_healthy
+      # navtest clients retry until the router listens; no dependency on its REST healthcheck
+      condition: service_started
 
 services:
   router:
@@ -169,7 +170,7 @@ services:
 
   evaluator:
     <<: *navtest
-    command: [evaluator, --trial, /etc/navtest/trial.toml, --reports, /data/reports,
+    command: [evaluator, --trial, /etc/navtest/trial.toml, --id, evaluator, --out, /data/reports,
       --mode, client, --connect, "tls/router:7447", --no-default-endpoint,
       --zenoh-config, /deploy/clients/evaluator.json5]
     volumes:
@@ -181,12 +182,13 @@ services:
       - ./deploy/certs/clients/evaluator-key.pem:/certs/clients/evaluator-key.pem:ro
     healthcheck:
       test: [CMD, navtest, -q, health, --mode, client, --connect, "tls/router:7447",
-             --no-default-endpoint, --zenoh-config, /deploy/clients/evaluator.json5, --key, "navtest/demo/eval/*/live"]
+             --no-default-endpoint, --zenoh-config, /deploy/clients/evaluator.json5, --key, navtest/demo/evaluator/evaluator/status]
       <<: *healthcheck
 
   recorder:
     <<: *navtest
     command: [record, --trial, /etc/navtest/trial.toml, -o, /data/recordings/trial.mcap,
+      --rotate-min, "60",
       --mode, client, --connect, "tls/router:7447", --no-default-endpoint,
       --zenoh-config, /deploy/clients/recorder.json5]
     volumes:

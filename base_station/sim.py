@@ -61,9 +61,8 @@ class SimBaseSource(ByteSource):
         self.epochs = 0
 
     def _connect(self) -> None:
-        now = time.time()
-        # first epoch at once (a rover gets 1005 without waiting), then on the grid
-        self._next_epoch = now
+        # epochs on the UTC grid, as a receiver does (the first one carries 1005 and 1230)
+        self._next_epoch = math.ceil(time.time() / self.period_s) * self.period_s
 
     def epoch_bytes(self, t_unix_s: float) -> bytes:
         """The frames of one epoch at Unix time t (1005/1230 when due, then the MSMs)."""

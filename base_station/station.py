@@ -44,11 +44,20 @@ class RateWindow:
         while self._events and self._events[0][0] < now - self.window_s:
             self._events.popleft()
         c: Counter[str] = Counter()
-        for _t, k, n in self._events:
+        first: dict[str, float] = {}
+        last: dict[str, float] = {}
+        for t, k, n in self._events:
             c[k] += n
-        # until a whole window has passed, divide by the time actually covered
-        span = max(1.0, min(self.window_s, now - self.start))
-        return {k: v / span for k, v in sorted(c.items())}
+            first.setdefault(k, t)
+            last[k] = t
+        if now - self.start >= self.window_s:
+            return {k: v / self.window_s for k, v in sorted(c.items())}
+        # window not yet full: rate over the span between the first and the last event
+        out = {}
+        for k, v in sorted(c.items()):
+            span = last[k] - first[k]
+            out[k] = (v - 1) / span if v >= 2 and span > 0.5 else v / max(1.0, now - self.start)
+        return out
 
 
 class BaseStation:

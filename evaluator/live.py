@@ -58,6 +58,10 @@ _FIX_FIELDS = (
 )  # fmt: skip
 
 
+#: per-rover arrival counters reported in a live final report's "live" section
+ARRIVAL_COUNTERS = ("received", "duplicates", "reordered", "late", "late_outside_run")
+
+
 def fix_row(f: schema.Fix) -> tuple[Any, ...]:
     """A validated fix as a row tuple (FixArray column order, then t_pub_ns)."""
     return (
@@ -123,6 +127,7 @@ class RoverLive:
         self.seen_old: set[int] = set()
         self.heap: list[tuple[int, int, float, tuple[Any, ...]]] = []
         self.last_seq = -1
+        self.max_seq = -1
         self.last_t = -(1 << 62)
         self.released: list[tuple[Any, ...]] = []  # released, not yet fed to the tracker
         self.recent: deque[tuple[int, int]] = deque(maxlen=RECENT_ROWS)  # (t_gnss, t_pub)
@@ -151,9 +156,11 @@ class RoverLive:
                     self.counts["late_outside_run"] += 1
             self.dirty = True
             return
+        if row[11] < self.max_seq:
+            self.counts["reordered"] += 1  # arrived after a fix with a later seq
+        else:
+            self.max_seq = row[11]
         if self.heap or (self.last_seq >= 0 and row[11] != self.last_seq + 1):
-            if self.last_seq >= 0 and row[11] < self.last_seq + 1:
-                self.counts["reordered"] += 1
             heapq.heappush(self.heap, (t, row[11], now, row))
             self.release(now, self.reorder_s)
         else:
@@ -469,7 +476,8 @@ class LiveEvaluator:
         except NavtestError as e:
             log.warning("%s run %d: cannot evaluate: %s", r.id, sl.run, e)
             return
-        item["live"] = {k: int(v) for k, v in sorted(r.counts.items())}
+        # arrival counters of the rover since the evaluator started (live only)
+        item["live"] = {k: int(r.counts.get(k, 0)) for k in ARRIVAL_COUNTERS}
         item = _jsonable(item)
         if tr is not None:
             tr.last_final = item
@@ -491,7 +499,7 @@ class LiveEvaluator:
             len(sl.fixes),
         )
         if self.cfg.out_dir is not None:
-            self._writer_q.put(("run", (r.spec, item)))
+            self._writer_q.put(("run", (r.spec, item, sl.fixes)))
         if self.on_final is not None:
             self.on_final(item)
         r.dirty = True
@@ -543,7 +551,12 @@ class LiveEvaluator:
             kind, arg = job
             try:
                 if kind == "run":
-                    spec, item = arg
+                    spec, item, fixes = arg
+                    item = dict(item)
+                    series = _series_fn()
+                    if series is not None:
+                        rover = spec if spec is not None else RoverSpec(id=item["rover"])
+                        item["_series"] = series(fixes, rover, self.trial, self.trial.min_quality)
                     rep = assemble_report(self.trial, [(spec, item)])
                     d = out / f"{item['rover']}-run{int(item['run']):03d}"
                     d.mkdir(parents=True, exist_ok=True)
@@ -585,6 +598,9 @@ class LiveEvaluator:
                 self.control_key, zenoh.handlers.FifoChannel(1024)
             )
             qbl = self.session.declare_queryable(keys.eval_all(self.name), self._on_query)
+            qst = self.session.declare_queryable(
+                keys.evaluator_status(self.name, self.cfg.evaluator_id), self._on_query
+            )
             log.info(
                 "evaluator %s: trial %s, fixes on %s, controls on %s, queryable %s, runs %s",
                 self.cfg.evaluator_id,
@@ -597,7 +613,7 @@ class LiveEvaluator:
             self.ready.set()
             self._loop(sub, csub)
             self._shutdown()
-            for x in (sub, csub, qbl):
+            for x in (sub, csub, qbl, qst):
                 with contextlib.suppress(Exception):
                     x.undeclare()
         finally:
@@ -656,6 +672,16 @@ class LiveEvaluator:
             self._publish_live(r, time.monotonic())
         self._publish_status()
         time.sleep(0.2)  # let the last finals leave before the session closes
+
+
+def _series_fn() -> Any:
+    """The engine's per-run series for figures (optional: reports work without it)."""
+    try:
+        from evaluator import report
+
+        return getattr(report, "_series", None)
+    except ImportError:
+        return None
 
 
 def _jsonable(x: Any) -> Any:

@@ -104,25 +104,53 @@ def send_control(
     *,
     sender: str = "navtest-run",
     wait_s: float = 3.0,
-) -> bool:
-    """Publish one Control for a rover; waits up to wait_s for a subscriber (an evaluator)
-    so the message is not sent into the void. Returns whether one was there."""
+) -> str:
+    """Publish one Control for a rover and confirm it took effect.
+
+    A put from a session that has just opened can be lost even when the publisher already
+    sees the subscriber, so the same message (same bytes, same time) is sent again until the
+    evaluator's live state for the rover shows the action (start: running; stop: not
+    running), up to `wait_s`. Repeats are harmless: a start while running and a stop while
+    idle change nothing, live and on re-evaluation. Returns "confirmed", "sent" (a
+    subscriber was there but no evaluator answered) or "no_subscriber"."""
+    import msgpack
+
     from navtest import keys, schema
     from navtest.zconf import open_session, publisher_fix
 
     key = keys.control(trial, rover)
+    live_key = keys.eval_live(trial, rover)
     session = open_session(opts)
     try:
         pub = publisher_fix(session, key)
         t_end = time.monotonic() + wait_s
         while not pub.matching_status and time.monotonic() < t_end:
             time.sleep(0.02)
-        matched = bool(pub.matching_status)
-        msg = schema.Control(rover=rover, action=action, t_pub_ns=time.time_ns(), sender=sender)
-        pub.put(msg.encode())
-        time.sleep(0.1)  # let the reliable message leave before the session closes
+        if not pub.matching_status:
+            return "no_subscriber"
+        payload = schema.Control(
+            rover=rover, action=action, t_pub_ns=time.time_ns(), sender=sender
+        ).encode()
+        time.sleep(0.3)  # let the new session's routes settle before the first put
+        next_put = 0.0
+        while time.monotonic() < t_end:
+            now = time.monotonic()
+            if now >= next_put:
+                pub.put(payload)
+                next_put = now + 1.0
+            time.sleep(0.15)
+            for reply in session.get(live_key, timeout=0.5):
+                if reply.ok is None:
+                    continue
+                try:
+                    state = msgpack.unpackb(reply.ok.payload.to_bytes()).get("state")
+                except Exception:
+                    continue
+                if (action == "start") == (state == "running"):
+                    pub.undeclare()
+                    return "confirmed"
         pub.undeclare()
-        return matched
+        return "sent"
     finally:
         session.close()
 
@@ -132,17 +160,24 @@ def _cmd_run(ns: argparse.Namespace) -> int:
 
     trial = trial_name_arg(ns.trial)
     key = control(trial, ns.rover)
-    matched = send_control(
+    outcome = send_control(
         options_from_args(ns), trial, ns.rover, ns.action, sender=ns.sender, wait_s=ns.wait
     )
-    if not matched:
+    if outcome == "no_subscriber":
         print(
-            f"navtest run: warning: no evaluator subscribed to {key} within {ns.wait:g} s; "
-            "the request was published anyway",
+            f"navtest run: error: no evaluator subscribed to {key} within {ns.wait:g} s; "
+            "nothing was sent",
             file=sys.stderr,
         )
         return 1
-    print(f"navtest run: {ns.action} sent for rover {ns.rover} on {key}")
+    if outcome == "sent":
+        print(
+            f"navtest run: warning: {ns.action} sent on {key}, but no evaluator confirmed it "
+            f"within {ns.wait:g} s",
+            file=sys.stderr,
+        )
+        return 1
+    print(f"navtest run: {ns.action} confirmed for rover {ns.rover} on {key}")
     return 0
 
 
@@ -259,7 +294,10 @@ def register(sub: Any) -> None:
     _trial_arg(p, False)
     p.add_argument("--sender", default="navtest-run", help="who asks (logged)")
     p.add_argument(
-        "--wait", type=float, default=3.0, help="seconds to wait for an evaluator to listen"
+        "--wait",
+        type=float,
+        default=5.0,
+        help="seconds to wait for the evaluator to confirm (default 5)",
     )
     add_zenoh_args(p)
     p.set_defaults(func=_cmd_run)

@@ -204,7 +204,10 @@ class RunTracker:
         o = self.open
         assert o is not None
         self.open = None
-        self.runs_done = o.run
+        # an empty run (started and stopped with no fix between) gives no report and uses
+        # no number, so runs are numbered 1, 2, ... as an offline split numbers them
+        if o.n > 0:
+            self.runs_done = o.run
         if o.parts:
             fx = FixArray.concat([p[0] for p in o.parts])
             tp = np.concatenate([p[1] for p in o.parts])
@@ -388,21 +391,20 @@ def is_static_item(spec: RoverSpec | None, item: dict[str, Any]) -> bool:
 
 
 def assemble_report(
-    trial: Trial, items: list[tuple[RoverSpec | None, dict[str, Any]]]
+    trial: Trial,
+    items: list[tuple[RoverSpec | None, dict[str, Any]]],
+    inputs: list[dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
-    """A report JSON (schema navtest.report/1) of run items, ordered by rover then run."""
-    runs = [it for sp, it in items if not is_static_item(sp, it)]
-    static = [it for sp, it in items if is_static_item(sp, it)]
+    """A report JSON (schema navtest.report/1, the engine's layout) of run items, ordered by
+    rover then run."""
+    from evaluator.report import assemble_report as engine_assemble
 
     def key(it: dict[str, Any]) -> tuple[str, int]:
         return (str(it.get("rover")), int(it.get("run") or 0))
 
-    return {
-        "schema": "navtest.report/1",
-        "trial": trial.name,
-        "runs": sorted(runs, key=key),
-        "static": sorted(static, key=key),
-    }
+    runs = sorted((it for sp, it in items if not is_static_item(sp, it)), key=key)
+    static = sorted((it for sp, it in items if is_static_item(sp, it)), key=key)
+    return dict(engine_assemble(trial, runs, static, inputs or []))
 
 
 def runs_of_rover(
@@ -448,18 +450,19 @@ def evaluate_recording(
             if len(sl.fixes) == 0:
                 continue
             items.append((spec, run_item(sl, spec, trial)))
-    report = assemble_report(trial, items)
-    report["input"] = {
-        "recording": {
-            "paths": rec.paths,
-            "messages": rec.messages,
-            "chunks": rec.chunks,
-            "truncated": rec.truncated,
-            "errors": dict(rec.errors),
-            "error_examples": rec.error_examples[:10],
-            "fixes": {k: len(v) for k, v in sorted(rec.fixes.items())},
-            "controls": len(rec.controls),
-            "unknown_rovers": sorted(r for r in rovers if trial.rover(r) is None),
-        }
+    inp = {
+        "rover": "*",
+        "source": ", ".join(rec.paths),
+        "format": "mcap",
+        "messages": dict(rec.topics),
+        "epochs": sum(len(v) for v in rec.fixes.values()),
+        "chunks": rec.chunks,
+        "truncated": rec.truncated,
+        "errors": dict(rec.errors),
+        "error_examples": rec.error_examples[:10],
+        "fixes_by_rover": {k: len(v) for k, v in sorted(rec.fixes.items())},
+        "controls": len(rec.controls),
+        "unknown_rovers": sorted(r for r in rovers if trial.rover(r) is None),
     }
+    report = assemble_report(trial, items, [inp])
     return report

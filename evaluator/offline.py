@@ -126,7 +126,9 @@ def read_input(path: Path, trial: Trial) -> tuple[FixArray, Any]:
     try:
         from navtest.logio import read_log  # type: ignore[attr-defined]
     except ImportError as e:
-        raise NavtestError(f"{path}: the log readers (navtest.logio.read_log) are not available") from e
+        raise NavtestError(
+            f"{path}: the log readers (navtest.logio.read_log) are not available"
+        ) from e
     fixes, rep = read_log(path, frame=trial.frame())
     return fixes, rep
 

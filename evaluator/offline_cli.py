@@ -68,7 +68,10 @@ def register(sub: Any) -> None:
     a.add_argument("--latlon", action="store_true", help="both files hold lat_deg lon_deg h_m")
     a.add_argument("--align", "-a", action="store_true", help="Umeyama SE(3) alignment first")
     a.add_argument(
-        "--correct-scale", "-s", action="store_true", help="with --align: also fit the scale (Sim(3))"
+        "--correct-scale",
+        "-s",
+        action="store_true",
+        help="with --align: also fit the scale (Sim(3))",
     )
     a.add_argument(
         "--t-max-diff", type=float, default=0.01, metavar="S", help="max timestamp difference (s)"

@@ -37,6 +37,8 @@ class ReplayConfig:
     include_eval: bool = False
     #: wait this long for a first subscriber before starting
     wait_s: float = 2.0
+    #: then this long for the new session's routes to settle
+    settle_s: float = 1.0
 
 
 @dataclass
@@ -99,6 +101,9 @@ def replay(cfg: ReplayConfig) -> ReplayStats:
                     t_end = time.monotonic() + cfg.wait_s
                     while not pub.matching_status and time.monotonic() < t_end:
                         time.sleep(0.02)
+                    # a fresh session's first puts can be lost even once the publisher sees
+                    # a subscriber (measured up to ~0.6 s on loopback): let routes settle
+                    time.sleep(cfg.settle_s)
             if t0_log is None:
                 t0_log = m.log_time_ns
                 t0_wall = time.monotonic()

@@ -153,8 +153,11 @@ class RtcmFramer:
     def feed(self, chunk: bytes | bytearray | memoryview) -> list[RtcmFrame]:
         """Add bytes; return the frames completed by them, in stream order."""
         self.bytes_total += len(chunk)
+        self._buf += chunk
+        return self._scan(final=False)
+
+    def _scan(self, final: bool) -> list[RtcmFrame]:
         buf = self._buf
-        buf += chunk
         out: list[RtcmFrame] = []
         pos = 0
         n = len(buf)
@@ -187,7 +190,12 @@ class RtcmFramer:
                 break  # wait for the rest of the frame
             frame = bytes(buf[pos : pos + total])
             if crc24q(frame) != 0:
-                self._end_garbage_run()
+                # Whole frame dropped when the next one starts right after it (the length was
+                # right, the payload corrupted); else resynchronise one byte on. Needs the
+                # byte after the frame, so wait for it unless the stream has ended.
+                if n - pos < total + 1 and not final:
+                    break
+                whole = n - pos == total or buf[pos + total] == PREAMBLE
                 got = int.from_bytes(frame[-3:], "big")
                 want = crc24q(frame[:-3])
                 mt = message_type(frame[HEADER_LEN : HEADER_LEN + length])
@@ -195,12 +203,16 @@ class RtcmFramer:
                     "bad_crc",
                     self._base + pos,
                     f"RTCM3 frame (type {mt}, {length}-byte payload) CRC 0x{got:06x}, "
-                    f"computed 0x{want:06x}; dropped, resynchronising",
+                    f"computed 0x{want:06x}; dropped "
+                    + ("the frame" if whole else "1 byte, resynchronising"),
                 )
-                # Resync one byte on: the 0xD3 may have been garbage and a real frame may
-                # start inside what the bad header claimed as its payload.
-                self._garbage(pos, pos + 1)
-                pos += 1
+                if whole:
+                    pos += total
+                else:
+                    # the 0xD3 may have been garbage and a real frame may start inside
+                    # what the bad header claimed as its payload
+                    self._garbage(pos, pos + 1)
+                    pos += 1
                 continue
             self._end_garbage_run()
             mt = message_type(frame[HEADER_LEN : HEADER_LEN + length])
@@ -216,8 +228,10 @@ class RtcmFramer:
     def flush(self) -> list[RtcmFrame]:
         """End of stream: count what is left in the buffer as a truncated frame or garbage.
 
-        Returns [] (no frame can complete without more bytes); the framer is reset to empty.
+        Returns the frames that were waiting only for end-of-stream decisions (normally
+        none); the framer is reset to empty.
         """
+        out = self._scan(final=True)
         buf = self._buf
         if buf:
             if buf[0] == PREAMBLE:
@@ -234,7 +248,7 @@ class RtcmFramer:
             self._base += len(buf)
             buf.clear()
         self._end_garbage_run()
-        return []
+        return out
 
     @property
     def pending(self) -> int:
@@ -246,5 +260,5 @@ def iter_frames(data: bytes, source: str = "<bytes>") -> tuple[list[RtcmFrame], 
     """Frame a whole byte string: (good frames, the framer with its error counts)."""
     f = RtcmFramer(source)
     frames = f.feed(data)
-    f.flush()
+    frames += f.flush()
     return frames, f

@@ -103,6 +103,7 @@ class Child:
     restarts: int = 0
     expected_down: bool = False
     exits: list[int] = field(default_factory=list)
+    on_start: Any = None
 
     def start(self) -> None:
         """Start (or restart) the process, output appended to its log file."""
@@ -122,6 +123,8 @@ class Child:
             env=env,
         )
         self.expected_down = False
+        if self.on_start is not None:
+            self.on_start()
 
     def alive(self) -> bool:
         """True while the process runs."""
@@ -290,6 +293,17 @@ def run(ns: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     kids, base, viewer = build_children(ns, trial_arg, trial, out)
     outage_at, outage_s = plan_outage(ns.duration, ns.outage_at, ns.outage_s)
+    pids_file = out / "pids.json"
+    started: list[int] = []
+
+    def note_pids() -> None:
+        # every PID the demo ever started (the base is restarted), so a script can check that
+        # nothing is left running after the demo exits
+        started[:] = sorted({*started, *(k.proc.pid for k in kids if k.proc is not None)})
+        pids_file.write_text(json.dumps({"demo": os.getpid(), "children": started}) + "\n")
+
+    for k in kids:
+        k.on_start = note_pids
     outage = not ns.no_outage and base is not None
 
     stop = threading.Event()

@@ -88,8 +88,9 @@ class RoverAgent:
         journal: Journal | None = None,
         status_period_s: float = 1.0,
         switch_after_s: float = 10.0,
+        epoch_gap_s: float = 0.0,
     ) -> None:
-        from navtest.logio import StreamDecoder
+        from navtest.logio.stream import StreamDecoder
 
         self.session = session
         self.trial = trial
@@ -99,6 +100,7 @@ class RoverAgent:
         self.journal = journal
         self.status_period_s = status_period_s
         self.switch_after_s = switch_after_s
+        self.epoch_gap_s = epoch_gap_s
         self.decoder = StreamDecoder(source.name)
         self.key_fix = keys.rover_fix(trial, rover_id)
         self.key_status = keys.rover_status(trial, rover_id)
@@ -243,13 +245,32 @@ class RoverAgent:
         """Read, decode, publish until `stop` (or the end of a file with exit_on_eof)."""
         self.start()
         next_status = time.monotonic()
+        # The decoder completes an epoch when the next one starts (one epoch late). Most
+        # receivers send an epoch's sentences in one burst, so with epoch_gap_s > 0 a line
+        # quiet that long after a complete line ends the epoch at once (lower latency; off by
+        # default because a receiver that spaces GGA and RMC apart would get split epochs).
+        quiet_flush = self.epoch_gap_s > 0
+        pending_line_end = False
+        last_data_t = 0.0
         try:
             while not stop.is_set():
-                data = self.source.read(timeout_s=0.1)
+                data = self.source.read(timeout_s=min(0.1, self.epoch_gap_s or 0.1))
+                now = time.monotonic()
                 if data:
                     for rec in self.decoder.feed(data):
                         self.publish_record(rec)
-                elif self.source.eof:
+                    pending_line_end = data.endswith(b"\n")
+                    last_data_t = now
+                    if self.source.kind == "sim" and pending_line_end:
+                        # the simulator delivers whole epochs per read
+                        for rec in self.decoder.flush():
+                            self.publish_record(rec)
+                        pending_line_end = False
+                elif quiet_flush and pending_line_end and now - last_data_t >= self.epoch_gap_s:
+                    for rec in self.decoder.flush():
+                        self.publish_record(rec)
+                    pending_line_end = False
+                if not data and self.source.eof:
                     for rec in self.decoder.flush():
                         self.publish_record(rec)
                     if exit_on_eof:

@@ -64,6 +64,14 @@ def register(sub: Any) -> None:
     g.add_argument("--sim-float-after", type=float, default=5.0, help="corrections older than this (s) -> RTK float")
     g.add_argument("--sim-single-after", type=float, default=30.0, help="older than this (s) -> single")
     g.add_argument("--sim-ttf", type=float, default=8.0, help="median time to re-fix (s) after corrections return")
+    p.add_argument(
+        "--epoch-gap",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="end an epoch when the receiver has been quiet S seconds after a line (lower "
+        "latency; default 0: an epoch ends when the next starts)",
+    )
     p.add_argument("--status-period", type=float, default=1.0, help="seconds between status messages")
     zconf.add_zenoh_args(p)
     p.set_defaults(func=cmd_rover)
@@ -198,6 +206,7 @@ def cmd_rover(ns: argparse.Namespace) -> int:
         base=ns.base,
         journal=journal,
         status_period_s=max(0.1, ns.status_period),
+        epoch_gap_s=max(0.0, ns.epoch_gap),
     )
     log.info(
         "rover %s of trial %s: %s -> %s (corrections from %s; journal %s)",

@@ -205,7 +205,7 @@ def test_sim_base_corrections_and_status(procs: Procs) -> None:
     z = open_zenoh(listen=f"tcp/127.0.0.1:{port}")
     try:
         col = Collector(z, "navtest/demo/base/base1/**")
-        p = procs.start("base", "base", "--sim", *zargs(port))
+        p = procs.start("base", "base", "--sim", "--wait-subscriber", "10", *zargs(port))
         col.wait(lambda c: len(c.decoded("/rtcm")) >= 3, 15, "3 epochs")
         col.wait(lambda c: len(c.decoded("/status")) >= 2, 5, "2 statuses")
         rt = [schema.decode(pl, schema.RtcmCorrection) for k, pl, _t in col.items if "rtcm" in k]

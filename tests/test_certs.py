@@ -30,6 +30,10 @@ def _cn(c: x509.Certificate) -> str:
     return str(c.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value)
 
 
+def _static(rid: str) -> dict[str, object]:
+    return {"id": rid, "static": {"target_m": [0.0, 0.0]}}
+
+
 def _eku(c: x509.Certificate) -> list[x509.ObjectIdentifier]:
     return list(c.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value)
 
@@ -94,7 +98,7 @@ def test_rerun_keeps_existing_and_issues_only_new_rover(tmp_path: Path) -> None:
     data = {
         "name": "demo",
         "origin": {"lat_deg": 41.76, "lon_deg": 123.42, "h_m": 40.0},
-        "rover": [{"id": r.id} for r in trial.rovers] + [{"id": "r9"}],
+        "rover": [_static(r.id) for r in trial.rovers] + [_static("r9")],
     }
     second = init_certs(tmp_path, parse_trial(data))
     new = [i.common_name for i in second if i.new]
@@ -110,7 +114,7 @@ def test_colliding_ids_and_bad_names_are_refused(tmp_path: Path) -> None:
     data = {
         "name": "t",
         "origin": {"lat_deg": 1.0, "lon_deg": 2.0, "h_m": 0.0},
-        "rover": [{"id": "viewer"}],
+        "rover": [_static("viewer")],
     }
     with pytest.raises(ConfigError, match="'viewer' is used by both"):
         init_certs(tmp_path, parse_trial(data))

@@ -276,3 +276,36 @@ def test_router_acl_file_is_applied(pki: Path, tmp_path: Path) -> None:
     acl = json.loads(conf.get_json("access_control"))
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
     assert any(r["id"] == "r1.publish-delivery" for r in acl["rules"])
+
+
+def test_committed_compose_router_config_runs_in_the_python_router(
+    pki: Path, tmp_path: Path
+) -> None:
+    """deploy/router.json5 itself (what the compose router mounts), with only its certificate
+    directory and listen address moved to this machine, secures a real router."""
+    text = (ROOT / "deploy" / "router.json5").read_text()
+    body = "\n".join(ln for ln in text.splitlines() if not ln.lstrip().startswith("//"))
+    cfg = json.loads(body.replace('"/certs/', f'"{pki}/'))
+    ep = "tls/127.0.0.1:17704"
+    cfg["listen"]["endpoints"] = [ep]
+    assert cfg["plugins"]["rest"]["http_port"].startswith("127.0.0.1:")  # ignored by Python
+    with RouterProcess(cfg, tmp_path) as router:
+        ev = _open(client_config_dict("evaluator", connect=[ep], cert_dir=str(pki)))
+        r1 = _open(client_config_dict("r1", connect=[ep], cert_dir=str(pki)))
+        try:
+            inbox = Inbox()
+            sub = ev.declare_subscriber(keys.rover_fix("demo"), inbox)
+            pub = r1.declare_publisher(keys.rover_fix("demo", "r1"))
+            fake = r1.declare_publisher(keys.rover_fix("demo", "r2"))
+            time.sleep(0.5)
+            for i in range(5):
+                pub.put(_fix("r1", i))
+                fake.put(_fix("r2", i))
+            assert inbox.wait(5)
+            time.sleep(0.3)
+            assert set(inbox.keys()) == {keys.rover_fix("demo", "r1")}
+            assert router.wait_for_log("CertCommonName(r1)", "unauthorized to Put (ingress)")
+            sub.undeclare()
+        finally:
+            r1.close()
+            ev.close()

@@ -145,8 +145,23 @@ class ViewerApp:
         self.model.handle(msg, rx_ns)
 
     def drain(self, limit: int = 200_000) -> int:
-        """Decode and apply queued samples; bad ones are counted per reason and skipped."""
+        """Decode and apply queued samples; bad ones are counted per reason and skipped.
+        Consecutive fixes of a rover are converted to ENU in one batch (one pyproj call per
+        rover per drain, not per fix); any other message first flushes the pending fixes so
+        the order of fixes and the errors that refer to them is kept."""
         n = 0
+        pending: dict[str, tuple[list[schema.Fix], int]] = {}
+
+        def flush() -> None:
+            for rid, (fixes, rx) in pending.items():
+                self._fix_count += len(fixes)
+                try:
+                    self.model.add_fixes(rid, fixes, rx)
+                except Exception as e:  # a bug for one batch must not stop the viewer
+                    self._reject(f"navtest/-/rover/{rid}/fix", "apply_failed", repr(e))
+                    log.exception("applying fixes of %s failed", rid)
+            pending.clear()
+
         while n < limit:
             try:
                 key, payload, rx = self.inbox.get_nowait()
@@ -162,11 +177,18 @@ class ViewerApp:
             if isinstance(rid, str) and f"/{rid}/" not in key + "/":
                 self._reject(key, "rover_mismatch", f"message for rover {rid!r} on {key}")
                 continue
+            if isinstance(msg, schema.Fix):
+                lst = pending.setdefault(msg.rover, ([], rx))[0]
+                lst.append(msg)
+                pending[msg.rover] = (lst, rx)
+                continue
+            flush()
             try:
-                self.apply(msg, rx)
+                self.model.handle(msg, rx)
             except Exception as e:  # a bug for one message must not stop the viewer
                 self._reject(key, "apply_failed", repr(e))
                 log.exception("applying %s from %s failed", msg.TYPE, key)
+        flush()
         return n
 
     # ------------------------------------------------------------------ scene
@@ -285,8 +307,8 @@ class ViewerApp:
                 sc.add_label(
                     f"{base}/label",
                     f"{r.id} target (capture r={c:g} m)",
-                    position=(tx, ty - c, 0.05),
-                    anchor="top-center",
+                    position=(tx - c, ty, 0.05),
+                    anchor="center-right",
                     font_screen_scale=0.8,
                 )
         self._base_nodes: dict[str, tuple[Any, Any]] = {}
@@ -637,7 +659,7 @@ class ViewerApp:
         for op in ops:
             if op.op == "add":
                 sc.add_line_segments(
-                    op.name, op.points, op.colors, thickness=4.0, thickness_units="screen"
+                    op.name, op.points, op.colors, thickness=5.0, thickness_units="screen"
                 )
             else:
                 sc.remove_by_name(op.name)
@@ -665,6 +687,7 @@ class ViewerApp:
             pending=pending,
             listed=rv.listed,
             evaluator_seen=live is not None,
+            evaluator_age_s=None if rv.live_rx_ns is None else (now - rv.live_rx_ns) / 1e9,
             replay=self.replay_mode,
         )
 
@@ -737,7 +760,7 @@ class ViewerApp:
         self._refresh_plots()
         if len(self.model.finals) != self._runs_listed:
             self._runs_listed = len(self.model.finals)
-            opts = tuple(f"{r} · run {n}" for r, n in reversed(self.model.finals))
+            opts = tuple(f"{r} · run {n}" for r, n in reversed(self.model.finals)) or ("none yet",)
             cur = str(self._runs_dd.value)
             self._runs_dd.options = opts
             self._runs_dd.value = cur if cur in opts else opts[0]  # type: ignore[misc]

@@ -29,7 +29,7 @@ BOOL = npt.NDArray[np.bool_]
 
 #: drawing colours (RGB 0-255)
 PLANNED_RGB = (235, 235, 235)
-GREY_RGB = (125, 125, 125)
+GREY_RGB = (100, 100, 100)
 #: a fix whose error the evaluator has not published (evaluator not running yet)
 UNKNOWN_RGB = (185, 140, 235)
 GROUND_RGB = (38, 44, 54)
@@ -40,11 +40,11 @@ GROUND_RGB = (38, 44, 54)
 _STOPS_X = np.array([-1.0, -0.5, 0.0, 0.5, 1.0])
 _STOPS_RGB = np.array(
     [
-        [45, 120, 255],
-        [140, 200, 255],
-        [255, 250, 165],
-        [253, 160, 70],
-        [230, 35, 35],
+        [40, 110, 255],
+        [90, 200, 255],
+        [255, 235, 90],
+        [255, 140, 40],
+        [235, 30, 30],
     ],
     dtype=np.float64,
 )

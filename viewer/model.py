@@ -124,18 +124,31 @@ class Track:
         """Index of the fix with this seq, or None."""
         return self._idx_by_seq.get(seq)
 
-    def display_errors(self, upto: int) -> F64:
-        """Errors of fixes [0, upto) for colouring: the evaluator's own value where published,
-        linearly interpolated (by index) between published ones when the evaluator sent only
-        the latest fix's error, held after the last one; NaN before the first."""
+    def display_errors(self, upto: int, hold_s: float = 1.5) -> F64:
+        """Errors of fixes [0, upto) for colouring: the evaluator's own value where published;
+        between two published values at most hold_s apart (GNSS time), interpolated by index
+        (when the evaluator sent only the latest fix's error); after the last one, held for
+        hold_s; NaN (drawn as 'unknown') elsewhere, so a silent evaluator never leaves a
+        stale colour on new fixes."""
         err = self.error_m.view[:upto].copy()
         known = np.flatnonzero(np.isfinite(err))
-        if known.size == 0:
-            return err
+        if known.size == 0 or known.size == upto:
+            return np.asarray(err, dtype=np.float64)
+        t = self.t_ns.view[:upto]
         idx = np.arange(upto)
+        nxt_pos = np.searchsorted(known, idx, side="left")  # first known >= i
+        prv_pos = nxt_pos - 1
+        has_prev = prv_pos >= 0
+        has_next = nxt_pos < known.size
+        prv = known[np.clip(prv_pos, 0, known.size - 1)]
+        nxt = known[np.clip(nxt_pos, 0, known.size - 1)]
+        hold_ns = int(hold_s * 1e9)
         fill = np.interp(idx, known, err[known])
-        fill[idx < known[0]] = np.nan
-        return np.asarray(fill, dtype=np.float64)
+        between = has_prev & has_next & (np.abs(t[nxt] - t[prv]) <= hold_ns)
+        after = has_prev & ~has_next & (np.abs(t - t[prv]) <= hold_ns)
+        out = np.where(between | after, fill, np.nan)
+        out[known] = err[known]
+        return np.asarray(out, dtype=np.float64)
 
 
 @dataclass
@@ -159,6 +172,7 @@ class RoverView:
     last_fix_rx_ns: int | None = None
     status: schema.RoverStatus | None = None
     live: schema.LiveMetrics | None = None
+    live_rx_ns: int | None = None
     runs: dict[int, RunInfo] = field(default_factory=dict)
     #: heading of the marker (compass deg): receiver course, else from the last displacement
     heading_deg: float = 0.0
@@ -224,6 +238,7 @@ class ViewerModel:
             self.add_fixes(msg.rover, fixes, rx_ns)
         elif isinstance(msg, schema.LiveMetrics):
             self.on_live(msg)
+            self.rover(msg.rover).live_rx_ns = rx_ns
         elif isinstance(msg, schema.FinalReport):
             self.on_final(msg)
         elif isinstance(msg, schema.RoverStatus):

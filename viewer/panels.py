@@ -25,6 +25,8 @@ CORR_FRESH_S = 5.0
 CORR_STALE_S = 30.0
 #: no fix for this long marks the rover's link red
 FIX_SILENT_S = 3.0
+#: live metrics older than this mark the run state as not current
+EVAL_SILENT_S = 3.0
 
 SOLUTION_COLOR = {
     "rtk_fixed": GREEN,
@@ -110,6 +112,7 @@ def status_html(
     listed: bool,
     evaluator_seen: bool,
     replay: bool = False,
+    evaluator_age_s: float | None = None,
 ) -> str:
     """The status block of a rover panel: solution type, correction age, fix age, run state."""
     sol = badge(SOLUTION_LABEL.get(solution, solution), SOLUTION_COLOR.get(solution, GREY))
@@ -126,6 +129,10 @@ def status_html(
     if not evaluator_seen:
         run_txt = "no evaluator"
         state_color = GREY
+    elif evaluator_age_s is not None and evaluator_age_s > EVAL_SILENT_S and not replay:
+        # the live contract is >= 2 Hz: a state this old is not current
+        run_txt = f"evaluator silent {evaluator_age_s:.0f} s (last: {run_txt})"
+        state_color = RED
     rs = badge(run_txt, state_color)
     extra = ""
     if pending:

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from navtest.errors import SourceError
+from navtest.errors import NavtestError, SourceError
 
 log = logging.getLogger("navtest.viewer.replay")
 
@@ -51,46 +51,46 @@ class Recording:
 
 
 def load_recording(path: str | Path, trial: str | None = None) -> Recording:
-    """Read an MCAP recording's msgpack messages for a trial (all trials when None).
-    Raises SourceError when the file cannot be read at all; a truncated tail is tolerated."""
-    from mcap.reader import NonSeekingReader
+    """Read a recording's msgpack messages for a trial (all trials when None): a file, or a
+    folder of rotated files. Raises SourceError when nothing can be read; a truncated tail
+    (a crash) is tolerated and flagged."""
+    from navtest import mcapio
 
     p = Path(path)
-    try:
-        f = p.open("rb")
-    except OSError as e:
-        raise SourceError(f"--recording {p}: cannot open: {e.strerror or e}") from e
+    if not p.exists():
+        raise SourceError(f"--recording {p}: no such file or folder")
     prefix = None if trial is None else f"navtest/{trial}/"
     ts: list[int] = []
     ks: list[str] = []
     ps: list[bytes] = []
-    truncated = False
     skipped = 0
-    with f:
-        try:
-            reader = NonSeekingReader(f)
-            it: Any = reader.iter_messages(log_time_order=False)
-            for _schema, channel, message in it:
-                topic = channel.topic
-                if channel.message_encoding != "msgpack":
-                    skipped += 1
-                    continue
-                if prefix is not None and not topic.startswith(prefix):
-                    skipped += 1
-                    continue
-                if not topic.endswith(_WANTED) and "/final/" not in topic:
-                    skipped += 1
-                    continue
-                ts.append(int(message.log_time))
-                ks.append(topic)
-                ps.append(bytes(message.data))
-        except Exception as e:  # the mcap readers raise various types on a cut-off file
-            if not ks:
-                raise SourceError(f"--recording {p}: not a readable MCAP file: {e}") from e
-            truncated = True
-            log.warning(
-                "%s: recording ends early (%s); replaying the %d messages before", p, e, len(ks)
-            )
+    info = mcapio.Recording()
+    try:
+        for m in mcapio.iter_messages(p, info):
+            topic = m.topic
+            if m.encoding != "msgpack" or (prefix is not None and not topic.startswith(prefix)):
+                skipped += 1
+                continue
+            if not topic.endswith(_WANTED) and "/final/" not in topic:
+                skipped += 1
+                continue
+            ts.append(int(m.log_time_ns))
+            ks.append(topic)
+            ps.append(bytes(m.data))
+    except NavtestError as e:
+        raise SourceError(f"--recording {p}: {e}") from e
+    if not ks and info.errors:
+        raise SourceError(
+            f"--recording {p}: no readable messages ({', '.join(f'{k}: {v}' for k, v in info.errors.items())})"
+        )
+    truncated = bool(info.truncated or info.errors)
+    if info.errors:
+        log.warning(
+            "%s: read with problems %s; replaying the %d good messages",
+            p,
+            dict(info.errors),
+            len(ks),
+        )
     t = np.asarray(ts, dtype=np.int64)
     order = np.argsort(t, kind="stable")
     return Recording(t[order], [ks[i] for i in order], [ps[i] for i in order], truncated, skipped)

@@ -63,6 +63,12 @@ def adv(key: str) -> str:
     return f"{prefix}/**/@adv/**"
 
 
+def adv_sub(key: str) -> str:
+    """Where advanced subscribers of `key` put their liveliness token: `<prefix>/**/@adv/sub/**`."""
+    prefix = key[: -len("/**")] if key.endswith("/**") else key
+    return f"{prefix}/**/@adv/sub/**"
+
+
 @dataclass(frozen=True)
 class Grants:
     """What one principal may do, as key expressions (before they become rules)."""
@@ -194,9 +200,18 @@ def rules_for(
                         "query",
                         "declare_liveliness_subscriber",
                         "liveliness_query",
-                        "liveliness_token",
                     ],
                     sub_adv,
+                )
+            )
+            # subscriber detection: its token lives under <key>/@adv/sub/ only, so it cannot
+            # pose as a publisher (<key>/@adv/pub/...) of someone else's keys
+            out.append(
+                _rule(
+                    f"{n}.adv-subscribe-token",
+                    ["ingress"],
+                    ["liveliness_token"],
+                    [adv_sub(k) for k in g.subscribe],
                 )
             )
             out.append(

@@ -41,8 +41,44 @@ _HEX = b"0123456789ABCDEFabcdef"
 
 #: standard sentence formatters we recognise but take nothing from (counted in messages)
 KNOWN_UNUSED = frozenset(
-    "GSA GSV GLL ZDA TXT GNS GBS GRS DTM VLW THS HDT ROT RMB RMA ALM GBQ GLQ GNQ GPQ"
-    " VHW MWV DBT DPT HDG HDM MTW XTE APB BOD BWC RTE WPL AAM GFA RLM".split()
+    [
+        "GSA",
+        "GSV",
+        "GLL",
+        "ZDA",
+        "TXT",
+        "GNS",
+        "GBS",
+        "GRS",
+        "DTM",
+        "VLW",
+        "THS",
+        "HDT",
+        "ROT",
+        "RMB",
+        "RMA",
+        "ALM",
+        "GBQ",
+        "GLQ",
+        "GNQ",
+        "GPQ",
+        "VHW",
+        "MWV",
+        "DBT",
+        "DPT",
+        "HDG",
+        "HDM",
+        "MTW",
+        "XTE",
+        "APB",
+        "BOD",
+        "BWC",
+        "RTE",
+        "WPL",
+        "AAM",
+        "GFA",
+        "RLM",
+    ]
 )
 USED = frozenset(("GGA", "RMC", "VTG", "GST"))
 
@@ -168,14 +204,14 @@ def split_sentence(line: bytes) -> tuple[bytes, list[bytes]]:
     got = xor_checksum(body)
     comma = body.find(b",")
     addr = body if comma < 0 else body[:comma]
+    if _ADDR_RE.match(addr) is None:
+        raise SentenceError("bad_header", f"address {addr[:12]!r} is not an NMEA talker+type")
     if got != want:
         raise SentenceError(
             "bad_checksum",
             f"checksum *{tail.decode('ascii', 'replace')}, computed *{got:02X}: {line[:40]!r}",
             addr.decode("ascii", "replace")[-3:],
         )
-    if _ADDR_RE.match(addr) is None:
-        raise SentenceError("bad_header", f"address {addr[:12]!r} is not an NMEA talker+type")
     fields = body.split(b",")[1:]
     if addr.startswith(b"P"):
         return addr, fields
@@ -203,9 +239,7 @@ def parse_sentence(line: bytes) -> tuple[str, Record | None]:
         e.sentence_type = name
         raise
     except IndexError:
-        raise SentenceError(
-            "bad_field", f"{name} with only {len(f)} fields", name
-        ) from None
+        raise SentenceError("bad_field", f"{name} with only {len(f)} fields", name) from None
     if name in KNOWN_UNUSED:
         return name, None
     if fmt.startswith(b"P"):
@@ -247,10 +281,7 @@ def _rmc(f: list[bytes]) -> Record:
     day = _date_day(f[8])
     status = f[1]
     mode = f[11] if len(f) > 11 else b""
-    if mode:
-        q = _MODE_QUALITY.get(mode[:1], 0)
-    else:
-        q = 1 if status == b"A" else 0
+    q = _MODE_QUALITY.get(mode[:1], 0) if mode else (1 if status == b"A" else 0)
     if status == b"V":
         q = 0
     return (K_RMC, tod, day, NO_TIME, lat, lon, NAN, q, -1, NAN, NAN, sog * KNOT_MPS, cog, NAN)
@@ -260,10 +291,7 @@ def _vtg(f: list[bytes]) -> Record:
     _need(f, 8, "VTG")
     cog = _num(f[0], "course")
     kmh = _num(f[6], "speed km/h")
-    if kmh == kmh:
-        speed = kmh * KMH_MPS
-    else:
-        speed = _num(f[4], "speed knots") * KNOT_MPS
+    speed = kmh * KMH_MPS if kmh == kmh else _num(f[4], "speed knots") * KNOT_MPS
     return (K_VTG, -1, -1, NO_TIME, NAN, NAN, NAN, -1, -1, NAN, NAN, speed, cog, NAN)
 
 
@@ -283,31 +311,117 @@ def _gst(f: list[bytes]) -> Record:
 _WIDTH = 24  # widest numeric field the fast path takes; wider ones go the careful way
 
 
+_NOT_NUMERIC = np.ones(256, dtype=bool)
+_NOT_NUMERIC[list(b"0123456789.+-")] = False
+
+
+def _by_length(
+    length: npt.NDArray[np.int64], lengths: tuple[int, ...] | None = None
+) -> list[tuple[int, npt.NDArray[np.int64]]]:
+    """[(l, rows whose field is l bytes long)] for l in 1.._WIDTH (or in `lengths`)."""
+    ln = np.minimum(length, _WIDTH + 1).astype(np.int16)
+    order = np.argsort(ln, kind="stable")  # radix sort for int16: O(m)
+    counts = np.bincount(ln, minlength=_WIDTH + 2)
+    ends = np.cumsum(counts)
+    out = []
+    for w in lengths or range(1, _WIDTH + 1):
+        if counts[w]:
+            out.append((w, order[ends[w] - counts[w] : ends[w]]))
+    return out
+
+
+def _windows(buf: npt.NDArray[np.uint8], width: int) -> npt.NDArray[np.uint8]:
+    """All `width`-byte windows of buf as a (len, width) view (no copy)."""
+    padded = buf if buf.shape[0] >= width else np.concatenate((buf, np.zeros(width, np.uint8)))
+    return np.lib.stride_tricks.sliding_window_view(padded, width)
+
+
 def _field_matrix(
     buf: npt.NDArray[np.uint8], start: npt.NDArray[np.int64], length: npt.NDArray[np.int64]
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
     """Parse fields buf[start:start+length] as numbers. Returns (values, ok); empty -> NaN,
-    ok False where the text is not `_NUM_RE`-valid (or too wide)."""
+    ok False where the text is not `_NUM_RE`-valid (or wider than `_WIDTH`)."""
     m = start.shape[0]
-    ok = length <= _WIDTH
-    ln = np.minimum(length, _WIDTH)
-    cols = np.arange(_WIDTH)
-    inside = cols[None, :] < ln[:, None]
-    idx = np.minimum(start[:, None] + cols[None, :], buf.shape[0] - 1)
-    mat = np.where(inside, buf[idx], 0).astype(np.uint8)
-    digit = (mat >= 48) & (mat <= 57)
-    dot = mat == 46
-    sign = (mat == 45) | (mat == 43)
-    ok &= ~(inside & ~digit & ~dot & ~sign).any(axis=1)
-    ok &= ~sign[:, 1:].any(axis=1)
-    ok &= dot.sum(axis=1) <= 1
-    empty = length == 0
-    ok &= digit.any(axis=1) | empty
     vals = np.full(m, np.nan)
-    good = ok & ~empty
-    if good.any():
-        strs = np.ascontiguousarray(mat[good]).view(f"S{_WIDTH}").reshape(-1)
-        vals[good] = strs.astype(np.float64)
+    ok = length <= _WIDTH
+    # Rows grouped by field length: each group is one row gather from a sliding-window view
+    # and one string->float conversion, with no padding to mask.
+    for width, rows in _by_length(length):
+        mat = _windows(buf, width)[start[rows]]
+        # Restricted to [0-9.+-], numpy's string->float accepts exactly what _NUM_RE
+        # accepts (exponents, inf, nan, '_' all need other characters).
+        bad = _NOT_NUMERIC[mat].any(axis=1)
+        if bad.any():
+            ok[rows[bad]] = False
+            rows, mat = rows[~bad], mat[~bad]
+        strs = np.ascontiguousarray(mat).view(f"S{width}").reshape(-1)
+        try:
+            vals[rows] = strs.astype(np.float64)
+        except ValueError:
+            # some field is malformed ("1.2.3", "-"): find which, the slow way
+            for r, text in zip(rows.tolist(), strs.tolist(), strict=True):
+                if _NUM_RE.match(text) is None:
+                    ok[r] = False
+                else:
+                    vals[r] = float(text)
+    return vals, ok
+
+
+def _digits_tod(
+    buf: npt.NDArray[np.uint8], start: npt.NDArray[np.int64], length: npt.NDArray[np.int64]
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
+    """Time of day (ms) of hhmmss[.f[f[f]]] fields by digit arithmetic; other shapes and
+    invalid times through the float route. Same results as the careful `_tod_ms` (up to
+    3 decimals the value is a whole number of ms, so its float rounding cannot differ)."""
+    tod = np.full(start.shape[0], -1, dtype=np.int64)
+    done = np.zeros(start.shape[0], dtype=bool)
+    for width, rows in _by_length(length, (6, 7, 8, 9, 10)):
+        d = _windows(buf, width)[start[rows]].astype(np.int64) - 48
+        digit = (d >= 0) & (d <= 9)
+        good = digit[:, :6].all(axis=1)
+        frac = np.zeros(rows.shape[0], dtype=np.int64)
+        if width > 6:
+            good &= d[:, 6] == ord(".") - 48
+            if width > 7:
+                good &= digit[:, 7:].all(axis=1)
+                for k in range(7, width):
+                    frac += d[:, k] * (100, 10, 1)[k - 7]
+        hh = d[:, 0] * 10 + d[:, 1]
+        mm = d[:, 2] * 10 + d[:, 3]
+        ss = d[:, 4] * 10 + d[:, 5]
+        good &= (hh < 24) & (mm < 60) & (ss <= 60)
+        r = rows[good]
+        tod[r] = ((hh[good] * 60 + mm[good]) * 60 + ss[good]) * 1000 + frac[good]
+        done[r] = True
+    rest = np.flatnonzero(~done)
+    ok = done.copy()
+    if rest.size:
+        v, k = _field_matrix(buf, start[rest], length[rest])
+        t, k2 = _fast_tod(v)
+        tod[rest] = t
+        ok[rest] = k & k2 & ~np.isnan(v)
+    return tod, ok
+
+
+def _digits_count(
+    buf: npt.NDArray[np.uint8], start: npt.NDArray[np.int64], length: npt.NDArray[np.int64]
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
+    """Small counts (1-2 digit fields) by digit arithmetic, the rest through the float
+    route. Returns (values with NaN for empty, ok) like `_field_matrix`."""
+    vals = np.full(start.shape[0], np.nan)
+    done = length == 0
+    for width, rows in _by_length(length, (1, 2)):
+        d = _windows(buf, width)[start[rows]].astype(np.int64) - 48
+        good = ((d >= 0) & (d <= 9)).all(axis=1)
+        v = d[:, 0] if width == 1 else d[:, 0] * 10 + d[:, 1]
+        vals[rows[good]] = v[good]
+        done[rows[good]] = True
+    ok = done.copy()
+    rest = np.flatnonzero(~done)
+    if rest.size:
+        v2, k = _field_matrix(buf, start[rest], length[rest])
+        vals[rest] = v2
+        ok[rest] = k
     return vals, ok
 
 
@@ -331,6 +445,42 @@ def _fast_coord(
     return np.where(hemi == neg, -out, out), ok
 
 
+def _fold8(x: npt.NDArray[np.uint64]) -> npt.NDArray[np.uint8]:
+    """XOR of the 8 bytes of each uint64."""
+    x = x ^ (x >> np.uint64(32))
+    x = x ^ (x >> np.uint64(16))
+    x = x ^ (x >> np.uint64(8))
+    return (x & np.uint64(0xFF)).astype(np.uint8)
+
+
+def _xor_ranges(
+    buf: npt.NDArray[np.uint8], a: npt.NDArray[np.int64], b: npt.NDArray[np.int64]
+) -> npt.NDArray[np.uint8]:
+    """XOR of the bytes buf[a[i]:b[i]] for each i (a <= b), vectorised.
+
+    One prefix-XOR over 8-byte words (8x fewer elements than over bytes), then per range
+    the two partial words at its ends.
+    """
+    n = buf.shape[0]
+    pad = (-n) % 8
+    words = np.concatenate((buf, np.zeros(pad + 8, np.uint8))).view(np.uint64)
+    pref = np.empty(words.shape[0] + 1, dtype=np.uint64)
+    pref[0] = 0
+    np.bitwise_xor.accumulate(words, out=pref[1:])
+    # masks keeping the low k bytes of a little-endian word, k = 0..7
+    low = np.array([(1 << (8 * k)) - 1 for k in range(8)], dtype=np.uint64)
+
+    def prefix(i: npt.NDArray[np.int64]) -> npt.NDArray[np.uint8]:
+        """XOR of buf[0:i]."""
+        w = i >> 3
+        part = words[w] & low[i & 7]
+        if np.little_endian:
+            return _fold8(pref[w] ^ part)
+        raise NotImplementedError("big-endian hosts")  # pragma: no cover
+
+    return prefix(b) ^ prefix(a)
+
+
 def fast_records(
     buf: npt.NDArray[np.uint8],
     starts: npt.NDArray[np.int64],
@@ -351,12 +501,7 @@ def fast_records(
     star = ends - 3
     cand &= buf[np.clip(star, 0, L - 1)] == 42
     # checksum: XOR prefix over the buffer; xor(s+1 .. star-1) = X[star] ^ X[s+1]
-    xp = np.empty(L + 1, dtype=np.uint8)
-    xp[0] = 0
-    np.bitwise_xor.accumulate(buf, out=xp[1:])
-    s1 = np.clip(starts + 1, 0, L)
-    st = np.clip(star, 0, L)
-    got = xp[st] ^ xp[s1]
+    got = _xor_ranges(buf, np.clip(starts + 1, 0, L), np.clip(star, 0, L))
     hexval = np.full(256, 255, dtype=np.int16)
     for i, c in enumerate(b"0123456789ABCDEF"):
         hexval[c] = i
@@ -381,11 +526,13 @@ def fast_records(
     comma_pos = np.flatnonzero(buf == 44)
     first_comma = np.searchsorted(comma_pos, starts)
     n_commas = np.searchsorted(comma_pos, star) - first_comma
-    stars = np.flatnonzero(buf == 42)
-    n_stars = np.searchsorted(stars, ends) - np.searchsorted(stars, starts)
-    dollars = np.flatnonzero(buf == 36)
-    n_dollars = np.searchsorted(dollars, ends) - np.searchsorted(dollars, starts)
-    cand &= (n_stars == 1) & (n_dollars == 1)
+    # A '$' inside a line makes the careful path split it: such lines are not for us. (A
+    # second '*' needs no check: the careful path also takes the last one.)
+    n_lead = int(np.count_nonzero(buf[np.minimum(starts, L - 1)] == 36))
+    if int(np.count_nonzero(buf == 36)) != n_lead:
+        dollars = np.flatnonzero(buf == 36)
+        n_dollars = np.searchsorted(dollars, ends) - np.searchsorted(dollars, starts)
+        cand &= n_dollars == 1
 
     for name, code, ncommas in (("GGA", code_gga, (14,)), ("RMC", code_rmc, (11, 12, 13))):
         sel = np.flatnonzero(cand & (f3 == code) & np.isin(n_commas, ncommas))
@@ -393,23 +540,36 @@ def fast_records(
             continue
         fc = first_comma[sel]
         nc = n_commas[sel]
+        ncmax = int(nc.max())
+        jj = np.arange(ncmax + 1)
+        # column j: position of comma j of each line; column nc_i (and beyond): its '*'
+        bounds = np.where(
+            jj[None, :] < nc[:, None],
+            comma_pos[np.minimum(fc[:, None] + jj[None, :], comma_pos.shape[0] - 1)],
+            star[sel][:, None],
+        )
 
-        def field(j: int, fc: Any = fc, nc: Any = nc, sel: Any = sel) -> tuple[Any, Any]:
+        def field(j: int, bounds: Any = bounds, nc: Any = nc) -> tuple[Any, Any]:
             """(start, length) of field j (0-based after the address) for the selected lines;
             a field beyond the last comma has length 0."""
-            has = j < nc
-            a = comma_pos[np.minimum(fc + j, comma_pos.shape[0] - 1)] + 1
-            b_idx = fc + j + 1
-            nxt = np.where(
-                b_idx < fc + nc,
-                comma_pos[np.minimum(b_idx, comma_pos.shape[0] - 1)],
-                star[sel],
-            )
-            return np.where(has, a, 0), np.where(has, nxt - a, 0)
+            if j + 1 > bounds.shape[1] - 1:
+                z = np.zeros(bounds.shape[0], dtype=np.int64)
+                return z, z
+            a = bounds[:, j] + 1
+            ln = np.where(j < nc, bounds[:, j + 1] - a, 0)
+            return np.where(j < nc, a, 0), ln
 
         def num(j: int) -> tuple[Any, Any]:
             s, ln = field(j)
             return _field_matrix(buf, s.astype(np.int64), ln.astype(np.int64))
+
+        def count(j: int) -> tuple[Any, Any]:
+            s, ln = field(j)
+            return _digits_count(buf, s.astype(np.int64), ln.astype(np.int64))
+
+        def tod_of(j: int) -> tuple[Any, Any]:
+            s, ln = field(j)
+            return _digits_tod(buf, s.astype(np.int64), ln.astype(np.int64))
 
         def char(j: int) -> Any:
             s, ln = field(j)
@@ -419,9 +579,8 @@ def fast_records(
         ok = np.ones(sel.size, dtype=bool)
         m = sel.size
         if name == "GGA":
-            tv, k = num(0)
-            tod, k2 = _fast_tod(tv)
-            ok &= k & k2 & ~np.isnan(tv)
+            tod, k = tod_of(0)
+            ok &= k
             lat_v, k = num(1)
             ok &= k
             lat, k = _fast_coord(lat_v, char(2), ord("S"), ord("N"), 90.0)
@@ -430,9 +589,9 @@ def fast_records(
             ok &= k
             lon, k = _fast_coord(lon_v, char(4), ord("W"), ord("E"), 180.0)
             ok &= k
-            qv, k = num(5)
+            qv, k = count(5)
             ok &= k & (np.isnan(qv) | ((qv == np.floor(qv)) & (qv >= 0) & (qv <= 9)))
-            sv, k = num(6)
+            sv, k = count(6)
             ok &= k & (np.isnan(sv) | ((sv == np.floor(sv)) & (sv >= 0) & (sv <= 32767)))
             hdop, k = num(7)
             ok &= k
@@ -459,9 +618,8 @@ def fast_records(
                 "corr_age_s": age,
             }
         else:
-            tv, k = num(0)
-            tod, k2 = _fast_tod(tv)
-            ok &= k & k2 & ~np.isnan(tv)
+            tod, k = tod_of(0)
+            ok &= k
             status = char(1)
             lat_v, k = num(2)
             ok &= k

@@ -92,9 +92,7 @@ def records_from_tuples(rows: list[Record]) -> Records:
     if not rows:
         return empty_records(0)
     cols = list(zip(*rows, strict=True))
-    return {
-        name: np.asarray(cols[i], dtype=dt) for i, (name, dt, _fill) in enumerate(REC_COLUMNS)
-    }
+    return {name: np.asarray(cols[i], dtype=dt) for i, (name, dt, _fill) in enumerate(REC_COLUMNS)}
 
 
 def concat_records(parts: list[Records]) -> Records:
@@ -104,7 +102,7 @@ def concat_records(parts: list[Records]) -> Records:
     return {name: np.concatenate([p[name] for p in parts]) for name in REC_NAMES}
 
 
-def take_records(recs: Records, index: npt.NDArray[Any]) -> Records:
+def take_records(recs: Records, index: npt.NDArray[Any] | slice) -> Records:
     """Rows of a record table selected by an index array or mask."""
     return {k: v[index] for k, v in recs.items()}
 

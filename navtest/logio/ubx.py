@@ -146,10 +146,10 @@ def parse_nav_pvt(payload: bytes) -> Record | None:
     tod_ms %= 86_400_000
     q = pvt_quality(fix_type, flags)
     has_pos = fix_type in (2, 3, 4) and bool(flags & 0x01)
-    lat_deg = lat * 1e-7 if has_pos else math.nan
-    lon_deg = lon * 1e-7 if has_pos else math.nan
+    lat_deg = lat / 1e7 if has_pos else math.nan
+    lon_deg = lon / 1e7 if has_pos else math.nan
     # ellipsoidal height (not hMSL): FixArray.h_m is the WGS84 height, like GGA alt + sep
-    h_m = height * 1e-3 if has_pos else math.nan
+    h_m = height / 1e3 if has_pos else math.nan
     return (
         K_PVT,
         tod_ms,
@@ -161,8 +161,8 @@ def parse_nav_pvt(payload: bytes) -> Record | None:
         q,
         num_sv,
         math.nan,
-        h_acc * 1e-3,
-        g_speed * 1e-3,
-        head_mot * 1e-5,
+        h_acc / 1e3,
+        g_speed / 1e3,
+        head_mot / 1e5,
         math.nan,
     )

@@ -1,0 +1,219 @@
+"""Viewer at scale: 100 rovers x 10 Hz into `navtest viewer`, watched by headless Chromium.
+
+Measures, over several windows of WINDOW_S seconds each (medians reported):
+- websocket bytes/s from the viewer to the browser (Chrome DevTools Protocol frame events),
+- the browser's frame rate (requestAnimationFrame count), with an idle baseline (same page,
+  no traffic) so the cost of software WebGL on this machine is separated from ours,
+- the viewer process's CPU (utime + stime from /proc), and fixes/s it ingested.
+Traffic comes from viewer.testfeed (fixes, statuses, evaluator-like live metrics).
+Run: `.venv/bin/python bench/bench_viewer.py [--rovers 100] [--rate 10] [--windows 4]`
+Ports: Zenoh 17690, HTTP 18690.
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import json
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from viewer.cli import load_viewer_trial  # noqa: E402
+from viewer.testfeed import synthetic_trial, trial_to_toml  # noqa: E402
+
+EP = "tcp/127.0.0.1:17690"
+PORT = 18690
+ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+FPS_JS = """
+() => new Promise(resolve => {
+  let n = 0; const t0 = performance.now();
+  function f() { n++; if (performance.now() - t0 < %d) requestAnimationFrame(f);
+                 else resolve(n * 1000 / (performance.now() - t0)); }
+  requestAnimationFrame(f);
+})
+"""
+
+
+def _cpu_s(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as f:
+        parts = f.read().rsplit(")", 1)[1].split()
+    tick = os.sysconf("SC_CLK_TCK")
+    return (int(parts[11]) + int(parts[12])) / tick
+
+
+def _spawn(args: list[str], log: Path) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [sys.executable, *args],
+        cwd=ROOT,
+        stdout=log.open("wb"),
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+
+
+def _stop(p: subprocess.Popen[bytes] | None) -> None:
+    if p is not None and p.poll() is None:
+        p.send_signal(signal.SIGINT)
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def _wait_http(url: str, timeout: float = 30.0) -> None:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        try:
+            with urllib.request.urlopen(url, timeout=2):
+                return
+        except OSError:
+            time.sleep(0.2)
+    raise SystemExit(f"{url} did not come up")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--rovers", type=int, default=100)
+    ap.add_argument("--rate", type=float, default=10.0)
+    ap.add_argument("--windows", type=int, default=4)
+    ap.add_argument("--window-s", type=float, default=5.0)
+    ap.add_argument("--warmup-s", type=float, default=15.0)
+    ap.add_argument("--json", default=None, help="also write the figures here")
+    ns = ap.parse_args()
+    if not os.path.exists("/usr/bin/chromium"):
+        print("bench_viewer: SKIPPED: /usr/bin/chromium is absent (scripts/install-browser.sh)")
+        return 0
+    from playwright.sync_api import sync_playwright
+
+    tmp = Path(tempfile.mkdtemp(prefix="navtest-bench-viewer-"))
+    trial = synthetic_trial(load_viewer_trial("demo"), ns.rovers)
+    tfile = tmp / "bench.toml"
+    tfile.write_text(trial_to_toml(trial))
+    zen = ["--no-default-endpoint"]
+    viewer = _spawn(
+        [
+            "-m",
+            "navtest_cli.main",
+            "-q",
+            "viewer",
+            "--trial",
+            str(tfile),
+            "--port",
+            str(PORT),
+            *zen,
+            "--listen",
+            EP,
+        ],
+        tmp / "viewer.log",
+    )
+    feed = None
+    result: dict[str, Any] = {"rovers": ns.rovers, "rate_hz": ns.rate}
+    try:
+        url = f"http://127.0.0.1:{PORT}"
+        _wait_http(url)
+        with sync_playwright() as p, tempfile.TemporaryDirectory() as ud:
+            ctx = p.chromium.launch_persistent_context(
+                ud,
+                executable_path="/usr/bin/chromium",
+                args=ARGS,
+                headless=True,
+                viewport={"width": 1600, "height": 1000},
+            )
+            page = ctx.new_page()
+            cdp = ctx.new_cdp_session(page)
+            cdp.send("Network.enable")
+            rx = {"bytes": 0, "frames": 0}
+
+            def on_frame(ev: dict[str, Any]) -> None:
+                r = ev["response"]
+                data = r.get("payloadData", "")
+                # binary frames arrive base64-encoded (opcode 2)
+                n = len(base64.b64decode(data)) if r.get("opcode") == 2 else len(data.encode())
+                rx["bytes"] += n
+                rx["frames"] += 1
+
+            cdp.on("Network.webSocketFrameReceived", on_frame)
+            page.goto(url)
+            page.wait_for_selector("canvas", timeout=60_000)
+            time.sleep(5.0)
+            win_ms = int(ns.window_s * 1000)
+            idle_fps = [float(page.evaluate(FPS_JS % win_ms)) for _ in range(2)]
+            result["idle_fps_median"] = statistics.median(idle_fps)
+            feed = _spawn(
+                [
+                    "-m",
+                    "viewer.testfeed",
+                    "--trial",
+                    str(tfile),
+                    "--rate",
+                    str(ns.rate),
+                    *zen,
+                    "--connect",
+                    EP,
+                ],
+                tmp / "feed.log",
+            )
+            time.sleep(ns.warmup_s)
+            bps: list[float] = []
+            fps: list[float] = []
+            cpu: list[float] = []
+            for _ in range(ns.windows):
+                b0, c0, t0 = rx["bytes"], _cpu_s(viewer.pid), time.monotonic()
+                fps.append(float(page.evaluate(FPS_JS % win_ms)))
+                dt = time.monotonic() - t0
+                bps.append((rx["bytes"] - b0) / dt)
+                cpu.append((_cpu_s(viewer.pid) - c0) / dt)
+            txt = page.inner_text("body")
+            page.screenshot(path=str(tmp / "bench.png"))
+            ctx.close()
+        import re
+
+        m = re.search(r"(\d+) fixes/s", txt)
+        result.update(
+            ws_bytes_per_s_median=statistics.median(bps),
+            ws_bytes_per_s_all=[round(x) for x in bps],
+            fps_median=statistics.median(fps),
+            fps_all=[round(x, 1) for x in fps],
+            viewer_cpu_cores_median=statistics.median(cpu),
+            viewer_fixes_per_s_shown=int(m.group(1)) if m else None,
+            screenshot=str(tmp / "bench.png"),
+        )
+    finally:
+        _stop(feed)
+        _stop(viewer)
+    print(json.dumps(result, indent=2))
+    print(
+        f"bench_viewer: {ns.rovers} rovers x {ns.rate:g} Hz: websocket "
+        f"{result['ws_bytes_per_s_median'] / 1000:.1f} kB/s (median), browser "
+        f"{result['fps_median']:.1f} fps (idle page {result['idle_fps_median']:.1f} fps, software "
+        f"WebGL), viewer CPU {result['viewer_cpu_cores_median']:.2f} cores, "
+        f"{result['viewer_fixes_per_s_shown']} fixes/s ingested"
+    )
+    if ns.json:
+        Path(ns.json).write_text(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,497 @@
+"""Whole-file readers: the format is found from the content, then bytes -> (FixArray, report).
+
+* Binary content (any byte >= 0x80: UBX, RTCM3, usually mixed with NMEA) goes through
+  StreamDecoder, the same code rover_agent runs on a live receiver.
+* NMEA text takes the vectorised bulk path for clean GGA/RMC lines; every other line goes
+  through the careful per-sentence parser of StreamDecoder, so counts and error reports are
+  exactly those of the streaming path (a test checks stream == batch for random chunkings).
+* CSV of fixes (header row) and TUM trajectories are recognised from their first data line.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from navtest.errors import ParseError
+from navtest.fixes import FixArray
+from navtest.frame import LocalFrame
+from navtest.logio import tum
+from navtest.logio.nmea import fast_records
+from navtest.logio.records import REC_NAMES, Records, concat_records, records_from_tuples
+from navtest.logio.report import MAX_EXAMPLES, InputReport
+from navtest.logio.stream import StreamDecoder
+from navtest.quality import QUALITY_NAMES
+
+#: bytes of NMEA text processed per vectorised block (bounds the temporary memory)
+CHUNK_BYTES = 8 << 20
+_WS = b" \t\r\n\x00"
+
+ASSUMED_QUALITY_NOTE = (
+    "{what} carries no solution type: every fix was taken as RTK fixed (quality 4)"
+)
+
+
+def skip_header(data: bytes) -> tuple[int, int]:
+    """(offset of the first data byte, lines skipped): leading blank and '#' comment lines,
+    by the same rule as StreamDecoder."""
+    pos = 0
+    n = len(data)
+    lines = 0
+    while pos < n:
+        b = data[pos]
+        if b in _WS:
+            if b == 0x0A:
+                lines += 1
+            pos += 1
+        elif b == 0x23:
+            nl = data.find(b"\n", pos)
+            if nl < 0:
+                pos = n
+            else:
+                pos = nl + 1
+                lines += 1
+        else:
+            break
+    # back up to the start of the line holding the first data byte (keeps line numbers and
+    # the careful path's view of that line identical to the stream's)
+    ls = data.rfind(b"\n", 0, pos) + 1
+    return ls, lines
+
+
+def _parse_nmea_text(data: bytes, source: str) -> tuple[FixArray, InputReport]:
+    dec = StreamDecoder(source, max_pending=None, date_fallback="epoch")
+    dec.bytes_total = len(data)
+    start, header_lines = skip_header(data)
+    dec._in_header = False
+    parts: list[FixArray] = []
+    fast_counts: dict[str, int] = {}
+    pos = start
+    line0 = header_lines + 1
+    n = len(data)
+    while pos < n:
+        end = min(n, pos + CHUNK_BYTES)
+        if end < n:
+            nl = data.rfind(b"\n", pos, end)
+            end = data.find(b"\n", end) + 1 if nl < 0 else nl + 1
+            if end == 0:
+                end = n
+        chunk = data[pos:end]
+        buf = np.frombuffer(chunk, dtype=np.uint8)
+        nls = np.flatnonzero(buf == 10)
+        starts = np.concatenate(([0], nls + 1)).astype(np.int64)
+        ends = np.concatenate((nls, [buf.shape[0]])).astype(np.int64)
+        if starts[-1] >= buf.shape[0]:  # chunk ends with '\n': no last partial line
+            starts, ends = starts[:-1], ends[:-1]
+        cr = (ends > starts) & (buf[np.maximum(ends - 1, 0)] == 13)
+        fast, taken, counts = fast_records(buf, starts, ends - cr)
+        for k, v in counts.items():
+            fast_counts[k] = fast_counts.get(k, 0) + v
+        # careful path for every line the fast path did not take
+        slow_rows: list[Any] = []
+        slow_lines: list[int] = []
+        for i in np.flatnonzero(~taken).tolist():
+            s, e = int(starts[i]), int(ends[i])
+            before = len(dec._records)
+            dec.text_line(chunk[s:e], line0 + i, pos + s)
+            if len(dec._records) > before:
+                new = dec._records[before:]
+                slow_rows.extend(new)
+                slow_lines.extend([i] * len(new))
+        dec._records = []
+        tables: list[Records] = []
+        lines: list[npt.NDArray[np.int64]] = []
+        for recs in fast.values():
+            lines.append(recs.pop("line"))
+            tables.append(recs)
+        if slow_rows:
+            tables.append(records_from_tuples(slow_rows))
+            lines.append(np.asarray(slow_lines, dtype=np.int64))
+        if tables:
+            allrecs = concat_records(tables)
+            order = np.argsort(np.concatenate(lines), kind="stable")
+            allrecs = {k: allrecs[k][order] for k in REC_NAMES}
+            parts.append(dec.assembler.add(allrecs))
+        line0 += int(nls.shape[0])
+        pos = end
+    dec._end_garbage()
+    parts.append(dec.assembler.finish())
+    dec._note_fallback()
+    for k, v in fast_counts.items():
+        dec.messages[k] += v
+    fixes = FixArray.concat(parts)
+    dec.epochs = len(fixes)
+    return fixes, dec.report()
+
+
+def _parse_stream(data: bytes, source: str) -> tuple[FixArray, InputReport]:
+    dec = StreamDecoder(source, max_pending=None, date_fallback="epoch")
+    a = dec.feed_array(data)
+    b = dec.flush_array()
+    return FixArray.concat([a, b]), dec.report()
+
+
+# --------------------------------------------------------------------------------------------
+# CSV
+# --------------------------------------------------------------------------------------------
+
+#: accepted CSV column names (lower case) -> canonical name
+CSV_COLUMNS: dict[str, str] = {
+    **dict.fromkeys(("t_ns", "time_ns", "timestamp_ns"), "t_ns"),
+    **dict.fromkeys(("t_s", "time", "timestamp", "t", "unix_s", "time_s", "utc"), "t_s"),
+    **dict.fromkeys(("lat_deg", "lat", "latitude"), "lat_deg"),
+    **dict.fromkeys(("lon_deg", "lon", "lng", "long", "longitude"), "lon_deg"),
+    **dict.fromkeys(("h_m", "h", "height", "height_m", "alt", "alt_m", "altitude"), "h_m"),
+    **dict.fromkeys(("east_m", "e", "x", "x_m"), "east_m"),
+    **dict.fromkeys(("north_m", "n", "y", "y_m"), "north_m"),
+    **dict.fromkeys(("up_m", "u", "z", "z_m"), "up_m"),
+    **dict.fromkeys(("quality", "fix_quality", "fix", "solution", "fix_type"), "quality"),
+    **dict.fromkeys(("sats", "num_sats", "satellites", "num_sv", "numsv"), "sats"),
+    "hdop": "hdop",
+    **dict.fromkeys(("h_acc_m", "hacc_m", "h_acc"), "h_acc_m"),
+    **dict.fromkeys(("speed_mps", "speed", "sog_mps"), "speed_mps"),
+    "speed_kmh": "speed_kmh",
+    **dict.fromkeys(("course_deg", "course", "cog", "cog_deg"), "course_deg"),
+    **dict.fromkeys(("corr_age_s", "age", "diff_age"), "corr_age_s"),
+    "seq": "seq",
+}
+_QUALITY_WORDS: dict[str, int] = {
+    **QUALITY_NAMES,
+    "fixed": 4,
+    "rtk": 4,
+    "float": 5,
+    "dgnss": 2,
+    "differential": 2,
+    "gps": 1,
+    "autonomous": 1,
+    "3d": 1,
+    "none": 0,
+    "no_fix": 0,
+    "dr": 6,
+    "dead_reckoning": 6,
+}
+
+
+def _csv_time_ns(text: str) -> int:
+    """Unix seconds (number) or ISO 8601 UTC ('Z' or no zone) -> ns since the epoch."""
+    try:
+        v = float(text)
+    except ValueError:
+        pass
+    else:
+        if not math.isfinite(v):
+            raise ValueError(f"time {text!r} is not finite")
+        return round(v * 1e9)
+    s = text.strip()
+    if s.endswith(("Z", "z")):
+        s = s[:-1]
+    elif s.endswith("+00:00"):
+        s = s[:-6]
+    t = np.datetime64(s, "ns")
+    if np.isnat(t):
+        raise ValueError(f"time {text!r} is not unix seconds or ISO 8601")
+    return int(t.astype(np.int64))
+
+
+def _csv_quality(text: str) -> int:
+    t = text.strip().lower().replace(" ", "_").replace("-", "_")
+    if t in _QUALITY_WORDS:
+        return _QUALITY_WORDS[t]
+    v = float(t)
+    if v != int(v) or not 0 <= v <= 9:
+        raise ValueError(f"quality {text!r} is not a GGA code 0..9 or a name")
+    return int(v)
+
+
+def _csv_float(text: str) -> float:
+    t = text.strip()
+    return math.nan if t == "" or t.lower() in ("nan", "none", "null", "na") else float(t)
+
+
+def parse_csv_bytes(
+    data: bytes, source: str = "<bytes>", *, frame: LocalFrame | None = None
+) -> tuple[FixArray, InputReport]:
+    """A CSV of fixes with a header row (column names: see CSV_COLUMNS / docs/inputs.md).
+
+    Bad rows are counted ("bad_row") and skipped. Raises ParseError when the header names
+    no time or no position column, or ENU columns are given without a frame.
+    """
+    rep = InputReport(source=source, format="csv", bytes_total=len(data))
+    start, header_lines = skip_header(data)
+    text = data[start:].decode("utf-8", "replace")
+    sample = text[:4096]
+    delim = (
+        ";"
+        if sample.count(";") > sample.count(",")
+        else ("\t" if "\t" in sample.split("\n")[0] and "," not in sample.split("\n")[0] else ",")
+    )
+    reader = csv.reader(io.StringIO(text), delimiter=delim)
+    try:
+        header = next(reader)
+    except StopIteration:
+        raise ParseError("bad_header", "CSV without a header row", source=source) from None
+    cols: dict[str, int] = {}
+    unknown = []
+    for i, name in enumerate(header):
+        key = name.strip().lower()
+        canon = CSV_COLUMNS.get(key)
+        if canon is None:
+            unknown.append(name)
+        elif canon not in cols:
+            cols[canon] = i
+    hdr_line = header_lines + 1
+    if "t_ns" not in cols and "t_s" not in cols:
+        raise ParseError(
+            "bad_header",
+            f"CSV header {header!r} names no time column (t_ns, t_s/time/timestamp: unix "
+            "seconds or ISO 8601)",
+            source=source,
+            line=hdr_line,
+        )
+    enu = "lat_deg" not in cols and "east_m" in cols and "north_m" in cols
+    if not enu and not ("lat_deg" in cols and "lon_deg" in cols):
+        raise ParseError(
+            "bad_header",
+            f"CSV header {header!r} names no position (lat_deg+lon_deg, or east_m+north_m)",
+            source=source,
+            line=hdr_line,
+        )
+    if enu and frame is None:
+        raise ParseError(
+            "needs_frame",
+            "CSV positions are east_m/north_m: the trial's frame is needed to read them",
+            source=source,
+        )
+    if unknown:
+        rep.notes.append(f"CSV columns ignored: {', '.join(unknown)}")
+    out: dict[str, list[Any]] = {
+        k: []
+        for k in (
+            "t_ns",
+            "a",
+            "b",
+            "c",
+            "quality",
+            "sats",
+            "hdop",
+            "h_acc_m",
+            "speed_mps",
+            "course_deg",
+            "corr_age_s",
+            "seq",
+        )
+    }
+    pa, pb, pc = ("east_m", "north_m", "up_m") if enu else ("lat_deg", "lon_deg", "h_m")
+    for row_no, row in enumerate(reader, start=hdr_line + 1):
+        if not row or all(not c.strip() for c in row):
+            continue
+        if row[0].lstrip().startswith("#"):
+            continue
+        try:
+            if len(row) < len(header):
+                raise ValueError(f"{len(row)} values, the header has {len(header)}")
+
+            def get(name: str, row: list[str] = row) -> str:
+                i = cols.get(name)
+                return row[i] if i is not None else ""
+
+            t = int(get("t_ns")) if "t_ns" in cols else _csv_time_ns(get("t_s"))
+            a, b = _csv_float(get(pa)), _csv_float(get(pb))
+            c = _csv_float(get(pc)) if pc in cols else (0.0 if enu else math.nan)
+            q = _csv_quality(get("quality")) if "quality" in cols and get("quality").strip() else 4
+            sats = int(_csv_float(get("sats"))) if get("sats").strip() else -1
+            if "speed_mps" in cols:
+                spd = _csv_float(get("speed_mps"))
+            elif "speed_kmh" in cols:
+                spd = _csv_float(get("speed_kmh")) / 3.6
+            else:
+                spd = math.nan
+            vals = (
+                _csv_float(get("hdop")),
+                _csv_float(get("h_acc_m")),
+                spd,
+                _csv_float(get("course_deg")),
+                _csv_float(get("corr_age_s")),
+            )
+            seq = int(get("seq")) if get("seq").strip() else -1
+        except (ValueError, OverflowError) as e:
+            rep.errors["bad_row"] = rep.errors.get("bad_row", 0) + 1
+            if len(rep.error_examples) < MAX_EXAMPLES:
+                rep.error_examples.append(f"{source}:{row_no}: bad_row: {e}")
+            continue
+        out["t_ns"].append(t)
+        out["a"].append(a)
+        out["b"].append(b)
+        out["c"].append(c)
+        out["quality"].append(q)
+        out["sats"].append(sats)
+        for k, v in zip(
+            ("hdop", "h_acc_m", "speed_mps", "course_deg", "corr_age_s"), vals, strict=True
+        ):
+            out[k].append(v)
+        out["seq"].append(seq)
+    if "quality" not in cols:
+        rep.notes.append(ASSUMED_QUALITY_NOTE.format(what="the CSV"))
+    a_arr = np.asarray(out["a"], dtype=np.float64)
+    b_arr = np.asarray(out["b"], dtype=np.float64)
+    c_arr = np.asarray(out["c"], dtype=np.float64)
+    if enu:
+        assert frame is not None
+        lat, lon, h = frame.to_geodetic(a_arr, b_arr, c_arr)
+    else:
+        lat, lon, h = a_arr, b_arr, c_arr
+    fixes = FixArray.from_columns(
+        t_ns=np.asarray(out["t_ns"], dtype=np.int64),
+        lat_deg=lat,
+        lon_deg=lon,
+        h_m=h,
+        **{
+            k: out[k]
+            for k in (
+                "quality",
+                "sats",
+                "hdop",
+                "h_acc_m",
+                "speed_mps",
+                "course_deg",
+                "corr_age_s",
+                "seq",
+            )
+        },
+    )
+    rep.epochs = len(fixes)
+    rep.messages = {"csv_row": len(fixes)}
+    return fixes, rep
+
+
+def looks_like_csv(head: bytes) -> bool:
+    """True if the first data line is a header row naming a known time column."""
+    start, _ = skip_header(head)
+    first = head[start:].split(b"\n", 1)[0].decode("utf-8", "replace")
+    delim = (
+        ";"
+        if first.count(";") > first.count(",")
+        else ("\t" if "\t" in first and "," not in first else ",")
+    )
+    names = {c.strip().lower() for c in first.split(delim)}
+    return any(CSV_COLUMNS.get(n) in ("t_ns", "t_s") for n in names) and len(names) >= 3
+
+
+# --------------------------------------------------------------------------------------------
+# TUM
+# --------------------------------------------------------------------------------------------
+
+
+def tum_to_fixes(
+    traj: tum.TumTrajectory, frame: LocalFrame | None, source: str = "<tum>"
+) -> FixArray:
+    """Fixes from a TUM trajectory: lat/lon files directly, ENU metres through `frame`.
+
+    TUM has no solution type: quality is set to 4 (RTK fixed). Raises ParseError
+    ("needs_frame") for an ENU trajectory without a frame.
+    """
+    if traj.latlon:
+        lat, lon, h = traj.xyz_m[:, 0], traj.xyz_m[:, 1], traj.xyz_m[:, 2]
+    else:
+        if frame is None:
+            raise ParseError(
+                "needs_frame",
+                "TUM positions are ENU metres in the trial frame; give the trial (its origin) "
+                "or mark the file lat/lon ('# timestamp lat lon h' header)",
+                source=source,
+            )
+        lat, lon, h = frame.to_geodetic(traj.xyz_m[:, 0], traj.xyz_m[:, 1], traj.xyz_m[:, 2])
+    n = len(traj)
+    return FixArray.from_columns(
+        t_ns=np.rint(traj.t_s * 1e9).astype(np.int64),
+        lat_deg=np.asarray(lat, dtype=np.float64),
+        lon_deg=np.asarray(lon, dtype=np.float64),
+        h_m=np.asarray(h, dtype=np.float64),
+        quality=np.full(n, 4, dtype=np.int8),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# entry points
+# --------------------------------------------------------------------------------------------
+
+
+def detect_format(data: bytes) -> str:
+    """ "stream" (binary receiver protocols), "nmea", "csv", "tum" or "unknown"."""
+    if not data.isascii():
+        return "stream"
+    start, _ = skip_header(data)
+    head = data[start : start + 65536]
+    if b"$" in head:
+        return "nmea"
+    if tum.looks_like_tum(head):
+        return "tum"
+    if looks_like_csv(head):
+        return "csv"
+    return "unknown"
+
+
+def parse_log_bytes(
+    data: bytes,
+    source: str = "<bytes>",
+    *,
+    frame: LocalFrame | None = None,
+    latlon: bool | None = None,
+) -> tuple[FixArray, InputReport]:
+    """Parse a whole receiver log / CSV / TUM held in memory. Returns (fixes, report).
+
+    Malformed content is counted in the report; raises ParseError only when the content is
+    none of the known formats or a TUM/CSV needs a frame that was not given.
+    """
+    kind = detect_format(data)
+    if kind == "stream":
+        return _parse_stream(data, source)
+    if kind == "nmea":
+        return _parse_nmea_text(data, source)
+    if kind == "csv":
+        return parse_csv_bytes(data, source, frame=frame)
+    if kind == "tum":
+        traj = tum.parse_tum_bytes(data, source, latlon=latlon)
+        fixes = tum_to_fixes(traj, frame, source)
+        rep = InputReport(
+            source=source,
+            format="tum",
+            bytes_total=len(data),
+            epochs=len(fixes),
+            messages={"pose": len(fixes)},
+            notes=[ASSUMED_QUALITY_NOTE.format(what="TUM")],
+        )
+        return fixes, rep
+    if not data.strip():
+        return FixArray.empty(0), InputReport(source=source, format="empty", bytes_total=0)
+    start, lines = skip_header(data)
+    first = data[start : start + 60]
+    raise ParseError(
+        "unknown_format",
+        f"not NMEA, UBX, RTCM3, CSV (header row with a time column) or TUM "
+        f"(timestamp x y z qx qy qz qw); first data line starts {first!r}",
+        source=source,
+        line=lines + 1,
+    )
+
+
+def read_log(
+    path: str | Path,
+    *,
+    frame: LocalFrame | None = None,
+    latlon: bool | None = None,
+) -> tuple[FixArray, InputReport]:
+    """Read a receiver log, CSV of fixes or TUM trajectory (format from the content).
+
+    `frame` converts ENU inputs (TUM, CSV east_m/north_m) to lat/lon; `latlon` forces the TUM
+    lat/lon interpretation. Raises SourceError-free OSError if unreadable, ParseError for an
+    unknown format.
+    """
+    p = Path(path)
+    return parse_log_bytes(p.read_bytes(), str(p), frame=frame, latlon=latlon)

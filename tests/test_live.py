@@ -1,0 +1,332 @@
+"""Live evaluation: run tracking, ordering/dedupe, and the service over real Zenoh peers.
+
+Zenoh ports 17500-17519 (this module)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+
+from evaluator.live import EvaluatorConfig, LiveEvaluator, RoverLive
+from evaluator.live_runs import (
+    RunTracker,
+    control_boundary_ns,
+    dedupe_sorted,
+    evaluate_recording,
+    run_item,
+    runs_of_rover,
+    sequence_report,
+)
+from evaluator.recorder import Recorder, RecorderConfig
+from evaluator.synthetic import simulate_path_run
+from navtest import keys, schema
+from navtest.fixes import FixArray
+from navtest.mcapio import ControlRecord, read_recording
+from navtest.trial import Trial, load_trial
+from navtest.zconf import ZenohOptions, open_session, publisher_fix
+
+ROOT = Path(__file__).resolve().parent.parent
+DEMO = ROOT / "navtest" / "data" / "demo.toml"
+
+
+def demo(mode: str) -> Trial:
+    t = load_trial(DEMO)
+    return dataclasses.replace(t, runs=dataclasses.replace(t.runs, mode=mode))
+
+
+def sim_fixes(
+    trial: Trial, rover: str, *, t0_ns: int, rate_hz: float = 10.0, **kw: Any
+) -> FixArray:
+    spec = trial.rover(rover)
+    assert spec is not None
+    run = simulate_path_run(trial, spec, rate_hz=rate_hz, t0_ns=t0_ns, **kw)
+    fx = run.fixes
+    return dataclasses.replace(fx, seq=np.arange(len(fx), dtype=np.int64))
+
+
+def strip(item: dict[str, Any]) -> dict[str, Any]:
+    """A run item without what only the live service adds (arrival counters)."""
+    return {k: v for k, v in item.items() if k not in ("live", "figure", "_series")}
+
+
+# ---------------------------------------------------------------------------- pure parts
+
+
+def test_sequence_report_gaps_and_resets() -> None:
+    rep = sequence_report(np.array([3, 4, 5, 8, 9, 12, 0, 1], dtype=np.int64))
+    assert rep["first"] == 3 and rep["last"] == 1
+    assert rep["gaps"] == [[6, 7], [10, 11]]
+    assert rep["missing"] == 4 and rep["gap_count"] == 2 and rep["resets"] == 1
+    assert sequence_report(np.array([], dtype=np.int64))["first"] is None
+
+
+def test_dedupe_sorted_keeps_first_of_each_epoch() -> None:
+    fx = FixArray.from_columns(
+        t_ns=[30, 10, 20, 10, 30], lat_deg=[3.0, 1.0, 2.0, 9.0, 9.0], lon_deg=[0.0] * 5
+    )
+    out, tp, dropped = dedupe_sorted(fx, np.array([5, 1, 2, 3, 4], dtype=np.int64))
+    assert dropped == 2
+    assert out.t_ns.tolist() == [10, 20, 30]
+    assert out.lat_deg.tolist() == [1.0, 2.0, 3.0]
+    assert tp.tolist() == [1, 2, 5]
+
+
+def test_control_boundary_from_rover_clock() -> None:
+    # rover clock: GNSS times lag publish times by 1 s (e.g. a receiver log replayed)
+    t_gnss = np.array([100, 200, 300], dtype=np.int64)
+    t_pub = t_gnss + 1000
+    assert control_boundary_ns(t_gnss, t_pub, 1250) == 250
+    assert control_boundary_ns(t_gnss, t_pub, 1100) == 100
+    assert control_boundary_ns(t_gnss, t_pub, 500) == 100 - 600  # before every fix
+    assert control_boundary_ns(t_gnss[:0], t_pub[:0], 777) == 777
+
+
+def test_control_runs_split_exactly_at_boundaries() -> None:
+    trial = demo("control")
+    t0 = 1_780_272_000_000_000_000
+    fx = sim_fixes(trial, "r2", t0_ns=t0, speed_mps=2.0)
+    tp = fx.t_ns + 30_000_000  # published 30 ms after the epoch
+    n = len(fx)
+    ctl = [
+        ControlRecord("r2", "start", int(tp[10]) + 1, 0, "t"),
+        ControlRecord("r2", "stop", int(tp[100]) + 1, 0, "t"),
+        ControlRecord("r2", "start", int(tp[150]) + 1, 0, "t"),
+        ControlRecord("r2", "stop", int(tp[n - 5]) + 1, 0, "t"),
+    ]
+    runs = runs_of_rover("r2", fx, tp, ctl, trial.rover("r2"), trial)
+    assert [r.run for r in runs] == [1, 2]
+    assert runs[0].fixes.seq[0] == 11 and runs[0].fixes.seq[-1] == 100
+    assert runs[1].fixes.seq[0] == 151 and runs[1].fixes.seq[-1] == n - 5
+    assert all(r.ended_by == "control" for r in runs)
+
+
+def _feed_chunked(tr: RunTracker, fx: FixArray, tp: Any, sizes: list[int]) -> list[Any]:
+    out = []
+    pos = 0
+    k = 0
+    while pos < len(fx):
+        m = sizes[k % len(sizes)]
+        out += tr.feed(fx.take(slice(pos, pos + m)), tp[pos : pos + m])
+        pos += m
+        k += 1
+    return out + tr.finish()
+
+
+def test_auto_runs_live_chunks_equal_offline() -> None:
+    """Two loops of the circle, fed in irregular small chunks (as live) and at once (as a
+    recording): same runs, and the live streaming snapshot equals the batch report."""
+    trial = demo("auto")
+    t0 = 1_780_272_000_000_000_000
+    fx = sim_fixes(trial, "r1", t0_ns=t0, loops=2.0, speed_mps=1.2, noise_m=0.01)
+    tp = fx.t_ns + 20_000_000
+    spec = trial.rover("r1")
+    offline = runs_of_rover("r1", fx, tp, [], spec, trial)
+    assert len(offline) >= 1
+    tr = RunTracker("r1", spec, trial, live=True)
+    live = _feed_chunked(tr, fx, tp, [1, 3, 7, 2, 50, 1])
+    assert [(r.run, len(r.fixes)) for r in live] == [(r.run, len(r.fixes)) for r in offline]
+    for a, b in zip(live, offline, strict=True):
+        assert np.array_equal(a.fixes.t_ns, b.fixes.t_ns)
+        assert run_item(a, spec, trial) == run_item(b, spec, trial)
+    # streaming snapshot of an open run == batch evaluation of the same fixes
+    tr2 = RunTracker("r1", spec, trial, live=True)
+    half = len(fx) // 3
+    for i in range(0, half, 5):
+        tr2.feed(fx.take(slice(i, min(i + 5, half))), tp[i : min(i + 5, half)])
+    if tr2.state == "running":
+        snap = tr2.snapshot()
+        assert snap is not None and snap["fixes"]["total"] > 0
+
+
+def _row(i: int, t0: int, lat: float = 41.76, seq: int | None = None) -> tuple[Any, ...]:
+    t = t0 + i * 100_000_000
+    nan = float("nan")
+    return (t, lat, 123.42, 40.0, 4, 12, 0.8, nan, 1.0, 90.0, nan, i if seq is None else seq, t + 5)
+
+
+def test_rover_reorder_dedupe_late() -> None:
+    trial = demo("whole")
+    r = RoverLive("r2", trial.rover("r2"), trial, True, reorder_s=0.5)
+    t0 = 1_780_272_000_000_000_000
+    now = 100.0
+    for i in (0, 1, 2):
+        r.arrive(_row(i, t0), now)
+    r.arrive(_row(4, t0), now)  # 3 is missing: 4 waits
+    r.arrive(_row(5, t0), now)
+    assert [x[11] for x in r.released] == [0, 1, 2]
+    r.arrive(_row(3, t0), now + 0.1)  # the gap fills: 3, 4, 5 released in order
+    assert [x[11] for x in r.released] == [0, 1, 2, 3, 4, 5]
+    r.arrive(_row(5, t0), now + 0.1)  # duplicate
+    r.arrive(_row(8, t0), now + 0.2)  # 6, 7 lost for good
+    r.release(now + 0.3, 0.5)
+    assert r.released[-1][11] == 5
+    r.release(now + 0.8, 0.5)  # waited long enough
+    assert r.released[-1][11] == 8
+    r.flush()
+    r.arrive(_row(6, t0), now + 1.0)  # arrives after 8 was released: late, joins its run
+    assert r.counts["duplicates"] == 1 and r.counts["late"] == 1
+    assert r.tracker is not None
+    (sl,) = r.tracker.finish()
+    assert sl.fixes.seq.tolist() == [0, 1, 2, 3, 4, 5, 6, 8]
+    assert sequence_report(sl.fixes.seq)["gaps"] == [[7, 7]]
+
+
+# ---------------------------------------------------------------------------- over Zenoh
+
+
+def zopts(listen: int | None = None, connect: int | None = None) -> ZenohOptions:
+    return ZenohOptions(
+        mode="peer",
+        listen=(f"tcp/127.0.0.1:{listen}",) if listen else (),
+        connect=(f"tcp/127.0.0.1:{connect}",) if connect else (),
+        default_endpoint=False,
+    )
+
+
+@pytest.fixture
+def service(tmp_path: Path) -> Iterator[tuple[LiveEvaluator, Recorder, Path, Any]]:
+    trial = demo("control")
+    ev = LiveEvaluator(
+        EvaluatorConfig(
+            trial=trial, zenoh=zopts(listen=17501), out_dir=tmp_path / "out", reorder_s=0.3
+        )
+    )
+    rec = Recorder(
+        RecorderConfig(trial="demo", output=tmp_path / "rec.mcap", zenoh=zopts(connect=17501))
+    )
+    threads = [threading.Thread(target=ev.run), threading.Thread(target=rec.run)]
+    for th in threads:
+        th.start()
+
+    def stop_all() -> None:
+        ev.stop()
+        rec.stop()
+        for th in threads:
+            th.join(30)
+
+    try:
+        assert ev.ready.wait(15) and rec.ready.wait(15)
+        yield ev, rec, tmp_path, stop_all
+    finally:
+        stop_all()
+
+
+def plain_client(port: int) -> Any:
+    """A Zenoh session built with plain zenoh (no navtest helpers), as an outsider would."""
+    import zenoh
+
+    c = zenoh.Config()
+    c.insert_json5("mode", '"client"')
+    c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(c)
+
+
+def test_service_runs_duplicates_reorder_and_reevaluation(
+    service: tuple[LiveEvaluator, Recorder, Path, Any],
+) -> None:
+    ev, _rec, tmp, stop_all = service
+    trial = ev.trial
+    outsider = plain_client(17501)
+    live_msgs: list[dict[str, Any]] = []
+    finals: list[dict[str, Any]] = []
+    s1 = outsider.declare_subscriber(
+        "navtest/demo/eval/*/live",
+        lambda s: live_msgs.append(msgpack.unpackb(s.payload.to_bytes())),
+    )
+    s2 = outsider.declare_subscriber(
+        "navtest/demo/eval/*/final", lambda s: finals.append(msgpack.unpackb(s.payload.to_bytes()))
+    )
+    pub_s = open_session(zopts(connect=17501))
+    try:
+        time.sleep(0.5)
+        now = time.time_ns()
+        fx = {
+            "r1": sim_fixes(trial, "r1", t0_ns=now, rate_hz=20.0, speed_mps=6.5, noise_m=0.02),
+            "r2": sim_fixes(trial, "r2", t0_ns=now, rate_hz=20.0, speed_mps=8.0, noise_m=0.02),
+            "r3": sim_fixes(trial, "r3", t0_ns=now, rate_hz=20.0, speed_mps=21.0, noise_m=0.05),
+        }
+        n = min(len(f) for f in fx.values())
+        pubs = {r: publisher_fix(pub_s, keys.rover_fix("demo", r)) for r in fx}
+        cpubs = {r: publisher_fix(pub_s, keys.control("demo", r)) for r in fx}
+
+        def fix_msg(r: str, i: int) -> bytes:
+            d = fx[r].record(i)
+            return schema.Fix(
+                rover=r, seq=i, t_gnss_ns=d["t_ns"], t_pub_ns=time.time_ns(), lat_deg=d["lat_deg"],
+                lon_deg=d["lon_deg"], h_m=d["h_m"], quality=4, speed_mps=d["speed_mps"],
+                course_deg=d["course_deg"],
+            ).encode()  # fmt: skip
+
+        held: list[bytes] = []
+        for i in range(n):
+            for r in fx:
+                if i == 5:
+                    c = schema.Control(rover=r, action="start", t_pub_ns=time.time_ns(), sender="t")
+                    cpubs[r].put(c.encode())
+                if i == n - 5:
+                    c = schema.Control(rover=r, action="stop", t_pub_ns=time.time_ns(), sender="t")
+                    cpubs[r].put(c.encode())
+                msg = fix_msg(r, i)
+                if r == "r3" and 40 <= i < 44:
+                    held.append(msg)  # r3: 40..43 arrive after 44 (reordered)
+                    continue
+                pubs[r].put(msg)
+                if r == "r3" and i == 44:
+                    for m in reversed(held):
+                        pubs[r].put(m)
+                if r == "r2" and i % 10 == 0:
+                    pubs[r].put(msg)  # duplicates (as after a reconnection)
+            if i == 20:
+                pubs["r1"].put(b"\x93garbage")  # rejected, counted, nothing else changes
+            time.sleep(0.015)
+        deadline = time.monotonic() + 15
+        while len(finals) < 3 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert sorted(f["rover"] for f in finals) == ["r1", "r2", "r3"]
+        # the outsider queries a finished run's report by number
+        replies = list(outsider.get("navtest/demo/eval/r2/final/1", timeout=3.0))
+        got = [msgpack.unpackb(rp.ok.payload.to_bytes()) for rp in replies if rp.ok is not None]
+        assert got and got[0]["type"] == "final" and got[0]["run"] == 1
+        assert got[0]["report"]["fixes"]["total"] == n - 10
+        # and the current live metrics
+        replies = list(outsider.get("navtest/demo/eval/r1/live", timeout=3.0))
+        lm = [msgpack.unpackb(rp.ok.payload.to_bytes()) for rp in replies if rp.ok is not None]
+        assert lm and lm[0]["type"] == "live" and lm[0]["rover"] == "r1"
+    finally:
+        s1.undeclare()
+        s2.undeclare()
+        outsider.close()
+        pub_s.close()
+    # live metrics: every rover, running with metrics, at >= 2 Hz while running
+    running = [m for m in live_msgs if m["state"] == "running" and m["metrics"]]
+    assert {m["rover"] for m in running} == {"r1", "r2", "r3"}
+    for r in ("r1", "r2", "r3"):
+        ts = [m["t_pub_ns"] for m in live_msgs if m["rover"] == r and m["state"] == "running"]
+        assert len(ts) >= 2
+        assert max(np.diff(ts)) / 1e9 < 0.5 + 0.1
+    by = {f["rover"]: f["report"] for f in finals}
+    assert by["r2"]["live"]["duplicates"] >= n // 10 - 1
+    assert by["r3"]["sequence"]["gaps"] == [] and by["r3"]["fixes"]["total"] == n - 10
+    assert by["r3"]["live"]["reordered"] + by["r3"]["live"]["late"] >= 3
+    assert ev.rejects["not_msgpack"] == 1
+    stop_all()
+    # re-evaluation of the recording: the same runs, number for number
+    recording = read_recording(tmp / "rec.mcap")
+    assert len(recording.controls) == 6
+    again = evaluate_recording(recording, trial)
+    offline = {it["rover"]: it for it in again["runs"]}
+    for r in ("r1", "r2", "r3"):
+        assert strip(offline[r]) == strip(by[r]), r
+    # reports on disk, JSON as `navtest evaluate` writes it
+    disk = json.loads((tmp / "out" / "report.json").read_text())
+    assert disk["schema"] == "navtest.report/1" and len(disk["runs"]) == 3

@@ -1,0 +1,433 @@
+"""Receiver-log readers (navtest.logio): every real capture, malformed input, epochs and
+dates, stream == batch for any chunking, fast path == careful path."""
+
+from __future__ import annotations
+
+import io
+import math
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pynmeagps import NMEAReader
+from pyubx2 import UBXMessage, UBXReader
+
+from navtest.errors import ParseError
+from navtest.fixes import FixArray
+from navtest.logio import StreamDecoder, parse_log_bytes, read_log
+from navtest.logio.nmea import parse_sentence, xor_checksum
+from navtest.logio.reader import _parse_stream
+from navtest.logio.ubx import pvt_quality
+from navtest.quality import count_by_quality
+from tests.conftest import DATA
+
+NS_DAY = 86_400_000_000_000
+
+
+def nmea(body: str) -> bytes:
+    return f"${body}*{xor_checksum(body.encode()):02X}\r\n".encode()
+
+
+def gga(t: str, q: int = 4, lat: str = "4134.49795459", talker: str = "GN") -> bytes:
+    return nmea(f"{talker}GGA,{t},{lat},N,09345.03431408,W,{q},10,0.9,278.161,M,-31.442,M,6.6,0133")
+
+
+def rmc(t: str, date: str = "180320", sog: str = "0.148", mode: str = "R") -> bytes:
+    return nmea(
+        f"GNRMC,{t},A,4134.49795459,N,09345.03431408,W,{sog},124.888,{date},11.5985,E,{mode}"
+    )
+
+
+def same(a: FixArray, b: FixArray) -> bool:
+    return all(np.array_equal(x, b.columns()[k], equal_nan=True) for k, x in a.columns().items())
+
+
+# --------------------------------------------------------------------------------------------
+# real captures: expected numbers checked independently (pynmeagps / pyubx2 / by hand)
+# --------------------------------------------------------------------------------------------
+
+CAPTURES = {
+    # name: (format, epochs, by_quality subset, errors)
+    "gpsd/nmea-rtk.log": ("nmea", 122, {"dgps": 104, "rtk_fixed": 18}, {}),
+    "gpsd/nmea-fuzzy-cases.log": ("nmea", 14, {"dgps": 10, "rtk_fixed": 4}, {}),
+    "gpsd/ublox-zed-f9p-nmea.log": ("nmea", 29, {"single": 29}, {}),
+    "gpsd/ublox-zed-f9p-rtk.log": ("ubx", 10, {"rtk_float": 10}, {}),
+    "gpsd/ublox-zed-f9r.log": ("nmea+ubx+rtcm3", 30, {"rtk_float": 30}, {}),
+    "gpsd/ublox-zed-f9t-rtcm3.log": ("ubx+rtcm3", 26, {"invalid": 26}, {"truncated": 1}),
+    "gpsd/unicore-um621.log": (
+        "nmea",
+        20,
+        {"single": 16, "invalid": 4},
+        {"unknown_sentence": 220, "proprietary_sentence": 1},
+    ),
+    "gpsd/skytraq-PX1172RH_DS.log": ("nmea", 9, {"rtk_float": 9}, {"proprietary_sentence": 54}),
+    "pynmeagps/pygpsdata-BADHDR.log": ("nmea", 2, {"single": 2}, {"bad_header": 1}),
+    "pynmeagps/pygpsdata-nmeabadck.log": ("nmea", 1, {"single": 1}, {"bad_checksum": 2}),
+    "pynmeagps/pygpsdata-nmea4.log": (
+        "nmea",
+        1,
+        {"single": 1},
+        {"proprietary_sentence": 6, "unknown_sentence": 5},
+    ),
+    "pynmeagps/pygpsdata-mixed.log": ("nmea+ubx", 2, {"single": 2}, {}),
+    "pyubx2/pygpsdata-MIXED.log": ("nmea+ubx", 39, {"single": 39}, {}),
+    "pyubx2/pygpsdata-BADCK2.log": ("ubx", 1, {"dgps": 1}, {"bad_ubx_checksum": 1}),
+    "pyrtcm/pygpsdata-MIXED-RTCM3BADCRC.log": ("nmea+ubx+rtcm3", 1, {"invalid": 1}, {"bad_crc": 1}),
+    "pyrtcm/pygpsdata-RTCM3.log": ("nmea+ubx+rtcm3", 1, {"invalid": 1}, {}),
+    "pyrtcm/pygpsdata-1230.bin": ("rtcm3", 0, {}, {}),
+}
+
+
+@pytest.mark.parametrize("name", sorted(CAPTURES))
+def test_real_capture(data_dir: Path, name: str) -> None:
+    fmt, epochs, quality, errors = CAPTURES[name]
+    fixes, rep = read_log(data_dir / name)
+    assert rep.format == fmt
+    assert len(fixes) == epochs == rep.epochs
+    by_q = count_by_quality(fixes.quality)
+    for k, v in quality.items():
+        assert by_q[k] == v, (k, by_q)
+    assert {k: v for k, v in rep.errors.items() if k != "garbage_bytes"} == errors
+    assert len(rep.error_examples) == min(20, len(rep.error_examples))
+    for ex in rep.error_examples:
+        assert name in ex and "@byte" in ex
+    assert np.all(np.diff(fixes.t_ns) >= 0) or name.endswith("fuzzy-cases.log")
+    rep.to_json()  # JSON-ready
+
+
+def test_every_capture_parses_without_exception(data_dir: Path) -> None:
+    for p in sorted(data_dir.glob("*/*")):
+        if p.suffix == ".md":
+            continue
+        fixes, rep = read_log(p)
+        assert rep.bytes_total == p.stat().st_size
+        assert len(fixes) == rep.epochs
+
+
+def test_gga_and_nav_pvt_counts_agree_with_pynmeagps_and_pyubx2(data_dir: Path) -> None:
+    """Independent reference: the maintained parsers count the same GGA and NAV-PVT."""
+    for name in ("gpsd/nmea-rtk.log", "gpsd/ublox-zed-f9p-nmea.log", "pyubx2/pygpsdata-MIXED.log"):
+        data = (data_dir / name).read_bytes()
+        _, rep = read_log(data_dir / name)
+        if not name.startswith("pyubx2"):
+            c: Counter[str] = Counter()
+            for _raw, msg in NMEAReader(io.BytesIO(data), quitonerror=0):
+                if msg is not None:
+                    c[msg.msgID] += 1
+            assert rep.messages["GGA"] == c["GGA"] and rep.messages["RMC"] == c["RMC"]
+        else:
+            n = sum(
+                1
+                for _raw, msg in UBXReader(io.BytesIO(data), protfilter=7, quitonerror=0)
+                if msg is not None and msg.identity == "NAV-PVT"
+            )
+            assert rep.messages["UBX-NAV-PVT"] == n
+
+
+def test_nav_pvt_fields_match_pyubx2(data_dir: Path) -> None:
+    data = (data_dir / "gpsd/ublox-zed-f9p-rtk.log").read_bytes()
+    pvts = [
+        m
+        for _r, m in UBXReader(io.BytesIO(data), protfilter=7, quitonerror=0)
+        if m is not None and m.identity == "NAV-PVT"
+    ]
+    fixes, _ = read_log(data_dir / "gpsd/ublox-zed-f9p-rtk.log")
+    assert len(pvts) == len(fixes) == 10
+    for i, m in enumerate(pvts):
+        assert fixes.lat_deg[i] == pytest.approx(m.lat, abs=1e-12)
+        assert fixes.lon_deg[i] == pytest.approx(m.lon, abs=1e-12)
+        assert fixes.h_m[i] == pytest.approx(m.height / 1000.0)  # ellipsoidal, not hMSL
+        assert fixes.h_acc_m[i] == pytest.approx(m.hAcc / 1000.0)
+        assert fixes.speed_mps[i] == pytest.approx(m.gSpeed / 1000.0)
+        assert fixes.course_deg[i] == pytest.approx(m.headMot)
+        assert fixes.sats[i] == m.numSV
+        assert fixes.quality[i] == 5 and m.carrSoln == 1
+        t = np.datetime64(int(fixes.t_ns[i]), "ns")
+        want = np.datetime64(
+            f"{m.year:04d}-{m.month:02d}-{m.day:02d}T{m.hour:02d}:{m.min:02d}:{m.second:02d}", "ns"
+        ) + np.timedelta64(m.nano, "ns")
+        assert t == want
+
+
+def test_nmea_rtk_capture_values(data_dir: Path) -> None:
+    fixes, rep = read_log(data_dir / "gpsd/nmea-rtk.log")
+    # first epoch: $GNGGA,132819.60,4134.49795459,N,09345.03431408,W,2,10,0.9,278.161,M,-31.442
+    assert fixes.t_ns[0] == np.datetime64("2020-03-18T13:28:19.600", "ns").astype(np.int64)
+    assert fixes.lat_deg[0] == pytest.approx(41 + 34.49795459 / 60, abs=1e-12)
+    assert fixes.lon_deg[0] == pytest.approx(-(93 + 45.03431408 / 60), abs=1e-12)
+    assert fixes.h_m[0] == pytest.approx(278.161 - 31.442)
+    assert fixes.speed_mps[0] == pytest.approx(0.148 * 1852 / 3600)
+    assert fixes.course_deg[0] == pytest.approx(124.888)
+    assert fixes.corr_age_s[0] == pytest.approx(6.6)
+    assert fixes.hdop[0] == pytest.approx(0.9) and fixes.sats[0] == 10
+    assert list(fixes.quality[:104]) == [2] * 104 and list(fixes.quality[104:]) == [4] * 18
+    assert rep.notes == []
+
+
+# --------------------------------------------------------------------------------------------
+# epochs, dates, midnight
+# --------------------------------------------------------------------------------------------
+
+
+def test_midnight_rollover_with_date() -> None:
+    data = rmc("235959.50", "311226") + gga("235959.50") + gga("000000.00") + gga("000000.50")
+    fixes, rep = parse_log_bytes(data)
+    day = np.datetime64("2026-12-31", "ns").astype(np.int64)
+    want = [day + (86399500 * 10**6), day + NS_DAY, day + NS_DAY + 500 * 10**6]
+    assert fixes.t_ns.tolist() == want
+    assert rep.notes == []
+
+
+def test_date_arriving_later_places_earlier_epochs_backwards() -> None:
+    # GGA-only epochs before midnight, first RMC (with the new day's date) after midnight
+    data = gga("235959.00") + gga("235959.50") + gga("000000.00") + rmc("000000.00", "010127")
+    fixes, _ = parse_log_bytes(data)
+    d = np.datetime64("2027-01-01", "ns").astype(np.int64)
+    assert fixes.t_ns.tolist() == [d - 1000 * 10**6, d - 500 * 10**6, d]
+    assert len(fixes) == 3  # GGA + RMC of 00:00:00.00 merged into one epoch
+
+
+def test_no_date_is_noted_and_rollover_still_handled() -> None:
+    fixes, rep = parse_log_bytes(gga("235959.00") + gga("000001.00"))
+    assert fixes.t_ns.tolist() == [86399 * 10**9, NS_DAY + 10**9]
+    assert any("no date" in n and "1970-01-01" in n for n in rep.notes)
+
+
+def test_epoch_merge_gga_rmc_vtg_gst() -> None:
+    data = (
+        gga("120000.00", q=5)
+        + rmc("120000.00", sog="10.0")
+        + nmea("GNVTG,45.0,T,,M,9.0,N,16.668,K,D")
+        + nmea("GNGST,120000.00,0.5,0.3,0.2,10.0,0.030,0.040,0.05")
+        + gga("120001.00", q=4)
+        + nmea("GNVTG,46.0,T,,M,9.0,N,18.0,K,D")
+    )
+    fixes, rep = parse_log_bytes(data)
+    assert len(fixes) == 2
+    assert fixes.quality.tolist() == [5, 4]
+    # RMC speed wins over VTG in the first epoch; VTG alone in the second
+    assert fixes.speed_mps[0] == pytest.approx(10.0 * 1852 / 3600)
+    assert fixes.speed_mps[1] == pytest.approx(18.0 / 3.6)
+    assert fixes.course_deg[1] == pytest.approx(46.0)
+    assert fixes.h_acc_m[0] == pytest.approx(0.05) and math.isnan(fixes.h_acc_m[1])
+    assert rep.messages == {"GGA": 2, "RMC": 1, "VTG": 2, "GST": 1}
+
+
+def _nav_pvt(hour: int, minute: int, sec: int, nano: int, carr: int = 2) -> bytes:
+    msg = UBXMessage(
+        "NAV",
+        "NAV-PVT",
+        0,
+        year=2026,
+        month=12,
+        day=31,
+        hour=hour,
+        min=minute,
+        second=sec,
+        validDate=1,
+        validTime=1,
+        nano=nano,
+        fixType=3,
+        gnssFixOk=1,
+        diffSoln=1,
+        carrSoln=carr,
+        numSV=21,
+        lon=123.42,  # pyubx2 scales to 1e-7 deg itself
+        lat=41.76,
+        height=40123,
+        hMSL=31000,
+        hAcc=14,
+        gSpeed=1500,
+        headMot=90.0,
+    )
+    return bytes(msg.serialize())
+
+
+def test_nav_pvt_and_gga_of_the_same_time_are_one_epoch() -> None:
+    data = (
+        _nav_pvt(12, 0, 0, -20_000)  # 11:59:59.99998 rounds to 12:00:00.000
+        + gga("120000.00", q=4, lat="4145.60000")
+        + _nav_pvt(12, 0, 1, 0, carr=1)
+        + gga("120001.00", q=5, lat="4145.60000")
+    )
+    fixes, rep = parse_log_bytes(data)
+    assert len(fixes) == 2 and rep.format == "nmea+ubx"
+    assert fixes.lat_deg[0] == pytest.approx(41.76)  # from NAV-PVT (1e-7 deg)
+    assert fixes.h_m[0] == pytest.approx(40.123)  # ellipsoidal height, not hMSL
+    assert fixes.quality.tolist() == [4, 5]
+    assert fixes.corr_age_s[0] == pytest.approx(6.6)  # only GGA carries it
+    assert fixes.speed_mps[0] == pytest.approx(1.5) and fixes.course_deg[0] == pytest.approx(90.0)
+    day = np.datetime64("2026-12-31T12:00:00", "ns").astype(np.int64)
+    assert fixes.t_ns[0] == day - 20_000  # NAV-PVT's exact time
+
+
+def test_pvt_quality_mapping() -> None:
+    assert pvt_quality(3, 0x01 | (2 << 6)) == 4
+    assert pvt_quality(3, 0x01 | (1 << 6)) == 5
+    assert pvt_quality(3, 0x03) == 2
+    assert pvt_quality(3, 0x01) == 1
+    assert pvt_quality(2, 0x01) == 1
+    assert pvt_quality(3, 0x00) == 0  # gnssFixOK clear
+    assert pvt_quality(0, 0x01) == 0
+    assert pvt_quality(5, 0x01) == 0  # time only
+    assert pvt_quality(1, 0x00) == 6  # dead reckoning only
+
+
+# --------------------------------------------------------------------------------------------
+# malformed input
+# --------------------------------------------------------------------------------------------
+
+
+def test_malformed_lines_are_counted_and_good_fixes_kept() -> None:
+    good = [gga(f"1200{i:02d}.00") + rmc(f"1200{i:02d}.00") for i in range(6)]
+    bad_ck = bytearray(gga("120010.00"))
+    bad_ck[-4:-2] = b"00"
+    data = b"".join(
+        [
+            b"# header comment\n",
+            good[0],
+            bytes(bad_ck),  # bad checksum
+            good[1],
+            b"\x00\x01 noise ~~~\r\n",  # garbage
+            nmea("GNGGA,120020.00,41xx.1,N,09345.0,W,4,10,0.9,1.0,M,0.0,M,,"),  # bad field
+            good[2],
+            b"$GNGGA,120030.00,4134.4\r\n",  # truncated (no checksum)
+            nmea("PUBX,00,foo"),  # proprietary
+            nmea("GNXYZ,1,2"),  # unknown
+            b"$&bTXT,01*00\r\n",  # bad header
+            good[3],
+            good[4][:30] + good[5],  # truncated sentence run into the next one
+        ]
+    )
+    fixes, rep = parse_log_bytes(data, "t.log")
+    # epoch 4 is lost (its GGA is cut short and its RMC cut away); 0, 1, 2, 3, 5 are kept
+    assert [round(t / 1e9) % 60 for t in fixes.t_ns.tolist()] == [0, 1, 2, 3, 5]
+    assert rep.errors["bad_checksum"] == 1
+    assert rep.errors["bad_field"] == 1
+    assert rep.errors["truncated"] == 2
+    assert rep.errors["proprietary_sentence"] == 1
+    assert rep.errors["unknown_sentence"] == 1
+    assert rep.errors["bad_header"] == 1
+    assert rep.errors["garbage_bytes"] == len(b"\x01noise~~~")
+    assert any(ex.startswith("t.log:4@byte") and "bad_checksum" in ex for ex in rep.error_examples)
+    # the stream decoder counts exactly the same
+    dec = StreamDecoder("t.log", max_pending=None, date_fallback="epoch")
+    recs = dec.feed(data) + dec.flush()
+    assert len(recs) == 5 and dec.errors == Counter(rep.errors)
+
+
+def test_binary_garbage_between_frames(data_dir: Path) -> None:
+    data = (data_dir / "pyubx2/pygpsdata-MIXED.log").read_bytes()
+    ref, ref_rep = parse_log_bytes(data)
+    rng = np.random.default_rng(5)
+    junk = (
+        bytes(rng.integers(0, 256, 300, dtype=np.uint8).tolist())
+        .replace(b"$", b"")
+        .replace(b"\xb5", b"")
+        .replace(b"\xd3", b"")
+    )
+    # insert junk before every NAV-PVT frame
+    spliced = data.replace(b"\xb5\x62\x01\x07", junk + b"\xb5\x62\x01\x07")
+    fixes, rep = parse_log_bytes(spliced)
+    assert same(fixes, ref)
+    assert rep.messages == ref_rep.messages
+    assert rep.errors.get("garbage_bytes", 0) > 0
+
+
+def test_unknown_format_is_a_clear_error() -> None:
+    with pytest.raises(ParseError, match="first data line"):
+        parse_log_bytes(b"hello world\nthis is not a log\n", "x.txt")
+
+
+def test_parse_sentence_reasons() -> None:
+    assert parse_sentence(gga("120000.00").strip())[0] == "GGA"
+    assert parse_sentence(nmea("GPGSV,1,1,00").strip()) == ("GSV", None)
+    for line, reason in [
+        (b"$GPGGA,1*00", "bad_checksum"),
+        (b"GPGGA,1*00", "bad_header"),
+        (b"$GPGGA,120000", "truncated"),
+        (nmea("GNRMC,120000.00,A,5327.0,N,00214.4,W,XXXXX,,060321,,,A").strip(), "bad_field"),
+        (nmea("GNGGA,250000.00,,,,,0,,,,,,,,").strip(), "bad_field"),
+    ]:
+        with pytest.raises(Exception) as ei:
+            parse_sentence(line)
+        assert getattr(ei.value, "reason", None) == reason, line
+
+
+# --------------------------------------------------------------------------------------------
+# stream == batch, fast path == careful path
+# --------------------------------------------------------------------------------------------
+
+
+def _synthetic_log(n: int = 200) -> bytes:
+    rng = np.random.default_rng(3)
+    parts = [b"# comment\n", b"\n"]
+    for i in range(n):
+        tod = 86390 + i * 0.2  # crosses midnight
+        tod %= 86400
+        h, rem = divmod(tod, 3600)
+        m, s = divmod(rem, 60)
+        t = f"{int(h):02d}{int(m):02d}{s:05.2f}"
+        parts.append(gga(t, q=int(rng.choice([1, 2, 4, 5]))))
+        if i % 3:
+            parts.append(rmc(t, "311226" if tod > 80000 else "010127"))
+        if i % 5 == 0:
+            parts.append(nmea(f"GPVTG,{i % 360}.0,T,,M,1.0,N,1.852,K,A"))
+        if i % 17 == 0:
+            parts.append(b"$GNGGA,garbage*12\r\n")
+        if i % 23 == 0:
+            parts.append(bytes(rng.integers(32, 127, 7, dtype=np.uint8).tolist()) + b"\n")
+    return b"".join(parts)
+
+
+SYNTH = _synthetic_log()
+
+
+def test_fast_path_equals_careful_path() -> None:
+    fast, rep_fast = parse_log_bytes(SYNTH, "s")
+    careful, rep_careful = _parse_stream(SYNTH, "s")
+    assert rep_fast.format == "nmea"
+    assert same(fast, careful)
+    assert rep_fast.errors == rep_careful.errors
+    assert rep_fast.messages == rep_careful.messages
+    assert rep_fast.notes == rep_careful.notes
+    assert len(fast) == 200
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    which=st.sampled_from(
+        ["synthetic", "gpsd/ublox-zed-f9r.log", "gpsd/nmea-rtk.log", "pyubx2/pygpsdata-MIXED.log"]
+    ),
+    cuts=st.lists(st.integers(min_value=0, max_value=200_000), max_size=30),
+)
+def test_stream_equals_batch_for_any_chunking(which: str, cuts: list[int]) -> None:
+    data = SYNTH if which == "synthetic" else (DATA / which).read_bytes()
+    ref, rep = parse_log_bytes(data, "x")
+    dec = StreamDecoder("x", max_pending=None, date_fallback="epoch")
+    parts = []
+    prev = 0
+    for c in [*sorted(c % (len(data) + 1) for c in cuts), len(data)]:
+        parts.append(dec.feed_array(data[prev:c]))
+        prev = max(prev, c)
+    parts.append(dec.flush_array())
+    got = FixArray.concat(parts)
+    assert same(got, ref)
+    assert dict(dec.errors) == rep.errors
+    assert dict(dec.messages) == rep.messages
+
+
+def test_stream_records_are_dicts_and_host_date_fallback() -> None:
+    dec = StreamDecoder("rx", max_pending=2)  # GGA-only receiver: host date after 2 epochs
+    out = []
+    for i in range(4):
+        out += dec.feed(gga(f"1200{i:02d}.00"))
+    out += dec.flush()
+    assert len(out) == 4
+    assert set(out[0]) == set(FixArray.empty(0).columns())
+    assert out[0]["quality"] == 4 and out[0]["seq"] is None
+    assert out[0]["t_ns"] > 1_600_000_000 * 10**9  # placed on a recent (host) date
+    assert any("no date" in n for n in dec.notes)

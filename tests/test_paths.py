@@ -1,0 +1,213 @@
+"""Path models: signed errors of points placed at known offsets, tangents, arc positions."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from evaluator.paths import PathModel, path_model, wrap_deg
+from navtest.trial import CirclePath, LinePath, PolygonPath, PolylinePath, SinePath
+
+finite = dict(allow_nan=False, allow_infinity=False)
+
+
+def _check_offsets(model: PathModel, s: np.ndarray, left: np.ndarray, tol: float = 1e-9) -> None:
+    e, n = model.offset_points(s, left)
+    m = model.match(e, n)
+    np.testing.assert_allclose(m.error_m, model.left_sign * left, atol=tol)
+    if model.closed:
+        ds = np.mod(m.s_m - s + model.length_m / 2, model.length_m) - model.length_m / 2
+    else:
+        ds = m.s_m - s
+    np.testing.assert_allclose(ds, 0.0, atol=1e-6 * max(1.0, model.length_m))
+    dt = wrap_deg(m.tangent_deg - model.tangent_at(s))
+    np.testing.assert_allclose(dt, 0.0, atol=1e-6)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    cx=st.floats(-500, 500, **finite),
+    cy=st.floats(-500, 500, **finite),
+    r=st.floats(0.5, 300, **finite),
+    ccw=st.booleans(),
+    b0=st.floats(0, 360, **finite),
+    frac=st.lists(st.floats(0.0, 0.999, **finite), min_size=1, max_size=20),
+    off=st.floats(-0.45, 0.45, **finite),
+)
+def test_circle_known_offsets(
+    cx: float, cy: float, r: float, ccw: bool, b0: float, frac: list[float], off: float
+) -> None:
+    model = path_model(CirclePath((cx, cy), r, "ccw" if ccw else "cw", b0))
+    s = np.array(frac) * model.length_m
+    _check_offsets(model, s, np.full(s.size, off * r), tol=1e-9 * max(1.0, r))
+    # outside is positive whatever the direction
+    e, n = model.offset_points(s, np.full(s.size, off * r))
+    err = model.match(e, n).error_m
+    outside = np.hypot(e - cx, n - cy) > r
+    assert np.all((err > 0) == outside)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    x1=st.floats(-1000, 1000, **finite),
+    y1=st.floats(-1000, 1000, **finite),
+    ang=st.floats(0, 360, **finite),
+    length=st.floats(1, 2000, **finite),
+    frac=st.lists(st.floats(0.0, 1.0, **finite), min_size=1, max_size=20),
+    off=st.floats(-50, 50, **finite),
+)
+def test_line_known_offsets_left_positive(
+    x1: float, y1: float, ang: float, length: float, frac: list[float], off: float
+) -> None:
+    a = math.radians(ang)
+    p2 = (x1 + length * math.sin(a), y1 + length * math.cos(a))
+    model = path_model(LinePath((x1, y1), p2))
+    s = np.array(frac) * model.length_m
+    _check_offsets(model, s, np.full(s.size, off), tol=1e-8)
+
+
+def test_line_formula_matches_paper() -> None:
+    # paper's formula (8) for P1 (0,0) -> P2 (10,0): a point north (left) is positive
+    model = path_model(LinePath((0.0, 0.0), (10.0, 0.0)))
+    m = model.match(np.array([3.0, 3.0]), np.array([2.0, -1.5]))
+    np.testing.assert_allclose(m.error_m, [2.0, -1.5])
+    np.testing.assert_allclose(m.tangent_deg, [90.0, 90.0])
+
+
+def _polygon_points(model: PathModel, margin: float, rng: np.random.Generator, k: int) -> np.ndarray:
+    """Arc positions at least `margin` away from every vertex."""
+    assert hasattr(model, "cum")
+    cum = np.asarray(model.cum)
+    out = []
+    while len(out) < k:
+        s = rng.uniform(0, model.length_m)
+        if np.min(np.abs(cum - s)) > margin and (not model.closed or model.length_m - s > margin):
+            out.append(s)
+    return np.array(out)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    w=st.floats(5, 300, **finite),
+    h=st.floats(5, 300, **finite),
+    rot=st.floats(0, 360, **finite),
+    reverse=st.booleans(),
+    off=st.floats(-2.0, 2.0, **finite),
+    seed=st.integers(0, 2**31),
+)
+def test_polygon_outside_positive_any_direction(
+    w: float, h: float, rot: float, reverse: bool, off: float, seed: int
+) -> None:
+    a = math.radians(rot)
+    ca, sa = math.cos(a), math.sin(a)
+    pts = [(x * ca - y * sa + 7.0, x * sa + y * ca - 3.0) for x, y in ((0, 0), (w, 0), (w, h), (0, h))]
+    if reverse:
+        pts = pts[::-1]
+    model = path_model(PolygonPath(tuple(pts)))
+    rng = np.random.default_rng(seed)
+    s = _polygon_points(model, 2.5, rng, 10)
+    _check_offsets(model, s, np.full(s.size, off), tol=1e-8)
+    # outside positive regardless of vertex order: the centroid is inside
+    cx = float(np.mean([p[0] for p in pts]))
+    cy = float(np.mean([p[1] for p in pts]))
+    assert model.match(np.array([cx]), np.array([cy])).error_m[0] < 0
+
+
+def test_nonconvex_polygon_sign_and_distance() -> None:
+    # an L shape: the notch point (3, 3) is outside, (1, 1) inside
+    pts = ((0, 0), (4, 0), (4, 2), (2, 2), (2, 4), (0, 4))
+    model = path_model(PolygonPath(pts))
+    m = model.match(np.array([3.0, 1.0, 5.0]), np.array([3.0, 1.0, 1.0]))
+    np.testing.assert_allclose(m.error_m, [1.0, -1.0, 1.0])
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31),
+    off=st.floats(-1.5, 1.5, **finite),
+)
+def test_open_polyline_left_positive(seed: int, off: float) -> None:
+    rng = np.random.default_rng(seed)
+    # a zig-zag with turns below 90 degrees, segments >= 10 m
+    pts = [(0.0, 0.0)]
+    heading = rng.uniform(0, 2 * math.pi)
+    for _ in range(5):
+        heading += rng.uniform(-1.2, 1.2)
+        d = rng.uniform(10, 40)
+        pts.append((pts[-1][0] + d * math.sin(heading), pts[-1][1] + d * math.cos(heading)))
+    model = path_model(PolylinePath(tuple(pts)))
+    s = _polygon_points(model, 4.0, rng, 10)
+    _check_offsets(model, s, np.full(s.size, off), tol=1e-8)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    x0=st.floats(-200, 200, **finite),
+    heading=st.floats(0, 360, **finite),
+    a=st.floats(-5, 5, **finite),
+    b=st.floats(4, 40, **finite),
+    periods=st.floats(0.5, 6, **finite),
+    frac=st.lists(st.floats(0.0, 1.0, **finite), min_size=1, max_size=20),
+    off=st.floats(-1.0, 1.0, **finite),
+)
+def test_sine_perpendicular_known_offsets(
+    x0: float, heading: float, a: float, b: float, periods: float, frac: list[float], off: float
+) -> None:
+    model = path_model(SinePath((x0, -x0), a, b, 2 * b * periods, heading))
+    assert hasattr(model, "_safe_m")
+    # offsets within 80% of the distance where the closest point is unique
+    left = np.full(len(frac), off * 0.8 * float(model._safe_m) / 0.45)
+    s = np.array(frac) * model.length_m
+    _check_offsets(model, s, left, tol=1e-7)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31), heading=st.floats(0, 360, **finite))
+def test_sine_perpendicular_equals_brute_force(seed: int, heading: float) -> None:
+    model = path_model(SinePath((3.0, 4.0), 2.0, 10.0, 60.0, heading))
+    rng = np.random.default_rng(seed)
+    e = rng.uniform(-30, 90, 200) + 3.0
+    n = rng.uniform(-30, 90, 200) + 4.0
+    m = model.match(e, n)
+    # brute force: a dense polyline of the curve (1 mm steps)
+    ce, cn = model.point_at(np.linspace(0.0, model.length_m, 65_001))
+    d = np.min(np.hypot(e[:, None] - ce[None, :], n[:, None] - cn[None, :]), axis=1)
+    np.testing.assert_allclose(np.abs(m.error_m), d, atol=2e-5)
+
+
+def test_sine_vertical_mode_is_papers_formula() -> None:
+    model = path_model(SinePath((10.0, 20.0), 2.0, 10.0, 60.0, 90.0, "vertical"))
+    x = np.array([12.5, 30.0, 41.0])
+    y = np.array([23.0, 19.0, 20.5])
+    expected = y - 20.0 - 2.0 * np.sin((x - 10.0) * math.pi / 10.0)
+    np.testing.assert_allclose(model.match(x, y).error_m, expected, atol=1e-12)
+
+
+def test_tangents_follow_driving_direction() -> None:
+    ccw = path_model(CirclePath((0.0, 0.0), 10.0, "ccw", 180.0))
+    cw = path_model(CirclePath((0.0, 0.0), 10.0, "cw", 180.0))
+    # at the south point a ccw circle heads east, a cw one west
+    assert ccw.match(np.array([0.0]), np.array([-10.0])).tangent_deg[0] == pytest.approx(90.0)
+    assert cw.match(np.array([0.0]), np.array([-10.0])).tangent_deg[0] == pytest.approx(270.0)
+    sq = path_model(PolygonPath(((0, 0), (10, 0), (10, 10), (0, 10))))
+    np.testing.assert_allclose(
+        sq.match(np.array([5.0, 10.5, 5.0, -0.2]), np.array([0.3, 5.0, 9.0, 5.0])).tangent_deg,
+        [90.0, 0.0, 270.0, 180.0],
+    )
+    sine = path_model(SinePath((0.0, 0.0), 2.0, 10.0, 40.0, 0.0))  # driven north
+    t = sine.match(np.array([0.0]), np.array([5.0])).tangent_deg[0]  # at a crest: along heading
+    assert abs(wrap_deg(np.array([t]))[0]) < 1e-6
+
+
+def test_lengths() -> None:
+    assert path_model(PolygonPath(((0, 0), (200, 0), (200, 200), (0, 200)))).length_m == 800.0
+    assert path_model(CirclePath((0, 0), 0.98)).length_m == pytest.approx(2 * math.pi * 0.98)
+    s = path_model(SinePath((0, 0), 2.0, 10.0, 60.0))
+    # arc length of 2 sin(pi x / 10) over 60 m, by brute force
+    x = np.linspace(0, 60, 600_001)
+    y = 2 * np.sin(np.pi * x / 10)
+    assert s.length_m == pytest.approx(float(np.sum(np.hypot(np.diff(x), np.diff(y)))), rel=1e-7)

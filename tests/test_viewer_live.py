@@ -1,0 +1,192 @@
+"""The viewer as a Zenoh subscriber (in-process app, real Zenoh peers on loopback): it shows
+what the wire carries, rejects bad messages per reason and goes on, and its Start/Stop sends
+Control messages. Also: the CLI's errors, and replay of an MCAP recording (incl. a cut one).
+Ports: Zenoh 17620-17629, HTTP 18620-18639."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import pytest
+
+from navtest import keys, schema
+from navtest.trial import load_trial
+from navtest.zconf import ZenohOptions, open_session
+from viewer.app import ViewerApp, control_sender, subscribe
+from viewer.cli import DEMO_TRIAL
+
+EP = "tcp/127.0.0.1:17620"
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _fix(trial: Any, rover: str, seq: int, e: float, n: float, q: int = 4) -> schema.Fix:
+    lat, lon, h = trial.frame().to_geodetic([e], [n], [0.0])
+    t = 1_800_000_000 * 10**9 + seq * 200_000_000
+    return schema.Fix(
+        rover=rover,
+        seq=seq,
+        t_gnss_ns=t,
+        t_pub_ns=t,
+        lat_deg=float(lat[0]),
+        lon_deg=float(lon[0]),
+        h_m=float(h[0]),
+        quality=q,
+        speed_mps=1.5,
+        course_deg=90.0,
+        corr_age_s=1.0,
+    )
+
+
+def _wait(pred: Any, app: ViewerApp, timeout: float = 10.0) -> None:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        app.tick()
+        if pred():
+            return
+        time.sleep(0.05)
+    raise AssertionError("condition not reached in time")
+
+
+@pytest.fixture()
+def live_app() -> Any:
+    trial = load_trial(DEMO_TRIAL)
+    s_view = open_session(ZenohOptions(listen=(EP,), default_endpoint=False))
+    s_pub = open_session(ZenohOptions(connect=(EP,), default_endpoint=False))
+    app = None
+    try:
+        app = ViewerApp(
+            trial,
+            port=18620,
+            send_control=control_sender(s_view, trial.name, "viewer-test"),
+        )
+        subs = subscribe(app, s_view, trial.name)
+        yield trial, app, s_pub
+        del subs
+    finally:
+        if app is not None:
+            app.stop()
+        s_pub.close()
+        s_view.close()
+
+
+def test_live_wire_to_view_bad_input_counted(live_app: Any) -> None:
+    trial, app, pub = live_app
+    time.sleep(0.5)  # let the peers link
+    for i in range(1, 31):
+        pub.put(
+            keys.rover_fix(trial.name, "r2"), _fix(trial, "r2", i, -60 + i * 0.5, -20.0).encode()
+        )
+    # malformed traffic on the same keys: not msgpack, wrong schema, NaN latitude, a rover's
+    # fix published on another rover's key, an unknown message type
+    pub.put(keys.rover_fix(trial.name, "r2"), b"\xc1\xff garbage")
+    pub.put(keys.rover_fix(trial.name, "r2"), msgpack.packb({"type": "fix", "v": 1, "rover": "r2"}))
+    d = _fix(trial, "r2", 99, 0, 0).to_dict()
+    d["lat_deg"] = math.nan
+    pub.put(keys.rover_fix(trial.name, "r2"), msgpack.packb(d))
+    pub.put(keys.rover_fix(trial.name, "r1"), _fix(trial, "r2", 100, 0, 0).encode())
+    pub.put(keys.rover_status(trial.name, "r2"), msgpack.packb({"type": "nope", "v": 1}))
+    for i in range(31, 41):  # good data after the bad goes on
+        pub.put(
+            keys.rover_fix(trial.name, "r2"), _fix(trial, "r2", i, -60 + i * 0.5, -20.0).encode()
+        )
+    live = schema.LiveMetrics(
+        rover="r2",
+        run=1,
+        state="running",
+        t_pub_ns=time.time_ns(),
+        metrics={"speed_kmh": {"max": 5.4, "min": 5.0, "avg": 5.2}, "duration_s": 8.0},
+        last_seq=40,
+        error_m=0.04,
+        recent_seq=list(range(1, 41)),
+        recent_error_m=[0.01 * (i % 5) for i in range(1, 41)],
+    )
+    pub.put(keys.eval_live(trial.name, "r2"), live.encode())
+    pub.put(
+        keys.base_status(trial.name, "base1"),
+        schema.BaseStatus(
+            base="base1",
+            t_pub_ns=time.time_ns(),
+            state="sim",
+            antenna_lat_deg=trial.origin.lat_deg,
+            antenna_lon_deg=trial.origin.lon_deg,
+        ).encode(),
+    )
+    rv = app.model.rovers["r2"]
+    _wait(lambda: len(rv.track) == 40 and rv.live is not None and "base1" in app.model.bases, app)
+    assert app.rejects == {
+        "rover:not_msgpack": 1,
+        "rover:missing_field": 1,
+        "rover:bad_field": 1,
+        "rover:rover_mismatch": 1,
+        "rover:unknown_type": 1,
+    }
+    assert 99 not in rv.track.seq.view and 100 not in rv.track.seq.view
+    assert rv.track.error_m.view[4] == pytest.approx(0.0)  # seq 5: 0.01 * 0
+    assert rv.track.error_m.view[5] == pytest.approx(0.01)
+    # the track is in scene nodes, the GUI shows the live numbers
+    app._last_gui = 0.0
+    app.tick()
+    assert app._layers["r2"].drawn_upto == 40 and app._layers["r2"].node_count() >= 1
+    g = app._gui["r2"]
+    assert "5.400" in g.table.content and "km/h" in g.table.content
+    assert "RTK fixed" in g.status.content
+    # the page is served on loopback
+    with urllib.request.urlopen(app.url, timeout=5) as r:
+        assert r.status == 200
+
+
+def test_start_stop_buttons_send_control(live_app: Any) -> None:
+    trial, app, pub = live_app
+    got: list[schema.Control] = []
+    ev = threading.Event()
+
+    def on_ctl(s: Any) -> None:
+        got.append(schema.decode(s.payload.to_bytes(), schema.Control))
+        ev.set()
+
+    sub = pub.declare_subscriber(keys.control_all(trial.name), on_ctl)
+    time.sleep(0.5)
+    app._control("r3", "stop")
+    assert ev.wait(5.0)
+    assert (got[0].rover, got[0].action, got[0].sender) == ("r3", "stop", "viewer-test")
+    assert app.model.rovers["r3"].pending is not None
+    assert "stop requested" in app._gui["r3"].status.content
+    # the evaluator's answer clears the pending request
+    app.apply(
+        schema.LiveMetrics(rover="r3", run=1, state="finished", t_pub_ns=time.time_ns()),
+        time.time_ns(),
+    )
+    assert app.model.rovers["r3"].pending is None
+    ev.clear()
+    app._control("r3", "start")
+    assert ev.wait(5.0) and got[-1].action == "start"
+    sub.undeclare()
+
+
+def _run_cli(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "navtest_cli.main", "viewer", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+    )
+
+
+def test_cli_errors_are_one_line(tmp_path: Path) -> None:
+    r = _run_cli("--trial", str(tmp_path / "missing.toml"), "--no-default-endpoint")
+    assert r.returncode == 2 and "missing.toml" in r.stderr and "Traceback" not in r.stderr
+    r = _run_cli("--trial", "somename", "--no-default-endpoint")
+    assert r.returncode == 2 and "needs the trial file" in r.stderr
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not an mcap file at all")
+    r = _run_cli("--recording", str(bad), "--port", "18625")
+    assert r.returncode == 2 and "bad.mcap" in r.stderr and "Traceback" not in r.stderr

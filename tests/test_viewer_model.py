@@ -1,0 +1,377 @@
+"""The viewer's pure parts: planned-path geometry, colour scale, decimation, track batching,
+the model fed with messages (no browser, no Zenoh)."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from navtest import schema
+from navtest.trial import CirclePath, LinePath, PolygonPath, SinePath, load_trial
+from viewer import geometry, panels
+from viewer.cli import DEMO_TRIAL
+from viewer.model import TrackLayers, ViewerModel, drawable_upto
+
+
+def _fix(trial, rover: str, seq: int, e: float, n: float, q: int = 4, t0: int = 10**18, **kw):
+    lat, lon, h = trial.frame().to_geodetic([e], [n], [0.0])
+    return schema.Fix(
+        rover=rover,
+        seq=seq,
+        t_gnss_ns=t0 + seq * 100_000_000,
+        t_pub_ns=t0,
+        lat_deg=float(lat[0]),
+        lon_deg=float(lon[0]),
+        h_m=float(h[0]),
+        quality=q,
+        **kw,
+    )
+
+
+# ------------------------------------------------------------------ geometry
+
+
+def test_circle_drawn_within_chord_tolerance() -> None:
+    p = CirclePath((3.0, -2.0), 8.0)
+    pts = geometry.planned_points(p)
+    r = np.hypot(pts[:, 0] - 3.0, pts[:, 1] + 2.0)
+    assert np.allclose(r, 8.0, atol=1e-9)  # vertices on the circle
+    mid = (pts[1:] + pts[:-1]) / 2  # chord midpoints: the worst deviation
+    sag = 8.0 - np.hypot(mid[:, 0] - 3.0, mid[:, 1] + 2.0)
+    assert sag.max() <= 0.002 + 1e-12
+    assert np.allclose(pts[0], pts[-1])  # closed
+    # ccw: positive signed area
+    area = 0.5 * np.sum(pts[:-1, 0] * pts[1:, 1] - pts[1:, 0] * pts[:-1, 1])
+    assert area > 0
+    cw = geometry.planned_points(CirclePath((0.0, 0.0), 1.0, direction="cw"))
+    area_cw = 0.5 * np.sum(cw[:-1, 0] * cw[1:, 1] - cw[1:, 0] * cw[:-1, 1])
+    assert area_cw < 0
+
+
+def test_line_and_polygon_exact() -> None:
+    assert geometry.planned_points(LinePath((0, 0), (10, 5))).tolist() == [[0, 0], [10, 5]]
+    poly = geometry.planned_points(PolygonPath(((10, 0), (50, 0), (50, 40), (10, 40))))
+    assert poly.tolist() == [[10, 0], [50, 0], [50, 40], [10, 40], [10, 0]]
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    heading=st.floats(0, 360),
+    a=st.floats(0.1, 5),
+    b=st.floats(1, 30),
+    length=st.floats(5, 100),
+)
+def test_sine_follows_its_definition(heading: float, a: float, b: float, length: float) -> None:
+    p = SinePath((5.0, -3.0), a, b, length, heading)
+    pts = geometry.sine_points(p)
+    h = math.radians(heading)
+    d = np.array([math.sin(h), math.cos(h)])
+    left = np.array([-d[1], d[0]])
+    rel = pts - np.array([5.0, -3.0])
+    s = rel @ d
+    y = rel @ left
+    assert np.allclose(y, a * np.sin(math.pi * s / b), atol=1e-9)
+    assert s[0] == pytest.approx(0) and s[-1] == pytest.approx(length)
+
+
+def test_demo_sine_starts_east_with_left_positive() -> None:
+    # heading 90 (east): the first crest is north of the baseline (left of the direction)
+    p = SinePath((0.0, 0.0), 2.0, 10.0, 60.0, 90.0)
+    pts = geometry.sine_points(p)
+    i = np.argmin(np.abs(pts[:, 0] - 5.0))
+    assert pts[i, 1] == pytest.approx(2.0, abs=1e-3)
+
+
+def test_dashes_lie_on_the_path() -> None:
+    pts = geometry.planned_points(CirclePath((0.0, 0.0), 5.0))
+    seg = geometry.dashed_segments(pts, 0.5, 0.01)
+    r = np.hypot(seg[:, :, 0], seg[:, :, 1])
+    assert np.allclose(r, 5.0, atol=0.01)
+    total = np.hypot(*(seg[:, 1, :2] - seg[:, 0, :2]).T).sum()
+    assert total == pytest.approx(math.pi * 5.0, rel=0.05)  # half drawn, half gaps
+
+
+def test_area_covers_everything_and_grid_is_nice() -> None:
+    trial = load_trial(DEMO_TRIAL)
+    a = geometry.trial_area(trial)
+    for r in trial.rovers:
+        pts = (
+            geometry.planned_points(r.path) if r.path is not None else np.array([r.static.target_m])  # type: ignore[union-attr]
+        )
+        assert (pts[:, 0] >= a.min_e).all() and (pts[:, 0] <= a.max_e).all()
+        assert (pts[:, 1] >= a.min_n).all() and (pts[:, 1] <= a.max_n).all()
+    m = a.cell_m / 10 ** math.floor(math.log10(a.cell_m))
+    assert m in (1.0, 2.0, 5.0)
+    assert 8 <= max(a.size) / a.cell_m <= 40
+
+
+def test_diverging_scale() -> None:
+    c = geometry.diverging_rgb([-10, -0.3, 0.0, 0.3, 10, np.nan], 0.3)
+    assert c[0].tolist() == c[1].tolist()  # clamped
+    assert c[3].tolist() == c[4].tolist()
+    assert c[1][2] > c[1][0]  # negative is blue
+    assert c[3][0] > c[3][2]  # positive is red
+    assert c[2].tolist() == [255, 235, 90]  # centre: pale yellow, not the planned white
+    ev = np.array([True, True, False])
+    tc = geometry.track_colors(np.array([0.1, np.nan, 0.1]), ev, 0.3)
+    assert tuple(tc[1]) == geometry.UNKNOWN_RGB
+    assert tuple(tc[2]) == geometry.GREY_RGB
+
+
+def test_decimate_keeps_ends_spacing_and_flags() -> None:
+    e = np.linspace(0, 10, 1001)
+    n = np.zeros_like(e)
+    keep = np.zeros(e.size, dtype=bool)
+    keep[503] = True
+    idx = geometry.decimate(e, n, 0.5, keep)
+    assert idx[0] == 0 and idx[-1] == 1000 and 503 in idx
+    assert 20 <= idx.size <= 24
+    assert geometry.decimate(e[:2], n[:2], 1.0).tolist() == [0, 1]
+
+
+def test_heading_quaternion() -> None:
+    w, _x, _y, z = geometry.heading_wxyz(90.0)  # east = +x: identity
+    assert w == pytest.approx(1.0) and z == pytest.approx(0.0)
+    w, _x, _y, z = geometry.heading_wxyz(0.0)  # north: +90 deg about z
+    assert math.degrees(2 * math.atan2(z, w)) == pytest.approx(90.0)
+
+
+# ------------------------------------------------------------------ model
+
+
+def test_model_tracks_errors_runs_and_finals() -> None:
+    trial = load_trial(DEMO_TRIAL)
+    m = ViewerModel(trial)
+    now = time.time_ns()
+    for i in range(1, 21):
+        m.handle(_fix(trial, "r2", i, -60 + i * 0.5, -20.0 + 0.1, speed_mps=1.5), now)
+    m.handle(_fix(trial, "r2", 5, 0.0, 0.0), now)  # duplicate seq: ignored
+    tr = m.rovers["r2"].track
+    assert len(tr) == 20
+    assert tr.north_m.view[0] == pytest.approx(-19.9, abs=1e-6)
+    # the evaluator's errors: only the latest at first, then the exact per-fix list
+    m.handle(
+        schema.LiveMetrics(
+            rover="r2", run=1, state="running", t_pub_ns=now, last_seq=10, error_m=0.1
+        ),
+        now,
+    )
+    m.handle(
+        schema.LiveMetrics(
+            rover="r2",
+            run=1,
+            state="running",
+            t_pub_ns=now,
+            last_seq=20,
+            error_m=0.3,
+            recent_seq=[18, 19, 20],
+            recent_error_m=[0.25, float("nan"), 0.3],
+        ),
+        now,
+    )
+    err = tr.display_errors(20)
+    assert np.isnan(err[:9]).all()  # before the first published error: unknown
+    assert err[9] == pytest.approx(0.1)
+    assert err[17] == pytest.approx(0.25)
+    assert err[18] == pytest.approx(0.275)  # NaN from the wire is ignored: interpolated
+    assert m.rovers["r2"].run_info(1).first_seq == 10
+    m.handle(schema.FinalReport(rover="r2", run=1, t_pub_ns=now, report={"duration_s": 9.5}), now)
+    m.handle(schema.FinalReport(rover="r2", run=1, t_pub_ns=now, report={"duration_s": 9.5}), now)
+    assert m.finals == [("r2", 1)]
+    assert m.run_fix_range("r2", 1) == (9, 20)
+    # an unknown rover is shown, marked as not in the trial
+    m.handle(_fix(trial, "zz9", 1, 0.0, 0.0), now)
+    assert not m.rovers["zz9"].listed
+    # base antenna from its status
+    m.handle(
+        schema.BaseStatus(
+            base="b7",
+            t_pub_ns=now,
+            antenna_lat_deg=trial.origin.lat_deg,
+            antenna_lon_deg=trial.origin.lon_deg,
+        ),
+        now,
+    )
+    assert m.bases["b7"].east_m == pytest.approx(0.0, abs=1e-6)
+
+
+def test_silent_evaluator_leaves_no_stale_colour() -> None:
+    trial = load_trial(DEMO_TRIAL)
+    m = ViewerModel(trial)
+    for i in range(1, 41):  # 10 Hz
+        m.handle(_fix(trial, "r1", i, float(i), 0.0), 0)
+    tr = m.rovers["r1"].track
+    tr.set_errors([5], [0.2])
+    err = tr.display_errors(40)
+    assert np.isfinite(err[4:20]).all()  # held 1.5 s after the last published error
+    assert np.isnan(err[20:]).all()  # then unknown, never the stale value
+    tr.set_errors([40], [0.1])  # a later error 3.5 s after: too far apart to interpolate
+    err = tr.display_errors(40)
+    assert np.isnan(err[25:39]).all() and err[39] == pytest.approx(0.1)
+
+
+def test_marker_heading_from_course_or_motion() -> None:
+    trial = load_trial(DEMO_TRIAL)
+    m = ViewerModel(trial)
+    m.handle(_fix(trial, "r1", 1, 0.0, 0.0), 0)
+    m.handle(_fix(trial, "r1", 2, 0.0, 1.0), 0)  # moved north, no course
+    h = m.rovers["r1"].heading_deg
+    assert min(h, 360.0 - h) == pytest.approx(0.0, abs=0.01)
+    m.handle(_fix(trial, "r1", 3, 0.0, 1.0, course_deg=123.0), 0)
+    assert m.rovers["r1"].heading_deg == 123.0
+    # a late fix (older GNSS time) does not move the marker back
+    m.handle(_fix(trial, "r1", 0, 5.0, 5.0), 0)
+    assert m.rovers["r1"].last_fix is not None and m.rovers["r1"].last_fix.seq == 3
+
+
+def test_fix_batch_with_bad_items_keeps_good_ones() -> None:
+    trial = load_trial(DEMO_TRIAL)
+    m = ViewerModel(trial)
+    good = _fix(trial, "r3", 1, 10.0, 0.0).to_dict()
+    bad = dict(good, seq=2, lat_deg="north")
+    missing = {k: v for k, v in good.items() if k != "lat_deg"}
+    m.handle(schema.FixBatch(rover="r3", t_pub_ns=1, fixes=[good, bad, missing]), 0)
+    assert len(m.rovers["r3"].track) == 1
+    assert m.counts == {"fix_batch_item:bad_field": 1, "fix_batch_item:missing_field": 1}
+
+
+def test_layers_batch_merge_and_bound_nodes() -> None:
+    trial = load_trial(DEMO_TRIAL)
+    m = ViewerModel(trial)
+    lay = TrackLayers("/t", fanout=4, steps_m=(0.0, 0.1, 0.5))
+    added = removed = 0
+    max_nodes = 0
+    seq = 0
+    for _tick in range(200):
+        for _ in range(5):
+            seq += 1
+            ang = seq * 0.01
+            m.handle(_fix(trial, "r1", seq, 8 * math.cos(ang), 8 * math.sin(ang)), 0)
+        ops = lay.update(m.rovers["r1"].track, seq, 0, 0.3, min_new=5)
+        added += sum(o.op == "add" for o in ops)
+        removed += sum(o.op == "remove" for o in ops)
+        for o in ops:
+            if o.op == "add":
+                assert o.points is not None and o.colors is not None
+                assert o.points.shape == o.colors.shape and o.points.shape[1:] == (2, 3)
+        max_nodes = max(max_nodes, lay.node_count())
+    assert lay.drawn_upto == 1000
+    assert added - removed == lay.node_count()
+    assert max_nodes <= 4 * 3 + 50  # level 0..1 bounded by the fan-out; top level grows slowly
+    # new fixes are never resent as a whole polyline: level-0 nodes carry only the new ones
+    ops = lay.update(m.rovers["r1"].track, seq, 0, 0.3)
+    assert ops == []
+    # bytes: far below resending the whole track every tick
+    whole_every_tick = sum(i * 5 * 2 * 3 * 4 * 2 for i in range(1, 201))
+    assert lay.bytes_sent < whole_every_tick / 20
+
+
+def test_layers_break_gaps_and_grey_low_quality() -> None:
+    trial = load_trial(DEMO_TRIAL)
+    m = ViewerModel(trial)
+    t0 = 10**18
+    for i in range(1, 11):
+        m.handle(_fix(trial, "r2", i, float(i), 0.0, q=4 if i <= 5 else 1, t0=t0), 0)
+    # a 10 s gap in GNSS time, then more fixes
+    for i in range(11, 15):
+        m.handle(_fix(trial, "r2", i, float(i), 0.0, t0=t0 + 10 * 10**9), 0)
+    lay = TrackLayers("/t")
+    ops = lay.update(m.rovers["r2"].track, 14, trial.min_rank, 0.3)
+    (op,) = ops
+    assert op.points is not None and op.colors is not None
+    xs = op.points[:, :, 0]
+    # no segment joins fix 10 and fix 11 across the gap
+    assert not ((xs[:, 0] == 10.0) & (xs[:, 1] == 11.0)).any()
+    grey = np.all(op.colors == np.array(geometry.GREY_RGB, dtype=np.uint8), axis=2)
+    # fixes 6..10 are single (below rtk_fixed): their endpoints grey, not removed
+    seg_from_7 = np.flatnonzero(np.isclose(xs[:, 0], 7.0))
+    assert seg_from_7.size == 1 and grey[seg_from_7[0]].all()
+
+
+def test_drawable_waits_for_errors_then_settles() -> None:
+    trial = load_trial(DEMO_TRIAL)
+    m = ViewerModel(trial)
+    t_rx = 10**18
+    for i in range(1, 11):
+        m.handle(_fix(trial, "r2", i, float(i), 0.0), t_rx + i * 10**8)
+    tr = m.rovers["r2"].track
+    now = t_rx + 10 * 10**8
+    assert drawable_upto(tr, now, 1.0) == 0  # just arrived, no error known
+    tr.set_errors([6], [0.05])
+    assert drawable_upto(tr, now, 1.0) == 6
+    assert drawable_upto(tr, now + 2 * 10**9, 1.0) == 10  # settled: drawn anyway
+
+
+# ------------------------------------------------------------------ panels
+
+
+def test_metric_rows_paper_units_and_nulls() -> None:
+    rep = {
+        "speed_kmh": {"max": 9.754, "min": 7.438, "avg": 8.337},
+        "duration_s": 348.0,
+        "length_m": 805.883,
+        "curvature_energy": 0.002,
+        "error_m": {
+            "n": 349,
+            "max": 3.939,
+            "mean_abs": 1.917,
+            "ex": 1.177,
+            "en": 1.944,
+            "he": 0.675,
+            "he_clamped": True,
+        },
+        "heading_error_deg": {"n": 1, "max_abs": None, "mean_abs": None},
+        "fixes": {"total": 350, "used": 349},
+    }
+    rows = {a: (b, c) for a, b, c in panels.metric_rows(rep)}
+    assert rows["Max speed"] == ("9.754", "km/h")
+    assert rows["Avg speed"] == ("8.337", "km/h")
+    assert rows["T (time)"] == ("348.0", "s")
+    assert rows["P_L (length)"] == ("805.88", "m")
+    assert rows["Ex / En / He"] == ("1.177 / 1.944 / 0.675*", "m")
+    assert rows["Heading err. max / mean"] == ("— / —", "deg")
+    assert rows["Fixes used / total"][0] == "349 / 350"
+    html = panels.metric_table_html(rep, "r3")
+    assert "He clamped" in html
+    st_rows = panels.metric_rows(
+        {"arrivals": 5, "total_error_m": {"max": 0.1, "ex": 0.05, "en": 0.02, "he": None}}
+    )
+    assert st_rows[0] == ("Arrivals", "5", "")
+    assert st_rows[1][1] == "0.100 / 0.050 / 0.020 / —"
+
+
+def test_distribution_series_and_bad_input() -> None:
+    w = 0.02
+    edges = [(-4.5 + i) * w for i in range(10)]
+    prob = [0.0, 0, 0, 0.26, 0.6, 0.13, 0.01, 0, 0, 0, 0.0]
+    x, y = panels.distribution_series({"edges_m": edges, "probability": prob})  # type: ignore[misc]
+    assert x.size == y.size == 44
+    assert x[0] == pytest.approx(-5.5 * w) and x[-1] == pytest.approx(5.5 * w)
+    assert y.max() == pytest.approx(0.6)
+    assert panels.distribution_series(None) is None
+    assert panels.distribution_series({"edges_m": edges, "probability": prob[:-1]}) is None
+    assert panels.distribution_series({"edges_m": ["a"] * 10, "probability": prob}) is None
+
+
+def test_status_colours() -> None:
+    assert panels.corr_age_color(1.0) == panels.GREEN
+    assert panels.corr_age_color(12.0) == panels.AMBER
+    assert panels.corr_age_color(45.0) == panels.RED
+    assert panels.corr_age_color(None) == panels.RED
+    h = panels.status_html(
+        solution="rtk_float",
+        corr_age_s=8.0,
+        fix_age_s=0.2,
+        sats=17,
+        run_state="running",
+        run=2,
+        pending=None,
+        listed=True,
+        evaluator_seen=True,
+    )
+    assert "RTK float" in h and panels.AMBER in h and "run 2" in h
