@@ -69,9 +69,7 @@ def register(sub: Any) -> None:
         "(default: the trial's base antenna)",
     )
     p.add_argument("--msm", type=int, choices=(4, 7), default=4, help="--sim: MSM4 or MSM7")
-    p.add_argument(
-        "--station-id", type=int, default=None, help="--sim: RTCM station id (0-4095)"
-    )
+    p.add_argument("--station-id", type=int, default=None, help="--sim: RTCM station id (0-4095)")
     p.add_argument(
         "--status-period", type=float, default=1.0, help="seconds between status messages"
     )
@@ -172,9 +170,7 @@ def cmd_base(ns: argparse.Namespace) -> int:
     station = BaseStation(
         session, trial_name, base_id, source, status_period_s=max(0.1, ns.status_period)
     )
-    log.info(
-        "base %s of trial %s: %s -> %s", base_id, trial_name, source.name, station.key_rtcm
-    )
+    log.info("base %s of trial %s: %s -> %s", base_id, trial_name, source.name, station.key_rtcm)
     try:
         station.run(
             stop, exit_on_eof=bool(ns.exit_at_eof), wait_subscriber_s=max(0.0, ns.wait_subscriber)

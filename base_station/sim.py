@@ -22,12 +22,12 @@ GPS_LEAP_S = 18  # GPS - UTC since 2017
 
 def gps_tow_ms(unix_s: float) -> int:
     """GPS time of week (ms) of a Unix time."""
-    return int(round((unix_s - GPS_EPOCH_UNIX_S + GPS_LEAP_S) * 1000.0)) % 604_800_000
+    return round((unix_s - GPS_EPOCH_UNIX_S + GPS_LEAP_S) * 1000.0) % 604_800_000
 
 
 def glonass_tod_ms(unix_s: float) -> int:
     """GLONASS time of day (ms, Moscow time UTC+3) of a Unix time."""
-    return int(round((unix_s + 3 * 3600) * 1000.0)) % 86_400_000
+    return round((unix_s + 3 * 3600) * 1000.0) % 86_400_000
 
 
 class SimBaseSource(ByteSource):

@@ -85,8 +85,8 @@ class BaseStation:
         self.framer = RtcmFramer(source.name)
         self.key_rtcm = keys.base_rtcm(trial, base_id)
         self.key_status = keys.base_status(trial, base_id)
-        self._pub_rtcm = None
-        self._pub_status = None
+        self._pub_rtcm: Any = None
+        self._pub_status: Any = None
         self.seq = 0
         self.frames_published = 0
         self.antenna: Origin | None = None
@@ -142,11 +142,14 @@ class BaseStation:
             if self._note_frame(fr, now):
                 out.append(self._batch)
                 self._batch = []
-        if sum(self.framer.errors.values()) != before and self.framer.last_error:
-            # one line per burst of bad input, not per byte
-            if self.framer.last_error != self._last_err_logged:
-                log.warning("%s", self.framer.last_error)
-                self._last_err_logged = self.framer.last_error
+        # one line per burst of bad input, not per byte
+        if (
+            sum(self.framer.errors.values()) != before
+            and self.framer.last_error
+            and self.framer.last_error != self._last_err_logged
+        ):
+            log.warning("%s", self.framer.last_error)
+            self._last_err_logged = self.framer.last_error
         if self._batch and (
             (not data and now - self._last_byte_t >= self.quiet_s)
             or now - self._batch_t0 >= self.max_batch_s

@@ -1,7 +1,9 @@
 """Viewer at scale: 100 rovers x 10 Hz into `navtest viewer`, watched by headless Chromium.
 
 Measures, over several windows of WINDOW_S seconds each (medians reported):
-- websocket bytes/s from the viewer to the browser (Chrome DevTools Protocol frame events),
+- websocket bytes/s from the viewer to the browser (the kernel's per-socket bytes_acked of the
+  viewer's established TCP connections, from `ss -tin`; viser's client runs its websocket in a
+  web worker, which the page's DevTools network events do not see),
 - the browser's frame rate (requestAnimationFrame count), with an idle baseline (same page,
   no traffic) so the cost of software WebGL on this machine is separated from ours,
 - the viewer process's CPU (utime + stime from /proc), and fixes/s it ingested.
@@ -13,9 +15,9 @@ Ports: Zenoh 17690, HTTP 18690.
 from __future__ import annotations
 
 import argparse
-import base64
 import json
 import os
+import re
 import signal
 import statistics
 import subprocess
@@ -59,6 +61,17 @@ def _cpu_s(pid: int) -> float:
         parts = f.read().rsplit(")", 1)[1].split()
     tick = os.sysconf("SC_CLK_TCK")
     return (int(parts[11]) + int(parts[12])) / tick
+
+
+def _ws_bytes(port: int) -> int:
+    """Bytes the viewer's TCP connections on `port` have sent and had acknowledged."""
+    out = subprocess.run(
+        ["ss", "-tinH", "state", "established", f"( sport = :{port} )"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    return sum(int(m) for m in re.findall(r"bytes_acked:(\d+)", out))
 
 
 def _spawn(args: list[str], log: Path) -> subprocess.Popen[bytes]:
@@ -141,19 +154,6 @@ def main() -> int:
                 viewport={"width": 1600, "height": 1000},
             )
             page = ctx.new_page()
-            cdp = ctx.new_cdp_session(page)
-            cdp.send("Network.enable")
-            rx = {"bytes": 0, "frames": 0}
-
-            def on_frame(ev: dict[str, Any]) -> None:
-                r = ev["response"]
-                data = r.get("payloadData", "")
-                # binary frames arrive base64-encoded (opcode 2)
-                n = len(base64.b64decode(data)) if r.get("opcode") == 2 else len(data.encode())
-                rx["bytes"] += n
-                rx["frames"] += 1
-
-            cdp.on("Network.webSocketFrameReceived", on_frame)
             page.goto(url)
             page.wait_for_selector("canvas", timeout=60_000)
             time.sleep(5.0)
@@ -179,16 +179,14 @@ def main() -> int:
             fps: list[float] = []
             cpu: list[float] = []
             for _ in range(ns.windows):
-                b0, c0, t0 = rx["bytes"], _cpu_s(viewer.pid), time.monotonic()
+                b0, c0, t0 = _ws_bytes(PORT), _cpu_s(viewer.pid), time.monotonic()
                 fps.append(float(page.evaluate(FPS_JS % win_ms)))
                 dt = time.monotonic() - t0
-                bps.append((rx["bytes"] - b0) / dt)
+                bps.append((_ws_bytes(PORT) - b0) / dt)
                 cpu.append((_cpu_s(viewer.pid) - c0) / dt)
             txt = page.inner_text("body")
             page.screenshot(path=str(tmp / "bench.png"))
             ctx.close()
-        import re
-
         m = re.search(r"(\d+) fixes/s", txt)
         result.update(
             ws_bytes_per_s_median=statistics.median(bps),

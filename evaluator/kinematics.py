@@ -140,8 +140,9 @@ class Resampler:
             return np.empty(0), np.empty(0)
         idx = np.searchsorted(s, tgt, side="left")
         at0 = idx == 0
-        i1 = np.maximum(idx, 1)
-        s0, s1 = s[i1 - 1], s[i1]
+        # a single vertex so far: only the target at s = 0, which is that vertex
+        i1 = np.minimum(np.maximum(idx, 1), max(1, s.size - 1)) if s.size > 1 else idx
+        s0, s1 = (s[i1 - 1], s[i1]) if s.size > 1 else (s[idx], s[idx])
         with np.errstate(divide="ignore", invalid="ignore"):
             f = np.where(at0, 0.0, (tgt - s0) / (s1 - s0))
         f = np.where(at0, 0.0, f)

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import numpy as np
 
 from evaluator import live_engine
@@ -135,6 +136,8 @@ class RoverLive:
         self.counts: Counter[str] = Counter()
         self.last_pub = 0.0
         self.dirty = True
+        #: a fix was released since the last LiveMetrics (publish right after it: fresh data)
+        self.fresh = False
         self.last_row: tuple[Any, ...] | None = None
         self.recent_err: list[tuple[int, float]] = []
         self.state_published = ""
@@ -173,6 +176,7 @@ class RoverLive:
         self.recent.append((row[0], row[12]))
         self.last_row = row
         self.dirty = True
+        self.fresh = True
 
     def release(self, now: float, reorder_s: float = 1.0) -> None:
         """Release held fixes that are next in sequence or have waited long enough."""
@@ -212,6 +216,40 @@ class RoverLive:
             self.released = [r for r in self.released if r[12] >= limit_t_pub]
         fx, tp = rows_to_fixes(rows)
         return self._feed(fx, tp)
+
+    def take(self, limit_t_pub: int | None = None) -> list[tuple[Any, ...]]:
+        """Released rows ready to feed (only those published before `limit_t_pub`)."""
+        if not self.released:
+            return []
+        if limit_t_pub is None:
+            rows, self.released = self.released, []
+            return rows
+        rows = [r for r in self.released if r[12] < limit_t_pub]
+        if rows:
+            self.released = [r for r in self.released if r[12] >= limit_t_pub]
+        return rows
+
+    def feed_located(
+        self, fx: FixArray, tp: Any, east: Any, north: Any, err: Any
+    ) -> list[RunSlice]:
+        """Feed fixes whose ENU (m) and signed error were computed by the caller."""
+        self._note_located(fx, east, north, err)
+        if self.tracker is None:
+            return []
+        return self.tracker.feed(fx, tp)
+
+    def _note_located(self, fx: FixArray, east: Any, north: Any, err: Any) -> None:
+        e_last = None if err is None else float(err[-1])
+        self.last_enu = (
+            float(east[-1]),
+            float(north[-1]),
+            e_last if e_last is not None and math.isfinite(e_last) else None,
+        )
+        if err is not None:
+            self.recent_err.extend(
+                (int(s), float(x)) for s, x in zip(fx.seq, err, strict=True) if math.isfinite(x)
+            )
+            del self.recent_err[:-2000]
 
     def _feed(self, fx: FixArray, tp: Any) -> list[RunSlice]:
         if self.locate is not None and len(fx):
@@ -407,15 +445,43 @@ class LiveEvaluator:
                 r.controls.popleft()
                 for sl in r.apply_control(action, t_c):
                     self._finalize(r, sl)
-            if now - r.last_pub >= period and (r.dirty or now - r.last_pub >= 2 * period):
-                limit = r.controls[0][1] if r.controls else None
-                for sl in r.flush(limit):
+        # publish a rover's live metrics right after a fresh fix once its period is over (so
+        # they carry the newest fix), and in any case before `max_gap` (>= 2 Hz guaranteed)
+        max_gap = min(1.5 * period, 0.45)
+        due = [
+            r
+            for r in self.rovers.values()
+            if (now - r.last_pub >= period and r.fresh) or now - r.last_pub >= max_gap
+        ]
+        if not due:
+            return
+        batch: list[tuple[RoverLive, FixArray, Any]] = []
+        for r in due:
+            rows = r.take(r.controls[0][1] if r.controls else None)
+            if rows:
+                fx, tp = rows_to_fixes(rows)
+                batch.append((r, fx, tp))
+        if batch:
+            # one ENU conversion for every due rover's new fixes (pyproj costs per call)
+            cat = FixArray.concat([b[1] for b in batch]) if len(batch) > 1 else batch[0][1]
+            e_all, n_all, _u = self._frame.to_enu(cat.lat_deg, cat.lon_deg, cat.h_m)
+            e_all, n_all = np.asarray(e_all), np.asarray(n_all)
+            pos = 0
+            for r, fx, tp in batch:
+                k = len(fx)
+                e, n = e_all[pos : pos + k], n_all[pos : pos + k]
+                pos += k
+                model = self._models.get(r.id)
+                err = None if model is None else model.match(e, n).error_m
+                for sl in r.feed_located(fx, tp, e, n, err):
                     self._finalize(r, sl)
-                self._publish_live(r, now)
+        for r in due:
+            self._publish_live(r, now)
 
     def _publish_live(self, r: RoverLive, now: float) -> None:
         r.last_pub = now
         r.dirty = False
+        r.fresh = False
         tr = r.tracker
         metrics: dict[str, Any] = {}
         if tr is not None and tr.state == "running":
@@ -442,7 +508,7 @@ class LiveEvaluator:
             run=run,
             state=state,
             t_pub_ns=time.time_ns(),
-            metrics=_jsonable(metrics),
+            metrics=metrics,
             last_fix_t_ns=None if r.last_row is None else int(r.last_row[0]),
             last_seq=None if r.last_row is None else int(r.last_row[11]),
             east_m=east,
@@ -451,7 +517,9 @@ class LiveEvaluator:
             recent_seq=rseq,
             recent_error_m=rerr,
         )
-        payload = lm.encode()
+        # the schema's own map, packed with numpy scalars converted on the way (cheaper than
+        # converting the metrics dict first)
+        payload = msgpack.packb(lm.to_dict(), use_bin_type=True, default=_np_default)
         key = keys.eval_live(self.name, r.id)
         self._cache[key] = payload
         try:
@@ -672,6 +740,16 @@ class LiveEvaluator:
             self._publish_live(r, time.monotonic())
         self._publish_status()
         time.sleep(0.2)  # let the last finals leave before the session closes
+
+
+def _np_default(x: Any) -> Any:
+    """msgpack fallback for numpy values in metrics (non-finite floats become nil)."""
+    if isinstance(x, np.ndarray):
+        return _jsonable(x)
+    if isinstance(x, np.generic):
+        v = x.item()
+        return None if isinstance(v, float) and not math.isfinite(v) else v
+    raise TypeError(f"cannot pack {type(x).__name__}")
 
 
 def _series_fn() -> Any:

@@ -124,7 +124,7 @@ def read_input(path: Path, trial: Trial) -> tuple[FixArray, Any]:
     if not path.is_file():
         raise SourceError(f"{path}: no such file")
     try:
-        from navtest.logio import read_log  # type: ignore[attr-defined]
+        from navtest.logio import read_log
     except ImportError as e:
         raise NavtestError(
             f"{path}: the log readers (navtest.logio.read_log) are not available"

@@ -252,9 +252,44 @@ class PolylineModel(PathModel):
             err = np.sign(cross) * dist
         return err, self.seg_bearing[k], s
 
+    def _match_few(self, x: F64, y: F64) -> tuple[F64, F64, F64]:
+        """Nearest segment by a loop over the (few) segments with 1-D arrays: less memory
+        traffic than the (points x segments) block form."""
+        best = np.full(x.shape, np.inf)
+        k = np.zeros(x.shape, dtype=np.intp)
+        tk = np.zeros(x.shape)
+        crossings = np.zeros(x.shape, dtype=np.int64) if self.closed else None
+        for j in range(self.dx.shape[0]):
+            ax, ay, dx, dy = self.ax[j], self.ay[j], self.dx[j], self.dy[j]
+            px = x - ax
+            py = y - ay
+            t = np.clip((px * dx + py * dy) / self.len2[j], 0.0, 1.0)
+            qx = px - t * dx
+            qy = py - t * dy
+            d2 = qx * qx + qy * qy
+            better = d2 < best
+            best = np.where(better, d2, best)
+            k = np.where(better, j, k)
+            tk = np.where(better, t, tk)
+            if crossings is not None and dy != 0.0:
+                by = ay + dy
+                cond = (ay > y) != (by > y)
+                xint = ax + (y - ay) * (dx / dy)
+                crossings += cond & (x < xint)
+        dist = np.sqrt(best)
+        s = self.cum[k] + tk * self.seg_len[k]
+        if crossings is not None:
+            err = np.where((crossings % 2) == 1, -dist, dist)
+        else:
+            cross = self.dx[k] * (y - self.ay[k]) - self.dy[k] * (x - self.ax[k])
+            err = np.sign(cross) * dist
+        return err, self.seg_bearing[k], s
+
     def match(self, east_m: F64, north_m: F64) -> Match:
         x = np.asarray(east_m, dtype=np.float64)
         y = np.asarray(north_m, dtype=np.float64)
+        if self.dx.shape[0] <= 32:
+            return Match(*self._match_few(x, y))
         n = x.shape[0]
         err = np.empty(n)
         tan = np.empty(n)
@@ -336,10 +371,12 @@ class SineModel(PathModel):
         """Arc length (m) of the curve from u = 0 to u (clamped to [0, L])."""
         uc = np.clip(u, 0.0, self.base_len)
         q = np.floor(uc / self.b)
-        return np.asarray(
-            q * self._arc_b + np.interp(uc - q * self.b, self._u_tab, self._arc_tab),
-            dtype=np.float64,
-        )
+        # the table is uniform in u: index arithmetic instead of a binary search (np.interp)
+        x = (uc - q * self.b) * ((self._TABLE - 1) / self.b)
+        i = np.clip(x.astype(np.int64), 0, self._TABLE - 2)
+        f = x - i
+        tab = self._arc_tab
+        return np.asarray(q * self._arc_b + tab[i] + f * (tab[i + 1] - tab[i]), dtype=np.float64)
 
     def u_of_arc(self, s: F64) -> F64:
         """Baseline coordinate u of the curve point at arc length s (inverse of `arc`)."""
@@ -378,7 +415,14 @@ class SineModel(PathModel):
         hi = np.clip(u + r0, 0.0, L)
         slope = a * k * np.cos(k * uc)
         w0 = np.clip(uc + dv * slope / (1.0 + slope * slope), lo, hi)
-        w = self._newton(u, v, w0, lo, hi, 6)
+        w = self._newton(u, v, w0, lo, hi, 3)
+        # Newton converges quadratically from the linearised foot point: three steps are
+        # enough near the curve; the few points still off get more
+        r = a * np.sin(k * w) - v
+        res = np.abs((w - u) + r * a * k * np.cos(k * w))
+        slow = np.flatnonzero(res > 1e-12 * (1.0 + np.abs(u)))
+        if slow.size:
+            w[slow] = self._newton(u[slow], v[slow], w[slow], lo[slow], hi[slow], 8)
         d = np.hypot(w - u, a * np.sin(k * w) - v)
         # endpoints are candidates too (a point beyond the ends, or near them)
         for end in (0.0, L):

@@ -217,8 +217,8 @@ def run_table(item: dict[str, Any]) -> str:
         ("Maximum speed", "km/h", _num(sk["max"])),
         ("Average speed (length / time)", "km/h", _num(sk["avg"])),
         ("Minimum speed", "km/h", _num(sk["min"])),
-        ("Maximum position error max|e|", "m", _num(er["max"])),
-        ("Mean position error mean|e|", "m", _num(er["mean_abs"])),
+        ("Maximum position error max \\|e\\|", "m", _num(er["max"])),
+        ("Mean position error mean \\|e\\|", "m", _num(er["mean_abs"])),
         ("Ex (expectation of e)", "m", _num(er["ex"])),
         ("En (entropy of e)", "m", _num(er["en"])),
         (

@@ -11,12 +11,16 @@ by time windows. The automatic rule (also used live, through `RunSegmenter`):
   fixes inside the zone that led out of it), so no metre of the path is lost;
 - an open path (line, sine, open polyline) run ENDS at the first fix whose matched arc
   position reaches the path's end, or, once the rover came within the start radius of the end
-  point (past half the path), at the first fix there that stops or that leaves that zone;
+  point (past half the path), at the first fix there that stops, or at the last fix before
+  it leaves that zone;
 - a closed path (circle, polygon, closed polyline) run ENDS after one full loop: at the first
   fix where the progress along the path since the run's start (arc-position steps wrapped to
   +-half the length, summed) reaches the path length, or where the rover stops in the start
   zone with less than a start radius of the loop to go;
-- the end fix belongs to the run; the next run can start at the fix after it at the earliest.
+- the end fix belongs to the run; the next run can start at the fix after it at the earliest;
+- at the end of the data (`RunSegmenter.finish()`, and offline) a run in progress is closed at
+  the last valid fix when only the end condition is missing: an open path's rover inside the
+  end zone, or a loop less than a start radius short; otherwise it is dropped as incomplete.
 
 A static rover, and modes "whole" and "control" (offline there are no control messages), give
 one run of everything.
@@ -83,6 +87,7 @@ class RunSegmenter:
         self._prev_s: float | None = None
         self._entered_end = False
         self._min_next_start = 0
+        self._last_valid: tuple[int, int] | None = None
 
     @property
     def keep_from(self) -> int:
@@ -148,27 +153,59 @@ class RunSegmenter:
                 events.append(RunEvent("start", start, self._cand_t_ns))
                 i = j
                 continue
-            off = self._find_end(s[i:], in_end[i:], moving[i:], length)
-            if off is None:
+            found = self._find_end(s[i:], in_end[i:], moving[i:], length)
+            if found is None:
                 self._prev_in_start = bool(in_start[k - 1])
                 break
+            off, include = found
             j = i + off
-            events.append(RunEvent("end", int(gidx[j]), int(t[j])))
+            if include:
+                end_idx, end_t, nxt = int(gidx[j]), int(t[j]), j + 1
+                self._prev_in_start = bool(in_start[j])
+            elif j > 0:
+                end_idx, end_t, nxt = int(gidx[j - 1]), int(t[j - 1]), j
+                self._prev_in_start = bool(in_start[j - 1])
+            else:
+                assert self._last_valid is not None
+                end_idx, end_t = self._last_valid
+                nxt = j
+            events.append(RunEvent("end", end_idx, end_t))
             self.running = False
             self.run_start = None
-            self._min_next_start = int(gidx[j]) + 1
+            self._min_next_start = end_idx + 1
             self._cand = _NEXT
-            self._prev_in_start = bool(in_start[j])
-            i = j + 1
+            i = nxt
+        self._last_valid = (int(gidx[k - 1]), int(t[k - 1]))
         return events
+
+    def finish(self) -> list[RunEvent]:
+        """End of data: close a run in progress at the last valid fix when it is complete but
+        for the end condition (an open path's rover inside the end zone; a closed loop with
+        less than a start radius to go). Returns that end event, or nothing."""
+        if not self.running or self._last_valid is None:
+            return []
+        done = (
+            self._progress >= self.model.length_m - self.start_radius_m
+            if self.model.closed
+            else self._entered_end
+        )
+        if not done:
+            return []
+        idx, t_ns = self._last_valid
+        self.running = False
+        self.run_start = None
+        self._min_next_start = idx + 1
+        self._cand = _NEXT
+        return [RunEvent("end", idx, t_ns)]
 
     def _set_cand(self, index: int, s_m: float, t_ns: int) -> None:
         self._cand, self._cand_s, self._cand_t_ns = index, s_m, t_ns
 
     def _find_end(
         self, s: F64, in_end: npt.NDArray[np.bool_], moving: npt.NDArray[np.bool_], L: float
-    ) -> int | None:
-        """Offset of the end fix in these running-state arrays, or None (state is updated)."""
+    ) -> tuple[int, bool] | None:
+        """(offset of the end, whether the fix there belongs to the run) in these running-state
+        arrays, or None when the run goes on (the state is then carried)."""
         if self.model.closed:
             prev = self._prev_s if self._prev_s is not None else float(s[0])
             ds = np.diff(np.concatenate([[prev], s]))
@@ -181,27 +218,28 @@ class RunSegmenter:
                 (prog >= L) | ((prog >= L - self.start_radius_m) & in_end & ~moving)
             )
             if hit.size:
-                return int(hit[0])
+                return int(hit[0]), True
             self._progress = float(prog[-1])
             self._prev_s = float(s[-1])
             return None
         reached = np.flatnonzero(s >= L - 1e-6)
-        first_reach = int(reached[0]) if reached.size else None
-        zone = in_end & (s >= 0.5 * L)
-        first_zone = 0 if self._entered_end else None
+        best: tuple[int, bool] | None = (int(reached[0]), True) if reached.size else None
+        first_zone: int | None = 0 if self._entered_end else None
         if first_zone is None:
-            z = np.flatnonzero(zone)
+            z = np.flatnonzero(in_end & (s >= 0.5 * L))
             first_zone = int(z[0]) if z.size else None
-        first_leave = None
         if first_zone is not None:
-            cond = ~(in_end & moving)
-            c = np.flatnonzero(cond[first_zone:])
-            first_leave = first_zone + int(c[0]) if c.size else None
             self._entered_end = True
-        cands = [x for x in (first_reach, first_leave) if x is not None]
-        if cands:
-            return min(cands)
-        return None
+            tail_in, tail_mov = in_end[first_zone:], moving[first_zone:]
+            stop = np.flatnonzero(tail_in & ~tail_mov)
+            out = np.flatnonzero(~tail_in)
+            for cand in (
+                (first_zone + int(stop[0]), True) if stop.size else None,
+                (first_zone + int(out[0]), False) if out.size else None,
+            ):
+                if cand is not None and (best is None or cand[0] < best[0]):
+                    best = cand
+        return best
 
 
 def _valid_mask(fixes: FixArray) -> npt.NDArray[np.bool_]:
@@ -225,7 +263,7 @@ def segment_runs(
     seg = RunSegmenter(rover, trial)
     out: list[slice] = []
     start: int | None = None
-    for ev in seg.update(fixes):
+    for ev in seg.update(fixes) + seg.finish():
         if ev.kind == "start":
             start = ev.index
         elif start is not None:

@@ -58,7 +58,9 @@ class Journal:
         try:
             self.dir.mkdir(parents=True, exist_ok=True)
         except OSError as e:
-            raise ConfigError(f"--journal {directory}: cannot create {self.dir}: {e.strerror}") from e
+            raise ConfigError(
+                f"--journal {directory}: cannot create {self.dir}: {e.strerror}"
+            ) from e
         self.trial = trial
         self.rover = rover
         self.rotate = rotate
@@ -115,7 +117,7 @@ class Journal:
             topic=topic, message_encoding="msgpack", schema_id=sid, metadata={}
         )
         self._channels[topic] = ch
-        return ch
+        return int(ch)
 
     def write(
         self,

@@ -55,6 +55,7 @@ _OP_SCHEMA = 0x03
 _OP_CHANNEL = 0x04
 _OP_MESSAGE = 0x05
 _OP_CHUNK = 0x06
+_OP_MESSAGE_INDEX = 0x07
 _OP_DATA_END = 0x0F
 
 _REC_HEAD = struct.Struct("<BQ")
@@ -322,7 +323,7 @@ class ControlRecord:
 class Recording:
     """What a recording (or a rover journal) holds, decoded for evaluation.
 
-    `fixes[rover]` are the fixes in file order (duplicates kept; see
+    `fixes[rover]` are the fixes in no particular order (duplicates kept; see
     `evaluator.live_runs.dedupe_sorted` for the evaluation order), `fix_t_pub_ns[rover]` their
     publish times (same order), `controls` every control message in file order, `finals` every
     final report seen (FinalReport dicts), `errors` what could not be read, by reason."""
@@ -379,9 +380,10 @@ class _Scanner:
         enc, off = _str_at(body, off)
         self.channels[cid] = _Channel(topic, enc, self.schemas.get(sid, ""))
 
-    def chunks(self) -> Iterator[tuple[bytes, int]]:
-        """Yield (records bytes, base offset) of every readable data region: each chunk's
-        decompressed records, and runs of unchunked records (as one region each)."""
+    def chunks(self) -> Iterator[tuple[bytes, dict[int, npt.NDArray[np.uint64]] | None]]:
+        """Yield (records bytes, message index) of every readable data region: each chunk's
+        decompressed records with the offsets of its messages per channel from the Message
+        Index records that follow it (None when absent), and runs of unchunked records."""
         p = self.path
         try:
             f = open(p, "rb")  # noqa: SIM115 (closed below)
@@ -400,7 +402,9 @@ class _Scanner:
                 finally:
                     buf.release()
 
-    def _walk(self, buf: memoryview, size: int) -> Iterator[tuple[bytes, int]]:
+    def _walk(
+        self, buf: memoryview, size: int
+    ) -> Iterator[tuple[bytes, dict[int, npt.NDArray[np.uint64]] | None]]:
         p = self.path
         if bytes(buf[:8]) != MAGIC:
             raise NavtestError(
@@ -433,7 +437,7 @@ class _Scanner:
                 pos = end
                 continue
             if loose_start >= 0:
-                yield bytes(buf[loose_start:pos]), loose_start
+                yield bytes(buf[loose_start:pos]), None
                 loose_start = -1
             if op == _OP_SCHEMA:
                 self._schema(body)
@@ -441,14 +445,29 @@ class _Scanner:
                 self._channel(body)
             elif op == _OP_CHUNK:
                 region = self._decompress(body, pos)
+                # the Message Index records the writer puts right after the chunk
+                index: dict[int, npt.NDArray[np.uint64]] = {}
+                q = end
+                while q + 9 <= size:
+                    op2, ln2 = _REC_HEAD.unpack_from(buf, q)
+                    if op2 != _OP_MESSAGE_INDEX or q + 9 + ln2 > size or ln2 < 6:
+                        break
+                    (cid,) = _U16.unpack_from(buf, q + 9)
+                    (blen,) = _U32.unpack_from(buf, q + 11)
+                    if blen % 16 or 6 + blen > ln2:
+                        break
+                    pairs = np.frombuffer(buf, dtype="<u8", count=blen // 8, offset=q + 15)
+                    index[cid] = pairs[1::2].copy()
+                    q += 9 + ln2
+                end = q
                 if region is not None:
                     self.rec.chunks += 1
-                    yield region, 0
+                    yield region, (index or None)
             elif op in (_OP_DATA_END, _OP_FOOTER):
                 return
             pos = end
         if loose_start >= 0:
-            yield bytes(buf[loose_start:pos]), loose_start
+            yield bytes(buf[loose_start:pos]), None
 
     def _decompress(self, body: memoryview, pos: int) -> bytes | None:
         try:
@@ -480,6 +499,53 @@ class _Scanner:
         if crc and zlib.crc32(out) != crc:
             self.rec.error("bad_crc", f"{self.path}@{pos}: chunk CRC mismatch")
             return None
+        return out
+
+    def indexed(
+        self, region: bytes, index: dict[int, npt.NDArray[np.uint64]]
+    ) -> dict[int, tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]] | None:
+        """Message data spans per channel of a chunk, found with its Message Index (numpy,
+        no per-message Python); the non-message records between them (schemas, channels)
+        are parsed. None when the index does not account for the chunk exactly (then the
+        caller walks the records instead)."""
+        buf = np.frombuffer(region, dtype=np.uint8)
+        n = len(region)
+        parts = [v.astype(np.int64) for v in index.values()]
+        cids = (
+            np.concatenate([np.full(len(v), c, dtype=np.int64) for c, v in index.items()])
+            if parts
+            else np.zeros(0, dtype=np.int64)
+        )
+        off = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+        order = np.argsort(off, kind="stable")
+        off, cids = off[order], cids[order]
+        if len(off):
+            if int(off[0]) < 0 or int(off[-1]) + 31 > n or bool(np.any(buf[off] != _OP_MESSAGE)):
+                return None
+            ln = _gather_le(buf, off + 1, 8).astype(np.int64)
+            ends = off + 9 + ln
+            if int(ends.max()) > n or bool(np.any(ln < 22)):
+                return None
+            ch = _gather_le(buf, off + 9, 2).astype(np.int64)
+            if not np.array_equal(ch, cids):
+                return None
+            g_start = np.concatenate([[0], ends])
+            g_end = np.concatenate([off, [n]])
+        else:
+            ln = ends = off
+            g_start = np.array([0])
+            g_end = np.array([n])
+        if bool(np.any(g_end < g_start)):
+            return None
+        for a, b in zip(
+            g_start[g_end > g_start].tolist(), g_end[g_end > g_start].tolist(), strict=True
+        ):
+            for _m in self.messages(region[a:b]):
+                return None  # a message the index does not list
+        out: dict[int, tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]] = {}
+        for c in index:
+            m = cids == c
+            out[c] = (off[m] + 31, ends[m])
         return out
 
     def messages(self, region: bytes) -> Iterator[tuple[int, int, int, int, int, int]]:
@@ -530,7 +596,7 @@ def iter_messages(
     for p in _expand(paths):
         sc = _Scanner(p, rec)
         rec.paths.append(str(p))
-        for region, _base in sc.chunks():
+        for region, _index in sc.chunks():
             for cid, seq, lt, pt, a, b in sc.messages(region):
                 ch = sc.channels.get(cid)
                 if ch is None:
@@ -613,6 +679,9 @@ def _decode_generic(payloads: list[bytes], sink: _FixSink, where: str) -> None:
     sink.add_maps(maps, where)
 
 
+_OTHER_DECODED = ("navtest.fix_batch", "navtest.control", "navtest.final")
+
+
 def read_recording(paths: str | Path | Sequence[str | Path]) -> Recording:
     """Read a recording or journal (one file, several rotated files, or a folder of them).
 
@@ -627,7 +696,29 @@ def read_recording(paths: str | Path | Sequence[str | Path]) -> Recording:
         sc = _Scanner(p, rec)
         rec.paths.append(str(p))
         where = str(p)
-        for region, _base in sc.chunks():
+        for region, index in sc.chunks():
+            spans = sc.indexed(region, index) if index else None
+            if spans is not None:
+                for cid, (a_arr, b_arr) in spans.items():
+                    ch = sc.channels.get(cid)
+                    rec.messages += len(a_arr)
+                    if ch is None:
+                        rec.error(
+                            "unknown_channel",
+                            f"{where}: {len(a_arr)} messages on undeclared channel {cid}",
+                        )
+                        continue
+                    rec.topics[ch.topic] += len(a_arr)
+                    sname = ch.schema_name
+                    if sname == "navtest.fix":
+                        fast.add_arrays(region, a_arr, b_arr, where)
+                    elif sname in _OTHER_DECODED or (
+                        sname == "" and ch.encoding == MESSAGE_ENCODING
+                    ):
+                        for a, b in zip(a_arr.tolist(), b_arr.tolist(), strict=True):
+                            lt = _U64.unpack_from(region, a - 16)[0]
+                            _decode_other(region[a:b], lt, rec, sink, where)
+                continue
             fix_spans: list[tuple[int, int]] = []
             for cid, _seq, lt, _pt, a, b in sc.messages(region):
                 rec.messages += 1
@@ -639,12 +730,11 @@ def read_recording(paths: str | Path | Sequence[str | Path]) -> Recording:
                 sname = ch.schema_name
                 if sname == "navtest.fix":
                     fix_spans.append((a, b))
-                elif sname in ("navtest.fix_batch", "navtest.control", "navtest.final") or (
-                    sname == "" and ch.encoding == MESSAGE_ENCODING
-                ):
+                elif sname in _OTHER_DECODED or (sname == "" and ch.encoding == MESSAGE_ENCODING):
                     _decode_other(region[a:b], lt, rec, sink, where)
             if fix_spans:
-                fast.add(region, fix_spans, where)
+                sp = np.array(fix_spans, dtype=np.int64)
+                fast.add_arrays(region, sp[:, 0], sp[:, 1], where)
         fast.flush()
     sink.finish()
     return rec
@@ -717,30 +807,41 @@ class _FastFixDecoder:
     def __init__(self, sink: _FixSink) -> None:
         self.sink = sink
         self.regions: list[bytes] = []
-        self.spans: list[tuple[int, int]] = []
+        self.starts: list[npt.NDArray[np.int64]] = []
+        self.ends: list[npt.NDArray[np.int64]] = []
         self.size = 0
         self.where = ""
 
-    def add(self, region: bytes, spans: list[tuple[int, int]], where: str) -> None:
+    def add_arrays(
+        self,
+        region: bytes,
+        start: npt.NDArray[np.int64],
+        end: npt.NDArray[np.int64],
+        where: str,
+    ) -> None:
+        """Queue the fix payloads at region[start[i]:end[i]]."""
         base = self.size
         self.regions.append(region)
-        self.spans.extend((a + base, b + base) for a, b in spans)
+        self.starts.append(start + base)
+        self.ends.append(end + base)
         self.size += len(region)
         self.where = where
         if self.size >= self.BATCH_BYTES:
             self.flush()
 
     def flush(self) -> None:
-        if not self.spans:
+        if not self.starts:
             self.regions.clear()
             self.size = 0
             return
         buf = np.frombuffer(b"".join(self.regions), dtype=np.uint8)
-        sp = np.array(self.spans, dtype=np.int64)
+        start = np.concatenate(self.starts)
+        end = np.concatenate(self.ends)
         self.regions.clear()
-        self.spans.clear()
+        self.starts.clear()
+        self.ends.clear()
         self.size = 0
-        _decode_fast(buf, sp[:, 0], sp[:, 1], self.sink, self.where)
+        _decode_fast(buf, start, end, self.sink, self.where)
 
 
 def _fixstr(name: str) -> bytes:
@@ -769,6 +870,18 @@ def _canonical_fields() -> list[tuple[str, str]]:
     return out
 
 
+def _gather_le(
+    buf: npt.NDArray[np.uint8], pos: npt.NDArray[np.int64], width: int
+) -> npt.NDArray[np.uint64]:
+    """Little-endian unsigned integers of `width` bytes at byte positions `pos`."""
+    idx = pos[:, None] + np.arange(width, dtype=np.int64)[None, :]
+    b = buf[idx].astype(np.uint64)
+    out = np.zeros(len(pos), dtype=np.uint64)
+    for k in range(width - 1, -1, -1):
+        out = (out << np.uint64(8)) | b[:, k]
+    return out
+
+
 def _gather_be(
     buf: npt.NDArray[np.uint8], pos: npt.NDArray[np.int64], width: int
 ) -> npt.NDArray[np.uint64]:
@@ -781,6 +894,129 @@ def _gather_be(
     return out
 
 
+def _windows(buf: npt.NDArray[np.uint8], dtype: str, width: int) -> npt.NDArray[Any]:
+    """A view whose element i is the `width` bytes at byte i read as `dtype` (big endian
+    for numbers): one fancy index then gathers unaligned values at any positions."""
+    n = max(len(buf) - width + 1, 0)
+    return np.ndarray(shape=(n,), dtype=np.dtype(dtype), buffer=buf, offset=0, strides=(1,))
+
+
+@dataclass(frozen=True)
+class _Field:
+    name: str
+    pos: int  # offset of the value's type byte in the payload
+    code: int  # the type byte (for fixint/fixstr: its class marker, see kind)
+    kind: str  # "fixint" | "uint" | "int" | "float" | "nil" | "str"
+    width: int  # value bytes after the type byte (str: content length)
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Where each field of one msgpack fix payload sits, and which bytes are structure."""
+
+    length: int
+    fields: dict[str, _Field]
+    struct: npt.NDArray[np.int64]
+
+
+_REQUIRED = ("rover", "seq", "t_gnss_ns", "t_pub_ns", "lat_deg", "lon_deg")
+
+
+def _layout(p: bytes) -> _Layout | None:
+    """The layout of a fix payload whose every key is a Fix field (or type/v) and every
+    value a plain scalar, or None (such payloads go the general path)."""
+    spec = {name: (tp, optional) for name, tp, optional, _c, _d in schema.Fix._SPEC}
+    try:
+        t = p[0]
+        if 0x80 <= t <= 0x8F:
+            count, pos = t & 0x0F, 1
+        elif t == 0xDE:
+            count, pos = int.from_bytes(p[1:3], "big"), 3
+        else:
+            return None
+        struct = list(range(pos))
+        fields: dict[str, _Field] = {}
+        for _ in range(count):
+            k = p[pos]
+            if not 0xA0 <= k <= 0xBF:
+                return None
+
+            kl = k & 0x1F
+            name = p[pos + 1 : pos + 1 + kl].decode()
+            struct.extend(range(pos, pos + 1 + kl))
+            pos += 1 + kl
+            t = p[pos]
+            if name in ("type", "v"):
+                if name == "type" and p[pos : pos + 4] == b"\xa3fix":
+                    struct.extend(range(pos, pos + 4))
+                    pos += 4
+                elif name == "v" and t == schema.Fix.VERSION:
+                    struct.append(pos)
+                    pos += 1
+                else:
+                    return None
+                continue
+            if name not in spec or name in fields:
+                return None
+            struct.append(pos)
+            if t <= 0x7F:
+                f = _Field(name, pos, t, "fixint", 0)
+                struct.pop()  # a fixint's type byte is its value
+            elif 0xA0 <= t <= 0xBF:
+                f = _Field(name, pos, t, "str", t & 0x1F)
+            elif t == 0xC0:
+                f = _Field(name, pos, t, "nil", 0)
+            elif t in (0xCC, 0xCD, 0xCE, 0xCF):
+                f = _Field(name, pos, t, "uint", 1 << (t - 0xCC))
+            elif t in (0xD0, 0xD1, 0xD2, 0xD3):
+                f = _Field(name, pos, t, "int", 1 << (t - 0xD0))
+            elif t in (0xCA, 0xCB):
+                f = _Field(name, pos, t, "float", 4 if t == 0xCA else 8)
+            else:
+                return None
+            tp, optional = spec[name]
+            if f.kind == "nil" and not optional:
+                return None
+            if f.kind == "str" and tp is not str:
+                return None
+            if f.kind != "str" and tp is str and f.kind != "nil":
+                return None
+            if f.kind == "float" and tp is not float:
+                return None
+            if tp not in (int, float, str):
+                return None
+            fields[name] = f
+            pos += 1 + f.width
+        if pos != len(p) or any(r not in fields for r in _REQUIRED):
+            return None
+    except (IndexError, UnicodeDecodeError):
+        return None
+    return _Layout(len(p), fields, np.array(struct, dtype=np.int64))
+
+
+def _column(m: npt.NDArray[np.uint8], f: _Field) -> tuple[npt.NDArray[Any], npt.NDArray[np.bool_]]:
+    """A field's values from the payload matrix (rows = payloads of one layout), and a mask
+    of rows whose value is acceptable."""
+    rows = m.shape[0]
+    good = np.ones(rows, dtype=bool)
+    if f.kind == "fixint":
+        v = m[:, f.pos].astype(np.int64)
+        good &= v <= 0x7F
+        return v, good
+    if f.kind == "nil":
+        return np.full(rows, -1, dtype=np.int64), good
+    a, b = f.pos + 1, f.pos + 1 + f.width
+    raw = np.ascontiguousarray(m[:, a:b])
+    if f.kind == "uint":
+        u = raw.view(f">u{f.width}").ravel()
+        if f.width == 8:
+            good &= u <= np.uint64(2**63 - 1)
+        return u.astype(np.int64), good
+    if f.kind == "int":
+        return raw.view(f">i{f.width}").ravel().astype(np.int64), good
+    return raw.view(f">f{f.width}").ravel().astype(np.float64), good
+
+
 def _decode_fast(
     buf: npt.NDArray[np.uint8],
     start: npt.NDArray[np.int64],
@@ -788,146 +1024,115 @@ def _decode_fast(
     sink: _FixSink,
     where: str,
 ) -> None:
+    """Decode fix payloads by layout: payloads with the same byte structure as a template
+    (same keys in the same order, same value types; checked byte for byte on every key and
+    type byte) are decoded together from a payload matrix with fixed column offsets. What
+    matches no template goes the general path (msgpack + schema validation)."""
     n = len(start)
-    fields_ = _canonical_fields()
-    ok = np.ones(n, dtype=bool)
-    nbuf = len(buf)
-    # map header: map16 (0xde) with the field count, or a fixmap when <= 15 entries
-    count = len(fields_)
-    if count <= 15:
-        ok &= buf[start] == (0x80 | count)
-        cur = start + 1
-    else:
-        head = np.array([0xDE, count >> 8, count & 0xFF], dtype=np.uint8)
-        safe = np.minimum(start[:, None] + np.arange(3), nbuf - 1)
-        ok &= np.all(buf[safe] == head[None, :], axis=1)
-        cur = start + 3
-    vals: dict[str, np.ndarray[Any, Any]] = {}
-    rover_span: tuple[np.ndarray[Any, Any], np.ndarray[Any, Any]] | None = None
-    for name, kind in fields_:
-        key = np.frombuffer(_fixstr(name), dtype=np.uint8)
-        kl = len(key)
-        idx = np.minimum(cur[:, None] + np.arange(kl), nbuf - 1)
-        ok &= np.all(buf[idx] == key[None, :], axis=1)
-        cur = cur + kl
-        t = buf[np.minimum(cur, nbuf - 1)].astype(np.int64)
-        if kind == "const":
-            if name == "type":
-                const = np.frombuffer(b"\xa3fix", dtype=np.uint8)
-            else:
-                const = np.array([schema.Fix.VERSION], dtype=np.uint8)
-            idx = np.minimum(cur[:, None] + np.arange(len(const)), nbuf - 1)
-            ok &= np.all(buf[idx] == const[None, :], axis=1)
-            cur = cur + len(const)
+    pad = np.zeros(len(buf) + 8, dtype=np.uint8)
+    pad[: len(buf)] = buf
+    lengths = end - start
+    remaining = np.arange(n)
+    general: list[npt.NDArray[np.int64]] = []
+    tried = 0
+    while remaining.size:
+        if tried >= 32:  # many layouts at once: not worth it, the rest decoded one by one
+            general.append(remaining)
+            break
+        tried += 1
+        i0 = int(remaining[0])
+        tmpl = bytes(buf[start[i0] : end[i0]])
+        lay = _layout(tmpl)
+        same_len = remaining[lengths[remaining] == len(tmpl)]
+        if lay is None:
+            general.append(np.array([i0]))
+            remaining = remaining[1:]
             continue
-        if kind in ("str", "opt_str"):
-            is_fix = (t >= 0xA0) & (t <= 0xBF)
-            is_nil = t == 0xC0
-            allowed = is_fix | (is_nil if kind == "opt_str" else False)
-            ok &= allowed
-            ln = np.where(is_fix, t & 0x1F, 0)
-            if name == "rover":
-                rover_span = (cur + 1, ln)
-            cur = cur + 1 + ln
-            continue
-        if kind in ("int", "opt_int", "float", "opt_float"):
-            v = np.zeros(n, dtype=np.float64)
-            iv = np.zeros(n, dtype=np.int64)
-            is_nil = t == 0xC0
-            pfix = t <= 0x7F
-            nfix = t >= 0xE0
-            width = np.zeros(n, dtype=np.int64)
-            iv = np.where(pfix, t, iv)
-            iv = np.where(nfix, t - 256, iv)
-            valid = pfix | nfix
-            for code, w in ((0xCC, 1), (0xCD, 2), (0xCE, 4), (0xCF, 8)):
-                m = t == code
-                if m.any():
-                    u = _gather_be(buf, np.minimum(cur[m] + 1, nbuf - w), w)
-                    if w == 8:
-                        big = u > np.uint64(2**63 - 1)
-                        ok[np.flatnonzero(m)[big]] = False
-                    iv[m] = u.astype(np.int64)
-                    width[m] = w
-                    valid |= m
-            for code, w in ((0xD0, 1), (0xD1, 2), (0xD2, 4), (0xD3, 8)):
-                m = t == code
-                if m.any():
-                    u = _gather_be(buf, np.minimum(cur[m] + 1, nbuf - w), w)
-                    s = u.astype(np.int64)
-                    if w < 8:
-                        s = np.where(s >= (1 << (8 * w - 1)), s - (1 << (8 * w)), s)
-                    iv[m] = s
-                    width[m] = w
-                    valid |= m
-            is_float = (t == 0xCB) | (t == 0xCA)
-            if kind in ("int", "opt_int"):
-                allowed = valid | (is_nil if kind == "opt_int" else False)
-                ok &= allowed
-                v_int = iv
-                vals[name] = np.where(is_nil, -1, v_int)
-                vals[name + "/nil"] = is_nil
-            else:
-                m = t == 0xCB
-                if m.any():
-                    u = _gather_be(buf, np.minimum(cur[m] + 1, nbuf - 8), 8)
-                    v[m] = u.view(np.float64)
-                    width[m] = 8
-                m32 = t == 0xCA
-                if m32.any():
-                    u = _gather_be(buf, np.minimum(cur[m32] + 1, nbuf - 4), 4)
-                    v[m32] = u.astype(np.uint32).view(np.float32).astype(np.float64)
-                    width[m32] = 4
-                v = np.where(valid & ~is_float, iv.astype(np.float64), v)
-                allowed = is_float | valid | (is_nil if kind == "opt_float" else False)
-                ok &= allowed
-                # msgpack nil and non-finite numbers: nil -> NaN (missing); non-finite values
-                # are schema errors, which the general path reports with their field name
-                ok &= is_nil | np.isfinite(v)
-                vals[name] = np.where(is_nil, np.nan, v)
-            cur = cur + 1 + width
-            continue
-        ok[:] = False  # a field type the fast path does not know: everything general
-        break
-    ok &= cur == end
-    # value checks of schema.Fix (ranges); failures go the general path for their message
-    if ok.any():
-        ok &= vals["seq"] >= 0
-        ok &= vals["t_gnss_ns"] >= 0
-        ok &= vals["t_pub_ns"] >= 0
-        ok &= (vals["lat_deg"] >= -90.0) & (vals["lat_deg"] <= 90.0)
-        ok &= (vals["lon_deg"] >= -180.0) & (vals["lon_deg"] <= 360.0)
-        ok &= ~vals["quality/nil"] & (vals["quality"] >= 0) & (vals["quality"] <= 9)
-        for req in ("seq", "t_gnss_ns", "t_pub_ns"):
-            ok &= ~vals[req + "/nil"]
-        for req in ("lat_deg", "lon_deg", "h_m"):
-            ok &= ~np.isnan(vals[req])
-    bad = np.flatnonzero(~ok)
-    if len(bad):
-        raw = buf.tobytes() if len(bad) > 64 else None
+        L = lay.length
+        mat = _windows(pad, f"V{L}", L)[start[same_len]].view(np.uint8).reshape(-1, L)
+        tb = np.frombuffer(tmpl, dtype=np.uint8)
+        match = np.all(mat[:, lay.struct] == tb[lay.struct][None, :], axis=1)
+        sel = same_len[match]
+        mat = mat[match]
+        done = np.zeros(n, dtype=bool)
+        done[sel] = True
+        remaining = remaining[~done[remaining]]
+        _decode_matrix(mat, sel, lay, sink, general)
+    if general:
+        idx = np.concatenate(general)
+        raw_all = buf.tobytes() if len(idx) > 64 else None
         payloads = [
-            (raw[start[i] : end[i]] if raw is not None else buf[start[i] : end[i]].tobytes())
-            for i in bad
+            (
+                raw_all[start[i] : end[i]]
+                if raw_all is not None
+                else buf[start[i] : end[i]].tobytes()
+            )
+            for i in idx.tolist()
         ]
         _decode_generic(payloads, sink, where)
-    good = np.flatnonzero(ok)
-    if not len(good) or rover_span is None:
+
+
+def _decode_matrix(
+    mat: npt.NDArray[np.uint8],
+    rows: npt.NDArray[np.int64],
+    lay: _Layout,
+    sink: _FixSink,
+    general: list[npt.NDArray[np.int64]],
+) -> None:
+    m = len(rows)
+    ok = np.ones(m, dtype=bool)
+    vals: dict[str, npt.NDArray[Any]] = {}
+    for name, f in lay.fields.items():
+        if f.kind == "str":
+            continue
+        v, good = _column(mat, f)
+        ok &= good
+        vals[name] = v
+    int_fields = {"seq", "t_gnss_ns", "t_pub_ns", "quality", "sats"}
+    out: dict[str, npt.NDArray[Any]] = {}
+    for fname, col in _FIX_TO_COL.items():
+        dt, fill = COLUMNS[col]
+        fld = lay.fields.get(fname)
+        if fld is None:
+            # an absent field: its schema default (h_m 0.0, quality 0) or missing
+            default = {"h_m": 0.0, "quality": 0}.get(fname, fill)
+            out[col] = np.full(m, default, dtype=dt)
+            continue
+        v = vals[fname]
+        if fld.kind == "nil":
+            out[col] = np.full(m, fill, dtype=dt)
+            continue
+        if fname in int_fields:
+            if fld.kind == "float":
+                ok[:] = False  # a float in an integer field: the general path says so
+            out[col] = v.astype(dt)
+        else:
+            fv = v.astype(np.float64)
+            ok &= np.isfinite(fv)  # non-finite numbers are schema errors
+            out[col] = fv
+    tp = vals["t_pub_ns"]
+    if lay.fields["t_pub_ns"].kind == "float":
+        ok[:] = False
+    ok &= (out["seq"] >= 0) & (out["t_ns"] >= 0) & (tp >= 0)
+    ok &= (out["lat_deg"] >= -90.0) & (out["lat_deg"] <= 90.0)
+    ok &= (out["lon_deg"] >= -180.0) & (out["lon_deg"] <= 360.0)
+    ok &= (out["quality"] >= 0) & (out["quality"] <= 9)
+    rf = lay.fields["rover"]
+    if rf.width == 0:
+        ok[:] = False
+    if not ok.all():
+        general.append(rows[~ok])
+    if not ok.any():
         return
-    # group by rover id (a rover's id bytes are identical across its fixes)
-    r_off, r_len = rover_span
-    r_off = r_off[good]
-    r_len = r_len[good]
-    maxlen = int(r_len.max()) if len(r_len) else 0
-    idx = np.minimum(r_off[:, None] + np.arange(max(maxlen, 1)), nbuf - 1)
-    ids = np.where(np.arange(max(maxlen, 1))[None, :] < r_len[:, None], buf[idx], 0)
-    ids_v = np.ascontiguousarray(ids).view(np.dtype((np.void, ids.shape[1])))[:, 0]
-    uniq, inv = np.unique(ids_v, return_inverse=True)
-    for k, u in enumerate(uniq):
-        sel = good[inv == k]
-        rover = bytes(u).rstrip(b"\x00").decode("utf-8", "replace")
-        cols: dict[str, np.ndarray[Any, Any]] = {}
-        for fname, col in _FIX_TO_COL.items():
-            dt, _fill = COLUMNS[col]
-            cols[col] = vals[fname][sel].astype(dt)
-        cols["t_pub_ns"] = vals["t_pub_ns"][sel].astype(np.int64)
-        sink.add_block(rover, cols)
+    ids = (
+        np.ascontiguousarray(mat[ok, rf.pos + 1 : rf.pos + 1 + rf.width])
+        .view(f"S{rf.width}")
+        .ravel()
+    )
+    uniq, inv = np.unique(ids, return_inverse=True)
+    okr = np.flatnonzero(ok)
+    for k, u in enumerate(uniq.tolist()):
+        sel = okr[inv == k]
+        cols = {c: a[sel] for c, a in out.items()}
+        cols["t_pub_ns"] = tp[sel].astype(np.int64)
+        sink.add_block(bytes(u).decode("utf-8", "replace"), cols)

@@ -196,6 +196,7 @@ class RtcmFramer:
                 if n - pos < total + 1 and not final:
                     break
                 whole = n - pos == total or buf[pos + total] == PREAMBLE
+                self._end_garbage_run()
                 got = int.from_bytes(frame[-3:], "big")
                 want = crc24q(frame[:-3])
                 mt = message_type(frame[HEADER_LEN : HEADER_LEN + length])

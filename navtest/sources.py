@@ -553,7 +553,9 @@ class ChunkedDecoder:
                 if len(buf) < 2:
                     break
                 if buf[:2] != b"\r\n":
-                    raise SourceError(f"NTRIP v2 chunk not followed by CRLF (got {bytes(buf[:2])!r})")
+                    raise SourceError(
+                        f"NTRIP v2 chunk not followed by CRLF (got {bytes(buf[:2])!r})"
+                    )
                 del buf[:2]
                 self._need_crlf = False
                 continue
@@ -714,7 +716,9 @@ class NtripSource(ByteSource):
                 return buf[:10], buf[12:]
             left = deadline - time.monotonic()
             if left <= 0:
-                raise NtripError("ntrip_timeout", f"no answer from caster within {self.timeout_s} s")
+                raise NtripError(
+                    "ntrip_timeout", f"no answer from caster within {self.timeout_s} s"
+                )
             s.settimeout(left)
             try:
                 more = s.recv(4096)

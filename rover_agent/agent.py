@@ -17,7 +17,7 @@ import logging
 import math
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from typing import Any
 
 from navtest import keys, schema
@@ -33,7 +33,12 @@ STALE_AFTER_S = 5.0
 
 
 def fix_from_record(
-    rec: dict[str, Any], rover: str, seq: int, t_pub_ns: int, base: str | None, agent_age_s: float | None
+    rec: dict[str, Any],
+    rover: str,
+    seq: int,
+    t_pub_ns: int,
+    base: str | None,
+    agent_age_s: float | None,
 ) -> schema.Fix:
     """The wire fix of one decoded epoch (StreamDecoder record with FixArray column names).
     Raises SchemaError("no_position"/"no_time") when the epoch has no usable position/time.
@@ -120,7 +125,7 @@ class RoverAgent:
         self._sub: Any = None
         self._last_reject_log: dict[str, float] = {}
         #: latency samples (s) base publish -> receipt, for the benchmark
-        self.corr_latency_s: list[float] = []
+        self.corr_latency_s: deque[float] = deque(maxlen=100_000)
         self.keep_latency = False
 
     # ------------------------------------------------------------------ corrections in
@@ -178,7 +183,9 @@ class RoverAgent:
         """Publish one decoded epoch (and journal it); None when it was rejected."""
         t_pub = time.time_ns()
         try:
-            fix = fix_from_record(rec, self.rover_id, self.seq, t_pub, self.active_base, self.corr_age_s())
+            fix = fix_from_record(
+                rec, self.rover_id, self.seq, t_pub, self.active_base, self.corr_age_s()
+            )
         except (SchemaError, ValueError, TypeError) as e:
             self._reject(getattr(e, "reason", "bad_fix"), self.source.name, str(e))
             return None

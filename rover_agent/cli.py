@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
+import sys
 import threading
 from pathlib import Path
 from typing import Any
@@ -43,7 +44,9 @@ def register(sub: Any) -> None:
         help="--file: replay speed factor (default 1 = recorded pace; 0 = as fast as possible)",
     )
     p.add_argument("--exit-at-eof", action="store_true", help="--file: exit at the end")
-    p.add_argument("--base", default=None, help="take corrections only from this base id (default: any)")
+    p.add_argument(
+        "--base", default=None, help="take corrections only from this base id (default: any)"
+    )
     p.add_argument(
         "--journal",
         default=None,
@@ -59,11 +62,27 @@ def register(sub: Any) -> None:
         help="one journal file per process run (default) or per UTC hour",
     )
     g = p.add_argument_group("simulator (--sim)")
-    g.add_argument("--sim-rate", type=float, default=None, help="fix rate in Hz (default: trial sim.rate_hz)")
-    g.add_argument("--sim-seed", type=int, default=None, help="random seed (default: from the rover id)")
-    g.add_argument("--sim-float-after", type=float, default=5.0, help="corrections older than this (s) -> RTK float")
-    g.add_argument("--sim-single-after", type=float, default=30.0, help="older than this (s) -> single")
-    g.add_argument("--sim-ttf", type=float, default=8.0, help="median time to re-fix (s) after corrections return")
+    g.add_argument(
+        "--sim-rate", type=float, default=None, help="fix rate in Hz (default: trial sim.rate_hz)"
+    )
+    g.add_argument(
+        "--sim-seed", type=int, default=None, help="random seed (default: from the rover id)"
+    )
+    g.add_argument(
+        "--sim-float-after",
+        type=float,
+        default=5.0,
+        help="corrections older than this (s) -> RTK float",
+    )
+    g.add_argument(
+        "--sim-single-after", type=float, default=30.0, help="older than this (s) -> single"
+    )
+    g.add_argument(
+        "--sim-ttf",
+        type=float,
+        default=8.0,
+        help="median time to re-fix (s) after corrections return",
+    )
     p.add_argument(
         "--epoch-gap",
         type=float,
@@ -72,7 +91,16 @@ def register(sub: Any) -> None:
         help="end an epoch when the receiver has been quiet S seconds after a line (lower "
         "latency; default 0: an epoch ends when the next starts)",
     )
-    p.add_argument("--status-period", type=float, default=1.0, help="seconds between status messages")
+    p.add_argument(
+        "--latency-log",
+        metavar="FILE",
+        default=None,
+        help="diagnostics: at exit write the correction latencies (base publish -> receipt, "
+        "ms) as JSON to FILE (used by bench/bench_corrections.py)",
+    )
+    p.add_argument(
+        "--status-period", type=float, default=1.0, help="seconds between status messages"
+    )
     zconf.add_zenoh_args(p)
     p.set_defaults(func=cmd_rover)
 
@@ -177,6 +205,9 @@ def cmd_rover(ns: argparse.Namespace) -> int:
     from navtest.trial import ID_RE
     from rover_agent.agent import RoverAgent
 
+    # A waiting thread gets the GIL after at most the switch interval (default 5 ms): the
+    # corrections callback must not wait that long behind the fix loop.
+    sys.setswitchinterval(0.0005)
     trial, trial_name = resolve_trial(ns.trial)
     if not ID_RE.match(ns.id):
         raise ConfigError(f"--id {ns.id!r}: expected letters, digits, '_', '-', '.'")
@@ -208,6 +239,7 @@ def cmd_rover(ns: argparse.Namespace) -> int:
         status_period_s=max(0.1, ns.status_period),
         epoch_gap_s=max(0.0, ns.epoch_gap),
     )
+    agent.keep_latency = ns.latency_log is not None
     log.info(
         "rover %s of trial %s: %s -> %s (corrections from %s; journal %s)",
         ns.id,
@@ -228,4 +260,10 @@ def cmd_rover(ns: argparse.Namespace) -> int:
             agent.status().rejects or "none",
         )
         session.close()
+        if ns.latency_log:
+            import json
+
+            Path(ns.latency_log).write_text(
+                json.dumps([round(x * 1e3, 4) for x in agent.corr_latency_s])
+            )
     return 0

@@ -7,6 +7,9 @@ Written here on purpose (rover_agent must not import the evaluator); pure numpy,
 
 from __future__ import annotations
 
+import bisect
+import functools
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -51,16 +54,21 @@ class Polyline:
         seg = np.hypot(*np.diff(pts, axis=0).T)
         return Polyline(pts, np.concatenate([[0.0], np.cumsum(seg)]), closed)
 
+    @functools.cached_property
+    def _lists(self) -> tuple[list[float], list[float], list[float]]:
+        # plain floats: scalar lookups on numpy arrays cost ~10x more in the control loop
+        return self.s_m.tolist(), self.xy_m[:, 0].tolist(), self.xy_m[:, 1].tolist()
+
     def at(self, s: float) -> tuple[float, float]:
         """Point at arc length s (wrapped on closed paths, clamped on open ones)."""
-        L = self.length_m
+        sl, xl, yl = self._lists
+        L = sl[-1]
         s = s % L if self.closed else min(max(s, 0.0), L)
-        i = int(np.searchsorted(self.s_m, s, side="right")) - 1
-        i = min(max(i, 0), len(self.s_m) - 2)
-        ds = self.s_m[i + 1] - self.s_m[i]
-        f = 0.0 if ds <= 0 else (s - self.s_m[i]) / ds
-        p = self.xy_m[i] + f * (self.xy_m[i + 1] - self.xy_m[i])
-        return float(p[0]), float(p[1])
+        i = bisect.bisect_right(sl, s) - 1
+        i = min(max(i, 0), len(sl) - 2)
+        ds = sl[i + 1] - sl[i]
+        f = 0.0 if ds <= 0 else (s - sl[i]) / ds
+        return xl[i] + f * (xl[i + 1] - xl[i]), yl[i] + f * (yl[i + 1] - yl[i])
 
     def tangent(self, s: float) -> tuple[float, float]:
         """Unit tangent (east, north) at arc length s."""
@@ -99,13 +107,16 @@ def densify(spec: PathSpec, step_m: float = 0.1) -> Polyline:
         sign = 1.0 if spec.direction == "ccw" else -1.0
         a = a0 + sign * np.linspace(0.0, 2 * math.pi, n + 1)
         pts = np.column_stack(
-            [spec.center_m[0] + spec.radius_m * np.cos(a), spec.center_m[1] + spec.radius_m * np.sin(a)]
+            [
+                spec.center_m[0] + spec.radius_m * np.cos(a),
+                spec.center_m[1] + spec.radius_m * np.sin(a),
+            ]
         )
         return Polyline.of(pts, closed=True)
     if isinstance(spec, LinePath):
         return Polyline.of(_dense_segments(np.array([spec.from_m, spec.to_m]), step_m), False)
     if isinstance(spec, PolygonPath):
-        v = np.array(spec.vertices_m + (spec.vertices_m[0],), dtype=np.float64)
+        v = np.array((*spec.vertices_m, spec.vertices_m[0]), dtype=np.float64)
         return Polyline.of(_dense_segments(v, step_m), closed=True)
     if isinstance(spec, PolylinePath):
         verts = spec.vertices_m + ((spec.vertices_m[0],) if spec.closed else ())
@@ -127,7 +138,7 @@ def densify(spec: PathSpec, step_m: float = 0.1) -> Polyline:
 
 def _dense_segments(v: F64, step_m: float) -> F64:
     out = [v[:1]]
-    for a, b in zip(v[:-1], v[1:], strict=True):
+    for a, b in itertools.pairwise(v):
         n = max(1, math.ceil(float(np.hypot(*(b - a))) / step_m))
         t = np.linspace(0.0, 1.0, n + 1)[1:, None]
         out.append(a + t * (b - a))
@@ -182,7 +193,10 @@ def mission(
         home = (tx + 8.0 * math.cos(ang), ty + 8.0 * math.sin(ang))
         first = first or home
         approach = Polyline.of(_dense_segments(np.array([home, (tx, ty)]), 0.1), False)
-        nxt = (tx + 8.0 * math.cos(ang - math.radians(72)), ty + 8.0 * math.sin(ang - math.radians(72)))
+        nxt = (
+            tx + 8.0 * math.cos(ang - math.radians(72)),
+            ty + 8.0 * math.sin(ang - math.radians(72)),
+        )
         leave = Polyline.of(_dense_segments(np.array([(tx, ty), nxt]), 0.1), False)
         legs += [Leg(approach), Leg(None, dwell_s), Leg(leave), Leg(None, 2.0)]
     assert first is not None

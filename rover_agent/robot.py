@@ -63,7 +63,9 @@ def speed_profile(pl: Polyline, p: RobotParams, end_speed_mps: float = 0.0) -> F
         ab = np.hypot(*(b - a).T)
         bc = np.hypot(*(c - b).T)
         ac = np.hypot(*(c - a).T)
-        cross = np.abs((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+        cross = np.abs(
+            (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+        )
         den = ab * bc * ac
         kappa = np.where(den > 1e-12, 2.0 * cross / np.where(den > 1e-12, den, 1.0), 0.0)
     vmax = np.minimum(p.cruise_mps, np.sqrt(p.lat_accel_mps2 / np.maximum(kappa, 1e-9)))
@@ -180,7 +182,9 @@ class Robot:
             yaw_cmd = max(-p.max_yaw_rate_rps, min(p.max_yaw_rate_rps, max(st.v_mps, 0.2) * kappa))
             if st.v_mps < 0.05 and abs(math.atan2(yr, xr)) > 0.5:
                 v_target = 0.0  # turn on the spot toward the path before moving off
-                yaw_cmd = max(-p.max_yaw_rate_rps, min(p.max_yaw_rate_rps, 2.0 * math.atan2(yr, xr)))
+                yaw_cmd = max(
+                    -p.max_yaw_rate_rps, min(p.max_yaw_rate_rps, 2.0 * math.atan2(yr, xr))
+                )
         dv = v_target - st.v_mps
         st.v_mps += max(-p.decel_mps2 * dt_s, min(p.accel_mps2 * dt_s, dv))
         st.v_mps = max(0.0, st.v_mps)
@@ -196,7 +200,7 @@ class Robot:
         st.y_m += st.v_mps * math.sin(st.yaw_rad) * dt_s
         st.odometer_m += st.v_mps * dt_s
 
-    def advance(self, dt_s: float, max_step_s: float = 0.02) -> None:
+    def advance(self, dt_s: float, max_step_s: float = 0.05) -> None:
         """Advance by dt_s in steps of at most max_step_s."""
         n = max(1, math.ceil(dt_s / max_step_s - 1e-9))
         for _ in range(n):

@@ -71,7 +71,9 @@ class RxModel:
         a = math.exp(-dt / tau)
         return a * bias + sigma * math.sqrt(1.0 - a * a) * self.rng.normal(0.0, 1.0, 3)
 
-    def step(self, t_s: float, corr_age_s: float | None, base_known: bool, baseline_m: float) -> tuple[int, np.ndarray, float, float]:
+    def step(
+        self, t_s: float, corr_age_s: float | None, base_known: bool, baseline_m: float
+    ) -> tuple[int, np.ndarray, float, float]:
         """Advance to time t_s; returns (GGA quality, ENU error (3,) m, sigma_h m, sigma_v m)."""
         p = self.p
         dt = 0.0 if self._last_t is None else max(0.0, t_s - self._last_t)
@@ -103,7 +105,9 @@ class RxModel:
 
 
 def _is_obs(mt: int) -> bool:
-    return 1001 <= mt <= 1004 or 1009 <= mt <= 1012 or (1071 <= mt <= 1137 and mt % 10 in range(1, 8))
+    return (
+        1001 <= mt <= 1004 or 1009 <= mt <= 1012 or (1071 <= mt <= 1137 and mt % 10 in range(1, 8))
+    )
 
 
 class SimReceiver(ByteSource):
@@ -163,7 +167,9 @@ class SimReceiver(ByteSource):
             return
         from pyproj import Transformer
 
-        lon, lat, h = Transformer.from_crs("EPSG:4978", "EPSG:4979", always_xy=True).transform(x, y, z)
+        lon, lat, h = Transformer.from_crs("EPSG:4978", "EPSG:4979", always_xy=True).transform(
+            x, y, z
+        )
         e, n, u = self.frame.to_enu([lat], [lon], [h])
         self.base_enu_m = (float(e[0]), float(n[0]), float(u[0]))
         self.station_id = sid
@@ -185,7 +191,10 @@ class SimReceiver(ByteSource):
 
     def epoch(self, t_utc_s: float) -> bytes:
         """Step the robot to t and return the NMEA of that epoch (GGA, RMC, GST)."""
-        self.robot.advance(max(0.0, t_utc_s - self._t_truth))
+        if self._t_truth <= 0.0:
+            self._t_truth = t_utc_s  # first epoch: the robot starts now
+        # a long stall (suspended process) is not driven through in one go
+        self.robot.advance(min(5.0, max(0.0, t_utc_s - self._t_truth)))
         self._t_truth = t_utc_s
         st = self.robot.state
         age = self.corr_age_s(t_utc_s)

@@ -284,6 +284,7 @@ def test_queries_reach_the_evaluator_only_from_allowed_clients(pki: Path, tmp_pa
             assert router.wait_for_log(
                 "CertCommonName(recorder)", "unauthorized to Query (ingress)"
             ), router.log()
+            assert router.wait_for_log("Using cached result:", "unauthorized to Query (ingress)")
             q.undeclare()
         finally:
             for s in (recorder, viewer, ev):

@@ -7,6 +7,7 @@ Also the process/Zenoh helpers the rover tests import (`Procs`, `open_zenoh`, `C
 from __future__ import annotations
 
 import io
+import itertools
 import json
 import os
 import signal
@@ -217,9 +218,10 @@ def test_sim_base_corrections_and_status(procs: Procs) -> None:
         assert len(parsed) == sum(len(m.frames) for m in rt)
         # 1 Hz epochs
         ts = [t for k, _pl, t in col.items if "rtcm" in k]
-        assert all(0.8e9 < b - a < 1.2e9 for a, b in zip(ts[1:], ts[2:], strict=False))
+        assert all(0.8e9 < b - a < 1.2e9 for a, b in itertools.pairwise(ts[1:]))
         st = schema.decode([pl for k, pl, _t in col.items if "status" in k][-1], schema.BaseStatus)
-        assert st.state == "sim" and st.antenna_lat_deg is not None
+        assert st.state == "sim"
+        assert st.antenna_lat_deg is not None and st.antenna_lon_deg is not None
         assert abs(st.antenna_lat_deg - 41.76) < 1e-7 and abs(st.antenna_lon_deg - 123.42) < 1e-7
         assert 0.5 < st.msg_rates_hz["1074"] <= 1.5 and st.bytes_per_s > 400
         assert procs.stop(p) == 0
@@ -256,7 +258,9 @@ def test_tcp_source_garbage_and_reconnect(procs: Procs) -> None:
         c2, _ = srv.accept()  # the base reconnects
         c2.sendall(good)
         col.wait(
-            lambda cl: sum(len(d.get("frames", [])) for d in cl.decoded("/rtcm")) >= 3, 5, "3 frames"
+            lambda cl: sum(len(d.get("frames", [])) for d in cl.decoded("/rtcm")) >= 3,
+            5,
+            "3 frames",
         )
         col.wait(
             lambda cl: any(d.get("errors", {}).get("disconnected") for d in cl.decoded("/status")),

@@ -103,7 +103,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Mapper, Ro
         for p in procs.values():
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
-        for name, p in procs.items():
+        for p in procs.values():
             try:
                 p.wait(15)
             except subprocess.TimeoutExpired:
@@ -138,8 +138,9 @@ def test_service_runs_and_its_healthcheck_passes(
     m, router = stack
     rc, out = _health(m, service, timeout_s=45)
     log = (m.tmp / f"{service}.log").read_text()[-3000:]
-    assert rc == 0, f"{service} unhealthy: {out}\n--- service log:\n{log}\n--- router:\n" + (
-        router.log()[-3000:]
+    assert rc == 0, (
+        f"{service} unhealthy: {out}\n--- service log:\n{log}\n--- router:\n"
+        + (router.log()[-3000:])
     )
 
 
@@ -150,13 +151,19 @@ def test_no_access_control_denial_for_the_services_own_traffic(
     any of them (a denial would mean a missing rule)."""
     _, router = stack
     time.sleep(1.0)
+    # actual messages denied: Zenoh logs them against the cached decision ("Using cached
+    # result: <zid> is unauthorized to Put (ingress) on KEY"), declarations one by one
+    # ("is unauthorized to Declare Subscriber (ingress) on KEY"; the per-key decision table
+    # logged when a key is first seen says "Declare/Undeclare ..." and is not a denial)
     denied = [
         ln
         for ln in router.log().splitlines()
-        if "unauthorized" in ln
-        and "caching" not in ln
-        and ("(ingress)" in ln)
-        and any(w in ln for w in ("Put", "Reply", "Declare Subscriber", "Declare Queryable"))
+        if "(ingress)" in ln
+        and (
+            ("Using cached result:" in ln and "is unauthorized" in ln)
+            or "is unauthorized to Declare Subscriber (ingress)" in ln
+            or "is unauthorized to Declare Queryable (ingress)" in ln
+        )
     ]
     # what a service tries but is not allowed is a bug in the ACL or in the service: list it
     assert denied == [], "\n".join(denied[:20])

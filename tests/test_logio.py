@@ -95,7 +95,18 @@ def test_real_capture(data_dir: Path, name: str) -> None:
     for ex in rep.error_examples:
         assert name in ex and "@byte" in ex
     assert np.all(np.diff(fixes.t_ns) >= 0) or name.endswith("fuzzy-cases.log")
-    rep.to_json()  # JSON-ready
+    js = rep.to_json()
+    assert set(js) == {
+        "source",
+        "format",
+        "bytes_total",
+        "epochs",
+        "messages",
+        "errors",
+        "error_examples",
+        "notes",
+    }
+    assert js["errors"] == rep.errors and js["epochs"] == epochs
 
 
 def test_every_capture_parses_without_exception(data_dir: Path) -> None:
@@ -250,7 +261,7 @@ def test_nav_pvt_and_gga_of_the_same_time_are_one_epoch() -> None:
     data = (
         _nav_pvt(12, 0, 0, -20_000)  # 11:59:59.99998 rounds to 12:00:00.000
         + gga("120000.00", q=4, lat="4145.60000")
-        + _nav_pvt(12, 0, 1, 0, carr=1)
+        + _nav_pvt(12, 0, 0, 999_100_000, carr=1)  # 12:00:00.9991: 0.9 ms off the GGA
         + gga("120001.00", q=5, lat="4145.60000")
     )
     fixes, rep = parse_log_bytes(data)
@@ -431,3 +442,50 @@ def test_stream_records_are_dicts_and_host_date_fallback() -> None:
     assert out[0]["quality"] == 4 and out[0]["seq"] is None
     assert out[0]["t_ns"] > 1_600_000_000 * 10**9  # placed on a recent (host) date
     assert any("no date" in n for n in dec.notes)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    which=st.sampled_from(
+        ["gpsd/ublox-zed-f9r.log", "pyubx2/pygpsdata-MIXED.log", "gpsd/nmea-rtk.log"]
+    ),
+    flips=st.lists(
+        st.tuples(st.integers(min_value=0, max_value=10**6), st.integers(0, 255)), max_size=25
+    ),
+    cut=st.integers(min_value=0, max_value=10**6),
+    seed=st.integers(min_value=0, max_value=2**31),
+)
+def test_corrupted_captures_never_crash_and_stream_equals_batch(
+    which: str, flips: list[tuple[int, int]], cut: int, seed: int
+) -> None:
+    data = bytearray((DATA / which).read_bytes())
+    for pos, val in flips:
+        data[pos % len(data)] = val
+    data = data[: len(data) - cut % 2000]
+    try:
+        ref, rep = parse_log_bytes(bytes(data), "c")
+    except ParseError as e:
+        assert e.reason == "unknown_format"
+        return
+    assert len(ref) == rep.epochs
+    rng = np.random.default_rng(seed)
+    dec = StreamDecoder("c", max_pending=None, date_fallback="epoch")
+    parts = []
+    i = 0
+    while i < len(data):
+        j = i + int(rng.integers(1, 4000))
+        parts.append(dec.feed_array(bytes(data[i:j])))
+        i = j
+    parts.append(dec.flush_array())
+    assert same(FixArray.concat(parts), ref)
+    assert dict(dec.errors) == rep.errors
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.binary(max_size=3000))
+def test_random_bytes_never_crash_the_stream_decoder(data: bytes) -> None:
+    dec = StreamDecoder("r", max_pending=3)
+    for k in range(0, len(data), 97):
+        dec.feed(data[k : k + 97])
+    dec.flush()
+    assert dec.bytes_total == len(data)

@@ -141,7 +141,7 @@ def test_truncated_file_yields_every_complete_chunk(tmp_path: Path) -> None:
             except Exception:
                 pass  # the library raises at the cut; what it read before counts
         assert rec.chunks == n_lib > 0
-        fx = rec.fixes["r1"]
+        fx = rec.fixes["r1"].sorted_by_time()
         assert len(fx) > 0 and fx.seq.tolist() == list(range(len(fx)))
     assert len(read_fixes(p)["r1"]) == 5000
 

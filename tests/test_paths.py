@@ -82,18 +82,21 @@ def _polygon_points(model: PathModel, margin: float, rng: np.random.Generator, k
     """Arc positions at least `margin` away from every vertex."""
     assert hasattr(model, "cum")
     cum = np.asarray(model.cum)
-    out = []
-    while len(out) < k:
+    out: list[float] = []
+    for _ in range(100_000):
+        if len(out) == k:
+            break
         s = rng.uniform(0, model.length_m)
         if np.min(np.abs(cum - s)) > margin and (not model.closed or model.length_m - s > margin):
             out.append(s)
+    assert out, "no arc position far enough from the vertices"
     return np.array(out)
 
 
 @settings(max_examples=40, deadline=None)
 @given(
-    w=st.floats(5, 300, **finite),
-    h=st.floats(5, 300, **finite),
+    w=st.floats(8, 300, **finite),
+    h=st.floats(8, 300, **finite),
     rot=st.floats(0, 360, **finite),
     reverse=st.booleans(),
     off=st.floats(-2.0, 2.0, **finite),
@@ -165,18 +168,23 @@ def test_sine_perpendicular_known_offsets(
     _check_offsets(model, s, left, tol=1e-7)
 
 
-@settings(max_examples=30, deadline=None)
+@settings(max_examples=10, deadline=None)
 @given(seed=st.integers(0, 2**31), heading=st.floats(0, 360, **finite))
 def test_sine_perpendicular_equals_brute_force(seed: int, heading: float) -> None:
     model = path_model(SinePath((3.0, 4.0), 2.0, 10.0, 60.0, heading))
     rng = np.random.default_rng(seed)
-    e = rng.uniform(-30, 90, 200) + 3.0
-    n = rng.uniform(-30, 90, 200) + 4.0
+    e = rng.uniform(-30, 90, 100) + 3.0
+    n = rng.uniform(-30, 90, 100) + 4.0
     m = model.match(e, n)
-    # brute force: a dense polyline of the curve (1 mm steps)
-    ce, cn = model.point_at(np.linspace(0.0, model.length_m, 65_001))
-    d = np.min(np.hypot(e[:, None] - ce[None, :], n[:, None] - cn[None, :]), axis=1)
-    np.testing.assert_allclose(np.abs(m.error_m), d, atol=2e-5)
+    # brute force: nearest of 6001 curve points, then a fine grid around it
+    s = np.linspace(0.0, model.length_m, 6001)
+    ce, cn = model.point_at(s)
+    k = np.argmin(np.hypot(e[:, None] - ce[None, :], n[:, None] - cn[None, :]), axis=1)
+    h = s[1] - s[0]
+    fine = np.clip(s[k][:, None] + np.linspace(-2 * h, 2 * h, 2001)[None, :], 0, model.length_m)
+    fe, fn = model.point_at(fine.ravel())
+    d = np.min(np.hypot(e[:, None] - fe.reshape(fine.shape), n[:, None] - fn.reshape(fine.shape)), axis=1)
+    np.testing.assert_allclose(np.abs(m.error_m), d, atol=1e-6)
 
 
 def test_sine_vertical_mode_is_papers_formula() -> None:

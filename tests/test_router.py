@@ -73,6 +73,19 @@ class Inbox:
         return False
 
 
+def _zid_of(router: RouterProcess, ident: str) -> str:
+    """The zid of the latest link the router logged as authenticated as `ident`."""
+    assert router.wait_for_log("link up", f"as {ident!r}"), router.log()
+    lines = [ln for ln in router.log().splitlines() if "link up" in ln and f"as {ident!r}" in ln]
+    return lines[-1].rsplit("(zid ", 1)[1].rstrip(")")
+
+
+def _denied(router: RouterProcess, zid: str, what: str) -> str | None:
+    """The router's log line for an actual message of `zid` denied (`what`, e.g.
+    "Put (ingress) on KEY"): Zenoh logs each denied message against its cached decision."""
+    return router.wait_for_log(f"Using cached result: {zid} is unauthorized to {what}")
+
+
 def _open(cfg: dict[str, Any]) -> Any:
     return zenoh.open(zenoh.Config.from_json5(json.dumps(cfg)))
 
@@ -122,12 +135,17 @@ def test_rovers_deliver_and_impostor_with_r2_cert_cannot_publish_as_r1(
         r1_fixes = [schema.decode(p, schema.Fix) for k, p in inbox.items if k.endswith("r1/fix")]
         assert [f.seq for f in r1_fixes] == list(range(20))
         assert inbox.keys().count(keys.rover_fix("demo", "r2")) == 20
-        line = tls_router.wait_for_log(
-            "CertCommonName(r2)", "unauthorized to Put (ingress) on navtest/demo/rover/r1/fix"
-        )
+        # the router logs each link with the identity it authenticated, then the decision
+        # for that identity and key, then every denied message by the link's zid
+        zid = _zid_of(tls_router, "r2")
+        assert tls_router.wait_for_log(
+            f"{zid} on ",
+            "CertCommonName(r2)",
+            "unauthorized to Put (ingress) on navtest/demo/rover/r1/fix",
+        ), tls_router.log()
+        line = _denied(tls_router, zid, "Put (ingress) on navtest/demo/rover/r1/fix")
         assert line, "no router log line for the impostor's denied put:\n" + tls_router.log()
-        # the router logs each link with the identity it authenticated
-        assert tls_router.wait_for_log("link up", "as 'r2'"), tls_router.log()
+        assert not _denied(tls_router, zid, "Put (ingress) on navtest/demo/rover/r2/fix")
     finally:
         sub.undeclare()
         for s in (imp, r1, ev):
@@ -153,9 +171,10 @@ def test_viewer_may_send_control_but_cannot_publish_fixes(
         assert controls.wait(5), "the viewer's control messages must reach the evaluator"
         time.sleep(0.3)
         assert fixes.items == [], "a viewer must not be able to publish fixes"
-        assert tls_router.wait_for_log(
-            "CertCommonName(viewer)", "unauthorized to Put (ingress) on navtest/demo/rover/r3/fix"
-        ), tls_router.log()
+        zid = _zid_of(tls_router, "viewer")
+        assert _denied(tls_router, zid, "Put (ingress) on navtest/demo/rover/r3/fix"), (
+            tls_router.log()
+        )
     finally:
         s1.undeclare()
         s2.undeclare()
@@ -237,6 +256,12 @@ def test_wrong_password_is_refused(tmp_path: Path) -> None:
             assert router.wait_for_log("Username(r1)", "unauthorized to Put (ingress)"), (
                 router.log()
             )
+            # a usrpwd link carries no certificate identity: the ACL's decision line ties the
+            # zid to the username
+            line = router.wait_for_log("+Username(r1)+", "unauthorized to Put (ingress)")
+            assert line
+            zid = line.split("access_control: ", 1)[1].split()[0]
+            assert _denied(router, zid, "Put (ingress) on navtest/demo/rover/r2/fix"), router.log()
             sub.undeclare()
         finally:
             r1.close()
@@ -304,7 +329,8 @@ def test_committed_compose_router_config_runs_in_the_python_router(
             assert inbox.wait(5)
             time.sleep(0.3)
             assert set(inbox.keys()) == {keys.rover_fix("demo", "r1")}
-            assert router.wait_for_log("CertCommonName(r1)", "unauthorized to Put (ingress)")
+            zid = _zid_of(router, "r1")
+            assert _denied(router, zid, "Put (ingress) on navtest/demo/rover/r2/fix")
             sub.undeclare()
         finally:
             r1.close()

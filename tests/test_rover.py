@@ -125,7 +125,9 @@ def test_serial_receiver_through_pty(
         st = col.decoded("/status")[-1]
         assert st["rejects"]["not_msgpack"] == 1 and st["rejects"]["wrong_type"] == 1
         assert st["rejects"]["bad_field"] == 1 and st["rejects"]["bad_frame"] == 1
-        assert sum(v for k, v in st["rejects"].items() if k.startswith(("garbage", "bad_check"))) >= 1
+        assert (
+            sum(v for k, v in st["rejects"].items() if k.startswith(("garbage", "bad_check"))) >= 1
+        )
         assert st["corrections"] == "fresh" and st["base"] == "b1" and st["fixes_published"] == 122
         # still alive after all that, and it shuts down cleanly
         p = procs.procs[0][1]
@@ -143,7 +145,7 @@ def test_serial_receiver_through_pty(
     with open(files[0], "rb") as fh:
         r = make_reader(fh)
         assert r.get_header().library == "navtest"
-        msgs = [(ch.topic, sc.name, m) for sc, ch, m in r.iter_messages()]
+        msgs = [(ch.topic, sc.name if sc else "", m) for sc, ch, m in r.iter_messages()]
     assert {t for t, _n, _m in msgs} == {"navtest/tp/rover/rp/fix"}
     assert {n for _t, n, _m in msgs} == {"navtest.fix"}
     published = {p for k, p, _t in col.items if k.endswith("/fix")}
@@ -191,8 +193,10 @@ def test_tcp_receiver(data_dir: Path, procs: Procs) -> None:
             got += c.recv(4096)
         assert got == f1 * 2
         col.wait(
-            lambda cl: cl.decoded("/status")[-1]["link_state"] == "connected"
-            and cl.decoded("/status")[-1]["rejects"].get("source_disconnected", 0) == 1,
+            lambda cl: (
+                cl.decoded("/status")[-1]["link_state"] == "connected"
+                and cl.decoded("/status")[-1]["rejects"].get("source_disconnected", 0) == 1
+            ),
             5,
             "status with the reconnect",
         )

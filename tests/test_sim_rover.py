@@ -14,7 +14,7 @@ import pytest
 from test_base import Collector, Procs, open_zenoh, procs, zargs
 
 from base_station.sim import SimBaseSource
-from navtest.frame import LocalFrame, Origin
+from navtest.frame import LocalFrame
 from navtest.logio.stream import StreamDecoder
 from navtest.trial import CirclePath, LinePath, PolygonPath, SinePath, StaticSpec, load_trial
 from rover_agent.path import densify, mission
@@ -44,9 +44,16 @@ def test_densify_lies_on_the_planned_paths() -> None:
     assert np.diff(s.s_m).max() <= 0.05 + 1e-9
 
 
-def _drive(rover_path: object, static: StaticSpec | None, err_m: float, seconds: float) -> tuple[Robot, np.ndarray]:
+def _drive(
+    rover_path: object, static: StaticSpec | None, err_m: float, seconds: float
+) -> tuple[Robot, np.ndarray]:
     start, yaw, legs = mission(rover_path, static, visits=3, dwell_s=4.0)  # type: ignore[arg-type]
-    rb = Robot(RobotParams(cruise_mps=1.5, tracking_error_m=err_m), RobotState(*start, yaw), legs, np.random.default_rng(3))
+    rb = Robot(
+        RobotParams(cruise_mps=1.5, tracking_error_m=err_m),
+        RobotState(*start, yaw),
+        legs,
+        np.random.default_rng(3),
+    )
     xs = []
     for k in range(int(seconds / 0.02)):
         rb.step(0.02)
@@ -153,7 +160,16 @@ def test_stopping_the_base_degrades_every_rover(procs: Procs) -> None:
     float then single on every rover; base back -> float, then fixed again."""
     z = open_zenoh(listen=f"tcp/127.0.0.1:{PORT}")
     rovers = ["r1", "r3", "r5"]
-    fast = ["--sim-float-after", "2", "--sim-single-after", "6", "--sim-ttf", "1.5", "--sim-rate", "10"]
+    fast = [
+        "--sim-float-after",
+        "2",
+        "--sim-single-after",
+        "6",
+        "--sim-ttf",
+        "1.5",
+        "--sim-rate",
+        "10",
+    ]
     try:
         col = Collector(z, "navtest/demo/**")
         base = procs.start("base", "base", "--sim", *zargs(PORT))
@@ -180,7 +196,9 @@ def test_stopping_the_base_degrades_every_rover(procs: Procs) -> None:
         fx = col.decoded("/rover/r1/fix")[-1]
         assert fx["corr_age_s"] is None or fx["corr_age_s"] > 5
         procs.start("base2", "base", "--sim", *zargs(PORT))
-        col.wait(lambda c: all(_quality_of(c, r) in (4, 5) for r in rovers), 20, "float after restart")
+        col.wait(
+            lambda c: all(_quality_of(c, r) in (4, 5) for r in rovers), 20, "float after restart"
+        )
         col.wait(lambda c: all_q(4), 30, "RTK fixed again")
         # the receivers really degraded: single fixes lie metres off, fixed ones centimetres
         q1 = [d for d in col.decoded("/rover/r5/fix") if d["quality"] == 1]

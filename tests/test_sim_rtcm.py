@@ -5,6 +5,7 @@ base's own 1005/1006 and epoch decoding, and the replay schedule of a real captu
 from __future__ import annotations
 
 import io
+import itertools
 from pathlib import Path
 
 import pytest
@@ -56,7 +57,7 @@ def test_every_sim_frame_parses_with_pyrtcm(msm: int) -> None:
     assert abs(pos.lat_deg - ANTENNA.lat_deg) < 1e-8 and abs(pos.h_m - ANTENNA.h_m) < 1e-3
     gps = next(m for m in parsed if m.identity == obs[0])
     assert gps.NSat == 10 and gps.NCell == 20 and gps.DF393 == 1
-    assert gps.DF004 == gps_tow_ms(t0)
+    assert gps_tow_ms(t0) == gps.DF004
     bds = next(m for m in parsed if m.identity == obs[-1])
     assert bds.DF393 == 0  # last MSM of the epoch
 
@@ -75,9 +76,7 @@ def test_epoch_bits_and_station_decoding() -> None:
 
 
 @settings(max_examples=50, deadline=None)
-@given(
-    lat=st.floats(-89.9, 89.9), lon=st.floats(-179.9, 179.9), h=st.floats(-100.0, 5000.0)
-)
+@given(lat=st.floats(-89.9, 89.9), lon=st.floats(-179.9, 179.9), h=st.floats(-100.0, 5000.0))
 def test_1005_round_trip(lat: float, lon: float, h: float) -> None:
     ecef = geodetic_to_ecef(Origin(lat, lon, h))
     st_ = parse_station(frame_payload(msg_1005(4095, ecef)))
@@ -112,7 +111,7 @@ def test_schedule_of_real_capture(data_dir: Path) -> None:
     # every boundary falls on a frame start, and epochs are ~1 s apart in this capture
     starts = {f.offset for f in frames} | {0}
     assert all(o in starts for o in offs)
-    dts = [b - a for (_o1, a), (_o2, b) in zip(sched, sched[1:], strict=False)]
+    dts = [b - a for (_o1, a), (_o2, b) in itertools.pairwise(sched)]
     assert all(0.5 <= dt <= 1.5 for dt in dts), dts
 
 

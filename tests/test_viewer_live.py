@@ -134,7 +134,7 @@ def test_live_wire_to_view_bad_input_counted(live_app: Any) -> None:
     # the track is in scene nodes, the GUI shows the live numbers
     app._last_gui = 0.0
     app.tick()
-    assert app._layers["r2"].drawn_upto == 40 and app._layers["r2"].node_count() >= 1
+    assert app.layers.drawn_upto["r2"] == 40 and app.layers.node_count() >= 1
     g = app._gui["r2"]
     assert "5.400" in g.table.content and "km/h" in g.table.content
     assert "RTK fixed" in g.status.content

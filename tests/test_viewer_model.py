@@ -244,6 +244,7 @@ def test_layers_batch_merge_and_bound_nodes() -> None:
     trial = load_trial(DEMO_TRIAL)
     m = ViewerModel(trial)
     lay = TrackLayers("/t", fanout=4, steps_m=(0.0, 0.1, 0.5))
+    rovers = ["r1", "r2", "r3"]
     added = removed = 0
     max_nodes = 0
     seq = 0
@@ -251,8 +252,10 @@ def test_layers_batch_merge_and_bound_nodes() -> None:
         for _ in range(5):
             seq += 1
             ang = seq * 0.01
-            m.handle(_fix(trial, "r1", seq, 8 * math.cos(ang), 8 * math.sin(ang)), 0)
-        ops = lay.update(m.rovers["r1"].track, seq, 0, 0.3, min_new=5)
+            for k, rid in enumerate(rovers):
+                m.handle(_fix(trial, rid, seq, 8 * math.cos(ang) + 30 * k, 8 * math.sin(ang)), 0)
+        tracks = {r: m.rovers[r].track for r in rovers}
+        ops = lay.update(tracks, {r: seq for r in rovers}, 0, 0.3, min_new=5)
         added += sum(o.op == "add" for o in ops)
         removed += sum(o.op == "remove" for o in ops)
         for o in ops:
@@ -260,15 +263,27 @@ def test_layers_batch_merge_and_bound_nodes() -> None:
                 assert o.points is not None and o.colors is not None
                 assert o.points.shape == o.colors.shape and o.points.shape[1:] == (2, 3)
         max_nodes = max(max_nodes, lay.node_count())
-    assert lay.drawn_upto == 1000
+    assert lay.drawn_upto == {"r1": 1000, "r2": 1000, "r3": 1000}
     assert added - removed == lay.node_count()
-    assert max_nodes <= 4 * 3 + 50  # level 0..1 bounded by the fan-out; top level grows slowly
-    # new fixes are never resent as a whole polyline: level-0 nodes carry only the new ones
-    ops = lay.update(m.rovers["r1"].track, seq, 0, 0.3)
-    assert ops == []
-    # bytes: far below resending the whole track every tick
-    whole_every_tick = sum(i * 5 * 2 * 3 * 4 * 2 for i in range(1, 201))
+    # one node per flush for ALL rovers; bounded by the fan-out per level
+    assert added <= 200 + 200 // 4 + 200 // 16 + 1
+    assert max_nodes <= 3 + 3 + 200 // 16 + 1
+    assert lay.update(tracks, {r: seq for r in rovers}, 0, 0.3) == []  # nothing new, nothing sent
+    # far below resending every whole track every tick
+    whole_every_tick = sum(3 * i * 5 * 2 * 3 * 5 for i in range(1, 201))
     assert lay.bytes_sent < whole_every_tick / 20
+    # a rebuild draws each whole track as one node: first and last fix of every rover in it
+    ops = lay.rebuild(tracks, 0, 0.3)
+    adds = [o for o in ops if o.op == "add"]
+    assert len(adds) == 1 and lay.node_count() == 1
+    assert sum(o.op == "remove" for o in ops) == added - removed
+    pts = adds[0].points
+    assert pts is not None
+    for r in rovers:
+        tr = tracks[r]
+        for i in (0, len(tr) - 1):
+            p = np.array([tr.east_m.view[i], tr.north_m.view[i]], dtype=np.float32)
+            assert (np.abs(pts[:, :, :2] - p).sum(axis=2) < 1e-3).any()
 
 
 def test_layers_break_gaps_and_grey_low_quality() -> None:
@@ -281,7 +296,7 @@ def test_layers_break_gaps_and_grey_low_quality() -> None:
     for i in range(11, 15):
         m.handle(_fix(trial, "r2", i, float(i), 0.0, t0=t0 + 10 * 10**9), 0)
     lay = TrackLayers("/t")
-    ops = lay.update(m.rovers["r2"].track, 14, trial.min_rank, 0.3)
+    ops = lay.update({"r2": m.rovers["r2"].track}, {"r2": 14}, trial.min_rank, 0.3)
     (op,) = ops
     assert op.points is not None and op.colors is not None
     xs = op.points[:, :, 0]

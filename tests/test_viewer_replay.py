@@ -86,7 +86,7 @@ def test_replay_seek_play_and_final(tmp_path: Path, app: ViewerApp) -> None:
     r.seek(T0 + 10 * 10**9 + 50_000_000)  # 10 s in: 100 fixes (t = 0.1 .. 10.0 s)
     tr = app.model.rovers["r2"].track
     assert len(tr) == 100
-    assert app._layers["r2"].drawn_upto == 100
+    assert app.layers.drawn_upto["r2"] == 100 and app.layers.node_count() == 1
     r.seek(T0 + 5 * 10**9 + 50_000_000)  # backwards: the view restarts from the beginning
     tr = app.model.rovers["r2"].track
     assert len(tr) == 50 and app.model.rovers["r2"].live is not None

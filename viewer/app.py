@@ -8,6 +8,7 @@ Stop, selections) take the same lock.
 
 from __future__ import annotations
 
+import html
 import logging
 import math
 import queue
@@ -24,7 +25,14 @@ from navtest.errors import SchemaError
 from navtest.quality import RANK_BY_NAME
 from navtest.trial import CirclePath, LinePath, PolygonPath, PolylinePath, SinePath, Trial
 from viewer import geometry, panels
-from viewer.model import RoverView, TrackLayers, ViewerModel, drawable_upto, solution_name
+from viewer.model import (
+    RoverView,
+    TrackLayers,
+    ViewerModel,
+    drawable_upto,
+    solution_name,
+    track_geometry,
+)
 
 log = logging.getLogger("navtest.viewer")
 
@@ -36,6 +44,11 @@ _ARROW_VERTS = np.array(
     dtype=np.float32,
 )
 _ARROW_FACES = np.array([[0, 1, 2], [0, 2, 3]], dtype=np.uint32)
+
+#: above this many rovers, track nodes are flushed once a second and labels move at 1 Hz
+MANY_ROVERS = 20
+#: above this many rovers the GUI shows a fleet table and one detail panel, not a panel each
+COMPACT_ROVERS = 12
 
 
 @dataclass
@@ -71,8 +84,6 @@ class _RoverGui:
         self.label: Any = None
         self.zoom: Any = None
         self.last_label = ""
-        self.marker: Any = None
-        self.marker_rgb: tuple[int, int, int] | None = None
         self.marker_pose: tuple[float, float, float] | None = None
 
 
@@ -101,7 +112,7 @@ class ViewerApp:
         self.inbox: queue.SimpleQueue[Sample] = queue.SimpleQueue()
         self.rejects: dict[str, int] = {}
         self._stop = threading.Event()
-        self._layers: dict[str, TrackLayers] = {}
+        self.layers = TrackLayers("/tracks")
         self._gui: dict[str, _RoverGui] = {}
         self._last_gui = 0.0
         self._fix_count = 0
@@ -111,6 +122,14 @@ class ViewerApp:
         self._now_ns: int | None = None  # replay clock; None = wall clock
         self._shown_run: tuple[str, int] | None = None
         self._selected: str | None = trial.rovers[0].id if trial.rovers else None
+        self._markers: Any = None
+        self._marker_state: tuple[Any, ...] | None = None
+        self._last_labels = 0.0
+        self._last_flush = 0.0
+        self._known: set[str] = set()
+        # at most one new track node per second with many rovers (each holds all rovers' news)
+        self._flush_s = 1.0 if len(trial.rovers) > MANY_ROVERS else 0.0
+        self.compact = len(trial.rovers) > COMPACT_ROVERS
         base_pos = self._base_guess()
         self.area = geometry.trial_area(trial, np.array([base_pos]))
         span = max(self.area.size)
@@ -258,6 +277,7 @@ class ViewerApp:
         sc.add_label(
             "/axes/N", f"N ({L:g} m)", position=(o[0], o[1] + L, 0.05), anchor="bottom-center"
         )
+        many = len(self.trial.rovers) > MANY_ROVERS
         for r in self.trial.rovers:
             base = f"/planned/{r.id}"
             if r.path is not None:
@@ -277,6 +297,8 @@ class ViewerApp:
                     position=(sx, sy, 0.05),
                     anchor="top-left",
                     font_screen_scale=0.7,
+                    # labels are DOM elements: hundreds of them cost the browser its frame rate
+                    visible=not many,
                 )
             if r.static is not None:
                 tx, ty = r.static.target_m
@@ -310,11 +332,13 @@ class ViewerApp:
                     position=(tx - c, ty, 0.05),
                     anchor="center-right",
                     font_screen_scale=0.8,
+                    visible=not many,
                 )
         self._base_nodes: dict[str, tuple[Any, Any]] = {}
         self._draw_base(self.trial.base.id, base_pos, "from trial file")
         for r in self.trial.rovers:
             self._rover_marker(r.id)
+        self._refresh_markers()
 
     def _chevron(self, name: str, x: float, y: float, ang: float) -> None:
         s = self.marker_m * 1.2
@@ -351,22 +375,12 @@ class ViewerApp:
         self._base_nodes[bid] = (node, label)
 
     def _rover_marker(self, rid: str) -> _RoverGui:
+        """The rover's GUI record and its label node (markers are one batched mesh)."""
         g = self._gui.get(rid)
         if g is None:
             g = self._gui[rid] = _RoverGui()
-        if g.marker is None:
-            sc = self.server.scene
-            s = self.marker_m
-            g.marker = sc.add_mesh_simple(
-                f"/rovers/{rid}",
-                _ARROW_VERTS * s,
-                _ARROW_FACES,
-                color=panels.SOLUTION_RGB["none"],
-                side="double",
-                position=(0.0, 0.0, 0.06),
-                visible=False,
-            )
-            g.label = sc.add_label(
+        if g.label is None:
+            g.label = self.server.scene.add_label(
                 f"/rover_labels/{rid}",
                 rid,
                 position=(0.0, 0.0, 0.1),
@@ -374,6 +388,78 @@ class ViewerApp:
                 visible=False,
             )
         return g
+
+    def _refresh_markers(self) -> None:
+        """Every rover's arrow (position, heading, solution colour) in one batched mesh: one
+        message per tick for any number of rovers; rovers without a fix get scale 0."""
+        ids = list(self.model.rovers)
+        n = len(ids)
+        pos = np.zeros((n, 3), dtype=np.float32)
+        wxyz = np.zeros((n, 4), dtype=np.float32)
+        wxyz[:, 0] = 1.0
+        rgb = np.zeros((n, 3), dtype=np.uint8)
+        scale = np.zeros(n, dtype=np.float32)
+        for k, rid in enumerate(ids):
+            rv = self.model.rovers[rid]
+            f = rv.last_fix
+            tr = rv.track
+            if f is None or len(tr) == 0:
+                continue
+            i = tr.index_of(f.seq)
+            i = len(tr) - 1 if i is None else i
+            pos[k] = (tr.east_m.view[i], tr.north_m.view[i], 0.06)
+            wxyz[k] = geometry.heading_wxyz(rv.heading_deg)
+            rgb[k] = panels.SOLUTION_RGB[solution_name(f.quality)]
+            scale[k] = 1.0
+        state = (tuple(ids), pos.tobytes(), wxyz.tobytes(), rgb.tobytes(), scale.tobytes())
+        if state == self._marker_state:
+            return
+        if self._markers is None or self._marker_state is None or self._marker_state[0] != state[0]:
+            if self._markers is not None:
+                self._markers.remove()
+            self._markers = self.server.scene.add_batched_meshes_simple(
+                "/rovers/markers",
+                _ARROW_VERTS * self.marker_m,
+                _ARROW_FACES,
+                batched_wxyzs=wxyz,
+                batched_positions=pos,
+                batched_scales=scale,
+                batched_colors=rgb,
+                side="double",
+                lod="off",
+                cast_shadow=False,
+                receive_shadow=False,
+            )
+        else:
+            self._markers.batched_positions = pos
+            self._markers.batched_wxyzs = wxyz
+            self._markers.batched_colors = rgb
+            self._markers.batched_scales = scale
+        self._marker_state = state
+        # labels follow (throttled when there are many rovers: each is its own node)
+        t = time.monotonic()
+        if n > MANY_ROVERS and t - self._last_labels < 1.0:
+            return
+        self._last_labels = t
+        for k, rid in enumerate(ids):
+            if scale[k] == 0:
+                continue
+            g = self._rover_marker(rid)
+            # with many rovers only the selected one is labelled (the fleet table lists all)
+            show = n <= MANY_ROVERS or rid == self._selected
+            p = (float(pos[k, 0]), float(pos[k, 1]))
+            if not show:
+                if g.label.visible:
+                    g.label.visible = False
+                continue
+            if (
+                g.marker_pose is None
+                or not g.label.visible
+                or math.dist(p, g.marker_pose[:2]) > self.marker_m * 0.3
+            ):
+                g.marker_pose = (p[0], p[1], 0.0)
+                g.label.position = (p[0], p[1], 0.1)
+                g.label.visible = True
 
     # ------------------------------------------------------------------ GUI
 
@@ -403,13 +489,21 @@ class ViewerApp:
             )
             self._scale.on_update(lambda e: self._on_scale(e.client))
         self._rover_folder = gui.add_folder("Rovers")
+        self._fleet: Any = None
+        self._detail: _RoverGui | None = None
         with self._rover_folder:
-            for r in self.trial.rovers:
-                self._rover_panel(r.id)
-        with gui.add_folder("Plots (selected rover)"):
+            if self.compact:
+                # a panel per rover does not scale: one fleet table, one detail panel
+                self._fleet = gui.add_html("")
+            else:
+                for r in self.trial.rovers:
+                    self._rover_panel(r.id)
+        with gui.add_folder("Selected rover" if self.compact else "Plots (selected rover)"):
             ids = [r.id for r in self.trial.rovers] or ["—"]
             self._select = gui.add_dropdown("Rover", tuple(ids), initial_value=ids[0])
             self._select.on_update(lambda _e: self._on_select())
+            if self.compact:
+                self._detail = self._detail_panel()
             self._dist_plot = gui.add_uplot(
                 (np.zeros(2), np.zeros(2)),
                 (
@@ -505,6 +599,30 @@ class ViewerApp:
             g.table = gui.add_html(self._table_html(self.model.rover(rid)))
         return g
 
+    def _detail_panel(self) -> _RoverGui:
+        """Compact mode: status, Start/Stop, zoom and metric table of the selected rover."""
+        gui = self.server.gui
+        g = _RoverGui()
+        g.status = gui.add_html("")
+        disabled = self.replay_mode or self.send_control is None
+
+        def act(action: str) -> None:
+            if self._selected is not None:
+                self._control(self._selected, action)
+
+        def zoom(client: Any) -> None:
+            if self._selected is not None:
+                self._zoom(self._selected, client)
+
+        g.start = gui.add_button("Start run (selected)", color="green", disabled=disabled)
+        g.stop = gui.add_button("Stop run (selected)", color="red", disabled=disabled)
+        g.start.on_click(lambda _e: act("start"))
+        g.stop.on_click(lambda _e: act("stop"))
+        g.zoom = gui.add_button("Zoom to selected")
+        g.zoom.on_click(lambda e: zoom(e.client))
+        g.table = gui.add_html("")
+        return g
+
     def _zoom(self, rid: str, client: Any) -> None:
         """Move the clicking browser's camera over a rover's planned path (or its track)."""
         if client is None:
@@ -565,6 +683,8 @@ class ViewerApp:
         with self.lock:
             v = str(self._select.value)
             self._selected = v if v in self.model.rovers else None
+            if self.compact and self._selected is not None:
+                self._refresh_rover_gui(self._selected, force=True)
             self._refresh_plots()
 
     def _on_run_select(self) -> None:
@@ -597,52 +717,37 @@ class ViewerApp:
 
     def _refresh_scene(self) -> None:
         now = self.now_ns()
-        sc = self.server.scene
+        upto: dict[str, int] = {}
+        newest_rx = 0
         for rid, rv in list(self.model.rovers.items()):
-            tr = rv.track
-            lay = self._layers.get(rid)
-            if lay is None:
-                lay = self._layers[rid] = TrackLayers(f"/tracks/{rid}")
-                if rid not in self._gui or self._gui[rid].folder is None:
+            if rid not in self._known:
+                self._known.add(rid)
+                if not self.compact and (rid not in self._gui or self._gui[rid].folder is None):
                     with self._rover_folder:
                         self._rover_panel(rid)
+                if rid not in self._select.options:
                     self._select.options = tuple(self.model.rovers)
-            upto = drawable_upto(tr, now, self.opts.settle_s)
-            ops = lay.update(
-                tr,
+            tr = rv.track
+            upto[rid] = drawable_upto(tr, now, self.opts.settle_s)
+            if len(tr):
+                newest_rx = max(newest_rx, int(tr.rx_ns.view[-1]))
+        if time.monotonic() - self._last_flush >= self._flush_s:
+            tracks = {rid: rv.track for rid, rv in self.model.rovers.items()}
+            n_rov = max(1, len(tracks))
+            ops = self.layers.update(
+                tracks,
                 upto,
                 self.model.min_rank,
                 self.opts.error_limit_m,
-                min_new=self.opts.batch_fixes,
+                min_new=self.opts.batch_fixes * n_rov,
             )
-            if (
-                not ops
-                and upto > lay.drawn_upto
-                and (now - int(tr.rx_ns.view[upto - 1])) / 1e9 > self.opts.settle_s
-            ):
-                ops = lay.update(tr, upto, self.model.min_rank, self.opts.error_limit_m, min_new=1)
+            if not ops and (now - newest_rx) / 1e9 > self.opts.settle_s:
+                # traffic has stopped: draw the last few fixes too
+                ops = self.layers.update(tracks, upto, self.model.min_rank, self.opts.error_limit_m)
+            if ops:
+                self._last_flush = time.monotonic()
             self._apply_ops(ops)
-            f = rv.last_fix
-            g = self._rover_marker(rid)
-            if f is None or len(tr) == 0:
-                continue
-            i = len(tr) - 1
-            # the newest fix by GNSS time may not be the last appended (late fixes)
-            idx = tr.index_of(f.seq)
-            if idx is not None:
-                i = idx
-            pose = (float(tr.east_m.view[i]), float(tr.north_m.view[i]), float(rv.heading_deg))
-            if pose != g.marker_pose:
-                g.marker_pose = pose
-                g.marker.position = (pose[0], pose[1], 0.06)
-                g.marker.wxyz = geometry.heading_wxyz(pose[2])
-                g.marker.visible = True
-                g.label.position = (pose[0], pose[1], 0.1)
-                g.label.visible = True
-            rgb = panels.SOLUTION_RGB[solution_name(f.quality)]
-            if rgb != g.marker_rgb:
-                g.marker_rgb = rgb
-                g.marker.color = rgb
+        self._refresh_markers()
         for bid, bv in self.model.bases.items():
             if bv.east_m is not None and bv.north_m is not None:
                 node, label = self._base_nodes.get(bid, (None, None))
@@ -650,9 +755,10 @@ class ViewerApp:
                     self._draw_base(bid, (bv.east_m, bv.north_m), "")
                     node, label = self._base_nodes[bid]
                 s = self.marker_m
-                node.position = (bv.east_m, bv.north_m, s * 0.5)
-                label.position = (bv.east_m, bv.north_m, s * 1.2)
-        del sc
+                p = (bv.east_m, bv.north_m, s * 0.5)
+                if tuple(node.position) != p:
+                    node.position = p
+                    label.position = (bv.east_m, bv.north_m, s * 1.2)
 
     def _apply_ops(self, ops: list[Any]) -> None:
         sc = self.server.scene
@@ -701,17 +807,7 @@ class ViewerApp:
 
     def _refresh_rover_gui(self, rid: str, force: bool = False) -> None:
         rv = self.model.rovers[rid]
-        g = self._gui.get(rid)
-        if g is None or g.status is None:
-            return
-        s = self._status_html(rv)
-        if force or s != g.last_status:
-            g.last_status = s
-            g.status.content = s
-        t = self._table_html(rv)
-        if force or t != g.last_table:
-            g.last_table = t
-            g.table.content = t
+        g = self._rover_marker(rid)
         f = rv.last_fix
         sol = solution_name(f.quality if f is not None else None)
         lab = f"{rid} {panels.SOLUTION_SHORT[sol]}"
@@ -720,10 +816,52 @@ class ViewerApp:
         if lab != g.last_label:
             g.last_label = lab
             g.label.text = lab
+        panel: _RoverGui | None = g
+        if self.compact:
+            panel = self._detail if rid == self._selected else None
+        if panel is None or panel.status is None:
+            return
+        g = panel
+        s = self._status_html(rv)
+        if self.compact:
+            s = f"<b>{html.escape(rid)}</b> " + s
+        if force or s != g.last_status:
+            g.last_status = s
+            g.status.content = s
+        t = self._table_html(rv)
+        if force or t != g.last_table:
+            g.last_table = t
+            g.table.content = t
+
+    def _fleet_html(self) -> str:
+        now = self.now_ns()
+        rows = []
+        for rid, rv in self.model.rovers.items():
+            f = rv.last_fix
+            live = rv.live
+            corr = f.corr_age_s if f is not None else None
+            fix_age = None if rv.last_fix_rx_ns is None else (now - rv.last_fix_rx_ns) / 1e9
+            em = live.metrics.get("error_m") if live is not None else None
+            rows.append(
+                panels.FleetRow(
+                    rover=rid,
+                    solution=solution_name(f.quality if f is not None else None),
+                    corr_age_s=corr,
+                    fix_age_s=fix_age,
+                    run_state=live.state if live is not None else None,
+                    run=live.run if live is not None else None,
+                    error_now_m=live.error_m if live is not None else None,
+                    max_abs_m=em.get("max") if isinstance(em, dict) else None,
+                    mean_abs_m=em.get("mean_abs") if isinstance(em, dict) else None,
+                )
+            )
+        return panels.fleet_html(rows, replay=self.replay_mode)
 
     def _refresh_gui(self) -> None:
         for rid in self.model.rovers:
             self._refresh_rover_gui(rid)
+        if self._fleet is not None:
+            self._fleet.content = self._fleet_html()
         now = self.now_ns()
         live_n = sum(
             1
@@ -822,10 +960,9 @@ class ViewerApp:
         if rng is None:
             return
         tr = self.model.rovers[rid].track
-        lay = TrackLayers("/finished", z_m=0.05)
         i0, i1 = rng
         # one node, drawn thicker above the live track
-        g = lay._geometry(tr, i0 + 1, i1, 0.0, self.model.min_rank, self.opts.error_limit_m)
+        g = track_geometry(tr, i0 + 1, i1, 0.0, self.model.min_rank, self.opts.error_limit_m, 0.05)
         if g is not None:
             sc.add_line_segments(
                 "/finished/track", g[0], g[1], thickness=7.0, thickness_units="screen"
@@ -844,31 +981,27 @@ class ViewerApp:
     def reset_model(self) -> None:
         """Forget everything heard (a replay scrubbed backwards) and clear the tracks."""
         with self.lock, self.server.atomic():
-            for lay in self._layers.values():
-                self._apply_ops(lay.reset())
-            self._layers.clear()
+            self._apply_ops(self.layers.reset())
             self.server.scene.remove_by_name("/finished")
             self.model = ViewerModel(self.trial)
             for g in self._gui.values():
                 g.marker_pose = None
-                g.marker_rgb = None
-                if g.marker is not None:
-                    g.marker.visible = False
+                if g.label is not None:
                     g.label.visible = False
+            self._marker_state = None
+            if self._markers is not None:
+                self._markers.remove()
+                self._markers = None
             self._runs_listed = -1
 
     def rebuild_tracks(self) -> None:
-        """Redraw every track as one coarse node (after a jump of the replay clock)."""
+        """Redraw every track as one coarse node (after a jump of the replay clock or a new
+        colour scale)."""
         with self.lock, self.server.atomic():
-            for rid, rv in self.model.rovers.items():
-                lay = self._layers.get(rid)
-                if lay is None:
-                    lay = self._layers[rid] = TrackLayers(f"/tracks/{rid}")
-                self._apply_ops(
-                    lay.rebuild(
-                        rv.track, len(rv.track), self.model.min_rank, self.opts.error_limit_m
-                    )
-                )
+            tracks = {rid: rv.track for rid, rv in self.model.rovers.items()}
+            self._apply_ops(
+                self.layers.rebuild(tracks, self.model.min_rank, self.opts.error_limit_m)
+            )
 
     # ------------------------------------------------------------------ lifecycle
 

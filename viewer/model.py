@@ -10,7 +10,7 @@ LiveMetrics / FinalReport. It only converts fix positions to the trial's ENU fra
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -364,23 +364,64 @@ class NodeOp:
 @dataclass
 class _Chunk:
     name: str
-    i0: int
-    i1: int  # exclusive
+    #: rover -> index range [i0, i1) of its fixes in this node
+    ranges: dict[str, tuple[int, int]]
+
+
+def track_geometry(
+    track: Track, i0: int, i1: int, step_m: float, min_rank: int, limit_m: float, z_m: float
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.uint8]] | None:
+    """Segments and colours drawing fixes [i0, i1) of a track (joined to the fix before i0,
+    so consecutive nodes meet), decimated to step_m spacing but keeping every change of colour
+    class (quality transitions) and never joining fixes across a gap of GNSS time > GAP_S.
+    Returns ((M, 2, 3) float32 points, (M, 2, 3) uint8 colours), or None when nothing to draw."""
+    a = max(0, i0 - 1)
+    if i1 - a < 2:
+        return None
+    e = track.east_m.view[a:i1]
+    n = track.north_m.view[a:i1]
+    t = track.t_ns.view[a:i1]
+    q = track.quality.view[a:i1]
+    err = track.display_errors(i1)[a:i1]
+    evaluated = rank_of(q) >= min_rank
+    rgb = geometry.track_colors(err, evaluated, limit_m)
+    cls = np.where(~evaluated, 0, np.where(np.isfinite(err), 1, 2))
+    keep = np.zeros(cls.shape[0], dtype=bool)
+    keep[1:] = cls[1:] != cls[:-1]
+    keep[:-1] |= keep[1:]
+    gap = np.zeros(cls.shape[0], dtype=bool)
+    gap[1:] = (np.diff(t) / 1e9) > GAP_S
+    keep |= gap
+    keep[:-1] |= gap[1:]
+    idx = geometry.decimate(e, n, step_m, keep)
+    ok = (np.diff(t[idx]) / 1e9) <= GAP_S  # no segment across a gap of GNSS time
+    pts = np.empty((idx.shape[0] - 1, 2, 3), dtype=np.float32)
+    pts[:, 0, 0], pts[:, 0, 1] = e[idx[:-1]], n[idx[:-1]]
+    pts[:, 1, 0], pts[:, 1, 1] = e[idx[1:]], n[idx[1:]]
+    pts[:, :, 2] = z_m
+    cols = np.empty((idx.shape[0] - 1, 2, 3), dtype=np.uint8)
+    cols[:, 0], cols[:, 1] = rgb[idx[:-1]], rgb[idx[1:]]
+    pts, cols = pts[ok], cols[ok]
+    if pts.shape[0] == 0:
+        return None
+    return pts, cols
 
 
 class TrackLayers:
-    """Batches a growing track into scene nodes so the browser never receives a whole
-    polyline again: every flush adds one small node with the new segments (level 0); when
-    `fanout` nodes of a level exist they are merged into one node of the next level, decimated
-    to that level's spacing (and recoloured with the errors known by then). Nodes per rover
-    stay O(fanout x levels); the bytes resent by merges shrink geometrically with the level."""
+    """Batches every rover's growing track into a bounded number of scene nodes, whatever the
+    number of rovers: each flush adds ONE node holding the new segments of all rovers (level
+    0; never a whole polyline again); when `fanout` nodes of a level exist they are merged into
+    one node of the next level, each rover's part decimated to that level's spacing and
+    recoloured with the errors known by then. Nodes stay <= fanout per level (the top level
+    grows by one node per fanout^levels flushes), so the browser draws a few dozen nodes for
+    100 rovers; the bytes resent by merges shrink with the coarser spacing of each level."""
 
     def __init__(
         self,
         prefix: str,
         *,
         fanout: int = 16,
-        steps_m: tuple[float, ...] = (0.0, 0.03, 0.15, 0.6),
+        steps_m: tuple[float, ...] = (0.0, 0.1, 0.3, 1.0),
         z_m: float = 0.03,
     ) -> None:
         self.prefix = prefix
@@ -388,7 +429,8 @@ class TrackLayers:
         self.steps_m = steps_m
         self.z_m = z_m
         self.levels: list[list[_Chunk]] = [[] for _ in steps_m]
-        self.drawn_upto = 0  # fixes [0, drawn_upto) are in nodes
+        #: rover -> fixes [0, n) of its track are in nodes
+        self.drawn_upto: dict[str, int] = {}
         self._serial = 0
         self.bytes_sent = 0
 
@@ -397,97 +439,83 @@ class TrackLayers:
         return f"{self.prefix}/L{level}_{self._serial:06d}"
 
     def node_count(self) -> int:
-        """Scene nodes currently used by this track."""
+        """Scene nodes currently used by the tracks."""
         return sum(len(lv) for lv in self.levels)
 
     def reset(self) -> list[NodeOp]:
         """Remove every node (before a rebuild, e.g. after a replay scrub)."""
         ops = [NodeOp("remove", c.name) for lv in self.levels for c in lv]
         self.levels = [[] for _ in self.steps_m]
-        self.drawn_upto = 0
+        self.drawn_upto = {}
         return ops
 
-    def _geometry(
-        self, track: Track, i0: int, i1: int, step_m: float, min_rank: int, limit_m: float
-    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.uint8]] | None:
-        # Include the fix before i0 so consecutive nodes join without a gap.
-        a = max(0, i0 - 1)
-        e = track.east_m.view[a:i1]
-        n = track.north_m.view[a:i1]
-        t = track.t_ns.view[a:i1]
-        q = track.quality.view[a:i1]
-        err = track.display_errors(i1)[a:i1]
-        evaluated = rank_of(q) >= min_rank
-        rgb = geometry.track_colors(err, evaluated, limit_m)
-        if e.shape[0] < 2:
-            return None
-        # keep every change of colour class so quality transitions survive decimation
-        cls = np.where(~evaluated, 0, np.where(np.isfinite(err), 1, 2))
-        keep = np.zeros(cls.shape[0], dtype=bool)
-        keep[1:] = cls[1:] != cls[:-1]
-        keep[:-1] |= keep[1:]
-        dt = np.diff(t) / 1e9
-        gap = np.zeros(cls.shape[0], dtype=bool)
-        gap[1:] = dt > GAP_S
-        keep |= gap
-        keep[:-1] |= gap[1:]
-        idx = geometry.decimate(e, n, step_m, keep)
-        pe, pn = e[idx], n[idx]
-        prgb = rgb[idx]
-        ok = np.ones(idx.shape[0] - 1, dtype=bool)
-        if gap.any():
-            # a segment across a gap of GNSS time is not drawn
-            tt = t[idx]
-            ok = (np.diff(tt) / 1e9) <= GAP_S
-        pts = np.empty((idx.shape[0] - 1, 2, 3), dtype=np.float32)
-        pts[:, 0, 0], pts[:, 0, 1] = pe[:-1], pn[:-1]
-        pts[:, 1, 0], pts[:, 1, 1] = pe[1:], pn[1:]
-        pts[:, :, 2] = self.z_m
-        cols = np.empty((idx.shape[0] - 1, 2, 3), dtype=np.uint8)
-        cols[:, 0], cols[:, 1] = prgb[:-1], prgb[1:]
-        pts, cols = pts[ok], cols[ok]
-        if pts.shape[0] == 0:
-            return None
-        return pts, cols
-
     def _add(
-        self, level: int, track: Track, i0: int, i1: int, min_rank: int, limit_m: float
+        self,
+        level: int,
+        tracks: Mapping[str, Track],
+        ranges: dict[str, tuple[int, int]],
+        min_rank: int,
+        limit_m: float,
     ) -> list[NodeOp]:
         name = self._name(level)
-        self.levels[level].append(_Chunk(name, i0, i1))
-        g = self._geometry(track, i0, i1, self.steps_m[level], min_rank, limit_m)
-        if g is None:
+        self.levels[level].append(_Chunk(name, ranges))
+        parts = []
+        for rid, (i0, i1) in ranges.items():
+            tr = tracks.get(rid)
+            if tr is None:
+                continue
+            g = track_geometry(tr, i0, i1, self.steps_m[level], min_rank, limit_m, self.z_m)
+            if g is not None:
+                parts.append(g)
+        if not parts:
             return []  # the chunk exists (covers its fixes) but draws nothing
-        self.bytes_sent += g[0].nbytes + g[1].nbytes
-        return [NodeOp("add", name, g[0], g[1])]
+        pts = np.concatenate([g[0] for g in parts])
+        cols = np.concatenate([g[1] for g in parts])
+        self.bytes_sent += pts.nbytes + cols.nbytes
+        return [NodeOp("add", name, pts, cols)]
 
     def update(
-        self, track: Track, upto: int, min_rank: int, limit_m: float, *, min_new: int = 1
+        self,
+        tracks: Mapping[str, Track],
+        upto: Mapping[str, int],
+        min_rank: int,
+        limit_m: float,
+        *,
+        min_new: int = 1,
     ) -> list[NodeOp]:
-        """Scene ops to draw fixes up to index `upto` (exclusive): one new level-0 node for the
-        new fixes (when at least min_new), then any merges that became due."""
-        ops: list[NodeOp] = []
-        if upto - self.drawn_upto < max(1, min_new):
-            return ops
-        ops += self._add(0, track, self.drawn_upto, upto, min_rank, limit_m)
-        self.drawn_upto = upto
+        """Scene ops to draw each rover's fixes up to index upto[rover] (exclusive): one new
+        level-0 node for all new fixes (when there are at least min_new), then any merges."""
+        ranges = {}
+        for rid, u in upto.items():
+            d = self.drawn_upto.get(rid, 0)
+            if u > d:
+                ranges[rid] = (d, u)
+        if sum(b - a for a, b in ranges.values()) < max(1, min_new):
+            return []
+        ops = self._add(0, tracks, ranges, min_rank, limit_m)
+        for rid, (_a, b) in ranges.items():
+            self.drawn_upto[rid] = b
         for level in range(len(self.levels) - 1):
             lv = self.levels[level]
             if len(lv) < self.fanout:
                 break
-            i0, i1 = lv[0].i0, lv[-1].i1
+            merged: dict[str, tuple[int, int]] = {}
+            for c in lv:
+                for rid, (a, b) in c.ranges.items():
+                    m = merged.get(rid)
+                    merged[rid] = (a, b) if m is None else (min(m[0], a), max(m[1], b))
             ops += [NodeOp("remove", c.name) for c in lv]
             self.levels[level] = []
-            ops += self._add(level + 1, track, i0, i1, min_rank, limit_m)
+            ops += self._add(level + 1, tracks, merged, min_rank, limit_m)
         return ops
 
-    def rebuild(self, track: Track, upto: int, min_rank: int, limit_m: float) -> list[NodeOp]:
-        """Remove everything and draw fixes [0, upto) as one node of the coarsest level."""
+    def rebuild(self, tracks: Mapping[str, Track], min_rank: int, limit_m: float) -> list[NodeOp]:
+        """Remove everything and draw every track whole as one node of the coarsest level."""
         ops = self.reset()
-        if upto > 0:
-            top = len(self.levels) - 1
-            ops += self._add(top, track, 0, upto, min_rank, limit_m)
-            self.drawn_upto = upto
+        ranges = {rid: (0, len(tr)) for rid, tr in tracks.items() if len(tr)}
+        if ranges:
+            ops += self._add(len(self.levels) - 1, tracks, ranges, min_rank, limit_m)
+            self.drawn_upto = {rid: b for rid, (_a, b) in ranges.items()}
         return ops
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import html
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -144,6 +145,63 @@ def status_html(
     return (
         f'<div style="line-height:1.9;font-size:0.85em">{sol} {corr}{sat_txt}<br>'
         f"{link} {rs}{extra}{unlisted}</div>"
+    )
+
+
+@dataclass(frozen=True)
+class FleetRow:
+    """One rover's line in the fleet table (compact mode, many rovers)."""
+
+    rover: str
+    solution: str
+    corr_age_s: float | None
+    fix_age_s: float | None
+    run_state: str | None
+    run: int | None
+    error_now_m: float | None
+    max_abs_m: float | None
+    mean_abs_m: float | None
+
+
+def fleet_html(rows: list[FleetRow], replay: bool = False) -> str:
+    """A compact table of every rover: solution, correction age, run, current / max / mean
+    error (the evaluator's numbers), with problems first so they are seen among many."""
+
+    def rank(r: FleetRow) -> tuple[int, str]:
+        silent = r.fix_age_s is None or (r.fix_age_s > FIX_SILENT_S and not replay)
+        bad = SOLUTION_COLOR.get(r.solution) != GREEN or corr_age_color(r.corr_age_s) != GREEN
+        return (0 if silent else 1 if bad else 2, r.rover)
+
+    cell = 'style="padding:0 4px;white-space:nowrap"'
+    num = 'style="padding:0 4px;text-align:right;font-family:monospace"'
+    head = (
+        "<tr><th>rover</th><th>solution</th><th>corr. s</th><th>run</th>"
+        "<th>e now</th><th>max |e|</th><th>mean |e|</th></tr>"
+    )
+    body = []
+    for r in sorted(rows, key=rank):
+        col = SOLUTION_COLOR.get(r.solution, GREY)
+        silent = r.fix_age_s is None or (r.fix_age_s > FIX_SILENT_S and not replay)
+        sol = (
+            "silent" if silent and r.fix_age_s is not None else SOLUTION_SHORT.get(r.solution, "—")
+        )
+        if silent:
+            col = RED if r.fix_age_s is not None else GREY
+        word = {"running": "run", "finished": "done", "idle": "idle"}.get(r.run_state or "", "—")
+        run = word if r.run_state in (None, "idle") else f"{word} {r.run}"
+        corr = "—" if r.corr_age_s is None else f"{r.corr_age_s:.0f}"
+        body.append(
+            f"<tr><td {cell}><b>{html.escape(r.rover)}</b></td>"
+            f'<td {cell}><span style="color:{col};font-weight:600">{sol}</span></td>'
+            f'<td {num} ><span style="color:{corr_age_color(r.corr_age_s)}">{corr}</span></td>'
+            f"<td {cell}>{html.escape(run)}</td>"
+            f"<td {num}>{fmt(r.error_now_m, 2)}</td><td {num}>{fmt(r.max_abs_m, 2)}</td>"
+            f"<td {num}>{fmt(r.mean_abs_m, 2)}</td></tr>"
+        )
+    return (
+        f'<div style="font-size:0.75em">{len(rows)} rovers · errors in m · problems first'
+        '<table style="border-collapse:collapse;width:100%">'
+        f"{head}{''.join(body)}</table></div>"
     )
 
 

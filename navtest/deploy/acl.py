@@ -8,7 +8,7 @@ Default permission is deny; each principal gets exactly what its process needs:
     rover <r>    publishes  navtest/<t>/rover/<r>/**; subscribes navtest/<t>/base/**;
                  answers queries on its own keys (journal backfill)
     evaluator    publishes  navtest/<t>/eval/** and navtest/<t>/evaluator/evaluator/**;
-                 answers queries on navtest/<t>/eval/**; subscribes navtest/<t>/**;
+                 answers queries on both; subscribes navtest/<t>/**;
                  queries navtest/<t>/rover/** (backfill)
     recorder     subscribes navtest/<t>/** only
     viewer       subscribes navtest/<t>/**; publishes navtest/<t>/control/** only;
@@ -97,10 +97,11 @@ def grants_for(trial: Trial, p: Principal) -> Grants:
             answer=(own,),
         )
     if p.role == "evaluator":
+        own_status = f"{keys.trial_root(t)}/evaluator/{p.id}/**"
         return Grants(
-            publish=(keys.eval_all(t), f"{keys.trial_root(t)}/evaluator/{p.id}/**"),
+            publish=(keys.eval_all(t), own_status),
             subscribe=(everything,),
-            answer=(keys.eval_all(t),),
+            answer=(keys.eval_all(t), own_status),
             query=(f"{keys.trial_root(t)}/rover/**",),
         )
     if p.role == "recorder":

@@ -384,8 +384,8 @@ def _digits_tod(
             good &= d[:, 6] == ord(".") - 48
             if width > 7:
                 good &= digit[:, 7:].all(axis=1)
-                for k in range(7, width):
-                    frac += d[:, k] * (100, 10, 1)[k - 7]
+                for col in range(7, width):
+                    frac += d[:, col] * (100, 10, 1)[col - 7]
         hh = d[:, 0] * 10 + d[:, 1]
         mm = d[:, 2] * 10 + d[:, 3]
         ss = d[:, 4] * 10 + d[:, 5]

@@ -19,14 +19,14 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from navtest.errors import ParseError
+from navtest.errors import ParseError, SourceError
 from navtest.fixes import FixArray
 from navtest.frame import LocalFrame
 from navtest.logio import tum
 from navtest.logio.nmea import fast_records
 from navtest.logio.records import REC_NAMES, Records, concat_records, records_from_tuples
 from navtest.logio.report import MAX_EXAMPLES, InputReport
-from navtest.logio.stream import StreamDecoder
+from navtest.logio.stream import MAX_LINE, StreamDecoder
 from navtest.quality import QUALITY_NAMES
 
 #: bytes of NMEA text processed per vectorised block (bounds the temporary memory)
@@ -89,6 +89,9 @@ def _parse_nmea_text(data: bytes, source: str) -> tuple[FixArray, InputReport]:
         ends = np.concatenate((nls, [buf.shape[0]])).astype(np.int64)
         if starts[-1] >= buf.shape[0]:  # chunk ends with '\n': no last partial line
             starts, ends = starts[:-1], ends[:-1]
+        if starts.size and int((ends - starts).max()) > MAX_LINE:
+            # the stream decoder cuts such lines; rare enough to hand the file over to it
+            return _parse_stream(data, source)
         cr = (ends > starts) & (buf[np.maximum(ends - 1, 0)] == 13)
         fast, taken, counts = fast_records(buf, starts, ends - cr)
         for k, v in counts.items():
@@ -490,8 +493,12 @@ def read_log(
     """Read a receiver log, CSV of fixes or TUM trajectory (format from the content).
 
     `frame` converts ENU inputs (TUM, CSV east_m/north_m) to lat/lon; `latlon` forces the TUM
-    lat/lon interpretation. Raises SourceError-free OSError if unreadable, ParseError for an
-    unknown format.
+    lat/lon interpretation. Raises SourceError if the file cannot be read, ParseError for an
+    unknown format (malformed content inside a known format is only counted).
     """
     p = Path(path)
-    return parse_log_bytes(p.read_bytes(), str(p), frame=frame, latlon=latlon)
+    try:
+        data = p.read_bytes()
+    except OSError as e:
+        raise SourceError(f"{p}: cannot read: {e.strerror or e}") from e
+    return parse_log_bytes(data, str(p), frame=frame, latlon=latlon)

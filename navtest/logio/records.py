@@ -7,6 +7,8 @@ fields by a fixed priority, places the epochs on calendar days, and returns a Fi
 batch readers call it once over a whole log; StreamDecoder calls it on each run of completed
 epochs with the carried `DayState`; both give the same fixes (tested for random chunkings).
 
+Records within SAME_EPOCH_MS (4 ms) of the previous record's time count as the same time.
+
 Merge rules (first record of a kind in an epoch wins over later duplicates):
   position lat/lon: NAV-PVT > GGA > RMC;  height: NAV-PVT (ellipsoidal) > GGA (MSL + geoid sep)
   quality: NAV-PVT > GGA > RMC mode;  sats: NAV-PVT > GGA;  hdop: GGA;  h_acc_m: NAV-PVT > GST
@@ -42,6 +44,8 @@ KIND_NAMES = {K_GGA: "GGA", K_RMC: "RMC", K_VTG: "VTG", K_GST: "GST", K_PVT: "UB
 NS_PER_DAY = 86_400_000_000_000
 MS_PER_DAY = 86_400_000
 HALF_DAY_MS = 43_200_000
+#: records whose times of day differ by at most this much belong to one epoch
+SAME_EPOCH_MS = 4
 NO_TIME = np.iinfo(np.int64).min
 
 #: record columns in tuple order, with dtype and missing value
@@ -150,9 +154,13 @@ def epoch_starts(recs: Records, prev_tod_ms: int | None = None) -> npt.NDArray[n
         return start
     t = tod[idx]
     prev = np.empty_like(t)
-    prev[0] = -2 if prev_tod_ms is None else prev_tod_ms
+    prev[0] = -(10**9) if prev_tod_ms is None else prev_tod_ms
     prev[1:] = t[:-1]
-    start[idx] = t != prev
+    # Same epoch when within SAME_EPOCH_MS (across midnight too): NAV-PVT's time carries
+    # `nano` (up to about a ms off the GGA of the same epoch); epochs at up to 100 Hz are
+    # 10 ms apart, so they stay distinct.
+    diff = np.mod(t - prev, MS_PER_DAY)
+    start[idx] = (diff > SAME_EPOCH_MS) & (diff < MS_PER_DAY - SAME_EPOCH_MS)
     return start
 
 

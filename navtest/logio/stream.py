@@ -41,7 +41,8 @@ from navtest.logio.report import MAX_EXAMPLES, InputReport, format_of
 MAX_LINE = 4096
 _TEXT_END = re.compile(rb"[\n\x80-\xff]")
 _NEXT_SYNC = re.compile(rb"[\n$\xb5\xd3]")
-_WS = frozenset(b" \t\r\n\x00")
+_WS_BYTES = b" \t\r\n\x00"
+_WS = frozenset(_WS_BYTES)
 
 NO_DATE_NOTE = (
     "no date in the input (no RMC date, no NAV-PVT with validDate): times of day were placed "
@@ -88,7 +89,9 @@ class EpochAssembler:
         self.fallback_day = fallback_day
         self.state = DayState()
         self.used_fallback_day: int | None = None
-        self._pending = empty_records(0)
+        self._open = empty_records(0)  # records of the epoch still open
+        self._held: list[Records] = []  # complete epochs waiting for a date
+        self._held_epochs = 0
 
     def _fallback(self, recs: Records) -> int:
         if callable(self.fallback_day):
@@ -107,31 +110,37 @@ class EpochAssembler:
         """Add records (in stream order); return the fixes of epochs completed by them."""
         if recs["kind"].shape[0] == 0:
             return FixArray.empty(0)
-        pending = concat_records([self._pending, recs]) if self._pending["kind"].size else recs
+        pending = concat_records([self._open, recs]) if self._open["kind"].size else recs
         starts = np.flatnonzero(epoch_starts(pending))
         if starts.size < 2:
-            self._pending = pending
+            self._open = pending
             return FixArray.empty(0)
         last = int(starts[-1])
         complete = take_records(pending, slice(0, last))
-        n_epochs = starts.size - 1
+        self._open = take_records(pending, slice(last, None))
+        self._held.append(complete)
+        self._held_epochs += starts.size - 1
         ready = (
             self.state.day is not None
             or bool((complete["day"] >= 0).any())
-            or (self.max_pending is not None and n_epochs >= self.max_pending)
+            or (self.max_pending is not None and self._held_epochs >= self.max_pending)
         )
         if not ready:
-            self._pending = pending
             return FixArray.empty(0)
-        self._pending = take_records(pending, slice(last, None))
-        return self._assemble(complete)
+        return self._assemble(self._take_held())
+
+    def _take_held(self) -> Records:
+        held, self._held, self._held_epochs = self._held, [], 0
+        return held[0] if len(held) == 1 else concat_records(held)
 
     def finish(self) -> FixArray:
         """End of input: assemble whatever is left."""
-        pending, self._pending = self._pending, empty_records(0)
-        if pending["kind"].shape[0] == 0:
+        self._held.append(self._open)
+        self._open = empty_records(0)
+        recs = self._take_held()
+        if recs["kind"].shape[0] == 0:
             return FixArray.empty(0)
-        return self._assemble(pending)
+        return self._assemble(recs)
 
 
 class StreamDecoder:
@@ -185,7 +194,7 @@ class StreamDecoder:
             self.error_examples.append(self.last_error)
 
     def _garbage(self, data: bytes | bytearray, line: int, offset: int) -> None:
-        n = sum(1 for b in data if b not in _WS)
+        n = len(bytes(data).translate(None, _WS_BYTES))
         if not n:
             return
         self.errors["garbage_bytes"] += n
@@ -441,7 +450,9 @@ class StreamDecoder:
         return [fixes.record(i) for i in range(len(fixes))]
 
     def flush(self) -> list[dict[str, Any]]:
-        """End of stream: parse what is buffered and emit the pending epoch(s)."""
+        """End of stream (or of a burst): parse what is buffered, as if the stream ended
+        there, and emit the pending epoch(s). Feeding may go on afterwards; a message of the
+        flushed epoch's time arriving later then makes an epoch of its own."""
         fixes = self.flush_array()
         return [fixes.record(i) for i in range(len(fixes))]
 

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from navtest.errors import ParseError
+from navtest.errors import ParseError, SourceError
 
 F64 = npt.NDArray[np.float64]
 
@@ -183,10 +183,14 @@ def parse_tum_bytes(
 def read_tum(path: str | Path, latlon: bool | None = None) -> TumTrajectory:
     """Read a TUM trajectory file (see module doc); `latlon` None = from the header comment.
 
-    Raises ParseError naming file and line on malformed content, OSError if unreadable.
+    Raises ParseError naming file and line on malformed content, SourceError if unreadable.
     """
     p = Path(path)
-    return parse_tum_bytes(p.read_bytes(), str(p), latlon=latlon)
+    try:
+        data = p.read_bytes()
+    except OSError as e:
+        raise SourceError(f"{p}: cannot read: {e.strerror or e}") from e
+    return parse_tum_bytes(data, str(p), latlon=latlon)
 
 
 def looks_like_tum(head: bytes) -> bool:

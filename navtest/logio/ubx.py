@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import struct
+from itertools import accumulate
 
 from navtest.logio.records import K_PVT, NO_TIME, NS_PER_DAY, Record, day_of
 
@@ -59,12 +60,12 @@ _PVT = struct.Struct("<IHBBBBBBIiBBBBiiiiIIiiiiiIIHBBBBBBi")
 
 
 def checksum(body: bytes) -> bytes:
-    """The two UBX checksum bytes (CK_A, CK_B) of class + id + length + payload."""
-    a = b = 0
-    for byte in body:
-        a = (a + byte) & 0xFF
-        b = (b + a) & 0xFF
-    return bytes((a, b))
+    """The two UBX checksum bytes (CK_A, CK_B) of class + id + length + payload.
+
+    CK_A is the byte sum and CK_B the sum of the running CK_A values (both mod 256); the
+    mod can be taken at the end, so sum() and accumulate() do it at C speed.
+    """
+    return bytes((sum(body) & 0xFF, sum(accumulate(body)) & 0xFF))
 
 
 def name_of(cls: int, mid: int) -> str:
@@ -134,16 +135,17 @@ def parse_nav_pvt(payload: bytes) -> Record | None:
     if not valid_time or hour > 23 or minute > 59 or sec > 60:
         return None
     tod_ns = ((hour * 60 + minute) * 60 + sec) * 1_000_000_000 + nano
-    tod_ms = round(tod_ns / 1e6)
+    # The epoch key is the time of day to the ms (GGA of the same epoch matches it); `nano`
+    # may carry it across midnight either way, so day and time of day are split afterwards.
     if valid_date and 1 <= month <= 12 and 1 <= day <= 31 and year >= 1980:
         dday = day_of(year, month, day)
         t_ns = dday * NS_PER_DAY + tod_ns
-        # nano may be negative (time rounded up to the next second); keep the day consistent
-        rec_day = dday
+        total_ms = dday * 86_400_000 + round(tod_ns / 1e6)
+        rec_day, tod_ms = divmod(total_ms, 86_400_000)
     else:
         rec_day = -1
         t_ns = NO_TIME
-    tod_ms %= 86_400_000
+        tod_ms = round(tod_ns / 1e6) % 86_400_000
     q = pvt_quality(fix_type, flags)
     has_pos = fix_type in (2, 3, 4) and bool(flags & 0x01)
     lat_deg = lat / 1e7 if has_pos else math.nan

@@ -1,0 +1,283 @@
+"""One simulated base feeding N simulated rovers (real `navtest rover --sim` processes) at R Hz.
+
+Measures, over a window after every rover is up:
+- correction latency base publish -> rover receipt (each rover logs t_rx - t_pub of every
+  correction; same host clock): p50, p99, max, in ms (target p99 < 10 ms);
+- fix publish rate held and loss: a subscriber counts each rover's fixes and gaps in its
+  sequence numbers (target: N x R fixes/s, 0 lost);
+- CPU per rover process from /proc/PID/stat (utime + stime), % of one core.
+
+Topology: `--topology router` (default; the field layout: a Zenoh router, every process a
+client of it) or `peer` (every process a peer connected to the base's listener, as the demo).
+Usage: .venv/bin/python bench/bench_corrections.py [--rovers 100] [--rate 10] [--duration 30]
+Exits 1 when p99 >= 10 ms or any fix was lost. On a shared 2-core machine numbers are noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+PORT = 17480
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+ROUTER = """
+import json, signal, sys, threading, zenoh
+c = zenoh.Config()
+c.insert_json5("mode", '"router"')
+c.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
+c.insert_json5("scouting/multicast/enabled", "false")
+s = zenoh.open(c)
+ev = threading.Event()
+signal.signal(signal.SIGTERM, lambda *a: ev.set())
+ev.wait()
+s.close()
+"""
+
+
+def cpu_s(pid: int) -> float:
+    """utime + stime of a process (s)."""
+    with open(f"/proc/{pid}/stat") as f:
+        parts = f.read().rsplit(")", 1)[1].split()
+    return (int(parts[11]) + int(parts[12])) / CLK_TCK
+
+
+def write_trial(path: Path, n: int, rate_hz: float) -> None:
+    lines = [
+        'name = "bench"',
+        "origin = { lat_deg = 41.76, lon_deg = 123.42, h_m = 40.0 }",
+        "[base]",
+        'id = "b1"',
+    ]
+    for i in range(n):
+        cx, cy = (i % 10) * 25.0, (i // 10) * 25.0
+        lines += [
+            "[[rover]]",
+            f'id = "r{i}"',
+            f'path = {{ kind = "circle", center_m = [{cx}, {cy}], radius_m = 10.0 }}',
+            f"sim = {{ speed_mps = 1.5, rate_hz = {rate_hz}, tracking_error_m = 0.05 }}",
+        ]
+    path.write_text("\n".join(lines) + "\n")
+
+
+class FixCounter:
+    """Counts fixes and sequence gaps per rover."""
+
+    def __init__(self) -> None:
+        self.mx = threading.Lock()
+        self.count: dict[str, int] = {}
+        self.last: dict[str, int] = {}
+        self.gaps: dict[str, int] = {}
+        self.dups = 0
+        self.latency_ms: list[float] = []
+
+    def on(self, sample: Any) -> None:
+        t_rx = time.time_ns()
+        d = msgpack.unpackb(sample.payload.to_bytes())
+        r, seq = d["rover"], d["seq"]
+        with self.mx:
+            self.count[r] = self.count.get(r, 0) + 1
+            last = self.last.get(r)
+            if last is not None:
+                if seq > last + 1:
+                    self.gaps[r] = self.gaps.get(r, 0) + seq - last - 1
+                elif seq <= last:
+                    self.dups += 1
+            self.last[r] = max(seq, last if last is not None else seq)
+            self.latency_ms.append((t_rx - d["t_pub_ns"]) / 1e6)
+
+    def snapshot(self) -> tuple[dict[str, int], dict[str, int]]:
+        with self.mx:
+            return dict(self.count), dict(self.gaps)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rovers", type=int, default=100)
+    ap.add_argument("--rate", type=float, default=10.0)
+    ap.add_argument("--duration", type=float, default=30.0)
+    ap.add_argument("--topology", choices=("router", "peer"), default="router")
+    ap.add_argument("--json", default=None, help="also write the figures as JSON here")
+    a = ap.parse_args()
+    import zenoh
+
+    tmp = Path(tempfile.mkdtemp(prefix="navtest-bench-"))
+    trial = tmp / "bench.toml"
+    write_trial(trial, a.rovers, a.rate)
+    ep = f"tcp/127.0.0.1:{PORT}"
+    procs: list[subprocess.Popen[bytes]] = []
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    navtest = [sys.executable, "-m", "navtest_cli.main", "-q"]
+    if a.topology == "router":
+        zflags = ["--mode", "client", "--no-default-endpoint", "--connect", ep]
+        base_flags = zflags
+    else:
+        zflags = ["--no-default-endpoint", "--connect", ep]
+        base_flags = ["--no-default-endpoint", "--listen", ep]
+    log = open(tmp / "procs.log", "wb")  # noqa: SIM115
+    try:
+        if a.topology == "router":
+            procs.append(subprocess.Popen([sys.executable, "-c", ROUTER, ep], stderr=log))
+            time.sleep(1.0)
+        base = subprocess.Popen(
+            [*navtest, "base", "--sim", "--trial", str(trial), *base_flags],
+            cwd=ROOT,
+            stdout=log,
+            stderr=log,
+            env=env,
+        )
+        procs.append(base)
+        time.sleep(1.5)
+        c = zenoh.Config()
+        c.insert_json5("mode", '"client"' if a.topology == "router" else '"peer"')
+        c.insert_json5("connect/endpoints", json.dumps([ep]))
+        c.insert_json5("scouting/multicast/enabled", "false")
+        c.insert_json5("scouting/delay", "0")
+        if a.topology == "peer":
+            c.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+        z = zenoh.open(c)
+        counter = FixCounter()
+        sub = z.declare_subscriber("navtest/bench/rover/*/fix", counter.on)
+        rovers: list[subprocess.Popen[bytes]] = []
+        t_start = time.monotonic()
+        for i in range(a.rovers):
+            rovers.append(
+                subprocess.Popen(
+                    [
+                        *navtest, "rover", "--sim", "--id", f"r{i}", "--trial", str(trial),
+                        "--no-journal", "--latency-log", str(tmp / f"lat_r{i}.json"), *zflags,
+                    ],  # fmt: skip
+                    cwd=ROOT,
+                    stdout=log,
+                    stderr=log,
+                    env=env,
+                )
+            )
+            time.sleep(0.05)
+        procs += rovers
+        deadline = time.monotonic() + 60 + a.rovers * 1.5
+        while time.monotonic() < deadline:
+            counts, _ = counter.snapshot()
+            if len(counts) == a.rovers:
+                break
+            time.sleep(0.5)
+        counts, _ = counter.snapshot()
+        if len(counts) < a.rovers:
+            print(f"only {len(counts)} of {a.rovers} rovers came up", file=sys.stderr)
+            return 1
+        up_s = time.monotonic() - t_start
+        time.sleep(3.0)  # let start-up CPU settle
+        c0, g0 = counter.snapshot()
+        cpu0 = {p.pid: cpu_s(p.pid) for p in rovers}
+        base_cpu0 = cpu_s(base.pid)
+        n_lat0 = len(counter.latency_ms)
+        t0 = time.monotonic()
+        time.sleep(a.duration)
+        dt = time.monotonic() - t0
+        c1, g1 = counter.snapshot()
+        cpu1 = {p.pid: cpu_s(p.pid) for p in rovers}
+        base_cpu1 = cpu_s(base.pid)
+        fix_lat = np.array(counter.latency_ms[n_lat0:])
+        for p in rovers:
+            p.send_signal(signal.SIGTERM)
+        for p in rovers:
+            p.wait(30)
+        sub.undeclare()
+        z.close()
+        lat = []
+        for i in range(a.rovers):
+            f = tmp / f"lat_r{i}.json"
+            if f.exists():
+                lat += json.loads(f.read_text())
+        lat_a = np.array(lat)
+        rates = np.array([(c1.get(r, 0) - c0.get(r, 0)) / dt for r in c1])
+        lost = sum(g1.values()) - sum(g0.values())
+        lost_total = sum(g1.values())
+        cpu = np.array([(cpu1[p] - cpu0[p]) / dt * 100.0 for p in cpu0])
+        fig = {
+            "rovers": a.rovers,
+            "rate_hz": a.rate,
+            "topology": a.topology,
+            "window_s": round(dt, 1),
+            "startup_s": round(up_s, 1),
+            "corr_latency_ms": {
+                "n": int(lat_a.size),
+                "p50": float(np.percentile(lat_a, 50)),
+                "p99": float(np.percentile(lat_a, 99)),
+                "max": float(lat_a.max()),
+            },
+            "fix_latency_ms": {
+                "p50": float(np.percentile(fix_lat, 50)),
+                "p99": float(np.percentile(fix_lat, 99)),
+            },
+            "fix_rate_hz_per_rover": {
+                "mean": float(rates.mean()),
+                "min": float(rates.min()),
+                "max": float(rates.max()),
+            },
+            "fixes_per_s_total": float(rates.sum()),
+            "fixes_lost_in_window": int(lost),
+            "fixes_lost_total": int(lost_total),
+            "duplicates": counter.dups,
+            "cpu_per_rover_pct": {
+                "mean": float(cpu.mean()),
+                "median": float(np.median(cpu)),
+                "max": float(cpu.max()),
+            },
+            "cpu_base_pct": (base_cpu1 - base_cpu0) / dt * 100.0,
+            "load_avg": os.getloadavg(),
+        }
+        print(
+            f"{a.rovers} rovers x {a.rate:g} Hz, {a.topology} topology, window {dt:.0f} s "
+            f"(all up after {up_s:.0f} s; machine shared, 2 cores, loadavg {os.getloadavg()[0]:.1f})"
+        )
+        cl = fig["corr_latency_ms"]
+        print(
+            f"correction latency base publish -> rover receipt: p50 {cl['p50']:.2f} ms, "
+            f"p99 {cl['p99']:.2f} ms, max {cl['max']:.1f} ms ({cl['n']} samples)"
+        )
+        fr = fig["fix_rate_hz_per_rover"]
+        print(
+            f"fix rate per rover: mean {fr['mean']:.2f} Hz (min {fr['min']:.2f}, max {fr['max']:.2f}); "
+            f"total {fig['fixes_per_s_total']:.0f} fixes/s; lost {lost} in window "
+            f"({lost_total} since start), duplicates {counter.dups}"
+        )
+        fl = fig["fix_latency_ms"]
+        print(f"fix latency rover publish -> subscriber: p50 {fl['p50']:.2f} ms, p99 {fl['p99']:.2f} ms")
+        cp = fig["cpu_per_rover_pct"]
+        print(
+            f"CPU per rover process: mean {cp['mean']:.2f} % of a core (median {cp['median']:.2f}, "
+            f"max {cp['max']:.2f}); base {fig['cpu_base_pct']:.2f} %"
+        )
+        if a.json:
+            Path(a.json).write_text(json.dumps(fig, indent=1))
+        ok = cl["p99"] < 10.0 and lost_total == 0
+        print("PASS" if ok else "FAIL: target p99 < 10 ms and 0 lost fixes")
+        return 0 if ok else 1
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        log.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,454 @@
+"""The metric engine: cloud model, distribution, run metrics, static test, streaming == batch,
+run segmentation, geodesy."""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from evaluator import metrics
+from evaluator.cloud import CloudAccumulator, auto_bin_width, cloud_model
+from evaluator.metrics import RunAccumulator, evaluate_run
+from evaluator.paths import path_model
+from evaluator.report import public_report
+from evaluator.runs import RunSegmenter, segment_runs
+from evaluator.synthetic import T0_NS, simulate_path_run, simulate_static
+from navtest.fixes import FixArray
+from navtest.frame import LocalFrame, Origin
+from navtest.trial import (
+    CirclePath,
+    LinePath,
+    PolygonPath,
+    PolylinePath,
+    RoverSpec,
+    RunOptions,
+    SinePath,
+    StaticSpec,
+    Trial,
+)
+
+ORIGIN = Origin(41.76, 123.42, 40.0)
+finite = dict(allow_nan=False, allow_infinity=False)
+
+PATHS = {
+    "circle": CirclePath((-30.0, 30.0), 8.0, "ccw"),
+    "circle_cw": CirclePath((5.0, 5.0), 0.98, "cw", 45.0),
+    "line": LinePath((-60.0, -20.0), (0.0, -20.0)),
+    "polygon": PolygonPath(((10, 0), (50, 0), (50, 40), (10, 40))),
+    "polyline": PolylinePath(((0, 0), (20, 5), (30, 30), (10, 45))),
+    "sine": SinePath((-60, -45), 2.0, 10.0, 60.0, 90.0),
+    "sine_vertical": SinePath((-60, -45), 2.0, 10.0, 60.0, 30.0, "vertical"),
+}
+
+
+def _trial(**kw: Any) -> Trial:
+    rovers = tuple(RoverSpec(k, path=p) for k, p in PATHS.items()) + (
+        RoverSpec("static", static=StaticSpec((-10.0, 10.0), capture_radius_m=1.5)),
+    )
+    return Trial("t", ORIGIN, rovers=rovers, **kw)
+
+
+TRIAL = _trial()
+
+
+def _rover(rid: str) -> RoverSpec:
+    r = TRIAL.rover(rid)
+    assert r is not None
+    return r
+
+
+# ------------------------------------------------------------------ cloud model
+
+
+def test_cloud_formulas_on_hand_computed_set() -> None:
+    x = [1.0, 2.0, 3.0, 6.0]
+    c = cloud_model(x)
+    ex = 3.0
+    en = math.sqrt(math.pi / 2) * (2 + 1 + 0 + 3) / 4
+    s2 = (4 + 1 + 0 + 9) / 3
+    assert c["ex"] == pytest.approx(ex)
+    assert c["en"] == pytest.approx(en)
+    assert c["s2"] == pytest.approx(s2)
+    assert c["he"] == pytest.approx(math.sqrt(s2 - en * en))
+    assert c["he_clamped"] is False
+    assert c["max_abs"] == 6.0 and c["mean_abs"] == 3.0
+
+
+def test_cloud_clamp_flag_and_small_n() -> None:
+    # two equal-magnitude samples: S^2 = 2, En^2 = pi/2 * 1 = 1.57 -> fine; uniform-like
+    # four points at +-1: S^2 = 4/3 < En^2 = pi/2 -> clamped
+    c = cloud_model([-1.0, 1.0, -1.0, 1.0])
+    assert c["he"] == 0.0 and c["he_clamped"] is True
+    for x in ([], [0.3]):
+        c = cloud_model(x)
+        assert c["n"] == len(x)
+        assert all(c[k] is None for k in ("ex", "en", "he", "max_abs", "mean_abs"))
+
+
+def test_cloud_on_known_distributions() -> None:
+    rng = np.random.default_rng(7)
+    # normal: En -> sigma (mean |x - mu| = sigma sqrt(2/pi)), He -> 0
+    c = cloud_model(rng.normal(0.3, 0.05, 400_000))
+    assert c["ex"] == pytest.approx(0.3, abs=1e-3)
+    assert c["en"] == pytest.approx(0.05, rel=0.01)
+    assert c["he"] < 0.006
+    # Laplace(b): En = sqrt(pi/2) b, S^2 = 2 b^2, He = b sqrt(2 - pi/2)
+    b = 0.8
+    c = cloud_model(rng.laplace(-1.0, b, 400_000))
+    assert c["en"] == pytest.approx(math.sqrt(math.pi / 2) * b, rel=0.01)
+    assert c["he"] == pytest.approx(b * math.sqrt(2 - math.pi / 2), rel=0.03)
+    # uniform: S^2 = a^2/3 < En^2 = pi a^2 / 8 -> clamped
+    assert cloud_model(rng.uniform(-1, 1, 10_000))["he_clamped"] is True
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    x=st.lists(st.floats(-100, 100, **finite), min_size=0, max_size=300),
+    cuts=st.lists(st.integers(0, 300), max_size=12),
+)
+def test_cloud_accumulator_any_split_equals_direct(x: list[float], cuts: list[int]) -> None:
+    arr = np.array(x, dtype=np.float64)
+    acc = CloudAccumulator()
+    bounds = sorted({0, len(x), *[c for c in cuts if c <= len(x)]})
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        acc.add(arr[a:b])
+    s = acc.stats()
+    assert s["n"] == len(x)
+    if len(x) >= 2:
+        ex = float(np.mean(arr))
+        assert s["ex"] == pytest.approx(ex, rel=1e-9, abs=1e-9)
+        en = math.sqrt(math.pi / 2) * float(np.mean(np.abs(arr - ex)))
+        assert s["en"] == pytest.approx(en, rel=1e-9, abs=1e-9)
+        assert s["s2"] == pytest.approx(float(np.var(arr, ddof=1)), rel=1e-9, abs=1e-9)
+    w = 7.3
+    d = acc.distribution(w)
+    edges = (np.arange(10) - 4.5) * w
+    expected = np.histogram(arr, np.concatenate([[-np.inf], edges, [np.inf]]))[0]
+    # numpy's last bin is closed, ours half-open: only differs for values == 4.5 w exactly
+    if not np.any(arr == edges[-1]):
+        assert d["counts"] == expected.tolist()
+
+
+def test_auto_bin_width_rule_and_papers_tables() -> None:
+    assert auto_bin_width(0.031) == 0.01  # Table 1's max error -> 0.01 m bins
+    assert auto_bin_width(3.939) == 1.0  # Table 3's max error -> the paper's 1 m bins
+    assert auto_bin_width(4.5) == 1.0
+    assert auto_bin_width(4.6) == 2.0
+    assert auto_bin_width(0.0) == 0.001
+    assert auto_bin_width(20.0) == 5.0
+
+
+def test_distribution_of_papers_table_2_form() -> None:
+    acc = CloudAccumulator()
+    acc.add(np.array([-0.02, -0.02, 0.0, 0.0, 0.0, 0.02, 0.04, 0.2, -0.3]))
+    d = acc.distribution(0.02)
+    assert d["edges_m"] == [-0.09, -0.07, -0.05, -0.03, -0.01, 0.01, 0.03, 0.05, 0.07, 0.09]
+    assert d["counts"] == [1, 0, 0, 0, 2, 3, 1, 1, 0, 0, 1]
+    assert sum(d["probability"]) == pytest.approx(1.0)
+
+
+# ------------------------------------------------------------------ run metrics
+
+
+@pytest.mark.parametrize("radius", [0.98, 8.0, 50.0])
+def test_noiseless_circle_curvature_energy(radius: float) -> None:
+    trial = Trial("c", ORIGIN, rovers=(RoverSpec("c", path=CirclePath((3.0, 4.0), radius)),))
+    rover = trial.rovers[0]
+    speed = 0.07 if radius < 1 else 1.5  # the paper's 0.252 km/h on its 0.98 m circle
+    run = simulate_path_run(trial, rover, speed_mps=speed, rate_hz=1.0 if radius < 1 else 5.0)
+    rep = evaluate_run(run.fixes, rover, trial)
+    assert rep["curvature_energy"] == pytest.approx(1 / radius**2, rel=0.01)
+    assert rep["curvature_energy_resampled"] == pytest.approx(1 / radius**2, rel=0.01)
+    assert rep["error_m"]["max"] < 1e-6
+
+
+@pytest.mark.parametrize("kind", list(PATHS))
+def test_noiseless_run_known_error_every_path_kind(kind: str) -> None:
+    rover = _rover(kind)
+    bias = 0.3 if not kind.startswith("circle_cw") else 0.1
+    run = simulate_path_run(TRIAL, rover, bias_m=bias, speed_mps=1.0, rate_hz=5.0)
+    rep = evaluate_run(run.fixes, rover, TRIAL)
+    err = rep["error_m"]
+    model = path_model(PATHS[kind])
+    if kind == "sine_vertical":
+        # the paper's vertical offset of a point held 0.3 m off the curve's normal
+        assert 0.3 <= err["max"] < 0.3 * math.sqrt(1 + (2 * math.pi / 10) ** 2) + 1e-6
+        return
+    if kind in ("polygon", "polyline"):
+        # inside corners cut the offset path short: every error is <= the bias there
+        assert err["max"] == pytest.approx(bias, abs=1e-6)
+        assert abs(err["ex"]) == pytest.approx(bias, rel=0.05)
+    else:
+        assert err["ex"] == pytest.approx(model.left_sign * bias, abs=1e-6)
+        assert err["max"] == pytest.approx(bias, abs=1e-6)
+        assert err["en"] == pytest.approx(0.0, abs=1e-6)
+    assert rep["fixes"]["used"] == len(run.fixes)
+    assert rep["speed_source"] == "receiver"
+
+
+def test_avg_speed_is_length_over_time_papers_identity() -> None:
+    # Table 3: 805.883 m in 348 s -> 8.337 km/h
+    trial = Trial("p", ORIGIN, rovers=(RoverSpec("r", path=LinePath((0.0, 0.0), (805.883, 0.0))),))
+    rover = trial.rovers[0]
+    n = 349
+    e = np.linspace(0.0, 805.883, n)
+    lat, lon, h = trial.frame().to_geodetic(e, np.zeros(n))
+    fx = FixArray.from_columns(
+        t_ns=T0_NS + np.arange(n, dtype=np.int64) * 1_000_000_000,
+        lat_deg=lat,
+        lon_deg=lon,
+        h_m=h,
+        quality=np.full(n, 4),
+    )
+    rep = evaluate_run(fx, rover, trial)
+    assert rep["duration_s"] == 348.0
+    assert rep["length_m"] == pytest.approx(805.883, abs=1e-6)
+    assert round(rep["speed_kmh"]["avg"], 3) == 8.337
+    assert rep["speed_source"] == "positions"
+    assert rep["heading_source"] == "positions"
+    assert rep["heading_error_deg"]["max_abs"] < 1e-3
+
+
+def test_quality_filter_and_counts() -> None:
+    rover = _rover("line")
+    run = simulate_path_run(TRIAL, rover, speed_mps=1.0, rate_hz=1.0)
+    q = np.array(run.fixes.quality)
+    q[::3] = 5
+    q[1::7] = 1
+    q[2::11] = 0
+    fx = FixArray(**{**run.fixes.columns(), "quality": q.astype(np.int8)})
+    rep = evaluate_run(fx, rover, TRIAL)
+    bq = rep["fixes"]["by_quality"]
+    assert sum(bq.values()) == rep["fixes"]["total"] == len(fx)
+    assert rep["fixes"]["used"] == bq["rtk_fixed"] == int(np.sum(q == 4))
+    rep2 = evaluate_run(fx, rover, TRIAL, min_quality="single")
+    assert rep2["fixes"]["used"] == int(np.sum(q != 0))
+
+
+def test_no_usable_fix_gives_nulls_and_valid_json() -> None:
+    rover = _rover("circle")
+    run = simulate_path_run(TRIAL, rover)
+    fx = FixArray(**{**run.fixes.columns(), "quality": np.ones(len(run.fixes), dtype=np.int8)})
+    rep = evaluate_run(fx, rover, TRIAL)
+    assert rep["fixes"]["used"] == 0
+    assert rep["error_m"]["ex"] is None and rep["duration_s"] is None
+    assert rep["speed_kmh"]["max"] is None
+    assert all(p is None for p in rep["distribution"]["probability"])
+    json.dumps(public_report({"runs": [rep]}), allow_nan=False)
+    one = evaluate_run(run.fixes.take(slice(0, 1)), rover, TRIAL)
+    assert one["error_m"]["n"] == 1 and one["error_m"]["en"] is None
+
+
+def test_speed_source_positions_when_any_sog_missing() -> None:
+    rover = _rover("line")
+    run = simulate_path_run(TRIAL, rover, speed_mps=2.0, rate_hz=5.0)
+    sog = np.array(run.fixes.speed_mps)
+    sog[5] = np.nan
+    fx = FixArray(**{**run.fixes.columns(), "speed_mps": sog})
+    rep = evaluate_run(fx, rover, TRIAL)
+    assert rep["speed_source"] == "positions"
+    assert rep["speed_mps"]["max"] == pytest.approx(2.0, rel=1e-6)
+    assert evaluate_run(run.fixes, rover, TRIAL)["speed_source"] == "receiver"
+
+
+def test_heading_error_wrap_and_sign() -> None:
+    rover = _rover("line")  # driven east (tangent 90)
+    run = simulate_path_run(TRIAL, rover, speed_mps=1.0)
+    cog = np.full(len(run.fixes), 80.0)  # 10 degrees left of the path
+    fx = FixArray(**{**run.fixes.columns(), "course_deg": cog})
+    h = evaluate_run(fx, rover, TRIAL)["heading_error_deg"]
+    assert h["ex"] == pytest.approx(-10.0) and h["max_abs"] == pytest.approx(10.0)
+    fx = FixArray(**{**run.fixes.columns(), "course_deg": np.full(len(cog), 269.0)})
+    h = evaluate_run(fx, rover, TRIAL)["heading_error_deg"]
+    assert h["ex"] == pytest.approx(179.0)
+    fx = FixArray(**{**run.fixes.columns(), "course_deg": np.full(len(cog), 271.0)})
+    assert evaluate_run(fx, rover, TRIAL)["heading_error_deg"]["ex"] == pytest.approx(-179.0)
+
+
+# ------------------------------------------------------------------ static test
+
+
+def test_static_known_arrivals() -> None:
+    rover = _rover("static")
+    run, truth = simulate_static(TRIAL, rover, visits=6, dwell_s=6.0, noise_m=0.01, seed=3)
+    rep = evaluate_run(run.fixes, rover, TRIAL)
+    assert rep["arrivals"] == 6
+    got = np.array([[a["east_m"], a["north_m"]] for a in rep["arrival_list"]])
+    # mean of ~31 fixes with 1 cm noise: within 1 cm of the true arrival point
+    np.testing.assert_allclose(got, truth, atol=0.01)
+    dx = truth[:, 0] - (-10.0)
+    assert rep["x_error_m"]["max"] == pytest.approx(float(np.max(np.abs(dx))), abs=0.01)
+    # position-derived speeds find the same arrivals
+    fx = FixArray(**{**run.fixes.columns(), "speed_mps": np.full(len(run.fixes), np.nan)})
+    rep2 = evaluate_run(fx, rover, TRIAL)
+    assert rep2["arrivals"] == 6 and rep2["speed_source"] == "positions"
+    # a dwell shorter than min_dwell_s is not an arrival
+    short, _t = simulate_static(TRIAL, rover, visits=3, dwell_s=2.0, seed=4)
+    assert evaluate_run(short.fixes, rover, TRIAL)["arrivals"] == 0
+
+
+# ------------------------------------------------------------------ streaming == batch
+
+
+def _assert_close(a: Any, b: Any, path: str = "") -> None:
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and set(a) == set(b), path
+        for k in a:
+            _assert_close(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, list):
+        assert isinstance(b, list) and len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _assert_close(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) and not isinstance(a, bool):
+        assert isinstance(b, float), (path, a, b)
+        assert b == pytest.approx(a, rel=1e-9, abs=1e-9), path
+    else:
+        assert a == b, (path, a, b)
+
+
+_RUNS = {
+    k: simulate_path_run(
+        TRIAL, _rover(k), noise_m=0.02, tracking_error_m=0.2, rate_hz=5.0, seed=11,
+        receiver_course=k != "polygon", receiver_speed=k != "sine",
+    ).fixes
+    for k in PATHS
+}
+_RUNS["static"] = simulate_static(TRIAL, _rover("static"), visits=4, seed=5)[0].fixes
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    kind=st.sampled_from(sorted(_RUNS)),
+    cuts=st.lists(st.integers(0, 2000), max_size=30),
+    ones=st.booleans(),
+)
+def test_streaming_equals_batch_for_any_split(kind: str, cuts: list[int], ones: bool) -> None:
+    fx = _RUNS[kind]
+    n = len(fx)
+    rover = _rover(kind)
+    batch = evaluate_run(fx, rover, TRIAL)
+    saved = metrics._PENDING_MAX
+    # with `ones`, every update is processed at once (no batching of pending fixes)
+    metrics._PENDING_MAX = 1 if ones else saved
+    try:
+        acc = RunAccumulator(rover, TRIAL)
+        bounds = sorted({0, n, *[c % (n + 1) for c in cuts]})
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+            if ones and b - a < 40:
+                for i in range(a, b):
+                    acc.update(fx.take(slice(i, i + 1)))
+            else:
+                acc.update(fx.take(slice(a, b)))
+            # snapshots in between must not disturb the result
+            if b % 3 == 0:
+                acc.snapshot()
+        _assert_close(batch, acc.snapshot())
+    finally:
+        metrics._PENDING_MAX = saved
+
+
+def test_streaming_single_fixes_whole_run() -> None:
+    fx = _RUNS["sine"]
+    rover = _rover("sine")
+    acc = RunAccumulator(rover, TRIAL)
+    for i in range(len(fx)):
+        acc.update(fx.take(slice(i, i + 1)))
+        if i % 50 == 0:
+            part = evaluate_run(fx.take(slice(0, i + 1)), rover, TRIAL)
+            _assert_close(part, acc.snapshot())
+            assert acc.last_error_m is not None
+    _assert_close(evaluate_run(fx, rover, TRIAL), acc.snapshot())
+
+
+# ------------------------------------------------------------------ run segmentation
+
+
+def _trips(kind: str, trips: int = 3) -> FixArray:
+    rover = _rover(kind)
+    parts = []
+    for k in range(trips):
+        run = simulate_path_run(
+            TRIAL, rover, noise_m=0.01, tracking_error_m=0.05, t0_ns=T0_NS + k * 10**12, seed=k
+        )
+        f0 = run.fixes.take(np.zeros(25, dtype=np.int64))
+        dwell = FixArray(
+            **{
+                **f0.columns(),
+                "t_ns": run.fixes.t_ns[0] - np.arange(25, 0, -1) * 200_000_000,
+                "speed_mps": np.zeros(25),
+            }
+        )
+        parts += [dwell, run.fixes]
+    return FixArray.concat(parts)
+
+
+@pytest.mark.parametrize("kind", ["circle", "line", "polygon", "sine"])
+def test_auto_runs_found(kind: str) -> None:
+    trial = _trial(runs=RunOptions(mode="auto"))
+    fx = _trips(kind)
+    runs = segment_runs(fx, _rover(kind), trial)
+    # each trip: 25 fixes resting at the start, then the drive. A closed loop ends when the
+    # rover is back at rest at the start (the next trip's first dwell fix), an open run at its
+    # last fix in the end zone; the last trip is closed by the end of data
+    trip = len(fx) // 3
+    closed = kind in ("circle", "polygon")
+    assert len(runs) == 3
+    for k, sl in enumerate(runs):
+        assert sl.start == k * trip + 24  # the last resting fix before setting off
+        expected_end = (k + 1) * trip + 1 if closed and k < 2 else (k + 1) * trip
+        assert sl.stop == expected_end
+
+
+@settings(max_examples=25, deadline=None)
+@given(kind=st.sampled_from(["circle", "line", "polygon", "sine"]), cuts=st.lists(st.integers(0, 5000), max_size=25))
+def test_segmenter_streaming_equals_batch(kind: str, cuts: list[int]) -> None:
+    trial = _trial(runs=RunOptions(mode="auto"))
+    fx = _TRIPS[kind]
+    n = len(fx)
+    seg = RunSegmenter(_rover(kind), trial)
+    events = []
+    bounds = sorted({0, n, *[c % (n + 1) for c in cuts]})
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        events += seg.update(fx.take(slice(a, b)))
+        assert seg.keep_from <= seg.n_seen
+    events += seg.finish()
+    starts = [e.index for e in events if e.kind == "start"]
+    ends = [e.index for e in events if e.kind == "end"]
+    batch = segment_runs(fx, _rover(kind), trial)
+    assert [(s.start, s.stop - 1) for s in batch] == list(zip(starts, ends, strict=False))
+
+
+_TRIPS = {k: _trips(k) for k in ("circle", "line", "polygon", "sine")}
+
+
+# ------------------------------------------------------------------ geodesy
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    lat0=st.floats(-80, 80, **finite),
+    lon0=st.floats(-180, 180, **finite),
+    h0=st.floats(-100, 3000, **finite),
+    seed=st.integers(0, 2**31),
+)
+def test_geodesy_round_trip_under_a_millimetre(lat0: float, lon0: float, h0: float, seed: int) -> None:
+    frame = LocalFrame(Origin(lat0, lon0, h0))
+    rng = np.random.default_rng(seed)
+    e = rng.uniform(-5000, 5000, 500)
+    n = rng.uniform(-5000, 5000, 500)
+    u = rng.uniform(-50, 50, 500)
+    lat, lon, h = frame.to_geodetic(e, n, u)
+    e2, n2, u2 = frame.to_enu(lat, lon, h)
+    assert float(np.max(np.hypot(e2 - e, n2 - n))) < 1e-3
+    assert float(np.max(np.abs(u2 - u))) < 1e-3
+    # and the other way round: lat/lon -> ENU -> lat/lon
+    la, lo, hh = frame.to_geodetic(*frame.to_enu(lat, lon, h))
+    m_per_deg = 111_320.0
+    assert float(np.max(np.abs(la - lat))) * m_per_deg < 1e-3
+    assert float(np.max(np.abs(lo - lon) * np.cos(np.radians(lat)))) * m_per_deg < 1e-3
