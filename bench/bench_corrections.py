@@ -148,7 +148,7 @@ def main() -> int:
         c.insert_json5("scouting/delay", "0")
         if a.topology == "peer":
             c.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
-        z = zenoh.open(c)
+        z: Any = zenoh.open(c)
         counter = FixCounter()
         sub = z.declare_subscriber("navtest/bench/rover/*/fix", counter.on)
         rovers: list[subprocess.Popen[bytes]] = []
@@ -157,9 +157,18 @@ def main() -> int:
             rovers.append(
                 subprocess.Popen(
                     [
-                        *navtest, "rover", "--sim", "--id", f"r{i}", "--trial", str(trial),
-                        "--no-journal", "--latency-log", str(tmp / f"lat_r{i}.json"), *zflags,
-                    ],  # fmt: skip
+                        *navtest,
+                        "rover",
+                        "--sim",
+                        "--id",
+                        f"r{i}",
+                        "--trial",
+                        str(trial),
+                        "--no-journal",
+                        "--latency-log",
+                        str(tmp / f"lat_r{i}.json"),
+                        *zflags,
+                    ],
                     cwd=ROOT,
                     stdout=log,
                     stderr=log,
@@ -185,8 +194,10 @@ def main() -> int:
         base_cpu0 = cpu_s(base.pid)
         n_lat0 = len(counter.latency_ms)
         t0 = time.monotonic()
+        w0_ns = time.time_ns()
         time.sleep(a.duration)
         dt = time.monotonic() - t0
+        w1_ns = time.time_ns()
         c1, g1 = counter.snapshot()
         cpu1 = {p.pid: cpu_s(p.pid) for p in rovers}
         base_cpu1 = cpu_s(base.pid)
@@ -201,7 +212,7 @@ def main() -> int:
         for i in range(a.rovers):
             f = tmp / f"lat_r{i}.json"
             if f.exists():
-                lat += json.loads(f.read_text())
+                lat += [x for t, x in json.loads(f.read_text()) if w0_ns <= t <= w1_ns]
         lat_a = np.array(lat)
         rates = np.array([(c1.get(r, 0) - c0.get(r, 0)) / dt for r in c1])
         lost = sum(g1.values()) - sum(g0.values())
@@ -256,7 +267,9 @@ def main() -> int:
             f"({lost_total} since start), duplicates {counter.dups}"
         )
         fl = fig["fix_latency_ms"]
-        print(f"fix latency rover publish -> subscriber: p50 {fl['p50']:.2f} ms, p99 {fl['p99']:.2f} ms")
+        print(
+            f"fix latency rover publish -> subscriber: p50 {fl['p50']:.2f} ms, p99 {fl['p99']:.2f} ms"
+        )
         cp = fig["cpu_per_rover_pct"]
         print(
             f"CPU per rover process: mean {cp['mean']:.2f} % of a core (median {cp['median']:.2f}, "

@@ -77,7 +77,16 @@ def main() -> int:
         size_mb = log.stat().st_size / 1e6
         print(f"generated {args.fixes:,} GGA+RMC fixes ({size_mb:.0f} MB) in {gen:.1f} s")
         navtest = Path(sys.executable).with_name("navtest")
-        cmd = [str(navtest), "evaluate", "--trial", str(trial), "--log", f"r1={log}", "--json", str(out)]
+        cmd = [
+            str(navtest),
+            "evaluate",
+            "--trial",
+            str(trial),
+            "--log",
+            f"r1={log}",
+            "--json",
+            str(out),
+        ]
         t0 = time.perf_counter()
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         _pid, status, ru = os.wait4(proc.pid, 0)
@@ -97,9 +106,17 @@ def main() -> int:
             f"input {rep['input'][0]['format']}, errors {rep['input'][0]['errors']}"
         )
         ok_t, ok_m = wall < 15.0, peak_mb < 1024.0
-        print(f"navtest evaluate end to end: {wall:.2f} s wall ({'ok' if ok_t else 'MISSED: target < 15 s'})")
-        print(f"peak memory of the child: {peak_mb:.0f} MB ({'ok' if ok_m else 'MISSED: target < 1 GB'})")
-        print(f"throughput: {args.fixes / wall:,.0f} fixes/s (machine shared with other jobs)")
+        print(
+            f"navtest evaluate end to end: {wall:.2f} s wall ({'ok' if ok_t else 'MISSED: target < 15 s'})"
+        )
+        print(
+            f"peak memory of the child: {peak_mb:.0f} MB ({'ok' if ok_m else 'MISSED: target < 1 GB'})"
+        )
+        cpu = ru.ru_utime + ru.ru_stime
+        print(
+            f"child CPU time {cpu:.2f} s; throughput {args.fixes / wall:,.0f} fixes/s wall "
+            f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores: machine shared)"
+        )
         return 0 if (ok_t and ok_m and run["fixes"]["total"] == args.fixes) else 1
     finally:
         if not args.keep:

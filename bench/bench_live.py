@@ -89,7 +89,7 @@ def generator(
     )
     pubs = [publisher_fix(s, keys.rover_fix("lb", r)) for r in ids]
     # each rover drives its planned path at ~1.5 m/s: precompute a loop of positions
-    tracks = []
+    tracks: list[tuple[list[float], list[float]]] = []
     for rid in ids:
         spec = trial.rover(rid)
         assert spec is not None and spec.path is not None
@@ -120,10 +120,10 @@ def generator(
             if d > 0.0005:
                 time.sleep(d)
             now = time.time_ns()
-            lat, lon = tracks[i]
+            lat_l, lon_l = tracks[i]
             j = seq % 600
-            f = schema.Fix(rover=ids[i], seq=seq, t_gnss_ns=now, t_pub_ns=now, lat_deg=lat[j],
-                           lon_deg=lon[j], h_m=40.0, quality=4, speed_mps=1.5)  # fmt: skip
+            f = schema.Fix(rover=ids[i], seq=seq, t_gnss_ns=now, t_pub_ns=now, lat_deg=lat_l[j],
+                           lon_deg=lon_l[j], h_m=40.0, quality=4, speed_mps=1.5)  # fmt: skip
             pubs[i].put(f.encode())
         seq += 1
         tick += 1
@@ -288,6 +288,49 @@ def show(name: str, r: dict[str, Any]) -> None:
     sys.stdout.flush()
 
 
+def inproc(n_rovers: int, secs: float, live_hz: float) -> float:
+    """CPU cores one evaluator's own work needs at n_rovers x 10 Hz, without Zenoh: fix
+    payloads are handed to its sample handler on a simulated clock and its publications go
+    nowhere. Independent of the network path and of the load generators; returns cores."""
+    import numpy as np
+
+    from evaluator.live import EvaluatorConfig, LiveEvaluator
+    from navtest import keys, schema
+    from navtest.trial import load_trial
+
+    tf = Path("/tmp/navtest-bench") / f"live-{n_rovers}.toml"
+    tf.parent.mkdir(exist_ok=True)
+    write_trial(tf, n_rovers)
+    trial = load_trial(tf)
+    ev = LiveEvaluator(EvaluatorConfig(trial=trial, live_hz=live_hz))
+
+    class _Null:
+        def put(self, _b: bytes) -> None:
+            pass
+
+    ev._pub = lambda key, reliable=False: _Null()  # type: ignore[method-assign]
+    ids = rover_ids(n_rovers)
+    lat0, lon0, _ = trial.frame().to_geodetic(np.array([5.0]), np.array([5.0]), np.array([0.0]))
+    t0 = 1_780_272_000_000_000_000
+    feed = []
+    for k in range(int(secs * 10)):
+        for i, r in enumerate(ids):
+            t = t0 + k * 100_000_000 + i * (100_000_000 // n_rovers)
+            f = schema.Fix(rover=r, seq=k, t_gnss_ns=t, t_pub_ns=t, lat_deg=float(lat0[0]) + k * 1e-6,
+                           lon_deg=float(lon0[0]), h_m=40.0, quality=4, speed_mps=1.5)  # fmt: skip
+            feed.append((keys.rover_fix("lb", r), f.encode(), (k * n_rovers + i) / (10 * n_rovers)))
+    base = time.monotonic()
+    c0 = time.process_time()
+    j, vt = 0, 0.0
+    while j < len(feed):
+        vt += 0.01  # the main loop's 10 ms step
+        while j < len(feed) and feed[j][2] <= vt:
+            ev.on_fix_sample(feed[j][0], feed[j][1], base + vt)
+            j += 1
+        ev.step(base + vt)
+    return (time.process_time() - c0) / secs
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -300,6 +343,7 @@ def main() -> int:
     ap.add_argument("--ceiling", default="15,20,25", help="further per-rover rates to try (Hz)")
     ap.add_argument("--no-scaleout", action="store_true")
     ap.add_argument("--quick", action="store_true", help="100 rovers, short windows")
+    ap.add_argument("--inproc-only", action="store_true", help="only the in-process CPU figure")
     ap.add_argument("--gen", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--gen-rate", type=float, default=10.0, help=argparse.SUPPRESS)
     ap.add_argument("--gen-duration", type=float, default=10.0, help=argparse.SUPPRESS)
@@ -310,6 +354,14 @@ def main() -> int:
         return 0
     if a.quick:
         a.rovers, a.duration, a.ceiling = 100, 5.0, ""
+    cores = inproc(a.rovers, 5.0, a.live_hz)
+    print(f"== in-process (no network): {a.rovers} rovers x 10 Hz with live metrics at "
+          f"{a.live_hz} Hz each: {cores:.2f} cores of CPU -> one core evaluates ~"
+          f"{a.rovers * 10 / cores:.0f} fixes/s (load average {os.getloadavg()[0]:.1f} on "
+          f"{os.cpu_count()} cores)")  # fmt: skip
+    sys.stdout.flush()
+    if a.inproc_only:
+        return 0
     tmp = Path("/tmp/navtest-bench")
     tmp.mkdir(exist_ok=True)
     trial_file = tmp / f"live-{a.rovers}.toml"

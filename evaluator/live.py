@@ -63,6 +63,56 @@ _FIX_FIELDS = (
 ARRIVAL_COUNTERS = ("received", "duplicates", "reordered", "late", "late_outside_run")
 
 
+_FLOAT_OPT = ("hdop", "h_acc_m", "speed_mps", "course_deg", "corr_age_s")
+_isfinite = math.isfinite
+
+
+def _fast_fix_row(payload: bytes) -> tuple[str, tuple[Any, ...]] | None:
+    """(rover, row) for a well-formed `fix` payload in its usual form (exact types, every
+    value in range), else None: the caller then validates with `schema.decode`, which
+    accepts the same messages and says precisely what is wrong with the others. About 4x
+    cheaper than the general validation at 10,000 fixes/s."""
+    try:
+        d = msgpack.unpackb(payload, raw=False)
+    except Exception:
+        return None
+    if type(d) is not dict or d.get("type") != "fix" or d.get("v") != schema.Fix.VERSION:
+        return None
+    try:
+        rover = d["rover"]
+        seq = d["seq"]
+        t = d["t_gnss_ns"]
+        tp = d["t_pub_ns"]
+        lat = d["lat_deg"]
+        lon = d["lon_deg"]
+    except KeyError:
+        return None
+    h = d.get("h_m", 0.0)
+    q = d.get("quality", 0)
+    sats = d.get("sats")
+    if not (
+        type(rover) is str and type(seq) is int and type(t) is int and type(tp) is int
+        and type(lat) is float and type(lon) is float and type(h) is float and type(q) is int
+        and seq >= 0 and t >= 0 and tp >= 0 and 0 <= q <= 9
+        and -90.0 <= lat <= 90.0 and -180.0 <= lon <= 360.0 and _isfinite(h)
+        and (sats is None or type(sats) is int)
+    ):  # fmt: skip
+        return None
+    opt = []
+    for k in _FLOAT_OPT:
+        v = d.get(k)
+        if v is None:
+            opt.append(math.nan)
+        elif type(v) is float and _isfinite(v):
+            opt.append(v)
+        else:
+            return None
+    base = d.get("base")
+    if base is not None and type(base) is not str:
+        return None
+    return rover, (t, lat, lon, h, q, -1 if sats is None else sats, *opt, seq, tp)
+
+
 def fix_row(f: schema.Fix) -> tuple[Any, ...]:
     """A validated fix as a row tuple (FixArray column order, then t_pub_ns)."""
     return (
@@ -386,6 +436,14 @@ class LiveEvaluator:
         """Decode and route one sample from a rover's fix key."""
         parts = key.split("/")
         key_rover = parts[3] if len(parts) > 4 else ""
+        row = _fast_fix_row(payload)
+        if row is not None and row[0] == key_rover:
+            r = self._rover(key_rover)
+            assert r is not None
+            self.fixes_total += 1
+            self._rate_n += 1
+            r.arrive(row[1], now)
+            return
         try:
             msg: schema.Message = schema.decode(payload)
         except SchemaError as e:

@@ -169,6 +169,10 @@ def build_report(
                 slices = [slice(0, len(fixes))]
         else:
             slices = split_by_windows(fixes, list(split))
+        if len(fixes) == 0:
+            # still report the rover: zero fixes, null figures, and the input's error counts
+            notes.append(f"rover {rover_id!r}: no fixes in its input")
+            slices = [slice(0, 0)]
         for sl in slices:
             part = fixes.take(sl)
             n_run = next_run.get(rover_id, 1)

@@ -218,9 +218,9 @@ def _with_checksums(bodies: list[str]) -> bytes:
     lens = np.fromiter((len(b) for b in bodies), dtype=np.int64, count=len(bodies))
     starts = np.concatenate([[0], np.cumsum(lens)[:-1]])
     cs = np.bitwise_xor.reduceat(buf, starts) if buf.size else np.empty(0, dtype=np.uint8)
-    return "".join(
-        f"${b}*{c:02X}\r\n" for b, c in zip(bodies, cs.tolist(), strict=True)
-    ).encode("ascii")
+    return "".join(f"${b}*{c:02X}\r\n" for b, c in zip(bodies, cs.tolist(), strict=True)).encode(
+        "ascii"
+    )
 
 
 def nmea_log(fixes: FixArray, talker: str = "GN") -> bytes:

@@ -273,8 +273,13 @@ def run_offline(out: Path) -> int:
         raise NavtestError(f"the offline example is not available in this install: {e}") from e
     out.mkdir(parents=True, exist_ok=True)
     report = offline_example(out)
-    print(json.dumps(report, indent=2, default=str))
-    print(f"navtest demo --offline: files in {out}", file=sys.stderr)
+    summary = report.get("summary") if isinstance(report, dict) else None
+    if isinstance(summary, str) and summary:
+        print(summary)  # the paper's table, one line per run
+    else:
+        print(json.dumps(report, indent=2, default=str))
+    files = sorted(p.name for p in out.iterdir())
+    print(f"navtest demo --offline: report and figures in {out}/ ({', '.join(files)})")
     return 0
 
 

@@ -125,7 +125,8 @@ class RoverAgent:
         self._sub: Any = None
         self._last_reject_log: dict[str, float] = {}
         #: latency samples (s) base publish -> receipt, for the benchmark
-        self.corr_latency_s: deque[float] = deque(maxlen=100_000)
+        #: (receipt time ns, latency s) of corrections, for the benchmark (keep_latency)
+        self.corr_latency_s: deque[tuple[int, float]] = deque(maxlen=100_000)
         self.keep_latency = False
 
     # ------------------------------------------------------------------ corrections in
@@ -166,7 +167,7 @@ class RoverAgent:
             self._last_corr_t = now
             self.corrections_in += 1
             if self.keep_latency:
-                self.corr_latency_s.append((t_rx - msg.t_pub_ns) / 1e9)
+                self.corr_latency_s.append((t_rx, (t_rx - msg.t_pub_ns) / 1e9))
         data = b"".join(msg.frames)
         self.correction_bytes += len(data)
         self.source.write(data)

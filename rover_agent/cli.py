@@ -95,8 +95,8 @@ def register(sub: Any) -> None:
         "--latency-log",
         metavar="FILE",
         default=None,
-        help="diagnostics: at exit write the correction latencies (base publish -> receipt, "
-        "ms) as JSON to FILE (used by bench/bench_corrections.py)",
+        help="diagnostics: at exit write [receipt time ns, latency ms] of every correction "
+        "(base publish -> receipt) as JSON to FILE (used by bench/bench_corrections.py)",
     )
     p.add_argument(
         "--status-period", type=float, default=1.0, help="seconds between status messages"
@@ -264,6 +264,6 @@ def cmd_rover(ns: argparse.Namespace) -> int:
             import json
 
             Path(ns.latency_log).write_text(
-                json.dumps([round(x * 1e3, 4) for x in agent.corr_latency_s])
+                json.dumps([[t, round(x * 1e3, 4)] for t, x in agent.corr_latency_s])
             )
     return 0

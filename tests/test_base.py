@@ -263,9 +263,12 @@ def test_tcp_source_garbage_and_reconnect(procs: Procs) -> None:
             "3 frames",
         )
         col.wait(
-            lambda cl: any(d.get("errors", {}).get("disconnected") for d in cl.decoded("/status")),
+            lambda cl: any(
+                d.get("errors", {}).get("disconnected") and d["state"] == "connected"
+                for d in cl.decoded("/status")[-1:]
+            ),
             5,
-            "status counting the disconnect",
+            "a status counting the disconnect, connected again",
         )
         frames = [f for d in col.decoded("/rtcm") for f in d["frames"]]
         assert frames == [good, good, good]

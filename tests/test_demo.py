@@ -123,3 +123,19 @@ def test_demo_help_and_bad_duration() -> None:
     )
     assert r.returncode == 0 and "--offline" in r.stdout and "--duration" in r.stdout
     assert time.monotonic() - t0 < 30
+
+
+def test_demo_offline_prints_the_report(tmp_path: Path) -> None:
+    r = subprocess.run(
+        [sys.executable, "-m", "navtest_cli.main", "demo", "--offline", "--out", str(tmp_path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert rep["schema"] == "navtest.report/1"
+    for run in rep["runs"]:
+        assert run["rover"] in r.stdout  # one printed line per run
+    assert "max|e|" in r.stdout and str(tmp_path) in r.stdout

@@ -3,6 +3,7 @@ run segmentation, geodesy."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from typing import Any
@@ -24,6 +25,7 @@ from navtest.frame import LocalFrame, Origin
 from navtest.trial import (
     CirclePath,
     LinePath,
+    PathSpec,
     PolygonPath,
     PolylinePath,
     RoverSpec,
@@ -34,9 +36,14 @@ from navtest.trial import (
 )
 
 ORIGIN = Origin(41.76, 123.42, 40.0)
-finite = dict(allow_nan=False, allow_infinity=False)
 
-PATHS = {
+
+def fl(lo: float, hi: float) -> st.SearchStrategy[float]:
+    """Finite floats in [lo, hi]."""
+    return st.floats(lo, hi, allow_nan=False, allow_infinity=False)
+
+
+PATHS: dict[str, PathSpec] = {
     "circle": CirclePath((-30.0, 30.0), 8.0, "ccw"),
     "circle_cw": CirclePath((5.0, 5.0), 0.98, "cw", 45.0),
     "line": LinePath((-60.0, -20.0), (0.0, -20.0)),
@@ -48,7 +55,8 @@ PATHS = {
 
 
 def _trial(**kw: Any) -> Trial:
-    rovers = tuple(RoverSpec(k, path=p) for k, p in PATHS.items()) + (
+    rovers = (
+        *tuple(RoverSpec(k, path=p) for k, p in PATHS.items()),
         RoverSpec("static", static=StaticSpec((-10.0, 10.0), capture_radius_m=1.5)),
     )
     return Trial("t", ORIGIN, rovers=rovers, **kw)
@@ -109,14 +117,14 @@ def test_cloud_on_known_distributions() -> None:
 
 @settings(max_examples=50, deadline=None)
 @given(
-    x=st.lists(st.floats(-100, 100, **finite), min_size=0, max_size=300),
+    x=st.lists(fl(-100, 100), min_size=0, max_size=300),
     cuts=st.lists(st.integers(0, 300), max_size=12),
 )
 def test_cloud_accumulator_any_split_equals_direct(x: list[float], cuts: list[int]) -> None:
     arr = np.array(x, dtype=np.float64)
     acc = CloudAccumulator()
     bounds = sorted({0, len(x), *[c for c in cuts if c <= len(x)]})
-    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+    for a, b in itertools.pairwise(bounds):
         acc.add(arr[a:b])
     s = acc.stats()
     assert s["n"] == len(x)
@@ -314,8 +322,14 @@ def _assert_close(a: Any, b: Any, path: str = "") -> None:
 
 _RUNS = {
     k: simulate_path_run(
-        TRIAL, _rover(k), noise_m=0.02, tracking_error_m=0.2, rate_hz=5.0, seed=11,
-        receiver_course=k != "polygon", receiver_speed=k != "sine",
+        TRIAL,
+        _rover(k),
+        noise_m=0.02,
+        tracking_error_m=0.2,
+        rate_hz=5.0,
+        seed=11,
+        receiver_course=k != "polygon",
+        receiver_speed=k != "sine",
     ).fixes
     for k in PATHS
 }
@@ -339,7 +353,7 @@ def test_streaming_equals_batch_for_any_split(kind: str, cuts: list[int], ones: 
     try:
         acc = RunAccumulator(rover, TRIAL)
         bounds = sorted({0, n, *[c % (n + 1) for c in cuts]})
-        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        for a, b in itertools.pairwise(bounds):
             if ones and b - a < 40:
                 for i in range(a, b):
                     acc.update(fx.take(slice(i, i + 1)))
@@ -406,7 +420,10 @@ def test_auto_runs_found(kind: str) -> None:
 
 
 @settings(max_examples=25, deadline=None)
-@given(kind=st.sampled_from(["circle", "line", "polygon", "sine"]), cuts=st.lists(st.integers(0, 5000), max_size=25))
+@given(
+    kind=st.sampled_from(["circle", "line", "polygon", "sine"]),
+    cuts=st.lists(st.integers(0, 5000), max_size=25),
+)
 def test_segmenter_streaming_equals_batch(kind: str, cuts: list[int]) -> None:
     trial = _trial(runs=RunOptions(mode="auto"))
     fx = _TRIPS[kind]
@@ -414,7 +431,7 @@ def test_segmenter_streaming_equals_batch(kind: str, cuts: list[int]) -> None:
     seg = RunSegmenter(_rover(kind), trial)
     events = []
     bounds = sorted({0, n, *[c % (n + 1) for c in cuts]})
-    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+    for a, b in itertools.pairwise(bounds):
         events += seg.update(fx.take(slice(a, b)))
         assert seg.keep_from <= seg.n_seen
     events += seg.finish()
@@ -432,12 +449,14 @@ _TRIPS = {k: _trips(k) for k in ("circle", "line", "polygon", "sine")}
 
 @settings(max_examples=50, deadline=None)
 @given(
-    lat0=st.floats(-80, 80, **finite),
-    lon0=st.floats(-180, 180, **finite),
-    h0=st.floats(-100, 3000, **finite),
+    lat0=fl(-80, 80),
+    lon0=fl(-180, 180),
+    h0=fl(-100, 3000),
     seed=st.integers(0, 2**31),
 )
-def test_geodesy_round_trip_under_a_millimetre(lat0: float, lon0: float, h0: float, seed: int) -> None:
+def test_geodesy_round_trip_under_a_millimetre(
+    lat0: float, lon0: float, h0: float, seed: int
+) -> None:
     frame = LocalFrame(Origin(lat0, lon0, h0))
     rng = np.random.default_rng(seed)
     e = rng.uniform(-5000, 5000, 500)
@@ -448,7 +467,7 @@ def test_geodesy_round_trip_under_a_millimetre(lat0: float, lon0: float, h0: flo
     assert float(np.max(np.hypot(e2 - e, n2 - n))) < 1e-3
     assert float(np.max(np.abs(u2 - u))) < 1e-3
     # and the other way round: lat/lon -> ENU -> lat/lon
-    la, lo, hh = frame.to_geodetic(*frame.to_enu(lat, lon, h))
+    la, lo, _hh = frame.to_geodetic(*frame.to_enu(lat, lon, h))
     m_per_deg = 111_320.0
     assert float(np.max(np.abs(la - lat))) * m_per_deg < 1e-3
     assert float(np.max(np.abs(lo - lon) * np.cos(np.radians(lat)))) * m_per_deg < 1e-3

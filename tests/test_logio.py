@@ -489,3 +489,21 @@ def test_random_bytes_never_crash_the_stream_decoder(data: bytes) -> None:
         dec.feed(data[k : k + 97])
     dec.flush()
     assert dec.bytes_total == len(data)
+
+
+def test_stray_high_bytes_in_nmea_text_keep_the_fast_path_exact(data_dir: Path) -> None:
+    buf = bytearray((data_dir / "gpsd/nmea-rtk.log").read_bytes())
+    for k, pos in enumerate(range(700, len(buf), 1500)):
+        buf[pos] = 0x80 + (k * 37) % 0x50
+    # never a UBX sync or an RTCM3 frame start
+    data = bytes(buf).replace(b"\xb5", b"\x81").replace(b"\xd3", b"\x82")
+    from navtest.logio.reader import detect_format
+
+    assert detect_format(data) == "nmea"
+    fast, rep = parse_log_bytes(data, "s")
+    careful, rep2 = _parse_stream(data, "s")
+    assert same(fast, careful)
+    assert rep.errors == rep2.errors and rep.messages == rep2.messages
+    # a corrupted sentence is lost, but its epoch survives through the other one (GGA/RMC)
+    assert rep.messages["GGA"] + rep.messages["RMC"] < 244 and len(fast) == 122
+    assert rep.errors["garbage_bytes"] > 0

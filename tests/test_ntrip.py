@@ -11,6 +11,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import pytest
 
@@ -221,3 +222,57 @@ def test_gga_sent_when_caster_waits_for_it(caster: Callable[..., Caster]) -> Non
     assert _read(src, 8, 4.0) == b"\xd3VRSDATA"
     assert cs.upstream and cs.upstream[0].startswith(b"$GNGGA,") and src.gga_sent == 1
     src.close()
+
+
+def test_base_process_on_a_caster(caster: Callable[..., Caster], tmp_path: Path) -> None:
+    """`navtest base --ntrip` end to end: a v2 caster that wants a GGA, then drops us; every
+    frame it sent arrives on Zenoh byte-exact; the status shows the reconnect."""
+    from test_base import Collector, Procs, open_zenoh, zargs
+
+    from base_station.rtcmgen import msg_1005
+    from navtest import schema
+
+    frames = [msg_1005(k, (1.0e6 + k, 2.0e6, 3.0e6)) for k in range(4)]
+
+    def v2(c: socket.socket, req: bytes, cs: Caster) -> None:
+        c.sendall(
+            b"HTTP/1.1 200 OK\r\nNtrip-Version: Ntrip/2.0\r\nTransfer-Encoding: chunked\r\n\r\n"
+        )
+        if len(cs.requests) == 1:
+            cs.upstream.append(c.recv(1000))  # waits for the rover position first
+        for fr in frames[:2] if len(cs.requests) == 1 else frames[2:]:
+            c.sendall(f"{len(fr):x}\r\n".encode() + fr + b"\r\n")
+            time.sleep(0.1)
+        if len(cs.requests) > 1:
+            time.sleep(3)
+
+    cs = caster(v2)
+    ps = Procs(tmp_path)
+    z = open_zenoh(listen="tcp/127.0.0.1:17420")
+    try:
+        col = Collector(z, "navtest/tn/base/*/**")
+        ps.start(
+            "base", "base", "--trial", "tn", "--ntrip", f"http://u:p@127.0.0.1:{cs.port}/MP",
+            "--antenna", "41.76,123.42,40", *zargs(17420),
+        )  # fmt: skip
+        col.wait(
+            lambda c: sum(len(d.get("frames", [])) for d in c.decoded("/rtcm")) >= 4, 20, "4 frames"
+        )
+        got = [f for d in col.decoded("/rtcm") for f in d["frames"]]
+        assert got == frames
+        assert (
+            cs.upstream and cs.upstream[0].startswith(b"$GNGGA,") and b",4145.6" in cs.upstream[0]
+        )
+        col.wait(
+            lambda c: (
+                bool(c.decoded("/status"))
+                and c.decoded("/status")[-1]["errors"].get("disconnected", 0) >= 1
+            ),
+            5,
+            "status with the reconnect",
+        )
+        st = schema.from_dict(col.decoded("/status")[-1], schema.BaseStatus)
+        assert st.source.startswith("ntrip://u:***@127.0.0.1") and "p@" not in st.source
+    finally:
+        z.close()
+        ps.stop_all()

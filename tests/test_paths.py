@@ -12,7 +12,10 @@ from hypothesis import strategies as st
 from evaluator.paths import PathModel, path_model, wrap_deg
 from navtest.trial import CirclePath, LinePath, PolygonPath, PolylinePath, SinePath
 
-finite = dict(allow_nan=False, allow_infinity=False)
+
+def fl(lo: float, hi: float) -> st.SearchStrategy[float]:
+    """Finite floats in [lo, hi]."""
+    return st.floats(lo, hi, allow_nan=False, allow_infinity=False)
 
 
 def _check_offsets(model: PathModel, s: np.ndarray, left: np.ndarray, tol: float = 1e-9) -> None:
@@ -30,13 +33,13 @@ def _check_offsets(model: PathModel, s: np.ndarray, left: np.ndarray, tol: float
 
 @settings(max_examples=60, deadline=None)
 @given(
-    cx=st.floats(-500, 500, **finite),
-    cy=st.floats(-500, 500, **finite),
-    r=st.floats(0.5, 300, **finite),
+    cx=fl(-500, 500),
+    cy=fl(-500, 500),
+    r=fl(0.5, 300),
     ccw=st.booleans(),
-    b0=st.floats(0, 360, **finite),
-    frac=st.lists(st.floats(0.0, 0.999, **finite), min_size=1, max_size=20),
-    off=st.floats(-0.45, 0.45, **finite),
+    b0=fl(0, 360),
+    frac=st.lists(fl(0.0, 0.999), min_size=1, max_size=20),
+    off=fl(-0.45, 0.45),
 )
 def test_circle_known_offsets(
     cx: float, cy: float, r: float, ccw: bool, b0: float, frac: list[float], off: float
@@ -53,12 +56,12 @@ def test_circle_known_offsets(
 
 @settings(max_examples=60, deadline=None)
 @given(
-    x1=st.floats(-1000, 1000, **finite),
-    y1=st.floats(-1000, 1000, **finite),
-    ang=st.floats(0, 360, **finite),
-    length=st.floats(1, 2000, **finite),
-    frac=st.lists(st.floats(0.0, 1.0, **finite), min_size=1, max_size=20),
-    off=st.floats(-50, 50, **finite),
+    x1=fl(-1000, 1000),
+    y1=fl(-1000, 1000),
+    ang=fl(0, 360),
+    length=fl(1, 2000),
+    frac=st.lists(fl(0.0, 1.0), min_size=1, max_size=20),
+    off=fl(-50, 50),
 )
 def test_line_known_offsets_left_positive(
     x1: float, y1: float, ang: float, length: float, frac: list[float], off: float
@@ -78,7 +81,9 @@ def test_line_formula_matches_paper() -> None:
     np.testing.assert_allclose(m.tangent_deg, [90.0, 90.0])
 
 
-def _polygon_points(model: PathModel, margin: float, rng: np.random.Generator, k: int) -> np.ndarray:
+def _polygon_points(
+    model: PathModel, margin: float, rng: np.random.Generator, k: int
+) -> np.ndarray:
     """Arc positions at least `margin` away from every vertex."""
     assert hasattr(model, "cum")
     cum = np.asarray(model.cum)
@@ -95,11 +100,11 @@ def _polygon_points(model: PathModel, margin: float, rng: np.random.Generator, k
 
 @settings(max_examples=40, deadline=None)
 @given(
-    w=st.floats(8, 300, **finite),
-    h=st.floats(8, 300, **finite),
-    rot=st.floats(0, 360, **finite),
+    w=fl(8, 300),
+    h=fl(8, 300),
+    rot=fl(0, 360),
     reverse=st.booleans(),
-    off=st.floats(-2.0, 2.0, **finite),
+    off=fl(-2.0, 2.0),
     seed=st.integers(0, 2**31),
 )
 def test_polygon_outside_positive_any_direction(
@@ -107,7 +112,9 @@ def test_polygon_outside_positive_any_direction(
 ) -> None:
     a = math.radians(rot)
     ca, sa = math.cos(a), math.sin(a)
-    pts = [(x * ca - y * sa + 7.0, x * sa + y * ca - 3.0) for x, y in ((0, 0), (w, 0), (w, h), (0, h))]
+    pts = [
+        (x * ca - y * sa + 7.0, x * sa + y * ca - 3.0) for x, y in ((0, 0), (w, 0), (w, h), (0, h))
+    ]
     if reverse:
         pts = pts[::-1]
     model = path_model(PolygonPath(tuple(pts)))
@@ -131,7 +138,7 @@ def test_nonconvex_polygon_sign_and_distance() -> None:
 @settings(max_examples=40, deadline=None)
 @given(
     seed=st.integers(0, 2**31),
-    off=st.floats(-1.5, 1.5, **finite),
+    off=fl(-1.5, 1.5),
 )
 def test_open_polyline_left_positive(seed: int, off: float) -> None:
     rng = np.random.default_rng(seed)
@@ -149,13 +156,13 @@ def test_open_polyline_left_positive(seed: int, off: float) -> None:
 
 @settings(max_examples=60, deadline=None)
 @given(
-    x0=st.floats(-200, 200, **finite),
-    heading=st.floats(0, 360, **finite),
-    a=st.floats(-5, 5, **finite),
-    b=st.floats(4, 40, **finite),
-    periods=st.floats(0.5, 6, **finite),
-    frac=st.lists(st.floats(0.0, 1.0, **finite), min_size=1, max_size=20),
-    off=st.floats(-1.0, 1.0, **finite),
+    x0=fl(-200, 200),
+    heading=fl(0, 360),
+    a=fl(-5, 5),
+    b=fl(4, 40),
+    periods=fl(0.5, 6),
+    frac=st.lists(fl(0.0, 1.0), min_size=1, max_size=20),
+    off=fl(-1.0, 1.0),
 )
 def test_sine_perpendicular_known_offsets(
     x0: float, heading: float, a: float, b: float, periods: float, frac: list[float], off: float
@@ -169,7 +176,7 @@ def test_sine_perpendicular_known_offsets(
 
 
 @settings(max_examples=10, deadline=None)
-@given(seed=st.integers(0, 2**31), heading=st.floats(0, 360, **finite))
+@given(seed=st.integers(0, 2**31), heading=fl(0, 360))
 def test_sine_perpendicular_equals_brute_force(seed: int, heading: float) -> None:
     model = path_model(SinePath((3.0, 4.0), 2.0, 10.0, 60.0, heading))
     rng = np.random.default_rng(seed)
@@ -183,7 +190,9 @@ def test_sine_perpendicular_equals_brute_force(seed: int, heading: float) -> Non
     h = s[1] - s[0]
     fine = np.clip(s[k][:, None] + np.linspace(-2 * h, 2 * h, 2001)[None, :], 0, model.length_m)
     fe, fn = model.point_at(fine.ravel())
-    d = np.min(np.hypot(e[:, None] - fe.reshape(fine.shape), n[:, None] - fn.reshape(fine.shape)), axis=1)
+    d = np.min(
+        np.hypot(e[:, None] - fe.reshape(fine.shape), n[:, None] - fn.reshape(fine.shape)), axis=1
+    )
     np.testing.assert_allclose(np.abs(m.error_m), d, atol=1e-6)
 
 

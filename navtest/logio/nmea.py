@@ -485,10 +485,13 @@ def fast_records(
     buf: npt.NDArray[np.uint8],
     starts: npt.NDArray[np.int64],
     ends: npt.NDArray[np.int64],
+    *,
+    ascii_only: bool = True,
 ) -> tuple[dict[str, Records], npt.NDArray[np.bool_], dict[str, int]]:
     """Vectorised parse of the lines buf[starts[i]:ends[i]] (no CR/LF) that are clean GGA or
     RMC sentences. Returns ({"GGA": recs, "RMC": recs} with a "line" column = line index),
-    mask of lines taken, and per-type counts. Lines not taken must go to parse_sentence."""
+    mask of lines taken, and per-type counts. Lines not taken must go to parse_sentence.
+    `ascii_only=False` says the buffer holds bytes >= 0x80: lines with any are not taken."""
     n = starts.shape[0]
     taken = np.zeros(n, dtype=bool)
     out: dict[str, Records] = {}
@@ -533,6 +536,11 @@ def fast_records(
         dollars = np.flatnonzero(buf == 36)
         n_dollars = np.searchsorted(dollars, ends) - np.searchsorted(dollars, starts)
         cand &= n_dollars == 1
+
+    if not ascii_only:
+        # the stream scanner ends a text line at such a byte: leave those lines to it
+        high = np.flatnonzero(buf >= 0x80)
+        cand &= np.searchsorted(high, ends) == np.searchsorted(high, starts)
 
     for name, code, ncommas in (("GGA", code_gga, (14,)), ("RMC", code_rmc, (11, 12, 13))):
         sel = np.flatnonzero(cand & (f3 == code) & np.isin(n_commas, ncommas))

@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import re
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +30,7 @@ from navtest.logio.report import MAX_EXAMPLES, InputReport
 from navtest.logio.stream import MAX_LINE, StreamDecoder
 from navtest.quality import QUALITY_NAMES
 
+_RTCM_START = re.compile(rb"\xd3[\x00-\x03]")
 #: bytes of NMEA text processed per vectorised block (bounds the temporary memory)
 CHUNK_BYTES = 8 << 20
 _WS = b" \t\r\n\x00"
@@ -93,7 +95,7 @@ def _parse_nmea_text(data: bytes, source: str) -> tuple[FixArray, InputReport]:
             # the stream decoder cuts such lines; rare enough to hand the file over to it
             return _parse_stream(data, source)
         cr = (ends > starts) & (buf[np.maximum(ends - 1, 0)] == 13)
-        fast, taken, counts = fast_records(buf, starts, ends - cr)
+        fast, taken, counts = fast_records(buf, starts, ends - cr, ascii_only=chunk.isascii())
         for k, v in counts.items():
             fast_counts[k] = fast_counts.get(k, 0) + v
         # careful path for every line the fast path did not take
@@ -102,7 +104,12 @@ def _parse_nmea_text(data: bytes, source: str) -> tuple[FixArray, InputReport]:
         for i in np.flatnonzero(~taken).tolist():
             s, e = int(starts[i]), int(ends[i])
             before = len(dec._records)
-            dec.text_line(chunk[s:e], line0 + i, pos + s)
+            if chunk.isascii() or chunk[s:e].isascii():
+                dec.text_line(chunk[s:e], line0 + i, pos + s)
+            else:
+                # stray non-ASCII bytes (no frames: see detect_format): the stream scanner
+                e1 = e + 1 if e < len(chunk) else e
+                dec.scan_segment(chunk[s:e1], line0 + i, pos + s, final=e1 == e)
             if len(dec._records) > before:
                 new = dec._records[before:]
                 slow_rows.extend(new)
@@ -427,10 +434,15 @@ def tum_to_fixes(
 
 def detect_format(data: bytes) -> str:
     """ "stream" (binary receiver protocols), "nmea", "csv", "tum" or "unknown"."""
-    if not data.isascii():
-        return "stream"
     start, _ = skip_header(data)
     head = data[start : start + 65536]
+    if not data.isascii():
+        # Binary frames can span lines: only the stream decoder handles them. Text with
+        # stray non-ASCII bytes but no UBX/RTCM3 frame start stays on the (faster) text path,
+        # which gives the same result (the stray bytes are garbage either way).
+        if b"\xb5\x62" in data or _RTCM_START.search(data) is not None or b"$" not in head:
+            return "stream"
+        return "nmea"
     if b"$" in head:
         return "nmea"
     if tum.looks_like_tum(head):

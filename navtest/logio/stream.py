@@ -408,6 +408,15 @@ class StreamDecoder:
             self._base += pos
         self._line = line
 
+    def scan_segment(self, seg: bytes, line_no: int, offset: int, *, final: bool) -> None:
+        """Scan `seg` (whole lines at stream offset `offset`, holding no binary frame) as
+        the stream would; used by the batch reader for lines with stray non-ASCII bytes."""
+        self._buf = bytearray(seg)
+        self._base = offset
+        self._line = line_no
+        self._scan(final=final)
+        self._buf.clear()
+
     def _take_records(self) -> Records:
         recs = records_from_tuples(self._records)
         self._records = []
