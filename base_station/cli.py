@@ -71,6 +71,20 @@ def register(sub: Any) -> None:
     p.add_argument("--msm", type=int, choices=(4, 7), default=4, help="--sim: MSM4 or MSM7")
     p.add_argument("--station-id", type=int, default=None, help="--sim: RTCM station id (0-4095)")
     p.add_argument(
+        "--outage-at",
+        type=float,
+        default=None,
+        metavar="S",
+        help="scripted outage (demos, tests): hold corrections back from S s after start",
+    )
+    p.add_argument(
+        "--outage-s",
+        type=float,
+        default=40.0,
+        metavar="S",
+        help="length of the scripted outage (default 40 s); status shows outage=true meanwhile",
+    )
+    p.add_argument(
         "--status-period", type=float, default=1.0, help="seconds between status messages"
     )
     zconf.add_zenoh_args(p)
@@ -167,8 +181,18 @@ def cmd_base(ns: argparse.Namespace) -> int:
         source = SimBaseSource(antenna, station_id=sid, msm=ns.msm)
     session = zconf.open_session(zconf.options_from_args(ns))
     stop = stop_event()
+    outage = None
+    if ns.outage_at is not None:
+        if ns.outage_at < 0 or ns.outage_s <= 0:
+            raise ConfigError("--outage-at must be >= 0 and --outage-s > 0")
+        outage = (ns.outage_at, ns.outage_s)
     station = BaseStation(
-        session, trial_name, base_id, source, status_period_s=max(0.1, ns.status_period)
+        session,
+        trial_name,
+        base_id,
+        source,
+        status_period_s=max(0.1, ns.status_period),
+        outage=outage,
     )
     log.info("base %s of trial %s: %s -> %s", base_id, trial_name, source.name, station.key_rtcm)
     try:

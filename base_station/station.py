@@ -74,6 +74,7 @@ class BaseStation:
         quiet_s: float = 0.02,
         max_batch_s: float = 0.5,
         rate_window_s: float = 10.0,
+        outage: tuple[float, float] | None = None,
     ) -> None:
         self.session = session
         self.trial = trial
@@ -99,6 +100,9 @@ class BaseStation:
         self._last_byte_t = 0.0
         self._last_err_logged: str | None = None
         self._started = time.monotonic()
+        #: scripted outage (start s after start, length s): corrections are held back
+        self.outage = outage
+        self.epochs_held_back = 0
 
     # ------------------------------------------------------------------ pure-ish steps
 
@@ -202,7 +206,15 @@ class BaseStation:
             + self.framer.errors.get("truncated", 0),
             errors=dict(errs),
             detail=detail,
+            outage=self.in_outage(now),
         )
+
+    def in_outage(self, now: float) -> bool:
+        """True while the scripted outage holds corrections back."""
+        if self.outage is None:
+            return False
+        t = now - self._started
+        return self.outage[0] <= t < self.outage[0] + self.outage[1]
 
     # ------------------------------------------------------------------ the loop
 
@@ -238,7 +250,10 @@ class BaseStation:
                 data = self.source.read(timeout_s=min(0.05, self.quiet_s * 2 or 0.05))
                 now = time.monotonic()
                 for epoch in self.handle_bytes(data, now):
-                    self.publish(epoch)
+                    if self.in_outage(now):
+                        self.epochs_held_back += 1
+                    else:
+                        self.publish(epoch)
                 if now >= next_status:
                     self._pub_status.put(self.status(now).encode())
                     next_status = now + self.status_period_s

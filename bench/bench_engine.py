@@ -13,6 +13,7 @@ Usage: python bench/bench_engine.py [--fixes N] [--repeat K]
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -73,15 +74,18 @@ def bench_batch(n: int, repeat: int) -> bool:
     for rover in ROVERS:
         fx = _fixes(rover, n)
         times = []
+        cpus = []
         for _ in range(repeat):
             t0 = time.perf_counter()
+            c0 = time.process_time()
             evaluate_run(fx, rover, TRIAL)
+            cpus.append(time.process_time() - c0)
             times.append(time.perf_counter() - t0)
         best, med = min(times), statistics.median(times)
         status = "ok" if best < 1.0 else "MISSED (target < 1 s)"
         ok &= best < 1.0
         print(
-            f"  {rover.id:<16} best {best:6.3f} s  median {med:6.3f} s  "
+            f"  {rover.id:<16} best {best:6.3f} s  median {med:6.3f} s  CPU {min(cpus):6.3f} s  "
             f"{n / best / 1e6:5.2f} M fixes/s  {status}"
         )
     return ok
@@ -111,7 +115,10 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--stream-fixes", type=int, default=20_000)
     args = ap.parse_args()
-    print("(machine shared with other jobs: wall times are noisy; best-of is the figure)")
+    print(
+        f"(machine shared with other jobs, load average {os.getloadavg()[0]:.1f} on "
+        f"{os.cpu_count()} cores: wall times are noisy; best-of is the figure, CPU time beside)"
+    )
     ok = bench_batch(args.fixes, args.repeat)
     bench_stream(args.stream_fixes)
     return 0 if ok else 1

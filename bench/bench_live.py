@@ -339,7 +339,7 @@ def main() -> int:
     ap.add_argument("--rate", type=float, default=10.0, help="Hz per rover")
     ap.add_argument("--duration", type=float, default=10.0, help="measurement window (s)")
     ap.add_argument("--generators", type=int, default=2)
-    ap.add_argument("--live-hz", type=float, default=2.2)
+    ap.add_argument("--live-hz", type=float, default=2.5, help="as the evaluator default")
     ap.add_argument("--ceiling", default="15,20,25", help="further per-rover rates to try (Hz)")
     ap.add_argument("--no-scaleout", action="store_true")
     ap.add_argument("--quick", action="store_true", help="100 rovers, short windows")

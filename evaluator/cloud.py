@@ -25,6 +25,8 @@ SQRT_HALF_PI = math.sqrt(math.pi / 2.0)
 _SERIES = (1, 2, 5)
 #: smallest automatic bin width (m): below a millimetre the table says nothing useful
 MIN_AUTO_BIN_M = 0.001
+#: runs up to this size absorb new samples directly (re-sorting a few thousand is ~10 us)
+_SMALL_RUN = 2048
 
 
 class SortedSamples:
@@ -43,7 +45,11 @@ class SortedSamples:
             return
         run = np.sort(np.asarray(values, dtype=np.float64))
         self.n += run.size
-        while self._runs and self._runs[-1].size <= run.size:
+        # merge equal-sized runs (doubling sizes), and always fold small pieces into the last
+        # run while it is small: few runs keep the queries cheap when samples come in ones
+        while self._runs and (
+            self._runs[-1].size <= run.size or self._runs[-1].size + run.size <= _SMALL_RUN
+        ):
             last = self._runs.pop()
             self._prefix.pop()
             run = np.sort(np.concatenate([last, run]), kind="stable")
@@ -92,16 +98,18 @@ class CloudAccumulator:
         k = int(x.size)
         if k == 0:
             return
-        mean_b = float(np.mean(x))
-        m2_b = float(np.sum((x - mean_b) ** 2))
+        mean_b = float(x.sum()) / k
+        d = x - mean_b
+        m2_b = float(d @ d)
         # Chan et al.'s pairwise combination of (n, mean, M2): stable for any split
         n = self.n + k
         delta = mean_b - self._mean
         self._mean += delta * k / n
         self._m2 += m2_b + delta * delta * self.n * k / n
         self.n = n
-        self.sum_abs += float(np.sum(np.abs(x)))
-        self.max_abs = max(self.max_abs, float(np.max(np.abs(x))))
+        ax = np.abs(x)
+        self.sum_abs += float(ax.sum())
+        self.max_abs = max(self.max_abs, float(ax.max()))
         self.samples.add(x)
 
     def stats(self) -> dict[str, Any]:

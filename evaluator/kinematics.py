@@ -88,10 +88,8 @@ class Curvature:
             ac = np.hypot(cx - ax, cy - ay)
             ok = (ab >= self.min_step_m) & (bc >= self.min_step_m) & (ac > 0)
             cross = (bx - ax) * (cy - by) - (by - ay) * (cx - bx)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                k = 2.0 * cross / (ab * bc * ac)
-            k = k[ok]
-            self.sum_k2 += float(np.sum(k * k))
+            k = 2.0 * cross[ok] / (ab[ok] * bc[ok] * ac[ok])
+            self.sum_k2 += float(k @ k)
             self.n += int(k.size)
         self._kx, self._ky = kx[-2:], ky[-2:]
 
@@ -123,11 +121,13 @@ class Resampler:
             return np.empty(0), np.empty(0)
         if self._last is None:
             xx, yy = x, y
-            s = np.cumsum(np.concatenate([[0.0], np.hypot(np.diff(x), np.diff(y))]))
+            s = np.cumsum(np.concatenate([[0.0], np.hypot((x[1:] - x[:-1]), (y[1:] - y[:-1]))]))
         else:
             xx = np.concatenate([[self._last[0]], x])
             yy = np.concatenate([[self._last[1]], y])
-            s = np.cumsum(np.concatenate([[self._s_end], np.hypot(np.diff(xx), np.diff(yy))]))
+            s = np.cumsum(
+                np.concatenate([[self._s_end], np.hypot((xx[1:] - xx[:-1]), (yy[1:] - yy[:-1]))])
+            )
         s_end = float(s[-1])
         j_hi = math.floor(s_end / self.spacing_m) + 1
         j = np.arange(self._next_j, max(self._next_j, j_hi + 1), dtype=np.float64)

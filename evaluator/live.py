@@ -48,7 +48,7 @@ from evaluator.live_runs import (
 from navtest import keys, schema
 from navtest.errors import NavtestError, SchemaError
 from navtest.fixes import FixArray
-from navtest.trial import RoverSpec, Trial
+from navtest.trial import ID_RE, RoverSpec, Trial
 from navtest.zconf import ZenohOptions, open_session, publisher_fix, publisher_lossy
 
 log = logging.getLogger("navtest.evaluator")
@@ -58,6 +58,10 @@ _FIX_FIELDS = (
     "speed_mps", "course_deg", "corr_age_s", "seq",
 )  # fmt: skip
 
+
+#: duplicate detection remembers the last 1-2 generations of this many GNSS epochs per rover
+#: (older repeats are caught as "late" and dropped when the run is evaluated in time order)
+SEEN_GENERATION = 1024
 
 #: per-rover arrival counters reported in a live final report's "live" section
 ARRIVAL_COUNTERS = ("received", "duplicates", "reordered", "late", "late_outside_run")
@@ -200,6 +204,8 @@ class RoverLive:
             self.counts["duplicates"] += 1
             return
         self.seen_new.add(t)
+        if len(self.seen_new) >= SEEN_GENERATION:
+            self.rotate_seen()
         self.counts["received"] += 1
         if t <= self.last_t:
             self.counts["late"] += 1
@@ -436,6 +442,10 @@ class LiveEvaluator:
         """Decode and route one sample from a rover's fix key."""
         parts = key.split("/")
         key_rover = parts[3] if len(parts) > 4 else ""
+        if not ID_RE.match(key_rover):
+            # ids that cannot name a key of ours (the live/final keys are built from them)
+            self._reject("bad_rover_id", f"{key}: rover id {key_rover!r} is not a valid id")
+            return
         row = _fast_fix_row(payload)
         if row is not None and row[0] == key_rover:
             r = self._rover(key_rover)
@@ -481,7 +491,7 @@ class LiveEvaluator:
         except SchemaError as e:
             self._reject(f"control_{e.reason}", f"{key}: {e}")
             return
-        if not key.endswith("/" + c.rover):
+        if not key.endswith("/" + c.rover) or not ID_RE.match(c.rover):
             self._reject("control_rover_mismatch", f"{key}: control for rover {c.rover!r}")
             return
         r = self._rover(c.rover)
@@ -752,7 +762,6 @@ class LiveEvaluator:
 
     def _loop(self, sub: Any, csub: Any) -> None:
         next_status = time.monotonic()
-        next_rotate = time.monotonic() + 300.0
         next_step = 0.0
         while not self._stop.is_set():
             now = time.monotonic()
@@ -775,10 +784,6 @@ class LiveEvaluator:
             if now >= next_status:
                 self._publish_status()
                 next_status = now + self.cfg.status_period_s
-            if now >= next_rotate:
-                for r in self.rovers.values():
-                    r.rotate_seen()
-                next_rotate = now + 300.0
             if n == 0:
                 time.sleep(0.002)
 

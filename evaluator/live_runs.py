@@ -197,6 +197,16 @@ class RunTracker:
             return
         o.parts.append((fx, tp))
         o.n += len(fx)
+        if len(o.parts) > 64:
+            # live feeds come in small chunks: keep few arrays (log-structured merging)
+            head, tail = o.parts[0], o.parts[1:]
+            merged = (FixArray.concat([p[0] for p in tail]), np.concatenate([p[1] for p in tail]))
+            if len(merged[0]) >= len(head[0]):
+                o.parts = [
+                    (FixArray.concat([head[0], merged[0]]), np.concatenate([head[1], merged[1]]))
+                ]
+            else:
+                o.parts = [head, merged]
         if o.acc is not None and not o.acc_dirty:
             o.acc.update(fx)
 

@@ -36,7 +36,7 @@ from evaluator.kinematics import MIN_STEP_M, Curvature, Resampler
 from evaluator.paths import PathModel, bearing_deg, path_model, wrap_deg
 from evaluator.static import StaticCore
 from navtest.fixes import FixArray
-from navtest.quality import count_by_quality, rank_of
+from navtest.quality import rank_of
 from navtest.trial import RoverSpec, Trial
 
 F64 = npt.NDArray[np.float64]
@@ -51,6 +51,7 @@ COG_MIN_SPEED_MPS = 0.01
 _PENDING_MAX = 4096
 
 SCHEMA = "navtest.report/1"
+_RANK_ORDER = (("rtk_fixed", 4), ("rtk_float", 3), ("dgps", 2), ("single", 1), ("invalid", 0))
 
 
 def _f(x: float | None) -> float | None:
@@ -104,25 +105,28 @@ class PathCore:
             pe = np.concatenate([[self._last_e], e])
             pn = np.concatenate([[self._last_n], n])
             pt = np.concatenate([[self.t_last_ns], t_ns])
-        de, dn = np.diff(pe), np.diff(pn)
+        de, dn = (pe[1:] - pe[:-1]), (pn[1:] - pn[:-1])
         step = np.hypot(de, dn)
-        dt_s = np.diff(pt).astype(np.float64) * 1e-9
+        dt_s = (pt[1:] - pt[:-1]).astype(np.float64) * 1e-9
         has_prev = np.ones(m, dtype=bool)
         if first:
             has_prev[0] = False
-        self.length_m += float(np.sum(step[has_prev]))
+        # the first fix's step is 0 (it is paired with itself), so the sum needs no mask
+        self.length_m += float(step.sum())
         # speeds from positions: pairs of consecutive used fixes with a positive time step
         okv = has_prev & (dt_s > 0)
-        if np.any(okv):
+        if okv.any():
             v = step[okv] / dt_s[okv]
-            self.pos_max = max(self.pos_max, float(np.max(v)))
-            self.pos_min = min(self.pos_min, float(np.min(v)))
+            self.pos_max = max(self.pos_max, float(v.max()))
+            self.pos_min = min(self.pos_min, float(v.min()))
         fin = np.isfinite(sog)
-        if not np.all(fin):
+        n_fin = int(np.count_nonzero(fin))
+        if n_fin < m:
             self.sog_all = False
-        if np.any(fin):
-            self.sog_max = max(self.sog_max, float(np.max(sog[fin])))
-            self.sog_min = min(self.sog_min, float(np.min(sog[fin])))
+        if n_fin:
+            sf = sog if n_fin == m else sog[fin]
+            self.sog_max = max(self.sog_max, float(sf.max()))
+            self.sog_min = min(self.sog_min, float(sf.min()))
         # curvature on the thinned track, and on the resampled one
         keep = (step >= MIN_STEP_M) | ~has_prev
         self.curv.update(e[keep], n[keep])
@@ -237,12 +241,14 @@ class RunAccumulator:
         self._n_pending = 0
         self.total = 0
         self._by_q = {"rtk_fixed": 0, "rtk_float": 0, "dgps": 0, "single": 0, "invalid": 0}
-        self.last_t_ns: int | None = None
-        self.last_seq: int | None = None
-        self.last_east_m: float | None = None
-        self.last_north_m: float | None = None
+        self._last_t_ns: int | None = None
+        self._last_seq: int | None = None
+        self._last_e: float | None = None
+        self._last_n: float | None = None
         self.seq_gaps = 0
         self._prev_seq: int | None = None
+        self.out_of_order = 0
+        self.bad_positions = 0
 
     # ---------------------------------------------------------------- feeding
     def update(self, fixes: FixArray) -> None:
@@ -261,29 +267,43 @@ class RunAccumulator:
         self._pending = []
         self._n_pending = 0
         self.total += len(fx)
-        for k, v in count_by_quality(fx.quality).items():
-            self._by_q[k] += v
+        ranks = rank_of(fx.quality)
+        counts = np.bincount(ranks, minlength=5).tolist()
+        for name, r in _RANK_ORDER:
+            self._by_q[name] += counts[r]
         seq = fx.seq[fx.seq >= 0]
         if seq.size:
             chain = np.concatenate([[self._prev_seq], seq]) if self._prev_seq is not None else seq
-            self.seq_gaps += int(np.sum(np.maximum(np.diff(chain) - 1, 0)))
+            self.seq_gaps += int(np.sum(np.maximum((chain[1:] - chain[:-1]) - 1, 0)))
             self._prev_seq = int(seq[-1])
-            self.last_seq = int(seq[-1])
-        self.last_t_ns = int(fx.t_ns[-1])
-        used = (
-            (rank_of(fx.quality) >= self.min_rank)
-            & np.isfinite(fx.lat_deg)
-            & np.isfinite(fx.lon_deg)
-        )
-        if not np.any(used):
+            self._last_seq = int(seq[-1])
+        # the streaming form cannot reorder: count fixes that go back in GNSS time (the live
+        # evaluator and build_report sort first) so the report says the figures are suspect
+        t = fx.t_ns
+        back = int(np.count_nonzero(t[1:] < t[:-1]))
+        if self._last_t_ns is not None and t[0] < self._last_t_ns:
+            back += 1
+        self.out_of_order += back
+        self._last_t_ns = int(t[-1])
+        lat, lon = fx.lat_deg, fx.lon_deg
+        used = (ranks >= self.min_rank) & (np.abs(lat) <= 90.0) & (lon >= -180.0) & (lon <= 360.0)
+        n_used = int(np.count_nonzero(used))
+        if n_used == 0:
             return
-        u = fx.take(used) if not np.all(used) else fx
+        u = fx if n_used == len(fx) else fx.take(used)
         e, n, _up = self.frame.to_enu(u.lat_deg, u.lon_deg, u.h_m)
+        ok = np.isfinite(e) & np.isfinite(n)
+        if not ok.all():
+            # a position pyproj cannot place (never seen with valid lat/lon): left out, counted
+            self.bad_positions += int(np.count_nonzero(~ok))
+            u, e, n = u.take(ok), e[ok], n[ok]
+            if len(u) == 0:
+                return
         if self._path is not None:
             self._path.update(u.t_ns, e, n, u.speed_mps, u.course_deg)
         if self._static is not None:
             self._static.update(u.t_ns, e, n, u.speed_mps)
-        self.last_east_m, self.last_north_m = float(e[-1]), float(n[-1])
+        self._last_e, self._last_n = float(e[-1]), float(n[-1])
 
     # ---------------------------------------------------------------- reading
     @property
@@ -293,12 +313,24 @@ class RunAccumulator:
         return self._path.last_error_m if self._path is not None else None
 
     @property
+    def last_t_ns(self) -> int | None:
+        """GNSS time (ns) of the latest fix given (used or not)."""
+        self._flush()
+        return self._last_t_ns
+
+    @property
+    def last_seq(self) -> int | None:
+        """Sequence number of the latest fix that had one."""
+        self._flush()
+        return self._last_seq
+
+    @property
     def last_point_m(self) -> tuple[float, float] | None:
         """ENU (east_m, north_m) of the latest used fix."""
         self._flush()
-        if self.last_east_m is None or self.last_north_m is None:
+        if self._last_e is None or self._last_n is None:
             return None
-        return (self.last_east_m, self.last_north_m)
+        return (self._last_e, self._last_n)
 
     @property
     def n_used(self) -> int:
@@ -324,22 +356,31 @@ class RunAccumulator:
             "by_quality": by_q,
             "seq_gaps": self.seq_gaps,
         }
-        item: dict[str, Any] = {"rover": self.rover.id, "run": self.run}
-        if self._static is not None:
-            item["fixes"] = fixes
-            item.update(self._static.result())
-            return item
-        assert self._path is not None
-        item["path"] = self.model.describe() if self.model is not None else None
-        item["fixes"] = fixes
-        item.update(self._path.result(self.bin_width_m))
+        fixes["out_of_order"] = self.out_of_order
         notes: list[str] = []
-        if self.model is None:
+        if self.model is None and self._static is None:
             notes.append("rover not in the trial file: track metrics only, no path errors")
         if used == 0:
             notes.append(f"no fix at or above min_quality {self.min_quality}")
         if self.seq_gaps:
             notes.append(f"{self.seq_gaps} fixes missing by sequence number")
+        if self.out_of_order:
+            notes.append(
+                f"{self.out_of_order} fixes went back in GNSS time (given out of order): "
+                "speeds, length and curvature assume time order"
+            )
+        if self.bad_positions:
+            notes.append(f"{self.bad_positions} fixes with positions outside the frame left out")
+        item: dict[str, Any] = {"rover": self.rover.id, "run": self.run}
+        if self._static is not None:
+            item["fixes"] = fixes
+            item.update(self._static.result())
+            item["notes"] = notes
+            return item
+        assert self._path is not None
+        item["path"] = self.model.describe() if self.model is not None else None
+        item["fixes"] = fixes
+        item.update(self._path.result(self.bin_width_m))
         item["notes"] = notes
         return item
 

@@ -5,6 +5,7 @@ Library functions only; `evaluator/offline_cli.py` is the thin command-line wrap
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import math
 import tomllib
@@ -165,9 +166,11 @@ def evaluate_inputs(
     if bin_width_m is not None and not (bin_width_m > 0 and math.isfinite(bin_width_m)):
         raise ConfigError(f"--bin-width {bin_width_m}: expected a positive number of metres")
     notes: list[str] = []
+    explicit_split = split is not None
     if split is None:
         split, notes = default_split(trial)
     items: list[tuple[str, FixArray, Any]] = []
+    recorded: list[dict[str, Any]] = []
     for rec in recordings:
         if not rec.is_file():
             raise SourceError(f"{rec}: no such file")
@@ -175,7 +178,11 @@ def evaluate_inputs(
             raise SourceError(
                 f"{rec}: not an MCAP recording (no MCAP magic); give receiver logs as --log ROVER=FILE"
             )
-        items += read_recording_items(rec)
+        sub = None if explicit_split else _recording_as_live(rec, trial, min_quality, bin_width_m)
+        if sub is None:
+            items += read_recording_items(rec)
+        else:
+            recorded.append(sub)
     for rover, path in logs:
         if _is_mcap(path) if path.is_file() else False:
             for r, fx, inp in read_recording_items(path):
@@ -187,9 +194,41 @@ def evaluate_inputs(
     report = build_report(
         trial, items, split=split, min_quality=min_quality, bin_width_m=bin_width_m, series=series
     )
+    for sub in recorded:
+        # runs of a recording as the live evaluator segmented them (controls included)
+        report["runs"] += sub.get("runs", [])
+        report["static"] += sub.get("static", [])
+        report["input"] += sub.get("input", [])
+        report["notes"] += sub.get("notes", [])
     report["split"] = split if isinstance(split, str) else [list(w) for w in split]
+    if recorded:
+        report["split"] = (
+            "as recorded (live run rules and control messages)"
+            if not items
+            else f"{report['split']} for logs; as recorded for recordings"
+        )
     report["notes"] = notes + report["notes"]
     return report
+
+
+def _recording_as_live(
+    path: Path, trial: Trial, min_quality: str | None, bin_width_m: float | None
+) -> dict[str, Any] | None:
+    """Report of a recording with the live evaluator's run segmentation (recorded control
+    messages, automatic rule), or None when that part of navtest is not installed."""
+    try:
+        from evaluator.live_runs import evaluate_recording
+        from navtest.mcapio import read_recording
+    except ImportError:
+        return None
+    eff = dataclasses.replace(
+        trial,
+        min_quality=min_quality or trial.min_quality,
+        bin_width_m=bin_width_m if bin_width_m is not None else trial.bin_width_m,
+    )
+    rec = read_recording(path)
+    out: dict[str, Any] = evaluate_recording(rec, eff)
+    return out
 
 
 def input_error_lines(report: dict[str, Any]) -> list[str]:

@@ -45,6 +45,11 @@ class Match:
     s_m: F64
 
 
+def _clip(x: npt.ArrayLike, lo: npt.ArrayLike, hi: npt.ArrayLike) -> F64:
+    """np.clip without its Python-level overhead (which dominates on a few points)."""
+    return np.asarray(np.minimum(np.maximum(x, lo), hi), dtype=np.float64)
+
+
 def bearing_deg(d_east: F64 | float, d_north: F64 | float) -> F64:
     """Compass bearing (deg in [0, 360), 0 north, 90 east) of ENU direction vectors."""
     b = np.degrees(np.arctan2(d_east, d_north))
@@ -176,7 +181,7 @@ class LineModel(PathModel):
         x1, y1, x2, y2 = self.x1, self.y1, self.x2, self.y2
         # formula (8) of the paper, verbatim: positive left of P1 -> P2
         d = -((y2 - y1) * x + (x1 - x2) * y + (x2 * y1 - x1 * y2)) / math.hypot(y2 - y1, x1 - x2)
-        s = np.clip((x - x1) * self.ux + (y - y1) * self.uy, 0.0, self.length_m)
+        s = _clip((x - x1) * self.ux + (y - y1) * self.uy, 0.0, self.length_m)
         return Match(d, np.full_like(x, self.tangent), s)
 
     def point_at(self, s_m: F64) -> tuple[F64, F64]:
@@ -229,7 +234,7 @@ class PolylineModel(PathModel):
     def _match_block(self, x: F64, y: F64) -> tuple[F64, F64, F64]:
         px = x[:, None] - self.ax[None, :]
         py = y[:, None] - self.ay[None, :]
-        t = np.clip((px * self.dx + py * self.dy) / self.len2, 0.0, 1.0)
+        t = _clip((px * self.dx + py * self.dy) / self.len2, 0.0, 1.0)
         qx = px - t * self.dx
         qy = py - t * self.dy
         d2 = qx * qx + qy * qy
@@ -263,7 +268,7 @@ class PolylineModel(PathModel):
             ax, ay, dx, dy = self.ax[j], self.ay[j], self.dx[j], self.dy[j]
             px = x - ax
             py = y - ay
-            t = np.clip((px * dx + py * dy) / self.len2[j], 0.0, 1.0)
+            t = _clip((px * dx + py * dy) / self.len2[j], 0.0, 1.0)
             qx = px - t * dx
             qy = py - t * dy
             d2 = qx * qx + qy * qy
@@ -300,7 +305,7 @@ class PolylineModel(PathModel):
         return Match(err, tan, s)
 
     def _seg_of(self, s_m: F64) -> tuple[npt.NDArray[np.intp], F64]:
-        s = np.clip(np.asarray(s_m, dtype=np.float64), 0.0, self.length_m)
+        s = _clip(np.asarray(s_m, dtype=np.float64), 0.0, self.length_m)
         k = np.clip(np.searchsorted(self.cum, s, side="right") - 1, 0, self.dx.shape[0] - 1)
         return k, (s - self.cum[k]) / self.seg_len[k]
 
@@ -356,7 +361,8 @@ class SineModel(PathModel):
         # Within this distance of the curve the closest point is unique (below the reach:
         # min radius of curvature 1/(a k^2), and half of the ~b spacing of opposite lobes), so
         # Newton from the linearised foot point finds it; farther points get a global search.
-        rmin = math.inf if self.a == 0 else 1.0 / (abs(self.a) * self.k**2)
+        den = abs(self.a) * self.k**2
+        rmin = math.inf if den < 1e-300 else 1.0 / den
         self._safe_m = 0.45 * min(rmin, 0.5 * self.b)
 
     # -- baseline <-> ENU
@@ -369,7 +375,7 @@ class SineModel(PathModel):
 
     def arc(self, u: F64) -> F64:
         """Arc length (m) of the curve from u = 0 to u (clamped to [0, L])."""
-        uc = np.clip(u, 0.0, self.base_len)
+        uc = _clip(u, 0.0, self.base_len)
         q = np.floor(uc / self.b)
         # the table is uniform in u: index arithmetic instead of a binary search (np.interp)
         x = (uc - q * self.b) * ((self._TABLE - 1) / self.b)
@@ -380,7 +386,7 @@ class SineModel(PathModel):
 
     def u_of_arc(self, s: F64) -> F64:
         """Baseline coordinate u of the curve point at arc length s (inverse of `arc`)."""
-        sc = np.clip(np.asarray(s, dtype=np.float64), 0.0, self.length_m)
+        sc = _clip(np.asarray(s, dtype=np.float64), 0.0, self.length_m)
         q = np.floor(sc / self._arc_b)
         return np.asarray(
             q * self.b + np.interp(sc - q * self._arc_b, self._arc_tab, self._u_tab),
@@ -400,21 +406,21 @@ class SineModel(PathModel):
             g2 = 1.0 + (a * k * ck) ** 2 - r * a * k * k * sk
             # Gauss-Newton denominator where the Hessian is not positive: still a descent step
             g2 = np.where(g2 > 1e-12, g2, 1.0 + (a * k * ck) ** 2)
-            w = np.clip(w - g1 / g2, lo, hi)
+            w = _clip(w - g1 / g2, lo, hi)
         return w
 
     def _closest(self, u: F64, v: F64) -> tuple[F64, F64]:
         """Closest curve parameter w and distance for points (u, v) in baseline coordinates."""
         a, k, L = self.a, self.k, self.base_len
-        uc = np.clip(u, 0.0, L)
+        uc = _clip(u, 0.0, L)
         dv = v - a * np.sin(k * uc)
         # The closest point is no farther than the vertical foot point (uc, f(uc)), so its
         # parameter lies within that distance of u.
         r0 = np.hypot(u - uc, dv)
-        lo = np.clip(u - r0, 0.0, L)
-        hi = np.clip(u + r0, 0.0, L)
+        lo = _clip(u - r0, 0.0, L)
+        hi = _clip(u + r0, 0.0, L)
         slope = a * k * np.cos(k * uc)
-        w0 = np.clip(uc + dv * slope / (1.0 + slope * slope), lo, hi)
+        w0 = _clip(uc + dv * slope / (1.0 + slope * slope), lo, hi)
         w = self._newton(u, v, w0, lo, hi, 3)
         # Newton converges quadratically from the linearised foot point: three steps are
         # enough near the curve; the few points still off get more
@@ -469,7 +475,7 @@ class SineModel(PathModel):
         y = np.asarray(north_m, dtype=np.float64)
         u, v = self._to_uv(x, y)
         if self.vertical:
-            uc = np.clip(u, 0.0, self.base_len)
+            uc = _clip(u, 0.0, self.base_len)
             err = v - self.a * np.sin(self.k * u)
             return Match(err, self._tangent_u(uc), self.arc(uc))
         w, d = self._closest(u, v)

@@ -1029,8 +1029,9 @@ def _decode_fast(
     type byte) are decoded together from a payload matrix with fixed column offsets. What
     matches no template goes the general path (msgpack + schema validation)."""
     n = len(start)
-    pad = np.zeros(len(buf) + 8, dtype=np.uint8)
-    pad[: len(buf)] = buf
+    # every span lies inside buf (the record walk and the index check made sure), so the
+    # windows of a span's length never reach past its end
+    pad = buf
     lengths = end - start
     remaining = np.arange(n)
     general: list[npt.NDArray[np.int64]] = []

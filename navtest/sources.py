@@ -94,6 +94,8 @@ class ByteSource(ABC):
         self._connected = False
         self._next_attempt = 0.0
         self._closed = False
+        #: set by a subclass that knows the next attempt should go at once (NTRIP v1 fallback)
+        self._retry_now = False
 
     # -- what subclasses implement
     @abstractmethod
@@ -126,7 +128,8 @@ class ByteSource(ABC):
     def _fail(self, reason: str, message: str) -> None:
         """Count a failure, drop the link, schedule the next attempt."""
         self.errors[reason] += 1
-        delay = self.backoff.next_delay_s()
+        delay = 0.0 if self._retry_now else self.backoff.next_delay_s()
+        self._retry_now = False
         self.detail = f"{message}; retrying in {delay:.1f} s"
         log.warning("%s: %s", self.name, self.detail)
         with self._lock:
@@ -751,7 +754,7 @@ class NtripSource(ByteSource):
                 if version == 2 and e.reason in ("ntrip_closed",):
                     # old casters hang up on HTTP/1.1 requests: try v1 at once
                     self.version = 1
-                    self._next_attempt = 0.0
+                    self._retry_now = True
                 raise
             status_line = head.split(b"\r\n", 1)[0].decode("latin-1", "replace").strip()
             headers = {}
@@ -789,7 +792,7 @@ class NtripSource(ByteSource):
             else:
                 if version == 2:
                     self.version = 1
-                    self._next_attempt = 0.0
+                    self._retry_now = True
                 raise NtripError(
                     "ntrip_bad_response",
                     f"caster {u.host}:{u.port} answered {status_line[:80]!r} "

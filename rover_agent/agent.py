@@ -95,7 +95,7 @@ class RoverAgent:
         switch_after_s: float = 10.0,
         epoch_gap_s: float = 0.0,
     ) -> None:
-        from navtest.logio.stream import StreamDecoder
+        from navtest.logio import StreamDecoder
 
         self.session = session
         self.trial = trial

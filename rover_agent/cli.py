@@ -78,6 +78,13 @@ def register(sub: Any) -> None:
         "--sim-single-after", type=float, default=30.0, help="older than this (s) -> single"
     )
     g.add_argument(
+        "--sim-output-delay",
+        type=float,
+        default=None,
+        metavar="S",
+        help="receiver output latency after each epoch (default: 20-60 ms, per rover)",
+    )
+    g.add_argument(
         "--sim-ttf",
         type=float,
         default=8.0,
@@ -194,7 +201,14 @@ def build_sim(ns: argparse.Namespace, trial: Any, rover_id: str) -> Any:
         single_after_s=ns.sim_single_after,
         ttf_median_s=max(0.1, ns.sim_ttf),
     )
-    return SimReceiver(robot, trial.frame(), rate_hz=rate, params=params, seed=seed + 1)
+    delay = ns.sim_output_delay
+    if delay is not None and not 0 <= delay < 1.0 / rate:
+        raise ConfigError(
+            f"--sim-output-delay {delay}: expected 0 <= S < 1/rate ({1.0 / rate:g} s)"
+        )
+    return SimReceiver(
+        robot, trial.frame(), rate_hz=rate, params=params, seed=seed + 1, output_delay_s=delay
+    )
 
 
 def cmd_rover(ns: argparse.Namespace) -> int:

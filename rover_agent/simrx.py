@@ -123,7 +123,7 @@ class SimReceiver(ByteSource):
         rate_hz: float = 5.0,
         params: RxParams | None = None,
         seed: int = 0,
-        clock: object = time,
+        output_delay_s: float | None = None,
     ) -> None:
         super().__init__(f"sim:rx@{rate_hz:g}Hz")
         if not 0.1 <= rate_hz <= 20:
@@ -132,6 +132,13 @@ class SimReceiver(ByteSource):
         self.frame = frame
         self.period_s = 1.0 / rate_hz
         self.model = RxModel(params or RxParams(), np.random.default_rng(seed))
+        # A receiver emits an epoch's sentences some tens of ms after the epoch (computing
+        # the solution); it differs per receiver. Default: 20-60 ms, fixed per seed.
+        if output_delay_s is None:
+            output_delay_s = float(np.random.default_rng(seed + 99).uniform(0.02, 0.06))
+        if not 0 <= output_delay_s < self.period_s:
+            raise ValueError(f"output delay {output_delay_s} s: expected 0 <= delay < 1/rate")
+        self.output_delay_s = output_delay_s
         self.framer = RtcmFramer("corrections")
         self._mx = threading.Lock()
         self.base_enu_m: tuple[float, float, float] | None = None
@@ -245,7 +252,7 @@ class SimReceiver(ByteSource):
         return out
 
     def _read_raw(self, timeout_s: float) -> bytes:
-        wait = self._next_epoch - time.time()
+        wait = self._next_epoch + self.output_delay_s - time.time()
         if wait > 0:
             if wait > timeout_s:
                 time.sleep(timeout_s)
@@ -253,7 +260,7 @@ class SimReceiver(ByteSource):
             time.sleep(wait)
         t = self._next_epoch
         self._next_epoch = t + self.period_s
-        if time.time() - self._next_epoch > 1.0:
+        if time.time() - self._next_epoch - self.output_delay_s > 1.0:
             # stalled (suspended process): resume on the grid instead of bursting epochs
             self._next_epoch = math.ceil(time.time() / self.period_s) * self.period_s
         return self.epoch(t)

@@ -156,6 +156,15 @@ class Counter:
 _PORT = iter(range(17720, 17750))
 
 
+def _until(cond: Any, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return False
+
+
 def _scenario(
     pki: Path, tmp: Path, omit: tuple[str, ...], reader: str, want: tuple[int, int, int]
 ) -> dict[str, int]:
@@ -201,7 +210,13 @@ def _scenario(
                 recovery=zx.RecoveryConfig(periodic_queries=None, heartbeat=True),
                 subscriber_detection=True,
             )
-            time.sleep(0.8)
+            # wait until the router has told the publishers about the subscriptions (a loaded
+            # machine takes longer than any fixed sleep), then for history to be fetched
+            probe = base.declare_publisher(keys.base_status("demo", "base1"))
+            _until(lambda: bool(probe.matching_status), 5.0)
+            if "r1.publish-delivery" not in omit:
+                _until(lambda: bool(fix_pub.matching_status), 5.0)
+            time.sleep(0.5)
             for i in range(10):
                 fix_pub.put(b"fix-%d" % i)
             for i in range(5):

@@ -70,12 +70,13 @@ def test_association_equals_evo(
     n_ref: int, n_est: int, step: float, jitter: float, offset: float, seed: int
 ) -> None:
     rng = np.random.default_rng(seed)
-    ref_t = 100.0 + np.arange(n_ref) * step
-    est_t: np.ndarray = np.sort(
+    ref_t = (100.0 + np.arange(n_ref) * step).astype(np.float64)
+    est_t = np.sort(
         100.0 + rng.uniform(-0.05, n_est * step, n_est) + rng.uniform(-jitter, jitter, n_est)
     )
     if seed % 5 == 0:
         est_t = ref_t[: min(n_ref, n_est)].copy()  # exact ties
+    est_t = est_t.astype(np.float64)
     i_ref, i_est = associate(ref_t, est_t, 0.01, offset)
     e_ref, e_est = _evo_associate(ref_t, est_t, 0.01, offset)
     assert i_ref.tolist() == e_ref

@@ -280,3 +280,28 @@ def test_tcp_source_garbage_and_reconnect(procs: Procs) -> None:
     finally:
         srv.close()
         z.close()
+
+
+def test_scripted_outage_holds_corrections_back(procs: Procs) -> None:
+    port = PORT_BASE + 4
+    z = open_zenoh(listen=f"tcp/127.0.0.1:{port}")
+    try:
+        col = Collector(z, "navtest/to/base/b9/**")
+        procs.start(
+            "base", "base", "--sim", "--trial", "to", "--id", "b9", "--antenna", "10,20,30",
+            "--outage-at", "2.5", "--outage-s", "3", "--wait-subscriber", "10", *zargs(port),
+        )  # fmt: skip
+        col.wait(lambda c: any(d.get("outage") for d in c.decoded("/status")), 10, "outage")
+        col.wait(lambda c: not c.decoded("/status")[-1]["outage"], 6, "outage over")
+        t_back = time.time_ns()
+        col.wait(lambda c: c.items[-1][2] > t_back + 1.5e9, 5, "more samples")
+        # between the first and the last status saying "outage" nothing was published
+        held = [d["t_pub_ns"] for d in col.decoded("/status") if d["outage"]]
+        assert len(held) >= 2
+        rt = [d["t_pub_ns"] for d in col.decoded("/rtcm")]
+        assert not [t for t in rt if held[0] <= t <= held[-1]]
+        assert any(t < held[0] for t in rt) and any(t > held[-1] for t in rt)
+        # the scripted outage is 3 s long
+        assert 1.5e9 <= held[-1] - held[0] <= 3.5e9
+    finally:
+        z.close()

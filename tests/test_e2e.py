@@ -131,21 +131,9 @@ def test_field_trial_end_to_end(tmp_path: Path, procs: Procs) -> None:
     time.sleep(1.0)
     procs.start("recorder", "record", "--trial", "e2e", "-o", str(rec_file), *Z)
     procs.start("base", "base", "--sim", "--trial", tf, *Z)
+    sim = ("rover", "--sim", "--trial", tf, "--sim-ttf", "0.5", *Z)
     rover_args = {
-        r: (
-            "rover",
-            "--sim",
-            "--trial",
-            tf,
-            "--id",
-            r,
-            "--journal",
-            str(tmp_path / f"j-{r}"),
-            "--sim-ttf",
-            "0.5",
-            *Z,
-        )  # fmt: skip
-        for r in ("r1", "r2", "r3")
+        r: (*sim, "--id", r, "--journal", str(tmp_path / f"j-{r}")) for r in ("r1", "r2", "r3")
     }
     for r, a in rover_args.items():
         procs.start(r, *a)
@@ -255,6 +243,17 @@ def test_field_trial_end_to_end(tmp_path: Path, procs: Procs) -> None:
     for r in ("r1", "r2", "r3", "x9"):
         live_item = {k: v for k, v in by[r].items() if k != "live"}
         assert offline[r] == live_item, r
+    # and so does `navtest evaluate` on the recording (the offline command)
+    out_json = tmp_path / "offline.json"
+    r = subprocess.run(
+        [*NAVTEST, "evaluate", "--trial", tf, str(rec_file), "--json", str(out_json)],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    cli_runs = {it["rover"]: it for it in json.loads(out_json.read_text())["runs"]}
+    for rv in ("r1", "r2", "r3", "x9"):
+        live_item = {k: v for k, v in by[rv].items() if k != "live"}
+        assert {k: v for k, v in cli_runs[rv].items() if k in live_item} == live_item, rv
     # so do the rovers' own journals (with the recorded controls)
     journals = sorted((tmp_path / "j-r1").rglob("*.mcap"))
     assert journals

@@ -471,3 +471,33 @@ def test_geodesy_round_trip_under_a_millimetre(
     m_per_deg = 111_320.0
     assert float(np.max(np.abs(la - lat))) * m_per_deg < 1e-3
     assert float(np.max(np.abs(lo - lon) * np.cos(np.radians(lat)))) * m_per_deg < 1e-3
+
+
+def test_bad_input_counted_not_crashing() -> None:
+    rover = _rover("line")
+    run = simulate_path_run(TRIAL, rover, speed_mps=1.0, rate_hz=5.0)
+    lat = np.array(run.fixes.lat_deg)
+    lat[3] = np.nan
+    lat[7] = 1000.0  # impossible latitude: not used, not a crash
+    t = np.array(run.fixes.t_ns)
+    t[20], t[21] = t[21], t[20]  # one swapped pair
+    fx = FixArray(**{**run.fixes.columns(), "lat_deg": lat, "t_ns": t})
+    rep = evaluate_run(fx, rover, TRIAL)
+    assert rep["fixes"]["used"] == len(fx) - 2
+    assert rep["fixes"]["out_of_order"] == 1
+    assert any("back in GNSS time" in n for n in rep["notes"])
+    json.dumps(public_report({"runs": [rep]}), allow_nan=False)
+
+
+def test_papers_slow_circle_raw_be_is_noise_resampled_is_true() -> None:
+    # Table 1's set-up: r = 0.98 m at 0.252 km/h, 1 Hz, RTK noise of 1 cm. The paper got
+    # B_E = 46.9 against a true 1/0.98^2 = 1.04: raw three-point curvature of noise
+    trial = Trial("c", ORIGIN, rovers=(RoverSpec("c", path=CirclePath((0.0, 0.0), 0.98)),))
+    rover = trial.rovers[0]
+    run = simulate_path_run(
+        trial, rover, speed_mps=0.07, rate_hz=1.0, noise_m=0.01, tracking_error_m=0.005, seed=1
+    )
+    rep = evaluate_run(run.fixes, rover, trial)
+    assert rep["curvature_energy"] > 10 / 0.98**2
+    assert rep["curvature_energy_resampled"] == pytest.approx(1 / 0.98**2, rel=0.05)
+    assert rep["speed_kmh"]["avg"] == pytest.approx(0.252, abs=0.01)

@@ -278,3 +278,45 @@ def test_offline_example(tmp_path: Path) -> None:
     assert all(r["fixes"]["used"] < r["fixes"]["total"] for r in rep["runs"])  # float left out
     assert (tmp_path / "report.md").is_file()
     json.dumps(rep, allow_nan=False)
+
+
+def test_recording_evaluates_like_its_logs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    mcapio = pytest.importorskip("navtest.mcapio")
+    from navtest import keys, schema
+
+    trial_p, _log, truth = _synthetic_log(tmp_path)
+    trial = load_trial(trial_p)
+    fx = truth[0].fixes
+    rec = tmp_path / "rec.mcap"
+    w = mcapio.RecordingWriter(rec)
+    for i in range(len(fx)):
+        r = fx.record(i)
+        msg = schema.Fix(
+            rover="r2",
+            seq=i,
+            t_gnss_ns=r["t_ns"],
+            t_pub_ns=r["t_ns"] + 1000,
+            lat_deg=r["lat_deg"],
+            lon_deg=r["lon_deg"],
+            h_m=r["h_m"],
+            quality=r["quality"],
+            speed_mps=r["speed_mps"],
+            course_deg=r["course_deg"],
+        )
+        w.write(
+            keys.rover_fix(trial.name, "r2"),
+            msg.encode(),
+            msg_type="fix",
+            log_time_ns=r["t_ns"] + 2000,
+        )
+    w.close()
+    out = tmp_path / "rec.json"
+    rc, _o, _e = _cli(["evaluate", "--trial", str(trial_p), str(rec), "--json", str(out)], capsys)
+    assert rc == 0
+    rep = json.loads(out.read_text())
+    assert len(rep["runs"]) == 1
+    run = rep["runs"][0]
+    assert run["fixes"]["total"] == len(fx)
+    assert run["error_m"]["ex"] == pytest.approx(0.25, abs=1e-3)

@@ -332,3 +332,73 @@ def test_service_runs_duplicates_reorder_and_reevaluation(
     # reports on disk, JSON as `navtest evaluate` writes it
     disk = json.loads((tmp / "out" / "report.json").read_text())
     assert disk["schema"] == "navtest.report/1" and len(disk["runs"]) == 3
+
+
+def test_auto_mode_service_equals_offline_without_network() -> None:
+    """The service's own logic in auto mode (no Zenoh): two loops of the circle and a static
+    test, fixes arriving with duplicates and local reordering; the finals at shutdown equal
+    the re-evaluation of the same fixes."""
+    from evaluator.synthetic import simulate_static
+    from navtest.mcapio import Recording
+
+    trial = demo("auto")
+    ev = LiveEvaluator(EvaluatorConfig(trial=trial, reorder_s=0.5))
+
+    class _Null:
+        def put(self, _b: bytes) -> None:
+            pass
+
+    ev._pub = lambda key, reliable=False: _Null()  # type: ignore[method-assign]
+    finals: list[dict[str, Any]] = []
+    ev.on_final = finals.append
+    t0 = 1_780_272_000_000_000_000
+    r1 = sim_fixes(trial, "r1", t0_ns=t0, loops=2.3, speed_mps=1.5, noise_m=0.01)
+    spec5 = trial.rover("r5")
+    assert spec5 is not None
+    st, _arr = simulate_static(trial, spec5, visits=3, t0_ns=t0)
+    r5 = dataclasses.replace(st.fixes, seq=np.arange(len(st.fixes), dtype=np.int64))
+    msgs: list[tuple[float, str, bytes]] = []
+    rng = np.random.default_rng(3)
+    for rid, fx in (("r1", r1), ("r5", r5)):
+        for i in range(len(fx)):
+            d = fx.record(i)
+            t_pub = int(d["t_ns"]) + 25_000_000
+            m = schema.Fix(rover=rid, seq=i, t_gnss_ns=d["t_ns"], t_pub_ns=t_pub, lat_deg=d["lat_deg"],
+                           lon_deg=d["lon_deg"], h_m=d["h_m"], quality=4, speed_mps=d["speed_mps"],
+                           course_deg=d["course_deg"]).encode()  # fmt: skip
+            arrival = (t_pub - t0) / 1e9 + float(rng.uniform(0, 0.15))  # jitter: reordering
+            msgs.append((arrival, rid, m))
+            if i % 17 == 0:
+                msgs.append((arrival + 0.3, rid, m))  # duplicate
+    msgs.sort(key=lambda x: x[0])
+    base = 1000.0
+    step_t = 0.0
+    for arr, rid, m in msgs:
+        while step_t < arr:
+            ev.step(base + step_t)
+            step_t += 0.05
+        ev.on_fix_sample(keys.rover_fix("demo", rid), m, base + arr)
+    # end of data, as the service's shutdown does it (without a session)
+    now = base + step_t + 10.0
+    for r in ev.rovers.values():
+        r.release(now, 0.0)
+        for sl in r.flush():
+            ev._finalize(r, sl)
+        assert r.tracker is not None
+        for sl in r.tracker.finish():
+            ev._finalize(r, sl)
+    rec = Recording()
+    for rid, fx in (("r1", r1), ("r5", r5)):
+        rec.fixes[rid] = fx
+        rec.fix_t_pub_ns[rid] = fx.t_ns + 25_000_000
+    again = evaluate_recording(rec, trial)
+    live_runs = sorted((f["rover"], f["run"]) for f in finals)
+    off = {(it["rover"], it["run"]): it for it in again["runs"] + again["static"]}
+    assert live_runs == sorted(off)
+    assert ("r1", 1) in off and ("r5", 1) in off
+    for f in finals:
+        assert strip(f) == off[(f["rover"], f["run"])]
+    r1_live = next(f for f in finals if f["rover"] == "r1" and f["run"] == 1)
+    assert r1_live["live"]["duplicates"] > 5 and r1_live["ended_by"] == "auto"
+    # two full loops, then the third open at the end of the data
+    assert [f["ended_by"] for f in finals if f["rover"] == "r1"] == ["auto", "auto", "end"]

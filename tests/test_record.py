@@ -39,7 +39,9 @@ def publish_fixes(port: int, n: int, rate_hz: float) -> tuple[list[int], Any]:
     while not pub.matching_status and time.monotonic() < t_end:
         time.sleep(0.05)
     assert pub.matching_status, "the recorder never subscribed"
-    time.sleep(0.3)
+    # measured: when the subscriber is declared after this session connected, puts in the
+    # next ~0.6 s are lost although matching_status is already true; wait that out
+    time.sleep(1.5)
     sent = []
     t0 = time.time_ns()
     for i in range(n):
@@ -68,11 +70,9 @@ def test_kill_9_loses_at_most_the_last_chunk(tmp_path: Path) -> None:
     rec = read_recording(out)
     assert rec.truncated  # no footer: it was killed
     seqs = sorted(rec.fixes["r1"].seq.tolist())
-    # Zenoh may drop the very first puts of a fresh session even once the publisher sees the
-    # subscriber (measured: up to ~0.6 s here): the recording starts within the first second
-    # and then holds every fix up to its last complete chunk, with nothing missing inside
+    # every fix up to the last complete chunk, nothing missing inside
     first = seqs[0]
-    assert first <= 50
+    assert first <= 5
     assert seqs == list(range(first, first + len(seqs)))
     lost = sent[first + len(seqs) :]
     # everything older than flush period + margin before the kill was on disk
@@ -103,7 +103,7 @@ def test_rotation_and_clean_stop(tmp_path: Path) -> None:
     rec = read_recording(files)
     assert not rec.truncated
     seqs = sorted(rec.fixes["r1"].seq.tolist())
-    assert seqs == list(range(seqs[0], 300)) and seqs[0] <= 150
+    assert seqs == list(range(300))
     assert rec.topics["foxglove/rec/r1"] == len(seqs)
 
 

@@ -86,6 +86,15 @@ def _denied(router: RouterProcess, zid: str, what: str) -> str | None:
     return router.wait_for_log(f"Using cached result: {zid} is unauthorized to {what}")
 
 
+def _matched(*pubs: Any, timeout_s: float = 10.0) -> None:
+    """Wait until the router has announced a matching subscriber to every publisher (on a
+    loaded machine that takes longer than any fixed sleep); fails the test otherwise."""
+    deadline = time.monotonic() + timeout_s
+    while not all(p.matching_status for p in pubs):
+        assert time.monotonic() < deadline, "subscriptions never reached the publishers"
+        time.sleep(0.05)
+
+
 def _open(cfg: dict[str, Any]) -> Any:
     return zenoh.open(zenoh.Config.from_json5(json.dumps(cfg)))
 
@@ -122,7 +131,8 @@ def test_rovers_deliver_and_impostor_with_r2_cert_cannot_publish_as_r1(
         p_r1 = r1.declare_publisher(keys.rover_fix("demo", "r1"))
         p_fake = imp.declare_publisher(keys.rover_fix("demo", "r1"))
         p_r2 = imp.declare_publisher(keys.rover_fix("demo", "r2"))
-        time.sleep(0.5)  # declarations propagate through the router
+        # (the impostor's publisher matches too: it may learn of subscriptions, not write)
+        _matched(p_r1, p_r2, p_fake)
         for i in range(20):
             p_fake.put(b"IMPOSTOR" + _fix("r1", 1000 + i))
             imp.put(keys.rover_fix("demo", "r1"), b"IMPOSTOR" + _fix("r1", 2000 + i))
@@ -163,7 +173,7 @@ def test_viewer_may_send_control_but_cannot_publish_fixes(
     try:
         p_fix = viewer.declare_publisher(keys.rover_fix("demo", "r3"))
         p_ctl = viewer.declare_publisher(keys.control("demo", "r3"))
-        time.sleep(0.5)
+        _matched(p_ctl, p_fix)
         ctl = schema.Control(rover="r3", action="stop", t_pub_ns=time.time_ns(), sender="viewer")
         for i in range(5):
             p_fix.put(_fix("r3", i))
@@ -246,11 +256,11 @@ def test_wrong_password_is_refused(tmp_path: Path) -> None:
             sub = ev.declare_subscriber(keys.rover_fix("demo"), inbox)
             p1 = r1.declare_publisher(keys.rover_fix("demo", "r1"))
             p2 = r1.declare_publisher(keys.rover_fix("demo", "r2"))
-            time.sleep(0.5)
+            _matched(p1)
             for i in range(5):
                 p1.put(_fix("r1", i))
                 p2.put(_fix("r2", i))
-            assert inbox.wait(5)
+            assert inbox.wait(5), "DIAG\n" + router.log()
             time.sleep(0.3)
             assert set(inbox.keys()) == {keys.rover_fix("demo", "r1")}
             assert router.wait_for_log("Username(r1)", "unauthorized to Put (ingress)"), (
@@ -322,7 +332,7 @@ def test_committed_compose_router_config_runs_in_the_python_router(
             sub = ev.declare_subscriber(keys.rover_fix("demo"), inbox)
             pub = r1.declare_publisher(keys.rover_fix("demo", "r1"))
             fake = r1.declare_publisher(keys.rover_fix("demo", "r2"))
-            time.sleep(0.5)
+            _matched(pub)
             for i in range(5):
                 pub.put(_fix("r1", i))
                 fake.put(_fix("r2", i))

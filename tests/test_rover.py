@@ -19,7 +19,7 @@ from test_base import Collector, Procs, open_zenoh, procs, zargs
 
 from base_station.rtcmgen import msg_1005
 from navtest import keys, schema
-from navtest.logio.stream import StreamDecoder
+from navtest.logio import StreamDecoder
 from navtest.sources import strip_comment_header
 
 __all__ = ["procs"]  # the fixture, imported from test_base
@@ -213,3 +213,36 @@ def test_bad_arguments_exit_2(procs: Procs) -> None:
     p = procs.start("bad2", "rover", "--id", "r1", "--trial", "missing.toml", *zargs(PORT + 2))
     assert p.wait(20) == 2
     assert "missing.toml" in procs.log("bad2")
+
+
+def test_ubx_receiver_through_pty_and_sigint(
+    data_dir: Path, procs: Procs, pty: tuple[int, str]
+) -> None:
+    """A u-blox ZED-F9R on the line (UBX + NMEA + RTCM3 mixed, RTK float): one fix per epoch
+    with carrSoln float (5) and hAcc; SIGINT stops the rover with exit 0."""
+    import signal
+
+    master, dev = pty
+    raw, _ = strip_comment_header((data_dir / "gpsd" / "ublox-zed-f9r.log").read_bytes())
+    z = open_zenoh(listen=f"tcp/127.0.0.1:{PORT + 3}")
+    try:
+        col = Collector(z, "navtest/tu/rover/ru/**")
+        p = procs.start(
+            "rover", "rover", "--id", "ru", "--trial", "tu", "--serial", dev, "--no-journal",
+            *zargs(PORT + 3),
+        )  # fmt: skip
+        col.wait(lambda c: bool(c.decoded("/status")), 15, "rover status")
+        for i in range(0, len(raw), 512):
+            os.write(master, raw[i : i + 512])
+            time.sleep(0.002)
+        # without --epoch-gap the last epoch completes only when the stream ends (SIGINT)
+        col.wait(lambda c: len(c.decoded("/fix")) >= 29, 15, "29 fixes")
+        p.send_signal(signal.SIGINT)
+        assert p.wait(10) == 0
+        col.wait(lambda c: len(c.decoded("/fix")) == 30, 3, "the last epoch at shutdown")
+        fixes = col.decoded("/fix")
+        assert {f["quality"] for f in fixes} == {5}
+        assert all(f["h_acc_m"] is not None and 0 < f["h_acc_m"] < 1.0 for f in fixes)
+        assert not col.decoded("/status")[-1]["rejects"]
+    finally:
+        z.close()

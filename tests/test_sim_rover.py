@@ -15,7 +15,7 @@ from test_base import Collector, Procs, open_zenoh, procs, zargs
 
 from base_station.sim import SimBaseSource
 from navtest.frame import LocalFrame
-from navtest.logio.stream import StreamDecoder
+from navtest.logio import StreamDecoder
 from navtest.trial import CirclePath, LinePath, PolygonPath, SinePath, StaticSpec, load_trial
 from rover_agent.path import densify, mission
 from rover_agent.robot import Robot, RobotParams, RobotState

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import time
+from typing import Any
 
 import numpy as np
 import pytest
@@ -12,13 +13,22 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from navtest import schema
-from navtest.trial import CirclePath, LinePath, PolygonPath, SinePath, load_trial
+from navtest.trial import CirclePath, LinePath, PolygonPath, SinePath, Trial, load_trial
 from viewer import geometry, panels
 from viewer.cli import DEMO_TRIAL
 from viewer.model import TrackLayers, ViewerModel, drawable_upto
 
 
-def _fix(trial, rover: str, seq: int, e: float, n: float, q: int = 4, t0: int = 10**18, **kw):
+def _fix(
+    trial: Trial,
+    rover: str,
+    seq: int,
+    e: float,
+    n: float,
+    q: int = 4,
+    t0: int = 10**18,
+    **kw: Any,
+) -> schema.Fix:
     lat, lon, h = trial.frame().to_geodetic([e], [n], [0.0])
     return schema.Fix(
         rover=rover,

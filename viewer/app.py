@@ -645,15 +645,30 @@ class ViewerApp:
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         cx, cy = (lo + hi) / 2
         span = float(max(hi[0] - lo[0], hi[1] - lo[1], 2.0)) * 1.3
-        client.camera.look_at = (float(cx), float(cy), 0.0)
-        client.camera.position = (float(cx), float(cy) - 0.4 * span, 0.9 * span)
+        self._aim(
+            client, (float(cx), float(cy) - 0.4 * span, 0.9 * span), (float(cx), float(cy), 0.0)
+        )
+
+    @staticmethod
+    def _aim(
+        client: Any, position: tuple[float, float, float], look_at: tuple[float, float, float]
+    ) -> None:
+        """Point one browser's camera (z up, so north stays up the screen)."""
+        with client.atomic():
+            client.camera.up_direction = (0.0, 0.0, 1.0)
+            client.camera.position = position
+            client.camera.look_at = look_at
 
     def _overview(self, client: Any) -> None:
         if client is None:
             return
         cam = self.server.initial_camera
-        client.camera.look_at = tuple(cam.look_at)
-        client.camera.position = tuple(cam.position)
+        p, la = cam.position, cam.look_at
+        self._aim(
+            client,
+            (float(p[0]), float(p[1]), float(p[2])),
+            (float(la[0]), float(la[1]), float(la[2])),
+        )
 
     def _control(self, rid: str, action: str) -> None:
         if self.send_control is None:
@@ -880,7 +895,9 @@ class ViewerApp:
                 bases.append(panels.badge(f"base {bid}: outage", panels.RED))
                 txt = "OUTAGE (corrections held back)"
             else:
-                bases.append(panels.badge(f"base {bid}: {st.state}", panels.GREEN))
+                col = {"connected": panels.GREEN, "sim": panels.GREEN}.get(st.state, panels.AMBER)
+                col = panels.RED if st.state == "stopped" else col
+                bases.append(panels.badge(f"base {bid}: {st.state}", col))
                 txt = f"{st.state} · {st.bytes_per_s / 1000:.1f} kB/s"
             _node, label = self._base_nodes.get(bid, (None, None))
             if label is not None:

@@ -9,6 +9,7 @@ by a crash is read up to its last complete chunk.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -117,7 +118,11 @@ class Replayer:
                 + "</div>"
             )
             self.slider = gui.add_slider(
-                "Time (s)", min=0.0, max=max(rec.duration_s, 0.1), step=0.1, initial_value=0.0
+                "Time (s)",
+                min=0.0,
+                max=max(math.ceil(rec.duration_s * 10.0) / 10.0, 0.1),
+                step=0.1,
+                initial_value=0.0,
             )
             self.play = gui.add_button("Pause" if start_playing else "Play")
             self.speed_dd = gui.add_dropdown("Speed", self.SPEEDS, initial_value="1x")
