@@ -8,7 +8,8 @@
 # Every link is TLS with mutual authentication (client certificate CN = the service's id) and
 # the router enforces the access control generated from the trial (deploy/router.json5, made by
 # `navtest acl navtest/data/demo.toml --deploy deploy`; regenerate it for another trial).
-# Validated without a Docker engine by tests/test_compose.py (see docs/deploy.md).
+# Validated without a Docker engine by tests/test_compose.py and tests/test_compose_run.py
+# (see docs/deploy.md for what was and was not validated).
 name: navtest
 
 x-healthcheck: &healthcheck

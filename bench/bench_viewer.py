@@ -160,6 +160,26 @@ def main() -> int:
             win_ms = int(ns.window_s * 1000)
             idle_fps = [float(page.evaluate(FPS_JS % win_ms)) for _ in range(2)]
             result["idle_fps_median"] = statistics.median(idle_fps)
+            # fair baseline: the same feed burning the same CPU, but into an endpoint nobody
+            # subscribes to, so the page gets no traffic (separates machine load from ours)
+            dark = _spawn(
+                [
+                    "-m",
+                    "viewer.testfeed",
+                    "--trial",
+                    str(tfile),
+                    "--rate",
+                    str(ns.rate),
+                    *zen,
+                    "--listen",
+                    "tcp/127.0.0.1:17692",
+                ],
+                tmp / "feed-dark.log",
+            )
+            time.sleep(8.0)
+            loaded_fps = [float(page.evaluate(FPS_JS % win_ms)) for _ in range(2)]
+            result["no_traffic_but_feed_cpu_fps_median"] = statistics.median(loaded_fps)
+            _stop(dark)
             feed = _spawn(
                 [
                     "-m",
@@ -204,8 +224,9 @@ def main() -> int:
     print(
         f"bench_viewer: {ns.rovers} rovers x {ns.rate:g} Hz: websocket "
         f"{result['ws_bytes_per_s_median'] / 1000:.1f} kB/s (median), browser "
-        f"{result['fps_median']:.1f} fps (idle page {result['idle_fps_median']:.1f} fps, software "
-        f"WebGL), viewer CPU {result['viewer_cpu_cores_median']:.2f} cores, "
+        f"{result['fps_median']:.1f} fps (same page without traffic: "
+        f"{result['no_traffic_but_feed_cpu_fps_median']:.1f} fps with the feed's CPU load, "
+        f"{result['idle_fps_median']:.1f} fps idle; software WebGL), viewer CPU {result['viewer_cpu_cores_median']:.2f} cores, "
         f"{result['viewer_fixes_per_s_shown']} fixes/s ingested"
     )
     if ns.json:

@@ -100,7 +100,8 @@ class CloudAccumulator:
             return
         mean_b = float(x.sum()) / k
         d = x - mean_b
-        m2_b = float(d @ d)
+        # multiply-and-sum, not a BLAS dot: deterministic whatever the thread count
+        m2_b = float((d * d).sum())
         # Chan et al.'s pairwise combination of (n, mean, M2): stable for any split
         n = self.n + k
         delta = mean_b - self._mean

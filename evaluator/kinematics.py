@@ -89,7 +89,7 @@ class Curvature:
             ok = (ab >= self.min_step_m) & (bc >= self.min_step_m) & (ac > 0)
             cross = (bx - ax) * (cy - by) - (by - ay) * (cx - bx)
             k = 2.0 * cross[ok] / (ab[ok] * bc[ok] * ac[ok])
-            self.sum_k2 += float(k @ k)
+            self.sum_k2 += float((k * k).sum())
             self.n += int(k.size)
         self._kx, self._ky = kx[-2:], ky[-2:]
 

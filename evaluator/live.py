@@ -64,7 +64,9 @@ _FIX_FIELDS = (
 SEEN_GENERATION = 1024
 
 #: per-rover arrival counters reported in a live final report's "live" section
-ARRIVAL_COUNTERS = ("received", "duplicates", "reordered", "late", "late_outside_run")
+ARRIVAL_COUNTERS = (
+    "received", "duplicates", "reordered", "late", "late_outside_run", "control_repeats",
+)  # fmt: skip
 
 
 _FLOAT_OPT = ("hdop", "h_acc_m", "speed_mps", "course_deg", "corr_age_s")
@@ -187,6 +189,7 @@ class RoverLive:
         self.released: list[tuple[Any, ...]] = []  # released, not yet fed to the tracker
         self.recent: deque[tuple[int, int]] = deque(maxlen=RECENT_ROWS)  # (t_gnss, t_pub)
         self.controls: deque[tuple[str, int, float, str]] = deque()
+        self.control_ids: set[tuple[str, int, str]] = set()
         self.counts: Counter[str] = Counter()
         self.last_pub = 0.0
         self.dirty = True
@@ -496,6 +499,13 @@ class LiveEvaluator:
             return
         r = self._rover(c.rover)
         assert r is not None
+        ident = (c.action, c.t_pub_ns, c.sender)
+        if ident in r.control_ids:
+            # the same request again (`navtest run` repeats itself so every subscriber,
+            # the recorder too, surely gets it): once is enough
+            r.counts["control_repeats"] += 1
+            return
+        r.control_ids.add(ident)
         log.info("control %s for %s from %r", c.action, c.rover, c.sender or "?")
         r.controls.append((c.action, c.t_pub_ns, now, c.sender))
 
@@ -770,16 +780,25 @@ class LiveEvaluator:
                 s = sub.try_recv()
                 if s is None:
                     break
-                self.on_fix_sample(str(s.key_expr), s.payload.to_bytes(), now)
+                try:
+                    self.on_fix_sample(str(s.key_expr), s.payload.to_bytes(), now)
+                except Exception as e:  # a bug on one sample must not stop the service
+                    self._reject("internal_error", f"{s.key_expr}: {type(e).__name__}: {e}")
                 n += 1
             while True:
                 c = csub.try_recv()
                 if c is None:
                     break
-                self.on_control_sample(str(c.key_expr), c.payload.to_bytes(), now)
+                try:
+                    self.on_control_sample(str(c.key_expr), c.payload.to_bytes(), now)
+                except Exception as e:
+                    self._reject("internal_error", f"{c.key_expr}: {type(e).__name__}: {e}")
             now = time.monotonic()
             if now >= next_step or n:
-                self.step(now)
+                try:
+                    self.step(now)
+                except Exception as e:
+                    self._reject("internal_error", f"step: {type(e).__name__}: {e}")
                 next_step = now + 0.01
             if now >= next_status:
                 self._publish_status()

@@ -111,7 +111,9 @@ def send_control(
     sees the subscriber, so the same message (same bytes, same time) is sent again until the
     evaluator's live state for the rover shows the action (start: running; stop: not
     running), up to `wait_s`. Repeats are harmless: a start while running and a stop while
-    idle change nothing, live and on re-evaluation. Returns "confirmed", "sent" (a
+    idle change nothing, live and on re-evaluation, and the evaluator drops exact repeats.
+    After the confirmation the message goes out once more, for the other subscribers (the
+    recorder). Returns "confirmed", "sent" (a
     subscriber was there but no evaluator answered) or "no_subscriber"."""
     import msgpack
 
@@ -147,6 +149,10 @@ def send_control(
                 except Exception:
                     continue
                 if (action == "start") == (state == "running"):
+                    # once more, so other subscribers (the recorder) surely have it too;
+                    # the evaluator drops the repeat
+                    pub.put(payload)
+                    time.sleep(0.2)
                     pub.undeclare()
                     return "confirmed"
         pub.undeclare()

@@ -25,6 +25,7 @@ receivers with historical timestamps working.
 from __future__ import annotations
 
 import logging
+import math
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
@@ -392,7 +393,30 @@ def run_item(sl: RunSlice, spec: RoverSpec | None, trial: Trial) -> dict[str, An
     item["sequence"] = sequence_report(sl.fixes.seq)
     item["started_by"] = sl.started_by
     item["ended_by"] = sl.ended_by
-    return item
+    out: dict[str, Any] = round_floats(item)
+    return out
+
+
+#: significant digits of the floats of a final run report
+REPORT_DIGITS = 10
+
+
+def round_floats(x: Any, digits: int = REPORT_DIGITS) -> Any:
+    """Floats rounded to `digits` significant digits, recursively (ints, bools, None kept).
+
+    The same computation on the same fixes can differ in the last bit between two processes
+    (numpy's vectorised reductions depend on memory alignment); 10 significant digits (well
+    below a nanometre for metre-scale figures) make the live and the re-evaluated reports
+    identical, number for number."""
+    if isinstance(x, float):
+        return float(f"{x:.{digits}g}") if math.isfinite(x) else x
+    if isinstance(x, np.floating):
+        return round_floats(float(x), digits)
+    if isinstance(x, dict):
+        return {k: round_floats(v, digits) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [round_floats(v, digits) for v in x]
+    return x
 
 
 def is_static_item(spec: RoverSpec | None, item: dict[str, Any]) -> bool:
@@ -430,7 +454,13 @@ def runs_of_rover(
     tr = RunTracker(rover_id, spec, trial, live=False)
     out: list[RunSlice] = []
     pos = 0
-    for c in sorted(controls, key=lambda c: c.t_pub_ns):
+    seen: set[tuple[str, int, str]] = set()
+    unique = []
+    for c in controls:  # a repeated request (same action, time, sender) counts once, as live
+        if (c.action, c.t_pub_ns, c.sender) not in seen:
+            seen.add((c.action, c.t_pub_ns, c.sender))
+            unique.append(c)
+    for c in sorted(unique, key=lambda c: c.t_pub_ns):
         b = control_boundary_ns(fx.t_ns, tp, c.t_pub_ns)
         cut = int(np.searchsorted(fx.t_ns, b, side="left"))
         cut = max(cut, pos)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as dt
+import decimal
 import math
 import tomllib
 from collections.abc import Sequence
@@ -58,8 +59,11 @@ def parse_log_arg(arg: str) -> tuple[str, Path]:
 def _time_ns(text: str, what: str) -> int:
     """ISO 8601 (UTC unless an offset is given) or Unix seconds -> ns since the epoch."""
     try:
-        return round(float(text) * 1e9)
-    except ValueError:
+        # Decimal keeps nanoseconds exact (a float of 1.7e9 s holds ~0.2 us)
+        v = decimal.Decimal(text)
+        if v.is_finite():
+            return int(v * 1_000_000_000)
+    except decimal.InvalidOperation:
         pass
     try:
         t = dt.datetime.fromisoformat(text.replace("Z", "+00:00"))
@@ -69,7 +73,8 @@ def _time_ns(text: str, what: str) -> int:
         ) from e
     if t.tzinfo is None:
         t = t.replace(tzinfo=dt.UTC)
-    return round(t.timestamp() * 1e9)
+    d = t - dt.datetime(1970, 1, 1, tzinfo=dt.UTC)
+    return (d.days * 86_400 + d.seconds) * 1_000_000_000 + d.microseconds * 1000
 
 
 def parse_split(text: str) -> Split:
@@ -185,9 +190,17 @@ def evaluate_inputs(
             recorded.append(sub)
     for rover, path in logs:
         if _is_mcap(path) if path.is_file() else False:
-            for r, fx, inp in read_recording_items(path):
-                if r == rover:
-                    items.append((rover, fx, inp))
+            # a rover's journal given as --log: its fixes of that rover (or of its only rover)
+            got = read_recording_items(path)
+            mine = [it for it in got if it[0] == rover]
+            if not mine and len(got) == 1:
+                mine = [(rover, got[0][1], got[0][2])]
+            if not mine:
+                found = ", ".join(r for r, _f, _i in got) or "none"
+                raise SourceError(
+                    f"--log {rover}={path}: no fixes of rover {rover!r} (found: {found})"
+                )
+            items += mine
             continue
         fx, inp = read_input(path, trial)
         items.append((rover, fx, inp))

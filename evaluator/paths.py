@@ -421,21 +421,27 @@ class SineModel(PathModel):
         hi = _clip(u + r0, 0.0, L)
         slope = a * k * np.cos(k * uc)
         w0 = _clip(uc + dv * slope / (1.0 + slope * slope), lo, hi)
-        w = self._newton(u, v, w0, lo, hi, 3)
-        # Newton converges quadratically from the linearised foot point: three steps are
+        w = self._newton(u, v, w0, lo, hi, 2)
+        # Newton converges quadratically from the linearised foot point: two steps are
         # enough near the curve; the few points still off get more
-        r = a * np.sin(k * w) - v
-        res = np.abs((w - u) + r * a * k * np.cos(k * w))
+        sk, ck = np.sin(k * w), np.cos(k * w)
+        r = a * sk - v
+        res = np.abs((w - u) + r * (a * k) * ck)
         slow = np.flatnonzero(res > 1e-12 * (1.0 + np.abs(u)))
         if slow.size:
             w[slow] = self._newton(u[slow], v[slow], w[slow], lo[slow], hi[slow], 8)
-        d = np.hypot(w - u, a * np.sin(k * w) - v)
-        # endpoints are candidates too (a point beyond the ends, or near them)
-        for end in (0.0, L):
-            de = np.hypot(end - u, a * math.sin(k * end) - v)
-            better = de < d
-            w = np.where(better, end, w)
-            d = np.where(better, de, d)
+            r[slow] = a * np.sin(k * w[slow]) - v[slow]
+        d = np.hypot(w - u, r)
+        # the path's ends are candidates too, for points whose window reaches an end
+        near = np.flatnonzero((lo <= 0.0) | (hi >= L))
+        if near.size:
+            wn, dn, un, vn = w[near], d[near], u[near], v[near]
+            for end in (0.0, L):
+                de = np.hypot(end - un, a * math.sin(k * end) - vn)
+                better = de < dn
+                wn = np.where(better, end, wn)
+                dn = np.where(better, de, dn)
+            w[near], d[near] = wn, dn
         bad = np.flatnonzero(d > self._safe_m)
         if bad.size:
             wb, db = self._global(u[bad], v[bad], lo[bad], hi[bad])

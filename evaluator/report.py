@@ -372,7 +372,8 @@ def summary_text(report: dict[str, Any]) -> str:
 # ------------------------------------------------------------------------------ figures
 
 
-def _figure_run(item: dict[str, Any], trial: Trial | None, path: Path) -> None:
+def _figure_run(item: dict[str, Any], path: Path) -> None:
+    """One PNG per run: planned vs actual path, error, distribution, speed, heading."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -465,10 +466,10 @@ def _figure_run(item: dict[str, Any], trial: Trial | None, path: Path) -> None:
     ax.text(0.02, 0.98, txt, va="top", family="monospace", fontsize=10)
     fig.savefig(path, dpi=90)
     plt.close(fig)
-    _ = trial
 
 
 def _figure_static(item: dict[str, Any], path: Path) -> None:
+    """One PNG per static test: target, capture radius, fixes, arrival means."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -542,7 +543,7 @@ def write_report(report: dict[str, Any], out_dir: Path) -> list[Path]:
     written: list[Path] = []
     for item in report.get("runs", []):
         name = f"{_safe(item['rover'])}-run{item['run']}.png"
-        _figure_run(item, None, out_dir / name)
+        _figure_run(item, out_dir / name)
         item["figure"] = name
         written.append(out_dir / name)
     for item in report.get("static", []):

@@ -21,7 +21,6 @@ import base64
 import contextlib
 import logging
 import math
-import os
 import random
 import socket
 import threading
@@ -29,7 +28,7 @@ import time
 import urllib.parse
 from abc import ABC, abstractmethod
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -864,22 +863,3 @@ class NtripSource(ByteSource):
             with contextlib.suppress(OSError):
                 self._sock.close()
             self._sock = None
-
-
-# ----------------------------------------------------------------------------- helpers
-
-
-def describe(sources: Sequence[ByteSource]) -> str:
-    """One-line summary of sources and their states (for logs)."""
-    return ", ".join(f"{s.name} [{s.state}]" for s in sources)
-
-
-def pid_alive(pid: int) -> bool:
-    """True if a process with this PID exists (used by tests and tools)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True

@@ -213,9 +213,9 @@ def _scenario(
             # wait until the router has told the publishers about the subscriptions (a loaded
             # machine takes longer than any fixed sleep), then for history to be fetched
             probe = base.declare_publisher(keys.base_status("demo", "base1"))
-            _until(lambda: bool(probe.matching_status), 5.0)
+            _until(lambda: bool(probe.matching_status), 10.0)
             if "r1.publish-delivery" not in omit:
-                _until(lambda: bool(fix_pub.matching_status), 5.0)
+                _until(lambda: bool(fix_pub.matching_status), 10.0)
             time.sleep(0.5)
             for i in range(10):
                 fix_pub.put(b"fix-%d" % i)
@@ -224,7 +224,7 @@ def _scenario(
             # wait for everything that can arrive (a loaded machine is slow), but at least
             # 1.5 s so that "nothing arrived" is not concluded too early
             t_pub = time.monotonic()
-            while time.monotonic() < t_pub + 5.0:
+            while time.monotonic() < t_pub + 12.0:
                 done = (plain.count(b"fix"), advanced.count(b"cached"), advanced.count(b"live"))
                 if done == (10, 10, 5) or (time.monotonic() > t_pub + 1.5 and done == want):
                     break

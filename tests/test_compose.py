@@ -11,6 +11,7 @@ import importlib.metadata
 import json
 import os
 import re
+import time
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -308,3 +309,19 @@ def test_env_example_documents_every_variable() -> None:
         ln.split("=", 1)[0] for ln in example.splitlines() if "=" in ln and not ln.startswith("#")
     }
     assert used == documented, (used - documented, documented - used)
+
+
+def test_health_reports_unhealthy_clearly(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from navtest_cli.main import main
+
+    assert main(["health", "--fresh", str(tmp_path)]) == 1
+    assert "no file" in capsys.readouterr().err
+    old = tmp_path / "old.mcap"
+    old.write_bytes(b"x")
+    os.utime(old, (time.time() - 120, time.time() - 120))
+    assert main(["health", "--fresh", str(tmp_path), "--max-age", "60"]) == 1
+    assert main(["health", "--fresh", str(tmp_path), "--max-age", "600"]) == 0
+    assert main(["health", "--url", "http://127.0.0.1:9/", "--timeout", "1"]) == 1
+    assert main(["health"]) == 2  # nothing to check is a usage error

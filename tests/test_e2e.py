@@ -240,6 +240,7 @@ def test_field_trial_end_to_end(tmp_path: Path, procs: Procs) -> None:
     assert not recording.truncated and not recording.errors
     again = evaluate_recording(recording, trial)
     offline = {it["rover"]: it for it in again["runs"]}
+    assert sorted(offline) == ["r1", "r2", "r3", "x9"], (recording.controls, recording.topics)
     for r in ("r1", "r2", "r3", "x9"):
         live_item = {k: v for k, v in by[r].items() if k != "live"}
         assert offline[r] == live_item, r

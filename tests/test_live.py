@@ -378,6 +378,14 @@ def test_auto_mode_service_equals_offline_without_network() -> None:
             ev.step(base + step_t)
             step_t += 0.05
         ev.on_fix_sample(keys.rover_fix("demo", rid), m, base + arr)
+    # bad input on the wire: counted by reason, nothing else changes
+    good = schema.Fix(rover="r1", seq=1, t_gnss_ns=1, t_pub_ns=1, lat_deg=1.0, lon_deg=2.0)
+    ev.on_fix_sample("navtest/demo/rover/bad id/fix", good.encode(), base)
+    ev.on_fix_sample("navtest/demo/rover/r2/fix", good.encode(), base)  # r1's fix on r2's key
+    ev.on_fix_sample("navtest/demo/rover/r1/fix", b"\x81\xa4type\xa3fix", base)
+    wrong = schema.Control(rover="r1", action="start", t_pub_ns=1).encode()
+    ev.on_fix_sample("navtest/demo/rover/r1/fix", wrong, base)
+    assert ev.rejects == {"bad_rover_id": 1, "rover_mismatch": 1, "bad_version": 1, "wrong_type": 1}
     # end of data, as the service's shutdown does it (without a session)
     now = base + step_t + 10.0
     for r in ev.rovers.values():

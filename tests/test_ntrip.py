@@ -158,8 +158,9 @@ def test_v1_fallback_when_caster_hangs_up_on_v2(caster: Callable[..., Caster]) -
         time.sleep(1)
 
     cs = caster(v1_only)
-    src = NtripSource(f"http://u:p@127.0.0.1:{cs.port}/M", gga="never", backoff=Backoff(0.1, 0.2))
-    assert _read(src, 7) == b"\xd3\x00\x00RTCM"
+    # a 5 s back-off would apply to real failures; the v1 retry goes at once
+    src = NtripSource(f"http://u:p@127.0.0.1:{cs.port}/M", gga="never", backoff=Backoff(5.0, 5.0))
+    assert _read(src, 7, 2.0) == b"\xd3\x00\x00RTCM"
     assert src.version_used == 1
     assert src.errors["ntrip_closed"] == 1  # the failed v2 attempt, counted
     assert cs.requests[-1].startswith(b"GET /M HTTP/1.0")

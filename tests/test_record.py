@@ -30,7 +30,12 @@ def start_recorder(port: int, out: Path, *extra: str) -> subprocess.Popen[bytes]
     )  # fmt: skip
 
 
-def publish_fixes(port: int, n: int, rate_hz: float) -> tuple[list[int], Any]:
+def out_glob(out: Path) -> list[Path]:
+    """The recorder's file(s) so far (rotation adds -NNN)."""
+    return sorted(out.parent.glob(out.stem + "*.mcap"))
+
+
+def publish_fixes(port: int, n: int, rate_hz: float, out: Path) -> tuple[list[int], Any]:
     """Publish n fixes of rover r1 at rate_hz once the recorder subscribes; returns the
     wall time (ns) each was published."""
     s = open_session(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",), default_endpoint=False))
@@ -39,9 +44,23 @@ def publish_fixes(port: int, n: int, rate_hz: float) -> tuple[list[int], Any]:
     while not pub.matching_status and time.monotonic() < t_end:
         time.sleep(0.05)
     assert pub.matching_status, "the recorder never subscribed"
-    # measured: when the subscriber is declared after this session connected, puts in the
-    # next ~0.6 s are lost although matching_status is already true; wait that out
-    time.sleep(1.5)
+    # when the subscriber is declared after this session connected, puts can be lost for a
+    # while (measured ~0.6 s, longer on a loaded machine) although matching_status is true:
+    # probe on another rover's key until a probe shows up in the recorder's file
+    probe = publisher_fix(s, keys.rover_fix("rec", "probe"))
+    t_end = time.monotonic() + 30
+    k = 0
+    while time.monotonic() < t_end:
+        pf = schema.Fix(rover="probe", seq=k, t_gnss_ns=k, t_pub_ns=time.time_ns(),
+                        lat_deg=0.0, lon_deg=0.0)  # fmt: skip
+        probe.put(pf.encode())
+        k += 1
+        time.sleep(0.2)
+        files = out_glob(out)
+        if files and "probe" in read_recording(files).fixes:
+            break
+    else:
+        raise AssertionError("the recorder never recorded a probe")
     sent = []
     t0 = time.time_ns()
     for i in range(n):
@@ -58,7 +77,7 @@ def test_kill_9_loses_at_most_the_last_chunk(tmp_path: Path) -> None:
     out = tmp_path / "k.mcap"
     p = start_recorder(17540, out)
     try:
-        sent, s = publish_fixes(17540, 150, 50.0)  # 3 s of fixes
+        sent, s = publish_fixes(17540, 150, 50.0, out)  # 3 s of fixes
         t_kill = time.time_ns()
         p.send_signal(signal.SIGKILL)
         p.wait(10)
@@ -86,7 +105,7 @@ def test_rotation_and_clean_stop(tmp_path: Path) -> None:
     out = tmp_path / "rot.mcap"
     p = start_recorder(17541, out, "--rotate-mb", "0.02", "--chunk-kib", "4")
     try:
-        _sent, s = publish_fixes(17541, 300, 150.0)
+        _sent, s = publish_fixes(17541, 300, 150.0, out)
         time.sleep(1.0)
         s.close()
         p.send_signal(signal.SIGINT)
@@ -95,7 +114,7 @@ def test_rotation_and_clean_stop(tmp_path: Path) -> None:
         if p.poll() is None:
             p.kill()
             p.wait(5)
-    files = sorted(tmp_path.glob("rot-*.mcap"))
+    files = out_glob(out)
     assert len(files) >= 2, list(tmp_path.iterdir())
     for f in files:  # every rotated file is complete and readable by the mcap package
         with f.open("rb") as fh:

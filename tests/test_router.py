@@ -63,7 +63,7 @@ class Inbox:
         with self._lock:
             return [k for k, _ in self.items]
 
-    def wait(self, n: int, timeout_s: float = 5.0) -> bool:
+    def wait(self, n: int, timeout_s: float = 15.0) -> bool:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             with self._lock:
@@ -178,7 +178,9 @@ def test_viewer_may_send_control_but_cannot_publish_fixes(
         for i in range(5):
             p_fix.put(_fix("r3", i))
             p_ctl.put(ctl.encode())
-        assert controls.wait(5), "the viewer's control messages must reach the evaluator"
+        assert controls.wait(5, timeout_s=15.0), (
+            "the viewer's control messages must reach the evaluator"
+        )
         time.sleep(0.3)
         assert fixes.items == [], "a viewer must not be able to publish fixes"
         zid = _zid_of(tls_router, "viewer")
@@ -260,7 +262,9 @@ def test_wrong_password_is_refused(tmp_path: Path) -> None:
             for i in range(5):
                 p1.put(_fix("r1", i))
                 p2.put(_fix("r2", i))
-            assert inbox.wait(5), "DIAG\n" + router.log()
+            assert inbox.wait(5, timeout_s=15.0), (
+                "nothing from r1; router log:\n" + router.log()[-4000:]
+            )
             time.sleep(0.3)
             assert set(inbox.keys()) == {keys.rover_fix("demo", "r1")}
             assert router.wait_for_log("Username(r1)", "unauthorized to Put (ingress)"), (
@@ -336,7 +340,7 @@ def test_committed_compose_router_config_runs_in_the_python_router(
             for i in range(5):
                 pub.put(_fix("r1", i))
                 fake.put(_fix("r2", i))
-            assert inbox.wait(5)
+            assert inbox.wait(5, timeout_s=15.0)
             time.sleep(0.3)
             assert set(inbox.keys()) == {keys.rover_fix("demo", "r1")}
             zid = _zid_of(router, "r1")

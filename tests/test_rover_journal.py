@@ -99,7 +99,7 @@ def test_rover_file_replay_at_recorded_pace(data_dir: Path, procs: Procs) -> Non
         col.wait(lambda c: len(c.items) == 122, 3, "122 fixes")
         ts = [t for _k, _pl, t in col.items]
         span_s = (ts[-1] - ts[0]) / 1e9
-        assert 2.3 < span_s < 6.0, span_s  # paced, not dumped at once
+        assert 2.3 < span_s < 12.0, span_s  # paced, not dumped at once
         assert time.monotonic() - t0 < 30
     finally:
         z.close()

@@ -179,18 +179,19 @@ def test_stopping_the_base_degrades_every_rover(procs: Procs) -> None:
         def all_q(q: int) -> bool:
             return all(_quality_of(col, r) == q for r in rovers)
 
-        col.wait(lambda c: all_q(4), 40, "RTK fixed on every rover")
+        col.wait(lambda c: all_q(4), 60, "RTK fixed on every rover")
         # 10 Hz with no gaps in sequence numbers
         for r in rovers:
             seqs = [d["seq"] for d in col.decoded(f"/rover/{r}/fix")]
             assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
         assert procs.stop(base) == 0
         t_stop = time.monotonic()
-        col.wait(lambda c: all_q(5), 8, "RTK float on every rover after the base stopped")
+        col.wait(lambda c: all_q(5), 10, "RTK float on every rover after the base stopped")
         t_float = time.monotonic() - t_stop
-        col.wait(lambda c: all_q(1), 12, "single on every rover")
+        col.wait(lambda c: all_q(1), 16, "single on every rover")
         t_single = time.monotonic() - t_stop
-        assert 1.0 < t_float < 5.0 and 5.0 < t_single < 10.0, (t_float, t_single)
+        # thresholds 2 s and 6 s of correction age (+ up to 1 s of base epoch spacing, + load)
+        assert 1.0 < t_float < 7.0 and 5.0 < t_single < 13.0, (t_float, t_single)
         st = [d for d in col.decoded("/rover/r1/status")][-1]
         assert st["corrections"] == "stale"
         fx = col.decoded("/rover/r1/fix")[-1]

@@ -187,17 +187,21 @@ def _router(ns: argparse.Namespace) -> int:
 
 def _certs_init(ns: argparse.Namespace) -> int:
     from navtest.deploy.certs import DEFAULT_ROUTER_IPS, DEFAULT_ROUTER_NAMES, init_certs
+    from navtest.errors import ConfigError
 
     trial = _load(ns.trial)
-    issued = init_certs(
-        ns.dir,
-        trial,
-        router_names=ns.router_name or DEFAULT_ROUTER_NAMES,
-        router_ips=ns.router_ip or DEFAULT_ROUTER_IPS,
-        extra_clients=ns.client,
-        days=ns.days,
-        renew=ns.renew,
-    )
+    try:
+        issued = init_certs(
+            ns.dir,
+            trial,
+            router_names=ns.router_name or DEFAULT_ROUTER_NAMES,
+            router_ips=ns.router_ip or DEFAULT_ROUTER_IPS,
+            extra_clients=ns.client,
+            days=ns.days,
+            renew=ns.renew,
+        )
+    except OSError as e:
+        raise ConfigError(f"{ns.dir}: cannot write {e.filename}: {e.strerror or e}") from e
     for i in issued:
         state = "issued" if i.new else "kept  "
         print(f"{state} {i.role:9s} CN={i.common_name:20s} {i.cert_path}  (until {i.not_after})")
@@ -206,12 +210,23 @@ def _certs_init(ns: argparse.Namespace) -> int:
 
 
 def _acl(ns: argparse.Namespace) -> int:
+    from navtest.errors import ConfigError
+
+    trial = _load(ns.trial)
+    if ns.passwords and not ns.usrpwd:
+        raise ConfigError("--passwords FILE goes with --usrpwd (TLS deployments use certificates)")
+    try:
+        return _acl_write(ns, trial)
+    except OSError as e:
+        raise ConfigError(f"cannot write {e.filename}: {e.strerror or e}") from e
+
+
+def _acl_write(ns: argparse.Namespace, trial: Any) -> int:
     from navtest.deploy.acl import build_acl, to_json5
     from navtest.deploy.certs import principals
     from navtest.deploy.router import router_config_dict, write_deployment, write_passwords
     from navtest.errors import ConfigError
 
-    trial = _load(ns.trial)
     listen = ns.router_listen or ["tls/0.0.0.0:7447"]
     if ns.deploy:
         if ns.usrpwd:
