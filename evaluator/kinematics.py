@@ -17,6 +17,7 @@ I64 = npt.NDArray[np.int64]
 #: points closer than this (m) to the previous one are skipped for curvature and course
 #: (about the precision of an RTK fix: closer points give curvature and bearing of pure noise)
 MIN_STEP_M = 0.01
+_EMPTY: F64 = np.empty(0)
 
 
 class WindowSpeed:
@@ -129,6 +130,11 @@ class Resampler:
                 np.concatenate([[self._s_end], np.hypot((xx[1:] - xx[:-1]), (yy[1:] - yy[:-1]))])
             )
         s_end = float(s[-1])
+        if self._next_j * self.spacing_m > s_end:
+            # no new resampled point yet (the common case for a few fixes at a time)
+            self._last = (float(xx[-1]), float(yy[-1]))
+            self._s_end = s_end
+            return _EMPTY, _EMPTY
         j_hi = math.floor(s_end / self.spacing_m) + 1
         j = np.arange(self._next_j, max(self._next_j, j_hi + 1), dtype=np.float64)
         tgt = j * self.spacing_m

@@ -497,6 +497,8 @@ class LiveEvaluator:
         if not key.endswith("/" + c.rover) or not ID_RE.match(c.rover):
             self._reject("control_rover_mismatch", f"{key}: control for rover {c.rover!r}")
             return
+        if c.rover not in self.rovers and not self._mine(c.rover):
+            return  # another evaluator's rover (see --rovers)
         r = self._rover(c.rover)
         assert r is not None
         ident = (c.action, c.t_pub_ns, c.sender)

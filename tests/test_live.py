@@ -410,3 +410,16 @@ def test_auto_mode_service_equals_offline_without_network() -> None:
     assert r1_live["live"]["duplicates"] > 5 and r1_live["ended_by"] == "auto"
     # two full loops, then the third open at the end of the data
     assert [f["ended_by"] for f in finals if f["rover"] == "r1"] == ["auto", "auto", "end"]
+
+
+def test_rovers_key_expression_splits_the_trial() -> None:
+    trial = demo("auto")  # rovers r1..r5
+    ev = LiveEvaluator(EvaluatorConfig(trial=trial, rovers="r1"))
+    assert sorted(ev.rovers) == ["r1"] and ev.fix_key == "navtest/demo/rover/r1/fix"
+    ev2 = LiveEvaluator(EvaluatorConfig(trial=trial, rovers="r$*"))
+    assert sorted(ev2.rovers) == ["r1", "r2", "r3", "r4", "r5"]
+    ev3 = LiveEvaluator(EvaluatorConfig(trial=trial, rovers="navtest/demo/rover/x$*/fix"))
+    assert ev3.rovers == {} and ev3._mine("x7") and not ev3._mine("r1")
+    c = schema.Control(rover="r1", action="start", t_pub_ns=1).encode()
+    ev3.on_control_sample("navtest/demo/control/r1", c, 0.0)
+    assert ev3.rovers == {}  # not its rover: ignored
