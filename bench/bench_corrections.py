@@ -110,6 +110,13 @@ def main() -> int:
     ap.add_argument("--rate", type=float, default=10.0)
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--topology", choices=("router", "peer"), default="router")
+    ap.add_argument(
+        "--per-process",
+        type=int,
+        default=1,
+        help="simulated rovers per rover process (`navtest rover --also`; default 1 = one "
+        "process per rover, as in the field)",
+    )
     ap.add_argument("--json", default=None, help="also write the figures as JSON here")
     a = ap.parse_args()
     import zenoh
@@ -153,7 +160,9 @@ def main() -> int:
         sub = z.declare_subscriber("navtest/bench/rover/*/fix", counter.on)
         rovers: list[subprocess.Popen[bytes]] = []
         t_start = time.monotonic()
-        for i in range(a.rovers):
+        k = max(1, a.per_process)
+        for i in range(0, a.rovers, k):
+            also = [x for j in range(i + 1, min(i + k, a.rovers)) for x in ("--also", f"r{j}")]
             rovers.append(
                 subprocess.Popen(
                     [
@@ -162,6 +171,7 @@ def main() -> int:
                         "--sim",
                         "--id",
                         f"r{i}",
+                        *also,
                         "--trial",
                         str(trial),
                         "--no-journal",
@@ -217,11 +227,14 @@ def main() -> int:
         rates = np.array([(c1.get(r, 0) - c0.get(r, 0)) / dt for r in c1])
         lost = sum(g1.values()) - sum(g0.values())
         lost_total = sum(g1.values())
-        cpu = np.array([(cpu1[p] - cpu0[p]) / dt * 100.0 for p in cpu0])
+        # CPU per simulated rover: a process running k rovers counts k times its share
+        cpu = np.array([(cpu1[p] - cpu0[p]) / dt * 100.0 / k for p in cpu0])
         fig = {
             "rovers": a.rovers,
             "rate_hz": a.rate,
             "topology": a.topology,
+            "rovers_per_process": k,
+            "processes": len(rovers),
             "window_s": round(dt, 1),
             "startup_s": round(up_s, 1),
             "corr_latency_ms": {
@@ -252,7 +265,8 @@ def main() -> int:
             "load_avg": os.getloadavg(),
         }
         print(
-            f"{a.rovers} rovers x {a.rate:g} Hz, {a.topology} topology, window {dt:.0f} s "
+            f"{a.rovers} rovers x {a.rate:g} Hz in {len(rovers)} processes, {a.topology} "
+            f"topology, window {dt:.0f} s "
             f"(all up after {up_s:.0f} s; machine shared, 2 cores, loadavg {os.getloadavg()[0]:.1f})"
         )
         cl = fig["corr_latency_ms"]
@@ -272,7 +286,7 @@ def main() -> int:
         )
         cp = fig["cpu_per_rover_pct"]
         print(
-            f"CPU per rover process: mean {cp['mean']:.2f} % of a core (median {cp['median']:.2f}, "
+            f"CPU per simulated rover: mean {cp['mean']:.2f} % of a core (median {cp['median']:.2f}, "
             f"max {cp['max']:.2f}); base {fig['cpu_base_pct']:.2f} %"
         )
         if a.json:

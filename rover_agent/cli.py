@@ -27,6 +27,14 @@ def register(sub: Any) -> None:
     )
     p.add_argument("--id", required=True, help="rover id (as in the trial file)")
     p.add_argument(
+        "--also",
+        action="append",
+        default=[],
+        metavar="ID",
+        help="--sim: also simulate this rover of the trial in the same process (repeatable; "
+        "for scale tests: one Zenoh session, one thread per rover)",
+    )
+    p.add_argument(
         "--trial",
         default="demo",
         help="trial file (TOML) or bare trial name (default: demo, the embedded trial)",
@@ -212,7 +220,11 @@ def build_sim(ns: argparse.Namespace, trial: Any, rover_id: str) -> Any:
 
 
 def cmd_rover(ns: argparse.Namespace) -> int:
-    """Run the rover agent until SIGINT/SIGTERM (or the end of a --file with --exit-at-eof)."""
+    """Run the rover agent until SIGINT/SIGTERM (or the end of a --file with --exit-at-eof).
+    With `--also`, further simulated rovers run in this process (one thread each, one
+    shared Zenoh session), each with its own publishers, subscriber, decoder and journal."""
+    import json
+
     from navtest import sources, zconf
     from navtest.errors import ConfigError
     from navtest.journal import Journal, default_journal_dir
@@ -223,61 +235,78 @@ def cmd_rover(ns: argparse.Namespace) -> int:
     # corrections callback must not wait that long behind the fix loop.
     sys.setswitchinterval(0.0005)
     trial, trial_name = resolve_trial(ns.trial)
-    if not ID_RE.match(ns.id):
-        raise ConfigError(f"--id {ns.id!r}: expected letters, digits, '_', '-', '.'")
+    ids = [ns.id, *ns.also]
+    for rid in ids:
+        if not ID_RE.match(rid):
+            raise ConfigError(f"--id {rid!r}: expected letters, digits, '_', '-', '.'")
+    if len(set(ids)) != len(ids):
+        raise ConfigError(f"--id/--also: rover ids repeat: {ids}")
+    if ns.also and not ns.sim:
+        raise ConfigError("--also needs --sim (one receiver per rover)")
     if ns.base is not None and not ID_RE.match(ns.base):
         raise ConfigError(f"--base {ns.base!r}: expected letters, digits, '_', '-', '.'")
-    source: sources.ByteSource
-    if ns.serial:
-        source = sources.SerialSource(ns.serial, ns.baud)
-    elif ns.tcp:
-        host, port = sources.parse_host_port(ns.tcp)
-        source = sources.TcpSource(host, port)
-    elif ns.file:
-        source = sources.FileSource(ns.file, rate=ns.rate, schedule=nmea_schedule)
-    else:
-        source = build_sim(ns, trial, ns.id)
-    journal = None
-    if not ns.no_journal:
-        jdir = Path(ns.journal) if ns.journal else default_journal_dir()
-        journal = Journal(jdir, trial_name, ns.id, rotate=ns.journal_rotate)
+
+    def make_source(rid: str) -> sources.ByteSource:
+        if ns.serial:
+            return sources.SerialSource(ns.serial, ns.baud)
+        if ns.tcp:
+            host, port = sources.parse_host_port(ns.tcp)
+            return sources.TcpSource(host, port)
+        if ns.file:
+            return sources.FileSource(ns.file, rate=ns.rate, schedule=nmea_schedule)
+        sim: sources.ByteSource = build_sim(ns, trial, rid)
+        return sim
+
+    built = [(rid, make_source(rid)) for rid in ids]
+    jdir = None if ns.no_journal else (Path(ns.journal) if ns.journal else default_journal_dir())
     session = zconf.open_session(zconf.options_from_args(ns))
     stop = stop_event()
-    agent = RoverAgent(
-        session,
-        trial_name,
-        ns.id,
-        source,
-        base=ns.base,
-        journal=journal,
-        status_period_s=max(0.1, ns.status_period),
-        epoch_gap_s=max(0.0, ns.epoch_gap),
-    )
-    agent.keep_latency = ns.latency_log is not None
-    log.info(
-        "rover %s of trial %s: %s -> %s (corrections from %s; journal %s)",
-        ns.id,
-        trial_name,
-        source.name,
-        agent.key_fix,
-        agent.key_rtcm,
-        journal.dir if journal else "off",
-    )
-    try:
-        agent.run(stop, exit_on_eof=bool(ns.exit_at_eof))
-    finally:
-        log.info(
-            "rover %s stopped: %d fixes published %s, rejects %s",
-            ns.id,
-            agent.published,
-            dict(agent.counts),
-            agent.status().rejects or "none",
+    agents: list[RoverAgent] = []
+    for rid, source in built:
+        journal = Journal(jdir, trial_name, rid, rotate=ns.journal_rotate) if jdir else None
+        agent = RoverAgent(
+            session,
+            trial_name,
+            rid,
+            source,
+            base=ns.base,
+            journal=journal,
+            status_period_s=max(0.1, ns.status_period),
+            epoch_gap_s=max(0.0, ns.epoch_gap),
         )
+        agent.keep_latency = ns.latency_log is not None
+        agents.append(agent)
+        log.info(
+            "rover %s of trial %s: %s -> %s (corrections from %s; journal %s)",
+            rid,
+            trial_name,
+            source.name,
+            agent.key_fix,
+            agent.key_rtcm,
+            journal.dir if journal else "off",
+        )
+    threads = [
+        threading.Thread(target=a.run, args=(stop,), name=f"rover-{a.rover_id}", daemon=True)
+        for a in agents[1:]
+    ]
+    for t in threads:
+        t.start()
+    try:
+        agents[0].run(stop, exit_on_eof=bool(ns.exit_at_eof))
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(10)
+        for a in agents:
+            log.info(
+                "rover %s stopped: %d fixes published %s, rejects %s",
+                a.rover_id,
+                a.published,
+                dict(a.counts),
+                a.status().rejects or "none",
+            )
         session.close()
         if ns.latency_log:
-            import json
-
-            Path(ns.latency_log).write_text(
-                json.dumps([[t, round(x * 1e3, 4)] for t, x in agent.corr_latency_s])
-            )
+            lat = [[t, round(x * 1e3, 4)] for a in agents for t, x in a.corr_latency_s]
+            Path(ns.latency_log).write_text(json.dumps(lat))
     return 0

@@ -305,3 +305,36 @@ def test_scripted_outage_holds_corrections_back(procs: Procs) -> None:
         assert 1.5e9 <= held[-1] - held[0] <= 3.5e9
     finally:
         z.close()
+
+
+def test_serial_base_receiver_through_pty(procs: Procs) -> None:
+    """`navtest base --serial` on a pty: a base receiver's RTCM3 with line noise in between
+    comes out on Zenoh frame by frame, byte-exact, batched per epoch."""
+    from base_station.sim import SimBaseSource
+    from navtest.frame import Origin
+
+    master, slave = os.openpty()
+    port = PORT_BASE + 5
+    z = open_zenoh(listen=f"tcp/127.0.0.1:{port}")
+    try:
+        col = Collector(z, "navtest/ts/base/*/**")
+        procs.start(
+            "base", "base", "--trial", "ts", "--serial", os.ttyname(slave), "--baud", "115200",
+            *zargs(port),
+        )  # fmt: skip
+        col.wait(lambda c: bool(c.decoded("/status")), 15, "base status")
+        sim = SimBaseSource(Origin(-33.9, 151.2, 50.0), station_id=11, msm=7)
+        epochs = [sim.epoch_bytes(1_797_000_000.0 + k) for k in range(3)]
+        for ep in epochs:
+            os.write(master, b"$GPTXT,noise*00\r\n" + ep)
+            time.sleep(0.3)
+        col.wait(lambda c: len(c.decoded("/rtcm")) >= 3, 5, "3 epochs")
+        got = [b"".join(d["frames"]) for d in col.decoded("/rtcm")]
+        assert got == epochs
+        col.wait(lambda c: c.decoded("/status")[-1]["antenna_lat_deg"] is not None, 3, "ARP")
+        st = col.decoded("/status")[-1]
+        assert abs(st["antenna_lat_deg"] + 33.9) < 1e-7 and st["errors"]["garbage_bytes"] >= 51
+    finally:
+        z.close()
+        os.close(master)
+        os.close(slave)

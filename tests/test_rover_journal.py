@@ -103,3 +103,32 @@ def test_rover_file_replay_at_recorded_pace(data_dir: Path, procs: Procs) -> Non
         assert time.monotonic() - t0 < 30
     finally:
         z.close()
+
+
+def test_several_simulated_rovers_in_one_process(procs: Procs, tmp_path: Path) -> None:
+    """`--also`: three simulated rovers in one process, each with its own key, sequence,
+    journal and status; SIGTERM stops them all with exit 0."""
+    z = open_zenoh(listen=f"tcp/127.0.0.1:{PORT + 2}")
+    jdir = tmp_path / "journal"
+    try:
+        col = Collector(z, "navtest/demo/rover/**")
+        p = procs.start(
+            "rovers", "rover", "--sim", "--id", "r1", "--also", "r3", "--also", "r5",
+            "--sim-rate", "10", "--journal", str(jdir), *zargs(PORT + 2),
+        )  # fmt: skip
+        col.wait(
+            lambda c: all(len(c.decoded(f"/{r}/fix")) >= 20 for r in ("r1", "r3", "r5")),
+            30,
+            "20 fixes from each rover",
+        )
+        col.wait(lambda c: all(c.decoded(f"/{r}/status") for r in ("r1", "r3", "r5")), 5, "st")
+        assert procs.stop(p) == 0
+    finally:
+        z.close()
+    for r in ("r1", "r3", "r5"):
+        fx = col.decoded(f"/rover/{r}/fix")
+        assert {f["rover"] for f in fx} == {r}
+        assert [f["seq"] for f in fx] == list(range(fx[0]["seq"], fx[0]["seq"] + len(fx)))
+        assert len(list((jdir / "demo" / r).glob("*.mcap"))) == 1
+    pos = {r: (col.decoded(f"/rover/{r}/fix")[-1]["lat_deg"]) for r in ("r1", "r3", "r5")}
+    assert len(set(pos.values())) == 3  # three different robots
