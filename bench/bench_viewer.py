@@ -54,19 +54,6 @@ FPS_JS = """
   requestAnimationFrame(f);
 })
 """
-# The same count while forcing a re-render every frame (a tiny zoom wiggle on the canvas):
-# viser renders on demand, so an idle page's rAF rate says nothing about rendering cost.
-FPS_FORCED_JS = """
-() => new Promise(resolve => {
-  const c = document.querySelector('canvas'); let n = 0; const t0 = performance.now();
-  function f() { n++;
-    c.dispatchEvent(new WheelEvent('wheel', {deltaY: (n %% 2) ? 1 : -1, bubbles: true,
-                                             clientX: 400, clientY: 400}));
-    if (performance.now() - t0 < %d) requestAnimationFrame(f);
-    else resolve(n * 1000 / (performance.now() - t0)); }
-  requestAnimationFrame(f);
-})
-"""
 
 
 def _cpu_s(pid: int) -> float:
@@ -192,8 +179,6 @@ def main() -> int:
             time.sleep(8.0)
             loaded_fps = [float(page.evaluate(FPS_JS % win_ms)) for _ in range(2)]
             result["no_traffic_but_feed_cpu_fps_median"] = statistics.median(loaded_fps)
-            forced = [float(page.evaluate(FPS_FORCED_JS % win_ms)) for _ in range(2)]
-            result["no_traffic_forced_render_fps_median"] = statistics.median(forced)
             _stop(dark)
             feed = _spawn(
                 [
@@ -241,9 +226,8 @@ def main() -> int:
         f"{result['ws_bytes_per_s_median'] / 1000:.1f} kB/s (median), browser "
         f"{result['fps_median']:.1f} fps (same page without traffic: "
         f"{result['no_traffic_but_feed_cpu_fps_median']:.1f} fps with the feed's CPU load, "
-        f"{result['idle_fps_median']:.1f} fps idle, "
-        f"{result['no_traffic_forced_render_fps_median']:.1f} fps re-rendering every frame; "
-        "software WebGL), "
+        f"{result['idle_fps_median']:.1f} fps idle; viser renders on demand, so those count "
+        "frames without 3D renders; software WebGL), "
         f"viewer CPU {result['viewer_cpu_cores_median']:.2f} cores, "
         f"{result['viewer_fixes_per_s_shown']} fixes/s ingested"
     )

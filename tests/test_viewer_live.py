@@ -132,7 +132,7 @@ def test_live_wire_to_view_bad_input_counted(live_app: Any) -> None:
     assert rv.track.error_m.view[4] == pytest.approx(0.0)  # seq 5: 0.01 * 0
     assert rv.track.error_m.view[5] == pytest.approx(0.01)
     # the track is in scene nodes, the GUI shows the live numbers
-    app._last_gui = 0.0
+    app._last_gui = app._last_scene = 0.0
     app.tick()
     assert app.layers.drawn_upto["r2"] == 40 and app.layers.node_count() >= 1
     g = app._gui["r2"]

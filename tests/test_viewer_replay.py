@@ -102,7 +102,7 @@ def test_replay_seek_play_and_final(tmp_path: Path, app: ViewerApp) -> None:
     assert float(r.slider.value) == pytest.approx((r.cursor_ns - rec.t0_ns) / 1e9, abs=0.1)
     r.seek(T0 + 40 * 10**9)  # past the end: clamped, final report listed
     assert len(app.model.rovers["r2"].track) == 300
-    app._last_gui = 0.0
+    app._last_gui = app._last_scene = 0.0
     app.tick()
     assert app.model.finals == [("r2", 1)]
     assert "r2 · run 1" in app._runs_dd.options

@@ -115,6 +115,7 @@ class ViewerApp:
         self.layers = TrackLayers("/tracks")
         self._gui: dict[str, _RoverGui] = {}
         self._last_gui = 0.0
+        self._last_scene = 0.0
         self._fix_count = 0
         self._fix_rate = 0.0
         self._rate_t0 = time.monotonic()
@@ -720,8 +721,13 @@ class ViewerApp:
         """Drain the inbox, then push scene changes (and GUI text when due) in one batch."""
         self.drain()
         with self.lock, self.server.atomic():
-            self._refresh_scene()
             t = time.monotonic()
+            # every scene change makes each browser re-render the 3D view; with many rovers
+            # the scene is refreshed at half the rate (a render costs ~0.1 s in software WebGL)
+            period = self.opts.tick_s * (2.0 if len(self.model.rovers) > MANY_ROVERS else 1.0)
+            if t - self._last_scene >= period * 0.95:
+                self._last_scene = t
+                self._refresh_scene()
             if t - self._last_gui >= self.opts.gui_period_s:
                 self._last_gui = t
                 dt = t - self._rate_t0
