@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
-import threading
 from typing import Any
 
 log = logging.getLogger("navtest.base")
@@ -91,36 +89,6 @@ def register(sub: Any) -> None:
     p.set_defaults(func=cmd_base)
 
 
-def resolve_trial(arg: str) -> tuple[Any, str]:
-    """(Trial or None, trial name) for `--trial`: a file, the embedded demo, or a bare name."""
-    from pathlib import Path
-
-    import navtest
-    from navtest.trial import load_trial, trial_or_name
-
-    t = trial_or_name(arg)
-    if isinstance(t, str):
-        if t == "demo":
-            # the embedded default trial, so `navtest base` needs no file for the demo
-            demo = load_trial(Path(navtest.__file__).parent / "data" / "demo.toml")
-            return demo, demo.name
-        return None, t
-    return t, t.name
-
-
-def stop_event() -> threading.Event:
-    """An Event set by SIGINT or SIGTERM (clean shutdown, exit 0)."""
-    ev = threading.Event()
-
-    def handler(signum: int, _frame: Any) -> None:
-        log.info("signal %d: stopping", signum)
-        ev.set()
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
-    return ev
-
-
 def _antenna(ns: argparse.Namespace, trial: Any) -> Any:
     from navtest.errors import ConfigError
     from navtest.frame import Origin
@@ -144,7 +112,7 @@ def cmd_base(ns: argparse.Namespace) -> int:
     from base_station.station import BaseStation, rtcm_schedule
     from navtest import sources, zconf
     from navtest.errors import ConfigError
-    from navtest.trial import ID_RE
+    from navtest.trial import ID_RE, resolve_trial
 
     trial, trial_name = resolve_trial(ns.trial)
     base_id = ns.id or (trial.base.id if trial is not None else "base1")
@@ -180,6 +148,8 @@ def cmd_base(ns: argparse.Namespace) -> int:
             raise ConfigError(f"--station-id {sid}: expected 0..4095")
         source = SimBaseSource(antenna, station_id=sid, msm=ns.msm)
     session = zconf.open_session(zconf.options_from_args(ns))
+    from navtest.proc import stop_event
+
     stop = stop_event()
     outage = None
     if ns.outage_at is not None:

@@ -105,6 +105,15 @@ def generator(
         e = e + np.random.default_rng(len(tracks)).normal(0, 0.02, 600)
         lat, lon, _h = frame.to_geodetic(e, n, np.zeros(600))
         tracks.append((lat.tolist(), lon.tolist()))
+    import msgpack
+
+    packb = msgpack.Packer(use_bin_type=True).pack
+    templates = [
+        schema.Fix(rover=r, seq=0, t_gnss_ns=0, t_pub_ns=0, lat_deg=0.0, lon_deg=0.0, h_m=40.0,
+                   quality=4, speed_mps=1.5).to_dict()
+        for r in ids
+    ]  # fmt: skip
+    assert packb(templates[0]) == schema.decode(packb(templates[0]), schema.Fix).encode()
     time.sleep(1.5)  # let the new session's routes settle before the first fixes
     n_r = len(ids)
     period = 1.0 / rate_hz
@@ -122,9 +131,14 @@ def generator(
             now = time.time_ns()
             lat_l, lon_l = tracks[i]
             j = seq % 600
-            f = schema.Fix(rover=ids[i], seq=seq, t_gnss_ns=now, t_pub_ns=now, lat_deg=lat_l[j],
-                           lon_deg=lon_l[j], h_m=40.0, quality=4, speed_mps=1.5)  # fmt: skip
-            pubs[i].put(f.encode())
+            # the schema's own map (as schema.Fix.encode writes it), refilled and packed: the
+            # generators must cost less than the evaluator they load on this 2-core machine
+            d = templates[i]
+            d["seq"] = seq
+            d["t_gnss_ns"] = d["t_pub_ns"] = now
+            d["lat_deg"] = lat_l[j]
+            d["lon_deg"] = lon_l[j]
+            pubs[i].put(packb(d))
         seq += 1
         tick += 1
     time.sleep(0.5)

@@ -13,6 +13,8 @@ S^2 = sum((x - Ex)^2) / (n - 1); He = sqrt(S^2 - En^2), reported as 0 with
 
 from __future__ import annotations
 
+import bisect
+import functools
 import math
 from typing import Any
 
@@ -27,22 +29,58 @@ _SERIES = (1, 2, 5)
 MIN_AUTO_BIN_M = 0.001
 #: runs up to this size absorb new samples directly (re-sorting a few thousand is ~10 us)
 _SMALL_RUN = 2048
+#: samples kept as a sorted Python list before they join the numpy runs
+_TAIL_MAX = 256
+#: sample batches up to this size are summed in plain Python (see `add_floats`)
+_FEW = 16
 
 
 class SortedSamples:
-    """A multiset of floats as sorted runs of roughly doubling sizes, each with prefix sums."""
+    """A multiset of floats as sorted runs of roughly doubling sizes, each with prefix sums,
+    plus a small sorted tail of plain Python floats.
 
-    __slots__ = ("_prefix", "_runs", "n")
+    The tail takes samples that come a few at a time (the live service adds 1-5 per update):
+    inserting into a short list and querying it in Python costs a few microseconds, where a
+    numpy re-sort + prefix sum of a run costs tens. It is folded into the runs once it holds
+    `_TAIL_MAX` samples, and large additions go straight to the runs.
+    """
+
+    __slots__ = ("_prefix", "_runs", "_tail", "n")
 
     def __init__(self) -> None:
         self._runs: list[F64] = []
         self._prefix: list[F64] = []
+        self._tail: list[float] = []
         self.n = 0
 
     def add(self, values: F64) -> None:
         """Add samples (any order); merges runs so that at most ~log2(n) remain."""
-        if values.size == 0:
+        k = int(values.size)
+        if k == 0:
             return
+        tail = self._tail
+        if k + len(tail) <= _TAIL_MAX:
+            for v in values.tolist():
+                bisect.insort(tail, v)
+            self.n += k
+            return
+        if tail:
+            values = np.concatenate([np.asarray(tail, dtype=np.float64), values])
+            self.n -= len(tail)
+            self._tail = []
+        self._add_run(values)
+
+    def add_floats(self, values: list[float]) -> None:
+        """`add` for a few plain floats (no numpy on the way when they fit the tail)."""
+        tail = self._tail
+        if len(values) + len(tail) <= _TAIL_MAX:
+            for v in values:
+                bisect.insort(tail, v)
+            self.n += len(values)
+            return
+        self.add(np.asarray(values, dtype=np.float64))
+
+    def _add_run(self, values: F64) -> None:
         run = np.sort(np.asarray(values, dtype=np.float64))
         self.n += run.size
         # merge equal-sized runs (doubling sizes), and always fold small pieces into the last
@@ -56,12 +94,21 @@ class SortedSamples:
         self._runs.append(run)
         self._prefix.append(np.concatenate([[0.0], np.cumsum(run)]))
 
+    def count_below_list(self, edges: list[float]) -> list[int]:
+        """Number of samples strictly less than each edge (plain ints)."""
+        tail = self._tail
+        out = [bisect.bisect_left(tail, e) for e in edges] if tail else [0] * len(edges)
+        if self._runs:
+            arr = np.asarray(edges, dtype=np.float64)
+            acc = np.zeros(arr.shape[0], dtype=np.int64)
+            for run in self._runs:
+                acc += np.searchsorted(run, arr, side="left")
+            out = [a + b for a, b in zip(out, acc.tolist(), strict=True)]
+        return out
+
     def count_below(self, edges: F64) -> npt.NDArray[np.int64]:
         """Number of samples strictly less than each edge."""
-        out = np.zeros(edges.shape[0], dtype=np.int64)
-        for run in self._runs:
-            out += np.searchsorted(run, edges, side="left")
-        return out
+        return np.asarray(self.count_below_list(edges.tolist()), dtype=np.int64)
 
     def sum_abs_dev(self, m: float) -> float:
         """sum |x - m| over every sample, from the prefix sums of each run."""
@@ -71,13 +118,19 @@ class SortedSamples:
             below = m * i - pre[i]
             above = (pre[-1] - pre[i]) - m * (run.size - i)
             total += float(below + above)
+        tail = self._tail
+        if tail:
+            i = bisect.bisect_left(tail, m)
+            lo = sum(tail[:i])
+            hi = sum(tail[i:])
+            total += (m * i - lo) + (hi - m * (len(tail) - i))
         return total
 
     def values(self) -> F64:
         """Every sample, sorted (a copy)."""
-        if not self._runs:
+        if not self._runs and not self._tail:
             return np.empty(0)
-        return np.sort(np.concatenate(self._runs))
+        return np.sort(np.concatenate([*self._runs, np.asarray(self._tail, dtype=np.float64)]))
 
 
 class CloudAccumulator:
@@ -98,20 +151,47 @@ class CloudAccumulator:
         k = int(x.size)
         if k == 0:
             return
+        if k <= _FEW:
+            self.add_floats(x.tolist())
+            return
         mean_b = float(x.sum()) / k
         d = x - mean_b
         # multiply-and-sum, not a BLAS dot: deterministic whatever the thread count
         m2_b = float((d * d).sum())
+        ax = np.abs(x)
+        self._combine(k, mean_b, m2_b, float(ax.sum()), float(ax.max()))
+        self.samples.add(x)
+
+    def add_floats(self, xs: list[float]) -> None:
+        """`add` for a few plain floats: the same sums in Python, where numpy's per-call
+        overhead would cost more than the arithmetic."""
+        k = len(xs)
+        if k == 0:
+            return
+        mean_b = sum(xs) / k
+        m2_b = 0.0
+        sa = 0.0
+        ma = -math.inf
+        for v in xs:
+            d = v - mean_b
+            m2_b += d * d
+            a = abs(v)
+            sa += a
+            if a > ma:
+                ma = a
+        self._combine(k, mean_b, m2_b, sa, ma)
+        self.samples.add_floats(xs)
+
+    def _combine(self, k: int, mean_b: float, m2_b: float, sum_abs: float, max_abs: float) -> None:
         # Chan et al.'s pairwise combination of (n, mean, M2): stable for any split
         n = self.n + k
         delta = mean_b - self._mean
         self._mean += delta * k / n
         self._m2 += m2_b + delta * delta * self.n * k / n
         self.n = n
-        ax = np.abs(x)
-        self.sum_abs += float(ax.sum())
-        self.max_abs = max(self.max_abs, float(ax.max()))
-        self.samples.add(x)
+        self.sum_abs += sum_abs
+        if max_abs > self.max_abs:
+            self.max_abs = max_abs
 
     def stats(self) -> dict[str, Any]:
         """{"n", "max_abs", "mean_abs", "ex", "en", "s2", "he", "he_clamped"}; figures None if n < 2."""
@@ -153,18 +233,27 @@ class CloudAccumulator:
         if bin_width_m is None:
             source = "auto"
             bin_width_m = auto_bin_width(self.max_abs if self.n else 0.0)
-        edges = bin_edges(bin_width_m)
-        below = self.samples.count_below(edges)
-        counts = np.diff(np.concatenate([[0], below, [self.n]]))
+        edges, edges_m = _edges(bin_width_m)
+        below = self.samples.count_below_list(edges)
+        n = self.n
+        counts = [b - a for a, b in zip([0, *below], [*below, n], strict=True)]
         prob: list[float | None]
-        prob = [None] * 11 if self.n == 0 else [float(c) / self.n for c in counts]
+        prob = [None] * 11 if n == 0 else [float(c) / n for c in counts]
         return {
             "bin_width_m": bin_width_m,
             "bin_width_source": source,
-            "edges_m": [float(f"{e:.12g}") for e in edges],
-            "counts": [int(c) for c in counts],
+            "edges_m": list(edges_m),
+            "counts": counts,
             "probability": prob,
         }
+
+
+@functools.lru_cache(maxsize=64)
+def _edges(width_m: float) -> tuple[list[float], tuple[float, ...]]:
+    """The bin edges of `bin_edges(width_m)` as floats, and as printed (12 digits), cached:
+    a live service asks for the same few widths thousands of times a second."""
+    edges = bin_edges(width_m).tolist()
+    return edges, tuple(float(f"{e:.12g}") for e in edges)
 
 
 def bin_edges(width_m: float) -> F64:

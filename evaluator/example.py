@@ -12,9 +12,9 @@ import numpy as np
 from evaluator.report import build_report, public_report, summary_text, write_report
 from evaluator.synthetic import simulate_path_run, simulate_static
 from navtest.fixes import FixArray
-from navtest.trial import Trial, load_trial
+from navtest.trial import DEMO_TRIAL_PATH, Trial, load_trial
 
-DEMO_TRIAL = Path(__file__).resolve().parent.parent / "navtest" / "data" / "demo.toml"
+DEMO_TRIAL = DEMO_TRIAL_PATH
 
 
 def _degrade(fixes: FixArray, rng: np.random.Generator, share: float) -> FixArray:

@@ -17,6 +17,8 @@ I64 = npt.NDArray[np.int64]
 #: points closer than this (m) to the previous one are skipped for curvature and course
 #: (about the precision of an RTK fix: closer points give curvature and bearing of pure noise)
 MIN_STEP_M = 0.01
+#: inputs up to this many points take the plain-Python path of the same computation
+FEW = 16
 _EMPTY: F64 = np.empty(0)
 
 
@@ -79,6 +81,9 @@ class Curvature:
         """Add kept points (already thinned by the caller, or resampled ones)."""
         if x.size == 0:
             return
+        if x.size <= FEW:
+            self.update_floats(x.tolist(), y.tolist())
+            return
         kx = np.concatenate([self._kx, x])
         ky = np.concatenate([self._ky, y])
         if kx.size >= 3:
@@ -93,6 +98,28 @@ class Curvature:
             self.sum_k2 += float((k * k).sum())
             self.n += int(k.size)
         self._kx, self._ky = kx[-2:], ky[-2:]
+
+    def update_floats(self, x: list[float], y: list[float]) -> None:
+        """`update` for a few plain floats: the same triples and formula, in Python (numpy's
+        per-call overhead dominates below ~20 points)."""
+        if not x:
+            return
+        kx = self._kx.tolist() + x
+        ky = self._ky.tolist() + y
+        lim = self.min_step_m
+        hyp = math.hypot
+        for i in range(len(kx) - 2):
+            ax, bx, cx = kx[i], kx[i + 1], kx[i + 2]
+            ay, by, cy = ky[i], ky[i + 1], ky[i + 2]
+            ab = hyp(bx - ax, by - ay)
+            bc = hyp(cx - bx, cy - by)
+            ac = hyp(cx - ax, cy - ay)
+            if ab >= lim and bc >= lim and ac > 0:
+                k = 2.0 * ((bx - ax) * (cy - by) - (by - ay) * (cx - bx)) / (ab * bc * ac)
+                self.sum_k2 += k * k
+                self.n += 1
+        self._kx = np.array(kx[-2:])
+        self._ky = np.array(ky[-2:])
 
     def energy(self) -> float | None:
         """B_E = mean(k^2) (1/m^2), None without any valid triple."""
@@ -120,6 +147,11 @@ class Resampler:
         """The resampled points reached by these new polyline vertices."""
         if x.size == 0:
             return np.empty(0), np.empty(0)
+        if x.size <= FEW:
+            rx, ry = self.update_floats(x.tolist(), y.tolist())
+            if not rx:
+                return _EMPTY, _EMPTY
+            return np.array(rx), np.array(ry)
         if self._last is None:
             xx, yy = x, y
             s = np.cumsum(np.concatenate([[0.0], np.hypot((x[1:] - x[:-1]), (y[1:] - y[:-1]))]))
@@ -156,4 +188,47 @@ class Resampler:
         nxt = np.where(at0, 0, i1)
         rx = xx[base] + f * (xx[nxt] - xx[base])
         ry = yy[base] + f * (yy[nxt] - yy[base])
+        return rx, ry
+
+    def update_floats(self, x: list[float], y: list[float]) -> tuple[list[float], list[float]]:
+        """`update` for a few plain floats: the same arc length (one sequential sum) and the
+        same interpolation, in Python."""
+        if not x:
+            return [], []
+        if self._last is None:
+            xx, yy = x, y
+            s = [0.0]
+        else:
+            xx = [self._last[0], *x]
+            yy = [self._last[1], *y]
+            s = [self._s_end]
+        acc = s[0]
+        hyp = math.hypot
+        for i in range(1, len(xx)):
+            acc += hyp(xx[i] - xx[i - 1], yy[i] - yy[i - 1])
+            s.append(acc)
+        s_end = acc
+        self._last = (xx[-1], yy[-1])
+        self._s_end = s_end
+        sp = self.spacing_m
+        rx: list[float] = []
+        ry: list[float] = []
+        j = self._next_j
+        idx = 0
+        last = len(s) - 1
+        while j * sp <= s_end:
+            tgt = j * sp
+            while s[idx] < tgt:  # first vertex at or past the target (searchsorted left)
+                idx += 1
+            if idx == 0:
+                rx.append(xx[0])
+                ry.append(yy[0])
+            else:
+                i1 = min(idx, last)
+                s0, s1 = s[i1 - 1], s[i1]
+                f = (tgt - s0) / (s1 - s0)
+                rx.append(xx[i1 - 1] + f * (xx[i1] - xx[i1 - 1]))
+                ry.append(yy[i1 - 1] + f * (yy[i1] - yy[i1 - 1]))
+            j += 1
+        self._next_j = j
         return rx, ry

@@ -36,6 +36,7 @@ import msgpack
 import numpy as np
 
 from evaluator import live_engine
+from evaluator.paths import Match
 from evaluator.live_runs import (
     RECENT_ROWS,
     RunSlice,
@@ -195,6 +196,9 @@ class RoverLive:
         self.dirty = True
         #: a fix was released since the last LiveMetrics (publish right after it: fresh data)
         self.fresh = False
+        #: monotonic time (s) of the latest release: live metrics wait for a fix released
+        #: after their minimum gap, so they carry a fix only milliseconds old
+        self.fresh_mono = -math.inf
         self.last_row: tuple[Any, ...] | None = None
         self.recent_err: list[tuple[int, float]] = []
         self.state_published = ""
@@ -226,9 +230,9 @@ class RoverLive:
             heapq.heappush(self.heap, (t, row[11], now, row))
             self.release(now, self.reorder_s)
         else:
-            self._release(row)
+            self._release(row, now)
 
-    def _release(self, row: tuple[Any, ...]) -> None:
+    def _release(self, row: tuple[Any, ...], now: float) -> None:
         self.last_t = row[0]
         self.last_seq = row[11]
         self.released.append(row)
@@ -236,6 +240,7 @@ class RoverLive:
         self.last_row = row
         self.dirty = True
         self.fresh = True
+        self.fresh_mono = now
 
     def release(self, now: float, reorder_s: float = 1.0) -> None:
         """Release held fixes that are next in sequence or have waited long enough."""
@@ -251,7 +256,7 @@ class RoverLive:
                 continue
             if seq == self.last_seq + 1 or self.last_seq < 0 or now - arr >= reorder_s:
                 heapq.heappop(h)
-                self._release(row)
+                self._release(row, now)
             else:
                 break
 
@@ -289,13 +294,14 @@ class RoverLive:
         return rows
 
     def feed_located(
-        self, fx: FixArray, tp: Any, east: Any, north: Any, err: Any
+        self, fx: FixArray, tp: Any, east: Any, north: Any, mt: Match | None
     ) -> list[RunSlice]:
-        """Feed fixes whose ENU (m) and signed error were computed by the caller."""
-        self._note_located(fx, east, north, err)
+        """Feed fixes whose ENU (m) and path match were computed by the caller (the same
+        frame and path model as the engine's, so the accumulator takes them as they are)."""
+        self._note_located(fx, east, north, None if mt is None else mt.error_m)
         if self.tracker is None:
             return []
-        return self.tracker.feed(fx, tp)
+        return self.tracker.feed(fx, tp, (east, north, mt))
 
     def _note_located(self, fx: FixArray, east: Any, north: Any, err: Any) -> None:
         e_last = None if err is None else float(err[-1])
@@ -525,13 +531,17 @@ class LiveEvaluator:
                 r.controls.popleft()
                 for sl in r.apply_control(action, t_c):
                     self._finalize(r, sl)
-        # publish a rover's live metrics right after a fresh fix once its period is over (so
-        # they carry the newest fix), and in any case before `max_gap` (>= 2 Hz guaranteed)
-        max_gap = min(1.5 * period, 0.45)
+        # publish a rover's live metrics at the first step after a fix released once
+        # `min_gap` has passed (so they carry a fix milliseconds old, not one from before the
+        # gap), and in any case at `max_gap` (>= 2 Hz guaranteed). The window between the
+        # two (140 ms at 2.5 Hz) holds at least one fix of a rover at 10 Hz.
+        max_gap = min(1.2 * period, 0.48)
+        min_gap = min(0.85 * period, max_gap)
         due = [
             r
             for r in self.rovers.values()
-            if (now - r.last_pub >= period and r.fresh) or now - r.last_pub >= max_gap
+            if (now - r.last_pub >= min_gap and r.fresh_mono >= r.last_pub + min_gap)
+            or now - r.last_pub >= max_gap
         ]
         if not due:
             return
@@ -552,8 +562,8 @@ class LiveEvaluator:
                 e, n = e_all[pos : pos + k], n_all[pos : pos + k]
                 pos += k
                 model = self._models.get(r.id)
-                err = None if model is None else model.match(e, n).error_m
-                for sl in r.feed_located(fx, tp, e, n, err):
+                mt = None if model is None else model.match(e, n)
+                for sl in r.feed_located(fx, tp, e, n, mt):
                     self._finalize(r, sl)
         for r in due:
             self._publish_live(r, now)
@@ -796,7 +806,10 @@ class LiveEvaluator:
                 except Exception as e:
                     self._reject("internal_error", f"{c.key_expr}: {type(e).__name__}: {e}")
             now = time.monotonic()
-            if now >= next_step or n:
+            # a step every 10 ms (not after every batch of samples: a step looks at every
+            # rover, and at 10,000 fixes/s batches are small); live metrics are then at most
+            # ~10 ms behind the fix that made them due
+            if now >= next_step:
                 try:
                     self.step(now)
                 except Exception as e:
@@ -807,6 +820,10 @@ class LiveEvaluator:
                 next_status = now + self.cfg.status_period_s
             if n == 0:
                 time.sleep(0.002)
+            elif n < 64:
+                # a trickle: let ~1 ms of fixes gather so each pass takes them in a batch
+                # (polling one sample at a time costs more CPU than the fixes themselves)
+                time.sleep(0.001)
 
     def _shutdown(self) -> None:
         now = time.monotonic() + 1e6  # everything held is released, every control applied

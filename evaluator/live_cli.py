@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from navtest.errors import ConfigError, TrialError
+from navtest.errors import ConfigError
 from navtest.zconf import add_zenoh_args, options_from_args
 
 log = logging.getLogger("navtest.evaluator")
@@ -32,17 +32,9 @@ def _trial_arg(p: argparse.ArgumentParser, required_file: bool) -> None:
 
 def load_trial_arg(arg: str) -> Any:
     """A Trial from --trial: a file, or "demo" for the embedded demo trial."""
-    import navtest
-    from navtest.trial import load_trial, trial_or_name
+    from navtest.trial import require_trial
 
-    t = trial_or_name(arg)
-    if isinstance(t, str):
-        if t == "demo":
-            return load_trial(Path(navtest.__file__).resolve().parent / "data" / "demo.toml")
-        raise TrialError(
-            f"--trial {arg!r}: the evaluator needs a trial file (planned paths), not a bare name"
-        )
-    return t
+    return require_trial(arg, "the evaluator")
 
 
 def trial_name_arg(arg: str) -> str:

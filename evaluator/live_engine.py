@@ -1,68 +1,38 @@
-"""The metric engine as the live service and re-evaluation use it (one place that imports it).
-
-Everything metric comes from the engine (`evaluate_run`, `RunAccumulator`, `RunSegmenter`,
-`write_report`); this module only adapts names so the live code has one import site.
-"""
+"""The metric engine as the live service and re-evaluation use it: one import site, so the
+live code calls exactly the functions `navtest evaluate` calls."""
 
 from __future__ import annotations
 
-import importlib
 from pathlib import Path
 from typing import Any
 
-from navtest.errors import EvaluationError
+from evaluator.metrics import RunAccumulator
+from evaluator.metrics import evaluate_run as _evaluate_run
+from evaluator.report import write_report as _write_report
+from evaluator.runs import RunSegmenter
 from navtest.fixes import FixArray
 from navtest.trial import RoverSpec, Trial
-
-# where the engine helper's modules define the API (first hit wins)
-_CANDIDATES = (
-    "evaluator.runs",
-    "evaluator.metrics",
-    "evaluator.engine",
-    "evaluator.report",
-    "evaluator.segment",
-    "evaluator.offline",
-    "evaluator.static",
-)
-
-
-def _find(name: str) -> Any:
-    for mod in _CANDIDATES:
-        try:
-            m = importlib.import_module(mod)
-        except ImportError:
-            continue
-        obj = getattr(m, name, None)
-        if obj is not None:
-            return obj
-    raise EvaluationError(
-        f"the metric engine does not provide {name!r} (looked in {', '.join(_CANDIDATES)})"
-    )
 
 
 def evaluate_run(
     fixes: FixArray, rover: RoverSpec, trial: Trial, *, run: int = 1
 ) -> dict[str, Any]:
     """The engine's batch evaluation of one run (a report["runs"] or ["static"] item)."""
-    fn = _find("evaluate_run")
-    return dict(fn(fixes, rover, trial, run=run))
+    return dict(_evaluate_run(fixes, rover, trial, run=run))
 
 
-def new_accumulator(rover: RoverSpec, trial: Trial, *, run: int = 1) -> Any:
+def new_accumulator(rover: RoverSpec, trial: Trial, *, run: int = 1) -> RunAccumulator:
     """The engine's streaming accumulator for one run (`.update(FixArray)`, `.snapshot()`)."""
-    cls = _find("RunAccumulator")
-    return cls(rover, trial, run=run)
+    return RunAccumulator(rover, trial, run=run)
 
 
-def new_segmenter(rover: RoverSpec, trial: Trial) -> Any | None:
+def new_segmenter(rover: RoverSpec, trial: Trial) -> RunSegmenter | None:
     """The engine's streaming auto-mode segmenter, or None when the rover has no path."""
     if rover.path is None:
         return None
-    cls = _find("RunSegmenter")
-    return cls(rover, trial)
+    return RunSegmenter(rover, trial)
 
 
 def write_report(report: dict[str, Any], out_dir: Path) -> list[Path]:
     """The engine's report writer (JSON + Markdown + figures)."""
-    fn = _find("write_report")
-    return list(fn(report, out_dir))
+    return list(_write_report(report, out_dir))

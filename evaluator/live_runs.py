@@ -34,6 +34,7 @@ import numpy as np
 import numpy.typing as npt
 
 from evaluator import live_engine
+from evaluator.paths import Match
 from navtest.errors import NavtestError
 from navtest.fixes import COLUMNS, FixArray
 from navtest.mcapio import ControlRecord, Recording
@@ -99,6 +100,19 @@ def rows_to_fixes(rows: list[tuple[Any, ...]]) -> tuple[FixArray, I64]:
     cols = list(zip(*rows, strict=True))
     arrays = {k: np.array(cols[i], dtype=COLUMNS[k][0]) for i, k in enumerate(COLS)}
     return FixArray(**arrays), np.array(cols[len(COLS)], dtype=np.int64)
+
+
+#: ENU east and north (m) of fixes and their match to the rover's path (None without a path)
+Located = tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], Match | None]
+
+
+def _sub(loc: Located | None, sl: slice) -> Located | None:
+    """The part of `loc` for the fixes selected by slice `sl`."""
+    if loc is None:
+        return None
+    mt = loc[2]
+    sub_mt = None if mt is None else Match(mt.error_m[sl], mt.tangent_deg[sl], mt.s_m[sl])
+    return (loc[0][sl], loc[1][sl], sub_mt)
 
 
 # ------------------------------------------------------------------------ the state machine
@@ -191,7 +205,7 @@ class RunTracker:
             log.warning("%s run %d: no streaming metrics: %s", self.rover_id, run, e)
             return None
 
-    def _append(self, fx: FixArray, tp: I64) -> None:
+    def _append(self, fx: FixArray, tp: I64, loc: Located | None = None) -> None:
         o = self.open
         assert o is not None
         if len(fx) == 0:
@@ -209,7 +223,10 @@ class RunTracker:
             else:
                 o.parts = [head, merged]
         if o.acc is not None and not o.acc_dirty:
-            o.acc.update(fx)
+            if loc is not None:
+                o.acc.update(fx, loc[0], loc[1], loc[2])
+            else:
+                o.acc.update(fx)
 
     def _end(self, by: str, t_ns: int | None) -> RunSlice:
         o = self.open
@@ -253,8 +270,11 @@ class RunTracker:
                 self._append(fx.take(m), tp[m])
 
     # --------------------------------------------------------------------- events
-    def feed(self, fx: FixArray, tp: I64) -> list[RunSlice]:
-        """Fixes (GNSS-time order, after every fix fed so far); returns finished runs."""
+    def feed(self, fx: FixArray, tp: I64, loc: Located | None = None) -> list[RunSlice]:
+        """Fixes (GNSS-time order, after every fix fed so far); returns finished runs.
+
+        `loc`: the fixes' ENU (m) and path match when the caller computed them (live: once
+        for every rover due), handed to the streaming accumulator so it need not redo them."""
         out: list[RunSlice] = []
         m = len(fx)
         if m == 0:
@@ -278,19 +298,20 @@ class RunTracker:
                 elif self.open is not None:
                     e = min(gi + 1, g0 + m)
                     if e > cur:
-                        self._append(fx.take(slice(cur - g0, e - g0)), tp[cur - g0 : e - g0])
+                        sl = slice(cur - g0, e - g0)
+                        self._append(fx.take(sl), tp[sl], _sub(loc, sl))
                         cur = e
                     out.append(self._end("auto", int(ev.t_ns)))
             rest = slice(cur - g0, None)
             if self.open is not None:
-                self._append(fx.take(rest), tp[rest])
+                self._append(fx.take(rest), tp[rest], _sub(loc, rest))
             else:
                 self._idle(cur, fx.take(rest), tp[rest])
             return out
         if self.open is None and self.mode == "whole" and self.runs_done == 0:
             self._start("first_fix", int(fx.t_ns[0]))
         if self.open is not None:
-            self._append(fx, tp)
+            self._append(fx, tp, loc)
         else:
             self._idle(g0, fx, tp)
         return out

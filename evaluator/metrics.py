@@ -32,8 +32,8 @@ import numpy as np
 import numpy.typing as npt
 
 from evaluator.cloud import CloudAccumulator
-from evaluator.kinematics import MIN_STEP_M, Curvature, Resampler
-from evaluator.paths import PathModel, bearing_deg, path_model, wrap_deg
+from evaluator.kinematics import FEW, MIN_STEP_M, Curvature, Resampler
+from evaluator.paths import Match, PathModel, bearing_deg, path_model, wrap_deg
 from evaluator.static import StaticCore
 from navtest.fixes import FixArray
 from navtest.quality import rank_of
@@ -52,6 +52,13 @@ _PENDING_MAX = 4096
 
 SCHEMA = "navtest.report/1"
 _RANK_ORDER = (("rtk_fixed", 4), ("rtk_float", 3), ("dgps", 2), ("single", 1), ("invalid", 0))
+_NAME_OF_RANK = {r: name for name, r in _RANK_ORDER}
+#: rank of each GGA code, as navtest.quality.rank_of (index = code), for the few-fix path
+_RANK_OF_CODE: tuple[int, ...] = tuple(int(r) for r in rank_of(np.arange(10)))
+
+
+def _take_match(mt: Match, sel: npt.NDArray[np.bool_]) -> Match:
+    return Match(mt.error_m[sel], mt.tangent_deg[sel], mt.s_m[sel])
 
 
 def _f(x: float | None) -> float | None:
@@ -89,10 +96,21 @@ class PathCore:
         self.last_error_m: float | None = None
         self.last_s_m: float | None = None
 
-    def update(self, t_ns: I64, e: F64, n: F64, sog: F64, cog: F64) -> None:
-        """Add used fixes in GNSS-time order: times (ns), ENU (m), SOG (m/s), COG (deg)."""
+    def update(
+        self, t_ns: I64, e: F64, n: F64, sog: F64, cog: F64, match: Match | None = None
+    ) -> None:
+        """Add used fixes in GNSS-time order: times (ns), ENU (m), SOG (m/s), COG (deg), and
+        optionally their match to the path (`model.match(e, n)`, when the caller has it)."""
         m = int(t_ns.size)
         if m == 0:
+            return
+        if m <= FEW:
+            mt_few = None
+            if self.model is not None:
+                mt_few = match if match is not None else self.model.match(e, n)
+            self._update_few(
+                t_ns.tolist(), e.tolist(), n.tolist(), sog.tolist(), cog.tolist(), mt_few
+            )
             return
         first = self.n_used == 0
         if first:
@@ -133,7 +151,7 @@ class PathCore:
         rx, ry = self.resampler.update(e, n)
         self.curv_rs.update(rx, ry)
         if self.model is not None:
-            mt = self.model.match(e, n)
+            mt = match if match is not None else self.model.match(e, n)
             self.err.add(mt.error_m)
             # course: receiver COG while moving, else the bearing from the previous used fix
             use_cog = np.isfinite(cog) & ~(np.isfinite(sog) & (sog < COG_MIN_SPEED_MPS))
@@ -148,6 +166,91 @@ class PathCore:
         self.n_used += m
         self.t_last_ns = int(t_ns[-1])
         self._last_e, self._last_n = float(e[-1]), float(n[-1])
+
+    def _update_few(
+        self,
+        t_ns: list[int],
+        e: list[float],
+        n: list[float],
+        sog: list[float],
+        cog: list[float],
+        mt: Match | None,
+    ) -> None:
+        """`update` for a few fixes, in plain Python floats: the same per-fix definitions as
+        the vectorised pass above (numpy's per-call overhead would dominate the arithmetic;
+        the property tests feed single fixes and compare with the batch form)."""
+        m = len(t_ns)
+        first = self.n_used == 0
+        if first:
+            self.t_first_ns = t_ns[0]
+            pe, pn, pt = e[0], n[0], t_ns[0]
+        else:
+            assert self.t_last_ns is not None
+            pe, pn, pt = self._last_e, self._last_n, self.t_last_ns
+        hyp = math.hypot
+        isfin = math.isfinite
+        steps: list[float] = []
+        des: list[float] = []
+        dns: list[float] = []
+        keep_e: list[float] = []
+        keep_n: list[float] = []
+        length = 0.0
+        for i in range(m):
+            ei, ni, ti = e[i], n[i], t_ns[i]
+            de, dn = ei - pe, ni - pn
+            step = hyp(de, dn)
+            steps.append(step)
+            des.append(de)
+            dns.append(dn)
+            length += step
+            has_prev = i > 0 or not first
+            if has_prev:
+                dt_s = float(ti - pt) * 1e-9
+                if dt_s > 0:
+                    v = step / dt_s
+                    if v > self.pos_max:
+                        self.pos_max = v
+                    if v < self.pos_min:
+                        self.pos_min = v
+            if step >= MIN_STEP_M or not has_prev:
+                keep_e.append(ei)
+                keep_n.append(ni)
+            sg = sog[i]
+            if isfin(sg):
+                if sg > self.sog_max:
+                    self.sog_max = sg
+                if sg < self.sog_min:
+                    self.sog_min = sg
+            else:
+                self.sog_all = False
+            pe, pn, pt = ei, ni, ti
+        self.length_m += length
+        self.curv.update_floats(keep_e, keep_n)
+        rx, ry = self.resampler.update_floats(e, n)
+        self.curv_rs.update_floats(rx, ry)
+        if self.model is not None and mt is not None:
+            err = mt.error_m.tolist()
+            tan = mt.tangent_deg.tolist()
+            self.err.add_floats(err)
+            head: list[float] = []
+            for i in range(m):
+                c, sg = cog[i], sog[i]
+                if isfin(c) and not (isfin(sg) and sg < COG_MIN_SPEED_MPS):
+                    self.n_head_receiver += 1
+                elif (i > 0 or not first) and steps[i] >= MIN_STEP_M:
+                    b = math.degrees(math.atan2(des[i], dns[i]))
+                    c = b + 360.0 if b < 0.0 else b
+                    self.n_head_positions += 1
+                else:
+                    continue
+                x = c - tan[i]
+                head.append(x - 360.0 * math.ceil((x - 180.0) / 360.0))
+            self.head.add_floats(head)
+            self.last_error_m = err[-1]
+            self.last_s_m = float(mt.s_m[-1])
+        self.n_used += m
+        self.t_last_ns = t_ns[-1]
+        self._last_e, self._last_n = e[-1], n[-1]
 
     def heading_source(self) -> str | None:
         """'receiver', 'positions', 'mixed', or None without heading samples."""
@@ -237,7 +340,7 @@ class RunAccumulator:
         self.kind = "static" if rover.static is not None else "path"
         self._path = PathCore(self.model, resample_m) if rover.static is None else None
         self._static = StaticCore(rover.static) if rover.static is not None else None
-        self._pending: list[FixArray] = []
+        self._pending: list[tuple[FixArray, tuple[F64, F64, Match | None] | None]] = []
         self._n_pending = 0
         self.total = 0
         self._by_q = {"rtk_fixed": 0, "rtk_float": 0, "dgps": 0, "single": 0, "invalid": 0}
@@ -251,11 +354,25 @@ class RunAccumulator:
         self.bad_positions = 0
 
     # ---------------------------------------------------------------- feeding
-    def update(self, fixes: FixArray) -> None:
-        """Queue fixes (GNSS-time order after any already given)."""
+    def update(
+        self,
+        fixes: FixArray,
+        east_m: F64 | None = None,
+        north_m: F64 | None = None,
+        match: Match | None = None,
+    ) -> None:
+        """Queue fixes (GNSS-time order after any already given).
+
+        A caller that already converted these fixes to the trial's ENU frame (`east_m`,
+        `north_m`, m, one per fix, from `trial.frame().to_enu`) and matched them to the
+        rover's path (`match`, from the same path model) may pass them: the accumulator then
+        skips that work. They must be exactly what it would compute itself."""
         if len(fixes) == 0:
             return
-        self._pending.append(fixes)
+        if east_m is not None and north_m is not None:
+            self._pending.append((fixes, (east_m, north_m, match)))
+        else:
+            self._pending.append((fixes, None))
         self._n_pending += len(fixes)
         if self._n_pending >= _PENDING_MAX:
             self._flush()
@@ -263,10 +380,64 @@ class RunAccumulator:
     def _flush(self) -> None:
         if not self._pending:
             return
-        fx = self._pending[0] if len(self._pending) == 1 else FixArray.concat(self._pending)
+        pend = self._pending
         self._pending = []
         self._n_pending = 0
-        self.total += len(fx)
+        if len(pend) == 1:
+            fx, loc = pend[0]
+        else:
+            fx = FixArray.concat([p[0] for p in pend])
+            loc = None
+            if all(p[1] is not None for p in pend):
+                locs = [p[1] for p in pend if p[1] is not None]
+                e_c = np.concatenate([x[0] for x in locs])
+                n_c = np.concatenate([x[1] for x in locs])
+                mts = [x[2] for x in locs]
+                mt_c = None
+                if all(x is not None for x in mts):
+                    mt_c = Match(
+                        np.concatenate([x.error_m for x in mts if x is not None]),
+                        np.concatenate([x.tangent_deg for x in mts if x is not None]),
+                        np.concatenate([x.s_m for x in mts if x is not None]),
+                    )
+                loc = (e_c, n_c, mt_c)
+        k = len(fx)
+        self.total += k
+        if k <= FEW:
+            used_l = self._book_few(fx)
+            used = np.asarray(used_l, dtype=bool)
+            n_used = sum(used_l)
+        else:
+            used = self._book(fx)
+            n_used = int(np.count_nonzero(used))
+        if n_used == 0:
+            return
+        every = n_used == k
+        u = fx if every else fx.take(used)
+        mt: Match | None = None
+        if loc is not None:
+            e, n = (loc[0], loc[1]) if every else (loc[0][used], loc[1][used])
+            if loc[2] is not None and self.model is not None:
+                mt = loc[2] if every else _take_match(loc[2], used)
+        else:
+            e, n, _up = self.frame.to_enu(u.lat_deg, u.lon_deg, u.h_m)
+            e, n = np.asarray(e, dtype=np.float64), np.asarray(n, dtype=np.float64)
+        ok = np.isfinite(e) & np.isfinite(n)
+        if not ok.all():
+            # a position pyproj cannot place (never seen with valid lat/lon): left out, counted
+            self.bad_positions += int(np.count_nonzero(~ok))
+            u, e, n = u.take(ok), e[ok], n[ok]
+            mt = None if mt is None else _take_match(mt, ok)
+            if len(u) == 0:
+                return
+        if self._path is not None:
+            self._path.update(u.t_ns, e, n, u.speed_mps, u.course_deg, mt)
+        if self._static is not None:
+            self._static.update(u.t_ns, e, n, u.speed_mps)
+        self._last_e, self._last_n = float(e[-1]), float(n[-1])
+
+    def _book(self, fx: FixArray) -> npt.NDArray[np.bool_]:
+        """Counts by quality, sequence gaps and time order of new fixes; returns the used mask."""
         ranks = rank_of(fx.quality)
         counts = np.bincount(ranks, minlength=5).tolist()
         for name, r in _RANK_ORDER:
@@ -286,24 +457,40 @@ class RunAccumulator:
         self.out_of_order += back
         self._last_t_ns = int(t[-1])
         lat, lon = fx.lat_deg, fx.lon_deg
-        used = (ranks >= self.min_rank) & (np.abs(lat) <= 90.0) & (lon >= -180.0) & (lon <= 360.0)
-        n_used = int(np.count_nonzero(used))
-        if n_used == 0:
-            return
-        u = fx if n_used == len(fx) else fx.take(used)
-        e, n, _up = self.frame.to_enu(u.lat_deg, u.lon_deg, u.h_m)
-        ok = np.isfinite(e) & np.isfinite(n)
-        if not ok.all():
-            # a position pyproj cannot place (never seen with valid lat/lon): left out, counted
-            self.bad_positions += int(np.count_nonzero(~ok))
-            u, e, n = u.take(ok), e[ok], n[ok]
-            if len(u) == 0:
-                return
-        if self._path is not None:
-            self._path.update(u.t_ns, e, n, u.speed_mps, u.course_deg)
-        if self._static is not None:
-            self._static.update(u.t_ns, e, n, u.speed_mps)
-        self._last_e, self._last_n = float(e[-1]), float(n[-1])
+        used: npt.NDArray[np.bool_] = (
+            (ranks >= self.min_rank) & (np.abs(lat) <= 90.0) & (lon >= -180.0) & (lon <= 360.0)
+        )
+        return used
+
+    def _book_few(self, fx: FixArray) -> list[bool]:
+        """`_book` for a few fixes, in plain Python (same counts, same used rule)."""
+        by_q = self._by_q
+        min_rank = self.min_rank
+        used: list[bool] = []
+        last_t = self._last_t_ns
+        prev_seq = self._prev_seq
+        for t, q, sq, lat, lon in zip(
+            fx.t_ns.tolist(),
+            fx.quality.tolist(),
+            fx.seq.tolist(),
+            fx.lat_deg.tolist(),
+            fx.lon_deg.tolist(),
+            strict=True,
+        ):
+            r = _RANK_OF_CODE[q] if 0 <= q < len(_RANK_OF_CODE) else 0
+            by_q[_NAME_OF_RANK[r]] += 1
+            if sq >= 0:
+                if prev_seq is not None and sq - prev_seq > 1:
+                    self.seq_gaps += sq - prev_seq - 1
+                prev_seq = sq
+                self._last_seq = sq
+            if last_t is not None and t < last_t:
+                self.out_of_order += 1
+            last_t = t
+            used.append(r >= min_rank and abs(lat) <= 90.0 and -180.0 <= lon <= 360.0)
+        self._prev_seq = prev_seq
+        self._last_t_ns = last_t
+        return used
 
     # ---------------------------------------------------------------- reading
     @property

@@ -468,3 +468,30 @@ def trial_or_name(arg: str) -> Trial | str:
             f"--trial {arg!r}: expected a trial file or a name of letters, digits, '_', '-', '.'"
         )
     return arg
+
+
+#: the embedded default trial (`--trial demo`)
+DEMO_TRIAL_PATH = Path(__file__).resolve().parent / "data" / "demo.toml"
+
+
+def resolve_trial(arg: str) -> tuple[Trial | None, str]:
+    """`--trial` for processes that can run on a bare name: (Trial or None, trial name).
+    "demo" is the embedded default trial, a file is loaded, any other word is just a name."""
+    t = trial_or_name(arg)
+    if isinstance(t, str):
+        if t == "demo":
+            demo = load_trial(DEMO_TRIAL_PATH)
+            return demo, demo.name
+        return None, t
+    return t, t.name
+
+
+def require_trial(arg: str, who: str) -> Trial:
+    """`--trial` for processes that need the planned paths: a file, or "demo" for the embedded
+    trial; a bare name raises TrialError saying `who` needs the file."""
+    trial, _name = resolve_trial(arg)
+    if trial is None:
+        raise TrialError(
+            f"--trial {arg!r}: {who} needs a trial file (planned paths), not a bare name"
+        )
+    return trial

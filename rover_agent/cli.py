@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 from pathlib import Path
@@ -120,33 +119,6 @@ def register(sub: Any) -> None:
     p.set_defaults(func=cmd_rover)
 
 
-def resolve_trial(arg: str) -> tuple[Any, str]:
-    """(Trial or None, trial name) for `--trial`: a file, the embedded demo, or a bare name."""
-    import navtest
-    from navtest.trial import load_trial, trial_or_name
-
-    t = trial_or_name(arg)
-    if isinstance(t, str):
-        if t == "demo":
-            demo = load_trial(Path(navtest.__file__).parent / "data" / "demo.toml")
-            return demo, demo.name
-        return None, t
-    return t, t.name
-
-
-def stop_event() -> threading.Event:
-    """An Event set by SIGINT or SIGTERM (clean shutdown: journal closed, exit 0)."""
-    ev = threading.Event()
-
-    def handler(signum: int, _frame: Any) -> None:
-        log.info("signal %d: stopping", signum)
-        ev.set()
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
-    return ev
-
-
 def nmea_schedule(data: bytes) -> list[tuple[int, float]]:
     """Replay schedule of an NMEA log: (offset of the first sentence of each new UTC time,
     seconds of day) from GGA/RMC time fields; empty when the log has none (UBX-only logs are
@@ -234,6 +206,8 @@ def cmd_rover(ns: argparse.Namespace) -> int:
     # A waiting thread gets the GIL after at most the switch interval (default 5 ms): the
     # corrections callback must not wait that long behind the fix loop.
     sys.setswitchinterval(0.0005)
+    from navtest.trial import resolve_trial
+
     trial, trial_name = resolve_trial(ns.trial)
     ids = [ns.id, *ns.also]
     for rid in ids:
@@ -260,6 +234,8 @@ def cmd_rover(ns: argparse.Namespace) -> int:
     built = [(rid, make_source(rid)) for rid in ids]
     jdir = None if ns.no_journal else (Path(ns.journal) if ns.journal else default_journal_dir())
     session = zconf.open_session(zconf.options_from_args(ns))
+    from navtest.proc import stop_event
+
     stop = stop_event()
     agents: list[RoverAgent] = []
     for rid, source in built:

@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from navtest import mcapio
@@ -100,8 +101,15 @@ def test_demo_duration_reports_recording_no_leftovers(tmp_path: Path) -> None:
         assert n >= 0.6 * DURATION_S * r.sim.rate_hz, f"{r.id}: only {n} fixes recorded"
     assert {f["rover"] for f in rec.finals} >= {r.id for r in trial.rovers}
     # the outage is in the recording: fixes degraded below RTK fixed, then recovered
-    q = rec.fixes["r1"].quality
-    assert (q == 4).any() and (q != 4).any() and q[-1] == 4, q.tolist()
+    # (every rover degrades; re-fixing takes a random 3-45 s time-to-fix, so within this short
+    # run at least one rover must be back to RTK fixed after its degraded stretch)
+    recovered = []
+    for r in trial.rovers:
+        q = rec.fixes[r.id].quality
+        assert (q == 4).any() and (q != 4).any(), f"{r.id}: {q.tolist()}"
+        first_bad = int(np.argmax(q != 4))
+        recovered.append(bool((q[first_bad:] == 4).any()))
+    assert any(recovered), "no rover re-fixed after the outage"
 
 
 def test_demo_help_and_bad_duration() -> None:

@@ -7,15 +7,15 @@ import contextlib
 import logging
 import signal
 import threading
-from pathlib import Path
 from typing import Any
 
-from navtest.errors import ConfigError, TrialError
+from navtest.errors import ConfigError
+from navtest.trial import DEMO_TRIAL_PATH
 
 log = logging.getLogger("navtest.viewer")
 
 #: the embedded default trial (what `--trial demo` means)
-DEMO_TRIAL = Path(__file__).resolve().parent.parent / "navtest" / "data" / "demo.toml"
+DEMO_TRIAL = DEMO_TRIAL_PATH
 
 
 def register(sub: Any) -> None:
@@ -75,16 +75,9 @@ def register(sub: Any) -> None:
 
 def load_viewer_trial(arg: str) -> Any:
     """The Trial to draw: a trial file, or the embedded demo for 'demo'."""
-    from navtest.trial import load_trial, trial_or_name
+    from navtest.trial import require_trial
 
-    if arg == "demo":
-        return load_trial(DEMO_TRIAL)
-    t = trial_or_name(arg)
-    if isinstance(t, str):
-        raise TrialError(
-            f"--trial {arg!r}: the viewer needs the trial file (its planned paths), not only a name"
-        )
-    return t
+    return require_trial(arg, "the viewer")
 
 
 def run(ns: argparse.Namespace) -> int:

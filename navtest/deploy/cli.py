@@ -20,16 +20,10 @@ ROUTER_LOG = "warn,zenoh_transport::unicast::establishment::accept=debug"
 ACL_LOG = "zenoh::net::routing::interceptor::access_control=trace"
 
 
-def _demo_trial_path() -> Path:
-    import navtest
-
-    return Path(navtest.__file__).resolve().parent / "data" / "demo.toml"
-
-
 def _load(path: str | None) -> Any:
-    from navtest.trial import load_trial
+    from navtest.trial import DEMO_TRIAL_PATH, load_trial
 
-    return load_trial(path or _demo_trial_path())
+    return load_trial(path or DEMO_TRIAL_PATH)
 
 
 def register(sub: Any) -> None:

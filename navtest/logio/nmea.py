@@ -13,6 +13,7 @@ anything else in a numeric field is "bad_field". An empty field is a missing val
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 from typing import Any
@@ -28,6 +29,7 @@ from navtest.logio.records import (
     NO_TIME,
     Record,
     Records,
+    day_of,
     days_from_civil,
 )
 
@@ -161,8 +163,10 @@ def _coord(value: bytes, hemi: bytes, what: str, limit: float) -> float:
     raise SentenceError("bad_field", f"{what} hemisphere {hemi[:5]!r}, expected N/S or E/W")
 
 
+@functools.lru_cache(maxsize=64)
 def _date_day(field: bytes) -> int:
-    """ddmmyy -> days since 1970-01-01 (yy < 80 -> 20yy); -1 when empty."""
+    """ddmmyy -> days since 1970-01-01 (yy < 80 -> 20yy); -1 when empty. Cached: a live
+    receiver repeats one date all day (a rejected field raises again, uncached)."""
     if not field:
         return -1
     if len(field) != 6 or not field.isdigit():
@@ -173,7 +177,7 @@ def _date_day(field: bytes) -> int:
         m == 2 and d == 29 and not (y % 4 == 0 and (y % 100 != 0 or y % 400 == 0))
     ):
         raise SentenceError("bad_field", f"date {field[:20]!r} is not a calendar date")
-    return int(days_from_civil(np.array([y]), np.array([m]), np.array([d]))[0])
+    return day_of(y, m, d)
 
 
 def _int_field(field: bytes, what: str) -> int:

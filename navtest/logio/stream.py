@@ -26,13 +26,18 @@ from navtest.logio.nmea import SentenceError, parse_sentence
 from navtest.logio.records import (
     MS_PER_DAY,
     DayState,
+    FixRow,
     Record,
     Records,
     assemble,
+    assemble_rows,
     concat_records,
-    empty_records,
     epoch_starts,
+    fix_dict,
+    fixes_of_rows,
     records_from_tuples,
+    rows_of_records,
+    split_epochs,
     take_records,
 )
 from navtest.logio.report import MAX_EXAMPLES, InputReport, format_of
@@ -73,6 +78,11 @@ def host_fallback_day(tod_ms: int) -> int:
     return int(best)
 
 
+#: below this many records an assembly runs on tuples in plain Python (`assemble_rows`), above
+#: it on columns with numpy (`assemble`); both give the same fixes
+SCALAR_MAX_ROWS = 256
+
+
 class EpochAssembler:
     """Collects records and assembles completed epochs into fixes (see records.assemble).
 
@@ -80,6 +90,10 @@ class EpochAssembler:
     places them, as the batch reader does) up to `max_pending` epochs (None = no limit);
     beyond that they are placed with `fallback_day` (days since 1970-01-01, or a function of
     the first held epoch's time of day).
+
+    Records come as tuples (`add_rows`, the live path: a few per epoch) or as column tables
+    (`add`, the batch readers); they are kept as tuples while few, and each assembly runs the
+    scalar or the vectorised assembler by size. Both give the same fixes.
     """
 
     def __init__(
@@ -89,58 +103,129 @@ class EpochAssembler:
         self.fallback_day = fallback_day
         self.state = DayState()
         self.used_fallback_day: int | None = None
-        self._open = empty_records(0)  # records of the epoch still open
-        self._held: list[Records] = []  # complete epochs waiting for a date
+        self._open: list[Record] = []  # records of the epoch still open
+        self._held: list[list[Record] | Records] = []  # complete epochs waiting for a date
+        self._held_rows = 0
         self._held_epochs = 0
 
-    def _fallback(self, recs: Records) -> int:
+    def _fallback(self, first_tod_ms: int) -> int:
         if callable(self.fallback_day):
-            tod = recs["tod_ms"][recs["tod_ms"] >= 0]
-            return self.fallback_day(int(tod[0]) if tod.size else 0)
+            return self.fallback_day(first_tod_ms)
         return self.fallback_day
 
-    def _assemble(self, recs: Records) -> FixArray:
-        fb = self._fallback(recs) if self.state.day is None else 0
-        fixes, self.state, used = assemble(recs, self.state, fallback_day=fb)
+    @staticmethod
+    def _first_tod(parts: list[list[Record] | Records]) -> int:
+        for p in parts:
+            if isinstance(p, list):
+                for r in p:
+                    if r[1] >= 0:
+                        return r[1]
+            else:
+                tod = p["tod_ms"][p["tod_ms"] >= 0]
+                if tod.size:
+                    return int(tod[0])
+        return 0
+
+    def _assemble(
+        self, parts: list[list[Record] | Records], n_rows: int
+    ) -> list[FixRow] | FixArray:
+        fb = self._fallback(self._first_tod(parts)) if self.state.day is None else 0
+        fixes: list[FixRow] | FixArray
+        if n_rows <= SCALAR_MAX_ROWS:
+            rows: list[Record] = []
+            for p in parts:
+                rows.extend(p if isinstance(p, list) else rows_of_records(p))
+            fixes, self.state, used = assemble_rows(rows, self.state, fallback_day=fb)
+        else:
+            tables = [records_from_tuples(p) if isinstance(p, list) else p for p in parts]
+            recs = tables[0] if len(tables) == 1 else concat_records(tables)
+            fixes, self.state, used = assemble(recs, self.state, fallback_day=fb)
         if used and self.used_fallback_day is None:
             self.used_fallback_day = fb
         return fixes
 
-    def add(self, recs: Records) -> FixArray:
-        """Add records (in stream order); return the fixes of epochs completed by them."""
+    def _complete(self, starts: list[int], complete: list[Record] | Records, n: int) -> bool:
+        """Hold a run of complete epochs; True when the held ones can be assembled now."""
+        self._held.append(complete)
+        self._held_rows += n
+        self._held_epochs += len(starts) - 1
+        if isinstance(complete, list):
+            has_day = any(r[2] >= 0 for r in complete)
+        else:
+            has_day = bool((complete["day"] >= 0).any())
+        return (
+            self.state.day is not None
+            or has_day
+            or (self.max_pending is not None and self._held_epochs >= self.max_pending)
+        )
+
+    def add_rows(self, rows: list[Record]) -> list[FixRow] | FixArray:
+        """Add record tuples (in stream order); return the fixes of epochs completed by them
+        (FixRow tuples, or a FixArray when they were many)."""
+        if not rows:
+            return []
+        pending = self._open + rows if self._open else rows
+        if len(pending) > SCALAR_MAX_ROWS:
+            return self.add(records_from_tuples(pending), _with_open=False)
+        starts, _ = split_epochs(pending)
+        if len(starts) < 2:
+            self._open = pending
+            return []
+        last = starts[-1]
+        complete = pending[:last]
+        self._open = pending[last:]
+        if not self._complete(starts, complete, last):
+            return []
+        return self._assemble(*self._take_held())
+
+    def add(self, recs: Records, *, _with_open: bool = True) -> FixArray:
+        """Add records (a column table, in stream order); return the fixes of epochs
+        completed by them."""
         if recs["kind"].shape[0] == 0:
             return FixArray.empty(0)
-        pending = concat_records([self._open, recs]) if self._open["kind"].size else recs
+        if _with_open and self._open:
+            pending = concat_records([records_from_tuples(self._open), recs])
+        else:
+            pending = recs
         starts = np.flatnonzero(epoch_starts(pending))
         if starts.size < 2:
-            self._open = pending
+            self._open = rows_of_records(pending)
             return FixArray.empty(0)
         last = int(starts[-1])
         complete = take_records(pending, slice(0, last))
-        self._open = take_records(pending, slice(last, None))
-        self._held.append(complete)
-        self._held_epochs += starts.size - 1
-        ready = (
-            self.state.day is not None
-            or bool((complete["day"] >= 0).any())
-            or (self.max_pending is not None and self._held_epochs >= self.max_pending)
-        )
-        if not ready:
+        self._open = rows_of_records(take_records(pending, slice(last, None)))
+        if not self._complete(starts.tolist(), complete, last):
             return FixArray.empty(0)
-        return self._assemble(self._take_held())
+        return _as_array(self._assemble(*self._take_held()))
 
-    def _take_held(self) -> Records:
-        held, self._held, self._held_epochs = self._held, [], 0
-        return held[0] if len(held) == 1 else concat_records(held)
+    def _take_held(self) -> tuple[list[list[Record] | Records], int]:
+        held, n = self._held, self._held_rows
+        self._held, self._held_rows, self._held_epochs = [], 0, 0
+        return held, n
+
+    def finish_rows(self) -> list[FixRow] | FixArray:
+        """End of input: assemble whatever is left (FixRow tuples or a FixArray)."""
+        self._held.append(self._open)
+        self._held_rows += len(self._open)
+        self._open = []
+        parts, n = self._take_held()
+        if n == 0:
+            return []
+        return self._assemble(parts, n)
 
     def finish(self) -> FixArray:
         """End of input: assemble whatever is left."""
-        self._held.append(self._open)
-        self._open = empty_records(0)
-        recs = self._take_held()
-        if recs["kind"].shape[0] == 0:
-            return FixArray.empty(0)
-        return self._assemble(recs)
+        return _as_array(self.finish_rows())
+
+
+def _as_array(fixes: list[FixRow] | FixArray) -> FixArray:
+    return fixes if isinstance(fixes, FixArray) else fixes_of_rows(fixes)
+
+
+def _as_dicts(fixes: list[FixRow] | FixArray) -> list[dict[str, Any]]:
+    if isinstance(fixes, FixArray):
+        return [fixes.record(i) for i in range(len(fixes))]
+    return [fix_dict(r) for r in fixes]
 
 
 class StreamDecoder:
@@ -417,35 +502,44 @@ class StreamDecoder:
         self._scan(final=final)
         self._buf.clear()
 
-    def _take_records(self) -> Records:
-        recs = records_from_tuples(self._records)
-        self._records = []
-        return recs
+    def _take(self) -> list[FixRow] | FixArray:
+        """Fixes of the epochs the records decoded so far complete."""
+        rows, self._records = self._records, []
+        fixes = self.assembler.add_rows(rows)
+        self.epochs += len(fixes)
+        return fixes
 
-    def feed_array(self, data: bytes | bytearray | memoryview) -> FixArray:
-        """Like `feed`, but returns the completed fixes as a FixArray."""
+    def _finish(self) -> list[FixRow] | FixArray:
+        self._scan(final=True)
+        self._end_garbage()
+        parts = [self._take(), self.assembler.finish_rows()]
+        self.epochs += len(parts[1])
+        self._note_fallback()
+        if not len(parts[0]):
+            return parts[1]
+        if not len(parts[1]):
+            return parts[0]
+        if isinstance(parts[0], list) and isinstance(parts[1], list):
+            return parts[0] + parts[1]
+        return FixArray.concat([_as_array(p) for p in parts])
+
+    def _feed(self, data: bytes | bytearray | memoryview) -> list[FixRow] | FixArray:
         self.bytes_total += len(data)
         self._buf += data
         self._scan(final=False)
         if not self._records:
-            return FixArray.empty(0)
-        fixes = self.assembler.add(self._take_records())
-        self.epochs += len(fixes)
+            return []
+        fixes = self._take()
         self._note_fallback()
         return fixes
 
+    def feed_array(self, data: bytes | bytearray | memoryview) -> FixArray:
+        """Like `feed`, but returns the completed fixes as a FixArray."""
+        return _as_array(self._feed(data))
+
     def flush_array(self) -> FixArray:
         """Like `flush`, as a FixArray."""
-        self._scan(final=True)
-        self._end_garbage()
-        parts = []
-        if self._records:
-            parts.append(self.assembler.add(self._take_records()))
-        parts.append(self.assembler.finish())
-        fixes = FixArray.concat(parts)
-        self.epochs += len(fixes)
-        self._note_fallback()
-        return fixes
+        return _as_array(self._finish())
 
     def _note_fallback(self) -> None:
         fb = self.assembler.used_fallback_day
@@ -455,15 +549,13 @@ class StreamDecoder:
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[dict[str, Any]]:
         """Add receiver bytes; return the epochs they completed (see class doc)."""
-        fixes = self.feed_array(data)
-        return [fixes.record(i) for i in range(len(fixes))]
+        return _as_dicts(self._feed(data))
 
     def flush(self) -> list[dict[str, Any]]:
         """End of stream (or of a burst): parse what is buffered, as if the stream ended
         there, and emit the pending epoch(s). Feeding may go on afterwards; a message of the
         flushed epoch's time arriving later then makes an epoch of its own."""
-        fixes = self.flush_array()
-        return [fixes.record(i) for i in range(len(fixes))]
+        return _as_dicts(self._finish())
 
     def report(self, fmt: str | None = None) -> InputReport:
         """An InputReport of everything decoded so far."""

@@ -137,7 +137,8 @@ def parse_nav_pvt(payload: bytes) -> Record | None:
     tod_ns = ((hour * 60 + minute) * 60 + sec) * 1_000_000_000 + nano
     # The epoch key is the time of day to the ms (GGA of the same epoch matches it); `nano`
     # may carry it across midnight either way, so day and time of day are split afterwards.
-    if valid_date and 1 <= month <= 12 and 1 <= day <= 31 and year >= 1980:
+    # (a year past 2200 is a corrupt frame: its time would not fit int64 nanoseconds)
+    if valid_date and 1 <= month <= 12 and 1 <= day <= 31 and 1980 <= year <= 2200:
         dday = day_of(year, month, day)
         t_ns = dday * NS_PER_DAY + tod_ns
         total_ms = dday * 86_400_000 + round(tod_ns / 1e6)
