@@ -11,7 +11,6 @@ import decimal
 import math
 import tomllib
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -21,31 +20,6 @@ from navtest.fixes import FixArray
 from navtest.trial import Trial
 
 MCAP_MAGIC = b"\x89MCAP"
-
-
-@dataclass
-class RecordingInput:
-    """Report of one MCAP input (same keys as an InputReport's JSON where they apply)."""
-
-    source: str
-    format: str = "mcap"
-    epochs: int = 0
-    messages: dict[str, int] = field(default_factory=dict)
-    errors: dict[str, int] = field(default_factory=dict)
-    error_examples: list[str] = field(default_factory=list)
-    notes: list[str] = field(default_factory=list)
-
-    def to_json(self) -> dict[str, Any]:
-        """JSON form, like navtest.logio.InputReport.to_json()."""
-        return {
-            "source": self.source,
-            "format": self.format,
-            "epochs": self.epochs,
-            "messages": dict(self.messages),
-            "errors": dict(self.errors),
-            "error_examples": list(self.error_examples),
-            "notes": list(self.notes),
-        }
 
 
 def parse_log_arg(arg: str) -> tuple[str, Path]:
@@ -143,12 +117,19 @@ def read_recording_items(path: Path) -> list[tuple[str, FixArray, Any]]:
     """An MCAP recording or rover journal -> (rover, fixes, input report) per rover."""
     try:
         from navtest import mcapio
+        from navtest.logio import InputReport
     except ImportError as e:
         raise NavtestError(f"{path}: MCAP reading (navtest.mcapio) is not available") from e
     fixes_by_rover = mcapio.read_fixes(path)
     items: list[tuple[str, FixArray, Any]] = []
     for rover, fx in sorted(fixes_by_rover.items()):
-        inp = RecordingInput(source=str(path), epochs=len(fx), messages={"fix": len(fx)})
+        inp = InputReport(
+            source=str(path),
+            format="mcap",
+            bytes_total=path.stat().st_size,
+            epochs=len(fx),
+            messages={"fix": len(fx)},
+        )
         items.append((rover, fx, inp))
     return items
 

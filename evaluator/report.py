@@ -342,27 +342,55 @@ def render_markdown(report: dict[str, Any]) -> str:
 
 
 def summary_text(report: dict[str, Any]) -> str:
-    """A compact plain-text table of every run and static test (what the CLI prints)."""
+    """A compact plain-text table of every run and static test (what the CLI prints); column
+    widths follow the data, so metres-to-kilometres errors (a log far from the trial) stay
+    aligned."""
     lines = [f"trial {report['trial']} (min_quality {report['min_quality']})"]
-    hdr = (
-        f"{'rover':<10}{'run':>4}{'kind':>9}{'used':>8}{'T s':>9}{'P_L m':>10}{'avg km/h':>10}"
-        f"{'max|e| m':>10}{'mean|e|':>9}{'Ex':>9}{'En':>9}{'He':>9}{'B_E':>10}"
-    )
-    lines.append(hdr)
+    head = [
+        "rover",
+        "run",
+        "kind",
+        "used",
+        "T s",
+        "P_L m",
+        "avg km/h",
+        "max|e| m",
+        "mean|e| m",
+        "Ex m",
+        "En m",
+        "He m",
+        "B_E 1/m2",
+    ]
+    rows: list[list[str]] = []
     for it in report["runs"]:
         er = it["error_m"]
         kind = (it.get("path") or {}).get("kind", "-")
-        lines.append(
-            f"{it['rover']:<10}{it['run']:>4}{kind:>9}{it['fixes']['used']:>8}"
-            f"{_num(it['duration_s'], 1):>9}{_num(it['length_m'], 2):>10}"
-            f"{_num(it['speed_kmh']['avg']):>10}{_num(er['max']):>10}{_num(er['mean_abs']):>9}"
-            f"{_num(er['ex']):>9}{_num(er['en']):>9}{_num(er['he']):>9}"
-            f"{_num(it['curvature_energy'], 4):>10}"
+        rows.append(
+            [
+                str(it["rover"]),
+                str(it["run"]),
+                str(kind),
+                str(it["fixes"]["used"]),
+                _num(it["duration_s"], 1),
+                _num(it["length_m"], 2),
+                _num(it["speed_kmh"]["avg"]),
+                _num(er["max"]),
+                _num(er["mean_abs"]),
+                _num(er["ex"]),
+                _num(er["en"]),
+                _num(er["he"]),
+                _num(it["curvature_energy"], 4),
+            ]
         )
+    if rows:
+        widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(head)]
+        fmt = [str.ljust] + [str.rjust] * (len(head) - 1)
+        for r in [head, *rows]:
+            lines.append("  ".join(f(c, w) for f, c, w in zip(fmt, r, widths, strict=True)))
     for it in report["static"]:
         tot = it["total_error_m"]
         lines.append(
-            f"{it['rover']:<10}{it['run']:>4}{'static':>9}{it['fixes']['used']:>8}  "
+            f"{it['rover']} run {it['run']} static: {it['fixes']['used']} fixes used, "
             f"arrivals {it['arrivals']}, total error max {_num(tot['max'], 4)} m, "
             f"Ex {_num(tot['ex'], 4)}, En {_num(tot['en'], 4)}, He {_num(tot['he'], 4)}"
         )
