@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 BIN := $(VENV)/bin
 DEMO_ARGS ?=
 
-.PHONY: demo test test-fast test-all lint typecheck bench clean browser-deps
+.PHONY: demo test test-fast lint typecheck bench clean test-deps
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -24,11 +24,11 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy
 
-browser-deps: $(STAMP)
-	@bash scripts/install-browser.sh
+test-deps: $(STAMP)
+	@bash scripts/install-test-deps.sh
 
 # Everything CI runs: lint, types, the whole suite (slow soak/fault tests included).
-test: lint typecheck browser-deps
+test: lint typecheck test-deps
 	$(BIN)/python -m pytest -q -m "not slow" tests
 	$(BIN)/python -m pytest -q -m "slow" tests
 

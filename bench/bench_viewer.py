@@ -115,7 +115,7 @@ def main() -> int:
     ap.add_argument("--json", default=None, help="also write the figures here")
     ns = ap.parse_args()
     if not os.path.exists("/usr/bin/chromium"):
-        print("bench_viewer: SKIPPED: /usr/bin/chromium is absent (scripts/install-browser.sh)")
+        print("bench_viewer: SKIPPED: /usr/bin/chromium is absent (scripts/install-test-deps.sh)")
         return 0
     from playwright.sync_api import sync_playwright
 

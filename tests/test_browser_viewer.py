@@ -46,7 +46,7 @@ def require_chromium() -> None:
     if not os.path.exists(CHROMIUM):
         pytest.skip(
             f"BROWSER TEST SKIPPED: {CHROMIUM} is absent; install it with "
-            "`sudo bash scripts/install-browser.sh` (Debian's chromium package)"
+            "`sudo bash scripts/install-test-deps.sh` (Debian's chromium package)"
         )
     try:
         import playwright.sync_api  # noqa: F401
