@@ -133,12 +133,12 @@ def generator(
             j = seq % 600
             # the schema's own map (as schema.Fix.encode writes it), refilled and packed: the
             # generators must cost less than the evaluator they load on this 2-core machine
-            d = templates[i]
-            d["seq"] = seq
-            d["t_gnss_ns"] = d["t_pub_ns"] = now
-            d["lat_deg"] = lat_l[j]
-            d["lon_deg"] = lon_l[j]
-            pubs[i].put(packb(d))
+            msg = templates[i]
+            msg["seq"] = seq
+            msg["t_gnss_ns"] = msg["t_pub_ns"] = now
+            msg["lat_deg"] = lat_l[j]
+            msg["lon_deg"] = lon_l[j]
+            pubs[i].put(packb(msg))
         seq += 1
         tick += 1
     time.sleep(0.5)
@@ -148,8 +148,10 @@ def generator(
 # ------------------------------------------------------------------------------ measuring
 
 
-def cpu_s(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as f:
+def cpu_s(pid: int, tid: int | None = None) -> float:
+    """CPU seconds (user + system) of a process, or of one of its threads."""
+    path = f"/proc/{pid}/stat" if tid is None else f"/proc/{pid}/task/{tid}/stat"
+    with open(path) as f:
         fields = f.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
@@ -174,8 +176,11 @@ class LiveWatch:
             "navtest/lb/evaluator/*/status", zenoh.handlers.FifoChannel(1024)
         )
         self.lock = threading.Lock()
-        self.window: list[tuple[float, str, float]] = []  # (recv wall, rover, latency ms)
+        # (recv wall, rover, latency ms of the newest fix, latency ms of the oldest new fix)
+        self.window: list[tuple[float, str, float, float]] = []
+        self.prev_fix: dict[str, int] = {}
         self.status: dict[str, dict[str, Any]] = {}
+        self.fix_period_ns = 100_000_000
         self.stop = False
         self.th = threading.Thread(target=self._loop, daemon=True)
         self.th.start()
@@ -192,8 +197,17 @@ class LiveWatch:
                 d = unp(x.payload.to_bytes())
                 t_fix = d.get("last_fix_t_ns")
                 if d.get("state") == "running" and t_fix:
+                    rv = d["rover"]
+                    # the oldest fix first shown by this message came right after the newest
+                    # of the previous one (the bench's rovers publish every 1/rate s): its age
+                    # bounds the latency of every fix, not only of the newest
+                    prev = self.prev_fix.get(rv, t_fix)
+                    self.prev_fix[rv] = t_fix
+                    oldest = min(t_fix, prev + self.fix_period_ns)
                     with self.lock:
-                        self.window.append((now / 1e9, d["rover"], (now - t_fix) / 1e6))
+                        self.window.append(
+                            (now / 1e9, rv, (now - t_fix) / 1e6, (now - oldest) / 1e6)
+                        )
                 n += 1
             while True:
                 y = self.st.try_recv()
@@ -204,7 +218,7 @@ class LiveWatch:
             if n == 0:
                 time.sleep(0.002)
 
-    def take(self) -> list[tuple[float, str, float]]:
+    def take(self) -> list[tuple[float, str, float, float]]:
         with self.lock:
             w, self.window = self.window, []
         return w
@@ -258,15 +272,20 @@ def measure(
     warm_s: float = 4.0,
 ) -> dict[str, Any]:
     gens = start_gens(ids, n_gen, rate, dur + warm_s + 2.0, trial_file)
+    watch.fix_period_ns = round(1e9 / rate)
     try:
         time.sleep(warm_s + 2.0)  # generators start, runs open, queues settle
         watch.take()
         c0 = [cpu_s(p.pid) for p in evals]
+        m0 = [cpu_s(p.pid, p.pid) for p in evals]  # the Python main thread
+        g0 = sum(cpu_s(g.pid) for g in gens)
         tot0 = {k: v["fixes_total"] for k, v in watch.status.items()}
         t0 = time.monotonic()
         time.sleep(dur)
         t1 = time.monotonic()
         c1 = [cpu_s(p.pid) for p in evals]
+        m1 = [cpu_s(p.pid, p.pid) for p in evals]
+        g1 = sum(cpu_s(g.pid) for g in gens)
         tot1 = {k: v["fixes_total"] for k, v in watch.status.items()}
         w = watch.take()
     finally:
@@ -274,38 +293,64 @@ def measure(
             g.wait(60)
     span = t1 - t0
     lat = [x[2] for x in w]
+    lat_all = [x[3] for x in w]
     per_rover: dict[str, int] = {}
-    for _t, r, _l in w:
-        per_rover[r] = per_rover.get(r, 0) + 1
+    for x in w:
+        per_rover[x[1]] = per_rover.get(x[1], 0) + 1
     hz = [per_rover.get(r, 0) / span for r in ids]
     got = sum(tot1.get(k, 0) - tot0.get(k, 0) for k in tot1) / span
     return {
         "offered_fixes_per_s": len(ids) * rate,
         "evaluated_fixes_per_s": got,
+        "wall_s": span,
+        "cpu_s": [b - a for a, b in zip(c0, c1, strict=True)],
         "cpu_cores": [(b - a) / span for a, b in zip(c0, c1, strict=True)],
+        "python_thread_cores": [(b - a) / span for a, b in zip(m0, m1, strict=True)],
+        "generator_cores": (g1 - g0) / span,
         "live_hz_min": min(hz),
         "live_hz_median": statistics.median(hz),
         "rovers_at_2hz": sum(h >= 2.0 for h in hz) / len(hz),
         "latency_ms_p50": pct(lat, 50),
         "latency_ms_p99": pct(lat, 99),
+        "every_fix_latency_ms_p99": pct(lat_all, 99),
         "live_msgs": len(w),
+        "load_avg": os.getloadavg()[0],
     }
 
 
 def show(name: str, r: dict[str, Any]) -> None:
     cores = " + ".join(f"{c:.2f}" for c in r["cpu_cores"])
+    cpu = " + ".join(f"{c:.1f}" for c in r["cpu_s"])
+    py = " + ".join(f"{c:.2f}" for c in r["python_thread_cores"])
     print(f"{name}: offered {r['offered_fixes_per_s']:.0f} fixes/s, evaluated "
-          f"{r['evaluated_fixes_per_s']:.0f}/s, CPU {cores} cores, live per rover min "
+          f"{r['evaluated_fixes_per_s']:.0f}/s, CPU {cpu} s in {r['wall_s']:.1f} s wall = {cores} "
+          f"cores (Python thread {py}, the rest Zenoh's threads), live per rover min "
           f"{r['live_hz_min']:.2f} Hz / median {r['live_hz_median']:.2f} Hz "
-          f"({100 * r['rovers_at_2hz']:.1f}% of rovers >= 2 Hz), latency p50 "
-          f"{r['latency_ms_p50']:.1f} ms p99 {r['latency_ms_p99']:.1f} ms")  # fmt: skip
+          f"({100 * r['rovers_at_2hz']:.1f}% of rovers >= 2 Hz), latency of the newest fix p50 "
+          f"{r['latency_ms_p50']:.1f} ms p99 {r['latency_ms_p99']:.1f} ms (of every fix p99 "
+          f"{r['every_fix_latency_ms_p99']:.0f} ms: bounded by the live period); generators "
+          f"{r['generator_cores']:.2f} cores, load average {r['load_avg']:.1f}")  # fmt: skip
     sys.stdout.flush()
 
 
-def inproc(n_rovers: int, secs: float, live_hz: float) -> float:
-    """CPU cores one evaluator's own work needs at n_rovers x 10 Hz, without Zenoh: fix
-    payloads are handed to its sample handler on a simulated clock and its publications go
-    nowhere. Independent of the network path and of the load generators; returns cores."""
+def median_of(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Figure by figure median of repeated windows (the machine is shared: one window can
+    catch another process's burst)."""
+    out: dict[str, Any] = {}
+    for k, v in runs[0].items():
+        if isinstance(v, list):
+            out[k] = [statistics.median(r[k][i] for r in runs) for i in range(len(v))]
+        else:
+            out[k] = statistics.median(r[k] for r in runs)
+    return out
+
+
+def inproc(n_rovers: int, secs: float, live_hz: float) -> dict[str, float]:
+    """CPU one evaluator's own work needs at n_rovers x 10 Hz, without Zenoh: fix payloads
+    are handed to its sample handler on a simulated clock (10 ms steps, as its main loop)
+    and its publications are counted, not sent. Independent of the network path and of the
+    load generators. Returns cores (CPU s per s of fixes), CPU s, wall s and live Hz per
+    rover (min, median)."""
     import numpy as np
 
     from evaluator.live import EvaluatorConfig, LiveEvaluator
@@ -318,11 +363,21 @@ def inproc(n_rovers: int, secs: float, live_hz: float) -> float:
     trial = load_trial(tf)
     ev = LiveEvaluator(EvaluatorConfig(trial=trial, live_hz=live_hz))
 
-    class _Null:
-        def put(self, _b: bytes) -> None:
-            pass
+    sent: dict[str, int] = {}
 
-    ev._pub = lambda key, reliable=False: _Null()  # type: ignore[method-assign]
+    class _Count:
+        def __init__(self, key: str) -> None:
+            self.key = key
+
+        def put(self, _b: bytes) -> None:
+            sent[self.key] = sent.get(self.key, 0) + 1
+
+    pubs: dict[str, _Count] = {}
+
+    def _pub(key: str, reliable: bool = False) -> _Count:
+        return pubs.setdefault(key, _Count(key))
+
+    ev._pub = _pub  # type: ignore[method-assign]
     ids = rover_ids(n_rovers)
     lat0, lon0, _ = trial.frame().to_geodetic(np.array([5.0]), np.array([5.0]), np.array([0.0]))
     t0 = 1_780_272_000_000_000_000
@@ -334,6 +389,7 @@ def inproc(n_rovers: int, secs: float, live_hz: float) -> float:
                            lon_deg=float(lon0[0]), h_m=40.0, quality=4, speed_mps=1.5)  # fmt: skip
             feed.append((keys.rover_fix("lb", r), f.encode(), (k * n_rovers + i) / (10 * n_rovers)))
     base = time.monotonic()
+    w0 = time.perf_counter()
     c0 = time.process_time()
     j, vt = 0, 0.0
     while j < len(feed):
@@ -342,7 +398,17 @@ def inproc(n_rovers: int, secs: float, live_hz: float) -> float:
             ev.on_fix_sample(feed[j][0], feed[j][1], base + vt)
             j += 1
         ev.step(base + vt)
-    return (time.process_time() - c0) / secs
+    cpu = time.process_time() - c0
+    wall = time.perf_counter() - w0
+    live = [sent.get(keys.eval_live("lb", r), 0) / secs for r in ids]
+    return {
+        "cores": cpu / secs,
+        "cpu_s": cpu,
+        "wall_s": wall,
+        "fixes_s": secs,
+        "live_hz_min": min(live),
+        "live_hz_median": statistics.median(live),
+    }
 
 
 def main() -> int:
@@ -356,7 +422,10 @@ def main() -> int:
     ap.add_argument("--live-hz", type=float, default=2.5, help="as the evaluator default")
     ap.add_argument("--ceiling", default="15,20,25", help="further per-rover rates to try (Hz)")
     ap.add_argument("--no-scaleout", action="store_true")
+    ap.add_argument("--scaleout-rate", type=float, default=0.0,
+                    help="also run the two evaluators at this rate per rover (Hz)")  # fmt: skip
     ap.add_argument("--quick", action="store_true", help="100 rovers, short windows")
+    ap.add_argument("--repeat", type=int, default=3, help="windows at the target rate (median)")
     ap.add_argument("--inproc-only", action="store_true", help="only the in-process CPU figure")
     ap.add_argument("--gen", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--gen-rate", type=float, default=10.0, help=argparse.SUPPRESS)
@@ -367,12 +436,18 @@ def main() -> int:
         generator(json.loads(a.gen), a.gen_rate, a.gen_duration, PORT, a.trial_file)
         return 0
     if a.quick:
-        a.rovers, a.duration, a.ceiling = 100, 5.0, ""
-    cores = inproc(a.rovers, 5.0, a.live_hz)
-    print(f"== in-process (no network): {a.rovers} rovers x 10 Hz with live metrics at "
-          f"{a.live_hz} Hz each: {cores:.2f} cores of CPU -> one core evaluates ~"
-          f"{a.rovers * 10 / cores:.0f} fixes/s (load average {os.getloadavg()[0]:.1f} on "
-          f"{os.cpu_count()} cores)")  # fmt: skip
+        a.rovers, a.duration, a.ceiling, a.repeat = 100, 5.0, "", 1
+    runs = [inproc(a.rovers, 5.0, a.live_hz) for _ in range(a.repeat)]
+    ip = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
+    cores = ip["cores"]
+    each = ", ".join(f"{r['cores']:.2f}" for r in runs)
+    print(f"== in-process (no network), median of {a.repeat}: {a.rovers} rovers x 10 Hz "
+          f"({a.rovers * 10} fixes/s) with live metrics: {ip['cpu_s']:.2f} s CPU for "
+          f"{ip['fixes_s']:.0f} s of fixes (ran in {ip['wall_s']:.2f} s wall) = {cores:.2f} "
+          f"cores ({each}); live per rover min "
+          f"{ip['live_hz_min']:.2f} Hz / median {ip['live_hz_median']:.2f} Hz -> one core "
+          f"evaluates ~{a.rovers * 10 / cores:.0f} fixes/s (load average "
+          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")  # fmt: skip
     sys.stdout.flush()
     if a.inproc_only:
         return 0
@@ -399,8 +474,12 @@ def main() -> int:
         time.sleep(4.0)
         print(f"== one evaluator, {a.rovers} rovers x {a.rate:g} Hz, live at {a.live_hz} Hz "
               f"(machine: 2 cores shared with other work)")  # fmt: skip
-        r = measure(watch, [ev], ids, a.rate, a.generators, a.duration, trial_file)
-        show("target", r)
+        reps = []
+        for i in range(a.repeat):
+            reps.append(measure(watch, [ev], ids, a.rate, a.generators, a.duration, trial_file))
+            show(f"target window {i + 1}/{a.repeat}", reps[-1])
+        r = median_of(reps)
+        show(f"target, median of {a.repeat} windows", r)
         ok &= (r["rovers_at_2hz"] >= 0.99 and r["latency_ms_p99"] < 50.0
                and r["cpu_cores"][0] < 1.0
                and r["evaluated_fixes_per_s"] >= 0.97 * r["offered_fixes_per_s"])  # fmt: skip
@@ -422,9 +501,13 @@ def main() -> int:
             e2 = start_evaluator(trial_file, PORT + 3, "eb", "b$*", a.live_hz)
             procs += [e1, e2]
             time.sleep(5.0)
-            rate2 = max(a.rate, 2 * ceiling / a.rovers * 0.8) if a.ceiling else a.rate
-            r2 = measure(watch, [e1, e2], ids, rate2, a.generators, a.duration, trial_file)
-            show(f"two evaluators ('a$*' and 'b$*'), {rate2:g} Hz per rover", r2)
+            # at the target rate: each process takes half the rovers (half the CPU), so the
+            # capacity of N processes is N x one's ceiling given N cores; on this shared
+            # 2-core machine the load generators leave no room to show 2 x the ceiling
+            rates = [a.rate] + ([a.scaleout_rate] if a.scaleout_rate else [])
+            for rate2 in rates:
+                r2 = measure(watch, [e1, e2], ids, rate2, a.generators, a.duration, trial_file)
+                show(f"two evaluators ('a$*' and 'b$*'), {rate2:g} Hz per rover", r2)
     finally:
         for p in procs:
             p.terminate()

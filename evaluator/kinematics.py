@@ -148,10 +148,10 @@ class Resampler:
         if x.size == 0:
             return np.empty(0), np.empty(0)
         if x.size <= FEW:
-            rx, ry = self.update_floats(x.tolist(), y.tolist())
-            if not rx:
+            fx, fy = self.update_floats(x.tolist(), y.tolist())
+            if not fx:
                 return _EMPTY, _EMPTY
-            return np.array(rx), np.array(ry)
+            return np.array(fx), np.array(fy)
         if self._last is None:
             xx, yy = x, y
             s = np.cumsum(np.concatenate([[0.0], np.hypot((x[1:] - x[:-1]), (y[1:] - y[:-1]))]))

@@ -19,6 +19,7 @@ once; the final report is computed from the run's fixes in time order anyway).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import heapq
 import json
 import logging
@@ -36,7 +37,6 @@ import msgpack
 import numpy as np
 
 from evaluator import live_engine
-from evaluator.paths import Match
 from evaluator.live_runs import (
     RECENT_ROWS,
     RunSlice,
@@ -46,6 +46,7 @@ from evaluator.live_runs import (
     rows_to_fixes,
     run_item,
 )
+from evaluator.paths import Match
 from navtest import keys, schema
 from navtest.errors import NavtestError, SchemaError
 from navtest.fixes import FixArray
@@ -69,6 +70,9 @@ ARRIVAL_COUNTERS = (
     "received", "duplicates", "reordered", "late", "late_outside_run", "control_repeats",
 )  # fmt: skip
 
+
+#: LiveMetrics field names in schema order (what `Message.to_dict` puts after the envelope)
+_LIVE_FIELDS = tuple(f.name for f in dataclasses.fields(schema.LiveMetrics))
 
 _FLOAT_OPT = ("hdop", "h_acc_m", "speed_mps", "course_deg", "corr_age_s")
 _isfinite = math.isfinite
@@ -311,10 +315,12 @@ class RoverLive:
             e_last if e_last is not None and math.isfinite(e_last) else None,
         )
         if err is not None:
+            fin = math.isfinite
             self.recent_err.extend(
-                (int(s), float(x)) for s, x in zip(fx.seq, err, strict=True) if math.isfinite(x)
+                (s, x) for s, x in zip(fx.seq.tolist(), err.tolist(), strict=True) if fin(x)
             )
-            del self.recent_err[:-2000]
+            if len(self.recent_err) > 2000:
+                del self.recent_err[:-2000]
 
     def _feed(self, fx: FixArray, tp: Any) -> list[RunSlice]:
         if self.locate is not None and len(fx):
@@ -390,6 +396,7 @@ class LiveEvaluator:
         self._rate_t = time.monotonic()
         self.fixes_per_s = 0.0
         self.on_final: Callable[[dict[str, Any]], None] | None = None
+        self._packb = msgpack.Packer(use_bin_type=True, default=_np_default).pack
         if cfg.rovers and "/" in cfg.rovers:
             self.fix_key = cfg.rovers
             self.control_key = keys.control_all(self.name)
@@ -442,7 +449,11 @@ class LiveEvaluator:
     def _pub(self, key: str, reliable: bool = False) -> Any:
         p = self._pubs.get(key)
         if p is None:
-            p = publisher_fix(self.session, key) if reliable else publisher_lossy(self.session, key)
+            p = (
+                publisher_fix(self.session, key)
+                if reliable
+                else publisher_lossy(self.session, key, express=False)
+            )
             self._pubs[key] = p
         return p
 
@@ -534,9 +545,9 @@ class LiveEvaluator:
         # publish a rover's live metrics at the first step after a fix released once
         # `min_gap` has passed (so they carry a fix milliseconds old, not one from before the
         # gap), and in any case at `max_gap` (>= 2 Hz guaranteed). The window between the
-        # two (140 ms at 2.5 Hz) holds at least one fix of a rover at 10 Hz.
+        # two (120 ms at 2.5 Hz) holds at least one fix of a rover at 10 Hz.
         max_gap = min(1.2 * period, 0.48)
-        min_gap = min(0.85 * period, max_gap)
+        min_gap = min(0.9 * period, max_gap)
         due = [
             r
             for r in self.rovers.values()
@@ -607,9 +618,12 @@ class LiveEvaluator:
             recent_seq=rseq,
             recent_error_m=rerr,
         )
-        # the schema's own map, packed with numpy scalars converted on the way (cheaper than
-        # converting the metrics dict first)
-        payload = msgpack.packb(lm.to_dict(), use_bin_type=True, default=_np_default)
+        # the schema's own map (as `to_dict` builds it, without its per-call field lookup),
+        # packed with numpy scalars converted on the way (cheaper than converting first)
+        d: dict[str, Any] = {"type": lm.TYPE, "v": lm.VERSION}
+        for name in _LIVE_FIELDS:
+            d[name] = getattr(lm, name)
+        payload = self._packb(d)
         key = keys.eval_live(self.name, r.id)
         self._cache[key] = payload
         try:

@@ -13,12 +13,15 @@ first base it hears and switches only after that base has been silent for `switc
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import threading
 import time
 from collections import Counter, deque
 from typing import Any
+
+import msgpack
 
 from navtest import keys, schema
 from navtest.errors import SchemaError
@@ -30,6 +33,20 @@ log = logging.getLogger("navtest.rover")
 
 #: corrections older than this are "stale" in the status
 STALE_AFTER_S = 5.0
+#: report name per GGA quality code (navtest.quality.name_of goes through numpy: per fix,
+#: that cost more than the rest of the bookkeeping)
+_QUALITY_NAME = {q: name_of(q) for q in range(10)}
+_FIX_FIELDS = tuple(f.name for f in dataclasses.fields(schema.Fix))
+_FIX_HEAD = {"type": schema.Fix.TYPE, "v": schema.Fix.VERSION}
+
+
+def encode_fix(fix: schema.Fix) -> bytes:
+    """`fix.encode()`, byte for byte (same map, same order), without the per-call
+    dataclasses.fields() walk."""
+    d = dict(_FIX_HEAD)
+    for name in _FIX_FIELDS:
+        d[name] = getattr(fix, name)
+    return msgpack.packb(d, use_bin_type=True)
 
 
 def fix_from_record(
@@ -190,7 +207,7 @@ class RoverAgent:
         except (SchemaError, ValueError, TypeError) as e:
             self._reject(getattr(e, "reason", "bad_fix"), self.source.name, str(e))
             return None
-        payload = fix.encode()
+        payload = encode_fix(fix)
         self._pub_fix.put(payload)
         if self.journal is not None:
             self.journal.write(
@@ -203,7 +220,7 @@ class RoverAgent:
             )
         self.seq += 1
         self.published += 1
-        self.counts[name_of(fix.quality)] += 1
+        self.counts[_QUALITY_NAME[fix.quality]] += 1
         return fix
 
     def status(self) -> schema.RoverStatus:

@@ -19,6 +19,27 @@ from rover_agent.path import Leg, Polyline
 F64 = npt.NDArray[np.float64]
 
 
+class NormalStream:
+    """Standard normal draws from `rng`, taken in blocks: one numpy call per `block` draws
+    instead of one per draw (a live rover draws a dozen per epoch; numpy's per-call cost,
+    on cold caches between epochs, was a large part of the simulator's CPU)."""
+
+    def __init__(self, rng: np.random.Generator, block: int = 512) -> None:
+        self.rng = rng
+        self.block = block
+        self._buf: list[float] = []
+        self._i = 0
+
+    def __call__(self) -> float:
+        """The next N(0, 1) draw."""
+        i = self._i
+        if i >= len(self._buf):
+            self._buf = self.rng.standard_normal(self.block).tolist()
+            i = 0
+        self._i = i + 1
+        return self._buf[i]
+
+
 @dataclass(frozen=True)
 class RobotParams:
     """Vehicle and controller settings (SI units)."""
@@ -91,9 +112,11 @@ class Robot:
     _dwell_left_s: float = 0.0
     _vmax: F64 = field(default_factory=lambda: np.zeros(0))
     _stopping: bool = False
+    _normal: NormalStream = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         self._offset_m = float(self.rng.normal(0.0, self.params.tracking_error_m))
+        self._normal = NormalStream(self.rng)
         self._start_leg()
 
     @property
@@ -128,11 +151,21 @@ class Robot:
         self._start_leg()
 
     def _update_nearest(self, pl: Polyline) -> None:
+        # Plain Python over the path's float lists: the same squared distances and the first
+        # minimum (as np.argmin), without numpy's per-call cost (5 array temporaries) twice
+        # per epoch.
+        _s, xl, yl = pl._lists
         lo = max(0, self._i_near - 5)
-        hi = min(len(pl.xy_m), self._i_near + 60)
-        seg = pl.xy_m[lo:hi]
-        d = (seg[:, 0] - self.state.x_m) ** 2 + (seg[:, 1] - self.state.y_m) ** 2
-        self._i_near = lo + int(np.argmin(d))
+        hi = min(len(xl), self._i_near + 60)
+        x, y = self.state.x_m, self.state.y_m
+        best_i, best = lo, math.inf
+        for i in range(lo, hi):
+            dx = xl[i] - x
+            dy = yl[i] - y
+            d = dx * dx + dy * dy
+            if d < best:
+                best_i, best = i, d
+        self._i_near = best_i
 
     def step(self, dt_s: float) -> None:
         """Advance the truth by dt_s seconds (use steps of <= 0.05 s)."""
@@ -156,9 +189,9 @@ class Robot:
         ds = st.v_mps * dt_s
         if p.tracking_error_m > 0 and ds > 0:
             a = math.exp(-ds / p.wander_length_m)
-            self._offset_m = a * self._offset_m + p.tracking_error_m * math.sqrt(
-                1.0 - a * a
-            ) * float(self.rng.normal())
+            self._offset_m = (
+                a * self._offset_m + p.tracking_error_m * math.sqrt(1.0 - a * a) * self._normal()
+            )
         L = max(p.lookahead_min_m, p.lookahead_gain_s * st.v_mps)
         s_la = min(s_near + L, pl.length_m)
         tx, ty = pl.at(s_la)

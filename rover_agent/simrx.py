@@ -26,9 +26,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from navtest.frame import LocalFrame
+from navtest.logio.nmea import xor_checksum
 from navtest.rtcm import RtcmFramer
-from navtest.sources import ByteSource, gga_sentence, nmea_lat_lon, nmea_sentence
-from rover_agent.robot import Robot
+from navtest.sources import ByteSource, nmea_lat_lon
+from rover_agent.robot import NormalStream, Robot
 
 FIXED, FLOAT, SINGLE = 4, 5, 1
 
@@ -51,31 +52,42 @@ class RxParams:
     speed_noise_mps: float = 0.02
 
 
+Vec3 = tuple[float, float, float]
+
+
 class RxModel:
     """Solution state and position error of the simulated receiver (pure: time is passed in)."""
 
     def __init__(self, params: RxParams, rng: np.random.Generator) -> None:
         self.p = params
         self.rng = rng
+        self.normal = NormalStream(rng)
         self.quality = SINGLE
         self._float_since: float | None = None
         self._ttf_s = self._draw_ttf()
         self._last_t: float | None = None
-        self._float_bias = rng.normal(0.0, params.float_bias_m, 3)
-        self._single_bias = rng.normal(0.0, params.single_bias_m, 3) * np.array([1.0, 1.0, 2.0])
+        z = self.normal
+        fb, sb = params.float_bias_m, params.single_bias_m
+        self._float_bias: Vec3 = (fb * z(), fb * z(), fb * z())
+        self._single_bias: Vec3 = (sb * z(), sb * z(), 2.0 * sb * z())
 
     def _draw_ttf(self) -> float:
         return float(np.clip(self.p.ttf_median_s * math.exp(0.5 * self.rng.normal()), 3.0, 45.0))
 
-    def _gm(self, bias: np.ndarray, sigma: float, tau: float, dt: float) -> np.ndarray:
+    def _gm(self, bias: Vec3, sigma: float, tau: float, dt: float) -> Vec3:
+        """One step of a first-order Gauss-Markov process (per axis, stationary sigma)."""
         a = math.exp(-dt / tau)
-        return a * bias + sigma * math.sqrt(1.0 - a * a) * self.rng.normal(0.0, 1.0, 3)
+        k = sigma * math.sqrt(1.0 - a * a)
+        z = self.normal
+        return (a * bias[0] + k * z(), a * bias[1] + k * z(), a * bias[2] + k * z())
 
     def step(
         self, t_s: float, corr_age_s: float | None, base_known: bool, baseline_m: float
-    ) -> tuple[int, np.ndarray, float, float]:
-        """Advance to time t_s; returns (GGA quality, ENU error (3,) m, sigma_h m, sigma_v m)."""
+    ) -> tuple[int, Vec3, float, float]:
+        """Advance to time t_s; returns (GGA quality, ENU error (e, n, u) m, sigma_h m,
+        sigma_v m)."""
         p = self.p
+        z = self.normal
         dt = 0.0 if self._last_t is None else max(0.0, t_s - self._last_t)
         self._last_t = t_s
         self._float_bias = self._gm(self._float_bias, p.float_bias_m, p.float_tau_s, dt)
@@ -95,13 +107,64 @@ class RxModel:
             self.quality = FIXED if t_s - self._float_since >= self._ttf_s else FLOAT
         if self.quality == FIXED:
             sig = p.fixed_sigma_m + p.fixed_ppm * 1e-6 * baseline_m
-            err = self.rng.normal(0.0, sig, 3) * np.array([1.0, 1.0, 1.5])
+            err = (sig * z(), sig * z(), 1.5 * sig * z())
             return FIXED, err, sig * math.sqrt(2.0), sig * 1.5
         if self.quality == FLOAT:
-            err = self._float_bias + self.rng.normal(0.0, p.float_noise_m, 3)
+            b, s = self._float_bias, p.float_noise_m
+            err = (b[0] + s * z(), b[1] + s * z(), b[2] + s * z())
             return FLOAT, err, p.float_bias_m * math.sqrt(2.0), p.float_bias_m * 2.0
-        err = self._single_bias + self.rng.normal(0.0, p.single_noise_m, 3) * np.array([1, 1, 2.0])
+        b, s = self._single_bias, p.single_noise_m
+        err = (b[0] + s * z(), b[1] + s * z(), b[2] + 2.0 * s * z())
         return SINGLE, err, p.single_bias_m * math.sqrt(2.0), p.single_bias_m * 2.0
+
+
+class EnuToGeodetic:
+    """ENU metres about a WGS84 origin -> (lat_deg, lon_deg, h_m), in plain Python.
+
+    The same maths as the pyproj topocentric pipeline of navtest.frame (ENU -> ECEF by the
+    transposed topocentric rotation, ECEF -> geodetic by fixed-point iteration on the
+    latitude, converged to < 1e-12 rad within a few km of the surface), at a tenth of the
+    cost of a pyproj call per epoch. Tested against LocalFrame.to_geodetic.
+    """
+
+    A_M = 6378137.0
+    F = 1.0 / 298.257223563
+    E2 = F * (2.0 - F)
+
+    def __init__(self, lat0_deg: float, lon0_deg: float, h0_m: float) -> None:
+        la, lo = math.radians(lat0_deg), math.radians(lon0_deg)
+        self.sl, self.cl, self.so, self.co = math.sin(la), math.cos(la), math.sin(lo), math.cos(lo)
+        n = self.A_M / math.sqrt(1.0 - self.E2 * self.sl * self.sl)
+        self.x0 = (n + h0_m) * self.cl * self.co
+        self.y0 = (n + h0_m) * self.cl * self.so
+        self.z0 = (n * (1.0 - self.E2) + h0_m) * self.sl
+
+    def __call__(self, e_m: float, n_m: float, u_m: float) -> Vec3:
+        """(lat_deg, lon_deg, ellipsoidal h_m) of one ENU point."""
+        sl, cl, so, co = self.sl, self.cl, self.so, self.co
+        x = self.x0 - so * e_m - sl * co * n_m + cl * co * u_m
+        y = self.y0 + co * e_m - sl * so * n_m + cl * so * u_m
+        z = self.z0 + cl * n_m + sl * u_m
+        a, e2 = self.A_M, self.E2
+        p = math.hypot(x, y)
+        lat = math.atan2(z, p * (1.0 - e2))
+        for _ in range(5):
+            s = math.sin(lat)
+            nn = a / math.sqrt(1.0 - e2 * s * s)
+            new = math.atan2(z + e2 * nn * s, p)
+            if abs(new - lat) < 1e-14:
+                lat = new
+                break
+            lat = new
+        s, c = math.sin(lat), math.cos(lat)
+        h = p * c + z * s - a * math.sqrt(1.0 - e2 * s * s)
+        return math.degrees(lat), math.degrees(math.atan2(y, x)), h
+
+
+def _sentence(body: str) -> bytes:
+    """'$' + body + '*' + checksum + CRLF (as navtest.sources.nmea_sentence)."""
+    b = body.encode("ascii")
+    return b"$%s*%02X\r\n" % (b, xor_checksum(b))
 
 
 def _is_obs(mt: int) -> bool:
@@ -148,6 +211,11 @@ class SimReceiver(ByteSource):
         self._t_truth = 0.0
         self.epochs = 0
         self.sats = 18
+        o = frame.origin
+        self._geodetic = EnuToGeodetic(o.lat_deg, o.lon_deg, o.h_m)
+        self._date_day = -1
+        self._date = ""
+        self._base_frame = b""
 
     # ------------------------------------------------------------------ corrections in
 
@@ -157,7 +225,11 @@ class SimReceiver(ByteSource):
             frames = self.framer.feed(data)
             for fr in frames:
                 if fr.msg_type in (1005, 1006):
-                    self._learn_base(fr.data)
+                    # the base repeats its antenna every few seconds: decode it (pyrtcm +
+                    # a pyproj transformer, milliseconds) only when the frame changed
+                    if fr.data != self._base_frame:
+                        self._learn_base(fr.data)
+                        self._base_frame = fr.data
                 elif _is_obs(fr.msg_type):
                     self._last_obs_t = now
         return len(data)
@@ -209,45 +281,46 @@ class SimReceiver(ByteSource):
             base = self.base_enu_m
             sid = self.station_id
         baseline = 0.0 if base is None else math.dist((st.x_m, st.y_m, 0.0), base)
-        q, err, sig_h, sig_v = self.model.step(t_utc_s, age, base is not None, baseline)
-        lat, lon, h = self.frame.to_geodetic([st.x_m + err[0]], [st.y_m + err[1]], [err[2]])
+        model = self.model
+        q, err, sig_h, sig_v = model.step(t_utc_s, age, base is not None, baseline)
+        lat, lon, h = self._geodetic(st.x_m + err[0], st.y_m + err[1], err[2])
         # satellites in view drift slowly
         if self.epochs % 50 == 0:
-            self.sats = int(np.clip(self.sats + self.model.rng.integers(-1, 2), 14, 24))
-        hdop = 0.55 + 8.0 / self.sats * 0.1
+            self.sats = int(np.clip(self.sats + model.rng.integers(-1, 2), 14, 24))
+        sats = self.sats
+        hdop = 0.55 + 8.0 / sats * 0.1
         rtk = q in (FIXED, FLOAT)
-        out = gga_sentence(
-            t_utc_s,
-            float(lat[0]),
-            float(lon[0]),
-            float(h[0]),
-            quality=q,
-            sats=self.sats,
-            hdop=hdop,
-            corr_age_s=age if rtk else None,
-            station_id=sid if rtk else None,
-        )
-        # speed and course over ground from the velocity with Doppler-level noise
-        rng = self.model.rng
-        ve = st.v_mps * math.cos(st.yaw_rad) + rng.normal(0.0, self.model.p.speed_noise_mps)
-        vn = st.v_mps * math.sin(st.yaw_rad) + rng.normal(0.0, self.model.p.speed_noise_mps)
-        sog = math.hypot(ve, vn)
-        cog = (math.degrees(math.atan2(ve, vn)) + 360.0) % 360.0
         tod = t_utc_s % 86400.0
         hh, rem = divmod(tod, 3600.0)
         mm, ss = divmod(rem, 60.0)
         hms = f"{int(hh):02d}{int(mm):02d}{ss:05.2f}"
-        date = time.strftime("%d%m%y", time.gmtime(t_utc_s))
-        la, ns, lo, ew = nmea_lat_lon(float(lat[0]), float(lon[0]))
-        mode = {FIXED: "R", FLOAT: "F"}.get(q, "A")
+        la, ns, lo, ew = nmea_lat_lon(lat, lon)
+        # GGA as navtest.sources.gga_sentence writes it (geoid separation 0: h = altitude)
+        age_f = f"{min(age, 999.0):.1f}" if rtk and age is not None else ""
+        sid_f = f"{sid:04d}" if rtk and sid is not None else ""
+        out = _sentence(
+            f"GNGGA,{hms},{la},{ns},{lo},{ew},{q},{sats:02d},{hdop:.2f},{h:.4f},M,0.0000,M,"
+            f"{age_f},{sid_f}"
+        )
+        # speed and course over ground from the velocity with Doppler-level noise
+        z = model.normal
+        sn = model.p.speed_noise_mps
+        ve = st.v_mps * math.cos(st.yaw_rad) + sn * z()
+        vn = st.v_mps * math.sin(st.yaw_rad) + sn * z()
+        sog = math.hypot(ve, vn)
+        cog = (math.degrees(math.atan2(ve, vn)) + 360.0) % 360.0
+        day = int(t_utc_s // 86400.0)
+        if day != self._date_day:
+            self._date_day = day
+            self._date = time.strftime("%d%m%y", time.gmtime(t_utc_s))
+        mode = "R" if q == FIXED else ("F" if q == FLOAT else "A")
         course = f"{cog:.2f}" if sog > 0.05 else ""
-        out += nmea_sentence(
-            f"GNRMC,{hms},A,{la},{ns},{lo},{ew},{sog / 0.514444:.3f},{course},{date},,,{mode},V"
+        out += _sentence(
+            f"GNRMC,{hms},A,{la},{ns},{lo},{ew},{sog / 0.514444:.3f},{course},{self._date},,,"
+            f"{mode},V"
         )
-        s1 = sig_h / math.sqrt(2.0)
-        out += nmea_sentence(
-            f"GNGST,{hms},{s1:.3f},{s1:.3f},{s1:.3f},0.0,{s1:.3f},{s1:.3f},{sig_v:.3f}"
-        )
+        s1 = f"{sig_h / math.sqrt(2.0):.3f}"
+        out += _sentence(f"GNGST,{hms},{s1},{s1},{s1},0.0,{s1},{s1},{sig_v:.3f}")
         self.epochs += 1
         return out
 

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from navtest.errors import ParseError
 from navtest.frame import LocalFrame, Origin
@@ -129,3 +131,25 @@ def test_unreadable_file_is_a_source_error(tmp_path: Path) -> None:
         read_log(tmp_path / "missing.log")
     with pytest.raises(SourceError, match="cannot read"):
         read_tum(tmp_path / "missing.tum")
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.lists(
+        st.tuples(*[st.floats(-1e7, 1e7, allow_nan=False, allow_infinity=False)] * 8),
+        min_size=1,
+        max_size=40,
+    ),
+    st.sampled_from(["{!r}", "{:.9f}", "{:.3e}", "{:.17g}"]),
+    st.sampled_from([" ", "  ", "\t", " \t "]),
+)
+def test_every_tum_layout_parses_to_exact_floats(
+    rows: list[tuple[float, ...]], fmt: str, sep: str
+) -> None:
+    """The single-space fast reader and the whitespace fallback give the floats Python's own
+    float() gives, for any number format and separator (exact equality, as evo's loadtxt)."""
+    text = "".join(sep.join(fmt.format(v) for v in r) + "\n" for r in rows)
+    traj = parse_tum_bytes(text.encode("ascii"), "h.tum")
+    want = np.array([[float(fmt.format(v)) for v in r] for r in rows])
+    got = np.column_stack([traj.t_s, traj.xyz_m, traj.quat_xyzw])
+    assert np.array_equal(got, want)

@@ -691,3 +691,162 @@ def fast_records(
         out[name] = recs
         counts[name] = int(good.size)
     return out, taken, counts
+
+
+# --------------------------------------------------------------------------------------------
+# Fast path for the sentences of a live epoch
+# --------------------------------------------------------------------------------------------
+
+# One regex per sentence type accepts a subset of what the careful path accepts (plain
+# unsigned numbers, hemispheres present, the usual field counts); what it matches, the careful
+# path would take too, with the same values (same arithmetic below). Anything else, and any
+# range check that fails, goes to `parse_sentence`, so errors are reported exactly as before.
+_U = rb"(?:\d+\.?\d*|\.\d+)"  # unsigned number (a subset of _NUM_RE)
+_S = rb"-?" + _U  # signed
+_ANY = rb"[^,*]*"
+_HEAD = rb"\$(?:[A-OQ-Z0-9][A-Z0-9])"  # a talker not starting with P (proprietary)
+_TAIL = rb"\*([0-9A-Fa-f]{2})\Z"
+_FAST_GGA = re.compile(
+    _HEAD + rb"GGA,(\d{6}(?:\.\d*)?),(" + _U + rb"),([NS]),(" + _U + rb"),([EW]),(\d),(\d{1,4}),"
+    rb"("
+    + _U
+    + rb")?,("
+    + _S
+    + rb")?,"
+    + _ANY
+    + rb",("
+    + _S
+    + rb")?,"
+    + _ANY
+    + rb",("
+    + _U
+    + rb")?,"
+    + _ANY
+    + _TAIL
+)
+_FAST_RMC = re.compile(
+    _HEAD + rb"RMC,(\d{6}(?:\.\d*)?),(" + _ANY + rb"),(" + _U + rb"),([NS]),(" + _U + rb"),([EW]),"
+    rb"(" + _U + rb")?,(" + _U + rb")?,(\d{6})?," + _ANY + rb"," + _ANY + rb"(?:,(" + _ANY + rb"))?"
+    rb"(?:," + _ANY + rb")?" + _TAIL
+)
+_FAST_GST = re.compile(
+    _HEAD
+    + rb"GST,(\d{6}(?:\.\d*)?),"
+    + _ANY
+    + rb","
+    + _ANY
+    + rb","
+    + _ANY
+    + rb","
+    + _ANY
+    + rb",("
+    + _U
+    + rb")?,("
+    + _U
+    + rb")?,"
+    + _ANY
+    + _TAIL
+)
+_FAST_BY_TYPE = {b"GGA": _FAST_GGA, b"RMC": _FAST_RMC, b"GST": _FAST_GST}
+
+
+def _fnum(g: bytes | None) -> float:
+    return NAN if not g else float(g)
+
+
+def _ftod(g: bytes) -> int:
+    """`_tod_ms` of a field known to be digits (-1: out of range, for the careful path)."""
+    v = float(g)
+    hh = math.floor(v / 10000.0)
+    mm = math.floor((v - hh * 10000.0) / 100.0)
+    ss = v - hh * 10000.0 - mm * 100.0
+    if hh >= 24 or mm >= 60 or ss >= 61.0:
+        return -1
+    return round(hh * 3_600_000.0 + mm * 60_000.0 + ss * 1000.0)
+
+
+def _fcoord(g: bytes, hemi: bytes, limit: float) -> float:
+    """`_coord` of an unsigned number with a valid hemisphere (NaN: out of range)."""
+    v = float(g)
+    deg = math.floor(v / 100.0)
+    minutes = v - deg * 100.0
+    out = deg + minutes / 60.0
+    if minutes >= 60.0 or out > limit:
+        return NAN
+    return -out if hemi in (b"S", b"W") else out
+
+
+def fast_sentence(line: bytes) -> tuple[str, Record] | None:
+    """(type, record) of a clean GGA, RMC or GST sentence, exactly as `parse_sentence` gives
+    it, with one regex match instead of a check per field; None for anything else (then
+    `parse_sentence` decides, and reports any error)."""
+    rx = _FAST_BY_TYPE.get(line[3:6])
+    if rx is None:
+        return None
+    m = rx.match(line)
+    if m is None or int(m.group(rx.groups), 16) != xor_checksum(line[1:-3]):
+        return None
+    g = m.groups()
+    tod = _ftod(g[0])
+    if tod < 0:
+        return None
+    kind = line[3:6]
+    if kind == b"GGA":
+        lat = _fcoord(g[1], g[2], 90.0)
+        lon = _fcoord(g[3], g[4], 180.0)
+        if lat != lat or lon != lon:
+            return None
+        sep = _fnum(g[9])
+        h = _fnum(g[8]) + (0.0 if sep != sep else sep)
+        rec: Record = (
+            K_GGA,
+            tod,
+            -1,
+            NO_TIME,
+            lat,
+            lon,
+            h,
+            int(g[5]),
+            int(g[6]),
+            _fnum(g[7]),
+            NAN,
+            NAN,
+            NAN,
+            _fnum(g[10]),
+        )
+        return "GGA", rec
+    if kind == b"RMC":
+        lat = _fcoord(g[2], g[3], 90.0)
+        lon = _fcoord(g[4], g[5], 180.0)
+        if lat != lat or lon != lon:
+            return None
+        try:
+            day = _date_day(g[8] or b"")
+        except SentenceError:
+            return None
+        status = g[1]
+        mode = g[9] or b""
+        q = _MODE_QUALITY.get(mode[:1], 0) if mode else (1 if status == b"A" else 0)
+        if status == b"V":
+            q = 0
+        sog = _fnum(g[6])
+        rec = (
+            K_RMC,
+            tod,
+            day,
+            NO_TIME,
+            lat,
+            lon,
+            NAN,
+            q,
+            -1,
+            NAN,
+            NAN,
+            sog * KNOT_MPS,
+            _fnum(g[7]),
+            NAN,
+        )
+        return "RMC", rec
+    sd_lat, sd_lon = _fnum(g[1]), _fnum(g[2])
+    h_acc = math.hypot(sd_lat, sd_lon) if sd_lat == sd_lat and sd_lon == sd_lon else NAN
+    return "GST", (K_GST, tod, -1, NO_TIME, NAN, NAN, NAN, -1, -1, NAN, h_acc, NAN, NAN, NAN)

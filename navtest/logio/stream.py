@@ -22,7 +22,7 @@ import numpy as np
 from navtest import rtcm
 from navtest.fixes import FixArray
 from navtest.logio import ubx
-from navtest.logio.nmea import SentenceError, parse_sentence
+from navtest.logio.nmea import SentenceError, fast_sentence, parse_sentence
 from navtest.logio.records import (
     MS_PER_DAY,
     DayState,
@@ -323,6 +323,13 @@ class StreamDecoder:
 
     def sentence(self, seg: bytes, line_no: int, offset: int) -> None:
         """Parse one '$' sentence (no line ending) into a record, counting what it is."""
+        fast = fast_sentence(seg)
+        if fast is not None:  # a clean GGA/RMC/GST (the common case): same record
+            if self._garbage_n:
+                self._end_garbage()
+            self.messages[fast[0]] += 1
+            self._records.append(fast[1])
+            return
         try:
             name, rec = parse_sentence(seg)
         except SentenceError as e:
