@@ -18,19 +18,18 @@ import argparse
 import json
 import os
 import re
-import signal
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
-import urllib.request
 from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from navtest.proc import spawn_logged, stop_process, wait_http  # noqa: E402
 from viewer.cli import load_viewer_trial  # noqa: E402
 from viewer.testfeed import synthetic_trial, trial_to_toml  # noqa: E402
 
@@ -75,34 +74,16 @@ def _ws_bytes(port: int) -> int:
 
 
 def _spawn(args: list[str], log: Path) -> subprocess.Popen[bytes]:
-    return subprocess.Popen(
-        [sys.executable, *args],
-        cwd=ROOT,
-        stdout=log.open("wb"),
-        stderr=subprocess.STDOUT,
-        start_new_session=True,
-    )
+    return spawn_logged([sys.executable, *args], log, ROOT)
 
 
 def _stop(p: subprocess.Popen[bytes] | None) -> None:
-    if p is not None and p.poll() is None:
-        p.send_signal(signal.SIGINT)
-        try:
-            p.wait(10)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
+    stop_process(p)
 
 
 def _wait_http(url: str, timeout: float = 30.0) -> None:
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        try:
-            with urllib.request.urlopen(url, timeout=2):
-                return
-        except OSError:
-            time.sleep(0.2)
-    raise SystemExit(f"{url} did not come up")
+    if not wait_http(url, timeout):
+        raise SystemExit(f"{url} did not come up")
 
 
 def main() -> int:

@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import logging
 import signal
+import subprocess
 import threading
+import time
+import urllib.request
+from pathlib import Path
 from typing import Any
 
 log = logging.getLogger(__name__)
@@ -21,3 +25,38 @@ def stop_event() -> threading.Event:
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
     return ev
+
+
+def spawn_logged(
+    argv: list[str], log_path: Path, cwd: Path | None = None
+) -> subprocess.Popen[bytes]:
+    """Start `argv` in its own session with stdout+stderr into `log_path` (tests, benches)."""
+    with log_path.open("wb") as f:
+        return subprocess.Popen(
+            argv, cwd=cwd, stdout=f, stderr=subprocess.STDOUT, start_new_session=True
+        )
+
+
+def stop_process(p: subprocess.Popen[bytes] | None, timeout_s: float = 10.0) -> None:
+    """SIGINT (a clean shutdown) for a process we started, SIGKILL after `timeout_s`."""
+    if p is None or p.poll() is not None:
+        return
+    p.send_signal(signal.SIGINT)
+    try:
+        p.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.wait()
+
+
+def wait_http(url: str, timeout_s: float = 30.0) -> bool:
+    """True once `url` answers HTTP 200 (polled every 0.2 s), False after `timeout_s`."""
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        try:
+            with urllib.request.urlopen(url, timeout=2) as r:
+                if r.status == 200:
+                    return True
+        except OSError:
+            time.sleep(0.2)
+    return False

@@ -9,17 +9,17 @@ Ports: Zenoh 17640, HTTP 18640."""
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 import tempfile
 import time
-import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
+
+from navtest.proc import spawn_logged, stop_process, wait_http
 
 ROOT = Path(__file__).resolve().parent.parent
 ARTIFACTS = ROOT / "test-artifacts"
@@ -55,36 +55,16 @@ def require_chromium() -> None:
 
 
 def _spawn(args: list[str], log: Path) -> subprocess.Popen[bytes]:
-    f = log.open("wb")
-    return subprocess.Popen(
-        [sys.executable, *args],
-        cwd=ROOT,
-        stdout=f,
-        stderr=subprocess.STDOUT,
-        start_new_session=True,
-    )
+    return spawn_logged([sys.executable, *args], log, ROOT)
 
 
 def _kill(p: subprocess.Popen[bytes]) -> None:
-    if p.poll() is None:
-        p.send_signal(signal.SIGINT)
-        try:
-            p.wait(10)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
+    stop_process(p)
 
 
 def _wait_http(url: str, timeout: float = 30.0) -> None:
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        try:
-            with urllib.request.urlopen(url, timeout=2) as r:
-                if r.status == 200:
-                    return
-        except OSError:
-            time.sleep(0.2)
-    raise AssertionError(f"{url} did not answer in {timeout} s")
+    if not wait_http(url, timeout):
+        raise AssertionError(f"{url} did not answer in {timeout} s")
 
 
 @pytest.fixture()
