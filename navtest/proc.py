@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import subprocess
 import threading
@@ -60,3 +61,18 @@ def wait_http(url: str, timeout_s: float = 30.0) -> bool:
         except OSError:
             time.sleep(0.2)
     return False
+
+
+def pid_alive(pid: int) -> bool:
+    """True while process `pid` runs (a zombie awaiting its parent's wait() does not count)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[-1].split()[0] != "Z"
+    except OSError:
+        return False

@@ -1,14 +1,16 @@
 """The viewer in a real browser: headless Debian Chromium driven by Playwright.
 
-Starts `navtest viewer` and a synthetic feed (fixes, statuses and evaluator-like live metrics
-for the 5 rovers of the demo trial; it answers Stop/Start like the evaluator), opens the page,
-waits for the 3D scene, checks every rover's panel shows live metrics, clicks Stop then Start
-for one rover and sees the run state change, and saves a screenshot to test-artifacts/.
-Ports: Zenoh 17640, HTTP 18640."""
+Starts the real demo (`navtest demo`: simulated base, the five rovers of the embedded trial, the
+live evaluator, the recorder and the viewer, as separate processes), opens the page, waits for
+the 3D scene, checks every rover's panel shows the evaluator's live metrics, clicks Stop then
+Start for one rover (control messages to the evaluator) and sees its run state change, and saves
+a screenshot to test-artifacts/. Ports: Zenoh 17640, HTTP 18640."""
 
 from __future__ import annotations
 
+import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -19,7 +21,7 @@ from typing import Any
 
 import pytest
 
-from navtest.proc import spawn_logged, stop_process, wait_http
+from navtest.proc import pid_alive, spawn_logged, stop_process, wait_http
 
 ROOT = Path(__file__).resolve().parent.parent
 ARTIFACTS = ROOT / "test-artifacts"
@@ -68,44 +70,51 @@ def _wait_http(url: str, timeout: float = 30.0) -> None:
 
 
 @pytest.fixture()
-def viewer_and_feed(tmp_path: Path) -> Iterator[str]:
+def demo_url(tmp_path: Path) -> Iterator[str]:
+    """The real demo on its own endpoint and port, stopped (and checked gone) afterwards."""
     require_chromium()
-    zen = ["--no-default-endpoint"]
-    viewer = _spawn(
+    out = tmp_path / "demo"
+    demo = _spawn(
         [
             "-m",
             "navtest_cli.main",
-            "viewer",
-            "--trial",
             "demo",
+            "--duration",
+            "300",
+            "--no-outage",
+            "--out",
+            str(out),
+            "--endpoint",
+            EP,
             "--port",
             str(PORT),
-            *zen,
-            "--listen",
-            EP,
         ],
-        tmp_path / "viewer.log",
+        tmp_path / "demo.log",
     )
-    feed = None
     try:
-        url = f"http://127.0.0.1:{PORT}"
-        _wait_http(url)
-        feed = _spawn(
-            ["-m", "viewer.testfeed", "--trial", "demo", "--rate", "5", *zen, "--connect", EP],
-            tmp_path / "feed.log",
-        )
-        yield url
+        _wait_http(f"http://127.0.0.1:{PORT}", 60.0)
+        yield f"http://127.0.0.1:{PORT}"
     finally:
-        if feed is not None:
-            _kill(feed)
-        _kill(viewer)
-        for p in (feed, viewer):
-            assert p is None or p.poll() is not None, "a process was left running"
-        print((tmp_path / "viewer.log").read_text(errors="replace")[-3000:])
+        _kill(demo)
+        demo.wait(30)
+        pids_file = out / "pids.json"
+        pids = json.loads(pids_file.read_text())["children"] if pids_file.exists() else []
+        left = [pid for pid in pids if pid_alive(pid)]
+        for pid in left:  # clean up before failing
+            os.kill(pid, signal.SIGKILL)
+        print((tmp_path / "demo.log").read_text(errors="replace")[-3000:])
+        assert not left, f"processes left running: {left}"
 
 
 def _text(page: Any) -> str:
-    return str(page.inner_text("body"))
+    """The page's text; "" when the page is too busy to answer within 10 s (software WebGL on
+    a loaded machine), so the caller's deadline decides."""
+    from playwright.sync_api import Error as PlaywrightError
+
+    try:
+        return str(page.inner_text("body", timeout=10_000))
+    except PlaywrightError:
+        return ""
 
 
 def _wait_text(page: Any, pred: Any, what: str, timeout: float = 30.0) -> str:
@@ -119,7 +128,19 @@ def _wait_text(page: Any, pred: Any, what: str, timeout: float = 30.0) -> str:
     raise AssertionError(f"page never showed {what}; it shows:\n{txt[:3000]}")
 
 
-def test_browser_shows_rovers_and_controls_runs(viewer_and_feed: str) -> None:
+def _panel(text: str, rover: str) -> str:
+    """The page text of one rover's panel (from its heading to the next rover's)."""
+    i = text.find(f"{rover} · ")
+    if i < 0:
+        return ""
+    j = min(
+        (k for k in (text.find(f"{r} · ", i + 1) for r in ROVERS if r != rover) if k > i),
+        default=len(text),
+    )
+    return text[i:j]
+
+
+def test_browser_shows_rovers_and_controls_runs(demo_url: str) -> None:
     from playwright.sync_api import sync_playwright
 
     ARTIFACTS.mkdir(exist_ok=True)
@@ -133,26 +154,36 @@ def test_browser_shows_rovers_and_controls_runs(viewer_and_feed: str) -> None:
         )
         try:
             page = ctx.new_page()
-            page.goto(viewer_and_feed)
+            page.goto(demo_url)
             page.wait_for_selector("canvas", timeout=30_000)  # the 3D scene
-            # every rover's panel with live metrics
+            # every rover's panel with the evaluator's live metrics
             txt = _wait_text(
                 page,
                 lambda t: (
                     all(f"Stop run {r}" in t for r in ROVERS)
-                    and t.count("Run 1 (running)") >= len(ROVERS)
-                    and t.count("Max speed") >= len(ROVERS)
+                    and "5/5 rovers live" in t
+                    and t.count("Fixes used / total") >= len(ROVERS)
+                    and all("running · run" in _panel(t, r) for r in ("r1", "r3", "r4"))
                 ),
-                "a live panel for every rover",
+                "a live panel for every rover, runs started automatically",
+                timeout=90.0,
             )
-            assert "5/5 rovers live" in txt
             assert "km/h" in txt and "Ex / En / He" in txt
-            # Stop, then Start, for r2: the evaluator-side state changes and the page shows it
-            page.get_by_role("button", name="Stop run r2").click()
-            _wait_text(page, lambda t: "finished · run 1" in t, "r2's run finished")
-            _wait_text(page, lambda t: "r2 · run 1" in t, "the finished run listed")
-            page.get_by_role("button", name="Start run r2").click()
-            _wait_text(page, lambda t: "running · run 2" in t, "r2's run 2 running")
+            # Stop, then Start, for r3 (its quadrilateral takes ~70 s, so it is mid-run): the
+            # viewer sends control messages, the evaluator ends and opens runs, the page shows it
+            run_now = int(_panel(txt, "r3").split("running · run ")[1].split()[0])
+            page.get_by_role("button", name="Stop run r3").click()
+            _wait_text(
+                page,
+                lambda t: f"finished · run {run_now}" in _panel(t, "r3"),
+                "r3's run finished",
+            )
+            page.get_by_role("button", name="Start run r3").click()
+            _wait_text(
+                page,
+                lambda t: f"running · run {run_now + 1}" in _panel(t, "r3"),
+                "r3's next run running",
+            )
             time.sleep(2.0)  # let a few more track segments arrive
             shot = ARTIFACTS / "browser-viewer.png"
             page.screenshot(path=str(shot))

@@ -16,26 +16,12 @@ import numpy as np
 import pytest
 
 from navtest import mcapio
+from navtest.proc import pid_alive
 from navtest.trial import load_trial
 from viewer.cli import DEMO_TRIAL
 
 ROOT = Path(__file__).resolve().parent.parent
 DURATION_S = 40
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    # a zombie is not running; only its parent's wait() is missing
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().split(")")[-1].split()[0] != "Z"
-    except OSError:
-        return False
 
 
 def test_demo_duration_reports_recording_no_leftovers(tmp_path: Path) -> None:
@@ -73,7 +59,7 @@ def test_demo_duration_reports_recording_no_leftovers(tmp_path: Path) -> None:
             if (out / "pids.json").exists()
             else []
         )
-        left = [pid for pid in pids if _alive(pid)]
+        left = [pid for pid in pids if pid_alive(pid)]
         for pid in left:  # clean up before failing
             os.kill(pid, signal.SIGKILL)
     logs = "\n".join(
