@@ -16,8 +16,15 @@ Measured:
 - per rover, LiveMetrics per second (min over rovers, and the share of rovers >= 2 Hz);
 - latency = receipt of a LiveMetrics - publication time of the newest fix it includes (the
   bench's fixes carry t_gnss_ns = their publish time, and LiveMetrics names its last fix's
-  time): how old the freshest fix in the live metrics is when a client gets them. Every fix
-  is in the metrics within this plus one live period.
+  time): how old the freshest fix in the live metrics is when a client gets them. The
+  evaluator publishes a rover's live metrics at the first 10 ms step after a fix that
+  arrives once ~0.9 live periods have passed, so this is transport + reception + one step;
+- "every fix" latency: the same for the oldest fix a LiveMetrics shows for the first time
+  (the one after the previous message's newest): every fix is in the live metrics within
+  this, which is bounded by the live period (0.4 s at 2.5 Hz), not by the evaluator;
+- CPU time and wall time of each evaluator process, and of its Python main thread (the
+  rest are Zenoh's own threads), and the in-process figure (no network: the evaluator's own
+  work only), each the median of `--repeat` windows.
 
     .venv/bin/python bench/bench_live.py [--quick]
 The machine is shared (2 cores, other work running): figures are medians of windows.
@@ -279,14 +286,16 @@ def measure(
         c0 = [cpu_s(p.pid) for p in evals]
         m0 = [cpu_s(p.pid, p.pid) for p in evals]  # the Python main thread
         g0 = sum(cpu_s(g.pid) for g in gens)
-        tot0 = {k: v["fixes_total"] for k, v in watch.status.items()}
+        # (fixes counted, the status's own publish time): rates over the evaluators' own
+        # status intervals, not over this window (statuses come once a second)
+        tot0 = {k: (v["fixes_total"], v["t_pub_ns"]) for k, v in watch.status.items()}
         t0 = time.monotonic()
         time.sleep(dur)
         t1 = time.monotonic()
         c1 = [cpu_s(p.pid) for p in evals]
         m1 = [cpu_s(p.pid, p.pid) for p in evals]
         g1 = sum(cpu_s(g.pid) for g in gens)
-        tot1 = {k: v["fixes_total"] for k, v in watch.status.items()}
+        tot1 = {k: (v["fixes_total"], v["t_pub_ns"]) for k, v in watch.status.items()}
         w = watch.take()
     finally:
         for g in gens:
@@ -298,7 +307,11 @@ def measure(
     for x in w:
         per_rover[x[1]] = per_rover.get(x[1], 0) + 1
     hz = [per_rover.get(r, 0) / span for r in ids]
-    got = sum(tot1.get(k, 0) - tot0.get(k, 0) for k in tot1) / span
+    got = sum(
+        (tot1[k][0] - tot0[k][0]) / ((tot1[k][1] - tot0[k][1]) * 1e-9)
+        for k in tot1
+        if k in tot0 and tot1[k][1] > tot0[k][1]
+    )
     return {
         "offered_fixes_per_s": len(ids) * rate,
         "evaluated_fixes_per_s": got,

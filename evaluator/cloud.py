@@ -102,7 +102,7 @@ class SortedSamples:
             arr = np.asarray(edges, dtype=np.float64)
             acc = np.zeros(arr.shape[0], dtype=np.int64)
             for run in self._runs:
-                acc += np.searchsorted(run, arr, side="left")
+                acc += run.searchsorted(arr, side="left")
             out = [a + b for a, b in zip(out, acc.tolist(), strict=True)]
         return out
 
@@ -114,10 +114,12 @@ class SortedSamples:
         """sum |x - m| over every sample, from the prefix sums of each run."""
         total = 0.0
         for run, pre in zip(self._runs, self._prefix, strict=True):
-            i = int(np.searchsorted(run, m, side="left"))
-            below = m * i - pre[i]
-            above = (pre[-1] - pre[i]) - m * (run.size - i)
-            total += float(below + above)
+            # ndarray methods and .item(): no numpy scalars, no wrapper overhead per run
+            i = int(run.searchsorted(m, side="left"))
+            p_i = pre.item(i)
+            below = m * i - p_i
+            above = (pre.item(-1) - p_i) - m * (run.size - i)
+            total += below + above
         tail = self._tail
         if tail:
             i = bisect.bisect_left(tail, m)
@@ -261,6 +263,7 @@ def bin_edges(width_m: float) -> F64:
     return (np.arange(10, dtype=np.float64) - 4.5) * width_m
 
 
+@functools.lru_cache(maxsize=4096)
 def auto_bin_width(max_abs: float) -> float:
     """Smallest width of the 1-2-5 series (..., 0.01, 0.02, 0.05, 0.1, ...) with 4.5 w >= max_abs.
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import gc
 import heapq
 import json
 import logging
@@ -27,6 +28,7 @@ import math
 import queue
 import threading
 import time
+from array import array
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -74,6 +76,9 @@ ARRIVAL_COUNTERS = (
 #: LiveMetrics field names in schema order (what `Message.to_dict` puts after the envelope)
 _LIVE_FIELDS = tuple(f.name for f in dataclasses.fields(schema.LiveMetrics))
 
+#: GNSS and publish times and sequence numbers are kept in int64 columns
+_I64_END = 1 << 63
+
 _FLOAT_OPT = ("hdop", "h_acc_m", "speed_mps", "course_deg", "corr_age_s")
 _isfinite = math.isfinite
 
@@ -104,7 +109,7 @@ def _fast_fix_row(payload: bytes) -> tuple[str, tuple[Any, ...]] | None:
     if not (
         type(rover) is str and type(seq) is int and type(t) is int and type(tp) is int
         and type(lat) is float and type(lon) is float and type(h) is float and type(q) is int
-        and seq >= 0 and t >= 0 and tp >= 0 and 0 <= q <= 9
+        and 0 <= seq < _I64_END and 0 <= t < _I64_END and 0 <= tp < _I64_END and 0 <= q <= 9
         and -90.0 <= lat <= 90.0 and -180.0 <= lon <= 360.0 and _isfinite(h)
         and (sats is None or type(sats) is int)
     ):  # fmt: skip
@@ -192,7 +197,12 @@ class RoverLive:
         self.max_seq = -1
         self.last_t = -(1 << 62)
         self.released: list[tuple[Any, ...]] = []  # released, not yet fed to the tracker
-        self.recent: deque[tuple[int, int]] = deque(maxlen=RECENT_ROWS)  # (t_gnss, t_pub)
+        # GNSS and publish times (ns) of the latest released fixes (at least RECENT_ROWS,
+        # at most twice that): raw int64 arrays, not tuples, so the garbage collector has
+        # nothing to walk through (1,000 rovers x 4096 tuples made its full passes take tens
+        # of milliseconds, a stall of every rover's live metrics)
+        self.recent_t = array("q")
+        self.recent_p = array("q")
         self.controls: deque[tuple[str, int, float, str]] = deque()
         self.control_ids: set[tuple[str, int, str]] = set()
         self.counts: Counter[str] = Counter()
@@ -240,7 +250,11 @@ class RoverLive:
         self.last_t = row[0]
         self.last_seq = row[11]
         self.released.append(row)
-        self.recent.append((row[0], row[12]))
+        self.recent_t.append(row[0])
+        self.recent_p.append(row[12])
+        if len(self.recent_t) >= 2 * RECENT_ROWS:
+            del self.recent_t[:-RECENT_ROWS]
+            del self.recent_p[:-RECENT_ROWS]
         self.last_row = row
         self.dirty = True
         self.fresh = True
@@ -343,10 +357,11 @@ class RoverLive:
 
     def boundary(self, t_c: int) -> int:
         """The GNSS-time boundary of a control sent at t_c (see live_runs)."""
-        if not self.recent:
+        if not self.recent_t:
             return int(t_c)
-        arr = np.array(self.recent, dtype=np.int64)
-        return control_boundary_ns(arr[:, 0], arr[:, 1], t_c)
+        t_gnss = np.frombuffer(self.recent_t, dtype=np.int64)[-RECENT_ROWS:]
+        t_pub = np.frombuffer(self.recent_p, dtype=np.int64)[-RECENT_ROWS:]
+        return control_boundary_ns(t_gnss.copy(), t_pub.copy(), t_c)
 
     def control_ready(self, t_c: int, arrived: float, now: float, grace_s: float) -> bool:
         """A control can take effect once the rover's released fixes passed its time (and
@@ -397,6 +412,9 @@ class LiveEvaluator:
         self.fixes_per_s = 0.0
         self.on_final: Callable[[dict[str, Any]], None] | None = None
         self._packb = msgpack.Packer(use_bin_type=True, default=_np_default).pack
+        self._last_step: float | None = None
+        #: fix key -> its valid rover id (parsing and checking the key once per rover)
+        self._key_ids: dict[str, str] = {}
         if cfg.rovers and "/" in cfg.rovers:
             self.fix_key = cfg.rovers
             self.control_key = keys.control_all(self.name)
@@ -460,12 +478,16 @@ class LiveEvaluator:
     # ------------------------------------------------------------------ inputs
     def on_fix_sample(self, key: str, payload: bytes, now: float) -> None:
         """Decode and route one sample from a rover's fix key."""
-        parts = key.split("/")
-        key_rover = parts[3] if len(parts) > 4 else ""
-        if not ID_RE.match(key_rover):
-            # ids that cannot name a key of ours (the live/final keys are built from them)
-            self._reject("bad_rover_id", f"{key}: rover id {key_rover!r} is not a valid id")
-            return
+        key_rover = self._key_ids.get(key)
+        if key_rover is None:
+            parts = key.split("/")
+            key_rover = parts[3] if len(parts) > 4 else ""
+            if not ID_RE.match(key_rover):
+                # ids that cannot name a key of ours (the live/final keys are built from them)
+                self._reject("bad_rover_id", f"{key}: rover id {key_rover!r} is not a valid id")
+                return
+            if len(self._key_ids) < 100_000:  # bounded: keys come from the network
+                self._key_ids[key] = key_rover
         row = _fast_fix_row(payload)
         if row is not None and row[0] == key_rover:
             r = self._rover(key_rover)
@@ -496,6 +518,13 @@ class LiveEvaluator:
             if f.rover != key_rover:
                 self._reject(
                     "rover_mismatch", f"{key}: fix of rover {f.rover!r} on the key of {key_rover!r}"
+                )
+                continue
+            if not (f.t_gnss_ns < _I64_END and f.t_pub_ns < _I64_END and f.seq < _I64_END):
+                self._reject(
+                    "out_of_range",
+                    f"{key}: t_gnss_ns {f.t_gnss_ns}, t_pub_ns {f.t_pub_ns} or seq {f.seq} "
+                    "does not fit int64 (expected nanoseconds since 1970, a counter)",
                 )
                 continue
             r = self._rover(f.rover)
@@ -554,8 +583,20 @@ class LiveEvaluator:
             if (now - r.last_pub >= min_gap and r.fresh_mono >= r.last_pub + min_gap)
             or now - r.last_pub >= max_gap
         ]
+        dt = now - self._last_step if self._last_step is not None else 0.01
+        self._last_step = now
         if not due:
             return
+        # at most about twice the publications that fall due per step on average: rovers
+        # published in one step share their next due time, so one big step (all rovers at
+        # start-up, or after a stall) would otherwise repeat itself every period, stalling
+        # the reception of fixes each time. The most overdue go first; the rest go next step.
+        cap = max(
+            16, math.ceil(2.0 * len(self.rovers) * self.cfg.live_hz * min(max(dt, 0.01), 0.02))
+        )
+        if len(due) > cap:
+            due.sort(key=_last_pub)
+            due = due[:cap]
         batch: list[tuple[RoverLive, FixArray, Any]] = []
         for r in due:
             rows = r.take(r.controls[0][1] if r.controls else None)
@@ -783,6 +824,11 @@ class LiveEvaluator:
                 self.trial.runs.mode,
             )
             self.ready.set()
+            # everything imported and built so far lives as long as the service: out of the
+            # collector's sight, so its full passes (a pause of every rover's live metrics)
+            # walk only the evaluation state
+            gc.collect()
+            gc.freeze()
             self._loop(sub, csub)
             self._shutdown()
             for x in (sub, csub, qbl, qst):
@@ -802,7 +848,9 @@ class LiveEvaluator:
         while not self._stop.is_set():
             now = time.monotonic()
             n = 0
-            while n < 4096:
+            # up to ~10 ms of work per pass, so steps (live metrics) keep their cadence even
+            # while a backlog drains
+            while n < 1024:
                 s = sub.try_recv()
                 if s is None:
                     break
@@ -855,6 +903,10 @@ class LiveEvaluator:
             self._publish_live(r, time.monotonic())
         self._publish_status()
         time.sleep(0.2)  # let the last finals leave before the session closes
+
+
+def _last_pub(r: RoverLive) -> float:
+    return r.last_pub
 
 
 def _np_default(x: Any) -> Any:

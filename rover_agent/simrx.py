@@ -27,7 +27,7 @@ import numpy as np
 
 from navtest.frame import LocalFrame
 from navtest.logio.nmea import xor_checksum
-from navtest.rtcm import RtcmFramer
+from navtest.rtcm import CRC_LEN, HEADER_LEN, PREAMBLE, RtcmFramer, crc24q
 from navtest.sources import ByteSource, nmea_lat_lon
 from rover_agent.robot import NormalStream, Robot
 
@@ -167,6 +167,23 @@ def _sentence(body: str) -> bytes:
     return b"$%s*%02X\r\n" % (b, xor_checksum(b))
 
 
+def _whole_frames(data: bytes) -> list[tuple[int, bytes]] | None:
+    """[(message type, frame)] when `data` is exactly a run of whole RTCM3 frames by their
+    headers (as the agent writes them: each correction sample holds whole frames), else
+    None. CRCs are not checked here."""
+    out: list[tuple[int, bytes]] = []
+    pos, n = 0, len(data)
+    while pos < n:
+        if n - pos < HEADER_LEN + 2 + CRC_LEN or data[pos] != PREAMBLE or data[pos + 1] & 0xFC:
+            return None
+        end = pos + HEADER_LEN + (((data[pos + 1] & 0x03) << 8) | data[pos + 2]) + CRC_LEN
+        if end > n:
+            return None
+        out.append(((data[pos + 3] << 4) | (data[pos + 4] >> 4), data[pos:end]))
+        pos = end
+    return out
+
+
 def _is_obs(mt: int) -> bool:
     return (
         1001 <= mt <= 1004 or 1009 <= mt <= 1012 or (1071 <= mt <= 1137 and mt % 10 in range(1, 8))
@@ -222,17 +239,41 @@ class SimReceiver(ByteSource):
     def _write_raw(self, data: bytes) -> int:
         now = time.time()
         with self._mx:
-            frames = self.framer.feed(data)
-            for fr in frames:
-                if fr.msg_type in (1005, 1006):
-                    # the base repeats its antenna every few seconds: decode it (pyrtcm +
-                    # a pyproj transformer, milliseconds) only when the frame changed
-                    if fr.data != self._base_frame:
-                        self._learn_base(fr.data)
-                        self._base_frame = fr.data
-                elif _is_obs(fr.msg_type):
-                    self._last_obs_t = now
+            whole = None if self.framer.pending else _whole_frames(data)
+            if whole is None:
+                # not a clean run of whole frames (or a frame still open): the full framer
+                # (resynchronisation, CRC of every frame, counted rejects)
+                self._take_frames([(fr.msg_type, fr.data) for fr in self.framer.feed(data)], now)
+            else:
+                self.framer.bytes_total += len(data)
+                self._take_frames(whole, now, check_crc=True)
         return len(data)
+
+    def _take_frames(
+        self, frames: list[tuple[int, bytes]], now: float, check_crc: bool = False
+    ) -> None:
+        """Learn from frames: the base antenna (1005/1006) and the time of the last
+        observations. With check_crc, frames framed by header only are CRC-checked as they
+        are used: an antenna frame when it changed, and observation frames until one passes
+        (one good observation frame makes the corrections fresh: checking the CRC of every
+        frame of every epoch in Python was most of a rover's cost per correction)."""
+        obs_seen = False
+        for mt, frame in frames:
+            if mt in (1005, 1006):
+                # the base repeats its antenna every few seconds: decode it (pyrtcm + a
+                # pyproj transformer, milliseconds) only when the frame changed
+                if frame != self._base_frame:
+                    if check_crc and crc24q(frame) != 0:
+                        self.framer.errors["bad_crc"] += 1
+                        continue
+                    self._learn_base(frame)
+                    self._base_frame = frame
+            elif not obs_seen and _is_obs(mt):
+                if check_crc and crc24q(frame) != 0:
+                    self.framer.errors["bad_crc"] += 1
+                    continue
+                self._last_obs_t = now
+                obs_seen = True
 
     def _learn_base(self, frame_bytes: bytes) -> None:
         from pyrtcm import RTCMReader

@@ -419,7 +419,7 @@ def assemble_rows(
         if not any(r[0] in _POSITION_KIND_SET for r in ep):
             continue
         t_ns = exact[j] if exact[j] != NO_TIME else day[j] * NS_PER_DAY + tod[j] * 1_000_000
-        fixes.append((t_ns, *_merge_epoch(ep)))  # type: ignore[arg-type]
+        fixes.append((t_ns, *_merge_epoch(ep)))
     return fixes, st, used_fallback
 
 
