@@ -367,6 +367,25 @@ def test_streaming_equals_batch_for_any_split(kind: str, cuts: list[int], ones: 
         metrics._PENDING_MAX = saved
 
 
+@settings(max_examples=30, deadline=None)
+@given(kind=st.sampled_from(sorted(_RUNS)), cuts=st.lists(st.integers(0, 2000), max_size=30))
+def test_streaming_with_caller_enu_and_match_equals_batch(kind: str, cuts: list[int]) -> None:
+    """The live service hands the accumulator the ENU points and path match it computed
+    already; the result must be the batch result, for any split, every path kind and static."""
+    fx = _RUNS[kind]
+    n = len(fx)
+    rover = _rover(kind)
+    batch = evaluate_run(fx, rover, TRIAL)
+    frame = TRIAL.frame()
+    model = path_model(rover.path) if rover.path is not None else None
+    acc = RunAccumulator(rover, TRIAL)
+    for a, b in itertools.pairwise(sorted({0, n, *[c % (n + 1) for c in cuts]})):
+        part = fx.take(slice(a, b))
+        e, nn, _u = frame.to_enu(part.lat_deg, part.lon_deg, part.h_m)
+        acc.update(part, east_m=e, north_m=nn, match=None if model is None else model.match(e, nn))
+    _assert_close(batch, acc.snapshot())
+
+
 def test_streaming_single_fixes_whole_run() -> None:
     fx = _RUNS["sine"]
     rover = _rover("sine")
