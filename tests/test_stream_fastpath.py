@@ -118,7 +118,9 @@ LOGS = [
 
 
 def _sentences() -> list[bytes]:
-    out = []
+    out: list[bytes] = []
+    if not DATA.is_dir():
+        return out  # the tests that need the captures skip (see `_need_captures`)
     for name in LOGS:
         for line in (DATA / name).read_bytes().split(b"\n"):
             i = line.find(b"$")
@@ -130,6 +132,11 @@ def _sentences() -> list[bytes]:
 
 
 SENTENCES = _sentences()
+
+
+def _need_captures() -> None:
+    if not SENTENCES:
+        pytest.skip(f"real captures not found at {DATA} (expected ../shared/data beside the repo)")
 
 
 def _check(seg: bytes) -> bool:
@@ -147,6 +154,7 @@ def _check(seg: bytes) -> bool:
 
 
 def test_fast_sentence_equals_careful_on_real_captures() -> None:
+    _need_captures()
     assert len(SENTENCES) > 1000
     taken = sum(_check(s) for s in SENTENCES)
     # the real captures are mostly GGA/RMC/GST the fast path takes
@@ -168,6 +176,7 @@ def test_fast_sentence_equals_careful_on_real_captures() -> None:
 def test_fast_sentence_equals_careful_on_corrupted_sentences(
     i: int, edits: list[tuple[int, int]], fix_checksum: bool
 ) -> None:
+    _need_captures()
     seg = bytearray(SENTENCES[i % len(SENTENCES)])
     for pos, val in edits:
         seg[pos % len(seg)] = val
@@ -182,6 +191,7 @@ def test_fast_sentence_equals_careful_on_corrupted_sentences(
 
 @pytest.mark.parametrize("name", ["gpsd/nmea-rtk.log", "gpsd/ublox-zed-f9r.log"])
 def test_stream_fed_line_by_line_equals_batch(name: str) -> None:
+    _need_captures()
     data = (DATA / name).read_bytes()
     ref, rep = parse_log_bytes(data, "x")
     dec = StreamDecoder("x", max_pending=None, date_fallback="epoch")
@@ -198,6 +208,7 @@ def test_stream_fed_line_by_line_equals_batch(name: str) -> None:
 
 
 def test_feed_dicts_equal_fixarray_records() -> None:
+    _need_captures()
     data = (DATA / "gpsd/nmea-rtk.log").read_bytes()
     ref, _rep = parse_log_bytes(data, "x")
     dec = StreamDecoder("x", max_pending=None, date_fallback="epoch")
