@@ -297,31 +297,21 @@ def init_certs(
     def leaf(
         role: str, cn: str, cert_p: Path, key_p: Path, server: bool, dns: Sequence[str] = ()
     ) -> None:
-        if not (renew or ca_new) and cert_p.exists() and key_p.exists():
-            cert = x509.load_pem_x509_certificate(cert_p.read_bytes())
-            issued.append(
-                Issued(
-                    role,
-                    cn,
-                    cert_p,
-                    key_p,
-                    _fingerprint(cert),
-                    cert.not_valid_after_utc.isoformat(),
-                    False,
-                )
+        new = renew or ca_new or not (cert_p.exists() and key_p.exists())
+        if new:
+            cert, key = _make_leaf(
+                ca_cert,
+                ca_key,
+                cn,
+                server=server,
+                dns_names=dns,
+                ips=router_ips if server else (),
+                days=days,
             )
-            return
-        cert, key = _make_leaf(
-            ca_cert,
-            ca_key,
-            cn,
-            server=server,
-            dns_names=dns,
-            ips=router_ips if server else (),
-            days=days,
-        )
-        _write_key(key_p, key)
-        _write_cert(cert_p, cert)
+            _write_key(key_p, key)
+            _write_cert(cert_p, cert)
+        else:
+            cert = x509.load_pem_x509_certificate(cert_p.read_bytes())
         issued.append(
             Issued(
                 role,
@@ -330,7 +320,7 @@ def init_certs(
                 key_p,
                 _fingerprint(cert),
                 cert.not_valid_after_utc.isoformat(),
-                True,
+                new,
             )
         )
 
