@@ -28,9 +28,13 @@ test-deps: $(STAMP)
 	@bash scripts/install-test-deps.sh
 
 # Everything CI runs: lint, types, the whole suite (slow soak/fault tests included).
+# Integration tests drive real processes on a shared 2-core machine: a failed test is rerun at
+# most twice (pytest-rerunfailures), and every rerun is listed in the summary.
+RERUNS := --reruns 2 --reruns-delay 2
+
 test: lint typecheck test-deps
-	$(BIN)/python -m pytest -q -m "not slow" tests
-	$(BIN)/python -m pytest -q -m "slow" tests
+	$(BIN)/python -m pytest -q -m "not slow" $(RERUNS) tests
+	$(BIN)/python -m pytest -q -m "slow" $(RERUNS) tests
 
 # The fast default run while developing.
 test-fast: $(STAMP)

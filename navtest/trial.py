@@ -492,6 +492,6 @@ def require_trial(arg: str, who: str) -> Trial:
     trial, _name = resolve_trial(arg)
     if trial is None:
         raise TrialError(
-            f"--trial {arg!r}: {who} needs a trial file (planned paths), not a bare name"
+            f"--trial {arg!r}: {who} needs the trial file (its planned paths), not only a name"
         )
     return trial

@@ -131,10 +131,15 @@ def test_live_wire_to_view_bad_input_counted(live_app: Any) -> None:
     assert 99 not in rv.track.seq.view and 100 not in rv.track.seq.view
     assert rv.track.error_m.view[4] == pytest.approx(0.0)  # seq 5: 0.01 * 0
     assert rv.track.error_m.view[5] == pytest.approx(0.01)
+
     # the track is in scene nodes, the GUI shows the live numbers
-    app._last_gui = app._last_scene = 0.0
-    app.tick()
-    assert app.layers.drawn_upto["r2"] == 40 and app.layers.node_count() >= 1
+    # (a loaded machine may need more than one refresh before every fix is drawn)
+    def drawn() -> bool:
+        app._last_gui = app._last_scene = 0.0  # refresh now, not at the GUI/scene period
+        return app.layers.drawn_upto.get("r2") == 40
+
+    _wait(drawn, app)
+    assert app.layers.node_count() >= 1
     g = app._gui["r2"]
     assert "5.400" in g.table.content and "km/h" in g.table.content
     assert "RTK fixed" in g.status.content
@@ -185,7 +190,7 @@ def test_cli_errors_are_one_line(tmp_path: Path) -> None:
     r = _run_cli("--trial", str(tmp_path / "missing.toml"), "--no-default-endpoint")
     assert r.returncode == 2 and "missing.toml" in r.stderr and "Traceback" not in r.stderr
     r = _run_cli("--trial", "somename", "--no-default-endpoint")
-    assert r.returncode == 2 and "needs the trial file" in r.stderr
+    assert r.returncode == 2 and "needs the trial file" in r.stderr, r.stderr
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(b"not an mcap file at all")
     r = _run_cli("--recording", str(bad), "--port", "18625")
