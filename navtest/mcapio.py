@@ -882,18 +882,6 @@ def _gather_le(
     return out
 
 
-def _gather_be(
-    buf: npt.NDArray[np.uint8], pos: npt.NDArray[np.int64], width: int
-) -> npt.NDArray[np.uint64]:
-    """Big-endian unsigned integers of `width` bytes at byte positions `pos`."""
-    idx = pos[:, None] + np.arange(width, dtype=np.int64)[None, :]
-    b = buf[idx].astype(np.uint64)
-    out = np.zeros(len(pos), dtype=np.uint64)
-    for k in range(width):
-        out = (out << np.uint64(8)) | b[:, k]
-    return out
-
-
 def _windows(buf: npt.NDArray[np.uint8], dtype: str, width: int) -> npt.NDArray[Any]:
     """A view whose element i is the `width` bytes at byte i read as `dtype` (big endian
     for numbers): one fancy index then gathers unaligned values at any positions."""
