@@ -9,7 +9,13 @@ Measures, over a window after every rover is up:
 
 Topology: `--topology router` (default; the field layout: a Zenoh router, every process a
 client of it) or `peer` (every process a peer connected to the base's listener, as the demo).
+`--per-process K` runs K simulated rovers per `navtest rover` process (`--also`: one Zenoh
+session and ONE corrections subscriber per process, as a vehicle computer hosting several
+receivers would), so 100 rovers need 100/K processes.
+`--floor` first measures the same fan-out with N do-nothing subscriber processes (bare
+zenoh-python, no navtest code): the latency floor of N processes on this machine.
 Usage: .venv/bin/python bench/bench_corrections.py [--rovers 100] [--rate 10] [--duration 30]
+       [--per-process 10] [--floor]
 Exits 1 when p99 >= 10 ms or any fix was lost. On a shared 2-core machine numbers are noisy.
 """
 
@@ -46,6 +52,107 @@ signal.signal(signal.SIGTERM, lambda *a: ev.set())
 ev.wait()
 s.close()
 """
+
+
+FLOOR_SUB = """
+import json, signal, sys, threading, time, zenoh
+c = zenoh.Config()
+c.insert_json5("mode", '"client"')
+c.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
+c.insert_json5("scouting/multicast/enabled", "false")
+s = zenoh.open(c)
+lat = []
+def cb(sample):
+    t = time.time_ns()
+    lat.append((t, (t - int.from_bytes(sample.payload.to_bytes()[:8], "little")) / 1e6))
+sub = s.declare_subscriber("navtest/floor/x", cb)
+ev = threading.Event()
+signal.signal(signal.SIGTERM, lambda *a: ev.set())
+ev.wait()
+open(sys.argv[2], "w").write(json.dumps(lat))
+sub.undeclare()
+s.close()
+"""
+
+
+def stop_all(procs: list[subprocess.Popen[bytes]]) -> None:
+    """SIGTERM every process still running, then wait for each (SIGKILL after 15 s)."""
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(15)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
+def floor(n: int, duration_s: float, tmp: Path, topology: str) -> dict[str, float]:
+    """Fan-out latency of one 1 Hz publication (650 bytes, as a correction) to n subscriber
+    processes that do nothing but timestamp it (ms): through a router (topology "router"), or
+    straight from the publisher's own session, which they connect to (as the rovers connect
+    to the base in the "peer" topology)."""
+    import zenoh
+
+    ep = f"tcp/127.0.0.1:{PORT + 1}"
+    procs: list[subprocess.Popen[bytes]] = []
+    c = zenoh.Config()
+    c.insert_json5("scouting/multicast/enabled", "false")
+    if topology == "router":
+        procs.append(subprocess.Popen([sys.executable, "-c", ROUTER, ep]))
+        c.insert_json5("mode", '"client"')
+        c.insert_json5("connect/endpoints", json.dumps([ep]))
+    else:
+        c.insert_json5("mode", '"peer"')
+        c.insert_json5("listen/endpoints", json.dumps([ep]))
+    z: Any = None
+    try:
+        if topology == "router":
+            time.sleep(1.0)
+        else:
+            z = zenoh.open(c)
+        subs = []
+        for i in range(n):
+            subs.append(
+                subprocess.Popen([sys.executable, "-c", FLOOR_SUB, ep, str(tmp / f"floor{i}")])
+            )
+            time.sleep(0.02)
+        procs += subs
+        if z is None:
+            z = zenoh.open(c)
+        pub = z.declare_publisher(
+            "navtest/floor/x", congestion_control=zenoh.CongestionControl.DROP, express=True
+        )
+        time.sleep(3.0 + n * 0.02)
+        w0 = time.time_ns()
+        for _ in range(int(duration_s)):
+            time.sleep(1.0 - time.time() % 1.0)
+            pub.put(time.time_ns().to_bytes(8, "little") + bytes(642))
+        time.sleep(0.5)
+        for p in subs:
+            p.send_signal(signal.SIGTERM)
+        for p in subs:
+            p.wait(30)
+        z.close()
+        z = None
+        lat = [
+            x
+            for i in range(n)
+            if (tmp / f"floor{i}").exists()
+            for t, x in json.loads((tmp / f"floor{i}").read_text())
+            if t >= w0
+        ]
+        a = np.array(lat)
+        return {
+            "n": int(a.size),
+            "p50": float(np.percentile(a, 50)),
+            "p99": float(np.percentile(a, 99)),
+            "max": float(a.max()),
+        }
+    finally:
+        stop_all(procs)
+        if z is not None:
+            z.close()
 
 
 def cpu_s(pid: int) -> float:
@@ -117,11 +224,26 @@ def main() -> int:
         help="simulated rovers per rover process (`navtest rover --also`; default 1 = one "
         "process per rover, as in the field)",
     )
+    ap.add_argument(
+        "--floor",
+        action="store_true",
+        help="first measure bare zenoh-python fan-out to as many do-nothing processes",
+    )
     ap.add_argument("--json", default=None, help="also write the figures as JSON here")
     a = ap.parse_args()
     import zenoh
 
     tmp = Path(tempfile.mkdtemp(prefix="navtest-bench-"))
+    floor_fig = None
+    if a.floor:
+        nproc = -(-a.rovers // max(1, a.per_process))
+        floor_fig = floor(nproc, min(a.duration, 20.0), tmp, a.topology)
+        via = "through a router" if a.topology == "router" else "from a peer's session"
+        print(
+            f"floor: one 1 Hz publication {via} to {nproc} do-nothing zenoh-python "
+            f"subscriber processes: p50 {floor_fig['p50']:.2f} ms, p99 {floor_fig['p99']:.2f} ms, "
+            f"max {floor_fig['max']:.1f} ms ({floor_fig['n']} samples)"
+        )
     trial = tmp / "bench.toml"
     write_trial(trial, a.rovers, a.rate)
     ep = f"tcp/127.0.0.1:{PORT}"
@@ -218,6 +340,7 @@ def main() -> int:
             p.wait(30)
         sub.undeclare()
         z.close()
+        z = None
         lat = []
         for i in range(a.rovers):
             f = tmp / f"lat_r{i}.json"
@@ -263,6 +386,7 @@ def main() -> int:
             },
             "cpu_base_pct": (base_cpu1 - base_cpu0) / dt * 100.0,
             "load_avg": os.getloadavg(),
+            "floor_ms": floor_fig,
         }
         print(
             f"{a.rovers} rovers x {a.rate:g} Hz in {len(rovers)} processes, {a.topology} "
@@ -295,14 +419,7 @@ def main() -> int:
         print("PASS" if ok else "FAIL: target p99 < 10 ms and 0 lost fixes")
         return 0 if ok else 1
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in procs:
-            try:
-                p.wait(15)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_all(procs)
         log.close()
 
 

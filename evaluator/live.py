@@ -39,6 +39,7 @@ import msgpack
 import numpy as np
 
 from evaluator import live_engine
+from evaluator.backfill import BACKFILL_COUNTERS, BackfillConfig, BackfillManager, RoverBackfill
 from evaluator.live_runs import (
     RECENT_ROWS,
     RunSlice,
@@ -70,6 +71,7 @@ SEEN_GENERATION = 1024
 #: per-rover arrival counters reported in a live final report's "live" section
 ARRIVAL_COUNTERS = (
     "received", "duplicates", "reordered", "late", "late_outside_run", "control_repeats",
+    *BACKFILL_COUNTERS,
 )  # fmt: skip
 
 
@@ -167,6 +169,8 @@ class EvaluatorConfig:
     status_period_s: float = 1.0
     #: per-fix errors in LiveMetrics (recent_seq / recent_error_m) for viewers
     recent_errors: bool = True
+    #: journal backfill of seq gaps and revisions of finals by late fixes (evaluator.backfill)
+    backfill: BackfillConfig = field(default_factory=BackfillConfig)
 
 
 class RoverLive:
@@ -206,6 +210,8 @@ class RoverLive:
         self.controls: deque[tuple[str, int, float, str]] = deque()
         self.control_ids: set[tuple[str, int, str]] = set()
         self.counts: Counter[str] = Counter()
+        #: seq gaps, backfill requests, finished runs kept for revisions (evaluator.backfill)
+        self.backfill = RoverBackfill(rover_id, self.counts)
         self.last_pub = 0.0
         self.dirty = True
         #: a fix was released since the last LiveMetrics (publish right after it: fresh data)
@@ -230,10 +236,7 @@ class RoverLive:
         self.counts["received"] += 1
         if t <= self.last_t:
             self.counts["late"] += 1
-            if self.tracker is not None:
-                fx, tp = rows_to_fixes([row])
-                if not self.tracker.insert_late(fx, tp):
-                    self.counts["late_outside_run"] += 1
+            self._late(row, now)
             self.dirty = True
             return
         if row[11] < self.max_seq:
@@ -246,7 +249,21 @@ class RoverLive:
         else:
             self._release(row, now)
 
+    def _late(self, row: tuple[Any, ...], now: float) -> None:
+        """A fix older than what was released: it may fill a seq gap (backfill), joins the
+        open run when it falls in it, else goes to the revision of a finished run."""
+        bf = self.backfill
+        if bf.gaps:
+            bf.on_late(row)
+        if self.tracker is not None:
+            fx, tp = rows_to_fixes([row])
+            if not self.tracker.insert_late(fx, tp) and not bf.late_for_final(row, now):
+                self.counts["late_outside_run"] += 1
+
     def _release(self, row: tuple[Any, ...], now: float) -> None:
+        if row[11] > self.last_seq + 1 and self.last_seq >= 0:
+            # seqs missing after the reorder window (a seq going backwards is a restart)
+            self.backfill.on_gap(self.last_seq, self.last_t, row[11], row[0], now)
         self.last_t = row[0]
         self.last_seq = row[11]
         self.released.append(row)
@@ -268,9 +285,7 @@ class RoverLive:
             if t <= self.last_t:  # overtaken by a timeout release: late
                 heapq.heappop(h)
                 self.counts["late"] += 1
-                if self.tracker is not None:
-                    fx, tp = rows_to_fixes([row])
-                    self.tracker.insert_late(fx, tp)
+                self._late(row, now)
                 continue
             if seq == self.last_seq + 1 or self.last_seq < 0 or now - arr >= reorder_s:
                 heapq.heappop(h)
@@ -403,6 +418,7 @@ class LiveEvaluator:
         self._cache: dict[str, bytes] = {}
         self._finished: list[tuple[RoverSpec | None, dict[str, Any]]] = []
         self._pubs: dict[str, Any] = {}
+        self._live_keys: dict[str, str] = {}
         self._writer_q: queue.Queue[tuple[str, Any] | None] = queue.Queue()
         self._writer: threading.Thread | None = None
         self.session: Any = None
@@ -415,6 +431,7 @@ class LiveEvaluator:
         self._last_step: float | None = None
         #: fix key -> its valid rover id (parsing and checking the key once per rover)
         self._key_ids: dict[str, str] = {}
+        self._backfill = BackfillManager(self, cfg.backfill)
         if cfg.rovers and "/" in cfg.rovers:
             self.fix_key = cfg.rovers
             self.control_key = keys.control_all(self.name)
@@ -447,6 +464,7 @@ class LiveEvaluator:
         spec = self.trial.rover(rover_id)
         evaluate = spec is not None or self.cfg.evaluate_unknown
         r = RoverLive(rover_id, spec, self.trial, evaluate, self.cfg.reorder_s, self._locate)
+        self._backfill.adopt(r.backfill)
         self.rovers[rover_id] = r
         if spec is None:
             log.warning(
@@ -560,6 +578,7 @@ class LiveEvaluator:
     # ------------------------------------------------------------------ periodic
     def step(self, now: float) -> None:
         """Release held fixes, apply due controls, publish what is due."""
+        self._backfill.tick(now)  # backfill replies and requests, revised finals
         period = 1.0 / self.cfg.live_hz
         for r in self.rovers.values():
             if r.heap:
@@ -665,7 +684,9 @@ class LiveEvaluator:
         for name in _LIVE_FIELDS:
             d[name] = getattr(lm, name)
         payload = self._packb(d)
-        key = keys.eval_live(self.name, r.id)
+        key = self._live_keys.get(r.id)
+        if key is None:  # built (and validated) once per rover, not per message
+            key = self._live_keys[r.id] = keys.eval_live(self.name, r.id)
         self._cache[key] = payload
         try:
             self._pub(key).put(payload)
@@ -679,7 +700,9 @@ class LiveEvaluator:
         err = None if model is None else model.match(np.asarray(e), np.asarray(n)).error_m
         return e, n, err
 
-    def _finalize(self, r: RoverLive, sl: RunSlice) -> None:
+    def _finalize(self, r: RoverLive, sl: RunSlice, revision: int = 0) -> None:
+        """Evaluate a finished run and publish its final (`revision` > 0: again, recomputed
+        with late fixes; evaluator.backfill), cache it, write its files."""
         tr = r.tracker
         if len(sl.fixes) == 0:
             log.info("%s run %d ended (%s) with no fixes: no report", r.id, sl.run, sl.ended_by)
@@ -689,32 +712,51 @@ class LiveEvaluator:
         except NavtestError as e:
             log.warning("%s run %d: cannot evaluate: %s", r.id, sl.run, e)
             return
-        # arrival counters of the rover since the evaluator started (live only)
+        # arrival counters of the rover since the evaluator started (live only), and which
+        # revision of the run's final this is
         item["live"] = {k: int(r.counts.get(k, 0)) for k in ARRIVAL_COUNTERS}
+        item["live"]["revision"] = revision
         item = _jsonable(item)
-        if tr is not None:
+        # a revision of an older run does not replace the latest run's final
+        latest = revision == 0 or (
+            tr is not None and tr.last_final is not None and tr.last_final.get("run") == sl.run
+        )
+        if tr is not None and latest:
             tr.last_final = item
-        fr = schema.FinalReport(rover=r.id, run=sl.run, t_pub_ns=time.time_ns(), report=item)
+        fr = schema.FinalReport(
+            rover=r.id, run=sl.run, t_pub_ns=time.time_ns(), report=item, revision=revision
+        )
         payload = fr.encode()
         self._cache[keys.eval_final_run(self.name, r.id, sl.run)] = payload
-        self._cache[keys.eval_final(self.name, r.id)] = payload
+        if latest:
+            self._cache[keys.eval_final(self.name, r.id)] = payload
         try:
             self._pub(keys.eval_final(self.name, r.id), reliable=True).put(payload)
         except Exception as e:
             log.warning("final publish failed: %s", e)
-        self._finished.append((r.spec, item))
-        log.info(
-            "%s run %d finished (%s -> %s): %d fixes",
-            r.id,
-            sl.run,
-            sl.started_by,
-            sl.ended_by,
-            len(sl.fixes),
-        )
+        if revision:
+            for i in range(len(self._finished) - 1, -1, -1):
+                it = self._finished[i][1]
+                if it.get("rover") == r.id and it.get("run") == sl.run:
+                    self._finished[i] = (r.spec, item)
+                    break
+            else:
+                self._finished.append((r.spec, item))
+        else:
+            self._finished.append((r.spec, item))
+            log.info(
+                "%s run %d finished (%s -> %s): %d fixes",
+                r.id,
+                sl.run,
+                sl.started_by,
+                sl.ended_by,
+                len(sl.fixes),
+            )
         if self.cfg.out_dir is not None:
             self._writer_q.put(("run", (r.spec, item, sl.fixes)))
         if self.on_final is not None:
             self.on_final(item)
+        self._backfill.finalized(r, sl, revision)
         r.dirty = True
 
     def _publish_status(self) -> None:
@@ -732,6 +774,7 @@ class LiveEvaluator:
             rejects=dict(self.rejects),
             fixes_total=self.fixes_total,
             fixes_per_s=round(self.fixes_per_s, 1),
+            backfill=self._backfill.status(),
         )
         payload = st.encode()
         key = keys.evaluator_status(self.name, self.cfg.evaluator_id)
@@ -888,6 +931,8 @@ class LiveEvaluator:
                 time.sleep(0.001)
 
     def _shutdown(self) -> None:
+        # backfill replies that came in and revisions still settling go out first
+        self._backfill.tick(time.monotonic(), force=True)
         now = time.monotonic() + 1e6  # everything held is released, every control applied
         for r in self.rovers.values():
             r.release(now, 0.0)
@@ -901,6 +946,7 @@ class LiveEvaluator:
                 for sl in r.tracker.finish():
                     self._finalize(r, sl)
             self._publish_live(r, time.monotonic())
+        self._backfill.tick(time.monotonic(), force=True)  # late fixes the release let go
         self._publish_status()
         time.sleep(0.2)  # let the last finals leave before the session closes
 

@@ -76,6 +76,7 @@ def _cmd_evaluator(ns: argparse.Namespace) -> int:
         reorder_s=ns.reorder_s,
         grace_s=ns.grace_s,
         evaluate_unknown=not ns.ignore_unknown,
+        backfill=_backfill_config(ns),
     )
     ev = LiveEvaluator(cfg)
     _install_signals(ev.stop)
@@ -83,6 +84,23 @@ def _cmd_evaluator(ns: argparse.Namespace) -> int:
     if cfg.out_dir is not None:
         print(f"navtest evaluator: reports in {cfg.out_dir}", file=sys.stderr)
     return rc
+
+
+def _backfill_config(ns: argparse.Namespace) -> Any:
+    from evaluator.backfill import BackfillConfig
+
+    if ns.backfill_after_s < 0:
+        raise ConfigError(f"--backfill-after-s {ns.backfill_after_s}: expected >= 0")
+    if not 1 <= ns.backfill_tries <= 100:
+        raise ConfigError(f"--backfill-tries {ns.backfill_tries}: expected 1..100")
+    if ns.revise_window_s < 0:
+        raise ConfigError(f"--revise-window-s {ns.revise_window_s}: expected >= 0 (0: never)")
+    return BackfillConfig(
+        enabled=not ns.no_backfill,
+        after_s=ns.backfill_after_s,
+        tries=ns.backfill_tries,
+        revise_window_s=ns.revise_window_s,
+    )
 
 
 # ---------------------------------------------------------------------------- run
@@ -278,6 +296,35 @@ def register(sub: Any) -> None:
         "--ignore-unknown",
         action="store_true",
         help="list rovers the trial does not name, but do not evaluate them",
+    )
+    g = p.add_argument_group("journal backfill and revised finals")
+    g.add_argument(
+        "--no-backfill",
+        action="store_true",
+        help="do not ask rovers (navtest/<trial>/rover/<id>/journal) for fixes lost in seq gaps",
+    )
+    g.add_argument(
+        "--backfill-after-s",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="ask for a gap still open this long after the reorder window (default 1 s)",
+    )
+    g.add_argument(
+        "--backfill-tries",
+        type=int,
+        default=4,
+        metavar="N",
+        help="requests per gap (back-off 1, 2, 4 s ...) before it is given up (default 4)",
+    )
+    g.add_argument(
+        "--revise-window-s",
+        type=float,
+        default=300.0,
+        metavar="S",
+        help="keep a finished run's fixes this long: late fixes in its span (a backfill) "
+        "publish a revised final (revision 1, 2, ...); later ones are only counted "
+        "(default 300; 0: never revise)",
     )
     add_zenoh_args(p)
     p.set_defaults(func=_cmd_evaluator)

@@ -5,6 +5,7 @@ Layout (one trial):
     navtest/<trial>/base/<base>/status        base status
     navtest/<trial>/rover/<rover>/fix         fixes (reliable, BLOCK)
     navtest/<trial>/rover/<rover>/status      rover status
+    navtest/<trial>/rover/<rover>/journal     the rover's queryable: backfill of lost fixes
     navtest/<trial>/eval/<rover>/live         live metrics of the rover's current run
     navtest/<trial>/eval/<rover>/final        final report of a run (published when it ends)
     navtest/<trial>/eval/<rover>/final/<run>  query a finished run's report by number
@@ -55,6 +56,11 @@ def rover_fix(trial: str, rover: str = "*") -> str:
 def rover_status(trial: str, rover: str = "*") -> str:
     """Status of one rover (or all)."""
     return f"{trial_root(trial)}/rover/{_id('rover', rover)}/status"
+
+
+def rover_journal(trial: str, rover: str = "*") -> str:
+    """The rover's backfill queryable (`get` with `from=<seq>;to=<seq>`; rover_agent.backfill)."""
+    return f"{trial_root(trial)}/rover/{_id('rover', rover)}/journal"
 
 
 def rover_all(trial: str, rover: str) -> str:

@@ -9,6 +9,7 @@ import subprocess
 import threading
 import time
 import urllib.request
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +49,16 @@ def stop_process(p: subprocess.Popen[bytes] | None, timeout_s: float = 10.0) -> 
     except subprocess.TimeoutExpired:
         p.kill()
         p.wait()
+
+
+def wait_until(cond: Callable[[], bool], timeout_s: float, poll_s: float = 0.05) -> bool:
+    """True as soon as cond() is true (polled every poll_s), False after `timeout_s`."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(poll_s)
+    return False
 
 
 def wait_http(url: str, timeout_s: float = 30.0) -> bool:

@@ -411,6 +411,9 @@ class FinalReport(Message):
     run: int
     t_pub_ns: int = check(_nonneg)
     report: dict[str, Any] = field(default_factory=dict)
+    #: 0 for the first report of a run; 1, 2, ... each time late fixes (a journal backfill)
+    #: revised it (the latest revision supersedes the earlier ones)
+    revision: int = check(_nonneg, 0)
 
 
 @register
@@ -426,3 +429,5 @@ class EvaluatorStatus(Message):
     rejects: dict[str, int] = field(default_factory=dict)
     fixes_total: int = 0
     fixes_per_s: float = 0.0
+    #: journal backfill and final-report revision counters (evaluator.backfill), all rovers
+    backfill: dict[str, int] = field(default_factory=dict)

@@ -1,7 +1,8 @@
 """The rover agent service: receiver bytes -> navtest.logio.StreamDecoder -> one
 `schema.Fix` per epoch on `keys.rover_fix` (reliable, congestion control BLOCK) and into the
 local MCAP journal; `schema.RoverStatus` about once a second on `keys.rover_status`; RTCM
-corrections from the base (`keys.base_rtcm`) written unchanged to the receiver.
+corrections from the base (`keys.base_rtcm`) written unchanged to the receiver; backfill
+requests for fixes the network lost answered on `keys.rover_journal` (rover_agent.backfill).
 
 The same code runs for real receivers (serial, TCP, file) and the simulated one (which is a
 ByteSource speaking NMEA too), so the simulator exercises the real parsing path.
@@ -19,6 +20,7 @@ import math
 import threading
 import time
 from collections import Counter, deque
+from collections.abc import Callable
 from typing import Any
 
 import msgpack
@@ -96,6 +98,84 @@ def fix_from_record(
     )
 
 
+def guarded_callback(
+    handle: Callable[[str, bytes], None], reject: Callable[[str, str, str], None]
+) -> Callable[[Any], None]:
+    """A Zenoh subscriber callback calling handle(key, payload bytes); an exception in it is
+    counted and logged as reason "internal" through `reject` (a Zenoh callback must never die
+    on bad input)."""
+
+    def cb(sample: Any) -> None:
+        try:
+            handle(str(sample.key_expr), sample.payload.to_bytes())
+        except Exception as e:
+            reject("internal", str(sample.key_expr), repr(e))
+
+    return cb
+
+
+def decode_correction(
+    payload: bytes, key: str, reject: Callable[[str, str, str], None]
+) -> schema.RtcmCorrection | None:
+    """The validated correction of one rtcm sample, or None after `reject(reason, key,
+    message)` when it is not msgpack, not an "rtcm" message, or holds a frame whose RTCM3
+    header (preamble 0xD3, 10-bit length) does not match its size."""
+    try:
+        msg = schema.decode(payload, schema.RtcmCorrection)
+    except SchemaError as e:
+        reject(e.reason, key, str(e))
+        return None
+    for fr in msg.frames:
+        n = len(fr)
+        if n < 6 or fr[0] != 0xD3 or (((fr[1] & 0x03) << 8) | fr[2]) + 6 != n:
+            reject("bad_frame", key, f"frame of {n} bytes is not one RTCM3 frame")
+            return None
+    return msg
+
+
+class CorrectionHub:
+    """One corrections subscriber for every rover of a process (`navtest rover --also`):
+    each sample is decoded and validated once and handed to each rover that takes its base,
+    instead of one subscriber per rover each decoding the same bytes. A reject is counted
+    by every rover it was meant for, as separate subscribers would have."""
+
+    def __init__(self, session: Any, agents: list[RoverAgent]) -> None:
+        self.session = session
+        self.agents = agents
+        bases = {a.base_filter for a in agents}
+        # one key for all: the common --base, or every base of the trial
+        self.key = agents[0].key_rtcm if len(bases) == 1 else keys.base_rtcm(agents[0].trial)
+        self._sub: Any = None
+        for a in agents:
+            a.shared_corrections = True
+
+    def _reject(self, reason: str, key: str, message: str) -> None:
+        for a in self.agents:
+            a._reject(reason, key, message)
+
+    def on_sample(self, key: str, payload: bytes) -> None:
+        """Decode one sample once; give it to every rover that takes its base (each rover's
+        receipt time is when it is handed the correction, after the rovers before it)."""
+        msg = decode_correction(payload, key, self._reject)
+        if msg is None:
+            return
+        for a in self.agents:
+            if a.corr_key_matches(msg.base):
+                a.take_correction(key, msg, time.time_ns())
+
+    def start(self) -> None:
+        """Declare the shared subscriber."""
+        self._sub = self.session.declare_subscriber(
+            self.key, guarded_callback(self.on_sample, self._reject)
+        )
+
+    def close(self) -> None:
+        """Undeclare the subscriber."""
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._sub = None
+
+
 class RoverAgent:
     """One rover: publishes its receiver's fixes, forwards corrections to it."""
 
@@ -145,6 +225,12 @@ class RoverAgent:
         #: (receipt time ns, latency s) of corrections, for the benchmark (keep_latency)
         self.corr_latency_s: deque[tuple[int, float]] = deque(maxlen=100_000)
         self.keep_latency = False
+        #: corrections come from a CorrectionHub (one subscriber for every rover of a process)
+        self.shared_corrections = False
+        #: journal backfill (rover_agent.backfill.BackfillServer; set by backfill.attach)
+        self.backfill: Any = None
+        #: fault injection for tests (--drop-seq): seq -> withhold from publication
+        self.drop_seq: Callable[[int], bool] | None = None
 
     # ------------------------------------------------------------------ corrections in
 
@@ -161,16 +247,13 @@ class RoverAgent:
     def on_correction(self, key: str, payload: bytes) -> None:
         """Handle one sample from the rtcm key: validate, pick the base, write to receiver."""
         t_rx = time.time_ns()
-        try:
-            msg = schema.decode(payload, schema.RtcmCorrection)
-        except SchemaError as e:
-            self._reject(e.reason, key, str(e))
-            return
-        for fr in msg.frames:
-            n = len(fr)
-            if n < 6 or fr[0] != 0xD3 or (((fr[1] & 0x03) << 8) | fr[2]) + 6 != n:
-                self._reject("bad_frame", key, f"frame of {n} bytes is not one RTCM3 frame")
-                return
+        msg = decode_correction(payload, key, self._reject)
+        if msg is not None:
+            self.take_correction(key, msg, t_rx)
+
+    def take_correction(self, key: str, msg: schema.RtcmCorrection, t_rx_ns: int) -> None:
+        """One validated correction (decoded once per process when several rovers share
+        it): pick the base, write its frames to the receiver. t_rx_ns: receipt (Unix ns)."""
         now = time.monotonic()
         with self._mx:
             if self.base_filter is None:
@@ -184,10 +267,14 @@ class RoverAgent:
             self._last_corr_t = now
             self.corrections_in += 1
             if self.keep_latency:
-                self.corr_latency_s.append((t_rx, (t_rx - msg.t_pub_ns) / 1e9))
+                self.corr_latency_s.append((t_rx_ns, (t_rx_ns - msg.t_pub_ns) / 1e9))
         data = b"".join(msg.frames)
         self.correction_bytes += len(data)
         self.source.write(data)
+
+    def corr_key_matches(self, base: str) -> bool:
+        """Whether this rover takes corrections of `base` (its --base filter)."""
+        return self.base_filter is None or self.base_filter == base
 
     def corr_age_s(self) -> float | None:
         """Seconds since the last accepted correction (None if none yet)."""
@@ -208,7 +295,10 @@ class RoverAgent:
             self._reject(getattr(e, "reason", "bad_fix"), self.source.name, str(e))
             return None
         payload = encode_fix(fix)
-        self._pub_fix.put(payload)
+        if self.drop_seq is None or not self.drop_seq(fix.seq):
+            self._pub_fix.put(payload)
+        if self.backfill is not None:
+            self.backfill.keep(fix.seq, fix.t_gnss_ns, payload)
         if self.journal is not None:
             self.journal.write(
                 self.key_fix,
@@ -252,23 +342,23 @@ class RoverAgent:
         )
 
     def start(self) -> None:
-        """Declare publishers and the corrections subscriber."""
+        """Declare publishers and (unless a CorrectionHub feeds this rover) the corrections
+        subscriber."""
         from navtest import zconf
 
         self._pub_fix = zconf.publisher_fix(self.session, self.key_fix)
         self._pub_status = zconf.publisher_lossy(self.session, self.key_status, express=False)
-
-        def cb(sample: Any) -> None:
-            try:
-                self.on_correction(str(sample.key_expr), sample.payload.to_bytes())
-            except Exception as e:  # a Zenoh callback must never die on bad input
-                self._reject("internal", str(sample.key_expr), repr(e))
-
-        self._sub = self.session.declare_subscriber(self.key_rtcm, cb)
+        if self.shared_corrections:
+            return
+        self._sub = self.session.declare_subscriber(
+            self.key_rtcm, guarded_callback(self.on_correction, self._reject)
+        )
 
     def run(self, stop: threading.Event, *, exit_on_eof: bool = False) -> None:
         """Read, decode, publish until `stop` (or the end of a file with exit_on_eof)."""
         self.start()
+        if self.backfill is not None:
+            self.backfill.start(self.session, self._pub_fix.put)
         next_status = time.monotonic()
         # The decoder completes an epoch when the next one starts (one epoch late). Most
         # receivers send an epoch's sentences in one burst, so with epoch_gap_s > 0 a line
@@ -307,6 +397,8 @@ class RoverAgent:
                 if self.journal is not None:
                     self.journal.maybe_flush()
         finally:
+            if self.backfill is not None:
+                self.backfill.close()
             if self._sub is not None:
                 self._sub.undeclare()
             for rec in self.decoder.flush():

@@ -68,6 +68,21 @@ def register(sub: Any) -> None:
         default="run",
         help="one journal file per process run (default) or per UTC hour",
     )
+    p.add_argument(
+        "--backfill-keep",
+        type=int,
+        default=18_000,
+        metavar="N",
+        help="fixes kept in memory to answer backfill requests on "
+        "navtest/<trial>/rover/<id>/journal (default 18000: 30 min at 10 Hz); older ones are "
+        "read from the journal",
+    )
+    p.add_argument(
+        "--no-backfill", action="store_true", help="do not answer backfill requests at all"
+    )
+    # fault injection for tests: fixes with these seqs are journaled and kept for backfill
+    # but not published, as if the network had lost them ("A-B", "A", comma-separated)
+    p.add_argument("--drop-seq", action="append", default=[], help=argparse.SUPPRESS)
     g = p.add_argument_group("simulator (--sim)")
     g.add_argument(
         "--sim-rate", type=float, default=None, help="fix rate in Hz (default: trial sim.rate_hz)"
@@ -201,7 +216,7 @@ def cmd_rover(ns: argparse.Namespace) -> int:
     from navtest.errors import ConfigError
     from navtest.journal import Journal, default_journal_dir
     from navtest.trial import ID_RE
-    from rover_agent.agent import RoverAgent
+    from rover_agent.agent import CorrectionHub, RoverAgent
 
     # A waiting thread gets the GIL after at most the switch interval (default 5 ms): the
     # corrections callback must not wait that long behind the fix loop.
@@ -261,6 +276,14 @@ def cmd_rover(ns: argparse.Namespace) -> int:
             agent.key_rtcm,
             journal.dir if journal else "off",
         )
+    from rover_agent.backfill import attach
+
+    for a in agents:
+        attach(a, keep=ns.backfill_keep, drop_seq=ns.drop_seq, enabled=not ns.no_backfill)
+    # several rovers in one process: one corrections subscriber for all (decoded once)
+    hub = CorrectionHub(session, agents) if len(agents) > 1 else None
+    if hub is not None:
+        hub.start()
     threads = [
         threading.Thread(target=a.run, args=(stop,), name=f"rover-{a.rover_id}", daemon=True)
         for a in agents[1:]
@@ -273,6 +296,8 @@ def cmd_rover(ns: argparse.Namespace) -> int:
         stop.set()
         for t in threads:
             t.join(10)
+        if hub is not None:
+            hub.close()
         for a in agents:
             log.info(
                 "rover %s stopped: %d fixes published %s, rejects %s",

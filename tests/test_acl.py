@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +21,7 @@ from navtest.deploy.acl import adv, build_acl, rule_ids
 from navtest.deploy.certs import init_certs, principals
 from navtest.deploy.harness import RouterProcess
 from navtest.deploy.router import client_config_dict, router_config_dict
+from navtest.proc import wait_until
 from navtest.trial import load_trial
 from navtest_cli.main import main
 
@@ -156,21 +158,9 @@ class Counter:
 _PORT = iter(range(17720, 17750))
 
 
-def _until(cond: Any, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return False
-
-
-def _scenario(
-    pki: Path, tmp: Path, omit: tuple[str, ...], reader: str, want: tuple[int, int, int]
-) -> dict[str, int]:
-    """Through a router with the demo ACL minus `omit`: rover r1 publishes fixes with a plain
-    declared publisher, base base1 its status with an advanced publisher (10 cached before
-    `reader` subscribes, 5 after); returns what `reader` received of each."""
+def _acl_router(pki: Path, omit: tuple[str, ...]) -> tuple[dict[str, Any], Callable[[str], Any]]:
+    """A router config on a fresh TLS loopback port with the demo ACL minus `omit`, and a
+    factory of client sessions (by principal id, with its certificate) connecting to it."""
     ep = f"tls/127.0.0.1:{next(_PORT)}"
     cfg = router_config_dict(
         load_trial(DEMO), listen=[ep], cert_dir=str(pki), rest_http_port=None, omit_rules=omit
@@ -183,6 +173,16 @@ def _scenario(
             )
         )
 
+    return cfg, client
+
+
+def _scenario(
+    pki: Path, tmp: Path, omit: tuple[str, ...], reader: str, want: tuple[int, int, int]
+) -> dict[str, int]:
+    """Through a router with the demo ACL minus `omit`: rover r1 publishes fixes with a plain
+    declared publisher, base base1 its status with an advanced publisher (10 cached before
+    `reader` subscribes, 5 after); returns what `reader` received of each."""
+    cfg, client = _acl_router(pki, omit)
     with RouterProcess(cfg, tmp):
         rover = client("r1")
         base = client("base1")
@@ -213,9 +213,9 @@ def _scenario(
             # wait until the router has told the publishers about the subscriptions (a loaded
             # machine takes longer than any fixed sleep), then for history to be fetched
             probe = base.declare_publisher(keys.base_status("demo", "base1"))
-            _until(lambda: bool(probe.matching_status), 10.0)
+            wait_until(lambda: bool(probe.matching_status), 10.0)
             if "r1.publish-delivery" not in omit:
-                _until(lambda: bool(fix_pub.matching_status), 10.0)
+                wait_until(lambda: bool(fix_pub.matching_status), 10.0)
             time.sleep(0.5)
             for i in range(10):
                 fix_pub.put(b"fix-%d" % i)
@@ -309,3 +309,69 @@ def test_queries_reach_the_evaluator_only_from_allowed_clients(pki: Path, tmp_pa
         finally:
             for s in (recorder, viewer, ev):
                 s.close()
+
+
+@pytest.mark.parametrize(
+    ("omit", "querier", "expected"),
+    [
+        ((), "evaluator", 5),
+        # the rover may not declare its queryable or reply: nothing comes back
+        (("r1.queryable",), "evaluator", 0),
+        # the evaluator may not send the query, or get the replies
+        # (egress `reply` to the evaluator, evaluator.query-delivery, is not enforced on
+        # this path by zenoh 1.10: leaving it out still delivers, so it is not tested here)
+        (("evaluator.query",), "evaluator", 0),
+        # nobody else may ask a rover's journal
+        ((), "recorder", 0),
+    ],
+    ids=lambda v: (
+        ",".join(v) if isinstance(v, tuple) and v else (v if isinstance(v, str) else None)
+    ),
+)
+def test_journal_backfill_query_through_router(
+    pki: Path, tmp_path: Path, omit: tuple[str, ...], querier: str, expected: int
+) -> None:
+    """The evaluator asks rover r1's journal (rover_agent.backfill) through the router; each
+    rule of the exchange is needed, and other principals get nothing."""
+    from navtest import schema
+    from rover_agent.backfill import BackfillServer
+
+    assert set(omit) <= set(rule_ids(build_acl(load_trial(DEMO))))
+    cfg, client = _acl_router(pki, omit)
+    with RouterProcess(cfg, tmp_path):
+        rover = client("r1")
+        asker = client(querier)
+        srv = BackfillServer("demo", "r1", keep=100)
+        try:
+            for s in range(5):
+                f = schema.Fix(
+                    rover="r1", seq=s, t_gnss_ns=1000 + s, t_pub_ns=2000 + s, lat_deg=1.0,
+                    lon_deg=2.0,
+                )  # fmt: skip
+                srv.keep(s, f.t_gnss_ns, f.encode())
+            srv.start(rover, lambda _b: None)
+            key = keys.rover_journal("demo", "r1")
+
+            def ask() -> int:
+                n = 0
+                for r in asker.get(
+                    f"{key}?from=0;to=9",
+                    consolidation=zenoh.ConsolidationMode.NONE,
+                    timeout=2.0,
+                ):
+                    if r.ok is not None:
+                        n += len(schema.decode(r.ok.payload.to_bytes(), schema.FixBatch).fixes)
+                return n
+
+            # routes take a moment to settle on a loaded machine: ask until the answer is
+            # complete, or (when it must not come) long enough to be sure
+            got = 0
+            deadline = time.monotonic() + (8.0 if expected else 3.0)
+            while time.monotonic() < deadline and got < 5:
+                got = ask()
+                time.sleep(0.2)
+            assert got == expected
+        finally:
+            srv.close()
+            asker.close()
+            rover.close()

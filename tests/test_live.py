@@ -61,6 +61,21 @@ def strip(item: dict[str, Any]) -> dict[str, Any]:
 # ---------------------------------------------------------------------------- pure parts
 
 
+class _NullPublisher:
+    def put(self, _b: bytes) -> None:
+        pass
+
+
+def unplugged_evaluator(cfg: EvaluatorConfig) -> tuple[LiveEvaluator, list[dict[str, Any]]]:
+    """A LiveEvaluator without Zenoh (publications go nowhere) and the list its final reports
+    are appended to, for driving on_fix_sample/step by hand."""
+    ev = LiveEvaluator(cfg)
+    ev._pub = lambda key, reliable=False: _NullPublisher()  # type: ignore[method-assign]
+    finals: list[dict[str, Any]] = []
+    ev.on_final = finals.append
+    return ev, finals
+
+
 def test_sequence_report_gaps_and_resets() -> None:
     rep = sequence_report(np.array([3, 4, 5, 8, 9, 12, 0, 1], dtype=np.int64))
     assert rep["first"] == 3 and rep["last"] == 1
@@ -342,15 +357,7 @@ def test_auto_mode_service_equals_offline_without_network() -> None:
     from navtest.mcapio import Recording
 
     trial = demo("auto")
-    ev = LiveEvaluator(EvaluatorConfig(trial=trial, reorder_s=0.5))
-
-    class _Null:
-        def put(self, _b: bytes) -> None:
-            pass
-
-    ev._pub = lambda key, reliable=False: _Null()  # type: ignore[method-assign]
-    finals: list[dict[str, Any]] = []
-    ev.on_final = finals.append
+    ev, finals = unplugged_evaluator(EvaluatorConfig(trial=trial, reorder_s=0.5))
     t0 = 1_780_272_000_000_000_000
     r1 = sim_fixes(trial, "r1", t0_ns=t0, loops=2.3, speed_mps=1.5, noise_m=0.01)
     spec5 = trial.rover("r5")

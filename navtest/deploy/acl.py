@@ -6,10 +6,10 @@ Default permission is deny; each principal gets exactly what its process needs:
 
     base <b>     publishes  navtest/<t>/base/<b>/**
     rover <r>    publishes  navtest/<t>/rover/<r>/**; subscribes navtest/<t>/base/**;
-                 answers queries on its own keys (journal backfill)
+                 answers queries on navtest/<t>/rover/<r>/journal only (journal backfill)
     evaluator    publishes  navtest/<t>/eval/** and navtest/<t>/evaluator/evaluator/**;
                  answers queries on both; subscribes navtest/<t>/**;
-                 queries navtest/<t>/rover/** (backfill)
+                 queries navtest/<t>/rover/*/journal (backfill of lost fixes)
     recorder     subscribes navtest/<t>/** only
     viewer       subscribes navtest/<t>/**; publishes navtest/<t>/control/** only;
                  queries navtest/<t>/eval/**
@@ -94,7 +94,8 @@ def grants_for(trial: Trial, p: Principal) -> Grants:
         return Grants(
             publish=(own,),
             subscribe=(own, f"{keys.trial_root(t)}/base/**"),
-            answer=(own,),
+            # its backfill queryable (rover_agent.backfill), nothing else of its keys
+            answer=(keys.rover_journal(t, p.id),),
         )
     if p.role == "evaluator":
         own_status = f"{keys.trial_root(t)}/evaluator/{p.id}/**"
@@ -102,7 +103,8 @@ def grants_for(trial: Trial, p: Principal) -> Grants:
             publish=(keys.eval_all(t), own_status),
             subscribe=(everything,),
             answer=(keys.eval_all(t), own_status),
-            query=(f"{keys.trial_root(t)}/rover/**",),
+            # journal backfill of fixes the network lost (evaluator.backfill)
+            query=(keys.rover_journal(t, "*"),),
         )
     if p.role == "recorder":
         return Grants(subscribe=(everything,))

@@ -1,0 +1,473 @@
+"""The rover's side of journal backfill: it answers requests for fixes the network lost.
+
+The rover declares a queryable on `keys.rover_journal(trial, rover)`
+(`navtest/<trial>/rover/<rover>/journal`). A `get` with selector parameters
+
+    from=<seq>;to=<seq>[;after=<t_gnss_ns>][;before=<t_gnss_ns>][;publish=1]
+
+(`from`/`to` inclusive; `after`/`before` exclusive GNSS-time bounds, ns) is answered with the
+fixes it has in that range as `schema.FixBatch` replies of at most `MAX_FIXES_PER_REPLY` items,
+each item exactly the map that was published (or would have been) as a `fix`. Nothing found: one
+empty FixBatch (so the asker knows the rover answered). Bad parameters: one error reply whose
+text starts with the reason (`missing_param: ...`, `bad_param: ...`, `bad_range: ...`); the rover
+never stops for them. With `publish=1` the same batches also go out on the rover's own fix key
+with the reliable BLOCK publisher, so the recorder and viewers get the backfill too (and the
+recording re-evaluates to the evaluator's finals).
+
+Sources, newest first: a bounded in-memory ring of the latest published payloads (`keep`
+fixes, default 18,000 = 30 min at 10 Hz), then the on-disk MCAP journals of this trial and
+rover (every file in the journal directory, this process run's and earlier ones), for what the
+ring no longer (or never) held.
+
+Sequence numbers across restarts: `seq` starts at 0 in every process run of the rover (the
+evaluator's `sequence` report counts that as a reset), so seq numbers repeat across runs. The
+GNSS-time bounds `after`/`before` (the fixes that bracket the gap) make a request unambiguous:
+only fixes inside them are returned, so a restarted rover never answers with another process
+run's fixes of the same seq, and a gap lost before a restart is still found in the older
+journal file. Without bounds the newest fix of each seq wins (ring, then newest file first).
+
+Queries are answered on a worker thread (reading a journal can take a while; Zenoh's callback
+threads must not wait on disk).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import queue
+import re
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from itertools import islice
+from pathlib import Path
+from typing import Any
+
+import msgpack
+
+from navtest import keys, schema
+from navtest.errors import ConfigError, SchemaError
+
+log = logging.getLogger("navtest.rover")
+
+#: fixes per FixBatch reply (a 500-fix batch is ~80 KB of msgpack)
+MAX_FIXES_PER_REPLY = 500
+#: default ring size: 30 min at 10 Hz
+DEFAULT_KEEP = 18_000
+#: the widest seq range one request may ask for (about 3 h at 10 Hz)
+MAX_REQUEST_SPAN = 100_000
+#: requests waiting for the worker; more are refused ("busy") rather than queued without bound
+MAX_QUEUED = 64
+_I64_MAX = (1 << 63) - 1
+_INT_RE = re.compile(r"[0-9]{1,19}")
+
+
+# ----------------------------------------------------------------------------- requests
+
+
+@dataclass(frozen=True)
+class BackfillRequest:
+    """One backfill request: seqs `from_seq..to_seq` (inclusive), optionally only fixes with
+    `after_t_ns < t_gnss_ns < before_t_ns` (GNSS ns), and whether to republish them."""
+
+    from_seq: int
+    to_seq: int
+    after_t_ns: int | None = None
+    before_t_ns: int | None = None
+    publish: bool = False
+
+    @property
+    def span(self) -> int:
+        """Number of seqs asked for."""
+        return self.to_seq - self.from_seq + 1
+
+    def admits(self, seq: int, t_gnss_ns: int) -> bool:
+        """Whether a fix with this seq and GNSS time (ns) answers the request."""
+        return (
+            self.from_seq <= seq <= self.to_seq
+            and (self.after_t_ns is None or t_gnss_ns > self.after_t_ns)
+            and (self.before_t_ns is None or t_gnss_ns < self.before_t_ns)
+        )
+
+    def parameters(self) -> str:
+        """The selector parameters of this request (what `parse_request` reads back)."""
+        out = [f"from={self.from_seq}", f"to={self.to_seq}"]
+        if self.after_t_ns is not None:
+            out.append(f"after={self.after_t_ns}")
+        if self.before_t_ns is not None:
+            out.append(f"before={self.before_t_ns}")
+        if self.publish:
+            out.append("publish=1")
+        return ";".join(out)
+
+
+def _int_param(name: str, value: str) -> int:
+    if not _INT_RE.fullmatch(value):
+        raise SchemaError(
+            "bad_param", f"parameter {name}={value!r:.40}: expected a non-negative integer"
+        )
+    v = int(value)
+    if v > _I64_MAX:
+        raise SchemaError("bad_param", f"parameter {name}={value}: expected a value < 2^63")
+    return v
+
+
+def parse_request(params: str, *, max_span: int = MAX_REQUEST_SPAN) -> BackfillRequest:
+    """Parse selector parameters (`from=..;to=..[;after=..][;before=..][;publish=0|1]`).
+
+    Returns the request; raises SchemaError with reason `missing_param`, `bad_param` (not an
+    integer, a repeated key, a bad publish flag) or `bad_range` (from > to, a range wider than
+    `max_span`, after >= before). Unknown keys are ignored (forward compatible)."""
+    got: dict[str, str] = {}
+    for part in params.split(";"):
+        if not part:
+            continue
+        k, sep, v = part.partition("=")
+        if not sep:
+            v = ""
+        if k in got:
+            raise SchemaError("bad_param", f"parameter {k!r} given twice in {params!r:.80}")
+        got[k] = v
+    for k in ("from", "to"):
+        if k not in got:
+            raise SchemaError(
+                "missing_param", f"parameter {k!r} is missing (expected from=<seq>;to=<seq>)"
+            )
+    lo, hi = _int_param("from", got["from"]), _int_param("to", got["to"])
+    if lo > hi:
+        raise SchemaError("bad_range", f"from={lo} > to={hi}: expected from <= to")
+    if hi - lo + 1 > max_span:
+        raise SchemaError(
+            "bad_range", f"from={lo};to={hi}: {hi - lo + 1} seqs, expected at most {max_span}"
+        )
+    after = _int_param("after", got["after"]) if "after" in got else None
+    before = _int_param("before", got["before"]) if "before" in got else None
+    if after is not None and before is not None and after >= before:
+        raise SchemaError("bad_range", f"after={after} >= before={before}: expected after < before")
+    pub = got.get("publish", "0")
+    if pub not in ("0", "1", "true", "false"):
+        raise SchemaError("bad_param", f"parameter publish={pub!r:.20}: expected 0 or 1")
+    return BackfillRequest(lo, hi, after, before, pub in ("1", "true"))
+
+
+def parse_seq_ranges(specs: Sequence[str]) -> list[tuple[int, int]]:
+    """Seq ranges from `A-B` / `A` items (comma-separated or repeated flags), inclusive.
+    Raises ConfigError naming the bad item."""
+    out: list[tuple[int, int]] = []
+    for spec in specs:
+        for item in spec.split(","):
+            item = item.strip()
+            m = re.fullmatch(r"([0-9]{1,18})(?:-([0-9]{1,18}))?", item)
+            if m is None:
+                raise ConfigError(f"--drop-seq {item!r}: expected A-B or A (seq numbers, A <= B)")
+            a = int(m.group(1))
+            b = int(m.group(2)) if m.group(2) is not None else a
+            if a > b:
+                raise ConfigError(f"--drop-seq {item!r}: expected A <= B")
+            out.append((a, b))
+    return out
+
+
+def seq_filter(ranges: Sequence[tuple[int, int]]) -> Callable[[int], bool] | None:
+    """A predicate `seq -> in one of the ranges` (None when there are none)."""
+    if not ranges:
+        return None
+    rs = tuple(ranges)
+    return lambda seq: any(a <= seq <= b for a, b in rs)
+
+
+# ----------------------------------------------------------------------------- sources
+
+
+class FixRing:
+    """The latest `keep` fixes (seq, GNSS time ns, exact payload) in publish order.
+    Thread-safe: the rover thread appends, the backfill worker reads."""
+
+    def __init__(self, keep: int = DEFAULT_KEEP) -> None:
+        if keep < 0:
+            raise ConfigError(f"--backfill-keep {keep}: expected >= 0")
+        self.keep = keep
+        self._d: deque[tuple[int, int, bytes]] = deque(maxlen=max(keep, 1))
+        self._mx = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self._d) if self.keep else 0
+
+    def append(self, seq: int, t_gnss_ns: int, payload: bytes) -> None:
+        """Keep one fix (drops the oldest when full)."""
+        if self.keep:
+            with self._mx:
+                self._d.append((seq, t_gnss_ns, payload))
+
+    def find(self, req: BackfillRequest) -> dict[int, bytes]:
+        """seq -> payload of the kept fixes that answer `req` (the newest of a repeated seq)."""
+        if not self.keep:
+            return {}
+        with self._mx:
+            if not self._d:
+                return {}
+            s0 = self._d[0][0]
+            s_last = self._d[-1][0]
+            # seqs are consecutive within one process run: jump to the first candidate
+            # (a ring that is not consecutive, as after a seq reset, is scanned whole)
+            contiguous = s_last - s0 == len(self._d) - 1
+            start = max(0, req.from_seq - s0) if contiguous else 0
+            if contiguous and start >= len(self._d):
+                return {}
+            items = list(islice(self._d, start, None))
+        out: dict[int, bytes] = {}
+        for seq, t, p in items:
+            if req.admits(seq, t):
+                out[seq] = p
+            elif contiguous and seq > req.to_seq:
+                break
+        return out
+
+
+def journal_files(directory: Path | None) -> list[Path]:
+    """The MCAP journal files in a rover's journal folder, newest first (by name: the names
+    carry the UTC start time, and `_<k>` suffixes sort after their base)."""
+    if directory is None or not directory.is_dir():
+        return []
+    return sorted(directory.glob("*.mcap"), reverse=True)
+
+
+def journal_find(
+    files: Iterable[Path], topic: str, req: BackfillRequest, want: set[int]
+) -> tuple[dict[int, bytes], dict[str, int]]:
+    """seq -> payload of journaled fixes on `topic` that answer `req`, for the seqs in `want`
+    (files in the order given; the first found of a seq wins). Every complete chunk of a file
+    cut short (or still being written) is used. Returns (found, errors by reason)."""
+    from mcap.reader import NonSeekingReader
+
+    found: dict[int, bytes] = {}
+    errors: Counter[str] = Counter()
+    want32 = {s & 0xFFFFFFFF for s in want}
+    for path in files:
+        if len(found) >= len(want):
+            break
+        try:
+            with open(path, "rb") as f:
+                reader = NonSeekingReader(f, validate_crcs=False)
+                try:
+                    for _sch, ch, msg in reader.iter_messages(topics=[topic], log_time_order=False):
+                        if msg.sequence not in want32 or ch.topic != topic:
+                            continue
+                        try:
+                            d = msgpack.unpackb(msg.data, raw=False)
+                            seq, t = d["seq"], d["t_gnss_ns"]
+                        except Exception:
+                            errors["journal_bad_payload"] += 1
+                            continue
+                        if (
+                            isinstance(seq, int)
+                            and isinstance(t, int)
+                            and seq in want
+                            and seq not in found
+                            and req.admits(seq, t)
+                        ):
+                            found[seq] = bytes(msg.data)
+                except Exception:
+                    # the end of a file cut short or still being written: what came before
+                    # (every complete chunk) is kept
+                    errors["journal_truncated"] += 1
+        except OSError:
+            errors["journal_unreadable"] += 1
+    return found, dict(errors)
+
+
+def encode_batches(
+    rover: str, payloads: Sequence[bytes], *, max_per: int = MAX_FIXES_PER_REPLY
+) -> list[bytes]:
+    """FixBatch payloads of `payloads` (published fix maps, in the order given), at most
+    `max_per` fixes each; one empty batch when there are none."""
+    t_pub = time.time_ns()
+    maps = [msgpack.unpackb(p, raw=False) for p in payloads]
+    if not maps:
+        return [schema.FixBatch(rover=rover, t_pub_ns=t_pub, fixes=[]).encode()]
+    return [
+        schema.FixBatch(rover=rover, t_pub_ns=t_pub, fixes=maps[i : i + max_per]).encode()
+        for i in range(0, len(maps), max_per)
+    ]
+
+
+# ----------------------------------------------------------------------------- the service
+
+
+@dataclass(frozen=True)
+class Answer:
+    """What a request gets: its parsed form, the FixBatch payloads and how many fixes they
+    hold, or (request None) the error text, which starts with the reason."""
+
+    request: BackfillRequest | None
+    batches: list[bytes]
+    fixes: int
+    error: str | None
+
+
+class BackfillServer:
+    """Answers backfill requests for one rover (see module doc). `keep()` is the agent's
+    per-fix hook; `start()`/`close()` declare and undeclare the queryable."""
+
+    def __init__(
+        self,
+        trial: str,
+        rover: str,
+        *,
+        keep: int = DEFAULT_KEEP,
+        journal_dir: Path | None = None,
+        max_per_reply: int = MAX_FIXES_PER_REPLY,
+    ) -> None:
+        self.trial = trial
+        self.rover = rover
+        self.key = keys.rover_journal(trial, rover)
+        self.key_fix = keys.rover_fix(trial, rover)
+        self.ring = FixRing(keep)
+        self.journal_dir = journal_dir
+        self.max_per_reply = max_per_reply
+        self.counts: Counter[str] = Counter()
+        self._publish: Callable[[bytes], None] | None = None
+        self._q: queue.Queue[Any] = queue.Queue(MAX_QUEUED)
+        self._qbl: Any = None
+        self._worker: threading.Thread | None = None
+        self._stop = threading.Event()
+
+    def keep(self, seq: int, t_gnss_ns: int, payload: bytes) -> None:
+        """The agent's hook: a fix was made (published or, with --drop-seq, withheld)."""
+        self.ring.append(seq, t_gnss_ns, payload)
+
+    def answer(self, params: str) -> Answer:
+        """The answer to selector parameters: FixBatch payloads, or an error text starting
+        with the reason when they are bad. Never raises for bad input."""
+        try:
+            req = parse_request(params)
+        except SchemaError as e:
+            self.counts[f"error_{e.reason}"] += 1
+            return Answer(None, [], 0, f"{e.reason}: {e}")
+        found = self.ring.find(req)
+        n_ring = len(found)
+        want = set(range(req.from_seq, req.to_seq + 1)) - set(found)
+        n_journal = 0
+        if want and self.journal_dir is not None:
+            more, errs = journal_find(journal_files(self.journal_dir), self.key_fix, req, want)
+            self.counts.update(errs)
+            n_journal = len(more)
+            found.update(more)
+        payloads = [found[s] for s in sorted(found)]
+        self.counts["requests"] += 1
+        self.counts["fixes_from_ring"] += n_ring
+        self.counts["fixes_from_journal"] += n_journal
+        log.info(
+            "backfill %s: seq %d-%d: %d fixes (%d from memory, %d from the journal)%s",
+            self.rover,
+            req.from_seq,
+            req.to_seq,
+            len(payloads),
+            n_ring,
+            n_journal,
+            ", republished" if req.publish and payloads else "",
+        )
+        batches = encode_batches(self.rover, payloads, max_per=self.max_per_reply)
+        return Answer(req, batches, len(payloads), None)
+
+    def handle(self, q: Any) -> None:
+        """Answer one Zenoh query (replies, and the republication with publish=1)."""
+        import zenoh
+
+        enc = zenoh.Encoding(schema.ENCODING)
+        try:
+            a = self.answer(str(q.parameters))
+            if a.error is not None or a.request is None:
+                log.warning("backfill %s: bad request %r: %s", self.rover, str(q.selector), a.error)
+                q.reply_err(str(a.error).encode())
+                return
+            for b in a.batches:
+                q.reply(q.key_expr, b, encoding=enc)
+            if a.request.publish and self._publish is not None and a.fixes:
+                # the same batches on the fix key: recorder and viewers get the backfill too
+                for b in a.batches:
+                    self._publish(b)
+                    self.counts["batches_published"] += 1
+        except Exception as e:  # a bad query must never stop the rover
+            self.counts["error_internal"] += 1
+            log.warning("backfill %s: answering %s failed: %r", self.rover, q.selector, e)
+            with contextlib.suppress(Exception):
+                q.reply_err(f"internal: {type(e).__name__}: {e}".encode())
+        finally:
+            with contextlib.suppress(Exception):
+                q.drop()
+
+    def _on_query(self, q: Any) -> None:
+        try:
+            self._q.put_nowait(q)
+        except queue.Full:
+            self.counts["error_busy"] += 1
+            try:
+                q.reply_err(b"busy: too many backfill requests waiting; ask again later")
+                q.drop()
+            except Exception:
+                pass
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            try:
+                q = self._q.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            self.handle(q)
+
+    def start(self, session: Any, publish: Callable[[bytes], None]) -> None:
+        """Declare the queryable; `publish` puts a payload on the rover's fix key (the
+        agent's reliable BLOCK publisher)."""
+        self._publish = publish
+        self._stop.clear()
+        self._worker = threading.Thread(
+            target=self._work, name=f"backfill-{self.rover}", daemon=True
+        )
+        self._worker.start()
+        self._qbl = session.declare_queryable(self.key, self._on_query)
+        log.info(
+            "backfill %s: answering on %s (%d fixes in memory, journal %s)",
+            self.rover,
+            self.key,
+            self.ring.keep,
+            self.journal_dir or "off",
+        )
+
+    def close(self) -> None:
+        """Undeclare the queryable and stop the worker (queries still waiting get an error)."""
+        if self._qbl is not None:
+            with contextlib.suppress(Exception):
+                self._qbl.undeclare()
+            self._qbl = None
+        self._stop.set()
+        if self._worker is not None:
+            self._worker.join(5)
+            self._worker = None
+        while True:
+            try:
+                q = self._q.get_nowait()
+            except queue.Empty:
+                break
+            try:
+                q.reply_err(b"stopping: the rover agent is shutting down")
+                q.drop()
+            except Exception:
+                pass
+
+
+def attach(
+    agent: Any,
+    *,
+    keep: int = DEFAULT_KEEP,
+    drop_seq: Sequence[str] = (),
+    enabled: bool = True,
+) -> None:
+    """Give a RoverAgent its backfill server (ring + journal folder) and the hidden fault
+    injection `drop_seq` (fixes with those seqs are journaled and kept, not published)."""
+    agent.drop_seq = seq_filter(parse_seq_ranges(drop_seq))
+    if enabled:
+        jdir = agent.journal.dir if agent.journal is not None else None
+        agent.backfill = BackfillServer(agent.trial, agent.rover_id, keep=keep, journal_dir=jdir)
