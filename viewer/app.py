@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from navtest import keys, schema
 from navtest.errors import SchemaError
@@ -139,6 +140,11 @@ class ViewerApp:
         self.url = f"http://{host}:{self.server.get_port()}"
         self.server.gui.configure_theme(control_width="large", dark_mode=False)
         self.server.scene.set_up_direction("+z")
+        # A map seen from above needs no shadows: viser's default lights cast cascaded
+        # shadows (three extra passes over the whole scene per frame) and light with an HDRI
+        # environment map; in a browser without a GPU each frame then costs ~0.15 s.
+        self.server.scene.configure_default_lights(enabled=True, cast_shadow=False)
+        self.server.scene.configure_environment_map(hdri=None)
         self._setup_camera()
         self._build_static_scene(base_pos)
         self._build_gui()
@@ -279,19 +285,19 @@ class ViewerApp:
             "/axes/N", f"N ({L:g} m)", position=(o[0], o[1] + L, 0.05), anchor="bottom-center"
         )
         many = len(self.trial.rovers) > MANY_ROVERS
+        # Every planned path, start chevron, capture ring and target cross goes into one of
+        # two line nodes (by line width), whatever the number of rovers: each scene node is a
+        # draw call per frame, and with 100 rovers a node per path made every frame of a
+        # GPU-less browser several times slower.
+        thin: list[npt.NDArray[np.float32]] = []  # paths, capture rings (1.5 px)
+        bold: list[npt.NDArray[np.float32]] = []  # start chevrons, target crosses (2 px)
         for r in self.trial.rovers:
             base = f"/planned/{r.id}"
             if r.path is not None:
                 pts = geometry.planned_points(r.path)
-                sc.add_line_segments(
-                    f"{base}/path",
-                    geometry.dashed_segments(pts, self.marker_m * 0.6, 0.01),
-                    geometry.PLANNED_RGB,
-                    thickness=1.5,
-                    thickness_units="screen",
-                )
+                thin.append(geometry.dashed_segments(pts, self.marker_m * 0.6, 0.01))
                 (sx, sy), ang = geometry.path_start_and_heading(r.path)
-                self._chevron(f"{base}/start", sx, sy, ang)
+                bold.append(self._chevron(sx, sy, ang))
                 sc.add_label(
                     f"{base}/label",
                     f"{r.id} {_path_desc(r.path)}",
@@ -305,27 +311,16 @@ class ViewerApp:
                 tx, ty = r.static.target_m
                 c = r.static.capture_radius_m
                 ring = geometry.circle_points((tx, ty), c, 0.01)
-                sc.add_line_segments(
-                    f"{base}/capture",
-                    geometry.polyline_segments(ring, 0.01),
-                    geometry.PLANNED_RGB,
-                    thickness=1.5,
-                    thickness_units="screen",
-                )
+                thin.append(geometry.polyline_segments(ring, 0.01))
                 k = c * 0.3
-                cross = np.array(
-                    [
-                        [[tx - k, ty, 0.01], [tx + k, ty, 0.01]],
-                        [[tx, ty - k, 0.01], [tx, ty + k, 0.01]],
-                    ],
-                    dtype=np.float32,
-                )
-                sc.add_line_segments(
-                    f"{base}/target",
-                    cross,
-                    geometry.PLANNED_RGB,
-                    thickness=2.0,
-                    thickness_units="screen",
+                bold.append(
+                    np.array(
+                        [
+                            [[tx - k, ty, 0.01], [tx + k, ty, 0.01]],
+                            [[tx, ty - k, 0.01], [tx, ty + k, 0.01]],
+                        ],
+                        dtype=np.float32,
+                    )
                 )
                 sc.add_label(
                     f"{base}/label",
@@ -335,13 +330,24 @@ class ViewerApp:
                     font_screen_scale=0.8,
                     visible=not many,
                 )
+        for name, parts, width in (("/planned/paths", thin, 1.5), ("/planned/marks", bold, 2.0)):
+            if parts:
+                sc.add_line_segments(
+                    name,
+                    np.concatenate(parts),
+                    geometry.PLANNED_RGB,
+                    thickness=width,
+                    thickness_units="screen",
+                )
         self._base_nodes: dict[str, tuple[Any, Any]] = {}
         self._draw_base(self.trial.base.id, base_pos, "from trial file")
         for r in self.trial.rovers:
             self._rover_marker(r.id)
         self._refresh_markers()
 
-    def _chevron(self, name: str, x: float, y: float, ang: float) -> None:
+    def _chevron(self, x: float, y: float, ang: float) -> npt.NDArray[np.float32]:
+        """Segments (3, 2, 3) of a start chevron at (x, y) pointing along `ang` (rad from
+        east), sized to the markers."""
         s = self.marker_m * 1.2
         tip = (x + s * math.cos(ang), y + s * math.sin(ang))
         l1 = (x + 0.5 * s * math.cos(ang + 2.5), y + 0.5 * s * math.sin(ang + 2.5))
@@ -354,9 +360,7 @@ class ViewerApp:
             ],
             dtype=np.float32,
         )
-        self.server.scene.add_line_segments(
-            name, seg, geometry.PLANNED_RGB, thickness=2.0, thickness_units="screen"
-        )
+        return seg
 
     def _draw_base(self, bid: str, pos: tuple[float, float], state: str) -> None:
         sc = self.server.scene
