@@ -19,6 +19,9 @@ Measured:
   time): how old the freshest fix in the live metrics is when a client gets them. The
   evaluator publishes a rover's live metrics at the first 10 ms step after a fix that
   arrives once ~0.9 live periods have passed, so this is transport + reception + one step;
+- evaluator-side latency: the LiveMetrics' own t_pub_ns - the same fix's publication time:
+  from the fix's publication to its effect on the live metrics the evaluator publishes
+  (transport in, queueing, the step), without the delivery to this bench's subscriber;
 - "every fix" latency: the same for the oldest fix a LiveMetrics shows for the first time
   (the one after the previous message's newest): every fix is in the live metrics within
   this, which is bounded by the live period (0.4 s at 2.5 Hz), not by the evaluator;
@@ -183,8 +186,9 @@ class LiveWatch:
             "navtest/lb/evaluator/*/status", zenoh.handlers.FifoChannel(1024)
         )
         self.lock = threading.Lock()
-        # (recv wall, rover, latency ms of the newest fix, latency ms of the oldest new fix)
-        self.window: list[tuple[float, str, float, float]] = []
+        # (recv wall, rover, latency ms of the newest fix, latency ms of the oldest new fix,
+        # ms from the newest fix's publication to the evaluator publishing these metrics)
+        self.window: list[tuple[float, str, float, float, float]] = []
         self.prev_fix: dict[str, int] = {}
         self.status: dict[str, dict[str, Any]] = {}
         self.fix_period_ns = 100_000_000
@@ -211,9 +215,16 @@ class LiveWatch:
                     prev = self.prev_fix.get(rv, t_fix)
                     self.prev_fix[rv] = t_fix
                     oldest = min(t_fix, prev + self.fix_period_ns)
+                    t_live = d.get("t_pub_ns") or now
                     with self.lock:
                         self.window.append(
-                            (now / 1e9, rv, (now - t_fix) / 1e6, (now - oldest) / 1e6)
+                            (
+                                now / 1e9,
+                                rv,
+                                (now - t_fix) / 1e6,
+                                (now - oldest) / 1e6,
+                                (t_live - t_fix) / 1e6,
+                            )
                         )
                 n += 1
             while True:
@@ -225,7 +236,7 @@ class LiveWatch:
             if n == 0:
                 time.sleep(0.002)
 
-    def take(self) -> list[tuple[float, str, float, float]]:
+    def take(self) -> list[tuple[float, str, float, float, float]]:
         with self.lock:
             w, self.window = self.window, []
         return w
@@ -303,6 +314,7 @@ def measure(
     span = t1 - t0
     lat = [x[2] for x in w]
     lat_all = [x[3] for x in w]
+    lat_eval = [x[4] for x in w]
     per_rover: dict[str, int] = {}
     for x in w:
         per_rover[x[1]] = per_rover.get(x[1], 0) + 1
@@ -326,6 +338,8 @@ def measure(
         "latency_ms_p50": pct(lat, 50),
         "latency_ms_p99": pct(lat, 99),
         "every_fix_latency_ms_p99": pct(lat_all, 99),
+        "eval_latency_ms_p50": pct(lat_eval, 50),
+        "eval_latency_ms_p99": pct(lat_eval, 99),
         "live_msgs": len(w),
         "load_avg": os.getloadavg()[0],
     }
@@ -341,7 +355,9 @@ def show(name: str, r: dict[str, Any]) -> None:
           f"{r['live_hz_min']:.2f} Hz / median {r['live_hz_median']:.2f} Hz "
           f"({100 * r['rovers_at_2hz']:.1f}% of rovers >= 2 Hz), latency of the newest fix p50 "
           f"{r['latency_ms_p50']:.1f} ms p99 {r['latency_ms_p99']:.1f} ms (of every fix p99 "
-          f"{r['every_fix_latency_ms_p99']:.0f} ms: bounded by the live period); generators "
+          f"{r['every_fix_latency_ms_p99']:.0f} ms: bounded by the live period); fix publication "
+          f"-> the evaluator publishing live metrics that include it p50 "
+          f"{r['eval_latency_ms_p50']:.1f} ms p99 {r['eval_latency_ms_p99']:.1f} ms; generators "
           f"{r['generator_cores']:.2f} cores, load average {r['load_avg']:.1f}")  # fmt: skip
     sys.stdout.flush()
 
