@@ -362,6 +362,8 @@ class RoverStatus(Message):
     fixes_published: int = 0
     last_seq: int = -1
     journal: str | None = None
+    #: journal backfill served (requests, fixes_from_ring, fixes_from_journal, error_*)
+    backfill: dict[str, int] = field(default_factory=dict)
 
 
 @register

@@ -339,6 +339,7 @@ class RoverAgent:
             fixes_published=self.published,
             last_seq=self.seq - 1,
             journal=str(self.journal.path) if self.journal and self.journal.path else None,
+            backfill=dict(self.backfill.counts) if self.backfill is not None else {},
         )
 
     def start(self) -> None:

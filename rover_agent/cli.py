@@ -246,6 +246,12 @@ def cmd_rover(ns: argparse.Namespace) -> int:
         sim: sources.ByteSource = build_sim(ns, trial, rid)
         return sim
 
+    from rover_agent.backfill import attach, parse_seq_ranges
+
+    # every flag checked before a source opens or a Zenoh session starts
+    parse_seq_ranges(ns.drop_seq)
+    if ns.backfill_keep < 0:
+        raise ConfigError(f"--backfill-keep {ns.backfill_keep}: expected >= 0")
     built = [(rid, make_source(rid)) for rid in ids]
     jdir = None if ns.no_journal else (Path(ns.journal) if ns.journal else default_journal_dir())
     session = zconf.open_session(zconf.options_from_args(ns))
@@ -276,8 +282,6 @@ def cmd_rover(ns: argparse.Namespace) -> int:
             agent.key_rtcm,
             journal.dir if journal else "off",
         )
-    from rover_agent.backfill import attach
-
     for a in agents:
         attach(a, keep=ns.backfill_keep, drop_seq=ns.drop_seq, enabled=not ns.no_backfill)
     # several rovers in one process: one corrections subscriber for all (decoded once)

@@ -74,6 +74,7 @@ def test_backfill_revises_final_equal_to_recording(tmp_path: Path, procs: Procs)
     mx = threading.Lock()
     finals: list[dict[str, Any]] = []
     status: list[dict[str, Any]] = []
+    rover_status: list[dict[str, Any]] = []
     seqs: list[int] = []
     live_seen = threading.Event()
 
@@ -84,6 +85,10 @@ def test_backfill_revises_final_equal_to_recording(tmp_path: Path, procs: Procs)
     def on_status(s: Any) -> None:
         with mx:
             status.append(msgpack.unpackb(s.payload.to_bytes()))
+
+    def on_rover_status(s: Any) -> None:
+        with mx:
+            rover_status.append(msgpack.unpackb(s.payload.to_bytes()))
 
     def on_fix(s: Any) -> None:
         d = msgpack.unpackb(s.payload.to_bytes())
@@ -100,6 +105,7 @@ def test_backfill_revises_final_equal_to_recording(tmp_path: Path, procs: Procs)
         sess.declare_subscriber("navtest/bf/evaluator/*/status", on_status),
         sess.declare_subscriber("navtest/bf/rover/r1/fix", on_fix),
         sess.declare_subscriber("navtest/bf/eval/r1/live", on_live),
+        sess.declare_subscriber("navtest/bf/rover/r1/status", on_rover_status),
     ]
     try:
         assert live_seen.wait(30), procs.log("r1")[-2000:] + procs.log("evaluator")[-2000:]
@@ -120,6 +126,16 @@ def test_backfill_revises_final_equal_to_recording(tmp_path: Path, procs: Procs)
         assert wait_until(
             lambda: bool(status) and status[-1]["backfill"].get("revisions", 0) >= 1, 5
         )
+        # the rover's status says what it served (both gaps, from its in-memory ring)
+        n_ab = GAP_A[1] - GAP_A[0] + 1 + GAP_B[1] - GAP_B[0] + 1
+        assert wait_until(
+            lambda: (
+                bool(rover_status)
+                and rover_status[-1]["backfill"].get("fixes_from_ring", 0) >= n_ab
+            ),
+            5,
+        ), rover_status[-1:]
+        assert rover_status[-1]["backfill"]["requests"] >= 2
     finally:
         for s in subs:
             s.undeclare()

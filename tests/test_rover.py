@@ -213,6 +213,15 @@ def test_bad_arguments_exit_2(procs: Procs) -> None:
     p = procs.start("bad2", "rover", "--id", "r1", "--trial", "missing.toml", *zargs(PORT + 2))
     assert p.wait(20) == 2
     assert "missing.toml" in procs.log("bad2")
+    # backfill flags are checked before any source or Zenoh session opens
+    for name, flags, says in (
+        ("bad3", ("--drop-seq", "9-x"), "--drop-seq '9-x'"),
+        ("bad4", ("--backfill-keep", "-5"), "--backfill-keep -5"),
+    ):
+        p = procs.start(name, "rover", "--id", "r1", "--sim", "--no-journal", *flags,
+                        *zargs(PORT + 2))  # fmt: skip
+        assert p.wait(20) == 2
+        assert says in procs.log(name), procs.log(name)
 
 
 def test_ubx_receiver_through_pty_and_sigint(
