@@ -143,38 +143,21 @@ def main() -> int:
             result["idle_fps_median"] = statistics.median(idle_fps)
             # fair baseline: the same feed burning the same CPU, but into an endpoint nobody
             # subscribes to, so the page gets no traffic (separates machine load from ours)
-            dark = _spawn(
-                [
-                    "-m",
-                    "viewer.testfeed",
-                    "--trial",
-                    str(tfile),
-                    "--rate",
-                    str(ns.rate),
-                    *zen,
-                    "--listen",
-                    "tcp/127.0.0.1:17692",
-                ],
-                tmp / "feed-dark.log",
-            )
+            feed_cmd = [
+                "-m",
+                "viewer.testfeed",
+                "--trial",
+                str(tfile),
+                "--rate",
+                str(ns.rate),
+                *zen,
+            ]
+            dark = _spawn([*feed_cmd, "--listen", "tcp/127.0.0.1:17692"], tmp / "feed-dark.log")
             time.sleep(8.0)
             loaded_fps = [float(page.evaluate(FPS_JS % win_ms)) for _ in range(2)]
             result["no_traffic_but_feed_cpu_fps_median"] = statistics.median(loaded_fps)
             _stop(dark)
-            feed = _spawn(
-                [
-                    "-m",
-                    "viewer.testfeed",
-                    "--trial",
-                    str(tfile),
-                    "--rate",
-                    str(ns.rate),
-                    *zen,
-                    "--connect",
-                    EP,
-                ],
-                tmp / "feed.log",
-            )
+            feed = _spawn([*feed_cmd, "--connect", EP], tmp / "feed.log")
             time.sleep(ns.warmup_s)
             bps: list[float] = []
             fps: list[float] = []

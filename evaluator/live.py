@@ -355,17 +355,7 @@ class RoverLive:
         if self.locate is not None and len(fx):
             # ENU and signed error of each fix, for viewers (the engine's path model)
             east, north, err = self.locate(self.id, fx)
-            e_last = None if err is None else float(err[-1])
-            self.last_enu = (
-                float(east[-1]),
-                float(north[-1]),
-                e_last if e_last is not None and math.isfinite(e_last) else None,
-            )
-            if err is not None:
-                self.recent_err.extend(
-                    (int(s), float(x)) for s, x in zip(fx.seq, err, strict=True) if math.isfinite(x)
-                )
-                del self.recent_err[:-2000]
+            self._note_located(fx, east, north, err)
         if self.tracker is None:
             return []
         return self.tracker.feed(fx, tp)
