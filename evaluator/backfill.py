@@ -51,6 +51,7 @@ import numpy as np
 from evaluator.live_runs import RunSlice, dedupe_sorted, rows_to_fixes
 from navtest import keys
 from navtest.fixes import FixArray
+from navtest.schema import BackfillRequest
 
 log = logging.getLogger("navtest.evaluator")
 
@@ -126,7 +127,7 @@ class Gap:
             lo += 1
         while hi in self.got and hi > lo:
             hi -= 1
-        return f"from={lo};to={hi};after={self.after_t_ns};before={self.before_t_ns};publish=1"
+        return BackfillRequest(lo, hi, self.after_t_ns, self.before_t_ns, True).parameters()
 
 
 def split_gap(

@@ -22,16 +22,14 @@ from navtest.errors import ConfigError, SchemaError
 from navtest.fixes import FixArray
 from navtest.journal import Journal
 from navtest.mcapio import ControlRecord, Recording
+from navtest.schema import MAX_REQUEST_SPAN, BackfillRequest, parse_request
 from rover_agent.agent import encode_fix
 from rover_agent.backfill import (
-    MAX_REQUEST_SPAN,
-    BackfillRequest,
     BackfillServer,
     FixRing,
     encode_batches,
     journal_files,
     journal_find,
-    parse_request,
     parse_seq_ranges,
     seq_filter,
 )
