@@ -22,7 +22,7 @@ from navtest.logio.nmea import parse_sentence, xor_checksum
 from navtest.logio.reader import _parse_stream
 from navtest.logio.ubx import pvt_quality
 from navtest.quality import count_by_quality
-from tests.conftest import DATA
+from tests.conftest import DATA, needs_captures
 
 NS_DAY = 86_400_000_000_000
 
@@ -408,6 +408,7 @@ def test_fast_path_equals_careful_path() -> None:
     assert len(fast) == 200
 
 
+@needs_captures
 @settings(max_examples=25, deadline=None)
 @given(
     which=st.sampled_from(
@@ -444,6 +445,7 @@ def test_stream_records_are_dicts_and_host_date_fallback() -> None:
     assert any("no date" in n for n in dec.notes)
 
 
+@needs_captures
 @settings(max_examples=40, deadline=None)
 @given(
     which=st.sampled_from(

@@ -21,6 +21,7 @@ from navtest.rtcm import (
     iter_frames,
     message_type,
 )
+from tests.conftest import needs_captures
 
 
 def _pyrtcm(data: bytes) -> tuple[list[bytes], list[str]]:
@@ -97,6 +98,7 @@ def _stream(data_dir: Path) -> bytes:
     return (data_dir / "gpsd/ublox-zed-f9t-rtcm3.log").read_bytes()
 
 
+@needs_captures
 @settings(max_examples=15, deadline=None)
 @given(cuts=st.lists(st.integers(min_value=0, max_value=33096), max_size=40))
 def test_any_chunking_gives_the_same_frames(cuts: list[int]) -> None:

@@ -38,7 +38,7 @@ from navtest.logio.records import (
     records_from_tuples,
 )
 from rover_agent.simrx import EnuToGeodetic
-from tests.conftest import DATA
+from tests.conftest import DATA, needs_captures
 
 NAN = math.nan
 
@@ -120,7 +120,7 @@ LOGS = [
 def _sentences() -> list[bytes]:
     out: list[bytes] = []
     if not DATA.is_dir():
-        return out  # the tests that need the captures skip (see `_need_captures`)
+        return out  # the tests that need the captures skip (conftest.needs_captures)
     for name in LOGS:
         for line in (DATA / name).read_bytes().split(b"\n"):
             i = line.find(b"$")
@@ -132,11 +132,6 @@ def _sentences() -> list[bytes]:
 
 
 SENTENCES = _sentences()
-
-
-def _need_captures() -> None:
-    if not SENTENCES:
-        pytest.skip(f"real captures not found at {DATA} (expected ../shared/data beside the repo)")
 
 
 def _check(seg: bytes) -> bool:
@@ -153,8 +148,8 @@ def _check(seg: bytes) -> bool:
     return True
 
 
+@needs_captures
 def test_fast_sentence_equals_careful_on_real_captures() -> None:
-    _need_captures()
     assert len(SENTENCES) > 1000
     taken = sum(_check(s) for s in SENTENCES)
     # the real captures are mostly GGA/RMC/GST the fast path takes
@@ -163,6 +158,7 @@ def test_fast_sentence_equals_careful_on_real_captures() -> None:
     assert taken >= 0.8 * common, (taken, common)
 
 
+@needs_captures
 @settings(max_examples=400, deadline=None)
 @given(
     i=st.integers(0, 10**6),
@@ -176,7 +172,6 @@ def test_fast_sentence_equals_careful_on_real_captures() -> None:
 def test_fast_sentence_equals_careful_on_corrupted_sentences(
     i: int, edits: list[tuple[int, int]], fix_checksum: bool
 ) -> None:
-    _need_captures()
     seg = bytearray(SENTENCES[i % len(SENTENCES)])
     for pos, val in edits:
         seg[pos % len(seg)] = val
@@ -189,9 +184,9 @@ def test_fast_sentence_equals_careful_on_corrupted_sentences(
     _check(bytes(seg))
 
 
+@needs_captures
 @pytest.mark.parametrize("name", ["gpsd/nmea-rtk.log", "gpsd/ublox-zed-f9r.log"])
 def test_stream_fed_line_by_line_equals_batch(name: str) -> None:
-    _need_captures()
     data = (DATA / name).read_bytes()
     ref, rep = parse_log_bytes(data, "x")
     dec = StreamDecoder("x", max_pending=None, date_fallback="epoch")
@@ -207,8 +202,8 @@ def test_stream_fed_line_by_line_equals_batch(name: str) -> None:
     assert dict(dec.errors) == rep.errors and dict(dec.messages) == rep.messages
 
 
+@needs_captures
 def test_feed_dicts_equal_fixarray_records() -> None:
-    _need_captures()
     data = (DATA / "gpsd/nmea-rtk.log").read_bytes()
     ref, _rep = parse_log_bytes(data, "x")
     dec = StreamDecoder("x", max_pending=None, date_fallback="epoch")
