@@ -36,6 +36,9 @@ from typing import Any
 import msgpack
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from pauses import PauseProbe, describe
+
 ROOT = Path(__file__).resolve().parent.parent
 PORT = 17480
 CLK_TCK = os.sysconf("SC_CLK_TCK")
@@ -325,11 +328,14 @@ def main() -> int:
         cpu0 = {p.pid: cpu_s(p.pid) for p in rovers}
         base_cpu0 = cpu_s(base.pid)
         n_lat0 = len(counter.latency_ms)
+        probe = PauseProbe()
+        probe.__enter__()
         t0 = time.monotonic()
         w0_ns = time.time_ns()
         time.sleep(a.duration)
         dt = time.monotonic() - t0
         w1_ns = time.time_ns()
+        probe.stop()
         c1, g1 = counter.snapshot()
         cpu1 = {p.pid: cpu_s(p.pid) for p in rovers}
         base_cpu1 = cpu_s(base.pid)
@@ -342,11 +348,25 @@ def main() -> int:
         z.close()
         z = None
         lat = []
+        t_rx = []
         for i in range(a.rovers):
             f = tmp / f"lat_r{i}.json"
             if f.exists():
-                lat += [x for t, x in json.loads(f.read_text()) if w0_ns <= t <= w1_ns]
+                for t, x in json.loads(f.read_text()):
+                    if w0_ns <= t <= w1_ns:
+                        lat.append(x)
+                        t_rx.append(t)
         lat_a = np.array(lat)
+        # which receipts had the whole VM stand still between publication and receipt
+        rx = np.array(t_rx, dtype=np.int64)
+        hit = probe.hit(rx - (lat_a * 1e6).astype(np.int64), rx, w0_ns, w1_ns)
+        mach = probe.report(w0_ns, w1_ns, targets_ms=(10.0,))
+        late = lat_a >= 10.0
+        mach["receipts_over_10ms"] = int(late.sum())
+        mach["receipts_over_10ms_with_vm_pause"] = int((late & hit).sum())
+        mach["corr_latency_ms_p99_no_vm_pause"] = (
+            float(np.percentile(lat_a[~hit], 99)) if (~hit).any() else None
+        )
         rates = np.array([(c1.get(r, 0) - c0.get(r, 0)) / dt for r in c1])
         lost = sum(g1.values()) - sum(g0.values())
         lost_total = sum(g1.values())
@@ -387,6 +407,7 @@ def main() -> int:
             "cpu_base_pct": (base_cpu1 - base_cpu0) / dt * 100.0,
             "load_avg": os.getloadavg(),
             "floor_ms": floor_fig,
+            "machine": mach,
         }
         print(
             f"{a.rovers} rovers x {a.rate:g} Hz in {len(rovers)} processes, {a.topology} "
@@ -412,6 +433,14 @@ def main() -> int:
         print(
             f"CPU per simulated rover: mean {cp['mean']:.2f} % of a core (median {cp['median']:.2f}, "
             f"max {cp['max']:.2f}); base {fig['cpu_base_pct']:.2f} %"
+        )
+        print(describe(mach, 10.0))
+        nh = mach["corr_latency_ms_p99_no_vm_pause"]
+        print(
+            f"receipts >= 10 ms: {mach['receipts_over_10ms']}, of which "
+            f"{mach['receipts_over_10ms_with_vm_pause']} had the whole VM stand still between "
+            f"publication and receipt; p99 of the receipts with no such pause: "
+            + ("n/a" if nh is None else f"{nh:.2f} ms")
         )
         if a.json:
             Path(a.json).write_text(json.dumps(fig, indent=1))

@@ -46,9 +46,16 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+from pauses import PauseProbe  # noqa: E402
+
 PY = sys.executable
+EVAL_CPUS: set[int] = set()  # --pin: the evaluators' CPUs (everything else: the others)
+PROBE = True  # the machine-pause probe beside each window (--no-probe: off)
 PORT = 17580  # bench ports 17580-17589 (live helper's range)
 
 TRIAL_HEAD = """
@@ -255,6 +262,7 @@ def start_evaluator(
          "--rovers", rovers, "--live-hz", str(live_hz), "--no-default-endpoint",
          "--listen", f"tcp/127.0.0.1:{port}", "--connect", f"tcp/127.0.0.1:{PORT}"],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        preexec_fn=(lambda: os.sched_setaffinity(0, EVAL_CPUS)) if EVAL_CPUS else None,
     )  # fmt: skip
 
 
@@ -297,17 +305,27 @@ def measure(
         c0 = [cpu_s(p.pid) for p in evals]
         m0 = [cpu_s(p.pid, p.pid) for p in evals]  # the Python main thread
         g0 = sum(cpu_s(g.pid) for g in gens)
+        h0 = cpu_s(os.getpid())  # this process: the hub session routing, and the watcher
         # (fixes counted, the status's own publish time): rates over the evaluators' own
         # status intervals, not over this window (statuses come once a second)
         tot0 = {k: (v["fixes_total"], v["t_pub_ns"]) for k, v in watch.status.items()}
+        probe = PauseProbe(enabled=PROBE)
+        probe.__enter__()
         t0 = time.monotonic()
+        w0_ns = time.time_ns()
         time.sleep(dur)
         t1 = time.monotonic()
+        w1_ns = time.time_ns()
+        probe.stop()
         c1 = [cpu_s(p.pid) for p in evals]
         m1 = [cpu_s(p.pid, p.pid) for p in evals]
         g1 = sum(cpu_s(g.pid) for g in gens)
+        h1 = cpu_s(os.getpid())
         tot1 = {k: (v["fixes_total"], v["t_pub_ns"]) for k, v in watch.status.items()}
         w = watch.take()
+        for k, v in sorted(watch.status.items()):
+            print(f"    evaluator {k}: rejects {v.get('rejects') or 'none'}, backfill "
+                  f"{ {x: y for x, y in (v.get('backfill') or {}).items() if y} or 'none'}")  # fmt: skip
     finally:
         for g in gens:
             g.wait(60)
@@ -315,6 +333,13 @@ def measure(
     lat = [x[2] for x in w]
     lat_all = [x[3] for x in w]
     lat_eval = [x[4] for x in w]
+    # which live messages had the whole VM stand still between the fix's publication and
+    # their receipt here (bench/pauses.py)
+    rx = np.array([round(x[0] * 1e9) for x in w], dtype=np.int64)
+    la = np.array(lat, dtype=float)
+    hit = probe.hit(rx - (la * 1e6).astype(np.int64), rx, w0_ns, w1_ns)
+    mach = probe.report(w0_ns, w1_ns, targets_ms=(50.0,))
+    late = la >= 50.0
     per_rover: dict[str, int] = {}
     for x in w:
         per_rover[x[1]] = per_rover.get(x[1], 0) + 1
@@ -332,6 +357,7 @@ def measure(
         "cpu_cores": [(b - a) / span for a, b in zip(c0, c1, strict=True)],
         "python_thread_cores": [(b - a) / span for a, b in zip(m0, m1, strict=True)],
         "generator_cores": (g1 - g0) / span,
+        "hub_watch_cores": (h1 - h0) / span,
         "live_hz_min": min(hz),
         "live_hz_median": statistics.median(hz),
         "rovers_at_2hz": sum(h >= 2.0 for h in hz) / len(hz),
@@ -342,6 +368,14 @@ def measure(
         "eval_latency_ms_p99": pct(lat_eval, 99),
         "live_msgs": len(w),
         "load_avg": os.getloadavg()[0],
+        "vm_paused_pct": mach["vm_paused_pct"],
+        "vm_longest_ms": mach["vm_longest_ms"],
+        "vm_pauses_over_50ms": mach["vm_pauses_over_50ms"],
+        "floor_p99_ms": mach["floor_p99_ms"],
+        "floor_share_over_50ms_pct": mach["share_over_50ms_pct"],
+        "late_msgs": int(late.sum()),
+        "late_msgs_with_vm_pause": int((late & hit).sum()),
+        "latency_ms_p99_no_vm_pause": pct(la[~hit].tolist(), 99),
     }
 
 
@@ -358,7 +392,13 @@ def show(name: str, r: dict[str, Any]) -> None:
           f"{r['every_fix_latency_ms_p99']:.0f} ms: bounded by the live period); fix publication "
           f"-> the evaluator publishing live metrics that include it p50 "
           f"{r['eval_latency_ms_p50']:.1f} ms p99 {r['eval_latency_ms_p99']:.1f} ms; generators "
-          f"{r['generator_cores']:.2f} cores, load average {r['load_avg']:.1f}")  # fmt: skip
+          f"{r['generator_cores']:.2f} cores, hub and watcher {r['hub_watch_cores']:.2f} cores, load average {r['load_avg']:.1f}")  # fmt: skip
+    print(f"    machine: the whole VM stood still {r['vm_paused_pct']:.1f} % of the window "
+          f"(longest {r['vm_longest_ms']:.0f} ms, {r['vm_pauses_over_50ms']:g} pauses over 50 ms): "
+          f"a zero-cost evaluator's p99 here {r['floor_p99_ms']:.1f} ms, pauses alone hold "
+          f"{r['floor_share_over_50ms_pct']:.2f} % of fixes past 50 ms; of {r['late_msgs']:g} "
+          f"live messages >= 50 ms, {r['late_msgs_with_vm_pause']:g} had such a pause on their "
+          f"path; p99 of the rest {r['latency_ms_p99_no_vm_pause']:.1f} ms")  # fmt: skip
     sys.stdout.flush()
 
 
@@ -455,6 +495,12 @@ def main() -> int:
                     help="also run the two evaluators at this rate per rover (Hz)")  # fmt: skip
     ap.add_argument("--quick", action="store_true", help="100 rovers, short windows")
     ap.add_argument("--repeat", type=int, default=3, help="windows at the target rate (median)")
+    ap.add_argument("--no-probe", action="store_true",
+                    help="no machine-pause probe beside the windows (bench/pauses.py)")  # fmt: skip
+    ap.add_argument("--pin", type=int, default=None, metavar="CPU",
+                    help="run the evaluator(s) on this CPU only, and this benchmark's other "
+                    "processes (generators, hub, watcher) on the other CPUs: the evaluator "
+                    "then has one core of its own, as on a machine of its own")  # fmt: skip
     ap.add_argument("--inproc-only", action="store_true", help="only the in-process CPU figure")
     ap.add_argument("--gen", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--gen-rate", type=float, default=10.0, help=argparse.SUPPRESS)
@@ -464,6 +510,14 @@ def main() -> int:
     if a.gen is not None:
         generator(json.loads(a.gen), a.gen_rate, a.gen_duration, PORT, a.trial_file)
         return 0
+    global PROBE
+    PROBE = not a.no_probe
+    if a.pin is not None:
+        cpus = os.sched_getaffinity(0)
+        if a.pin not in cpus or len(cpus) < 2:
+            ap.error(f"--pin {a.pin}: needs one of at least two CPUs {sorted(cpus)}")
+        EVAL_CPUS.add(a.pin)
+        os.sched_setaffinity(0, cpus - {a.pin})  # inherited by the generators
     if a.quick:
         a.rovers, a.duration, a.ceiling, a.repeat = 100, 5.0, "", 1
     runs = [inproc(a.rovers, 5.0, a.live_hz) for _ in range(a.repeat)]

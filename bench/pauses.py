@@ -1,0 +1,240 @@
+"""This machine's own stalls: moments when its virtual CPUs do not run at all.
+
+This VM's host deschedules its vCPUs now and then, for tens of milliseconds and more. Inside the
+VM nothing can see it coming and no process can avoid it. A latency benchmark on this machine
+measures those pauses as well as our code, so each benchmark that reports a tail latency runs a
+probe beside itself and reports what the machine alone would have cost an ideal, zero-cost
+handler in the same window.
+
+The probe: one process per CPU, pinned to that CPU and run SCHED_FIFO (as root; otherwise at
+normal priority, which the probe reports), sleeping 1 ms in a loop and noting every wake-up more
+than `threshold` late. A SCHED_FIFO task pinned to a CPU is run by the guest's scheduler the
+moment its timer fires, so a late wake-up means that vCPU was not running. The moments when
+*every* CPU is late at once are pauses of the whole VM: nothing in it runs.
+
+What a pause costs (`floor_ms`): an event (a fix, a correction) arriving at a uniformly random
+moment of the window waits out the rest of any whole-VM pause it falls into. Over pauses of
+lengths d_i in a window T, P(wait > x) = sum_i max(0, d_i - x) / T; the quantile q of that wait
+is the latency floor of this machine in that window. It is a lower bound: it leaves out pauses of
+single vCPUs and the work that piles up behind each pause.
+
+Use: `with PauseProbe() as probe: ...; report = probe.report(t0_ns, t1_ns)`, all times
+`time.time_ns()` (the clock the benchmarks' latency logs use). Run alone:
+`.venv/bin/python bench/bench_machine.py`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+THRESHOLD_MS = 3.0
+SLEEP_S = 0.001
+
+
+def _probe_main(cpu: int, out: str, threshold_ms: float) -> int:
+    """One CPU's probe (a process of its own: no GIL shared with anything)."""
+    os.sched_setaffinity(0, {cpu})
+    fifo = True
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+    except (PermissionError, OSError):
+        fifo = False
+    stop = False
+
+    def on_term(_s: int, _f: Any) -> None:
+        nonlocal stop
+        stop = True
+
+    signal.signal(signal.SIGTERM, on_term)
+    signal.signal(signal.SIGINT, on_term)
+    late_ns = int((SLEEP_S * 1e3 + threshold_ms) * 1e6)
+    sleep_ns = int(SLEEP_S * 1e9)
+    gaps: list[tuple[int, int]] = []
+    t_start = time.time_ns()
+    t = t_start
+    while not stop:
+        time.sleep(SLEEP_S)
+        t2 = time.time_ns()
+        if t2 - t > late_ns:
+            gaps.append((t + sleep_ns, t2))
+        t = t2
+    Path(out).write_text(
+        json.dumps({"cpu": cpu, "fifo": fifo, "t0_ns": t_start, "t1_ns": t, "gaps": gaps})
+    )
+    return 0
+
+
+def _intersect(a: list[tuple[int, int]], b: list[tuple[int, int]]) -> list[tuple[int, int]]:
+    """Intervals covered by both sorted interval lists."""
+    out: list[tuple[int, int]] = []
+    i = j = 0
+    while i < len(a) and j < len(b):
+        s = max(a[i][0], b[j][0])
+        e = min(a[i][1], b[j][1])
+        if e > s:
+            out.append((s, e))
+        if a[i][1] < b[j][1]:
+            i += 1
+        else:
+            j += 1
+    return out
+
+
+def floor_ms(durations_ms: np.ndarray, window_ms: float, q: float) -> float:
+    """The q-quantile of the wait of a uniformly timed event in a window with these pauses."""
+    d = np.asarray(durations_ms, dtype=float)
+    tail = (1.0 - q) * window_ms
+    if d.size == 0 or window_ms <= 0 or float(d.sum()) <= tail:
+        return 0.0
+    lo, hi = 0.0, float(d.max())
+    for _ in range(60):  # P(wait > x) falls with x: bisect for P = 1 - q
+        mid = 0.5 * (lo + hi)
+        if float(np.maximum(d - mid, 0.0).sum()) > tail:
+            lo = mid
+        else:
+            hi = mid
+    return hi
+
+
+class PauseProbe:
+    """Probes on every CPU this process may use, for the life of the `with` block."""
+
+    def __init__(self, threshold_ms: float = THRESHOLD_MS, enabled: bool = True) -> None:
+        self.threshold_ms = threshold_ms
+        #: off (`--no-probe` of the benchmarks): no probe runs, and every figure is empty
+        self.enabled = enabled
+        self._dir = Path(tempfile.mkdtemp(prefix="navtest-pauses-"))
+        self._procs: list[subprocess.Popen[bytes]] = []
+        self.cpus = sorted(os.sched_getaffinity(0))
+        self.per_cpu: list[dict[str, Any]] = []
+
+    def __enter__(self) -> PauseProbe:
+        for cpu in self.cpus if self.enabled else ():
+            self._procs.append(
+                subprocess.Popen(
+                    [
+                        sys.executable,
+                        __file__,
+                        "--probe",
+                        str(cpu),
+                        str(self._dir / f"cpu{cpu}.json"),
+                        str(self.threshold_ms),
+                    ]
+                )
+            )
+        if self.enabled:
+            time.sleep(0.3)
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.stop()
+
+    def stop(self) -> None:
+        if not self._procs:
+            return
+        for p in self._procs:
+            p.send_signal(signal.SIGTERM)
+        for p in self._procs:
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+        self._procs = []
+        self.per_cpu = []
+        for cpu in self.cpus:
+            f = self._dir / f"cpu{cpu}.json"
+            if f.exists():
+                d = json.loads(f.read_text())
+                d["gaps"] = [tuple(g) for g in d["gaps"]]
+                self.per_cpu.append(d)
+
+    def vm_pauses(self, t0_ns: int, t1_ns: int) -> list[tuple[int, int]]:
+        """Moments in [t0, t1] when every CPU was paused (the whole VM stood still)."""
+        if not self.per_cpu:
+            return []
+        common = self.per_cpu[0]["gaps"]
+        for d in self.per_cpu[1:]:
+            common = _intersect(common, d["gaps"])
+        out = []
+        for s, e in common:
+            s, e = max(s, t0_ns), min(e, t1_ns)
+            if e - s >= self.threshold_ms * 1e6:
+                out.append((s, e))
+        return out
+
+    def report(self, t0_ns: int, t1_ns: int, targets_ms: tuple[float, ...] = ()) -> dict[str, Any]:
+        """Figures for the window [t0, t1]: whole-VM pauses and this machine's latency floor."""
+        window_ms = (t1_ns - t0_ns) / 1e6
+        vm = self.vm_pauses(t0_ns, t1_ns)
+        d = np.array([(e - s) / 1e6 for s, e in vm])
+        per_cpu = {}
+        for c in self.per_cpu:
+            g = [(max(s, t0_ns), min(e, t1_ns)) for s, e in c["gaps"] if e > t0_ns and s < t1_ns]
+            per_cpu[str(c["cpu"])] = round(sum(e - s for s, e in g) / 1e6, 1)
+        rep: dict[str, Any] = {
+            "window_s": round(window_ms / 1e3, 1),
+            "probe_sched_fifo": all(c.get("fifo") for c in self.per_cpu),
+            "vm_pauses": int(d.size),
+            "vm_paused_ms": round(float(d.sum()), 1) if d.size else 0.0,
+            "vm_paused_pct": round(100.0 * float(d.sum()) / window_ms, 2) if d.size else 0.0,
+            "vm_longest_ms": round(float(d.max()), 1) if d.size else 0.0,
+            "vm_pauses_over_10ms": int((d > 10).sum()),
+            "vm_pauses_over_50ms": int((d > 50).sum()),
+            "cpu_paused_ms": per_cpu,
+            "floor_p99_ms": round(floor_ms(d, window_ms, 0.99), 1),
+            "floor_p999_ms": round(floor_ms(d, window_ms, 0.999), 1),
+        }
+        for t in targets_ms:
+            # share of uniformly timed events that the pauses alone hold back longer than t
+            rep[f"share_over_{t:g}ms_pct"] = (
+                round(100.0 * float(np.maximum(d - t, 0).sum()) / window_ms, 2) if d.size else 0.0
+            )
+        return rep
+
+    def hit(self, start_ns: np.ndarray, end_ns: np.ndarray, t0_ns: int, t1_ns: int) -> np.ndarray:
+        """For each [start, end] (an event's path: sent -> received), whether a whole-VM pause
+        of the window overlapped it."""
+        vm = self.vm_pauses(t0_ns, t1_ns)
+        if not vm:
+            return np.zeros(np.shape(start_ns), dtype=bool)
+        s = np.array([p[0] for p in vm], dtype=np.int64)
+        e = np.array([p[1] for p in vm], dtype=np.int64)
+        # the first pause ending after the event's start; it overlaps if it begins before the end
+        k = np.searchsorted(e, np.asarray(start_ns, dtype=np.int64), side="right")
+        ok = k < len(s)
+        out = np.zeros(np.shape(start_ns), dtype=bool)
+        kk = np.minimum(k, len(s) - 1)
+        out[ok] = s[kk[ok]] < np.asarray(end_ns, dtype=np.int64)[ok]
+        return out
+
+
+def describe(rep: dict[str, Any], target_ms: float | None = None) -> str:
+    """One line of the figures of `PauseProbe.report`."""
+    s = (
+        f"machine: the whole VM stood still {rep['vm_pauses']} times for >= {THRESHOLD_MS:g} ms "
+        f"({rep['vm_paused_ms']:.0f} ms, {rep['vm_paused_pct']:.1f} % of {rep['window_s']:.0f} s; "
+        f"longest {rep['vm_longest_ms']:.0f} ms, {rep['vm_pauses_over_50ms']} over 50 ms); "
+        f"a zero-cost handler's p99 here: {rep['floor_p99_ms']:.1f} ms"
+    )
+    if target_ms is not None:
+        key = f"share_over_{target_ms:g}ms_pct"
+        if key in rep:
+            s += f"; pauses alone hold {rep[key]:.2f} % of events past {target_ms:g} ms"
+    if not rep["probe_sched_fifo"]:
+        s += " (probe not SCHED_FIFO: figures include the guest's own scheduling)"
+    return s
+
+
+if __name__ == "__main__" and len(sys.argv) == 5 and sys.argv[1] == "--probe":
+    sys.exit(_probe_main(int(sys.argv[2]), sys.argv[3], float(sys.argv[4])))
