@@ -94,7 +94,15 @@ def main() -> int:
     ap.add_argument("--window-s", type=float, default=5.0)
     ap.add_argument("--warmup-s", type=float, default=15.0)
     ap.add_argument("--json", default=None, help="also write the figures here")
+    ap.add_argument("--viewport", default="1600x1000", help="browser viewport WxH (CSS px)")
+    ap.add_argument(
+        "--page-query",
+        default="",
+        help="appended to the page URL, e.g. fixedDpr=0.5 (viser's render-resolution override): "
+        "to see how the frame rate scales with the pixels software WebGL must fill",
+    )
     ns = ap.parse_args()
+    vw, vh = (int(x) for x in ns.viewport.lower().split("x"))
     if not os.path.exists("/usr/bin/chromium"):
         print("bench_viewer: SKIPPED: /usr/bin/chromium is absent (scripts/install-test-deps.sh)")
         return 0
@@ -122,7 +130,12 @@ def main() -> int:
         tmp / "viewer.log",
     )
     feed = None
-    result: dict[str, Any] = {"rovers": ns.rovers, "rate_hz": ns.rate}
+    result: dict[str, Any] = {
+        "rovers": ns.rovers,
+        "rate_hz": ns.rate,
+        "viewport": ns.viewport,
+        "page_query": ns.page_query,
+    }
     try:
         url = f"http://127.0.0.1:{PORT}"
         _wait_http(url)
@@ -132,10 +145,10 @@ def main() -> int:
                 executable_path="/usr/bin/chromium",
                 args=ARGS,
                 headless=True,
-                viewport={"width": 1600, "height": 1000},
+                viewport={"width": vw, "height": vh},
             )
             page = ctx.new_page()
-            page.goto(url)
+            page.goto(url + (f"/?{ns.page_query}" if ns.page_query else ""))
             page.wait_for_selector("canvas", timeout=60_000)
             time.sleep(5.0)
             win_ms = int(ns.window_s * 1000)
@@ -172,6 +185,7 @@ def main() -> int:
             page.screenshot(path=str(tmp / "bench.png"))
             ctx.close()
         m = re.search(r"(\d+) fixes/s", txt)
+        sg = re.search(r"tracks: (\d+) segments in (\d+) nodes", txt)
         result.update(
             ws_bytes_per_s_median=statistics.median(bps),
             ws_bytes_per_s_all=[round(x) for x in bps],
@@ -179,6 +193,8 @@ def main() -> int:
             fps_all=[round(x, 1) for x in fps],
             viewer_cpu_cores_median=statistics.median(cpu),
             viewer_fixes_per_s_shown=int(m.group(1)) if m else None,
+            track_segments=int(sg.group(1)) if sg else None,
+            track_nodes=int(sg.group(2)) if sg else None,
             screenshot=str(tmp / "bench.png"),
         )
     finally:
@@ -193,7 +209,8 @@ def main() -> int:
         f"{result['idle_fps_median']:.1f} fps idle; viser renders on demand, so those count "
         "frames without 3D renders; software WebGL), "
         f"viewer CPU {result['viewer_cpu_cores_median']:.2f} cores, "
-        f"{result['viewer_fixes_per_s_shown']} fixes/s ingested"
+        f"{result['viewer_fixes_per_s_shown']} fixes/s ingested, tracks drawn as "
+        f"{result['track_segments']} line segments in {result['track_nodes']} nodes"
     )
     if ns.json:
         Path(ns.json).write_text(json.dumps(result, indent=2))

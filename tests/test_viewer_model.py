@@ -3,6 +3,7 @@ the model fed with messages (no browser, no Zenoh)."""
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from typing import Any
@@ -133,15 +134,57 @@ def test_diverging_scale() -> None:
     assert tuple(tc[2]) == geometry.GREY_RGB
 
 
-def test_decimate_keeps_ends_spacing_and_flags() -> None:
+def _dist_to_polyline(px: float, py: float, e: np.ndarray, n: np.ndarray) -> float:
+    """Distance of a point to the polyline through (e, n)."""
+    best = math.inf
+    for i in range(len(e) - 1):
+        de, dn = e[i + 1] - e[i], n[i + 1] - n[i]
+        L2 = de * de + dn * dn
+        t = 0.0 if L2 == 0 else min(1.0, max(0.0, ((px - e[i]) * de + (py - n[i]) * dn) / L2))
+        best = min(best, math.hypot(px - e[i] - t * de, py - n[i] - t * dn))
+    return best
+
+
+def test_simplify_straight_curve_and_flags() -> None:
     e = np.linspace(0, 10, 1001)
     n = np.zeros_like(e)
     keep = np.zeros(e.size, dtype=bool)
     keep[503] = True
-    idx = geometry.decimate(e, n, 0.5, keep)
-    assert idx[0] == 0 and idx[-1] == 1000 and 503 in idx
-    assert 20 <= idx.size <= 24
-    assert geometry.decimate(e[:2], n[:2], 1.0).tolist() == [0, 1]
+    idx = geometry.simplify(e, n, 0.05, keep)
+    assert idx.tolist() == [0, 503, 1000]  # a straight line: its ends and the forced point
+    assert geometry.simplify(e[:2], n[:2], 1.0).tolist() == [0, 1]
+    assert geometry.simplify(e, n, 0.0).size == e.size  # tolerance 0: raw
+    # a circle of 10 m: the chord sagitta r (1 - cos(a / 2)) <= tol sets the vertex count
+    a = np.linspace(0, 2 * np.pi, 2001)
+    ce, cn = 10 * np.cos(a), 10 * np.sin(a)
+    idx = geometry.simplify(ce, cn, 0.05, None)
+    need = 2 * np.pi / (2 * np.arccos(1 - 0.05 / 10))
+    assert need <= idx.size - 1 <= 2.5 * need
+    # the colour value: a straight line whose error ramps keeps vertices so the linearly
+    # interpolated value stays within value_tol
+    err = np.where(e < 5, 0.0, (e - 5) * 0.1)  # 0 then a ramp to 0.5
+    idx = geometry.simplify(e, n, 0.05, None, err, 0.02)
+    assert 3 <= idx.size <= 10
+    vi = np.interp(e, e[idx], err[idx])
+    assert np.abs(vi - err).max() <= 0.02 + 1e-9
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(st.tuples(st.floats(-50, 50), st.floats(-50, 50)), min_size=2, max_size=60),
+    st.floats(0.01, 5.0),
+)
+def test_simplify_bounds_every_dropped_point(pts: list[tuple[float, float]], tol: float) -> None:
+    e = np.array([p[0] for p in pts])
+    n = np.array([p[1] for p in pts])
+    idx = geometry.simplify(e, n, tol, None)
+    assert idx[0] == 0 and idx[-1] == len(pts) - 1
+    assert np.all(np.diff(idx) > 0)
+    # each dropped point lies within tol of the chord of the kept points around it
+    for a, b in itertools.pairwise(idx):
+        for i in range(a + 1, b):
+            d = _dist_to_polyline(e[i], n[i], e[[a, b]], n[[a, b]])
+            assert d <= tol * (1 + 1e-9) + 1e-9
 
 
 def test_heading_quaternion() -> None:
@@ -253,7 +296,7 @@ def test_fix_batch_with_bad_items_keeps_good_ones() -> None:
 def test_layers_batch_merge_and_bound_nodes() -> None:
     trial = load_trial(DEMO_TRIAL)
     m = ViewerModel(trial)
-    lay = TrackLayers("/t", fanout=4, steps_m=(0.0, 0.1, 0.5))
+    lay = TrackLayers("/t", fanout=4, tolerances_m=(0.0, 0.1, 0.5))
     rovers = ["r1", "r2", "r3"]
     added = removed = 0
     max_nodes = 0

@@ -113,7 +113,6 @@ class ViewerApp:
         self.inbox: queue.SimpleQueue[Sample] = queue.SimpleQueue()
         self.rejects: dict[str, int] = {}
         self._stop = threading.Event()
-        self.layers = TrackLayers("/tracks")
         self._gui: dict[str, _RoverGui] = {}
         self._last_gui = 0.0
         self._last_scene = 0.0
@@ -136,6 +135,12 @@ class ViewerApp:
         self.area = geometry.trial_area(trial, np.array([base_pos]))
         span = max(self.area.size)
         self.marker_m = self.opts.marker_m or max(0.4, span / 60.0)
+        # tracks simplified to sub-pixel tolerances of this area (each segment drawn costs the
+        # browser time every frame; raw fixes at 10 Hz are far denser than the pixels)
+        self.layers = TrackLayers(
+            "/tracks",
+            tolerances_m=geometry.track_tolerances(span, len(trial.rovers) > MANY_ROVERS),
+        )
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.url = f"http://{host}:{self.server.get_port()}"
         self.server.gui.configure_theme(control_width="large", dark_mode=False)
@@ -920,7 +925,11 @@ class ViewerApp:
         )
         self._summary.content = (
             f'<div style="font-size:0.85em;line-height:1.8">{" ".join(bases)}<br>'
-            f"{live_n}/{len(self.model.rovers)} rovers live · {self._fix_rate:.0f} fixes/s{rej_txt}</div>"
+            f"{live_n}/{len(self.model.rovers)} rovers live · {self._fix_rate:.0f} fixes/s{rej_txt}"
+            # what the browser draws for the tracks (its cost per frame grows with this)
+            f'<br><span style="color:{panels.GREY}">tracks: '
+            f"{self.layers.segment_count()} segments in {self.layers.node_count()} nodes"
+            "</span></div>"
         )
         self._refresh_plots()
         if len(self.model.finals) != self._runs_listed:
@@ -989,7 +998,15 @@ class ViewerApp:
         tr = self.model.rovers[rid].track
         i0, i1 = rng
         # one node, drawn thicker above the live track
-        g = track_geometry(tr, i0 + 1, i1, 0.0, self.model.min_rank, self.opts.error_limit_m, 0.05)
+        g = track_geometry(
+            tr,
+            i0 + 1,
+            i1,
+            self.layers.tolerances_m[1],
+            self.model.min_rank,
+            self.opts.error_limit_m,
+            0.05,
+        )
         if g is not None:
             sc.add_line_segments(
                 "/finished/track", g[0], g[1], thickness=7.0, thickness_units="screen"

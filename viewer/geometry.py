@@ -7,6 +7,7 @@ No viser, no Zenoh: numpy arrays in, numpy arrays out. Every coordinate is ENU m
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -237,31 +238,77 @@ def trial_area(trial: Trial, extra_points: F64 | None = None, margin: float = 0.
 # ----------------------------------------------------------------------------- decimation
 
 
-def decimate(
-    east_m: F64, north_m: F64, min_step_m: float, keep: BOOL | None = None
+def simplify(
+    east_m: F64,
+    north_m: F64,
+    tol_m: float,
+    keep: BOOL | None = None,
+    value: F64 | None = None,
+    value_tol: float | None = None,
 ) -> npt.NDArray[np.intp]:
-    """Indices of the points to draw: the first and last, every point at least min_step_m from
-    the previously kept one, and every point where `keep` is true (e.g. a change of colour
-    class, so quality transitions survive). Returns sorted int indices."""
+    """Indices of the points to draw so that the drawn polyline stays within tol_m of every
+    dropped point (Ramer-Douglas-Peucker, distance to the chord segment): straight stretches
+    shrink to their ends, curves keep what their curvature needs. The first and last point and
+    every point where `keep` is true (a change of colour class, a gap) are always kept. With
+    `value` (e.g. the signed error a track is coloured by) a point is also kept where the value
+    linearly interpolated along the chord is more than `value_tol` off, so the colours drawn
+    stay within `value_tol` of the data too. Returns sorted int indices."""
     n = int(east_m.shape[0])
-    if n <= 2 or min_step_m <= 0:
+    if n <= 2 or tol_m <= 0:
         return np.arange(n)
-    out = [0]
-    le, ln = float(east_m[0]), float(north_m[0])
-    step2 = min_step_m * min_step_m
-    kp = keep if keep is not None else np.zeros(n, dtype=bool)
-    # A Python loop is fine here: decimation runs on chunk merges only (rarely, bounded size).
-    e_l = east_m.tolist()
-    n_l = north_m.tolist()
-    k_l = kp.tolist()
-    for i in range(1, n - 1):
-        de = e_l[i] - le
-        dn = n_l[i] - ln
-        if k_l[i] or de * de + dn * dn >= step2:
-            out.append(i)
-            le, ln = e_l[i], n_l[i]
-    out.append(n - 1)
-    return np.asarray(out, dtype=np.intp)
+    e = np.asarray(east_m, dtype=np.float64)
+    nn = np.asarray(north_m, dtype=np.float64)
+    # the value as a third coordinate, scaled so that value_tol weighs as much as tol_m
+    v = None
+    if value is not None and value_tol is not None and value_tol > 0:
+        v = np.nan_to_num(np.asarray(value, dtype=np.float64), nan=0.0) * (tol_m / value_tol)
+    forced = np.zeros(n, dtype=bool)
+    forced[0] = forced[-1] = True
+    if keep is not None:
+        forced |= keep
+    anchors = np.flatnonzero(forced)
+    out = [anchors]
+    tol2 = tol_m * tol_m
+    stack = [(int(a), int(b)) for a, b in itertools.pairwise(anchors) if b - a > 1]
+    while stack:
+        a, b = stack.pop()
+        de, dn = e[b] - e[a], nn[b] - nn[a]
+        px, py = e[a + 1 : b] - e[a], nn[a + 1 : b] - nn[a]
+        dv = 0.0
+        pv = None
+        if v is not None:
+            dv = v[b] - v[a]
+            pv = v[a + 1 : b] - v[a]
+        L2 = de * de + dn * dn + dv * dv
+        if L2 > 0.0:
+            t = (px * de + py * dn + (pv * dv if pv is not None else 0.0)) / L2
+            t = np.clip(t, 0.0, 1.0)
+        else:  # a closed loop: the chord is a point
+            t = np.zeros(b - a - 1)
+        ex, ey = px - t * de, py - t * dn
+        d2 = ex * ex + ey * ey
+        if pv is not None:
+            ev = pv - t * dv
+            d2 = d2 + ev * ev
+        i = int(np.argmax(d2))
+        if d2[i] > tol2:
+            m = a + 1 + i
+            out.append(np.array([m]))
+            if m - a > 1:
+                stack.append((a, m))
+            if b - m > 1:
+                stack.append((m, b))
+    return np.unique(np.concatenate(out)).astype(np.intp)
+
+
+def track_tolerances(span_m: float, many_rovers: bool) -> tuple[float, ...]:
+    """Display tolerances (m) of the track levels (viewer.model.TrackLayers) for a trial area
+    span_m across: a tenth of a pixel's worth to two pixels' worth of ground when the whole
+    area fills a ~1500 px view. Level 0 (the newest second or so) is drawn raw with few
+    rovers; with many it is simplified too (each drawn segment costs the browser a share of
+    every frame)."""
+    px = max(span_m, 1.0) / 1500.0
+    return (px / 4.0 if many_rovers else 0.0, px / 2.0, px, 2.0 * px)
 
 
 def heading_wxyz(course_deg: float) -> tuple[float, float, float, float]:

@@ -366,14 +366,19 @@ class _Chunk:
     name: str
     #: rover -> index range [i0, i1) of its fixes in this node
     ranges: dict[str, tuple[int, int]]
+    #: line segments the node draws
+    segments: int = 0
 
 
 def track_geometry(
-    track: Track, i0: int, i1: int, step_m: float, min_rank: int, limit_m: float, z_m: float
+    track: Track, i0: int, i1: int, tol_m: float, min_rank: int, limit_m: float, z_m: float
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.uint8]] | None:
     """Segments and colours drawing fixes [i0, i1) of a track (joined to the fix before i0,
-    so consecutive nodes meet), decimated to step_m spacing but keeping every change of colour
-    class (quality transitions) and never joining fixes across a gap of GNSS time > GAP_S.
+    so consecutive nodes meet), simplified to within tol_m of every fix and within an eighth
+    of the colour scale (limit_m / 4 of the -limit..+limit scale) of every fix's error
+    (geometry.simplify),
+    keeping every change of colour class (quality transitions) and never joining fixes across
+    a gap of GNSS time > GAP_S.
     Returns ((M, 2, 3) float32 points, (M, 2, 3) uint8 colours), or None when nothing to draw."""
     a = max(0, i0 - 1)
     if i1 - a < 2:
@@ -393,8 +398,10 @@ def track_geometry(
     gap[1:] = (np.diff(t) / 1e9) > GAP_S
     keep |= gap
     keep[:-1] |= gap[1:]
-    idx = geometry.decimate(e, n, step_m, keep)
-    ok = (np.diff(t[idx]) / 1e9) <= GAP_S  # no segment across a gap of GNSS time
+    idx = geometry.simplify(e, n, tol_m, keep, err, limit_m / 4.0)
+    # no segment across a gap of GNSS time: both fixes around a gap are kept, so the segment
+    # ending at a fix that follows a gap is the one that would cross it
+    ok = ~gap[idx[1:]]
     pts = np.empty((idx.shape[0] - 1, 2, 3), dtype=np.float32)
     pts[:, 0, 0], pts[:, 0, 1] = e[idx[:-1]], n[idx[:-1]]
     pts[:, 1, 0], pts[:, 1, 1] = e[idx[1:]], n[idx[1:]]
@@ -411,8 +418,8 @@ class TrackLayers:
     """Batches every rover's growing track into a bounded number of scene nodes, whatever the
     number of rovers: each flush adds ONE node holding the new segments of all rovers (level
     0; never a whole polyline again); when `fanout` nodes of a level exist they are merged into
-    one node of the next level, each rover's part decimated to that level's spacing and
-    recoloured with the errors known by then. Nodes stay <= fanout per level (the top level
+    one node of the next level, each rover's part simplified to that level's tolerance
+    (`tolerances_m`, geometry.track_tolerances) and recoloured with the errors known by then. Nodes stay <= fanout per level (the top level
     grows by one node per fanout^levels flushes), so the browser draws a few dozen nodes for
     100 rovers; the bytes resent by merges shrink with the coarser spacing of each level."""
 
@@ -421,14 +428,14 @@ class TrackLayers:
         prefix: str,
         *,
         fanout: int = 16,
-        steps_m: tuple[float, ...] = (0.0, 0.1, 0.3, 1.0),
+        tolerances_m: tuple[float, ...] = (0.0, 0.02, 0.05, 0.2),
         z_m: float = 0.03,
     ) -> None:
         self.prefix = prefix
         self.fanout = fanout
-        self.steps_m = steps_m
+        self.tolerances_m = tolerances_m
         self.z_m = z_m
-        self.levels: list[list[_Chunk]] = [[] for _ in steps_m]
+        self.levels: list[list[_Chunk]] = [[] for _ in tolerances_m]
         #: rover -> fixes [0, n) of its track are in nodes
         self.drawn_upto: dict[str, int] = {}
         self._serial = 0
@@ -442,10 +449,14 @@ class TrackLayers:
         """Scene nodes currently used by the tracks."""
         return sum(len(lv) for lv in self.levels)
 
+    def segment_count(self) -> int:
+        """Line segments the browser draws for the tracks now."""
+        return sum(c.segments for lv in self.levels for c in lv)
+
     def reset(self) -> list[NodeOp]:
         """Remove every node (before a rebuild, e.g. after a replay scrub)."""
         ops = [NodeOp("remove", c.name) for lv in self.levels for c in lv]
-        self.levels = [[] for _ in self.steps_m]
+        self.levels = [[] for _ in self.tolerances_m]
         self.drawn_upto = {}
         return ops
 
@@ -458,19 +469,21 @@ class TrackLayers:
         limit_m: float,
     ) -> list[NodeOp]:
         name = self._name(level)
-        self.levels[level].append(_Chunk(name, ranges))
+        chunk = _Chunk(name, ranges)
+        self.levels[level].append(chunk)
         parts = []
         for rid, (i0, i1) in ranges.items():
             tr = tracks.get(rid)
             if tr is None:
                 continue
-            g = track_geometry(tr, i0, i1, self.steps_m[level], min_rank, limit_m, self.z_m)
+            g = track_geometry(tr, i0, i1, self.tolerances_m[level], min_rank, limit_m, self.z_m)
             if g is not None:
                 parts.append(g)
         if not parts:
             return []  # the chunk exists (covers its fixes) but draws nothing
         pts = np.concatenate([g[0] for g in parts])
         cols = np.concatenate([g[1] for g in parts])
+        chunk.segments = int(pts.shape[0])
         self.bytes_sent += pts.nbytes + cols.nbytes
         return [NodeOp("add", name, pts, cols)]
 

@@ -1,0 +1,78 @@
+"""bench/pauses.py: the machine-pause probe's maths (the floor a zero-cost handler would see),
+its interval bookkeeping, and one short real run of the probe."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bench"))
+import pauses
+
+
+def _simulated_quantile(d_ms: list[float], window_ms: float, q: float) -> float:
+    """The same quantile by brute force: events on a fine uniform grid, pauses laid end to
+    end from the start of the window, each event waiting out the rest of its pause."""
+    t = np.arange(0.0, window_ms, 0.01) + 0.005
+    wait = np.zeros_like(t)
+    s = 0.0
+    for d in d_ms:
+        m = (t >= s) & (t < s + d)
+        wait[m] = s + d - t[m]
+        s += d
+    return float(np.quantile(wait, q))
+
+
+def test_floor_of_one_pause_is_closed_form() -> None:
+    # one pause of d in T: P(wait > x) = (d - x) / T, so the q-quantile is d - (1 - q) T
+    assert abs(pauses.floor_ms(np.array([100.0]), 10_000.0, 0.99) - 0.0) < 1e-9  # 1 % exactly
+    assert abs(pauses.floor_ms(np.array([150.0]), 10_000.0, 0.99) - 50.0) < 1e-6
+    assert abs(pauses.floor_ms(np.array([150.0]), 10_000.0, 0.999) - 140.0) < 1e-6
+    assert pauses.floor_ms(np.array([]), 10_000.0, 0.99) == 0.0
+    assert pauses.floor_ms(np.array([5.0, 5.0]), 10_000.0, 0.99) == 0.0
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.lists(st.floats(0.5, 200.0), min_size=1, max_size=12),
+    st.sampled_from([0.9, 0.99, 0.999]),
+)
+def test_floor_equals_brute_force(d: list[float], q: float) -> None:
+    window = 3 * sum(d) + 100.0
+    want = _simulated_quantile(d, window, q)
+    got = pauses.floor_ms(np.array(d), window, q)
+    assert abs(got - want) < 0.05
+
+
+def test_intersection_and_hits() -> None:
+    a = [(0, 10), (20, 30), (40, 50)]
+    b = [(5, 25), (45, 60)]
+    assert pauses._intersect(a, b) == [(5, 10), (20, 25), (45, 50)]
+    assert pauses._intersect(a, []) == []
+    p = pauses.PauseProbe(threshold_ms=0.0, enabled=False)
+    p.per_cpu = [{"cpu": 0, "fifo": True, "gaps": a}, {"cpu": 1, "fifo": True, "gaps": b}]
+    assert p.vm_pauses(0, 100) == [(5, 10), (20, 25), (45, 50)]
+    assert p.vm_pauses(7, 46) == [(7, 10), (20, 25), (45, 46)]  # clipped to the window
+    hit = p.hit(np.array([0, 11, 11, 26, 49]), np.array([4, 19, 21, 44, 70]), 0, 100)
+    assert hit.tolist() == [False, False, True, False, True]
+    rep = p.report(0, 100, targets_ms=(1e-6,))
+    assert rep["vm_pauses"] == 3 and rep["cpu_paused_ms"] == {"0": 0.0, "1": 0.0}
+
+
+def test_probe_runs_and_reports() -> None:
+    with pauses.PauseProbe() as probe:
+        t0 = time.time_ns()
+        time.sleep(1.0)
+        t1 = time.time_ns()
+    rep = probe.report(t0, t1, targets_ms=(10.0, 50.0))
+    assert len(probe.per_cpu) == len(probe.cpus)
+    assert 0.9 <= rep["window_s"] <= 1.5
+    assert 0.0 <= rep["vm_paused_pct"] <= 100.0
+    assert set(rep) >= {"floor_p99_ms", "share_over_10ms_pct", "share_over_50ms_pct"}
+    line = pauses.describe(rep, 10.0)
+    assert "zero-cost handler" in line
