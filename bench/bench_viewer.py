@@ -55,6 +55,17 @@ FPS_JS = """
 """
 
 
+def launch_browser(p: Any, user_dir: str, width: int, height: int) -> Any:
+    """Headless Debian Chromium with the browser test's flags (a Playwright context)."""
+    return p.chromium.launch_persistent_context(
+        user_dir,
+        executable_path="/usr/bin/chromium",
+        args=ARGS,
+        headless=True,
+        viewport={"width": width, "height": height},
+    )
+
+
 def _cpu_s(pid: int) -> float:
     with open(f"/proc/{pid}/stat") as f:
         parts = f.read().rsplit(")", 1)[1].split()
@@ -140,13 +151,7 @@ def main() -> int:
         url = f"http://127.0.0.1:{PORT}"
         _wait_http(url)
         with sync_playwright() as p, tempfile.TemporaryDirectory() as ud:
-            ctx = p.chromium.launch_persistent_context(
-                ud,
-                executable_path="/usr/bin/chromium",
-                args=ARGS,
-                headless=True,
-                viewport={"width": vw, "height": vh},
-            )
+            ctx = launch_browser(p, ud, vw, vh)
             page = ctx.new_page()
             page.goto(url + (f"/?{ns.page_query}" if ns.page_query else ""))
             page.wait_for_selector("canvas", timeout=60_000)

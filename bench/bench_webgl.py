@@ -31,7 +31,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_viewer import ARGS, FPS_JS
+from bench_viewer import FPS_JS, launch_browser
 
 
 def _grid(sc: Any) -> None:
@@ -117,13 +117,7 @@ def run_case(build: Callable[[Any], None], query: str, port: int, window_s: floa
     th.start()
     try:
         with sync_playwright() as p, tempfile.TemporaryDirectory() as ud:
-            ctx = p.chromium.launch_persistent_context(
-                ud,
-                executable_path="/usr/bin/chromium",
-                args=ARGS,
-                headless=True,
-                viewport={"width": 1600, "height": 1000},
-            )
+            ctx = launch_browser(p, ud, 1600, 1000)
             page = ctx.new_page()
             page.goto(f"http://127.0.0.1:{port}/{query}")
             page.wait_for_selector("canvas", timeout=60_000)
