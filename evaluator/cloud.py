@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import bisect
 import functools
+import itertools
 import math
 from typing import Any
 
@@ -33,6 +34,13 @@ _SMALL_RUN = 2048
 _TAIL_MAX = 256
 #: sample batches up to this size are summed in plain Python (see `add_floats`)
 _FEW = 16
+#: each SortedSamples gets its own tail and small-run sizes, spread over +-25 % of the above
+#: (a low-discrepancy sequence, so any set of instances covers the range evenly): a live
+#: evaluator holds two per rover, and rovers that start together would otherwise all reach
+#: the same run merges in the same step - at ~30,000 samples a merge of ~2 ms in each of
+#: 2,000 accumulators, a multi-second stall of every rover's live metrics
+_INSTANCES = itertools.count()
+_GOLDEN = 0.6180339887498949
 
 
 class SortedSamples:
@@ -42,16 +50,21 @@ class SortedSamples:
     The tail takes samples that come a few at a time (the live service adds 1-5 per update):
     inserting into a short list and querying it in Python costs a few microseconds, where a
     numpy re-sort + prefix sum of a run costs tens. It is folded into the runs once it holds
-    `_TAIL_MAX` samples, and large additions go straight to the runs.
+    about `_TAIL_MAX` samples, and large additions go straight to the runs. The exact tail and
+    small-run sizes differ per instance (see `_INSTANCES`) so that many accumulators fed in
+    step do not all merge at once; query results do not depend on them.
     """
 
-    __slots__ = ("_prefix", "_runs", "_tail", "n")
+    __slots__ = ("_prefix", "_runs", "_small_run", "_tail", "_tail_max", "n")
 
     def __init__(self) -> None:
         self._runs: list[F64] = []
         self._prefix: list[F64] = []
         self._tail: list[float] = []
         self.n = 0
+        k = next(_INSTANCES)
+        self._tail_max = int(_TAIL_MAX * (0.75 + 0.5 * ((k * _GOLDEN) % 1.0)))
+        self._small_run = int(_SMALL_RUN * (0.75 + 0.5 * ((k * _GOLDEN * _GOLDEN) % 1.0)))
 
     def add(self, values: F64) -> None:
         """Add samples (any order); merges runs so that at most ~log2(n) remain."""
@@ -59,7 +72,7 @@ class SortedSamples:
         if k == 0:
             return
         tail = self._tail
-        if k + len(tail) <= _TAIL_MAX:
+        if k + len(tail) <= self._tail_max:
             for v in values.tolist():
                 bisect.insort(tail, v)
             self.n += k
@@ -73,7 +86,7 @@ class SortedSamples:
     def add_floats(self, values: list[float]) -> None:
         """`add` for a few plain floats (no numpy on the way when they fit the tail)."""
         tail = self._tail
-        if len(values) + len(tail) <= _TAIL_MAX:
+        if len(values) + len(tail) <= self._tail_max:
             for v in values:
                 bisect.insort(tail, v)
             self.n += len(values)
@@ -86,7 +99,7 @@ class SortedSamples:
         # merge equal-sized runs (doubling sizes), and always fold small pieces into the last
         # run while it is small: few runs keep the queries cheap when samples come in ones
         while self._runs and (
-            self._runs[-1].size <= run.size or self._runs[-1].size + run.size <= _SMALL_RUN
+            self._runs[-1].size <= run.size or self._runs[-1].size + run.size <= self._small_run
         ):
             last = self._runs.pop()
             self._prefix.pop()

@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from evaluator import metrics
-from evaluator.cloud import CloudAccumulator, auto_bin_width, cloud_model
+from evaluator.cloud import CloudAccumulator, SortedSamples, auto_bin_width, cloud_model
 from evaluator.metrics import RunAccumulator, evaluate_run
 from evaluator.paths import path_model
 from evaluator.report import public_report
@@ -520,3 +520,36 @@ def test_papers_slow_circle_raw_be_is_noise_resampled_is_true() -> None:
     assert rep["curvature_energy"] > 10 / 0.98**2
     assert rep["curvature_energy_resampled"] == pytest.approx(1 / 0.98**2, rel=0.05)
     assert rep["speed_kmh"]["avg"] == pytest.approx(0.252, abs=0.01)
+
+
+def test_sorted_samples_fed_in_step_do_not_merge_together() -> None:
+    """A live evaluator holds two SortedSamples per rover, fed a few samples at a time in
+    step. Their big run merges (the cost that grows with the run) must fall in different
+    steps, not all in one (a stall of every rover's live metrics); the answers must not
+    depend on the run structure."""
+    rng = np.random.default_rng(3)
+    accs = [SortedSamples() for _ in range(40)]
+    data = rng.normal(0.0, 0.05, (2600, 4))
+    worst = 0
+    for step in range(data.shape[0]):
+        big = 0
+        for a in accs:
+            before = max((r.size for r in a._runs), default=0)
+            a.add_floats(data[step].tolist())
+            after = max((r.size for r in a._runs), default=0)
+            if after > before and after >= 4096:  # a merge into a run of >= 4096 samples
+                big += 1
+        worst = max(worst, big)
+    assert worst <= 4, f"{worst} of {len(accs)} accumulators merged big runs in one step"
+    # every instance holds the same samples, whatever its run sizes
+    allv = np.sort(data.ravel())
+    edges = [-0.1, -0.02, 0.0, 0.03, 0.2]
+    want = np.searchsorted(allv, edges, side="left").tolist()
+    m = float(allv.mean())
+    want_sad = float(np.abs(allv - m).sum())
+    sizes = set()
+    for a in accs:
+        assert a.count_below_list(edges) == want
+        assert a.sum_abs_dev(m) == pytest.approx(want_sad, rel=1e-12)
+        sizes.add(tuple(r.size for r in a._runs))
+    assert len(sizes) > 10  # the structures really differ
