@@ -43,6 +43,13 @@ _INSTANCES = itertools.count()
 _GOLDEN = 0.6180339887498949
 
 
+def spread_factor(k: int) -> float:
+    """A factor in [0.75, 1.25) for the k-th instance of something, spread evenly over any
+    number of instances (the golden-ratio sequence): sizes that trigger merges, scaled by it,
+    make instances fed in step merge at different moments."""
+    return 0.75 + 0.5 * ((k * _GOLDEN) % 1.0)
+
+
 class SortedSamples:
     """A multiset of floats as sorted runs of roughly doubling sizes, each with prefix sums,
     plus a small sorted tail of plain Python floats.
@@ -62,9 +69,9 @@ class SortedSamples:
         self._prefix: list[F64] = []
         self._tail: list[float] = []
         self.n = 0
-        k = next(_INSTANCES)
-        self._tail_max = int(_TAIL_MAX * (0.75 + 0.5 * ((k * _GOLDEN) % 1.0)))
-        self._small_run = int(_SMALL_RUN * (0.75 + 0.5 * ((k * _GOLDEN * _GOLDEN) % 1.0)))
+        f = spread_factor(next(_INSTANCES))
+        self._tail_max = int(_TAIL_MAX * f)
+        self._small_run = int(_SMALL_RUN * f)
 
     def add(self, values: F64) -> None:
         """Add samples (any order); merges runs so that at most ~log2(n) remain."""

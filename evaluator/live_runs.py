@@ -24,6 +24,7 @@ receivers with historical timestamps working.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 from collections import deque
@@ -34,6 +35,7 @@ import numpy as np
 import numpy.typing as npt
 
 from evaluator import live_engine
+from evaluator.cloud import spread_factor
 from evaluator.paths import Match
 from navtest.errors import NavtestError
 from navtest.fixes import COLUMNS, FixArray
@@ -45,6 +47,31 @@ I64 = npt.NDArray[np.int64]
 COLS = tuple(COLUMNS)
 #: fixes kept after release so a late control can still reach back (rows)
 RECENT_ROWS = 4096
+#: an open run's small pieces (a few fixes per live update) are folded together once there
+#: are about this many; parts of at least about _BIG_ROWS fixes then merge like a binary
+#: counter (a part merges into the one before it once it is as large), so a run of n fixes
+#: is O(log n) arrays and each fix is copied O(log n) times. Both sizes are scaled per rover
+#: (cloud.spread_factor) so that rovers fed in step do not all merge in the same step.
+_FOLD_PIECES = 64
+_BIG_ROWS = 2048
+_TRACKERS = itertools.count()
+
+
+def _compact_parts(parts: list[tuple[FixArray, I64]], big_rows: int) -> list[tuple[FixArray, I64]]:
+    """Fold the trailing parts smaller than big_rows into one, then merge the last two while
+    the last is big and at least as large as the one before. Order is kept."""
+    i = len(parts)
+    while i > 0 and len(parts[i - 1][0]) < big_rows:
+        i -= 1
+    out = parts[:i]
+    tail = parts[i:]
+    if len(tail) > 1:
+        tail = [(FixArray.concat([p[0] for p in tail]), np.concatenate([p[1] for p in tail]))]
+    out += tail
+    while len(out) >= 2 and len(out[-1][0]) >= big_rows and len(out[-1][0]) >= len(out[-2][0]):
+        a, b = out[-2], out[-1]
+        out[-2:] = [(FixArray.concat([a[0], b[0]]), np.concatenate([a[1], b[1]]))]
+    return out
 
 
 # ------------------------------------------------------------------------ pure helpers
@@ -176,6 +203,9 @@ class RunTracker:
         # fixes fed while idle, as (tracker index of the first, fixes, publish times): an
         # automatic start may point back into them, and so may a late `start` control
         self._idle_parts: deque[tuple[int, FixArray, I64]] = deque()
+        f = spread_factor(next(_TRACKERS))
+        self._fold_pieces = int(_FOLD_PIECES * f)
+        self._big_rows = int(_BIG_ROWS * f)
 
     # --------------------------------------------------------------------- state
     @property
@@ -212,16 +242,9 @@ class RunTracker:
             return
         o.parts.append((fx, tp))
         o.n += len(fx)
-        if len(o.parts) > 64:
+        if len(o.parts) > self._fold_pieces:
             # live feeds come in small chunks: keep few arrays (log-structured merging)
-            head, tail = o.parts[0], o.parts[1:]
-            merged = (FixArray.concat([p[0] for p in tail]), np.concatenate([p[1] for p in tail]))
-            if len(merged[0]) >= len(head[0]):
-                o.parts = [
-                    (FixArray.concat([head[0], merged[0]]), np.concatenate([head[1], merged[1]]))
-                ]
-            else:
-                o.parts = [head, merged]
+            o.parts = _compact_parts(o.parts, self._big_rows)
         if o.acc is not None and not o.acc_dirty:
             if loc is not None:
                 o.acc.update(fx, loc[0], loc[1], loc[2])
