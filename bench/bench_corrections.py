@@ -328,14 +328,12 @@ def main() -> int:
         cpu0 = {p.pid: cpu_s(p.pid) for p in rovers}
         base_cpu0 = cpu_s(base.pid)
         n_lat0 = len(counter.latency_ms)
-        probe = PauseProbe()
-        probe.__enter__()
-        t0 = time.monotonic()
-        w0_ns = time.time_ns()
-        time.sleep(a.duration)
-        dt = time.monotonic() - t0
-        w1_ns = time.time_ns()
-        probe.stop()
+        with PauseProbe() as probe:
+            t0 = time.monotonic()
+            w0_ns = time.time_ns()
+            time.sleep(a.duration)
+            dt = time.monotonic() - t0
+            w1_ns = time.time_ns()
         c1, g1 = counter.snapshot()
         cpu1 = {p.pid: cpu_s(p.pid) for p in rovers}
         base_cpu1 = cpu_s(base.pid)
@@ -358,15 +356,7 @@ def main() -> int:
                         t_rx.append(t)
         lat_a = np.array(lat)
         # which receipts had the whole VM stand still between publication and receipt
-        rx = np.array(t_rx, dtype=np.int64)
-        hit = probe.hit(rx - (lat_a * 1e6).astype(np.int64), rx, w0_ns, w1_ns)
-        mach = probe.report(w0_ns, w1_ns, targets_ms=(10.0,))
-        late = lat_a >= 10.0
-        mach["receipts_over_10ms"] = int(late.sum())
-        mach["receipts_over_10ms_with_vm_pause"] = int((late & hit).sum())
-        mach["corr_latency_ms_p99_no_vm_pause"] = (
-            float(np.percentile(lat_a[~hit], 99)) if (~hit).any() else None
-        )
+        mach = probe.attribute(lat_a, t_rx, w0_ns, w1_ns, 10.0)
         rates = np.array([(c1.get(r, 0) - c0.get(r, 0)) / dt for r in c1])
         lost = sum(g1.values()) - sum(g0.values())
         lost_total = sum(g1.values())
@@ -435,10 +425,10 @@ def main() -> int:
             f"max {cp['max']:.2f}); base {fig['cpu_base_pct']:.2f} %"
         )
         print(describe(mach, 10.0))
-        nh = mach["corr_latency_ms_p99_no_vm_pause"]
+        nh = mach["p99_no_vm_pause_ms"]
         print(
-            f"receipts >= 10 ms: {mach['receipts_over_10ms']}, of which "
-            f"{mach['receipts_over_10ms_with_vm_pause']} had the whole VM stand still between "
+            f"receipts >= 10 ms: {mach['late_events']}, of which "
+            f"{mach['late_events_with_vm_pause']} had the whole VM stand still between "
             f"publication and receipt; p99 of the receipts with no such pause: "
             + ("n/a" if nh is None else f"{nh:.2f} ms")
         )

@@ -46,8 +46,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
@@ -309,14 +307,12 @@ def measure(
         # (fixes counted, the status's own publish time): rates over the evaluators' own
         # status intervals, not over this window (statuses come once a second)
         tot0 = {k: (v["fixes_total"], v["t_pub_ns"]) for k, v in watch.status.items()}
-        probe = PauseProbe(enabled=PROBE)
-        probe.__enter__()
-        t0 = time.monotonic()
-        w0_ns = time.time_ns()
-        time.sleep(dur)
-        t1 = time.monotonic()
-        w1_ns = time.time_ns()
-        probe.stop()
+        with PauseProbe(enabled=PROBE) as probe:
+            t0 = time.monotonic()
+            w0_ns = time.time_ns()
+            time.sleep(dur)
+            t1 = time.monotonic()
+            w1_ns = time.time_ns()
         c1 = [cpu_s(p.pid) for p in evals]
         m1 = [cpu_s(p.pid, p.pid) for p in evals]
         g1 = sum(cpu_s(g.pid) for g in gens)
@@ -335,11 +331,7 @@ def measure(
     lat_eval = [x[4] for x in w]
     # which live messages had the whole VM stand still between the fix's publication and
     # their receipt here (bench/pauses.py)
-    rx = np.array([round(x[0] * 1e9) for x in w], dtype=np.int64)
-    la = np.array(lat, dtype=float)
-    hit = probe.hit(rx - (la * 1e6).astype(np.int64), rx, w0_ns, w1_ns)
-    mach = probe.report(w0_ns, w1_ns, targets_ms=(50.0,))
-    late = la >= 50.0
+    mach = probe.attribute(lat, [round(x[0] * 1e9) for x in w], w0_ns, w1_ns, 50.0)
     per_rover: dict[str, int] = {}
     for x in w:
         per_rover[x[1]] = per_rover.get(x[1], 0) + 1
@@ -373,9 +365,11 @@ def measure(
         "vm_pauses_over_50ms": mach["vm_pauses_over_50ms"],
         "floor_p99_ms": mach["floor_p99_ms"],
         "floor_share_over_50ms_pct": mach["share_over_50ms_pct"],
-        "late_msgs": int(late.sum()),
-        "late_msgs_with_vm_pause": int((late & hit).sum()),
-        "latency_ms_p99_no_vm_pause": pct(la[~hit].tolist(), 99),
+        "late_msgs": mach["late_events"],
+        "late_msgs_with_vm_pause": mach["late_events_with_vm_pause"],
+        "latency_ms_p99_no_vm_pause": (
+            float("nan") if mach["p99_no_vm_pause_ms"] is None else mach["p99_no_vm_pause_ms"]
+        ),
     }
 
 

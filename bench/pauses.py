@@ -18,7 +18,8 @@ lengths d_i in a window T, P(wait > x) = sum_i max(0, d_i - x) / T; the quantile
 is the latency floor of this machine in that window. It is a lower bound: it leaves out pauses of
 single vCPUs and the work that piles up behind each pause.
 
-Use: `with PauseProbe() as probe: ...; report = probe.report(t0_ns, t1_ns)`, all times
+Use: `with PauseProbe() as probe: ...`, then `probe.report(t0_ns, t1_ns)` or, for events with
+their latencies, `probe.attribute(...)`; all times
 `time.time_ns()` (the clock the benchmarks' latency logs use). Run alone:
 `.venv/bin/python bench/bench_machine.py`.
 """
@@ -36,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 THRESHOLD_MS = 3.0
 SLEEP_S = 0.001
@@ -217,6 +219,28 @@ class PauseProbe:
         kk = np.minimum(k, len(s) - 1)
         out[ok] = s[kk[ok]] < np.asarray(end_ns, dtype=np.int64)[ok]
         return out
+
+    def attribute(
+        self,
+        latency_ms: npt.ArrayLike,
+        received_ns: npt.ArrayLike,
+        t0_ns: int,
+        t1_ns: int,
+        target_ms: float,
+    ) -> dict[str, Any]:
+        """`report` for the window, plus, for events received at `received_ns` after
+        `latency_ms`: how many took >= target_ms ("late_events"), how many of those had a
+        whole-VM pause between sending and receipt ("late_events_with_vm_pause"), and the
+        p99 of the events with no such pause ("p99_no_vm_pause_ms", None if there are none)."""
+        lat = np.asarray(latency_ms, dtype=float)
+        rx = np.asarray(received_ns, dtype=np.int64)
+        hit = self.hit(rx - (lat * 1e6).astype(np.int64), rx, t0_ns, t1_ns)
+        rep = self.report(t0_ns, t1_ns, targets_ms=(target_ms,))
+        late = lat >= target_ms
+        rep["late_events"] = int(late.sum())
+        rep["late_events_with_vm_pause"] = int((late & hit).sum())
+        rep["p99_no_vm_pause_ms"] = float(np.percentile(lat[~hit], 99)) if (~hit).any() else None
+        return rep
 
 
 def describe(rep: dict[str, Any], target_ms: float | None = None) -> str:

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -62,6 +63,12 @@ def test_intersection_and_hits() -> None:
     assert hit.tolist() == [False, False, True, False, True]
     rep = p.report(0, 100, targets_ms=(1e-6,))
     assert rep["vm_pauses"] == 3 and rep["cpu_paused_ms"] == {"0": 0.0, "1": 0.0}
+    # events (latency ms, receipt ns): late ones split by whether a pause was on their path
+    att = p.attribute([4e-6, 8e-6, 2e-6, 9e-6], [4, 19, 60, 49], 0, 100, 5e-6)
+    assert att["late_events"] == 2  # 8e-6 ms (path 11..19, no pause) and 9e-6 ms (40..49)
+    assert att["late_events_with_vm_pause"] == 1  # the one over 45..50
+    assert att["p99_no_vm_pause_ms"] == pytest.approx(np.percentile([4e-6, 8e-6, 2e-6], 99))
+    assert att["vm_pauses"] == rep["vm_pauses"]
 
 
 def test_probe_runs_and_reports() -> None:
