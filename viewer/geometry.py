@@ -256,12 +256,13 @@ def simplify(
     n = int(east_m.shape[0])
     if n <= 2 or tol_m <= 0:
         return np.arange(n)
-    e = np.asarray(east_m, dtype=np.float64)
-    nn = np.asarray(north_m, dtype=np.float64)
-    # the value as a third coordinate, scaled so that value_tol weighs as much as tol_m
-    v = None
+    cols = [np.asarray(east_m, dtype=np.float64), np.asarray(north_m, dtype=np.float64)]
     if value is not None and value_tol is not None and value_tol > 0:
-        v = np.nan_to_num(np.asarray(value, dtype=np.float64), nan=0.0) * (tol_m / value_tol)
+        # the value as a third coordinate, scaled so that value_tol weighs as much as tol_m
+        cols.append(
+            np.nan_to_num(np.asarray(value, dtype=np.float64), nan=0.0) * (tol_m / value_tol)
+        )
+    pts = np.stack(cols, axis=1)
     forced = np.zeros(n, dtype=bool)
     forced[0] = forced[-1] = True
     if keep is not None:
@@ -272,24 +273,13 @@ def simplify(
     stack = [(int(a), int(b)) for a, b in itertools.pairwise(anchors) if b - a > 1]
     while stack:
         a, b = stack.pop()
-        de, dn = e[b] - e[a], nn[b] - nn[a]
-        px, py = e[a + 1 : b] - e[a], nn[a + 1 : b] - nn[a]
-        dv = 0.0
-        pv = None
-        if v is not None:
-            dv = v[b] - v[a]
-            pv = v[a + 1 : b] - v[a]
-        L2 = de * de + dn * dn + dv * dv
-        if L2 > 0.0:
-            t = (px * de + py * dn + (pv * dv if pv is not None else 0.0)) / L2
-            t = np.clip(t, 0.0, 1.0)
-        else:  # a closed loop: the chord is a point
-            t = np.zeros(b - a - 1)
-        ex, ey = px - t * de, py - t * dn
-        d2 = ex * ex + ey * ey
-        if pv is not None:
-            ev = pv - t * dv
-            d2 = d2 + ev * ev
+        chord = pts[b] - pts[a]
+        rel = pts[a + 1 : b] - pts[a]
+        L2 = float(chord @ chord)
+        # distance to the chord segment (a closed loop's chord is a point: distance to it)
+        t = np.clip(rel @ chord / L2, 0.0, 1.0) if L2 > 0.0 else np.zeros(b - a - 1)
+        r = rel - t[:, None] * chord
+        d2 = (r * r).sum(axis=1)
         i = int(np.argmax(d2))
         if d2[i] > tol2:
             m = a + 1 + i
@@ -303,7 +293,7 @@ def simplify(
 
 def track_tolerances(span_m: float, many_rovers: bool) -> tuple[float, ...]:
     """Display tolerances (m) of the track levels (viewer.model.TrackLayers) for a trial area
-    span_m across: a tenth of a pixel's worth to two pixels' worth of ground when the whole
+    span_m across: a quarter of a pixel's worth to two pixels' worth of ground when the whole
     area fills a ~1500 px view. Level 0 (the newest second or so) is drawn raw with few
     rovers; with many it is simplified too (each drawn segment costs the browser a share of
     every frame)."""

@@ -374,11 +374,10 @@ def track_geometry(
     track: Track, i0: int, i1: int, tol_m: float, min_rank: int, limit_m: float, z_m: float
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.uint8]] | None:
     """Segments and colours drawing fixes [i0, i1) of a track (joined to the fix before i0,
-    so consecutive nodes meet), simplified to within tol_m of every fix and within an eighth
-    of the colour scale (limit_m / 4 of the -limit..+limit scale) of every fix's error
-    (geometry.simplify),
-    keeping every change of colour class (quality transitions) and never joining fixes across
-    a gap of GNSS time > GAP_S.
+    so consecutive nodes meet), simplified (geometry.simplify) to within tol_m of every fix
+    and within an eighth of the colour scale (limit_m / 4 of the -limit..+limit scale) of
+    every fix's error, keeping every change of colour class (quality transitions) and never
+    joining fixes across a gap of GNSS time > GAP_S.
     Returns ((M, 2, 3) float32 points, (M, 2, 3) uint8 colours), or None when nothing to draw."""
     a = max(0, i0 - 1)
     if i1 - a < 2:
@@ -419,9 +418,10 @@ class TrackLayers:
     number of rovers: each flush adds ONE node holding the new segments of all rovers (level
     0; never a whole polyline again); when `fanout` nodes of a level exist they are merged into
     one node of the next level, each rover's part simplified to that level's tolerance
-    (`tolerances_m`, geometry.track_tolerances) and recoloured with the errors known by then. Nodes stay <= fanout per level (the top level
-    grows by one node per fanout^levels flushes), so the browser draws a few dozen nodes for
-    100 rovers; the bytes resent by merges shrink with the coarser spacing of each level."""
+    (`tolerances_m`, geometry.track_tolerances) and recoloured with the errors known by then.
+    Nodes stay <= fanout per level (the top level grows by one node per fanout^levels
+    flushes), so the browser draws a few dozen nodes for 100 rovers; the bytes resent by
+    merges shrink with the coarser tolerance of each level."""
 
     def __init__(
         self,
