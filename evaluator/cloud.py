@@ -158,7 +158,8 @@ class SortedSamples:
 class CloudAccumulator:
     """Streaming cloud model + histogram of one sample stream (e.g. signed errors in m)."""
 
-    __slots__ = ("_m2", "_mean", "max_abs", "n", "samples", "sum_abs")
+    __slots__ = ("_hist", "_hist_edges", "_hist_w", "_m2", "_mean", "max_abs", "n", "samples",
+                 "sum_abs")  # fmt: skip
 
     def __init__(self) -> None:
         self.samples = SortedSamples()
@@ -167,6 +168,12 @@ class CloudAccumulator:
         self._m2 = 0.0
         self.sum_abs = 0.0
         self.max_abs = -math.inf
+        # the distribution table's 11 counts for the bin width last asked for, kept up to date
+        # as samples come (a live service asks for the same width at every snapshot); another
+        # width is counted afresh from the sorted samples
+        self._hist_w: float | None = None
+        self._hist_edges: list[float] = []
+        self._hist: list[int] = []
 
     def add(self, x: F64) -> None:
         """Add samples (finite floats)."""
@@ -183,6 +190,11 @@ class CloudAccumulator:
         ax = np.abs(x)
         self._combine(k, mean_b, m2_b, float(ax.sum()), float(ax.max()))
         self.samples.add(x)
+        if self._hist_w is not None:
+            # bin of x = number of edges <= x (bins are half-open [lo, hi))
+            idx = np.searchsorted(np.asarray(self._hist_edges), x, side="right")
+            add = np.bincount(idx, minlength=11).tolist()
+            self._hist = [a + b for a, b in zip(self._hist, add, strict=True)]
 
     def add_floats(self, xs: list[float]) -> None:
         """`add` for a few plain floats: the same sums in Python, where numpy's per-call
@@ -203,6 +215,10 @@ class CloudAccumulator:
                 ma = a
         self._combine(k, mean_b, m2_b, sa, ma)
         self.samples.add_floats(xs)
+        if self._hist_w is not None:
+            h, edges, br = self._hist, self._hist_edges, bisect.bisect_right
+            for v in xs:
+                h[br(edges, v)] += 1
 
     def _combine(self, k: int, mean_b: float, m2_b: float, sum_abs: float, max_abs: float) -> None:
         # Chan et al.'s pairwise combination of (n, mean, M2): stable for any split
@@ -256,9 +272,13 @@ class CloudAccumulator:
             source = "auto"
             bin_width_m = auto_bin_width(self.max_abs if self.n else 0.0)
         edges, edges_m = _edges(bin_width_m)
-        below = self.samples.count_below_list(edges)
         n = self.n
-        counts = [b - a for a, b in zip([0, *below], [*below, n], strict=True)]
+        if bin_width_m != self._hist_w:
+            below = self.samples.count_below_list(edges)
+            self._hist = [b - a for a, b in zip([0, *below], [*below, n], strict=True)]
+            self._hist_w = bin_width_m
+            self._hist_edges = edges
+        counts = list(self._hist)
         prob: list[float | None]
         prob = [None] * 11 if n == 0 else [float(c) / n for c in counts]
         return {

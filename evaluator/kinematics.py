@@ -72,8 +72,9 @@ class Curvature:
 
     def __init__(self, min_step_m: float = MIN_STEP_M) -> None:
         self.min_step_m = min_step_m
-        self._kx = np.empty(0)
-        self._ky = np.empty(0)
+        # the last two kept points, as plain floats (both update forms continue from them)
+        self._kx: list[float] = []
+        self._ky: list[float] = []
         self.sum_k2 = 0.0
         self.n = 0
 
@@ -84,8 +85,8 @@ class Curvature:
         if x.size <= FEW:
             self.update_floats(x.tolist(), y.tolist())
             return
-        kx = np.concatenate([self._kx, x])
-        ky = np.concatenate([self._ky, y])
+        kx = np.concatenate([np.asarray(self._kx, dtype=np.float64), x])
+        ky = np.concatenate([np.asarray(self._ky, dtype=np.float64), y])
         if kx.size >= 3:
             ax, bx, cx = kx[:-2], kx[1:-1], kx[2:]
             ay, by, cy = ky[:-2], ky[1:-1], ky[2:]
@@ -97,15 +98,15 @@ class Curvature:
             k = 2.0 * cross[ok] / (ab[ok] * bc[ok] * ac[ok])
             self.sum_k2 += float((k * k).sum())
             self.n += int(k.size)
-        self._kx, self._ky = kx[-2:], ky[-2:]
+        self._kx, self._ky = kx[-2:].tolist(), ky[-2:].tolist()
 
     def update_floats(self, x: list[float], y: list[float]) -> None:
         """`update` for a few plain floats: the same triples and formula, in Python (numpy's
         per-call overhead dominates below ~20 points)."""
         if not x:
             return
-        kx = self._kx.tolist() + x
-        ky = self._ky.tolist() + y
+        kx = self._kx + x
+        ky = self._ky + y
         lim = self.min_step_m
         hyp = math.hypot
         for i in range(len(kx) - 2):
@@ -118,8 +119,8 @@ class Curvature:
                 k = 2.0 * ((bx - ax) * (cy - by) - (by - ay) * (cx - bx)) / (ab * bc * ac)
                 self.sum_k2 += k * k
                 self.n += 1
-        self._kx = np.array(kx[-2:])
-        self._ky = np.array(ky[-2:])
+        self._kx = kx[-2:]
+        self._ky = ky[-2:]
 
     def energy(self) -> float | None:
         """B_E = mean(k^2) (1/m^2), None without any valid triple."""

@@ -78,6 +78,18 @@ ARRIVAL_COUNTERS = (
 #: LiveMetrics field names in schema order (what `Message.to_dict` puts after the envelope)
 _LIVE_FIELDS = tuple(f.name for f in dataclasses.fields(schema.LiveMetrics))
 
+#: how often the main loop moves what survived into the collector's permanent generation,
+#: and how often it runs a full collection over everything (see `_loop`)
+_FREEZE_S = 1.0
+_FULL_GC_S = 300.0
+
+#: fix samples taken per pass of the main loop at most (~1 ms of reception)
+_PASS_SAMPLES = 128
+
+#: rovers published per pass of the main loop at most while a backlog of due live metrics
+#: drains (about 10 ms of work), so fixes and controls keep being received meanwhile
+_PUBLISH_SLICE = 64
+
 #: GNSS and publish times and sequence numbers are kept in int64 columns
 _I64_END = 1 << 63
 
@@ -222,6 +234,8 @@ class RoverLive:
         self.last_row: tuple[Any, ...] | None = None
         self.recent_err: list[tuple[int, float]] = []
         self.state_published = ""
+        #: waiting in the evaluator's queue of live metrics to publish (`LiveEvaluator._due`)
+        self.queued = False
 
     # ------------------------------------------------------------------ arrival
     def arrive(self, row: tuple[Any, ...], now: float) -> None:
@@ -418,9 +432,17 @@ class LiveEvaluator:
         self.fixes_per_s = 0.0
         self.on_final: Callable[[dict[str, Any]], None] | None = None
         self._packb = msgpack.Packer(use_bin_type=True, default=_np_default).pack
-        self._last_step: float | None = None
         #: fix key -> its valid rover id (parsing and checking the key once per rover)
         self._key_ids: dict[str, str] = {}
+        # live metrics of a rover go out right after the first fix released once `_min_gap`
+        # has passed since its last ones (so they carry a fix milliseconds old, not one from
+        # before the gap), and in any case at `_max_gap` (>= 2 Hz guaranteed). The window
+        # between the two (120 ms at 2.5 Hz) holds at least one fix of a rover at 10 Hz.
+        period = 1.0 / cfg.live_hz
+        self._max_gap = min(1.2 * period, 0.48)
+        self._min_gap = min(0.9 * period, self._max_gap)
+        #: rovers whose live metrics are due, in the order they fell due (`publish_due`)
+        self._due: deque[RoverLive] = deque()
         self._backfill = BackfillManager(self, cfg.backfill)
         if cfg.rovers and "/" in cfg.rovers:
             self.fix_key = cfg.rovers
@@ -503,6 +525,9 @@ class LiveEvaluator:
             self.fixes_total += 1
             self._rate_n += 1
             r.arrive(row[1], now)
+            if not r.queued and r.fresh_mono - r.last_pub >= self._min_gap:
+                r.queued = True
+                self._due.append(r)
             return
         try:
             msg: schema.Message = schema.decode(payload)
@@ -566,10 +591,12 @@ class LiveEvaluator:
         r.controls.append((c.action, c.t_pub_ns, now, c.sender))
 
     # ------------------------------------------------------------------ periodic
-    def step(self, now: float) -> None:
-        """Release held fixes, apply due controls, publish what is due."""
+    def step(self, now: float, limit: int | None = None) -> None:
+        """Release held fixes, apply due controls, publish what is due (at most `limit`
+        rovers' live metrics; see `publish_due`)."""
         self._backfill.tick(now)  # backfill replies and requests, revised finals
-        period = 1.0 / self.cfg.live_hz
+        min_gap, max_gap = self._min_gap, self._max_gap
+        due = self._due
         for r in self.rovers.values():
             if r.heap:
                 r.release(now, self.cfg.reorder_s)
@@ -580,54 +607,53 @@ class LiveEvaluator:
                 r.controls.popleft()
                 for sl in r.apply_control(action, t_c):
                     self._finalize(r, sl)
-        # publish a rover's live metrics at the first step after a fix released once
-        # `min_gap` has passed (so they carry a fix milliseconds old, not one from before the
-        # gap), and in any case at `max_gap` (>= 2 Hz guaranteed). The window between the
-        # two (120 ms at 2.5 Hz) holds at least one fix of a rover at 10 Hz.
-        max_gap = min(1.2 * period, 0.48)
-        min_gap = min(0.9 * period, max_gap)
-        due = [
-            r
-            for r in self.rovers.values()
-            if (now - r.last_pub >= min_gap and r.fresh_mono >= r.last_pub + min_gap)
-            or now - r.last_pub >= max_gap
-        ]
-        dt = now - self._last_step if self._last_step is not None else 0.01
-        self._last_step = now
-        if not due:
-            return
-        # at most about twice the publications that fall due per step on average: rovers
-        # published in one step share their next due time, so one big step (all rovers at
-        # start-up, or after a stall) would otherwise repeat itself every period, stalling
-        # the reception of fixes each time. The most overdue go first; the rest go next step.
-        cap = max(
-            16, math.ceil(2.0 * len(self.rovers) * self.cfg.live_hz * min(max(dt, 0.01), 0.02))
-        )
-        if len(due) > cap:
-            due.sort(key=_last_pub)
-            due = due[:cap]
-        batch: list[tuple[RoverLive, FixArray, Any]] = []
+            if not r.queued and (
+                (now - r.last_pub >= min_gap and r.fresh_mono >= r.last_pub + min_gap)
+                or now - r.last_pub >= max_gap
+            ):
+                # released from the reorder buffer just now, or quiet for `max_gap`
+                r.queued = True
+                due.append(r)
+        self.publish_due(now, limit)
+
+    def publish_due(self, now: float, limit: int | None = None) -> int:
+        """Feed the new fixes of the rovers whose live metrics are due and publish them, in
+        the order they fell due (at most `limit` rovers; the rest stay queued). The main loop
+        calls this after every batch of samples, so live metrics leave within about a
+        millisecond of the fix that made them due; fixes of rovers not due wait in their
+        `released` list (feeding costs per call, not per fix). Returns the rovers published."""
+        q = self._due
+        if not q:
+            return 0
+        k = len(q) if limit is None else min(limit, len(q))
+        due = [q.popleft() for _ in range(k)]
+        batch: list[tuple[RoverLive, int]] = []
+        rows_all: list[tuple[Any, ...]] = []
         for r in due:
+            r.queued = False
             rows = r.take(r.controls[0][1] if r.controls else None)
             if rows:
-                fx, tp = rows_to_fixes(rows)
-                batch.append((r, fx, tp))
+                rows_all += rows
+                batch.append((r, len(rows)))
         if batch:
-            # one ENU conversion for every due rover's new fixes (pyproj costs per call)
-            cat = FixArray.concat([b[1] for b in batch]) if len(batch) > 1 else batch[0][1]
+            # one conversion to columns and one ENU conversion for every due rover's new
+            # fixes (numpy and pyproj cost per call); each rover gets views of its rows
+            cat, tp_all = rows_to_fixes(rows_all)
             e_all, n_all, _u = self._frame.to_enu(cat.lat_deg, cat.lon_deg, cat.h_m)
             e_all, n_all = np.asarray(e_all), np.asarray(n_all)
             pos = 0
-            for r, fx, tp in batch:
-                k = len(fx)
-                e, n = e_all[pos : pos + k], n_all[pos : pos + k]
-                pos += k
+            for r, n_fx in batch:
+                sl_r = slice(pos, pos + n_fx)
+                pos += n_fx
+                e, n = e_all[sl_r], n_all[sl_r]
+                fx = cat if n_fx == len(cat) else cat.take(sl_r)
                 model = self._models.get(r.id)
                 mt = None if model is None else model.match(e, n)
-                for sl in r.feed_located(fx, tp, e, n, mt):
+                for sl in r.feed_located(fx, tp_all[sl_r], e, n, mt):
                     self._finalize(r, sl)
         for r in due:
             self._publish_live(r, now)
+        return k
 
     def _publish_live(self, r: RoverLive, now: float) -> None:
         r.last_pub = now
@@ -868,6 +894,7 @@ class LiveEvaluator:
                 with contextlib.suppress(Exception):
                     x.undeclare()
         finally:
+            gc.unfreeze()  # what the loop froze is the collector's again (tests run in-process)
             with contextlib.suppress(Exception):
                 self.session.close()
             if self._writer is not None:
@@ -878,12 +905,29 @@ class LiveEvaluator:
     def _loop(self, sub: Any, csub: Any) -> None:
         next_status = time.monotonic()
         next_step = 0.0
+        next_freeze = next_status + _FREEZE_S
+        next_full_gc = next_status + _FULL_GC_S
         while not self._stop.is_set():
             now = time.monotonic()
+            if now >= next_freeze:
+                # the evaluation state grows with every fix, and the collector's older
+                # generations walk all of it: at 1,000 rovers a pass took 25 ms (middle
+                # generation) to 90 ms (oldest), a stall of every rover's live metrics. So
+                # what survived a second is moved out of its sight (O(1)); young objects are
+                # still collected as usual, and a full collection over everything runs every
+                # `_FULL_GC_S` (reference cycles in the state were never seen; report figures
+                # made by the writer thread have them)
+                if now >= next_full_gc:
+                    gc.unfreeze()
+                    gc.collect()
+                    next_full_gc = now + _FULL_GC_S
+                gc.freeze()
+                next_freeze = now + _FREEZE_S
             n = 0
-            # up to ~10 ms of work per pass, so steps (live metrics) keep their cadence even
-            # while a backlog drains
-            while n < 1024:
+            # a pass takes at most ~1-2 ms of samples, then publishes the live metrics that
+            # fell due in them: a backlog (after a stall) drains in short passes, so the
+            # fixes that make live metrics due do not wait for a long batch behind them
+            while n < _PASS_SAMPLES:
                 s = sub.try_recv()
                 if s is None:
                     break
@@ -902,14 +946,21 @@ class LiveEvaluator:
                     self._reject("internal_error", f"{c.key_expr}: {type(e).__name__}: {e}")
             now = time.monotonic()
             # a step every 10 ms (not after every batch of samples: a step looks at every
-            # rover, and at 10,000 fixes/s batches are small); live metrics are then at most
-            # ~10 ms behind the fix that made them due
+            # rover, and at 10,000 fixes/s batches are small): reorder-buffer releases,
+            # controls, backfill, and the live metrics of rovers quiet for `_max_gap`
             if now >= next_step:
                 try:
-                    self.step(now)
+                    self.step(now, limit=_PUBLISH_SLICE)
                 except Exception as e:
                     self._reject("internal_error", f"step: {type(e).__name__}: {e}")
                 next_step = now + 0.01
+            if self._due:
+                # live metrics that fell due in this batch leave now, not at the next step;
+                # a backlog (after a stall) goes out in slices with reception in between
+                try:
+                    self.publish_due(now, limit=_PUBLISH_SLICE)
+                except Exception as e:
+                    self._reject("internal_error", f"live: {type(e).__name__}: {e}")
             if now >= next_status:
                 self._publish_status()
                 next_status = now + self.cfg.status_period_s
@@ -939,10 +990,6 @@ class LiveEvaluator:
         self._backfill.tick(time.monotonic(), force=True)  # late fixes the release let go
         self._publish_status()
         time.sleep(0.2)  # let the last finals leave before the session closes
-
-
-def _last_pub(r: RoverLive) -> float:
-    return r.last_pub
 
 
 def _np_default(x: Any) -> Any:

@@ -337,6 +337,7 @@ class RunAccumulator:
         self.bin_width_m = bin_width_m if bin_width_m is not None else trial.bin_width_m
         self.frame = trial.frame()
         self.model = path_model(rover.path) if rover.path is not None else None
+        self._path_desc: dict[str, Any] | None = None
         self.kind = "static" if rover.static is not None else "path"
         self._path = PathCore(self.model, resample_m) if rover.static is None else None
         self._static = StaticCore(rover.static) if rover.static is not None else None
@@ -565,7 +566,9 @@ class RunAccumulator:
             item["notes"] = notes
             return item
         assert self._path is not None
-        item["path"] = self.model.describe() if self.model is not None else None
+        if self._path_desc is None and self.model is not None:
+            self._path_desc = self.model.describe()
+        item["path"] = dict(self._path_desc) if self._path_desc is not None else None
         item["fixes"] = fixes
         item.update(self._path.result(self.bin_width_m))
         item["notes"] = notes

@@ -101,8 +101,9 @@ class FixArray:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
     def take(self, index: slice | npt.NDArray[np.bool_] | npt.NDArray[np.integer]) -> FixArray:
-        """A new FixArray with the rows selected by a boolean mask, slice or index array."""
-        return FixArray(**{k: v[index] for k, v in self.columns().items()})
+        """A new FixArray with the rows selected by a boolean mask, slice or index array (a
+        slice gives views of these arrays, not copies)."""
+        return FixArray(*[getattr(self, k)[index] for k in _NAMES])
 
     def sorted_by_time(self) -> FixArray:
         """Stable sort by t_ns."""
@@ -114,7 +115,7 @@ class FixArray:
         """Concatenate fix arrays in order."""
         if not parts:
             return FixArray.empty(0)
-        return FixArray(**{k: np.concatenate([getattr(p, k) for p in parts]) for k in COLUMNS})
+        return FixArray(*[np.concatenate([getattr(p, k) for p in parts]) for k in _NAMES])
 
     def record(self, i: int) -> dict[str, Any]:
         """Row i as a plain dict (missing values as None)."""
@@ -126,6 +127,10 @@ class FixArray:
             else:
                 out[k] = x
         return out
+
+
+#: the columns in FixArray's field order (its positional arguments)
+_NAMES: tuple[str, ...] = tuple(COLUMNS)
 
 
 class FixBuilder:

@@ -143,6 +143,37 @@ def test_cloud_accumulator_any_split_equals_direct(x: list[float], cuts: list[in
         assert d["counts"] == expected.tolist()
 
 
+@settings(max_examples=60, deadline=None)
+@given(
+    x=st.lists(
+        st.one_of(fl(-50, 50), st.sampled_from([-4.5, -0.5, 0.0, 0.5, 3.5, 4.5])),
+        max_size=200,
+    ),
+    cuts=st.lists(st.integers(0, 200), max_size=15),
+    widths=st.lists(st.sampled_from([1.0, 2.0, 0.5, 10.0]), min_size=1, max_size=15),
+)
+def test_distribution_kept_up_to_date_equals_counting_afresh(
+    x: list[float], cuts: list[int], widths: list[float]
+) -> None:
+    """The table's counts kept up as samples come (few at a time, as floats, or many at a
+    time, as arrays) equal counting the samples afresh, whatever widths were asked between
+    the additions; samples right on an edge (half-open bins) included."""
+    arr = np.array(x, dtype=np.float64)
+    acc = CloudAccumulator()
+    bounds = sorted({0, len(x), *[c for c in cuts if c <= len(x)]})
+    for i, (a, b) in enumerate(itertools.pairwise(bounds)):
+        if i % 2:
+            acc.add_floats(arr[a:b].tolist())
+        else:
+            acc.add(arr[a:b])
+        w = widths[i % len(widths)]
+        got = acc.distribution(w)["counts"]
+        fresh = CloudAccumulator()
+        fresh.add(arr[:b])
+        assert got == fresh.distribution(w)["counts"], (i, w)
+        assert sum(got) == b
+
+
 def test_auto_bin_width_rule_and_papers_tables() -> None:
     assert auto_bin_width(0.031) == 0.01  # Table 1's max error -> 0.01 m bins
     assert auto_bin_width(3.939) == 1.0  # Table 3's max error -> the paper's 1 m bins

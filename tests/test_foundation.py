@@ -176,3 +176,29 @@ def test_keys_wildcards() -> None:
     assert keys.rover_fix("demo") == "navtest/demo/rover/*/fix"
     assert keys.rover_fix("demo", "r1") == "navtest/demo/rover/r1/fix"
     assert keys.parse("navtest/demo/rover/r1/fix") == ("demo", "rover", "r1", "fix")
+
+
+def test_fix_array_columns_take_and_concat() -> None:
+    """FixArray's fields are COLUMNS in order (take and concat build it positionally);
+    a slice gives views, a mask or index array copies; concat keeps order and dtypes."""
+    import dataclasses
+
+    import numpy as np
+
+    from navtest.fixes import COLUMNS, FixArray
+
+    assert tuple(f.name for f in dataclasses.fields(FixArray)) == tuple(COLUMNS)
+    fx = FixArray.from_columns(
+        t_ns=np.arange(6, dtype=np.int64) * 100, lat_deg=np.linspace(41.0, 41.5, 6),
+        quality=np.array([4, 4, 5, 1, 4, 0]), seq=np.arange(6),
+    )  # fmt: skip
+    part = fx.take(slice(2, 5))
+    assert part.t_ns.tolist() == [200, 300, 400] and part.quality.tolist() == [5, 1, 4]
+    assert np.shares_memory(part.lat_deg, fx.lat_deg)
+    masked = fx.take(fx.quality == 4)
+    assert masked.seq.tolist() == [0, 1, 4] and not np.shares_memory(masked.seq, fx.seq)
+    both = FixArray.concat([part, masked])
+    assert both.seq.tolist() == [2, 3, 4, 0, 1, 4]
+    for k, (dt, _fill) in COLUMNS.items():
+        assert getattr(both, k).dtype == dt, k
+    assert np.isnan(both.hdop).all() and (both.sats == -1).all()

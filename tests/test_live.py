@@ -430,3 +430,51 @@ def test_rovers_key_expression_splits_the_trial() -> None:
     c = schema.Control(rover="r1", action="start", t_pub_ns=1).encode()
     ev3.on_control_sample("navtest/demo/control/r1", c, 0.0)
     assert ev3.rovers == {}  # not its rover: ignored
+
+
+def test_live_metrics_leave_right_after_the_fix_that_makes_them_due() -> None:
+    """A rover's live metrics fall due at the first fix released once 0.9 live periods have
+    passed since its last ones and go out by `publish_due` right after that batch of
+    samples (no wait for the 10 ms step); fixes before that only queue; a rover that falls
+    quiet is still published by the step once 1.2 periods (at most 0.48 s) have passed."""
+    import msgpack
+
+    trial = demo("whole")
+    ev, _finals = unplugged_evaluator(EvaluatorConfig(trial=trial, live_hz=2.5))
+    fx = sim_fixes(trial, "r1", t0_ns=1_780_272_000_000_000_000, loops=0.2, speed_mps=1.5)
+    key = keys.rover_fix("demo", "r1")
+    live_key = keys.eval_live("demo", "r1")
+
+    def send(i: int, now: float) -> None:
+        d = fx.record(i)
+        m = schema.Fix(rover="r1", seq=i, t_gnss_ns=d["t_ns"], t_pub_ns=d["t_ns"],
+                       lat_deg=d["lat_deg"], lon_deg=d["lon_deg"], h_m=d["h_m"], quality=4)  # fmt: skip
+        ev.on_fix_sample(key, m.encode(), now)
+
+    def last_seq() -> int:
+        return int(msgpack.unpackb(ev._cache[live_key])["last_seq"])
+
+    base = 500.0
+    send(0, base)  # the first fix: due at once
+    assert [r.id for r in ev._due] == ["r1"]
+    assert ev.publish_due(base) == 1 and last_seq() == 0 and not ev._due
+    for i in range(1, 4):  # 0.1 .. 0.3 s: within the minimum gap, only queued
+        send(i, base + 0.1 * i)
+        assert not ev._due
+    assert ev.publish_due(base + 0.3) == 0 and last_seq() == 0
+    send(4, base + 0.4)  # past 0.36 s: due, and carries every fix so far
+    assert ev.publish_due(base + 0.4) == 1 and last_seq() == 4
+    # quiet rover: nothing due until the step sees 0.48 s without live metrics
+    ev.step(base + 0.85)
+    assert ev._cache[live_key] and last_seq() == 4 and ev.rovers["r1"].last_pub == base + 0.4
+    ev.step(base + 0.89)
+    assert ev.rovers["r1"].last_pub == base + 0.89 and last_seq() == 4
+    # a slice limit leaves the rest queued, in the order they fell due (the other rovers
+    # were published by those steps too, quiet since the start: 0.9 periods later)
+    for j, rid in enumerate(("r2", "r3", "r4")):
+        d = sim_fixes(trial, rid, t0_ns=1_780_272_000_000_000_000, loops=0.05).record(0)
+        m = schema.Fix(rover=rid, seq=0, t_gnss_ns=d["t_ns"], t_pub_ns=d["t_ns"],
+                       lat_deg=d["lat_deg"], lon_deg=d["lon_deg"], h_m=d["h_m"], quality=4)  # fmt: skip
+        ev.on_fix_sample(keys.rover_fix("demo", rid), m.encode(), base + 1.3 + j * 0.01)
+    assert [r.id for r in ev._due] == ["r2", "r3", "r4"]
+    assert ev.publish_due(base + 1.35, limit=2) == 2 and [r.id for r in ev._due] == ["r4"]
