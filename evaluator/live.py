@@ -19,7 +19,6 @@ once; the final report is computed from the run's fixes in time order anyway).
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import gc
 import heapq
 import json
@@ -75,8 +74,9 @@ ARRIVAL_COUNTERS = (
 )  # fmt: skip
 
 
-#: LiveMetrics field names in schema order (what `Message.to_dict` puts after the envelope)
-_LIVE_FIELDS = tuple(f.name for f in dataclasses.fields(schema.LiveMetrics))
+#: the LiveMetrics envelope (its fields are written in schema order in `_publish_live`)
+_LIVE_TYPE = schema.LiveMetrics.TYPE
+_LIVE_VERSION = schema.LiveMetrics.VERSION
 
 #: how often the main loop moves what survived into the collector's permanent generation,
 #: and how often it runs a full collection over everything (see `_loop`)
@@ -232,7 +232,9 @@ class RoverLive:
         #: after their minimum gap, so they carry a fix only milliseconds old
         self.fresh_mono = -math.inf
         self.last_row: tuple[Any, ...] | None = None
-        self.recent_err: list[tuple[int, float]] = []
+        #: seq and signed error (m) of each fix located since the last LiveMetrics
+        self.recent_seq: list[int] = []
+        self.recent_err: list[float] = []
         self.state_published = ""
         #: waiting in the evaluator's queue of live metrics to publish (`LiveEvaluator._due`)
         self.queued = False
@@ -359,10 +361,16 @@ class RoverLive:
         )
         if err is not None:
             fin = math.isfinite
-            self.recent_err.extend(
-                (s, x) for s, x in zip(fx.seq.tolist(), err.tolist(), strict=True) if fin(x)
-            )
+            seqs: list[int] = fx.seq.tolist()
+            errs: list[float] = err.tolist()
+            fin = np.isfinite(err)
+            if not fin.all():
+                seqs = [x for x, ok in zip(seqs, fin.tolist(), strict=True) if ok]
+                errs = [x for x, ok in zip(errs, fin.tolist(), strict=True) if ok]
+            self.recent_seq += seqs
+            self.recent_err += errs
             if len(self.recent_err) > 2000:
+                del self.recent_seq[:-2000]
                 del self.recent_err[:-2000]
 
     def _feed(self, fx: FixArray, tp: Any) -> list[RunSlice]:
@@ -651,11 +659,21 @@ class LiveEvaluator:
                 mt = None if model is None else model.match(e, n)
                 for sl in r.feed_located(fx, tp_all[sl_r], e, n, mt):
                     self._finalize(r, sl)
+        # payloads first, then every put back to back: a put that finds Zenoh's transmit
+        # thread idle wakes it (a syscall of tens of microseconds on the development VM),
+        # the ones right behind it usually do not
+        out: list[tuple[str, bytes]] = []
         for r in due:
-            self._publish_live(r, now)
+            self._publish_live(r, now, out)
+        for key, payload in out:
+            self._put_live(key, payload)
         return k
 
-    def _publish_live(self, r: RoverLive, now: float) -> None:
+    def _publish_live(
+        self, r: RoverLive, now: float, out: list[tuple[str, bytes]] | None = None
+    ) -> None:
+        """Build (and cache) a rover's LiveMetrics and publish it, or append (key, payload)
+        to `out` for the caller to publish."""
         r.last_pub = now
         r.dirty = False
         r.fresh = False
@@ -677,33 +695,40 @@ class LiveEvaluator:
         rerr: list[float] | None = None
         east, north, err = r.last_enu
         if self.cfg.recent_errors and r.recent_err:
-            rseq = [s for s, _ in r.recent_err]
-            rerr = [e for _, e in r.recent_err]
-            r.recent_err = []
-        lm = schema.LiveMetrics(
-            rover=r.id,
-            run=run,
-            state=state,
-            t_pub_ns=time.time_ns(),
-            metrics=metrics,
-            last_fix_t_ns=None if r.last_row is None else int(r.last_row[0]),
-            last_seq=None if r.last_row is None else int(r.last_row[11]),
-            east_m=east,
-            north_m=north,
-            error_m=err,
-            recent_seq=rseq,
-            recent_error_m=rerr,
-        )
-        # the schema's own map (as `to_dict` builds it, without its per-call field lookup),
-        # packed with numpy scalars converted on the way (cheaper than converting first)
-        d: dict[str, Any] = {"type": lm.TYPE, "v": lm.VERSION}
-        for name in _LIVE_FIELDS:
-            d[name] = getattr(lm, name)
+            rseq, rerr = r.recent_seq, r.recent_err
+            r.recent_seq, r.recent_err = [], []
+        elif r.recent_err:
+            r.recent_seq, r.recent_err = [], []
+        # schema.LiveMetrics' own map, as its `to_dict` builds it (same keys, same order: a
+        # test checks), without building the dataclass first; numpy scalars are converted
+        # by the packer on the way
+        d: dict[str, Any] = {
+            "type": _LIVE_TYPE,
+            "v": _LIVE_VERSION,
+            "rover": r.id,
+            "run": run,
+            "state": state,
+            "t_pub_ns": time.time_ns(),
+            "metrics": metrics,
+            "last_fix_t_ns": None if r.last_row is None else int(r.last_row[0]),
+            "last_seq": None if r.last_row is None else int(r.last_row[11]),
+            "east_m": east,
+            "north_m": north,
+            "error_m": err,
+            "recent_seq": rseq,
+            "recent_error_m": rerr,
+        }
         payload = self._packb(d)
         key = self._live_keys.get(r.id)
         if key is None:  # built (and validated) once per rover, not per message
             key = self._live_keys[r.id] = keys.eval_live(self.name, r.id)
         self._cache[key] = payload
+        if out is not None:
+            out.append((key, payload))
+        else:
+            self._put_live(key, payload)
+
+    def _put_live(self, key: str, payload: bytes) -> None:
         try:
             self._pub(key).put(payload)
         except Exception as e:  # a closing session must not kill the loop

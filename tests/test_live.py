@@ -464,6 +464,12 @@ def test_live_metrics_leave_right_after_the_fix_that_makes_them_due() -> None:
     assert ev.publish_due(base + 0.3) == 0 and last_seq() == 0
     send(4, base + 0.4)  # past 0.36 s: due, and carries every fix so far
     assert ev.publish_due(base + 0.4) == 1 and last_seq() == 4
+    # the payload is LiveMetrics' own map, key for key and in order, and validates
+    payload = ev._cache[live_key]
+    lm = schema.decode(payload, schema.LiveMetrics)
+    assert list(msgpack.unpackb(payload)) == list(lm.to_dict())
+    assert lm.recent_seq == [1, 2, 3, 4] and lm.recent_error_m is not None
+    assert len(lm.recent_error_m) == 4 and lm.state == "running" and lm.last_seq == 4
     # quiet rover: nothing due until the step sees 0.48 s without live metrics
     ev.step(base + 0.85)
     assert ev._cache[live_key] and last_seq() == 4 and ev.rovers["r1"].last_pub == base + 0.4
