@@ -451,6 +451,12 @@ class LiveEvaluator:
         self._min_gap = min(0.9 * period, self._max_gap)
         #: rovers whose live metrics are due, in the order they fell due (`publish_due`)
         self._due: deque[RoverLive] = deque()
+        #: rovers with fixes held in their reorder buffer or controls waiting (the step
+        #: looks at these, not at every rover)
+        self._held: dict[str, RoverLive] = {}
+        #: (time of a live publication, its rover) in publication order: the front holds the
+        #: rovers quiet the longest, so the 2 Hz floor needs no scan over every rover
+        self._by_pub: deque[tuple[float, RoverLive]] = deque()
         self._backfill = BackfillManager(self, cfg.backfill)
         if cfg.rovers and "/" in cfg.rovers:
             self.fix_key = cfg.rovers
@@ -486,6 +492,7 @@ class LiveEvaluator:
         r = RoverLive(rover_id, spec, self.trial, evaluate, self.cfg.reorder_s, self._locate)
         self._backfill.adopt(r.backfill)
         self.rovers[rover_id] = r
+        self._by_pub.append((r.last_pub, r))
         if spec is None:
             log.warning(
                 "rover %r is not in trial %s: %s",
@@ -533,6 +540,8 @@ class LiveEvaluator:
             self.fixes_total += 1
             self._rate_n += 1
             r.arrive(row[1], now)
+            if r.heap:
+                self._held[r.id] = r
             if not r.queued and r.fresh_mono - r.last_pub >= self._min_gap:
                 r.queued = True
                 self._due.append(r)
@@ -573,6 +582,11 @@ class LiveEvaluator:
             self.fixes_total += 1
             self._rate_n += 1
             r.arrive(fix_row(f), now)
+            if r.heap:
+                self._held[r.id] = r
+            if not r.queued and r.fresh_mono - r.last_pub >= self._min_gap:
+                r.queued = True
+                self._due.append(r)
 
     def on_control_sample(self, key: str, payload: bytes, now: float) -> None:
         """A run control request."""
@@ -597,6 +611,7 @@ class LiveEvaluator:
         r.control_ids.add(ident)
         log.info("control %s for %s from %r", c.action, c.rover, c.sender or "?")
         r.controls.append((c.action, c.t_pub_ns, now, c.sender))
+        self._held[r.id] = r
 
     # ------------------------------------------------------------------ periodic
     def step(self, now: float, limit: int | None = None) -> None:
@@ -605,7 +620,7 @@ class LiveEvaluator:
         self._backfill.tick(now)  # backfill replies and requests, revised finals
         min_gap, max_gap = self._min_gap, self._max_gap
         due = self._due
-        for r in self.rovers.values():
+        for r in list(self._held.values()):
             if r.heap:
                 r.release(now, self.cfg.reorder_s)
             while r.controls:
@@ -615,11 +630,20 @@ class LiveEvaluator:
                 r.controls.popleft()
                 for sl in r.apply_control(action, t_c):
                     self._finalize(r, sl)
-            if not r.queued and (
-                (now - r.last_pub >= min_gap and r.fresh_mono >= r.last_pub + min_gap)
-                or now - r.last_pub >= max_gap
+            if not r.heap and not r.controls:
+                del self._held[r.id]
+            if (
+                not r.queued
+                and now - r.last_pub >= min_gap
+                and r.fresh_mono >= r.last_pub + min_gap
             ):
-                # released from the reorder buffer just now, or quiet for `max_gap`
+                r.queued = True  # released from the reorder buffer just now
+                due.append(r)
+        # rovers quiet for `max_gap` (>= 2 Hz whatever their fixes do)
+        q = self._by_pub
+        while q and now - q[0][0] >= max_gap:
+            t_pub, r = q.popleft()
+            if r.last_pub == t_pub and not r.queued:  # else published since, or already due
                 r.queued = True
                 due.append(r)
         self.publish_due(now, limit)
@@ -675,6 +699,7 @@ class LiveEvaluator:
         """Build (and cache) a rover's LiveMetrics and publish it, or append (key, payload)
         to `out` for the caller to publish."""
         r.last_pub = now
+        self._by_pub.append((now, r))
         r.dirty = False
         r.fresh = False
         tr = r.tracker

@@ -475,12 +475,20 @@ def test_live_metrics_leave_right_after_the_fix_that_makes_them_due() -> None:
     assert ev._cache[live_key] and last_seq() == 4 and ev.rovers["r1"].last_pub == base + 0.4
     ev.step(base + 0.89)
     assert ev.rovers["r1"].last_pub == base + 0.89 and last_seq() == 4
+    # a fix after a seq gap waits in the reorder buffer (1 s): the step releases it and its
+    # live metrics go out then
+    send(6, base + 0.95)
+    assert ev._held == {"r1": ev.rovers["r1"]} and not ev._due and last_seq() == 4
+    ev.step(base + 1.5)
+    assert last_seq() == 4 and ev._held  # still waiting (and published by the floor)
+    ev.step(base + 1.96)
+    assert last_seq() == 6 and not ev._held
     # a slice limit leaves the rest queued, in the order they fell due (the other rovers
     # were published by those steps too, quiet since the start: 0.9 periods later)
     for j, rid in enumerate(("r2", "r3", "r4")):
         d = sim_fixes(trial, rid, t0_ns=1_780_272_000_000_000_000, loops=0.05).record(0)
         m = schema.Fix(rover=rid, seq=0, t_gnss_ns=d["t_ns"], t_pub_ns=d["t_ns"],
                        lat_deg=d["lat_deg"], lon_deg=d["lon_deg"], h_m=d["h_m"], quality=4)  # fmt: skip
-        ev.on_fix_sample(keys.rover_fix("demo", rid), m.encode(), base + 1.3 + j * 0.01)
+        ev.on_fix_sample(keys.rover_fix("demo", rid), m.encode(), base + 2.5 + j * 0.01)
     assert [r.id for r in ev._due] == ["r2", "r3", "r4"]
-    assert ev.publish_due(base + 1.35, limit=2) == 2 and [r.id for r in ev._due] == ["r4"]
+    assert ev.publish_due(base + 2.55, limit=2) == 2 and [r.id for r in ev._due] == ["r4"]
