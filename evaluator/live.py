@@ -451,6 +451,9 @@ class LiveEvaluator:
         self._min_gap = min(0.9 * period, self._max_gap)
         #: rovers whose live metrics are due, in the order they fell due (`publish_due`)
         self._due: deque[RoverLive] = deque()
+        #: when `gc_tick` next freezes, and next runs a full collection (monotonic s)
+        self._next_freeze = -math.inf
+        self._next_full_gc = math.inf
         #: rovers with fixes held in their reorder buffer or controls waiting (the step
         #: looks at these, not at every rover)
         self._held: dict[str, RoverLive] = {}
@@ -952,27 +955,35 @@ class LiveEvaluator:
                 self._writer.join(timeout=60)
         return 0
 
+    def gc_tick(self, now: float) -> None:
+        """The main loop's collector policy, once a second (`now`: monotonic s).
+
+        The evaluation state grows with every fix, and the collector's older generations walk
+        all of it: at 1,000 rovers passes took up to 24 ms (middle generation) and 88 ms
+        (oldest), each a stall of every rover's live metrics. So what survived a second is moved out of its
+        sight (`gc.freeze`, O(1)); young objects are still collected as usual, and a full
+        collection over everything runs every `_FULL_GC_S` (reference cycles in the state were
+        never seen; report figures made by the writer thread have them)."""
+        if now < self._next_freeze:
+            return
+        if self._next_full_gc == math.inf:  # the first call
+            self._next_full_gc = now + _FULL_GC_S
+        if now >= self._next_full_gc:
+            gc.unfreeze()
+            gc.collect()
+            self._next_full_gc = now + _FULL_GC_S
+        gc.freeze()
+        self._next_freeze = now + _FREEZE_S
+
     def _loop(self, sub: Any, csub: Any) -> None:
         next_status = time.monotonic()
         next_step = 0.0
-        next_freeze = next_status + _FREEZE_S
-        next_full_gc = next_status + _FULL_GC_S
+        self._next_freeze = next_status + _FREEZE_S
+        self._next_full_gc = next_status + _FULL_GC_S
         while not self._stop.is_set():
             now = time.monotonic()
-            if now >= next_freeze:
-                # the evaluation state grows with every fix, and the collector's older
-                # generations walk all of it: at 1,000 rovers a pass took 25 ms (middle
-                # generation) to 90 ms (oldest), a stall of every rover's live metrics. So
-                # what survived a second is moved out of its sight (O(1)); young objects are
-                # still collected as usual, and a full collection over everything runs every
-                # `_FULL_GC_S` (reference cycles in the state were never seen; report figures
-                # made by the writer thread have them)
-                if now >= next_full_gc:
-                    gc.unfreeze()
-                    gc.collect()
-                    next_full_gc = now + _FULL_GC_S
-                gc.freeze()
-                next_freeze = now + _FREEZE_S
+            if now >= self._next_freeze:
+                self.gc_tick(now)
             n = 0
             # a pass takes at most ~1-2 ms of samples, then publishes the live metrics that
             # fell due in them: a backlog (after a stall) drains in short passes, so the

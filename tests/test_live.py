@@ -492,3 +492,38 @@ def test_live_metrics_leave_right_after_the_fix_that_makes_them_due() -> None:
         ev.on_fix_sample(keys.rover_fix("demo", rid), m.encode(), base + 2.5 + j * 0.01)
     assert [r.id for r in ev._due] == ["r2", "r3", "r4"]
     assert ev.publish_due(base + 2.55, limit=2) == 2 and [r.id for r in ev._due] == ["r4"]
+
+
+def test_collector_policy_freezes_each_second_and_collects_fully_every_five_minutes() -> None:
+    """`gc_tick`: once a second what survived is frozen out of the collector's sight; every
+    5 minutes everything is unfrozen and collected once (cycles do not pile up)."""
+    import gc
+    import weakref
+
+    ev, _finals = unplugged_evaluator(EvaluatorConfig(trial=demo("whole")))
+    try:
+        gc.unfreeze()
+        ev.gc_tick(100.0)
+        assert gc.get_freeze_count() > 0
+        assert ev._next_freeze == 101.0 and ev._next_full_gc == 400.0
+        gc.unfreeze()
+        ev.gc_tick(100.5)  # not due yet: nothing happens
+        assert gc.get_freeze_count() == 0 and ev._next_freeze == 101.0
+
+        class Cycle:
+            def __init__(self) -> None:
+                self.me = self
+
+        c = Cycle()
+        alive = weakref.ref(c)
+        ev.gc_tick(101.0)  # frozen with the rest
+        del c
+        gc.collect()
+        assert alive() is not None  # a frozen cycle is out of the collector's reach
+        ev.gc_tick(102.0)
+        assert alive() is not None and ev._next_freeze == 103.0
+        ev.gc_tick(400.0)  # the full collection: everything unfrozen and collected once
+        assert alive() is None
+        assert ev._next_full_gc == 700.0 and ev._next_freeze == 401.0 and gc.get_freeze_count()
+    finally:
+        gc.unfreeze()
