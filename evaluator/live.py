@@ -48,7 +48,7 @@ from evaluator.live_runs import (
     rows_to_fixes,
     run_item,
 )
-from evaluator.paths import Match
+from evaluator.paths import Match, match_many
 from navtest import keys, schema
 from navtest.errors import NavtestError, SchemaError
 from navtest.fixes import FixArray
@@ -676,14 +676,16 @@ class LiveEvaluator:
             cat, tp_all = rows_to_fixes(rows_all)
             e_all, n_all, _u = self._frame.to_enu(cat.lat_deg, cat.lon_deg, cat.h_m)
             e_all, n_all = np.asarray(e_all), np.asarray(n_all)
+            # and one path match per path kind (evaluator.paths.match_many)
+            matches = match_many(
+                [self._models.get(r.id) for r, _n in batch], e_all, n_all, [n for _r, n in batch]
+            )
             pos = 0
-            for r, n_fx in batch:
+            for (r, n_fx), mt in zip(batch, matches, strict=True):
                 sl_r = slice(pos, pos + n_fx)
                 pos += n_fx
                 e, n = e_all[sl_r], n_all[sl_r]
                 fx = cat if n_fx == len(cat) else cat.take(sl_r)
-                model = self._models.get(r.id)
-                mt = None if model is None else model.match(e, n)
                 for sl in r.feed_located(fx, tp_all[sl_r], e, n, mt):
                     self._finalize(r, sl)
         # payloads first, then every put back to back: a put that finds Zenoh's transmit

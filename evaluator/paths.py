@@ -174,14 +174,17 @@ class LineModel(PathModel):
         self.ux = (self.x2 - self.x1) / self.length_m
         self.uy = (self.y2 - self.y1) / self.length_m
         self.tangent = float(bearing_deg(self.ux, self.uy))
+        x1, y1, x2, y2 = self.x1, self.y1, self.x2, self.y2
+        # the coefficients of formula (8): d = -(a x + b y + c) / h
+        self.coef = (y2 - y1, x1 - x2, x2 * y1 - x1 * y2, math.hypot(y2 - y1, x1 - x2))
 
     def match(self, east_m: F64, north_m: F64) -> Match:
         x = np.asarray(east_m, dtype=np.float64)
         y = np.asarray(north_m, dtype=np.float64)
-        x1, y1, x2, y2 = self.x1, self.y1, self.x2, self.y2
-        # formula (8) of the paper, verbatim: positive left of P1 -> P2
-        d = -((y2 - y1) * x + (x1 - x2) * y + (x2 * y1 - x1 * y2)) / math.hypot(y2 - y1, x1 - x2)
-        s = _clip((x - x1) * self.ux + (y - y1) * self.uy, 0.0, self.length_m)
+        a, b, c, h = self.coef
+        # formula (8) of the paper: positive left of P1 -> P2
+        d = -(a * x + b * y + c) / h
+        s = _clip((x - self.x1) * self.ux + (y - self.y1) * self.uy, 0.0, self.length_m)
         return Match(d, np.full_like(x, self.tangent), s)
 
     def point_at(self, s_m: F64) -> tuple[F64, F64]:
@@ -508,6 +511,77 @@ class SineModel(PathModel):
             "error": self.spec.error,
             "length_m": self.length_m,
         }
+
+
+def match_many(
+    models: list[PathModel | None], east_m: F64, north_m: F64, counts: list[int]
+) -> list[Match | None]:
+    """Each model's match of its own points: model i takes the next `counts[i]` points of
+    `east_m`/`north_m` (None: no path, no match). Lines and circles are matched in one
+    vectorised pass per kind, element for element the same arithmetic as their `match` (so
+    bitwise the same result); other kinds one by one. A live evaluator matches every due
+    rover's new fixes at once this way: numpy costs per call, and each rover has ~4 fixes."""
+    out: list[Match | None] = [None] * len(models)
+    starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    lines: list[int] = []
+    circles: list[int] = []
+    for i, m in enumerate(models):
+        if m is None or counts[i] == 0:
+            if m is not None:
+                out[i] = m.match(east_m[0:0], north_m[0:0])
+            continue
+        if type(m) is LineModel:
+            lines.append(i)
+        elif type(m) is CircleModel:
+            circles.append(i)
+        else:
+            sl = slice(int(starts[i]), int(starts[i + 1]))
+            out[i] = m.match(east_m[sl], north_m[sl])
+    for group, kind in ((lines, "line"), (circles, "circle")):
+        if not group:
+            continue
+        k = np.array([counts[i] for i in group], dtype=np.int64)
+        if len(group) == 1:
+            i = group[0]
+            sl = slice(int(starts[i]), int(starts[i + 1]))
+            mdl = models[i]
+            assert mdl is not None
+            out[i] = mdl.match(east_m[sl], north_m[sl])
+            continue
+        # the group's points, in group order, and each point's model parameters
+        first = starts[np.array(group)]
+        offs = np.concatenate([[0], np.cumsum(k)])
+        idx = np.repeat(first - offs[:-1], k) + np.arange(int(offs[-1]))
+        x, y = east_m[idx], north_m[idx]
+        ms = [models[i] for i in group]
+        if kind == "line":
+            ls = [m for m in ms if isinstance(m, LineModel)]
+            a, b, c, h, x1, y1, ux, uy, ln, tg = (
+                np.repeat(np.array(col, dtype=np.float64), k)
+                for col in zip(
+                    *[(*m.coef, m.x1, m.y1, m.ux, m.uy, m.length_m, m.tangent) for m in ls],
+                    strict=True,
+                )
+            )
+            err = -(a * x + b * y + c) / h
+            s_m = _clip((x - x1) * ux + (y - y1) * uy, 0.0, ln)
+            tan = tg
+        else:
+            cs = [m for m in ms if isinstance(m, CircleModel)]
+            cx, cy, r, dr, t0 = (
+                np.repeat(np.array(col, dtype=np.float64), k)
+                for col in zip(*[(m.cx, m.cy, m.r, m.dir, m.theta0) for m in cs], strict=True)
+            )
+            dx = x - cx
+            dy = y - cy
+            err = np.hypot(dx, dy) - r
+            theta = np.arctan2(dy, dx)
+            s_m = r * np.mod(dr * (theta - t0), TWO_PI)
+            tan = bearing_deg(-dr * np.sin(theta), dr * np.cos(theta))
+        for j, i in enumerate(group):
+            sl = slice(int(offs[j]), int(offs[j + 1]))
+            out[i] = Match(err[sl], tan[sl], s_m[sl])
+    return out
 
 
 def path_model(spec: PathSpec) -> PathModel:

@@ -248,3 +248,62 @@ def test_long_polyline_block_path_equals_segment_loop(closed: bool) -> None:
     np.testing.assert_allclose(m.error_m, err, atol=1e-12)
     np.testing.assert_allclose(m.s_m, s, atol=1e-9)
     np.testing.assert_allclose(m.tangent_deg, tan, atol=1e-12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    kinds=st.lists(st.sampled_from(["line", "circle", "polyline", "none"]), min_size=1,
+                   max_size=8),
+    counts=st.lists(st.integers(0, 6), min_size=8, max_size=8),
+    seed=st.integers(0, 10_000),
+)  # fmt: skip
+def test_match_many_equals_each_models_match_bitwise(
+    kinds: list[str], counts: list[int], seed: int
+) -> None:
+    """Matching many models' points at once (lines and circles vectorised per kind) gives,
+    number for number, each model's own `match` of its points (None without a model)."""
+    from evaluator.paths import match_many
+
+    rng = np.random.default_rng(seed)
+    models: list[PathModel | None] = []
+    for k in kinds:
+        a, b = rng.uniform(-300, 300, 2), rng.uniform(-300, 300, 2)
+        if k == "line":
+            models.append(path_model(LinePath(from_m=(a[0], a[1]), to_m=(b[0], b[1]))))
+        elif k == "circle":
+            spec = CirclePath(center_m=(a[0], a[1]), radius_m=float(rng.uniform(1, 50)),
+                              direction=str(rng.choice(["ccw", "cw"])),
+                              start_bearing_deg=float(rng.uniform(0, 360)))  # fmt: skip
+            models.append(path_model(spec))
+        elif k == "polyline":
+            models.append(
+                path_model(PolylinePath(vertices_m=((a[0], a[1]), (b[0], b[1]), (0.0, 0.0))))
+            )
+        else:
+            models.append(None)
+    cnt = counts[: len(models)]
+    total = sum(cnt)
+    east, north = rng.uniform(-400, 400, total), rng.uniform(-400, 400, total)
+    got = match_many(models, east, north, cnt)
+    pos = 0
+    for m, k, g in zip(models, cnt, got, strict=True):
+        e, n = east[pos : pos + k], north[pos : pos + k]
+        pos += k
+        if m is None:
+            assert g is None
+            continue
+        want = m.match(e, n)
+        assert g is not None
+        for field in ("error_m", "tangent_deg", "s_m"):
+            a_, b_ = getattr(g, field), getattr(want, field)
+            assert a_.shape == (k,) and np.array_equal(a_, b_), (m.kind, field)
+
+
+def test_line_match_is_papers_formula_8_verbatim() -> None:
+    """The line's precomputed coefficients give exactly formula (8) as written."""
+    m = path_model(LinePath(from_m=(3.5, -2.0), to_m=(-41.25, 17.125)))
+    x = np.array([0.0, 10.0, -7.3, 123.456])
+    y = np.array([0.0, -3.0, 8.8, -0.001])
+    x1, y1, x2, y2 = 3.5, -2.0, -41.25, 17.125
+    d = -((y2 - y1) * x + (x1 - x2) * y + (x2 * y1 - x1 * y2)) / math.hypot(y2 - y1, x1 - x2)
+    assert np.array_equal(m.match(x, y).error_m, d)
