@@ -62,11 +62,14 @@ class SortedSamples:
     step do not all merge at once; query results do not depend on them.
     """
 
-    __slots__ = ("_prefix", "_runs", "_small_run", "_tail", "_tail_max", "n")
+    __slots__ = ("_at", "_prefix", "_runs", "_small_run", "_tail", "_tail_max", "n")
 
     def __init__(self) -> None:
         self._runs: list[F64] = []
         self._prefix: list[F64] = []
+        #: per run, the index `sum_abs_dev` last found for its m: the mean moves little
+        #: between queries, so checking the two neighbours usually spares the search
+        self._at: list[int] = []
         self._tail: list[float] = []
         self.n = 0
         f = spread_factor(next(_INSTANCES))
@@ -110,9 +113,11 @@ class SortedSamples:
         ):
             last = self._runs.pop()
             self._prefix.pop()
+            self._at.pop()
             run = np.sort(np.concatenate([last, run]), kind="stable")
         self._runs.append(run)
         self._prefix.append(np.concatenate([[0.0], np.cumsum(run)]))
+        self._at.append(0)
 
     def count_below_list(self, edges: list[float]) -> list[int]:
         """Number of samples strictly less than each edge (plain ints)."""
@@ -133,12 +138,18 @@ class SortedSamples:
     def sum_abs_dev(self, m: float) -> float:
         """sum |x - m| over every sample, from the prefix sums of each run."""
         total = 0.0
-        for run, pre in zip(self._runs, self._prefix, strict=True):
-            # ndarray methods and .item(): no numpy scalars, no wrapper overhead per run
-            i = int(run.searchsorted(m, side="left"))
+        at = self._at
+        for j, (run, pre) in enumerate(zip(self._runs, self._prefix, strict=True)):
+            # i = number of samples < m (searchsorted "left"); ndarray methods and .item():
+            # no numpy scalars, no wrapper overhead per run
+            i = at[j]
+            size = run.size
+            if not ((i == 0 or run.item(i - 1) < m) and (i == size or run.item(i) >= m)):
+                i = int(run.searchsorted(m, side="left"))
+                at[j] = i
             p_i = pre.item(i)
             below = m * i - p_i
-            above = (pre.item(-1) - p_i) - m * (run.size - i)
+            above = (pre.item(-1) - p_i) - m * (size - i)
             total += below + above
         tail = self._tail
         if tail:

@@ -174,6 +174,29 @@ def test_distribution_kept_up_to_date_equals_counting_afresh(
         assert sum(got) == b
 
 
+@settings(max_examples=60, deadline=None)
+@given(
+    x=st.lists(st.one_of(fl(-20, 20), st.sampled_from([-1.0, 0.0, 0.5, 2.0])), min_size=1,
+               max_size=400),
+    ms=st.lists(st.one_of(fl(-25, 25), st.sampled_from([-1.0, 0.0, 0.5, 2.0])), min_size=1,
+                max_size=12),
+    chunk=st.integers(1, 300),
+)  # fmt: skip
+def test_sum_abs_dev_any_sequence_of_queries_equals_brute_force(
+    x: list[float], ms: list[float], chunk: int
+) -> None:
+    """sum |x - m| from the sorted runs (each run remembering where the last m fell) equals
+    the direct sum, for any sequence of m between additions, m on a sample value included."""
+    acc = SortedSamples()
+    arr = np.array(x, dtype=np.float64)
+    for a in range(0, len(x), chunk):
+        acc.add(arr[a : a + chunk])
+        seen = arr[: a + chunk]
+        for m in ms:
+            got = acc.sum_abs_dev(m)
+            assert got == pytest.approx(float(np.abs(seen - m).sum()), rel=1e-9, abs=1e-9)
+
+
 def test_auto_bin_width_rule_and_papers_tables() -> None:
     assert auto_bin_width(0.031) == 0.01  # Table 1's max error -> 0.01 m bins
     assert auto_bin_width(3.939) == 1.0  # Table 3's max error -> the paper's 1 m bins
