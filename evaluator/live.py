@@ -79,7 +79,7 @@ _LIVE_TYPE = schema.LiveMetrics.TYPE
 _LIVE_VERSION = schema.LiveMetrics.VERSION
 
 #: how often the main loop moves what survived into the collector's permanent generation,
-#: and how often it runs a full collection over everything (see `_loop`)
+#: and how often it runs a full collection over everything (see `gc_tick`)
 _FREEZE_S = 1.0
 _FULL_GC_S = 300.0
 
@@ -360,7 +360,6 @@ class RoverLive:
             e_last if e_last is not None and math.isfinite(e_last) else None,
         )
         if err is not None:
-            fin = math.isfinite
             seqs: list[int] = fx.seq.tolist()
             errs: list[float] = err.tolist()
             fin = np.isfinite(err)
@@ -962,10 +961,11 @@ class LiveEvaluator:
 
         The evaluation state grows with every fix, and the collector's older generations walk
         all of it: at 1,000 rovers passes took up to 24 ms (middle generation) and 88 ms
-        (oldest), each a stall of every rover's live metrics. So what survived a second is moved out of its
-        sight (`gc.freeze`, O(1)); young objects are still collected as usual, and a full
-        collection over everything runs every `_FULL_GC_S` (reference cycles in the state were
-        never seen; report figures made by the writer thread have them)."""
+        (oldest), each a stall of every rover's live metrics. So what survived a second is
+        moved out of its sight (`gc.freeze`, O(1)); young objects are still collected as
+        usual, and a full collection over everything runs every `_FULL_GC_S` (reference
+        cycles in the state were never seen; report figures made by the writer thread have
+        them)."""
         if now < self._next_freeze:
             return
         if self._next_full_gc == math.inf:  # the first call
@@ -1008,9 +1008,8 @@ class LiveEvaluator:
                 except Exception as e:
                     self._reject("internal_error", f"{c.key_expr}: {type(e).__name__}: {e}")
             now = time.monotonic()
-            # a step every 10 ms (not after every batch of samples: a step looks at every
-            # rover, and at 10,000 fixes/s batches are small): reorder-buffer releases,
-            # controls, backfill, and the live metrics of rovers quiet for `_max_gap`
+            # a step every 10 ms: reorder-buffer releases, controls, backfill, and the live
+            # metrics of rovers quiet for `_max_gap`
             if now >= next_step:
                 try:
                     self.step(now, limit=_PUBLISH_SLICE)
