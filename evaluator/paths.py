@@ -74,6 +74,18 @@ class PathModel:
         """Signed error, tangent bearing and arc position of each point."""
         raise NotImplementedError
 
+    def match_params(self) -> tuple[float, ...] | None:
+        """For a path matched in closed form: the parameters its class's `match_with`
+        takes (each a number, or one array entry per point), else None. `match_many`
+        matches many such paths of one class in one call, giving each path's points its
+        parameters."""
+        return None
+
+    @staticmethod
+    def match_with(x: F64, y: F64, *params: Any) -> Match:
+        """The closed-form match of points (x, y) for `match_params()` (see there)."""
+        raise NotImplementedError
+
     def point_at(self, s_m: F64) -> tuple[F64, F64]:
         """ENU (east_m, north_m) of the path points at arc positions `s_m` (m)."""
         raise NotImplementedError
@@ -133,13 +145,23 @@ class CircleModel(PathModel):
         self.left_sign = -self.dir
 
     def match(self, east_m: F64, north_m: F64) -> Match:
-        dx = np.asarray(east_m, dtype=np.float64) - self.cx
-        dy = np.asarray(north_m, dtype=np.float64) - self.cy
-        err = np.hypot(dx, dy) - self.r
+        x = np.asarray(east_m, dtype=np.float64)
+        y = np.asarray(north_m, dtype=np.float64)
+        return self.match_with(x, y, self.cx, self.cy, self.r, self.dir, self.theta0)
+
+    def match_params(self) -> tuple[float, ...]:
+        return (self.cx, self.cy, self.r, self.dir, self.theta0)
+
+    @staticmethod
+    def match_with(x: F64, y: F64, *params: Any) -> Match:
+        cx, cy, r, dr, theta0 = params
+        dx = x - cx
+        dy = y - cy
+        err = np.hypot(dx, dy) - r
         theta = np.arctan2(dy, dx)
-        s = self.r * np.mod(self.dir * (theta - self.theta0), TWO_PI)
+        s = r * np.mod(dr * (theta - theta0), TWO_PI)
         # motion direction: dir * (-sin t, cos t)
-        tan = bearing_deg(-self.dir * np.sin(theta), self.dir * np.cos(theta))
+        tan = bearing_deg(-dr * np.sin(theta), dr * np.cos(theta))
         return Match(err, tan, s)
 
     def point_at(self, s_m: F64) -> tuple[F64, F64]:
@@ -181,11 +203,18 @@ class LineModel(PathModel):
     def match(self, east_m: F64, north_m: F64) -> Match:
         x = np.asarray(east_m, dtype=np.float64)
         y = np.asarray(north_m, dtype=np.float64)
-        a, b, c, h = self.coef
+        return self.match_with(x, y, *self.match_params())
+
+    def match_params(self) -> tuple[float, ...]:
+        return (*self.coef, self.x1, self.y1, self.ux, self.uy, self.length_m, self.tangent)
+
+    @staticmethod
+    def match_with(x: F64, y: F64, *params: Any) -> Match:
+        a, b, c, h, x1, y1, ux, uy, length_m, tangent = params
         # formula (8) of the paper: positive left of P1 -> P2
         d = -(a * x + b * y + c) / h
-        s = _clip((x - self.x1) * self.ux + (y - self.y1) * self.uy, 0.0, self.length_m)
-        return Match(d, np.full_like(x, self.tangent), s)
+        s = _clip((x - x1) * ux + (y - y1) * uy, 0.0, length_m)
+        return Match(d, np.broadcast_to(tangent, x.shape).astype(np.float64), s)
 
     def point_at(self, s_m: F64) -> tuple[F64, F64]:
         s = np.asarray(s_m, dtype=np.float64)
@@ -517,70 +546,36 @@ def match_many(
     models: list[PathModel | None], east_m: F64, north_m: F64, counts: list[int]
 ) -> list[Match | None]:
     """Each model's match of its own points: model i takes the next `counts[i]` points of
-    `east_m`/`north_m` (None: no path, no match). Lines and circles are matched in one
-    vectorised pass per kind, element for element the same arithmetic as their `match` (so
-    bitwise the same result); other kinds one by one. A live evaluator matches every due
+    `east_m`/`north_m` (None: no path, no match). Models matched in closed form (lines,
+    circles: `match_params`) are matched in one call of their class's `match_with` per
+    class, each point with its own model's parameters: the arithmetic of their `match`, so
+    bitwise the same result; other kinds one by one. A live evaluator matches every due
     rover's new fixes at once this way: numpy costs per call, and each rover has ~4 fixes."""
     out: list[Match | None] = [None] * len(models)
     starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    lines: list[int] = []
-    circles: list[int] = []
+    # class -> (indices of its models, their parameters)
+    groups: dict[type[PathModel], tuple[list[int], list[tuple[float, ...]]]] = {}
     for i, m in enumerate(models):
-        if m is None or counts[i] == 0:
-            if m is not None:
-                out[i] = m.match(east_m[0:0], north_m[0:0])
+        if m is None:
             continue
-        if type(m) is LineModel:
-            lines.append(i)
-        elif type(m) is CircleModel:
-            circles.append(i)
-        else:
+        params = m.match_params() if counts[i] else None
+        if params is None:
             sl = slice(int(starts[i]), int(starts[i + 1]))
             out[i] = m.match(east_m[sl], north_m[sl])
-    for group, kind in ((lines, "line"), (circles, "circle")):
-        if not group:
-            continue
-        k = np.array([counts[i] for i in group], dtype=np.int64)
-        if len(group) == 1:
-            i = group[0]
-            sl = slice(int(starts[i]), int(starts[i + 1]))
-            mdl = models[i]
-            assert mdl is not None
-            out[i] = mdl.match(east_m[sl], north_m[sl])
-            continue
-        # the group's points, in group order, and each point's model parameters
-        first = starts[np.array(group)]
-        offs = np.concatenate([[0], np.cumsum(k)])
-        idx = np.repeat(first - offs[:-1], k) + np.arange(int(offs[-1]))
-        x, y = east_m[idx], north_m[idx]
-        ms = [models[i] for i in group]
-        if kind == "line":
-            ls = [m for m in ms if isinstance(m, LineModel)]
-            a, b, c, h, x1, y1, ux, uy, ln, tg = (
-                np.repeat(np.array(col, dtype=np.float64), k)
-                for col in zip(
-                    *[(*m.coef, m.x1, m.y1, m.ux, m.uy, m.length_m, m.tangent) for m in ls],
-                    strict=True,
-                )
-            )
-            err = -(a * x + b * y + c) / h
-            s_m = _clip((x - x1) * ux + (y - y1) * uy, 0.0, ln)
-            tan = tg
         else:
-            cs = [m for m in ms if isinstance(m, CircleModel)]
-            cx, cy, r, dr, t0 = (
-                np.repeat(np.array(col, dtype=np.float64), k)
-                for col in zip(*[(m.cx, m.cy, m.r, m.dir, m.theta0) for m in cs], strict=True)
-            )
-            dx = x - cx
-            dy = y - cy
-            err = np.hypot(dx, dy) - r
-            theta = np.arctan2(dy, dx)
-            s_m = r * np.mod(dr * (theta - t0), TWO_PI)
-            tan = bearing_deg(-dr * np.sin(theta), dr * np.cos(theta))
+            g = groups.setdefault(type(m), ([], []))
+            g[0].append(i)
+            g[1].append(params)
+    for cls, (group, params_of) in groups.items():
+        k = np.array([counts[i] for i in group], dtype=np.int64)
+        # the group's points, in group order, and each point's model parameters
+        offs = np.concatenate([[0], np.cumsum(k)])
+        idx = np.repeat(starts[np.array(group)] - offs[:-1], k) + np.arange(int(offs[-1]))
+        cols = [np.repeat(np.array(c, dtype=np.float64), k) for c in zip(*params_of, strict=True)]
+        mt = cls.match_with(east_m[idx], north_m[idx], *cols)
         for j, i in enumerate(group):
             sl = slice(int(offs[j]), int(offs[j + 1]))
-            out[i] = Match(err[sl], tan[sl], s_m[sl])
+            out[i] = Match(mt.error_m[sl], mt.tangent_deg[sl], mt.s_m[sl])
     return out
 
 
