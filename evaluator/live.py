@@ -541,12 +541,7 @@ class LiveEvaluator:
             assert r is not None
             self.fixes_total += 1
             self._rate_n += 1
-            r.arrive(row[1], now)
-            if r.heap:
-                self._held[r.id] = r
-            if not r.queued and r.fresh_mono - r.last_pub >= self._min_gap:
-                r.queued = True
-                self._due.append(r)
+            self._arrive(r, row[1], now)
             return
         try:
             msg: schema.Message = schema.decode(payload)
@@ -583,12 +578,21 @@ class LiveEvaluator:
             assert r is not None
             self.fixes_total += 1
             self._rate_n += 1
-            r.arrive(fix_row(f), now)
-            if r.heap:
-                self._held[r.id] = r
-            if not r.queued and r.fresh_mono - r.last_pub >= self._min_gap:
-                r.queued = True
-                self._due.append(r)
+            self._arrive(r, fix_row(f), now)
+
+    def _arrive(self, r: RoverLive, row: tuple[Any, ...], now: float) -> None:
+        """A validated fix row for rover r: into its reorder buffer or released; the rover
+        is watched by the step while fixes wait, and queued when its live metrics fall due."""
+        r.arrive(row, now)
+        if r.heap:
+            self._held[r.id] = r
+        self._queue_if_fresh(r)
+
+    def _queue_if_fresh(self, r: RoverLive) -> None:
+        """Queue r's live metrics if a fix was released `_min_gap` or more after its last."""
+        if not r.queued and r.fresh_mono - r.last_pub >= self._min_gap:
+            r.queued = True
+            self._due.append(r)
 
     def on_control_sample(self, key: str, payload: bytes, now: float) -> None:
         """A run control request."""
@@ -620,8 +624,6 @@ class LiveEvaluator:
         """Release held fixes, apply due controls, publish what is due (at most `limit`
         rovers' live metrics; see `publish_due`)."""
         self._backfill.tick(now)  # backfill replies and requests, revised finals
-        min_gap, max_gap = self._min_gap, self._max_gap
-        due = self._due
         for r in list(self._held.values()):
             if r.heap:
                 r.release(now, self.cfg.reorder_s)
@@ -634,20 +636,14 @@ class LiveEvaluator:
                     self._finalize(r, sl)
             if not r.heap and not r.controls:
                 del self._held[r.id]
-            if (
-                not r.queued
-                and now - r.last_pub >= min_gap
-                and r.fresh_mono >= r.last_pub + min_gap
-            ):
-                r.queued = True  # released from the reorder buffer just now
-                due.append(r)
+            self._queue_if_fresh(r)  # released from the reorder buffer just now
         # rovers quiet for `max_gap` (>= 2 Hz whatever their fixes do)
         q = self._by_pub
-        while q and now - q[0][0] >= max_gap:
+        while q and now - q[0][0] >= self._max_gap:
             t_pub, r = q.popleft()
             if r.last_pub == t_pub and not r.queued:  # else published since, or already due
                 r.queued = True
-                due.append(r)
+                self._due.append(r)
         self.publish_due(now, limit)
 
     def publish_due(self, now: float, limit: int | None = None) -> int:
@@ -984,8 +980,7 @@ class LiveEvaluator:
         self._next_full_gc = next_status + _FULL_GC_S
         while not self._stop.is_set():
             now = time.monotonic()
-            if now >= self._next_freeze:
-                self.gc_tick(now)
+            self.gc_tick(now)
             n = 0
             # a pass takes at most ~1-2 ms of samples, then publishes the live metrics that
             # fell due in them: a backlog (after a stall) drains in short passes, so the
