@@ -27,6 +27,7 @@ import math
 import queue
 import threading
 import time
+import zlib
 from array import array
 from collections import Counter, deque
 from collections.abc import Callable
@@ -83,12 +84,21 @@ _LIVE_VERSION = schema.LiveMetrics.VERSION
 _FREEZE_S = 1.0
 _FULL_GC_S = 300.0
 
-#: fix samples taken per pass of the main loop at most (~1 ms of reception)
-_PASS_SAMPLES = 128
+#: fix samples taken per pass of the main loop at most (~25 ms of reception). After a stall
+#: the whole backlog is read before the live metrics it made due go out, so they carry the
+#: newest fixes: with 128 per pass, a rover published while its later fixes still waited in
+#: the queue (measured at 10,000 fixes/s, pinned: p99 298 and 178 ms against 66 and 109 ms)
+_PASS_SAMPLES = 2048
 
 #: rovers published per pass of the main loop at most while a backlog of due live metrics
 #: drains (about 10 ms of work), so fixes and controls keep being received meanwhile
 _PUBLISH_SLICE = 64
+
+#: live metrics that fell due wait at most this long (s), or until this many rovers are due,
+#: to go out together: each publication pass has a fixed cost (columns, ENU, path matching
+#: are one numpy/pyproj call per pass), which one or two rovers a pass would pay each time
+_PUBLISH_WAIT_S = 0.003
+_PUBLISH_BATCH = 16
 
 #: GNSS and publish times and sequence numbers are kept in int64 columns
 _I64_END = 1 << 63
@@ -225,6 +235,11 @@ class RoverLive:
         #: seq gaps, backfill requests, finished runs kept for revisions (evaluator.backfill)
         self.backfill = RoverBackfill(rover_id, self.counts)
         self.last_pub = 0.0
+        #: where in the live period this rover's live metrics fall due (s, set by the
+        #: evaluator from its id: rovers spread evenly over the period)
+        self.pub_phase = 0.0
+        #: monotonic time (s) when the newest fix its last live metrics carried was released
+        self.pub_fix_mono = -1e12
         self.dirty = True
         #: a fix was released since the last LiveMetrics (publish right after it: fresh data)
         self.fresh = False
@@ -236,8 +251,10 @@ class RoverLive:
         self.recent_seq: list[int] = []
         self.recent_err: list[float] = []
         self.state_published = ""
-        #: waiting in the evaluator's queue of live metrics to publish (`LiveEvaluator._due`)
+        #: waiting in the evaluator's queue of live metrics to publish (`LiveEvaluator._due`),
+        #: since when (monotonic s)
         self.queued = False
+        self.due_mono = 0.0
 
     # ------------------------------------------------------------------ arrival
     def arrive(self, row: tuple[Any, ...], now: float) -> None:
@@ -441,13 +458,19 @@ class LiveEvaluator:
         self._packb = msgpack.Packer(use_bin_type=True, default=_np_default).pack
         #: fix key -> its valid rover id (parsing and checking the key once per rover)
         self._key_ids: dict[str, str] = {}
-        # live metrics of a rover go out right after the first fix released once `_min_gap`
-        # has passed since its last ones (so they carry a fix milliseconds old, not one from
-        # before the gap), and in any case at `_max_gap` (>= 2 Hz guaranteed). The window
-        # between the two (120 ms at 2.5 Hz) holds at least one fix of a rover at 10 Hz.
+        # live metrics of a rover go out right after a fix released in a later live period of
+        # its own (`_due_slot`) than the newest fix its last ones carried, at least `_min_gap`
+        # after it (so they carry a fix milliseconds old), and in any case at `_max_gap` after
+        # the last (>= 2 Hz guaranteed). Each rover's periods start at its own phase, spread
+        # over the period by its id, and the rule counts from release times, not from when
+        # the last live metrics left: so rovers published together after a stall fall back
+        # to their own phases within a period instead of falling due together again and
+        # again (measured at 10,000 fixes/s: a 400 ms cycle of ~500, 5, 105 and ~450
+        # publications per 100 ms under the old rule, "a gap of 0.9 periods since the last")
         period = 1.0 / cfg.live_hz
+        self._period = period
         self._max_gap = min(1.2 * period, 0.48)
-        self._min_gap = min(0.9 * period, self._max_gap)
+        self._min_gap = min(0.5 * period, self._max_gap)
         #: rovers whose live metrics are due, in the order they fell due (`publish_due`)
         self._due: deque[RoverLive] = deque()
         #: when `gc_tick` next freezes, and next runs a full collection (monotonic s)
@@ -492,6 +515,7 @@ class LiveEvaluator:
         spec = self.trial.rover(rover_id)
         evaluate = spec is not None or self.cfg.evaluate_unknown
         r = RoverLive(rover_id, spec, self.trial, evaluate, self.cfg.reorder_s, self._locate)
+        r.pub_phase = _phase_of(rover_id) * self._period
         self._backfill.adopt(r.backfill)
         self.rovers[rover_id] = r
         self._by_pub.append((r.last_pub, r))
@@ -589,9 +613,16 @@ class LiveEvaluator:
         self._queue_if_fresh(r)
 
     def _queue_if_fresh(self, r: RoverLive) -> None:
-        """Queue r's live metrics if a fix was released `_min_gap` or more after its last."""
-        if not r.queued and r.fresh_mono - r.last_pub >= self._min_gap:
+        """Queue r's live metrics if its newest fix was released in a later live period of
+        its own than the newest fix they last carried, and `_min_gap` or more after it."""
+        t, t_pub = r.fresh_mono, r.pub_fix_mono
+        if (
+            not r.queued
+            and t - t_pub >= self._min_gap
+            and (t - r.pub_phase) // self._period > (t_pub - r.pub_phase) // self._period
+        ):
             r.queued = True
+            r.due_mono = t
             self._due.append(r)
 
     def on_control_sample(self, key: str, payload: bytes, now: float) -> None:
@@ -643,6 +674,7 @@ class LiveEvaluator:
             t_pub, r = q.popleft()
             if r.last_pub == t_pub and not r.queued:  # else published since, or already due
                 r.queued = True
+                r.due_mono = now
                 self._due.append(r)
         self.publish_due(now, limit)
 
@@ -701,6 +733,8 @@ class LiveEvaluator:
         r.last_pub = now
         self._by_pub.append((now, r))
         r.dirty = False
+        if r.fresh:  # (the floor's live metrics of a quiet rover leave its due rule alone)
+            r.pub_fix_mono = r.fresh_mono
         r.fresh = False
         tr = r.tracker
         metrics: dict[str, Any] = {}
@@ -982,9 +1016,8 @@ class LiveEvaluator:
             now = time.monotonic()
             self.gc_tick(now)
             n = 0
-            # a pass takes at most ~1-2 ms of samples, then publishes the live metrics that
-            # fell due in them: a backlog (after a stall) drains in short passes, so the
-            # fixes that make live metrics due do not wait for a long batch behind them
+            # a pass takes what has arrived (at most `_PASS_SAMPLES`), then publishes the live
+            # metrics that fell due in it, at most `_PUBLISH_SLICE` before reading again
             while n < _PASS_SAMPLES:
                 s = sub.try_recv()
                 if s is None:
@@ -1011,9 +1044,10 @@ class LiveEvaluator:
                 except Exception as e:
                     self._reject("internal_error", f"step: {type(e).__name__}: {e}")
                 next_step = now + 0.01
-            if self._due:
-                # live metrics that fell due in this batch leave now, not at the next step;
-                # a backlog (after a stall) goes out in slices with reception in between
+            due = self._due
+            if due and (len(due) >= _PUBLISH_BATCH or now - due[0].due_mono >= _PUBLISH_WAIT_S):
+                # live metrics that fell due leave within `_PUBLISH_WAIT_S`, not at the next
+                # step; a backlog (after a stall) goes out in slices with reception in between
                 try:
                     self.publish_due(now, limit=_PUBLISH_SLICE)
                 except Exception as e:
@@ -1047,6 +1081,12 @@ class LiveEvaluator:
         self._backfill.tick(time.monotonic(), force=True)  # late fixes the release let go
         self._publish_status()
         time.sleep(0.2)  # let the last finals leave before the session closes
+
+
+def _phase_of(rover_id: str) -> float:
+    """Where in the live period a rover's live metrics fall due, as a fraction in [0, 1):
+    from its id (CRC-32), so it is the same in every run and rovers spread evenly."""
+    return zlib.crc32(rover_id.encode()) / 2.0**32
 
 
 def _np_default(x: Any) -> Any:

@@ -433,10 +433,12 @@ def test_rovers_key_expression_splits_the_trial() -> None:
 
 
 def test_live_metrics_leave_right_after_the_fix_that_makes_them_due() -> None:
-    """A rover's live metrics fall due at the first fix released once 0.9 live periods have
-    passed since its last ones and go out by `publish_due` right after that batch of
-    samples (no wait for the 10 ms step); fixes before that only queue; a rover that falls
-    quiet is still published by the step once 1.2 periods (at most 0.48 s) have passed."""
+    """A rover's live metrics fall due at the first fix released in a later live period of
+    the rover's own phase than the newest fix they last carried (and half a period or more
+    after it), and go out by `publish_due` right after that batch of samples (no wait for
+    the 10 ms step); fixes before that only queue; a rover that falls quiet is still
+    published by the step once 1.2 periods (at most 0.48 s) have passed, and that leaves
+    its due rule alone."""
     import msgpack
 
     trial = demo("whole")
@@ -444,6 +446,10 @@ def test_live_metrics_leave_right_after_the_fix_that_makes_them_due() -> None:
     fx = sim_fixes(trial, "r1", t0_ns=1_780_272_000_000_000_000, loops=0.2, speed_mps=1.5)
     key = keys.rover_fix("demo", "r1")
     live_key = keys.eval_live("demo", "r1")
+    base = 500.0
+    # r1's live periods (0.4 s) begin at base + 0.35 + 0.4 k
+    assert 0.0 <= ev.rovers["r1"].pub_phase < 0.4  # from its id
+    ev.rovers["r1"].pub_phase = (base + 0.35) % 0.4
 
     def send(i: int, now: float) -> None:
         d = fx.record(i)
@@ -454,15 +460,14 @@ def test_live_metrics_leave_right_after_the_fix_that_makes_them_due() -> None:
     def last_seq() -> int:
         return int(msgpack.unpackb(ev._cache[live_key])["last_seq"])
 
-    base = 500.0
     send(0, base)  # the first fix: due at once
     assert [r.id for r in ev._due] == ["r1"]
     assert ev.publish_due(base) == 1 and last_seq() == 0 and not ev._due
-    for i in range(1, 4):  # 0.1 .. 0.3 s: within the minimum gap, only queued
+    for i in range(1, 4):  # 0.1 .. 0.3 s: the same live period, only queued
         send(i, base + 0.1 * i)
         assert not ev._due
     assert ev.publish_due(base + 0.3) == 0 and last_seq() == 0
-    send(4, base + 0.4)  # past 0.36 s: due, and carries every fix so far
+    send(4, base + 0.4)  # the next period: due, and carries every fix so far
     assert ev.publish_due(base + 0.4) == 1 and last_seq() == 4
     # the payload is LiveMetrics' own map, key for key and in order, and validates
     payload = ev._cache[live_key]
@@ -475,6 +480,7 @@ def test_live_metrics_leave_right_after_the_fix_that_makes_them_due() -> None:
     assert ev._cache[live_key] and last_seq() == 4 and ev.rovers["r1"].last_pub == base + 0.4
     ev.step(base + 0.89)
     assert ev.rovers["r1"].last_pub == base + 0.89 and last_seq() == 4
+    assert ev.rovers["r1"].pub_fix_mono == base + 0.4  # that carried no new fix
     # a fix after a seq gap waits in the reorder buffer (1 s): the step releases it and its
     # live metrics go out then
     send(6, base + 0.95)
@@ -492,6 +498,61 @@ def test_live_metrics_leave_right_after_the_fix_that_makes_them_due() -> None:
         ev.on_fix_sample(keys.rover_fix("demo", rid), m.encode(), base + 2.5 + j * 0.01)
     assert [r.id for r in ev._due] == ["r2", "r3", "r4"]
     assert ev.publish_due(base + 2.55, limit=2) == 2 and [r.id for r in ev._due] == ["r4"]
+
+
+def test_rovers_published_together_after_a_stall_fall_back_to_their_own_phases() -> None:
+    """After a stall, every rover's live metrics go out together; within a live period each
+    rover is back at its own phase, so publications spread evenly over the period again
+    (under a rule counting from the last publication they would fall due together at every
+    period from then on), and each 10 Hz rover keeps its 2.5 Hz."""
+    trial = demo("whole")
+    ev, _finals = unplugged_evaluator(EvaluatorConfig(trial=trial, live_hz=2.5))
+    ids = [f"u{i:03d}" for i in range(200)]  # not in the trial: evaluated against no path
+    sent: list[tuple[float, str]] = []
+
+    class _Log:
+        def __init__(self, key: str) -> None:
+            self.rover = key.split("/")[3]
+
+        def put(self, _payload: bytes) -> None:
+            sent.append((now, self.rover))
+
+    ev._pub = lambda key, reliable=False: _Log(key)  # type: ignore[method-assign]
+    payloads = {}
+    t0_ns = 1_780_272_000_000_000_000
+    for i, rid in enumerate(ids):
+        for k in range(45):
+            t = t0_ns + k * 100_000_000 + i * 500_000
+            payloads[(i, k)] = schema.Fix(
+                rover=rid, seq=k, t_gnss_ns=t, t_pub_ns=t, lat_deg=41.76 + k * 1e-6,
+                lon_deg=123.42, h_m=40.0, quality=4,
+            ).encode()  # fmt: skip
+    # arrivals: rover i's fix k at k * 0.1 + i * 0.0005 s; passes every millisecond, but none
+    # between 2.0 and 2.3 s (a stall: what arrived meanwhile is read at 2.3 s)
+    arrivals = sorted((k * 0.1 + i * 0.0005, i, k) for i in range(200) for k in range(45))
+    base = 1000.0
+    j = 0
+    for ms in range(0, 4500):
+        now = base + ms / 1000.0
+        if 2.0 < ms / 1000.0 < 2.3:
+            continue
+        while j < len(arrivals) and base + arrivals[j][0] <= now:
+            _t, i, k = arrivals[j]
+            ev.on_fix_sample(keys.rover_fix("demo", ids[i]), payloads[(i, k)], now)
+            j += 1
+        ev.publish_due(now)
+        if ms % 10 == 0:
+            ev.step(now)
+    at_stall_end = sum(1 for t, _r in sent if t == base + 2.3)
+    assert at_stall_end >= 150  # the stall made (nearly) every rover due at once
+    mine = set(ids)  # (the trial's own rovers, quiet, go out by the 2 Hz floor)
+    later = [(t - base, r) for t, r in sent if base + 2.8 <= t < base + 4.4 and r in mine]
+    bins = np.bincount([int((t - 2.8) / 0.1) for t, _r in later], minlength=16)
+    mean = len(later) / 16
+    assert abs(mean - 200 * 2.5 / 10) < 3  # 2.5 Hz per rover
+    assert bins.max() < 1.7 * mean and bins.min() > 0.4 * mean, bins.tolist()
+    per_rover = np.bincount([ids.index(r) for _t, r in later], minlength=200)
+    assert per_rover.min() >= 3 and per_rover.max() <= 5  # 1.6 s at 2.5 Hz: 4 each
 
 
 def test_collector_policy_freezes_each_second_and_collects_fully_every_five_minutes() -> None:
