@@ -17,8 +17,9 @@ Measured:
 - latency = receipt of a LiveMetrics - publication time of the newest fix it includes (the
   bench's fixes carry t_gnss_ns = their publish time, and LiveMetrics names its last fix's
   time): how old the freshest fix in the live metrics is when a client gets them. The
-  evaluator publishes a rover's live metrics at the first 10 ms step after a fix that
-  arrives once ~0.9 live periods have passed, so this is transport + reception + one step;
+  evaluator publishes a rover's live metrics right after reading the first fix of each of
+  the rover's live periods (evaluator/live.py, `_queue_if_fresh`), so this is transport +
+  queueing + reception + the publication;
 - evaluator-side latency: the LiveMetrics' own t_pub_ns - the same fix's publication time:
   from the fix's publication to its effect on the live metrics the evaluator publishes
   (transport in, queueing, the step), without the delivery to this bench's subscriber;
@@ -53,6 +54,7 @@ from pauses import PauseProbe  # noqa: E402
 
 PY = sys.executable
 EVAL_CPUS: set[int] = set()  # --pin: the evaluators' CPUs (everything else: the others)
+ALL_CPUS: set[int] = set(os.sched_getaffinity(0))  # probed, pinned or not
 PROBE = True  # the machine-pause probe beside each window (--no-probe: off)
 PORT = 17580  # bench ports 17580-17589 (live helper's range)
 
@@ -307,7 +309,7 @@ def measure(
         # (fixes counted, the status's own publish time): rates over the evaluators' own
         # status intervals, not over this window (statuses come once a second)
         tot0 = {k: (v["fixes_total"], v["t_pub_ns"]) for k, v in watch.status.items()}
-        with PauseProbe(enabled=PROBE) as probe:
+        with PauseProbe(enabled=PROBE, cpus=ALL_CPUS) as probe:
             t0 = time.monotonic()
             w0_ns = time.time_ns()
             time.sleep(dur)
@@ -331,7 +333,11 @@ def measure(
     lat_eval = [x[4] for x in w]
     # which live messages had the whole VM stand still between the fix's publication and
     # their receipt here (bench/pauses.py)
-    mach = probe.attribute(lat, [round(x[0] * 1e9) for x in w], w0_ns, w1_ns, 50.0)
+    # (pinned: or the evaluator's own CPU stood still, which stops it as surely)
+    pinned = tuple(sorted(EVAL_CPUS))
+    mach = probe.attribute(lat, [round(x[0] * 1e9) for x in w], w0_ns, w1_ns, 50.0, pinned)
+    ev_cpu_ms = sum(mach["cpu_paused_ms"].get(str(c), 0.0) for c in pinned)
+    ev_cpu_longest = max((mach["cpu_longest_ms"].get(str(c), 0.0) for c in pinned), default=0.0)
     per_rover: dict[str, int] = {}
     for x in w:
         per_rover[x[1]] = per_rover.get(x[1], 0) + 1
@@ -363,6 +369,8 @@ def measure(
         "vm_paused_pct": mach["vm_paused_pct"],
         "vm_longest_ms": mach["vm_longest_ms"],
         "vm_pauses_over_50ms": mach["vm_pauses_over_50ms"],
+        "eval_cpu_stalled_pct": 100.0 * ev_cpu_ms / (span * 1e3) if pinned else float("nan"),
+        "eval_cpu_longest_ms": ev_cpu_longest if pinned else float("nan"),
         "floor_p99_ms": mach["floor_p99_ms"],
         "floor_share_over_50ms_pct": mach["share_over_50ms_pct"],
         "late_msgs": mach["late_events"],
@@ -391,8 +399,12 @@ def show(name: str, r: dict[str, Any]) -> None:
           f"(longest {r['vm_longest_ms']:.0f} ms, {r['vm_pauses_over_50ms']:g} pauses over 50 ms): "
           f"a zero-cost evaluator's p99 here {r['floor_p99_ms']:.1f} ms, pauses alone hold "
           f"{r['floor_share_over_50ms_pct']:.2f} % of fixes past 50 ms; of {r['late_msgs']:g} "
-          f"live messages >= 50 ms, {r['late_msgs_with_vm_pause']:g} had such a pause on their "
-          f"path; p99 of the rest {r['latency_ms_p99_no_vm_pause']:.1f} ms")  # fmt: skip
+          f"live messages >= 50 ms, {r['late_msgs_with_vm_pause']:g} had such a pause"
+          f"{' (or one of the evaluator CPU alone)' if EVAL_CPUS else ''} on their path; p99 "
+          f"of the rest {r['latency_ms_p99_no_vm_pause']:.1f} ms")  # fmt: skip
+    if EVAL_CPUS:
+        print(f"    the evaluator's CPU alone stood still {r['eval_cpu_stalled_pct']:.1f} % of "
+              f"the window (longest {r['eval_cpu_longest_ms']:.0f} ms)")  # fmt: skip
     sys.stdout.flush()
 
 

@@ -92,6 +92,17 @@ def _intersect(a: list[tuple[int, int]], b: list[tuple[int, int]]) -> list[tuple
     return out
 
 
+def _union(a: list[tuple[int, int]], b: list[tuple[int, int]]) -> list[tuple[int, int]]:
+    """Intervals covered by either list, sorted and disjoint."""
+    out: list[tuple[int, int]] = []
+    for s, e in sorted(a + b):
+        if out and s <= out[-1][1]:
+            out[-1] = (out[-1][0], max(out[-1][1], e))
+        else:
+            out.append((s, e))
+    return out
+
+
 def floor_ms(durations_ms: np.ndarray, window_ms: float, q: float) -> float:
     """The q-quantile of the wait of a uniformly timed event in a window with these pauses."""
     d = np.asarray(durations_ms, dtype=float)
@@ -111,13 +122,20 @@ def floor_ms(durations_ms: np.ndarray, window_ms: float, q: float) -> float:
 class PauseProbe:
     """Probes on every CPU this process may use, for the life of the `with` block."""
 
-    def __init__(self, threshold_ms: float = THRESHOLD_MS, enabled: bool = True) -> None:
+    def __init__(
+        self,
+        threshold_ms: float = THRESHOLD_MS,
+        enabled: bool = True,
+        cpus: set[int] | None = None,
+    ) -> None:
         self.threshold_ms = threshold_ms
         #: off (`--no-probe` of the benchmarks): no probe runs, and every figure is empty
         self.enabled = enabled
         self._dir = Path(tempfile.mkdtemp(prefix="navtest-pauses-"))
         self._procs: list[subprocess.Popen[bytes]] = []
-        self.cpus = sorted(os.sched_getaffinity(0))
+        #: the CPUs probed: by default those this process may use (a benchmark that pins
+        #: itself away from the CPU under test passes every CPU of the machine)
+        self.cpus = sorted(cpus if cpus is not None else os.sched_getaffinity(0))
         self.per_cpu: list[dict[str, Any]] = []
 
     def __enter__(self) -> PauseProbe:
@@ -175,15 +193,25 @@ class PauseProbe:
                 out.append((s, e))
         return out
 
+    def cpu_stalls(self, cpu: int, t0_ns: int, t1_ns: int) -> list[tuple[int, int]]:
+        """Moments in [t0, t1] when this one CPU did not run (the others may have)."""
+        for d in self.per_cpu:
+            if d["cpu"] == cpu:
+                return [(max(s, t0_ns), min(e, t1_ns)) for s, e in d["gaps"]
+                        if e > t0_ns and s < t1_ns]  # fmt: skip
+        return []
+
     def report(self, t0_ns: int, t1_ns: int, targets_ms: tuple[float, ...] = ()) -> dict[str, Any]:
         """Figures for the window [t0, t1]: whole-VM pauses and this machine's latency floor."""
         window_ms = (t1_ns - t0_ns) / 1e6
         vm = self.vm_pauses(t0_ns, t1_ns)
         d = np.array([(e - s) / 1e6 for s, e in vm])
         per_cpu = {}
+        per_cpu_longest = {}
         for c in self.per_cpu:
-            g = [(max(s, t0_ns), min(e, t1_ns)) for s, e in c["gaps"] if e > t0_ns and s < t1_ns]
+            g = self.cpu_stalls(c["cpu"], t0_ns, t1_ns)
             per_cpu[str(c["cpu"])] = round(sum(e - s for s, e in g) / 1e6, 1)
+            per_cpu_longest[str(c["cpu"])] = round(max((e - s for s, e in g), default=0) / 1e6, 1)
         rep: dict[str, Any] = {
             "window_s": round(window_ms / 1e3, 1),
             "probe_sched_fifo": all(c.get("fifo") for c in self.per_cpu),
@@ -194,6 +222,7 @@ class PauseProbe:
             "vm_pauses_over_10ms": int((d > 10).sum()),
             "vm_pauses_over_50ms": int((d > 50).sum()),
             "cpu_paused_ms": per_cpu,
+            "cpu_longest_ms": per_cpu_longest,
             "floor_p99_ms": round(floor_ms(d, window_ms, 0.99), 1),
             "floor_p999_ms": round(floor_ms(d, window_ms, 0.999), 1),
         }
@@ -204,10 +233,20 @@ class PauseProbe:
             )
         return rep
 
-    def hit(self, start_ns: np.ndarray, end_ns: np.ndarray, t0_ns: int, t1_ns: int) -> np.ndarray:
+    def hit(
+        self,
+        start_ns: np.ndarray,
+        end_ns: np.ndarray,
+        t0_ns: int,
+        t1_ns: int,
+        cpus: tuple[int, ...] = (),
+    ) -> np.ndarray:
         """For each [start, end] (an event's path: sent -> received), whether a whole-VM pause
-        of the window overlapped it."""
+        of the window overlapped it, or a stall of one of `cpus` (the CPUs a pinned process
+        under test runs on: it stops whenever they do)."""
         vm = self.vm_pauses(t0_ns, t1_ns)
+        for c in cpus:
+            vm = _union(vm, self.cpu_stalls(c, t0_ns, t1_ns))
         if not vm:
             return np.zeros(np.shape(start_ns), dtype=bool)
         s = np.array([p[0] for p in vm], dtype=np.int64)
@@ -227,14 +266,16 @@ class PauseProbe:
         t0_ns: int,
         t1_ns: int,
         target_ms: float,
+        cpus: tuple[int, ...] = (),
     ) -> dict[str, Any]:
         """`report` for the window, plus, for events received at `received_ns` after
         `latency_ms`: how many took >= target_ms ("late_events"), how many of those had a
-        whole-VM pause between sending and receipt ("late_events_with_vm_pause"), and the
-        p99 of the events with no such pause ("p99_no_vm_pause_ms", None if there are none)."""
+        whole-VM pause (or a stall of one of `cpus`, see `hit`) between sending and receipt
+        ("late_events_with_vm_pause"), and the p99 of the events with no such pause
+        ("p99_no_vm_pause_ms", None if there are none)."""
         lat = np.asarray(latency_ms, dtype=float)
         rx = np.asarray(received_ns, dtype=np.int64)
-        hit = self.hit(rx - (lat * 1e6).astype(np.int64), rx, t0_ns, t1_ns)
+        hit = self.hit(rx - (lat * 1e6).astype(np.int64), rx, t0_ns, t1_ns, cpus)
         rep = self.report(t0_ns, t1_ns, targets_ms=(target_ms,))
         late = lat >= target_ms
         rep["late_events"] = int(late.sum())

@@ -69,6 +69,15 @@ def test_intersection_and_hits() -> None:
     assert att["late_events_with_vm_pause"] == 1  # the one over 45..50
     assert att["p99_no_vm_pause_ms"] == pytest.approx(np.percentile([4e-6, 8e-6, 2e-6], 99))
     assert att["vm_pauses"] == rep["vm_pauses"]
+    # a process pinned to CPU 1 also stops whenever CPU 1 alone does (b's stalls, which hold
+    # a's: the union is taken before looking for the first stall ending after each start)
+    assert pauses._union(a, b) == [(0, 30), (40, 60)]
+    hit1 = p.hit(np.array([0, 11, 11, 26, 49]), np.array([4, 19, 21, 44, 70]), 0, 100, (1,))
+    assert hit1.tolist() == [False, True, True, False, True]
+    assert p.cpu_stalls(1, 0, 50) == [(5, 25), (45, 50)] and p.cpu_stalls(7, 0, 50) == []
+    att1 = p.attribute([4e-6, 8e-6, 2e-6, 9e-6], [4, 19, 60, 49], 0, 100, 5e-6, (1,))
+    assert att1["late_events_with_vm_pause"] == 2  # 11..19 lies in CPU 1's stall 5..25
+    assert pauses.PauseProbe(enabled=False, cpus={1, 0}).cpus == [0, 1]
 
 
 def test_probe_runs_and_reports() -> None:
