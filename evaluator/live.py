@@ -459,9 +459,9 @@ class LiveEvaluator:
         #: fix key -> its valid rover id (parsing and checking the key once per rover)
         self._key_ids: dict[str, str] = {}
         # live metrics of a rover go out right after a fix released in a later live period of
-        # its own (`_due_slot`) than the newest fix its last ones carried, at least `_min_gap`
-        # after it (so they carry a fix milliseconds old), and in any case at `_max_gap` after
-        # the last (>= 2 Hz guaranteed). Each rover's periods start at its own phase, spread
+        # its own (`_queue_if_fresh`) than the newest fix its last ones carried, `_min_gap`
+        # or more after it (so they carry a fix milliseconds old), and in any case at
+        # `_max_gap` after the last (>= 2 Hz guaranteed). Each rover's periods start at its own phase, spread
         # over the period by its id, and the rule counts from release times, not from when
         # the last live metrics left: so rovers published together after a stall fall back
         # to their own phases within a period instead of falling due together again and
