@@ -379,10 +379,10 @@ class RoverLive:
         if err is not None:
             seqs: list[int] = fx.seq.tolist()
             errs: list[float] = err.tolist()
-            fin = np.isfinite(err)
-            if not fin.all():
-                seqs = [x for x, ok in zip(seqs, fin.tolist(), strict=True) if ok]
-                errs = [x for x, ok in zip(errs, fin.tolist(), strict=True) if ok]
+            if not all(map(_isfinite, errs)):
+                fin = [_isfinite(x) for x in errs]
+                seqs = [x for x, ok in zip(seqs, fin, strict=True) if ok]
+                errs = [x for x, ok in zip(errs, fin, strict=True) if ok]
             self.recent_seq += seqs
             self.recent_err += errs
             if len(self.recent_err) > 2000:

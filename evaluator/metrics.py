@@ -57,6 +57,10 @@ _NAME_OF_RANK = {r: name for name, r in _RANK_ORDER}
 _RANK_OF_CODE: tuple[int, ...] = tuple(int(r) for r in rank_of(np.arange(10)))
 
 
+#: `RunAccumulator._flush`'s mask when every fix is used (never indexed with)
+_ALL: npt.NDArray[np.bool_] = np.ones(0, dtype=bool)
+
+
 def _take_match(mt: Match, sel: npt.NDArray[np.bool_]) -> Match:
     return Match(mt.error_m[sel], mt.tangent_deg[sel], mt.s_m[sel])
 
@@ -406,8 +410,9 @@ class RunAccumulator:
         self.total += k
         if k <= FEW:
             used_l = self._book_few(fx)
-            used = np.asarray(used_l, dtype=bool)
             n_used = sum(used_l)
+            # (the mask as an array only when it selects: numpy costs per call)
+            used = _ALL if n_used == k else np.asarray(used_l, dtype=bool)
         else:
             used = self._book(fx)
             n_used = int(np.count_nonzero(used))
@@ -423,9 +428,13 @@ class RunAccumulator:
         else:
             e, n, _up = self.frame.to_enu(u.lat_deg, u.lon_deg, u.h_m)
             e, n = np.asarray(e, dtype=np.float64), np.asarray(n, dtype=np.float64)
-        ok = np.isfinite(e) & np.isfinite(n)
-        if not ok.all():
+        if n_used <= FEW:
+            finite = all(map(math.isfinite, e.tolist())) and all(map(math.isfinite, n.tolist()))
+        else:
+            finite = bool(np.isfinite(e).all() and np.isfinite(n).all())
+        if not finite:
             # a position pyproj cannot place (never seen with valid lat/lon): left out, counted
+            ok = np.isfinite(e) & np.isfinite(n)
             self.bad_positions += int(np.count_nonzero(~ok))
             u, e, n = u.take(ok), e[ok], n[ok]
             mt = None if mt is None else _take_match(mt, ok)

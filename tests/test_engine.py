@@ -293,6 +293,34 @@ def test_quality_filter_and_counts() -> None:
     assert rep2["fixes"]["used"] == int(np.sum(q != 0))
 
 
+@pytest.mark.parametrize("chunk", [3, 40])
+def test_positions_without_a_place_are_left_out_counted_and_the_rest_evaluated(chunk: int) -> None:
+    """Fixes whose ENU (handed in by a live caller) is not finite are left out of the run,
+    counted and noted, in the few-fix path as in the vectorised one; the others are
+    evaluated as if those fixes were not there."""
+    rover = _rover("line")
+    run = simulate_path_run(TRIAL, rover, speed_mps=1.0, rate_hz=5.0)
+    fx = run.fixes
+    e, n, _u = TRIAL.frame().to_enu(fx.lat_deg, fx.lon_deg, fx.h_m)
+    e, n = np.array(e), np.array(n)
+    bad = np.zeros(len(fx), dtype=bool)
+    bad[[4, 41, 42]] = True
+    e[bad] = np.nan
+    model = path_model(rover.path)  # type: ignore[arg-type]
+    acc = RunAccumulator(rover, TRIAL)
+    for i in range(0, len(fx), chunk):
+        sl = slice(i, i + chunk)
+        acc.update(fx.take(sl), e[sl], n[sl], model.match(e[sl], n[sl]))
+    rep = acc.snapshot()
+    want = evaluate_run(fx.take(~bad), rover, TRIAL)
+    assert acc.bad_positions == 3
+    assert "3 fixes with positions outside the frame left out" in rep["notes"]
+    assert rep["fixes"]["used"] == want["fixes"]["used"] == len(fx) - 3
+    assert rep["error_m"]["n"] == want["error_m"]["n"]
+    assert rep["length_m"] == pytest.approx(want["length_m"], rel=1e-12)
+    assert rep["error_m"]["ex"] == pytest.approx(want["error_m"]["ex"], rel=1e-9, abs=1e-12)
+
+
 def test_no_usable_fix_gives_nulls_and_valid_json() -> None:
     rover = _rover("circle")
     run = simulate_path_run(TRIAL, rover)
