@@ -378,6 +378,10 @@ def measure(
         "latency_ms_p99_no_vm_pause": (
             float("nan") if mach["p99_no_vm_pause_ms"] is None else mach["p99_no_vm_pause_ms"]
         ),
+        "settled_share": mach["settled_events"] / max(1, len(w)),
+        "latency_ms_p99_settled": (
+            float("nan") if mach["p99_settled_ms"] is None else mach["p99_settled_ms"]
+        ),
     }
 
 
@@ -402,6 +406,9 @@ def show(name: str, r: dict[str, Any]) -> None:
           f"live messages >= 50 ms, {r['late_msgs_with_vm_pause']:g} had such a pause"
           f"{' (or one of the evaluator CPU alone)' if EVAL_CPUS else ''} on their path; p99 "
           f"of the rest {r['latency_ms_p99_no_vm_pause']:.1f} ms")  # fmt: skip
+    print(f"    away from stalls (no pause of >= 10 ms on the path or ending in the 0.5 s "
+          f"before the fix: {100 * r['settled_share']:.0f} % of live messages): p99 "
+          f"{r['latency_ms_p99_settled']:.1f} ms")  # fmt: skip
     if EVAL_CPUS:
         print(f"    the evaluator's CPU alone stood still {r['eval_cpu_stalled_pct']:.1f} % of "
               f"the window (longest {r['eval_cpu_longest_ms']:.0f} ms)")  # fmt: skip

@@ -247,16 +247,43 @@ class PauseProbe:
         vm = self.vm_pauses(t0_ns, t1_ns)
         for c in cpus:
             vm = _union(vm, self.cpu_stalls(c, t0_ns, t1_ns))
+        return self._overlaps(
+            vm, np.asarray(start_ns, dtype=np.int64), np.asarray(end_ns, dtype=np.int64)
+        )
+
+    def settled(
+        self,
+        start_ns: np.ndarray,
+        end_ns: np.ndarray,
+        t0_ns: int,
+        t1_ns: int,
+        cpus: tuple[int, ...] = (),
+        settle_ns: int = 500_000_000,
+        min_ms: float = 10.0,
+    ) -> np.ndarray:
+        """For each [start, end] (an event's path), whether no pause of `min_ms` or more (of
+        the whole VM, or of one of `cpus`) ended within `settle_ns` before its start or lay on
+        its path: events that saw neither a stall nor the backlog a stall leaves behind."""
+        vm = [p for p in self.vm_pauses(t0_ns, t1_ns) if p[1] - p[0] >= min_ms * 1e6]
+        for c in cpus:
+            vm = _union(vm, [p for p in self.cpu_stalls(c, t0_ns, t1_ns)
+                             if p[1] - p[0] >= min_ms * 1e6])  # fmt: skip
+        s0 = np.asarray(start_ns, dtype=np.int64) - settle_ns
+        return ~self._overlaps(vm, s0, np.asarray(end_ns, dtype=np.int64))
+
+    @staticmethod
+    def _overlaps(vm: list[tuple[int, int]], start: np.ndarray, end: np.ndarray) -> np.ndarray:
+        """For each [start, end], whether an interval of `vm` (sorted, disjoint) overlaps it."""
+        out = np.zeros(np.shape(start), dtype=bool)
         if not vm:
-            return np.zeros(np.shape(start_ns), dtype=bool)
+            return out
         s = np.array([p[0] for p in vm], dtype=np.int64)
         e = np.array([p[1] for p in vm], dtype=np.int64)
         # the first pause ending after the event's start; it overlaps if it begins before the end
-        k = np.searchsorted(e, np.asarray(start_ns, dtype=np.int64), side="right")
+        k = np.searchsorted(e, start, side="right")
         ok = k < len(s)
-        out = np.zeros(np.shape(start_ns), dtype=bool)
         kk = np.minimum(k, len(s) - 1)
-        out[ok] = s[kk[ok]] < np.asarray(end_ns, dtype=np.int64)[ok]
+        out[ok] = s[kk[ok]] < end[ok]
         return out
 
     def attribute(
@@ -271,8 +298,10 @@ class PauseProbe:
         """`report` for the window, plus, for events received at `received_ns` after
         `latency_ms`: how many took >= target_ms ("late_events"), how many of those had a
         whole-VM pause (or a stall of one of `cpus`, see `hit`) between sending and receipt
-        ("late_events_with_vm_pause"), and the p99 of the events with no such pause
-        ("p99_no_vm_pause_ms", None if there are none)."""
+        ("late_events_with_vm_pause"), the p99 of the events with no such pause
+        ("p99_no_vm_pause_ms", None if there are none), and the same for the events that
+        `settled` finds clear of stalls of 10 ms or more and of their backlog
+        ("settled_events", "p99_settled_ms")."""
         lat = np.asarray(latency_ms, dtype=float)
         rx = np.asarray(received_ns, dtype=np.int64)
         hit = self.hit(rx - (lat * 1e6).astype(np.int64), rx, t0_ns, t1_ns, cpus)
@@ -281,6 +310,9 @@ class PauseProbe:
         rep["late_events"] = int(late.sum())
         rep["late_events_with_vm_pause"] = int((late & hit).sum())
         rep["p99_no_vm_pause_ms"] = float(np.percentile(lat[~hit], 99)) if (~hit).any() else None
+        calm = self.settled(rx - (lat * 1e6).astype(np.int64), rx, t0_ns, t1_ns, cpus)
+        rep["settled_events"] = int(calm.sum())
+        rep["p99_settled_ms"] = float(np.percentile(lat[calm], 99)) if calm.any() else None
         return rep
 
 

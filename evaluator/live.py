@@ -100,6 +100,9 @@ _PUBLISH_SLICE = 64
 _PUBLISH_WAIT_S = 0.003
 _PUBLISH_BATCH = 16
 
+#: in a backlog of due live metrics, those due for less than this (s) go out first
+_FRESH_S = 0.02
+
 #: GNSS and publish times and sequence numbers are kept in int64 columns
 _I64_END = 1 << 63
 
@@ -460,17 +463,24 @@ class LiveEvaluator:
         self._key_ids: dict[str, str] = {}
         # live metrics of a rover go out right after a fix released in a later live period of
         # its own (`_queue_if_fresh`) than the newest fix its last ones carried, `_min_gap`
-        # or more after it (so they carry a fix milliseconds old), and in any case at
-        # `_max_gap` after the last (>= 2 Hz guaranteed). Each rover's periods start at its own phase, spread
-        # over the period by its id, and the rule counts from release times, not from when
-        # the last live metrics left: so rovers published together after a stall fall back
-        # to their own phases within a period instead of falling due together again and
-        # again (measured at 10,000 fixes/s: a 400 ms cycle of ~500, 5, 105 and ~450
-        # publications per 100 ms under the old rule, "a gap of 0.9 periods since the last")
+        # or more after it, or in any case `_due_gap` after it (so they carry a fix
+        # milliseconds old); a rover whose fixes stop gets them `_max_gap` after the last
+        # (>= 2 Hz guaranteed). Each rover's periods start at its own phase, spread over the
+        # period by its id, and the rule counts from release times, not from when the last
+        # live metrics left: so rovers published together after a stall fall back to their
+        # own phases within a period instead of falling due together again and again
+        # (measured at 10,000 fixes/s under the earlier rule, 0.9 periods after the last
+        # publication: a 400 ms cycle of ~500, 5, 105 and ~450 publications per 100 ms).
+        # `_due_gap` lies between two fixes of a
+        # 10 Hz rover: a rover whose fixes arrive right at the start of its periods, a few ms
+        # early or late, would otherwise wait a whole fix longer now and then, past
+        # `_max_gap`, and the floor would publish a fix 80 ms old (simulated with 2 ms of
+        # jitter: 12 % of phases, up to a quarter of their intervals)
         period = 1.0 / cfg.live_hz
         self._period = period
         self._max_gap = min(1.2 * period, 0.48)
         self._min_gap = min(0.5 * period, self._max_gap)
+        self._due_gap = min(0.9 * period, self._max_gap)
         #: rovers whose live metrics are due, in the order they fell due (`publish_due`)
         self._due: deque[RoverLive] = deque()
         #: when `gc_tick` next freezes, and next runs a full collection (monotonic s)
@@ -614,12 +624,16 @@ class LiveEvaluator:
 
     def _queue_if_fresh(self, r: RoverLive) -> None:
         """Queue r's live metrics if its newest fix was released in a later live period of
-        its own than the newest fix they last carried, and `_min_gap` or more after it."""
+        its own than the newest fix they last carried, and `_min_gap` or more after it, or
+        in any case `_due_gap` after it."""
         t, t_pub = r.fresh_mono, r.pub_fix_mono
-        if (
-            not r.queued
-            and t - t_pub >= self._min_gap
-            and (t - r.pub_phase) // self._period > (t_pub - r.pub_phase) // self._period
+        gap = t - t_pub
+        if not r.queued and (
+            gap >= self._due_gap
+            or (
+                gap >= self._min_gap
+                and (t - r.pub_phase) // self._period > (t_pub - r.pub_phase) // self._period
+            )
         ):
             r.queued = True
             r.due_mono = t
@@ -680,15 +694,24 @@ class LiveEvaluator:
 
     def publish_due(self, now: float, limit: int | None = None) -> int:
         """Feed the new fixes of the rovers whose live metrics are due and publish them, in
-        the order they fell due (at most `limit` rovers; the rest stay queued). The main loop
-        calls this after every batch of samples, so live metrics leave within about a
-        millisecond of the fix that made them due; fixes of rovers not due wait in their
-        `released` list (feeding costs per call, not per fix). Returns the rovers published."""
+        the order they fell due (at most `limit` rovers; the rest stay queued; when more are
+        due than that, those due for under `_FRESH_S` go first, up to half of the limit).
+        The main loop calls this after every batch of samples (or within `_PUBLISH_WAIT_S`),
+        so live metrics leave within milliseconds of the fix that made them due; fixes of
+        rovers not due wait in their `released` list (feeding costs per call, not per fix).
+        Returns the rovers published."""
         q = self._due
         if not q:
             return 0
         k = len(q) if limit is None else min(limit, len(q))
-        due = [q.popleft() for _ in range(k)]
+        fresh: list[RoverLive] = []
+        if k < len(q):
+            # a backlog (after a stall): the live metrics that fell due in the last
+            # `_FRESH_S` go first, while they can still be on time, newest first; at least
+            # half of every slice goes to the oldest, so under overload all still drain
+            while len(fresh) < k // 2 and now - q[-1].due_mono < _FRESH_S:
+                fresh.append(q.pop())
+        due = fresh + [q.popleft() for _ in range(k - len(fresh))]
         batch: list[tuple[RoverLive, int]] = []
         rows_all: list[tuple[Any, ...]] = []
         for r in due:

@@ -555,6 +555,85 @@ def test_rovers_published_together_after_a_stall_fall_back_to_their_own_phases()
     assert per_rover.min() >= 3 and per_rover.max() <= 5  # 1.6 s at 2.5 Hz: 4 each
 
 
+@pytest.mark.parametrize("offset_s", [-0.002, -0.0005, 0.0, 0.0005, 0.002, 0.05])
+def test_fixes_jittering_around_the_start_of_a_live_period_never_wait_for_the_floor(
+    offset_s: float,
+) -> None:
+    """A 10 Hz rover whose fixes arrive right around the start of its live periods (a few
+    ms early or late, alternating): every live message goes out at the fix that made it due
+    (never by the floor with an older fix), at most 0.41 s apart, at 2.5 to 3.4 Hz."""
+    import msgpack
+
+    trial = demo("whole")
+    ev, _finals = unplugged_evaluator(EvaluatorConfig(trial=trial, live_hz=2.5))
+    r = ev.rovers["r1"]
+    base = 800.0
+    r.pub_phase = (base + offset_s) % 0.4  # periods start at the fixes' own moments
+    out: list[tuple[float, int]] = []
+
+    class _Log:
+        def put(self, payload: bytes) -> None:
+            out.append((now, int(msgpack.unpackb(payload)["last_seq"])))
+
+    ev._pub = lambda key, reliable=False: (  # type: ignore[method-assign]
+        _Log() if key.endswith("/r1/live") else _NullPublisher()
+    )
+    t0_ns = 1_780_272_000_000_000_000
+    arrive = {k: base + 0.1 * k + (0.002 if k % 2 else -0.002) for k in range(100)}
+    k = 0
+    for ms in range(-10, 10_000):
+        now = base + ms / 1000.0
+        while k < 100 and arrive[k] <= now:
+            t = t0_ns + k * 100_000_000
+            m = schema.Fix(rover="r1", seq=k, t_gnss_ns=t, t_pub_ns=t, lat_deg=41.76,
+                           lon_deg=123.42 + k * 1e-6, h_m=40.0, quality=4)  # fmt: skip
+            ev.on_fix_sample(keys.rover_fix("demo", "r1"), m.encode(), now)
+            k += 1
+        ev.publish_due(now)
+        if ms % 10 == 0:
+            ev.step(now)
+    out = [(t, s) for t, s in out if t <= base + 9.9]  # while fixes come
+    stale = [
+        (round(t - base, 4), s, round(t - arrive[s], 4)) for t, s in out if t - arrive[s] >= 0.0015
+    ]
+    assert not stale, stale[:5]
+    gaps = np.diff([t for t, _s in out])
+    assert gaps.max() <= 0.41
+    assert 2.5 <= len(out) / 9.9 <= 3.4
+
+
+def test_a_backlog_of_due_live_metrics_sends_the_fresh_first_and_still_drains_the_oldest() -> None:
+    """More rovers due than a slice takes (a backlog after a stall): those due for under
+    20 ms go first, newest first, up to half the slice; the rest of the slice goes to the
+    oldest, in the order they fell due, so every rover still gets its turn."""
+    trial = demo("whole")
+    ev, _finals = unplugged_evaluator(EvaluatorConfig(trial=trial, live_hz=2.5))
+    t0_ns = 1_780_272_000_000_000_000
+
+    def first_fix(rid: str, now: float) -> None:
+        m = schema.Fix(rover=rid, seq=0, t_gnss_ns=t0_ns, t_pub_ns=t0_ns, lat_deg=41.76,
+                       lon_deg=123.42, h_m=40.0, quality=4)  # fmt: skip
+        ev.on_fix_sample(keys.rover_fix("demo", rid), m.encode(), now)
+
+    base = 700.0
+    old = [f"u{i}" for i in range(10)]
+    for rid in old:
+        first_fix(rid, base)  # due at once, and left waiting (a stall)
+    for rid in ("v0", "v1"):
+        first_fix(rid, base + 0.1)
+    assert [r.id for r in ev._due] == [*old, "v0", "v1"]
+
+    def published(now: float) -> list[str]:
+        return sorted(r.id for r in ev.rovers.values() if r.last_pub == now)
+
+    assert ev.publish_due(base + 0.105, limit=4) == 4
+    assert published(base + 0.105) == ["u0", "u1", "v0", "v1"]
+    assert [r.id for r in ev._due] == old[2:]
+    assert ev.publish_due(base + 0.2, limit=4) == 4  # nothing fresh: the oldest
+    assert published(base + 0.2) == ["u2", "u3", "u4", "u5"]
+    assert ev.publish_due(base + 0.3) == 4 and not ev._due  # no limit: every one
+
+
 def test_collector_policy_freezes_each_second_and_collects_fully_every_five_minutes() -> None:
     """`gc_tick`: once a second what survived is frozen out of the collector's sight; every
     5 minutes everything is unfrozen and collected once (cycles do not pile up)."""
