@@ -240,36 +240,25 @@ class PauseProbe:
         t0_ns: int,
         t1_ns: int,
         cpus: tuple[int, ...] = (),
+        *,
+        before_ns: int = 0,
+        min_ms: float = 0.0,
     ) -> np.ndarray:
         """For each [start, end] (an event's path: sent -> received), whether a whole-VM pause
         of the window overlapped it, or a stall of one of `cpus` (the CPUs a pinned process
-        under test runs on: it stops whenever they do)."""
+        under test runs on: it stops whenever they do). With `before_ns`, a pause ending that
+        long before the start counts too (the backlog it leaves behind); with `min_ms`, only
+        pauses that long or longer count."""
         vm = self.vm_pauses(t0_ns, t1_ns)
         for c in cpus:
             vm = _union(vm, self.cpu_stalls(c, t0_ns, t1_ns))
+        if min_ms > 0:
+            vm = [p for p in vm if p[1] - p[0] >= min_ms * 1e6]
         return self._overlaps(
-            vm, np.asarray(start_ns, dtype=np.int64), np.asarray(end_ns, dtype=np.int64)
+            vm,
+            np.asarray(start_ns, dtype=np.int64) - before_ns,
+            np.asarray(end_ns, dtype=np.int64),
         )
-
-    def settled(
-        self,
-        start_ns: np.ndarray,
-        end_ns: np.ndarray,
-        t0_ns: int,
-        t1_ns: int,
-        cpus: tuple[int, ...] = (),
-        settle_ns: int = 500_000_000,
-        min_ms: float = 10.0,
-    ) -> np.ndarray:
-        """For each [start, end] (an event's path), whether no pause of `min_ms` or more (of
-        the whole VM, or of one of `cpus`) ended within `settle_ns` before its start or lay on
-        its path: events that saw neither a stall nor the backlog a stall leaves behind."""
-        vm = [p for p in self.vm_pauses(t0_ns, t1_ns) if p[1] - p[0] >= min_ms * 1e6]
-        for c in cpus:
-            vm = _union(vm, [p for p in self.cpu_stalls(c, t0_ns, t1_ns)
-                             if p[1] - p[0] >= min_ms * 1e6])  # fmt: skip
-        s0 = np.asarray(start_ns, dtype=np.int64) - settle_ns
-        return ~self._overlaps(vm, s0, np.asarray(end_ns, dtype=np.int64))
 
     @staticmethod
     def _overlaps(vm: list[tuple[int, int]], start: np.ndarray, end: np.ndarray) -> np.ndarray:
@@ -299,9 +288,9 @@ class PauseProbe:
         `latency_ms`: how many took >= target_ms ("late_events"), how many of those had a
         whole-VM pause (or a stall of one of `cpus`, see `hit`) between sending and receipt
         ("late_events_with_vm_pause"), the p99 of the events with no such pause
-        ("p99_no_vm_pause_ms", None if there are none), and the same for the events that
-        `settled` finds clear of stalls of 10 ms or more and of their backlog
-        ("settled_events", "p99_settled_ms")."""
+        ("p99_no_vm_pause_ms", None if there are none), and the same for the events clear
+        of pauses of 10 ms or more on their path or in the 0.5 s before it, and so of their
+        backlog ("settled_events", "p99_settled_ms")."""
         lat = np.asarray(latency_ms, dtype=float)
         rx = np.asarray(received_ns, dtype=np.int64)
         hit = self.hit(rx - (lat * 1e6).astype(np.int64), rx, t0_ns, t1_ns, cpus)
@@ -310,7 +299,11 @@ class PauseProbe:
         rep["late_events"] = int(late.sum())
         rep["late_events_with_vm_pause"] = int((late & hit).sum())
         rep["p99_no_vm_pause_ms"] = float(np.percentile(lat[~hit], 99)) if (~hit).any() else None
-        calm = self.settled(rx - (lat * 1e6).astype(np.int64), rx, t0_ns, t1_ns, cpus)
+        # clear of pauses >= 10 ms on the path and in the 0.5 s before it (their backlog)
+        calm = ~self.hit(
+            rx - (lat * 1e6).astype(np.int64), rx, t0_ns, t1_ns, cpus,
+            before_ns=500_000_000, min_ms=10.0,
+        )  # fmt: skip
         rep["settled_events"] = int(calm.sum())
         rep["p99_settled_ms"] = float(np.percentile(lat[calm], 99)) if calm.any() else None
         return rep

@@ -78,7 +78,7 @@ def test_intersection_and_hits() -> None:
     att1 = p.attribute([4e-6, 8e-6, 2e-6, 9e-6], [4, 19, 60, 49], 0, 100, 5e-6, (1,))
     assert att1["late_events_with_vm_pause"] == 2  # 11..19 lies in CPU 1's stall 5..25
     assert pauses.PauseProbe(enabled=False, cpus={1, 0}).cpus == [0, 1]
-    # settled: clear of pauses >= min_ms on the path and of their end within settle_ns before
+    # pauses >= min_ms on the path or ending within before_ns before it (their backlog)
     q = pauses.PauseProbe(threshold_ms=0.0, enabled=False)
     ms = 1_000_000
     q.per_cpu = [
@@ -87,10 +87,10 @@ def test_intersection_and_hits() -> None:
     ]
     start = np.array([110, 150, 150, 400, 700]) * ms
     end = start + 5 * ms
-    calm = q.settled(start, end, 0, 1000 * ms, settle_ns=100 * ms, min_ms=10.0)
+    calm = ~q.hit(start, end, 0, 1000 * ms, before_ns=100 * ms, min_ms=10.0)
     # on the pause; 30 ms after it; (same); 98 ms after a 2 ms pause (too short); well after
     assert calm.tolist() == [False, False, False, True, True]
-    assert q.settled(start, end, 0, 1000 * ms, settle_ns=10 * ms).tolist() == [
+    assert (~q.hit(start, end, 0, 1000 * ms, before_ns=10 * ms, min_ms=10.0)).tolist() == [
         False, True, True, True, True]  # fmt: skip
 
 
