@@ -471,11 +471,11 @@ class LiveEvaluator:
         # own phases within a period instead of falling due together again and again
         # (measured at 10,000 fixes/s under the earlier rule, 0.9 periods after the last
         # publication: a 400 ms cycle of ~500, 5, 105 and ~450 publications per 100 ms).
-        # `_due_gap` lies between two fixes of a
-        # 10 Hz rover: a rover whose fixes arrive right at the start of its periods, a few ms
-        # early or late, would otherwise wait a whole fix longer now and then, past
-        # `_max_gap`, and the floor would publish a fix 80 ms old (simulated with 2 ms of
-        # jitter: 12 % of phases, up to a quarter of their intervals)
+        # `_due_gap` lies between two fixes of a 10 Hz rover: a rover whose fixes arrive
+        # right at the start of its periods, a few ms early or late, would otherwise wait a
+        # whole fix longer now and then, past `_max_gap`, and the floor would publish a fix
+        # 80 ms old (simulated with 2 ms of jitter: 12 % of phases, up to a quarter of their
+        # intervals)
         period = 1.0 / cfg.live_hz
         self._period = period
         self._max_gap = min(1.2 * period, 0.48)
