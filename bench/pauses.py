@@ -293,17 +293,15 @@ class PauseProbe:
         backlog ("settled_events", "p99_settled_ms")."""
         lat = np.asarray(latency_ms, dtype=float)
         rx = np.asarray(received_ns, dtype=np.int64)
-        hit = self.hit(rx - (lat * 1e6).astype(np.int64), rx, t0_ns, t1_ns, cpus)
+        sent = rx - (lat * 1e6).astype(np.int64)
+        hit = self.hit(sent, rx, t0_ns, t1_ns, cpus)
         rep = self.report(t0_ns, t1_ns, targets_ms=(target_ms,))
         late = lat >= target_ms
         rep["late_events"] = int(late.sum())
         rep["late_events_with_vm_pause"] = int((late & hit).sum())
         rep["p99_no_vm_pause_ms"] = float(np.percentile(lat[~hit], 99)) if (~hit).any() else None
         # clear of pauses >= 10 ms on the path and in the 0.5 s before it (their backlog)
-        calm = ~self.hit(
-            rx - (lat * 1e6).astype(np.int64), rx, t0_ns, t1_ns, cpus,
-            before_ns=500_000_000, min_ms=10.0,
-        )  # fmt: skip
+        calm = ~self.hit(sent, rx, t0_ns, t1_ns, cpus, before_ns=500_000_000, min_ms=10.0)
         rep["settled_events"] = int(calm.sum())
         rep["p99_settled_ms"] = float(np.percentile(lat[calm], 99)) if calm.any() else None
         return rep
