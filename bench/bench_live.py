@@ -57,6 +57,7 @@ EVAL_CPUS: set[int] = set()  # --pin: the evaluators' CPUs (everything else: the
 ALL_CPUS: set[int] = set(os.sched_getaffinity(0))  # probed, pinned or not
 PROBE = True  # the machine-pause probe beside each window (--no-probe: off)
 PORT = 17580  # bench ports 17580-17589 (live helper's range)
+DUMP: Path | None = None  # --dump: each window's live messages and the probe's stalls go here
 
 TRIAL_HEAD = """
 name = "lb"
@@ -338,6 +339,34 @@ def measure(
     mach = probe.attribute(lat, [round(x[0] * 1e9) for x in w], w0_ns, w1_ns, 50.0, pinned)
     ev_cpu_ms = sum(mach["cpu_paused_ms"].get(str(c), 0.0) for c in pinned)
     ev_cpu_longest = max((mach["cpu_longest_ms"].get(str(c), 0.0) for c in pinned), default=0.0)
+    # the queueing model (bench/pauses.py, `queued_floor_ms`): the stalls the evaluator sees
+    # (pinned: its CPU's own as well) at no load, and at its measured load (pinned: every
+    # thread of the evaluators shares their CPU; unpinned: the Python thread, the one server
+    # every fix and every publication passes through)
+    cores = [(b - a) / span for a, b in zip(c0, c1, strict=True)]
+    py_cores = [(b - a) / span for a, b in zip(m0, m1, strict=True)]
+    load = min(0.99, sum(cores) / max(1, len(pinned)) if pinned else max(py_cores))
+    # (from an empty queue at the window's start: a floor); pinned, the fixes first pass the
+    # generators and the hub on the other CPUs, whose stalls hold them back before they reach
+    # the evaluator
+    others = tuple(sorted(ALL_CPUS - EVAL_CPUS)) if pinned else ()
+    q0, q_load = (
+        (probe.queued_floor(w0_ns, w1_ns, x, pinned, upstream_cpus=others) for x in (0.0, load))
+        if PROBE
+        else (float("nan"), float("nan"))
+    )
+    # the busiest evaluator that could have met the target in this window (None: none could)
+    fit = probe.max_load(w0_ns, w1_ns, 50.0, pinned, upstream_cpus=others) if PROBE else None
+    if DUMP is not None:
+        DUMP.mkdir(parents=True, exist_ok=True)
+        out = DUMP / f"window-{time.strftime('%H%M%S')}-{rate:g}hz.json"
+        out.write_text(json.dumps({
+            "w0_ns": w0_ns, "w1_ns": w1_ns, "eval_cpus": list(pinned), "load": load,
+            # (receipt time s, rover, newest-fix latency ms, every-fix latency ms, evaluator-side ms)
+            "messages": w,
+            "per_cpu_gaps": {str(c["cpu"]): c["gaps"] for c in probe.per_cpu},
+        }))  # fmt: skip
+        print(f"    (messages and stalls written to {out})")
     per_rover: dict[str, int] = {}
     for x in w:
         per_rover[x[1]] = per_rover.get(x[1], 0) + 1
@@ -352,8 +381,8 @@ def measure(
         "evaluated_fixes_per_s": got,
         "wall_s": span,
         "cpu_s": [b - a for a, b in zip(c0, c1, strict=True)],
-        "cpu_cores": [(b - a) / span for a, b in zip(c0, c1, strict=True)],
-        "python_thread_cores": [(b - a) / span for a, b in zip(m0, m1, strict=True)],
+        "cpu_cores": cores,
+        "python_thread_cores": py_cores,
         "generator_cores": (g1 - g0) / span,
         "hub_watch_cores": (h1 - h0) / span,
         "live_hz_min": min(hz),
@@ -378,6 +407,10 @@ def measure(
         "latency_ms_p99_no_vm_pause": (
             float("nan") if mach["p99_no_vm_pause_ms"] is None else mach["p99_no_vm_pause_ms"]
         ),
+        "queued_load": load,
+        "queued_floor_zero_cost_p99_ms": q0,
+        "queued_floor_p99_ms": q_load,
+        "max_load_for_50ms": float("nan") if fit is None else fit,
         "settled_share": mach["settled_events"] / max(1, len(w)),
         "latency_ms_p99_settled": (
             float("nan") if mach["p99_settled_ms"] is None else mach["p99_settled_ms"]
@@ -409,6 +442,20 @@ def show(name: str, r: dict[str, Any]) -> None:
     print(f"    away from stalls (no pause of >= 10 ms on the path or ending in the 0.5 s "
           f"before the fix: {100 * r['settled_share']:.0f} % of live messages): p99 "
           f"{r['latency_ms_p99_settled']:.1f} ms")  # fmt: skip
+    seen = "the whole VM's"
+    if EVAL_CPUS:
+        seen += ", its own CPU's, and upstream those of the generators' and the hub's CPU"
+    print(f"    queueing model (bench/pauses.py): over the stalls the evaluator sees ({seen}), "
+          f"a zero-cost evaluator's "
+          f"p99 {r['queued_floor_zero_cost_p99_ms']:.1f} ms; one serving fixes first come, first "
+          f"served, busy {100 * r['queued_load']:.0f} % of the time (measured), p99 "
+          f"{r['queued_floor_p99_ms']:.1f} ms; measured on the evaluator side p99 "
+          f"{r['eval_latency_ms_p99']:.1f} ms")  # fmt: skip
+    fit = r["max_load_for_50ms"]
+    print(
+        "    the busiest such evaluator that could have had p99 <= 50 ms in this window: "
+        + ("none (not even a zero-cost one)" if fit != fit else f"busy {100 * fit:.0f} %")
+    )
     if EVAL_CPUS:
         print(f"    the evaluator's CPU alone stood still {r['eval_cpu_stalled_pct']:.1f} % of "
               f"the window (longest {r['eval_cpu_longest_ms']:.0f} ms)")  # fmt: skip
@@ -422,6 +469,10 @@ def median_of(runs: list[dict[str, Any]]) -> dict[str, Any]:
     for k, v in runs[0].items():
         if isinstance(v, list):
             out[k] = [statistics.median(r[k][i] for r in runs) for i in range(len(v))]
+        elif k == "max_load_for_50ms":
+            # NaN ("no evaluator could") ranks below every load
+            xs = sorted((r[k] for r in runs), key=lambda x: -1.0 if x != x else x)
+            out[k] = xs[len(xs) // 2]
         else:
             out[k] = statistics.median(r[k] for r in runs)
     return out
@@ -515,6 +566,9 @@ def main() -> int:
                     "processes (generators, hub, watcher) on the other CPUs: the evaluator "
                     "then has one core of its own, as on a machine of its own")  # fmt: skip
     ap.add_argument("--inproc-only", action="store_true", help="only the in-process CPU figure")
+    ap.add_argument("--dump", default=None, metavar="DIR",
+                    help="write each window's live messages and the probe's stalls to DIR "
+                    "(JSON, for analysis)")  # fmt: skip
     ap.add_argument("--gen", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--gen-rate", type=float, default=10.0, help=argparse.SUPPRESS)
     ap.add_argument("--gen-duration", type=float, default=10.0, help=argparse.SUPPRESS)
@@ -523,8 +577,9 @@ def main() -> int:
     if a.gen is not None:
         generator(json.loads(a.gen), a.gen_rate, a.gen_duration, PORT, a.trial_file)
         return 0
-    global PROBE
+    global PROBE, DUMP
     PROBE = not a.no_probe
+    DUMP = None if a.dump is None else Path(a.dump)
     if a.pin is not None:
         cpus = os.sched_getaffinity(0)
         if a.pin not in cpus or len(cpus) < 2:

@@ -18,6 +18,13 @@ lengths d_i in a window T, P(wait > x) = sum_i max(0, d_i - x) / T; the quantile
 is the latency floor of this machine in that window. It is a lower bound: it leaves out pauses of
 single vCPUs and the work that piles up behind each pause.
 
+Both are in `queued_floor_ms`: the same events at a server that stands still whenever its own
+CPU does (`PauseProbe.stalls`: the whole-VM pauses and that CPU's own) and is busy `load` of
+the time, serving first come, first served. Each stall of d leaves a backlog of load x d that
+drains at 1 - load of the speed: for stalls apart from one another, P(wait > x) =
+sum_i max(0, d_i - x) / ((1 - load) T), the floor of a window (1 - load) times as long. So a
+handler at 85 % load is held past a target ~7 times as often as a zero-cost one.
+
 Use: `with PauseProbe() as probe: ...`, then `probe.report(t0_ns, t1_ns)` or, for events with
 their latencies, `probe.attribute(...)`; all times
 `time.time_ns()` (the clock the benchmarks' latency logs use). Run alone:
@@ -117,6 +124,105 @@ def floor_ms(durations_ms: np.ndarray, window_ms: float, q: float) -> float:
         else:
             hi = mid
     return hi
+
+
+def queued_waits_ms(
+    stalls: list[tuple[int, int]],
+    t0_ns: int,
+    t1_ns: int,
+    load: float,
+    upstream: list[tuple[int, int]] | None = None,
+    step_ns: int = 100_000,
+) -> np.ndarray:
+    """The waits (ms) of events arriving uniformly over [t0, t1] at a server that works
+    through them first come, first served, whose CPU stands still during `stalls` (sorted,
+    disjoint) and runs at full speed otherwise, and which is busy `load` of the time (CPU s
+    of work per s, arriving evenly: the fluid model of a queue).
+
+    An event waits for the work ahead of it (the backlog when it arrives) and for the server
+    to make progress at all: arriving in a stall, it waits out the rest of the stall. So with
+    `load` 0 this is the zero-cost floor of `floor_ms`, for any one CPU's stalls; with a load,
+    each stall of d also leaves a backlog of `load` x d, which drains at 1 - `load` of the
+    speed, so the waits after it fall back to zero only about d x `load` / (1 - `load`) after
+    it ends.
+
+    `upstream`: stalls of a zero-cost stage the events pass first (the CPU of their senders
+    and of the router between): an event arriving in one reaches the server at its end,
+    together with every other event held there. Events whose wait runs past the end of the
+    window are left out (their wait is not known). Grid of `step_ns` (0.1 ms)."""
+    if not 0.0 <= load < 1.0:
+        raise ValueError(f"load {load!r}: expected a busy share in [0, 1)")
+    n = max(1, (t1_ns - t0_ns) // step_ns)
+    g = t0_ns + step_ns * np.arange(n + 1, dtype=np.int64)
+    # stalled time in [t0, g] at every grid point, then the service given by each point
+    stalled = np.zeros(n + 1, dtype=np.float64)
+    for s, e in stalls:
+        s, e = max(s, t0_ns), min(e, t1_ns)
+        if e > s:
+            stalled += np.clip(g - s, 0, e - s)
+    served = (g - t0_ns).astype(np.float64) - stalled
+    # when each event reaches the server (non-decreasing), and the work arrived by each point
+    reach = g.copy()
+    for s, e in upstream or ():
+        reach[(g >= s) & (g < e)] = e
+    work = load * step_ns
+    arrived = work * np.searchsorted(reach, g, side="right").astype(np.float64)
+    # work done by each point: the service less the backlog (the free walk work-in minus
+    # service, reflected at zero: Lindley), which is the service plus the walk's lowest point
+    departed = served + np.minimum(np.minimum.accumulate(arrived - served), 0.0)
+    # event k is done once the work up to its own has departed (to 1 ns: rounding), and the
+    # server has made some progress (1 ns) since it arrived
+    k_at = np.minimum(np.searchsorted(g, reach, side="left"), n)
+    own = work * np.arange(1, n + 2, dtype=np.float64)
+    done_at = np.maximum(
+        np.searchsorted(departed, own - 1.0, side="left"),
+        np.searchsorted(served, served[k_at] + 1.0, side="left"),
+    )
+    ok = done_at <= n
+    return (g[np.minimum(done_at, n)][ok] - g[ok]).astype(np.float64) / 1e6
+
+
+def queued_floor_ms(
+    stalls: list[tuple[int, int]],
+    t0_ns: int,
+    t1_ns: int,
+    load: float,
+    q: float,
+    upstream: list[tuple[int, int]] | None = None,
+) -> float:
+    """The q-quantile of `queued_waits_ms`: the latency no first-come-first-served handler of
+    that load on that CPU can beat in that window."""
+    w = queued_waits_ms(stalls, t0_ns, t1_ns, load, upstream)
+    return float(np.quantile(w, q)) if w.size else 0.0
+
+
+def max_load_ms(
+    stalls: list[tuple[int, int]],
+    t0_ns: int,
+    t1_ns: int,
+    target_ms: float,
+    q: float,
+    upstream: list[tuple[int, int]] | None = None,
+) -> float | None:
+    """The highest load (to 1 %) at which `queued_floor_ms` stays within `target_ms`: the
+    busiest first-come-first-served handler that could meet the target in that window. None
+    when not even a zero-cost one can."""
+
+    def fits(load: float) -> bool:
+        return queued_floor_ms(stalls, t0_ns, t1_ns, load, q, upstream) <= target_ms
+
+    if not fits(0.0):
+        return None
+    lo, hi = 0.0, 0.99  # the p99 grows with the load: bisect for where it crosses the target
+    if fits(hi):
+        return hi
+    while hi - lo > 0.01:
+        mid = 0.5 * (lo + hi)
+        if fits(mid):
+            lo = mid
+        else:
+            hi = mid
+    return lo
 
 
 class PauseProbe:
@@ -233,6 +339,60 @@ class PauseProbe:
             )
         return rep
 
+    def stalls(self, t0_ns: int, t1_ns: int, cpus: tuple[int, ...] = ()) -> list[tuple[int, int]]:
+        """The whole-VM pauses of [t0, t1], joined with the stalls of `cpus` (sorted, disjoint):
+        when a process pinned to `cpus` cannot run."""
+        vm = self.vm_pauses(t0_ns, t1_ns)
+        for c in cpus:
+            vm = _union(vm, self.cpu_stalls(c, t0_ns, t1_ns))
+        return vm
+
+    def queued_floor(
+        self,
+        t0_ns: int,
+        t1_ns: int,
+        load: float,
+        cpus: tuple[int, ...] = (),
+        q: float = 0.99,
+        upstream_cpus: tuple[int, ...] = (),
+    ) -> float:
+        """`queued_floor_ms` over the stalls a process on `cpus` sees (`stalls`), for events
+        that first pass processes on `upstream_cpus` (their senders, pinned there)."""
+        return queued_floor_ms(
+            self.stalls(t0_ns, t1_ns, cpus),
+            t0_ns,
+            t1_ns,
+            load,
+            q,
+            self._up(t0_ns, t1_ns, upstream_cpus),
+        )
+
+    def max_load(
+        self,
+        t0_ns: int,
+        t1_ns: int,
+        target_ms: float,
+        cpus: tuple[int, ...] = (),
+        q: float = 0.99,
+        upstream_cpus: tuple[int, ...] = (),
+    ) -> float | None:
+        """`max_load_ms` over the same stalls as `queued_floor`."""
+        return max_load_ms(
+            self.stalls(t0_ns, t1_ns, cpus),
+            t0_ns,
+            t1_ns,
+            target_ms,
+            q,
+            self._up(t0_ns, t1_ns, upstream_cpus),
+        )
+
+    def _up(self, t0_ns: int, t1_ns: int, cpus: tuple[int, ...]) -> list[tuple[int, int]]:
+        """The stalls of any of `cpus` (upstream of a handler: its senders' CPUs)."""
+        up: list[tuple[int, int]] = []
+        for c in cpus:
+            up = _union(up, self.cpu_stalls(c, t0_ns, t1_ns))
+        return up
+
     def hit(
         self,
         start_ns: np.ndarray,
@@ -249,9 +409,7 @@ class PauseProbe:
         under test runs on: it stops whenever they do). With `before_ns`, a pause ending that
         long before the start counts too (the backlog it leaves behind); with `min_ms`, only
         pauses that long or longer count."""
-        vm = self.vm_pauses(t0_ns, t1_ns)
-        for c in cpus:
-            vm = _union(vm, self.cpu_stalls(c, t0_ns, t1_ns))
+        vm = self.stalls(t0_ns, t1_ns, cpus)
         if min_ms > 0:
             vm = [p for p in vm if p[1] - p[0] >= min_ms * 1e6]
         return self._overlaps(

@@ -78,6 +78,13 @@ def test_intersection_and_hits() -> None:
     att1 = p.attribute([4e-6, 8e-6, 2e-6, 9e-6], [4, 19, 60, 49], 0, 100, 5e-6, (1,))
     assert att1["late_events_with_vm_pause"] == 2  # 11..19 lies in CPU 1's stall 5..25
     assert pauses.PauseProbe(enabled=False, cpus={1, 0}).cpus == [0, 1]
+    # the stalls a process pinned to CPU 1 sees, and its queued floor over them
+    # (the whole-VM pauses, all inside CPU 1's own stalls here)
+    assert p.stalls(0, 100, (1,)) == [(5, 25), (45, 60)]
+    assert p.stalls(0, 100) == p.vm_pauses(0, 100)
+    assert p.queued_floor(0, 100, 0.0, (1,), 0.5) == pauses.queued_floor_ms(
+        [(5, 25), (45, 60)], 0, 100, 0.0, 0.5
+    )
     # pauses >= min_ms on the path or ending within before_ns before it (their backlog)
     q = pauses.PauseProbe(threshold_ms=0.0, enabled=False)
     ms = 1_000_000
@@ -92,6 +99,100 @@ def test_intersection_and_hits() -> None:
     assert calm.tolist() == [False, False, False, True, True]
     assert (~q.hit(start, end, 0, 1000 * ms, before_ns=10 * ms, min_ms=10.0)).tolist() == [
         False, True, True, True, True]  # fmt: skip
+
+
+def _fifo_queue_waits(
+    stalls_ms: list[tuple[float, float]],
+    window_ms: float,
+    load: float,
+    every_ms: float,
+    upstream_ms: list[tuple[float, float]] = (),  # type: ignore[assignment]
+) -> np.ndarray:
+    """The waits (ms) of a first-come-first-served queue simulated event by event: one event
+    every `every_ms`, each needing load x every_ms of CPU, the CPU standing still in
+    `stalls_ms`; an event sent in one of `upstream_ms` reaches the queue at its end. Events
+    not done by the window's end are left out."""
+
+    def advance(t: float, work: float) -> float:
+        """When the server, free from t, has done `work` (ms) of it."""
+        for s, e in stalls_ms:
+            if e <= t:
+                continue
+            if t + work <= s:
+                break
+            if t < s:
+                work -= s - t
+            t = e
+        return t + work
+
+    cost = load * every_ms
+    waits = []
+    free = 0.0
+    for k in range(int(window_ms / every_ms)):
+        arrive = k * every_ms
+        reach = next((e for s, e in upstream_ms if s <= arrive < e), arrive)
+        # at least a sliver of progress, as the model's 1 ns: arriving in a stall waits it out
+        free = advance(max(free, reach), max(cost, 1e-6))
+        if free <= window_ms:
+            waits.append(free - arrive)
+    return np.array(waits)
+
+
+def test_queued_floor_of_stalls_apart_is_the_floor_of_a_shorter_window() -> None:
+    # P(wait > x) = sum max(0, d - x) / ((1 - load) T): one stall of 200 ms in 10 s
+    ms = 1_000_000
+    st1 = [(1000 * ms, 1200 * ms)]
+    for load, want in ((0.0, 100.0), (0.5, 150.0), (0.85, 185.0)):
+        got = pauses.queued_floor_ms(st1, 0, 10_000 * ms, load, 0.99)
+        assert got == pytest.approx(want, abs=0.3), load
+    assert pauses.queued_floor_ms([], 0, 10_000 * ms, 0.9, 0.99) == pytest.approx(0.0, abs=0.2)
+    # the busiest handler within 150 ms there: 200 - 0.01 (1 - load) 10,000 <= 150 -> 0.5
+    ml = pauses.max_load_ms(st1, 0, 10_000 * ms, 150.0, 0.99)
+    assert ml is not None and 0.48 <= ml <= 0.5
+    assert pauses.max_load_ms(st1, 0, 10_000 * ms, 50.0, 0.99) is None  # zero-cost: 100 ms
+    assert pauses.max_load_ms(st1, 0, 10_000 * ms, 500.0, 0.99) == 0.99
+    with pytest.raises(ValueError, match=r"load 1\.0"):
+        pauses.queued_floor_ms(st1, 0, 10_000 * ms, 1.0, 0.99)
+
+
+def _merged(spots: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """Stalls (ms) at fractions of 3 s with these lengths, sorted and disjoint."""
+    merged: list[tuple[float, float]] = []
+    for s, e in sorted((3000.0 * a, 3000.0 * a + d) for a, d in spots):
+        if merged and s <= merged[-1][1]:
+            merged[-1] = (merged[-1][0], max(merged[-1][1], e))
+        else:
+            merged.append((s, e))
+    return merged
+
+
+def _ns(stalls_ms: list[tuple[float, float]]) -> list[tuple[int, int]]:
+    return [(round(s * 1e6), round(e * 1e6)) for s, e in stalls_ms]
+
+
+_STALLS = st.lists(st.tuples(st.floats(0.0, 1.0), st.floats(3.0, 150.0)), max_size=6)
+
+
+@settings(max_examples=30, deadline=None)
+@given(_STALLS.filter(bool), _STALLS, st.floats(0.0, 0.9), st.sampled_from([0.9, 0.99]))
+def test_queued_waits_equal_an_event_by_event_queue(
+    spots: list[tuple[float, float]],
+    up_spots: list[tuple[float, float]],
+    load: float,
+    q: float,
+) -> None:
+    # stalls anywhere (overlapping backlogs included) in a 4 s window, with and without stalls
+    # upstream, against a queue simulated one event per 0.5 ms
+    window_ms = 4000.0
+    merged, up = _merged(spots), _merged(up_spots)
+    want = _fifo_queue_waits(merged, window_ms, load, 0.5, up)
+    got = pauses.queued_waits_ms(_ns(merged), 0, round(window_ms * 1e6), load, _ns(up))
+    assert abs(float(np.quantile(got, q)) - float(np.quantile(want, q))) < 1.0
+    assert abs(got.max() - want.max()) < 1.0
+    # and the zero-cost floor of `floor_ms` is its load-0 case
+    if load == 0.0 and not up:
+        d = np.array([e - s for s, e in merged])
+        assert abs(float(np.quantile(got, q)) - pauses.floor_ms(d, window_ms, q)) < 0.5
 
 
 def test_probe_runs_and_reports() -> None:
