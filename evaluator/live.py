@@ -238,11 +238,15 @@ class RoverLive:
         #: seq gaps, backfill requests, finished runs kept for revisions (evaluator.backfill)
         self.backfill = RoverBackfill(rover_id, self.counts)
         self.last_pub = 0.0
-        #: where in the live period this rover's live metrics fall due (s, set by the
+        #: where in the live period this rover's live periods start (GNSS ns, set by the
         #: evaluator from its id: rovers spread evenly over the period)
-        self.pub_phase = 0.0
-        #: monotonic time (s) when the newest fix its last live metrics carried was released
+        self.pub_phase_ns = 0
+        #: GNSS time (ns) of the newest fix its last live metrics carried, and when it was
+        #: released (monotonic s)
+        self.pub_fix_gnss_ns = -(1 << 62)
         self.pub_fix_mono = -1e12
+        #: GNSS time (ns) of the latest released fix
+        self.fresh_gnss_ns = -(1 << 62)
         self.dirty = True
         #: a fix was released since the last LiveMetrics (publish right after it: fresh data)
         self.fresh = False
@@ -312,6 +316,7 @@ class RoverLive:
         self.dirty = True
         self.fresh = True
         self.fresh_mono = now
+        self.fresh_gnss_ns = row[0]
 
     def release(self, now: float, reorder_s: float = 1.0) -> None:
         """Release held fixes that are next in sequence or have waited long enough."""
@@ -461,26 +466,34 @@ class LiveEvaluator:
         self._packb = msgpack.Packer(use_bin_type=True, default=_np_default).pack
         #: fix key -> its valid rover id (parsing and checking the key once per rover)
         self._key_ids: dict[str, str] = {}
-        # live metrics of a rover go out right after a fix released in a later live period of
-        # its own (`_queue_if_fresh`) than the newest fix its last ones carried, `_min_gap`
-        # or more after it, or in any case `_due_gap` after it (so they carry a fix
-        # milliseconds old); a rover whose fixes stop gets them `_max_gap` after the last
-        # (>= 2 Hz guaranteed). Each rover's periods start at its own phase, spread over the
-        # period by its id, and the rule counts from release times, not from when the last
-        # live metrics left: so rovers published together after a stall fall back to their
-        # own phases within a period instead of falling due together again and again
-        # (measured at 10,000 fixes/s under the earlier rule, 0.9 periods after the last
-        # publication: a 400 ms cycle of ~500, 5, 105 and ~450 publications per 100 ms).
-        # `_due_gap` lies between two fixes of a 10 Hz rover: a rover whose fixes arrive
-        # right at the start of its periods, a few ms early or late, would otherwise wait a
-        # whole fix longer now and then, past `_max_gap`, and the floor would publish a fix
-        # 80 ms old (simulated with 2 ms of jitter: 12 % of phases, up to a quarter of their
-        # intervals)
+        # live metrics of a rover go out right after the release of a fix that lies in a later
+        # live period of its own (`_queue_if_fresh`) than the newest fix its last ones
+        # carried, `_min_gap` or more after it, or in any case `_due_gap` after it (so they
+        # carry a fix milliseconds old); a rover whose fixes stop gets them `_max_gap` after
+        # the last (>= 2 Hz guaranteed). Each rover's periods start at its own phase, spread
+        # over the period by its id. The rule counts in the fixes' own GNSS time, not from
+        # when live metrics left nor when fixes were released:
+        # - rovers published together after a stall fall back to their own phases within a
+        #   period instead of falling due together again and again (measured at 10,000
+        #   fixes/s under a rule counting 0.9 periods from the last publication: a 400 ms
+        #   cycle of ~500, 5, 105 and ~450 publications per 100 ms);
+        # - a rover whose live metrics left late (a stall, the backlog behind it) is due again
+        #   at its next period's first fix: counted from the late release instead, a 5 Hz
+        #   rover's next due fix fell after the floor, which then sent a fix ~180 ms old
+        #   (measured at 5,000 fixes/s, 2026-12-13).
+        # `_due_gap` lies between two fixes of a 10 Hz rover: a rover whose fixes lie right at
+        # the start of its periods, a few ms early or late, would otherwise wait a whole fix
+        # longer now and then, past `_max_gap`, and the floor would publish a fix 80 ms old
+        # (simulated with 2 ms of jitter: 12 % of phases, up to a quarter of their intervals).
+        # The fix must also be released `_min_gap` after the one the last live metrics carried
+        # (evaluator time), so a replay faster than real time gets them at most 1 / `_min_gap`
+        # a second
         period = 1.0 / cfg.live_hz
-        self._period = period
+        self._period_ns = round(period * 1e9)
         self._max_gap = min(1.2 * period, 0.48)
         self._min_gap = min(0.5 * period, self._max_gap)
-        self._due_gap = min(0.9 * period, self._max_gap)
+        self._min_gap_ns = round(self._min_gap * 1e9)
+        self._due_gap_ns = round(min(0.9 * period, self._max_gap) * 1e9)
         #: rovers whose live metrics are due, in the order they fell due (`publish_due`)
         self._due: deque[RoverLive] = deque()
         #: when `gc_tick` next freezes, and next runs a full collection (monotonic s)
@@ -525,7 +538,7 @@ class LiveEvaluator:
         spec = self.trial.rover(rover_id)
         evaluate = spec is not None or self.cfg.evaluate_unknown
         r = RoverLive(rover_id, spec, self.trial, evaluate, self.cfg.reorder_s, self._locate)
-        r.pub_phase = _phase_of(rover_id) * self._period
+        r.pub_phase_ns = int(_phase_of(rover_id) * self._period_ns)
         self._backfill.adopt(r.backfill)
         self.rovers[rover_id] = r
         self._by_pub.append((r.last_pub, r))
@@ -623,20 +636,24 @@ class LiveEvaluator:
         self._queue_if_fresh(r)
 
     def _queue_if_fresh(self, r: RoverLive) -> None:
-        """Queue r's live metrics if its newest fix was released in a later live period of
+        """Queue r's live metrics if its newest released fix lies in a later live period of
         its own than the newest fix they last carried, and `_min_gap` or more after it, or
-        in any case `_due_gap` after it."""
-        t, t_pub = r.fresh_mono, r.pub_fix_mono
+        in any case `_due_gap` after it, all in the fixes' GNSS time; and released `_min_gap`
+        or more after that fix was (in the evaluator's time: a replay faster than real time
+        publishes at most twice as often)."""
+        t, t_pub = r.fresh_gnss_ns, r.pub_fix_gnss_ns
         gap = t - t_pub
-        if not r.queued and (
-            gap >= self._due_gap
-            or (
-                gap >= self._min_gap
-                and (t - r.pub_phase) // self._period > (t_pub - r.pub_phase) // self._period
+        p, ph = self._period_ns, r.pub_phase_ns
+        if (
+            not r.queued
+            and (
+                gap >= self._due_gap_ns
+                or (gap >= self._min_gap_ns and (t - ph) // p > (t_pub - ph) // p)
             )
+            and r.fresh_mono - r.pub_fix_mono >= self._min_gap
         ):
             r.queued = True
-            r.due_mono = t
+            r.due_mono = r.fresh_mono
             self._due.append(r)
 
     def on_control_sample(self, key: str, payload: bytes, now: float) -> None:
@@ -757,6 +774,7 @@ class LiveEvaluator:
         self._by_pub.append((now, r))
         r.dirty = False
         if r.fresh:  # (the floor's live metrics of a quiet rover leave its due rule alone)
+            r.pub_fix_gnss_ns = r.fresh_gnss_ns
             r.pub_fix_mono = r.fresh_mono
         r.fresh = False
         tr = r.tracker

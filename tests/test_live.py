@@ -447,9 +447,12 @@ def test_live_metrics_leave_right_after_the_fix_that_makes_them_due() -> None:
     key = keys.rover_fix("demo", "r1")
     live_key = keys.eval_live("demo", "r1")
     base = 500.0
-    # r1's live periods (0.4 s) begin at base + 0.35 + 0.4 k
-    assert 0.0 <= ev.rovers["r1"].pub_phase < 0.4  # from its id
-    ev.rovers["r1"].pub_phase = (base + 0.35) % 0.4
+    # r1's fixes come every 0.1 s (GNSS time), and its live periods (0.4 s) begin 0.35 s
+    # after the first + 0.4 k (GNSS time)
+    t0 = int(fx.t_ns[0])
+    assert np.diff(fx.t_ns[:8]).tolist() == [100_000_000] * 7
+    assert 0 <= ev.rovers["r1"].pub_phase_ns < 400_000_000  # from its id
+    ev.rovers["r1"].pub_phase_ns = (t0 + 350_000_000) % 400_000_000
 
     def send(i: int, now: float) -> None:
         d = fx.record(i)
@@ -481,14 +484,18 @@ def test_live_metrics_leave_right_after_the_fix_that_makes_them_due() -> None:
     ev.step(base + 0.89)
     assert ev.rovers["r1"].last_pub == base + 0.89 and last_seq() == 4
     assert ev.rovers["r1"].pub_fix_mono == base + 0.4  # that carried no new fix
-    # a fix after a seq gap waits in the reorder buffer (1 s): the step releases it and its
-    # live metrics go out then
+    assert ev.rovers["r1"].pub_fix_gnss_ns == t0 + 400_000_000
+    # a fix after a seq gap waits in the reorder buffer (1 s): the step releases it; in GNSS
+    # time it lies in the same live period as fix 4, 0.2 s after it, so it goes out with
+    # the floor's next live metrics
     send(6, base + 0.95)
     assert ev._held == {"r1": ev.rovers["r1"]} and not ev._due and last_seq() == 4
     ev.step(base + 1.5)
     assert last_seq() == 4 and ev._held  # still waiting (and published by the floor)
     ev.step(base + 1.96)
-    assert last_seq() == 6 and not ev._held
+    assert last_seq() == 4 and not ev._held and not ev._due
+    ev.step(base + 1.99)
+    assert last_seq() == 6
     # a slice limit leaves the rest queued, in the order they fell due (the other rovers
     # were published by those steps too, quiet since the start: 0.9 periods later)
     for j, rid in enumerate(("r2", "r3", "r4")):
@@ -544,7 +551,8 @@ def test_rovers_published_together_after_a_stall_fall_back_to_their_own_phases()
         if ms % 10 == 0:
             ev.step(now)
     at_stall_end = sum(1 for t, _r in sent if t == base + 2.3)
-    assert at_stall_end >= 150  # the stall made (nearly) every rover due at once
+    # the stall made every rover whose live period began in it due at once: 0.3 s of 0.4 s
+    assert at_stall_end >= 140
     mine = set(ids)  # (the trial's own rovers, quiet, go out by the 2 Hz floor)
     later = [(t - base, r) for t, r in sent if base + 2.8 <= t < base + 4.4 and r in mine]
     bins = np.bincount([int((t - 2.8) / 0.1) for t, _r in later], minlength=16)
@@ -559,16 +567,19 @@ def test_rovers_published_together_after_a_stall_fall_back_to_their_own_phases()
 def test_fixes_jittering_around_the_start_of_a_live_period_never_wait_for_the_floor(
     offset_s: float,
 ) -> None:
-    """A 10 Hz rover whose fixes arrive right around the start of its live periods (a few
-    ms early or late, alternating): every live message goes out at the fix that made it due
-    (never by the floor with an older fix), at most 0.41 s apart, at 2.5 to 3.4 Hz."""
+    """A 10 Hz rover whose fixes lie right around the start of its live periods (GNSS times
+    a few ms early or late, alternating, as a receiver stamping fixes by its own clock would
+    give): every live message goes out at the fix that made it due (never by the floor with
+    an older fix), at most 0.41 s apart, at 2.5 to 3.4 Hz."""
     import msgpack
 
     trial = demo("whole")
     ev, _finals = unplugged_evaluator(EvaluatorConfig(trial=trial, live_hz=2.5))
     r = ev.rovers["r1"]
     base = 800.0
-    r.pub_phase = (base + offset_s) % 0.4  # periods start at the fixes' own moments
+    t0_ns = 1_780_272_000_000_000_000
+    # periods start at the fixes' own moments (their GNSS times, about t0 + 0.1 s k)
+    r.pub_phase_ns = (t0_ns + round(offset_s * 1e9)) % 400_000_000
     out: list[tuple[float, int]] = []
 
     class _Log:
@@ -578,13 +589,12 @@ def test_fixes_jittering_around_the_start_of_a_live_period_never_wait_for_the_fl
     ev._pub = lambda key, reliable=False: (  # type: ignore[method-assign]
         _Log() if key.endswith("/r1/live") else _NullPublisher()
     )
-    t0_ns = 1_780_272_000_000_000_000
     arrive = {k: base + 0.1 * k + (0.002 if k % 2 else -0.002) for k in range(100)}
     k = 0
     for ms in range(-10, 10_000):
         now = base + ms / 1000.0
         while k < 100 and arrive[k] <= now:
-            t = t0_ns + k * 100_000_000
+            t = t0_ns + round((arrive[k] - base) * 1e9)  # stamped as it arrives
             m = schema.Fix(rover="r1", seq=k, t_gnss_ns=t, t_pub_ns=t, lat_deg=41.76,
                            lon_deg=123.42 + k * 1e-6, h_m=40.0, quality=4)  # fmt: skip
             ev.on_fix_sample(keys.rover_fix("demo", "r1"), m.encode(), now)
@@ -600,6 +610,83 @@ def test_fixes_jittering_around_the_start_of_a_live_period_never_wait_for_the_fl
     gaps = np.diff([t for t, _s in out])
     assert gaps.max() <= 0.41
     assert 2.5 <= len(out) / 9.9 <= 3.4
+
+
+def test_live_metrics_that_left_late_are_due_again_at_the_next_period_not_by_the_floor() -> None:
+    """A 5 Hz rover whose live metrics left 120 ms late (the evaluator stood still when the
+    fix that made them due came): the next ones go out at the first fix of its next live
+    period in GNSS time, as always, carrying a fix milliseconds old. Counted from when the
+    late fix was released instead, its next due fix would come after the 0.48 s floor,
+    which would send a fix ~180 ms old."""
+    import msgpack
+
+    trial = demo("whole")
+    ev, _finals = unplugged_evaluator(EvaluatorConfig(trial=trial, live_hz=2.5))
+    r = ev.rovers["r1"]
+    base = 900.0
+    t0_ns = 1_780_272_000_000_000_000
+    r.pub_phase_ns = (t0_ns + 350_000_000) % 400_000_000  # periods start 50 ms before fix 2k
+    out: list[tuple[float, int]] = []
+
+    class _Log:
+        def put(self, payload: bytes) -> None:
+            out.append((now, int(msgpack.unpackb(payload)["last_seq"])))
+
+    ev._pub = lambda key, reliable=False: (  # type: ignore[method-assign]
+        _Log() if key.endswith("/r1/live") else _NullPublisher()
+    )
+    k = 0
+    for ms in range(0, 6_000):
+        now = base + ms / 1000.0
+        if 1.995 < ms / 1000.0 < 2.12:
+            continue  # a stall: fix 10 (2.0 s) is read, and its live metrics leave, at 2.12 s
+        while k < 30 and base + 0.2 * k <= now:
+            t = t0_ns + k * 200_000_000
+            m = schema.Fix(rover="r1", seq=k, t_gnss_ns=t, t_pub_ns=t, lat_deg=41.76,
+                           lon_deg=123.42 + k * 1e-6, h_m=40.0, quality=4)  # fmt: skip
+            ev.on_fix_sample(keys.rover_fix("demo", "r1"), m.encode(), now)
+            k += 1
+        ev.publish_due(now)
+        if ms % 10 == 0:
+            ev.step(now)
+    out = [(round(t - base, 3), s) for t, s in out if t <= base + 5.8]
+    assert (2.12, 10) in out  # the late one, and then fix 12 (2.4 s), 14, ...
+    after = [(t, s) for t, s in out if t > 2.12]
+    assert [s for _t, s in after] == list(range(12, 30, 2)), after
+    assert all(abs(t - 0.2 * s) < 0.002 for t, s in after), after
+
+
+def test_a_replay_at_ten_times_real_time_gets_live_metrics_at_5_hz() -> None:
+    """Fixes whose GNSS time runs 10x faster than the evaluator's clock (`navtest replay`
+    at 10x): every one falls in a later live period, but live metrics wait half a period
+    (evaluator time) after the fix the last ones carried: 5 Hz, not 100 Hz."""
+    trial = demo("whole")
+    ev, _finals = unplugged_evaluator(EvaluatorConfig(trial=trial, live_hz=2.5))
+    out: list[float] = []
+
+    class _Log:
+        def put(self, _payload: bytes) -> None:
+            out.append(now)
+
+    ev._pub = lambda key, reliable=False: (  # type: ignore[method-assign]
+        _Log() if key.endswith("/r1/live") else _NullPublisher()
+    )
+    t0_ns = 1_780_272_000_000_000_000
+    base = 600.0
+    k = 0
+    for ms in range(0, 5_000):
+        now = base + ms / 1000.0
+        while base + 0.01 * k <= now:  # 100 fixes a second, 0.1 s apart in GNSS time
+            t = t0_ns + k * 100_000_000
+            m = schema.Fix(rover="r1", seq=k, t_gnss_ns=t, t_pub_ns=t, lat_deg=41.76,
+                           lon_deg=123.42 + k * 1e-7, h_m=40.0, quality=4)  # fmt: skip
+            ev.on_fix_sample(keys.rover_fix("demo", "r1"), m.encode(), now)
+            k += 1
+        ev.publish_due(now)
+        if ms % 10 == 0:
+            ev.step(now)
+    gaps = np.diff(out)
+    assert 4.5 <= len(out) / 5.0 <= 5.2 and gaps.min() >= 0.199 and gaps.max() <= 0.22
 
 
 def test_a_backlog_of_due_live_metrics_sends_the_fresh_first_and_still_drains_the_oldest() -> None:
