@@ -357,14 +357,15 @@ class PauseProbe:
         upstream_cpus: tuple[int, ...] = (),
     ) -> float:
         """`queued_floor_ms` over the stalls a process on `cpus` sees (`stalls`), for events
-        that first pass processes on `upstream_cpus` (their senders, pinned there)."""
+        that first pass processes on `upstream_cpus` (their senders, pinned there: the stalls
+        of those CPUs hold them back)."""
         return queued_floor_ms(
             self.stalls(t0_ns, t1_ns, cpus),
             t0_ns,
             t1_ns,
             load,
             q,
-            self._up(t0_ns, t1_ns, upstream_cpus),
+            self.stalls(t0_ns, t1_ns, upstream_cpus) if upstream_cpus else None,
         )
 
     def max_load(
@@ -383,15 +384,8 @@ class PauseProbe:
             t1_ns,
             target_ms,
             q,
-            self._up(t0_ns, t1_ns, upstream_cpus),
+            self.stalls(t0_ns, t1_ns, upstream_cpus) if upstream_cpus else None,
         )
-
-    def _up(self, t0_ns: int, t1_ns: int, cpus: tuple[int, ...]) -> list[tuple[int, int]]:
-        """The stalls of any of `cpus` (upstream of a handler: its senders' CPUs)."""
-        up: list[tuple[int, int]] = []
-        for c in cpus:
-            up = _union(up, self.cpu_stalls(c, t0_ns, t1_ns))
-        return up
 
     def hit(
         self,

@@ -8,7 +8,7 @@ import dataclasses
 import json
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -563,6 +563,47 @@ def test_rovers_published_together_after_a_stall_fall_back_to_their_own_phases()
     assert per_rover.min() >= 3 and per_rover.max() <= 5  # 1.6 s at 2.5 Hz: 4 each
 
 
+_T0_NS = 1_780_272_000_000_000_000
+
+
+def _drive_r1(
+    ev: LiveEvaluator,
+    base: float,
+    fixes: list[tuple[float, int]],
+    ms: range,
+    stalled: Callable[[float], bool] = lambda _s: False,
+) -> list[tuple[float, int]]:
+    """Rover r1's fixes, each (arrival s after `base`, GNSS time ns), handed to the evaluator
+    as its main loop would: a pass every millisecond of `ms` (none while `stalled(s)`, so
+    what arrives meanwhile is read after), a step every 10 ms. Returns r1's live messages as
+    (time, last_seq)."""
+    out: list[tuple[float, int]] = []
+    clock = [0.0]
+
+    class _Log:
+        def put(self, payload: bytes) -> None:
+            out.append((clock[0], int(msgpack.unpackb(payload)["last_seq"])))
+
+    ev._pub = lambda key, reliable=False: (  # type: ignore[method-assign]
+        _Log() if key.endswith("/r1/live") else _NullPublisher()
+    )
+    k = 0
+    for m_s in ms:
+        now = clock[0] = base + m_s / 1000.0
+        if stalled(m_s / 1000.0):
+            continue
+        while k < len(fixes) and base + fixes[k][0] <= now:
+            t = fixes[k][1]
+            m = schema.Fix(rover="r1", seq=k, t_gnss_ns=t, t_pub_ns=t, lat_deg=41.76,
+                           lon_deg=123.42 + k * 1e-7, h_m=40.0, quality=4)  # fmt: skip
+            ev.on_fix_sample(keys.rover_fix("demo", "r1"), m.encode(), now)
+            k += 1
+        ev.publish_due(now)
+        if m_s % 10 == 0:
+            ev.step(now)
+    return out
+
+
 @pytest.mark.parametrize("offset_s", [-0.002, -0.0005, 0.0, 0.0005, 0.002, 0.05])
 def test_fixes_jittering_around_the_start_of_a_live_period_never_wait_for_the_floor(
     offset_s: float,
@@ -571,40 +612,20 @@ def test_fixes_jittering_around_the_start_of_a_live_period_never_wait_for_the_fl
     a few ms early or late, alternating, as a receiver stamping fixes by its own clock would
     give): every live message goes out at the fix that made it due (never by the floor with
     an older fix), at most 0.41 s apart, at 2.5 to 3.4 Hz."""
-    import msgpack
-
     trial = demo("whole")
     ev, _finals = unplugged_evaluator(EvaluatorConfig(trial=trial, live_hz=2.5))
-    r = ev.rovers["r1"]
     base = 800.0
-    t0_ns = 1_780_272_000_000_000_000
     # periods start at the fixes' own moments (their GNSS times, about t0 + 0.1 s k)
-    r.pub_phase_ns = (t0_ns + round(offset_s * 1e9)) % 400_000_000
-    out: list[tuple[float, int]] = []
-
-    class _Log:
-        def put(self, payload: bytes) -> None:
-            out.append((now, int(msgpack.unpackb(payload)["last_seq"])))
-
-    ev._pub = lambda key, reliable=False: (  # type: ignore[method-assign]
-        _Log() if key.endswith("/r1/live") else _NullPublisher()
-    )
-    arrive = {k: base + 0.1 * k + (0.002 if k % 2 else -0.002) for k in range(100)}
-    k = 0
-    for ms in range(-10, 10_000):
-        now = base + ms / 1000.0
-        while k < 100 and arrive[k] <= now:
-            t = t0_ns + round((arrive[k] - base) * 1e9)  # stamped as it arrives
-            m = schema.Fix(rover="r1", seq=k, t_gnss_ns=t, t_pub_ns=t, lat_deg=41.76,
-                           lon_deg=123.42 + k * 1e-6, h_m=40.0, quality=4)  # fmt: skip
-            ev.on_fix_sample(keys.rover_fix("demo", "r1"), m.encode(), now)
-            k += 1
-        ev.publish_due(now)
-        if ms % 10 == 0:
-            ev.step(now)
+    ev.rovers["r1"].pub_phase_ns = (_T0_NS + round(offset_s * 1e9)) % 400_000_000
+    arrive = {k: 0.1 * k + (0.002 if k % 2 else -0.002) for k in range(100)}
+    # stamped as they arrive
+    fixes = [(arrive[k], _T0_NS + round(arrive[k] * 1e9)) for k in range(100)]
+    out = _drive_r1(ev, base, fixes, range(-10, 10_000))
     out = [(t, s) for t, s in out if t <= base + 9.9]  # while fixes come
     stale = [
-        (round(t - base, 4), s, round(t - arrive[s], 4)) for t, s in out if t - arrive[s] >= 0.0015
+        (round(t - base, 4), s, round(t - base - arrive[s], 4))
+        for t, s in out
+        if t - base - arrive[s] >= 0.0015
     ]
     assert not stale, stale[:5]
     gaps = np.diff([t for t, _s in out])
@@ -618,37 +639,14 @@ def test_live_metrics_that_left_late_are_due_again_at_the_next_period_not_by_the
     period in GNSS time, as always, carrying a fix milliseconds old. Counted from when the
     late fix was released instead, its next due fix would come after the 0.48 s floor,
     which would send a fix ~180 ms old."""
-    import msgpack
-
     trial = demo("whole")
     ev, _finals = unplugged_evaluator(EvaluatorConfig(trial=trial, live_hz=2.5))
-    r = ev.rovers["r1"]
     base = 900.0
-    t0_ns = 1_780_272_000_000_000_000
-    r.pub_phase_ns = (t0_ns + 350_000_000) % 400_000_000  # periods start 50 ms before fix 2k
-    out: list[tuple[float, int]] = []
-
-    class _Log:
-        def put(self, payload: bytes) -> None:
-            out.append((now, int(msgpack.unpackb(payload)["last_seq"])))
-
-    ev._pub = lambda key, reliable=False: (  # type: ignore[method-assign]
-        _Log() if key.endswith("/r1/live") else _NullPublisher()
-    )
-    k = 0
-    for ms in range(0, 6_000):
-        now = base + ms / 1000.0
-        if 1.995 < ms / 1000.0 < 2.12:
-            continue  # a stall: fix 10 (2.0 s) is read, and its live metrics leave, at 2.12 s
-        while k < 30 and base + 0.2 * k <= now:
-            t = t0_ns + k * 200_000_000
-            m = schema.Fix(rover="r1", seq=k, t_gnss_ns=t, t_pub_ns=t, lat_deg=41.76,
-                           lon_deg=123.42 + k * 1e-6, h_m=40.0, quality=4)  # fmt: skip
-            ev.on_fix_sample(keys.rover_fix("demo", "r1"), m.encode(), now)
-            k += 1
-        ev.publish_due(now)
-        if ms % 10 == 0:
-            ev.step(now)
+    # periods start 50 ms before every other fix
+    ev.rovers["r1"].pub_phase_ns = (_T0_NS + 350_000_000) % 400_000_000
+    fixes = [(0.2 * k, _T0_NS + k * 200_000_000) for k in range(30)]
+    # a stall: fix 10 (2.0 s) is read, and its live metrics leave, at 2.12 s
+    out = _drive_r1(ev, base, fixes, range(0, 6_000), stalled=lambda s: 1.995 < s < 2.12)
     out = [(round(t - base, 3), s) for t, s in out if t <= base + 5.8]
     assert (2.12, 10) in out  # the late one, and then fix 12 (2.4 s), 14, ...
     after = [(t, s) for t, s in out if t > 2.12]
@@ -662,30 +660,10 @@ def test_a_replay_at_ten_times_real_time_gets_live_metrics_at_5_hz() -> None:
     (evaluator time) after the fix the last ones carried: 5 Hz, not 100 Hz."""
     trial = demo("whole")
     ev, _finals = unplugged_evaluator(EvaluatorConfig(trial=trial, live_hz=2.5))
-    out: list[float] = []
-
-    class _Log:
-        def put(self, _payload: bytes) -> None:
-            out.append(now)
-
-    ev._pub = lambda key, reliable=False: (  # type: ignore[method-assign]
-        _Log() if key.endswith("/r1/live") else _NullPublisher()
-    )
-    t0_ns = 1_780_272_000_000_000_000
-    base = 600.0
-    k = 0
-    for ms in range(0, 5_000):
-        now = base + ms / 1000.0
-        while base + 0.01 * k <= now:  # 100 fixes a second, 0.1 s apart in GNSS time
-            t = t0_ns + k * 100_000_000
-            m = schema.Fix(rover="r1", seq=k, t_gnss_ns=t, t_pub_ns=t, lat_deg=41.76,
-                           lon_deg=123.42 + k * 1e-7, h_m=40.0, quality=4)  # fmt: skip
-            ev.on_fix_sample(keys.rover_fix("demo", "r1"), m.encode(), now)
-            k += 1
-        ev.publish_due(now)
-        if ms % 10 == 0:
-            ev.step(now)
-    gaps = np.diff(out)
+    # 100 fixes a second, 0.1 s apart in GNSS time
+    fixes = [(0.01 * k, _T0_NS + k * 100_000_000) for k in range(500)]
+    out = _drive_r1(ev, 600.0, fixes, range(0, 5_000))
+    gaps = np.diff([t for t, _s in out])
     assert 4.5 <= len(out) / 5.0 <= 5.2 and gaps.min() >= 0.199 and gaps.max() <= 0.22
 
 
