@@ -224,7 +224,7 @@ class RoverLive:
         self.heap: list[tuple[int, int, float, tuple[Any, ...]]] = []
         self.last_seq = -1
         self.max_seq = -1
-        self.last_t = -(1 << 62)
+        self.last_t = -(1 << 62)  # GNSS time (ns) of the latest released fix
         self.released: list[tuple[Any, ...]] = []  # released, not yet fed to the tracker
         # GNSS and publish times (ns) of the latest released fixes (at least RECENT_ROWS,
         # at most twice that): raw int64 arrays, not tuples, so the garbage collector has
@@ -245,8 +245,6 @@ class RoverLive:
         #: released (monotonic s)
         self.pub_fix_gnss_ns = -(1 << 62)
         self.pub_fix_mono = -1e12
-        #: GNSS time (ns) of the latest released fix
-        self.fresh_gnss_ns = -(1 << 62)
         self.dirty = True
         #: a fix was released since the last LiveMetrics (publish right after it: fresh data)
         self.fresh = False
@@ -316,7 +314,6 @@ class RoverLive:
         self.dirty = True
         self.fresh = True
         self.fresh_mono = now
-        self.fresh_gnss_ns = row[0]
 
     def release(self, now: float, reorder_s: float = 1.0) -> None:
         """Release held fixes that are next in sequence or have waited long enough."""
@@ -641,7 +638,7 @@ class LiveEvaluator:
         in any case `_due_gap` after it, all in the fixes' GNSS time; and released `_min_gap`
         or more after that fix was (in the evaluator's time: a replay faster than real time
         publishes at most twice as often)."""
-        t, t_pub = r.fresh_gnss_ns, r.pub_fix_gnss_ns
+        t, t_pub = r.last_t, r.pub_fix_gnss_ns  # (GNSS ns of the latest released fix)
         gap = t - t_pub
         p, ph = self._period_ns, r.pub_phase_ns
         if (
@@ -774,7 +771,7 @@ class LiveEvaluator:
         self._by_pub.append((now, r))
         r.dirty = False
         if r.fresh:  # (the floor's live metrics of a quiet rover leave its due rule alone)
-            r.pub_fix_gnss_ns = r.fresh_gnss_ns
+            r.pub_fix_gnss_ns = r.last_t
             r.pub_fix_mono = r.fresh_mono
         r.fresh = False
         tr = r.tracker
