@@ -347,6 +347,14 @@ class PauseProbe:
             vm = _union(vm, self.cpu_stalls(c, t0_ns, t1_ns))
         return vm
 
+    def _model_stalls(
+        self, t0_ns: int, t1_ns: int, cpus: tuple[int, ...], upstream_cpus: tuple[int, ...]
+    ) -> tuple[list[tuple[int, int]], list[tuple[int, int]] | None]:
+        """The queueing model's stalls: the server's (`stalls` of `cpus`), and upstream those
+        of `upstream_cpus` (None without any)."""
+        up = self.stalls(t0_ns, t1_ns, upstream_cpus) if upstream_cpus else None
+        return self.stalls(t0_ns, t1_ns, cpus), up
+
     def queued_floor(
         self,
         t0_ns: int,
@@ -359,14 +367,8 @@ class PauseProbe:
         """`queued_floor_ms` over the stalls a process on `cpus` sees (`stalls`), for events
         that first pass processes on `upstream_cpus` (their senders, pinned there: the stalls
         of those CPUs hold them back)."""
-        return queued_floor_ms(
-            self.stalls(t0_ns, t1_ns, cpus),
-            t0_ns,
-            t1_ns,
-            load,
-            q,
-            self.stalls(t0_ns, t1_ns, upstream_cpus) if upstream_cpus else None,
-        )
+        st, up = self._model_stalls(t0_ns, t1_ns, cpus, upstream_cpus)
+        return queued_floor_ms(st, t0_ns, t1_ns, load, q, up)
 
     def max_load(
         self,
@@ -378,14 +380,8 @@ class PauseProbe:
         upstream_cpus: tuple[int, ...] = (),
     ) -> float | None:
         """`max_load_ms` over the same stalls as `queued_floor`."""
-        return max_load_ms(
-            self.stalls(t0_ns, t1_ns, cpus),
-            t0_ns,
-            t1_ns,
-            target_ms,
-            q,
-            self.stalls(t0_ns, t1_ns, upstream_cpus) if upstream_cpus else None,
-        )
+        st, up = self._model_stalls(t0_ns, t1_ns, cpus, upstream_cpus)
+        return max_load_ms(st, t0_ns, t1_ns, target_ms, q, up)
 
     def hit(
         self,
