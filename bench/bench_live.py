@@ -442,20 +442,21 @@ def show(name: str, r: dict[str, Any]) -> None:
     print(f"    away from stalls (no pause of >= 10 ms on the path or ending in the 0.5 s "
           f"before the fix: {100 * r['settled_share']:.0f} % of live messages): p99 "
           f"{r['latency_ms_p99_settled']:.1f} ms")  # fmt: skip
-    seen = "the whole VM's"
-    if EVAL_CPUS:
-        seen += ", its own CPU's, and upstream those of the generators' and the hub's CPU"
-    print(f"    queueing model (bench/pauses.py): over the stalls the evaluator sees ({seen}), "
-          f"a zero-cost evaluator's "
-          f"p99 {r['queued_floor_zero_cost_p99_ms']:.1f} ms; one serving fixes first come, first "
-          f"served, busy {100 * r['queued_load']:.0f} % of the time (measured), p99 "
-          f"{r['queued_floor_p99_ms']:.1f} ms; measured on the evaluator side p99 "
-          f"{r['eval_latency_ms_p99']:.1f} ms")  # fmt: skip
-    fit = r["max_load_for_50ms"]
-    print(
-        "    the busiest such evaluator that could have had p99 <= 50 ms in this window: "
-        + ("none (not even a zero-cost one)" if fit != fit else f"busy {100 * fit:.0f} %")
-    )
+    if PROBE:  # (with --no-probe there are no stalls to model: no line rather than a wrong one)
+        seen = "the whole VM's"
+        if EVAL_CPUS:
+            seen += ", its own CPU's, and upstream those of the generators' and the hub's CPU"
+        print(f"    queueing model (bench/pauses.py): over the stalls the evaluator sees ({seen}), "
+              f"a zero-cost evaluator's "
+              f"p99 {r['queued_floor_zero_cost_p99_ms']:.1f} ms; one serving fixes first come, first "
+              f"served, busy {100 * r['queued_load']:.0f} % of the time (measured), p99 "
+              f"{r['queued_floor_p99_ms']:.1f} ms; measured on the evaluator side p99 "
+              f"{r['eval_latency_ms_p99']:.1f} ms")  # fmt: skip
+        fit = r["max_load_for_50ms"]
+        print(
+            "    the busiest such evaluator that could have had p99 <= 50 ms in this window: "
+            + ("none (not even a zero-cost one)" if fit != fit else f"busy {100 * fit:.0f} %")
+        )
     if EVAL_CPUS:
         print(f"    the evaluator's CPU alone stood still {r['eval_cpu_stalled_pct']:.1f} % of "
               f"the window (longest {r['eval_cpu_longest_ms']:.0f} ms)")  # fmt: skip
