@@ -62,7 +62,8 @@ class SortedSamples:
     step do not all merge at once; query results do not depend on them.
     """
 
-    __slots__ = ("_at", "_prefix", "_runs", "_small_run", "_tail", "_tail_max", "n")
+    __slots__ = ("_at", "_prefix", "_runs", "_small_run", "_tail", "_tail_lo", "_tail_lo_n",
+                 "_tail_m", "_tail_max", "_tail_sum", "n")  # fmt: skip
 
     def __init__(self) -> None:
         self._runs: list[F64] = []
@@ -71,6 +72,14 @@ class SortedSamples:
         #: between queries, so checking the two neighbours usually spares the search
         self._at: list[int] = []
         self._tail: list[float] = []
+        #: the tail's sum, and where the last `sum_abs_dev` split it: the `_tail_lo_n` samples
+        #: below `_tail_m` (a prefix of the sorted tail) and their sum, kept up to date as
+        #: samples come, so a query sums only the samples between the last m and the new one
+        #: (m, the running mean, moves little) instead of the whole tail
+        self._tail_sum = 0.0
+        self._tail_m = 0.0
+        self._tail_lo_n = 0
+        self._tail_lo = 0.0
         self.n = 0
         f = spread_factor(next(_INSTANCES))
         self._tail_max = int(_TAIL_MAX * f)
@@ -81,27 +90,38 @@ class SortedSamples:
         k = int(values.size)
         if k == 0:
             return
-        tail = self._tail
-        if k + len(tail) <= self._tail_max:
-            for v in values.tolist():
-                bisect.insort(tail, v)
-            self.n += k
+        if k + len(self._tail) <= self._tail_max:
+            self._to_tail(values.tolist())
             return
+        tail = self._tail
         if tail:
             values = np.concatenate([np.asarray(tail, dtype=np.float64), values])
             self.n -= len(tail)
             self._tail = []
+            self._tail_sum = self._tail_lo = 0.0
+            self._tail_lo_n = 0
         self._add_run(values)
 
     def add_floats(self, values: list[float]) -> None:
         """`add` for a few plain floats (no numpy on the way when they fit the tail)."""
-        tail = self._tail
-        if len(values) + len(tail) <= self._tail_max:
-            for v in values:
-                bisect.insort(tail, v)
-            self.n += len(values)
+        if len(values) + len(self._tail) <= self._tail_max:
+            self._to_tail(values)
             return
         self.add(np.asarray(values, dtype=np.float64))
+
+    def _to_tail(self, values: list[float]) -> None:
+        tail, m = self._tail, self._tail_m
+        s = self._tail_sum
+        for v in values:
+            # (insort puts v after its equals: a v below m lands in the prefix below m, any
+            # other v after it)
+            bisect.insort(tail, v)
+            s += v
+            if v < m:
+                self._tail_lo_n += 1
+                self._tail_lo += v
+        self._tail_sum = s
+        self.n += len(values)
 
     def _add_run(self, values: F64) -> None:
         run = np.sort(np.asarray(values, dtype=np.float64))
@@ -153,9 +173,12 @@ class SortedSamples:
             total += below + above
         tail = self._tail
         if tail:
+            # the samples below m are tail[:i]; those below the last m were tail[:j], summed
             i = bisect.bisect_left(tail, m)
-            lo = sum(tail[:i])
-            hi = sum(tail[i:])
+            j = self._tail_lo_n
+            lo = self._tail_lo + sum(tail[j:i]) if i >= j else self._tail_lo - sum(tail[i:j])
+            self._tail_m, self._tail_lo_n, self._tail_lo = m, i, lo
+            hi = self._tail_sum - lo
             total += (m * i - lo) + (hi - m * (len(tail) - i))
         return total
 

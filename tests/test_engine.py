@@ -197,6 +197,30 @@ def test_sum_abs_dev_any_sequence_of_queries_equals_brute_force(
             assert got == pytest.approx(float(np.abs(seen - m).sum()), rel=1e-9, abs=1e-9)
 
 
+@settings(max_examples=60, deadline=None)
+@given(
+    x=st.lists(st.one_of(fl(-3, 3), st.sampled_from([-1.0, 0.0, 0.5, 2.0])), min_size=1,
+               max_size=700),
+    chunk=st.integers(1, 5),
+    jumps=st.lists(st.one_of(fl(-4, 4), st.sampled_from([-1.0, 0.0, 0.5, 2.0])), min_size=1,
+                   max_size=8),
+)  # fmt: skip
+def test_sum_abs_dev_of_a_tail_fed_a_few_at_a_time_equals_brute_force(
+    x: list[float], chunk: int, jumps: list[float]
+) -> None:
+    """As the live service feeds it: a few samples at a time, a query after each, m the
+    running mean or anywhere else (a sample value included). The tail keeps its split at
+    the last m up to date as samples come; every answer must equal the direct sum, before
+    and after the tail is folded into the runs."""
+    acc = SortedSamples()
+    for a in range(0, len(x), chunk):
+        acc.add_floats(x[a : a + chunk])
+        seen = np.array(x[: a + chunk], dtype=np.float64)
+        for m in (float(seen.mean()), jumps[(a // chunk) % len(jumps)], float(seen.mean())):
+            want = float(np.abs(seen - m).sum())
+            assert acc.sum_abs_dev(m) == pytest.approx(want, rel=1e-9, abs=1e-9), (a, m)
+
+
 def test_auto_bin_width_rule_and_papers_tables() -> None:
     assert auto_bin_width(0.031) == 0.01  # Table 1's max error -> 0.01 m bins
     assert auto_bin_width(3.939) == 1.0  # Table 3's max error -> the paper's 1 m bins
