@@ -24,7 +24,6 @@ receivers with historical timestamps working.
 
 from __future__ import annotations
 
-import itertools
 import logging
 import math
 from collections import deque
@@ -35,7 +34,6 @@ import numpy as np
 import numpy.typing as npt
 
 from evaluator import live_engine
-from evaluator.cloud import spread_factor
 from evaluator.paths import Match
 from navtest.errors import NavtestError
 from navtest.fixes import COLUMNS, FixArray
@@ -47,31 +45,73 @@ I64 = npt.NDArray[np.int64]
 COLS = tuple(COLUMNS)
 #: fixes kept after release so a late control can still reach back (rows)
 RECENT_ROWS = 4096
-#: an open run's small pieces (a few fixes per live update) are folded together once there
-#: are about this many; parts of at least about _BIG_ROWS fixes then merge like a binary
-#: counter (a part merges into the one before it once it is as large), so a run of n fixes
-#: is O(log n) arrays and each fix is copied O(log n) times. Both sizes are scaled per rover
-#: (cloud.spread_factor) so that rovers fed in step do not all merge in the same step.
-_FOLD_PIECES = 64
-_BIG_ROWS = 2048
-_TRACKERS = itertools.count()
+#: an open run's fixes are written in place into chunks of columns, each chunk twice the
+#: size of the one before from _CHUNK_MIN rows up to _CHUNK_MAX: a fix is copied once, a run
+#: of n fixes is O(log n + n / _CHUNK_MAX) arrays, and at most one chunk is allocated ahead
+#: (np.empty: its pages are touched as it fills)
+_CHUNK_MIN = 64
+_CHUNK_MAX = 2048
 
 
-def _compact_parts(parts: list[tuple[FixArray, I64]], big_rows: int) -> list[tuple[FixArray, I64]]:
-    """Fold the trailing parts smaller than big_rows into one, then merge the last two while
-    the last is big and at least as large as the one before. Order is kept."""
-    i = len(parts)
-    while i > 0 and len(parts[i - 1][0]) < big_rows:
-        i -= 1
-    out = parts[:i]
-    tail = parts[i:]
-    if len(tail) > 1:
-        tail = [(FixArray.concat([p[0] for p in tail]), np.concatenate([p[1] for p in tail]))]
-    out += tail
-    while len(out) >= 2 and len(out[-1][0]) >= big_rows and len(out[-1][0]) >= len(out[-2][0]):
-        a, b = out[-2], out[-1]
-        out[-2:] = [(FixArray.concat([a[0], b[0]]), np.concatenate([a[1], b[1]]))]
-    return out
+class RunFixes:
+    """The fixes of an open run and their publish times, in the order they were added:
+    sealed chunks, and the open chunk being written in place (`add` copies each fix once)."""
+
+    __slots__ = ("_cols", "_n", "_sealed", "_tp", "n")
+
+    def __init__(self) -> None:
+        self._sealed: list[tuple[FixArray, I64]] = []
+        self._cols: list[npt.NDArray[Any]] = []
+        self._tp: I64 = np.zeros(0, dtype=np.int64)
+        self._n = 0  # rows written into the open chunk
+        self.n = 0  # rows in all
+
+    def add(self, fx: FixArray, tp: I64) -> None:
+        k = len(fx)
+        if k == 0:
+            return
+        n = self._n
+        cap = self._tp.shape[0]
+        if n + k > cap:
+            self._seal()
+            cap = max(k, min(max(2 * cap, _CHUNK_MIN), _CHUNK_MAX))
+            self._cols = [np.empty(cap, dtype=dt) for dt, _fill in COLUMNS.values()]
+            self._tp = np.empty(cap, dtype=np.int64)
+            n = 0
+        e = n + k
+        for col, name in zip(self._cols, COLS, strict=True):
+            col[n:e] = getattr(fx, name)
+        self._tp[n:e] = tp
+        self._n = e
+        self.n += k
+
+    def _seal(self) -> None:
+        n = self._n
+        if n:
+            self._sealed.append((FixArray(*[c[:n] for c in self._cols]), self._tp[:n]))
+        self._n = 0
+
+    def parts(self) -> list[tuple[FixArray, I64]]:
+        """(fixes, publish times) chunks in order: views, which later `add`s leave as they are
+        (they write past them or into a new chunk)."""
+        out = list(self._sealed)
+        if self._n:
+            n = self._n
+            out.append((FixArray(*[c[:n] for c in self._cols]), self._tp[:n]))
+        return out
+
+    def arrays(self) -> tuple[FixArray, I64]:
+        """Every fix and publish time, in the order added (copies)."""
+        ps = self.parts()
+        if not ps:
+            return FixArray.empty(0), np.zeros(0, dtype=np.int64)
+        return FixArray.concat([p[0] for p in ps]), np.concatenate([p[1] for p in ps])
+
+    def replace(self, fx: FixArray, tp: I64) -> None:
+        """Hold exactly these fixes from now on (one sealed chunk)."""
+        self._sealed = [(fx, tp)] if len(fx) else []
+        self._cols, self._tp, self._n = [], np.zeros(0, dtype=np.int64), 0
+        self.n = len(fx)
 
 
 # ------------------------------------------------------------------------ pure helpers
@@ -164,8 +204,7 @@ class _Open:
     run: int
     started_by: str
     t_start_ns: int | None
-    parts: list[tuple[FixArray, I64]] = field(default_factory=list)
-    n: int = 0
+    fixes: RunFixes = field(default_factory=RunFixes)
     acc: Any = None
     acc_dirty: bool = False
 
@@ -203,9 +242,6 @@ class RunTracker:
         # fixes fed while idle, as (tracker index of the first, fixes, publish times): an
         # automatic start may point back into them, and so may a late `start` control
         self._idle_parts: deque[tuple[int, FixArray, I64]] = deque()
-        f = spread_factor(next(_TRACKERS))
-        self._fold_pieces = int(_FOLD_PIECES * f)
-        self._big_rows = int(_BIG_ROWS * f)
 
     # --------------------------------------------------------------------- state
     @property
@@ -240,11 +276,7 @@ class RunTracker:
         assert o is not None
         if len(fx) == 0:
             return
-        o.parts.append((fx, tp))
-        o.n += len(fx)
-        if len(o.parts) > self._fold_pieces:
-            # live feeds come in small chunks: keep few arrays (log-structured merging)
-            o.parts = _compact_parts(o.parts, self._big_rows)
+        o.fixes.add(fx, tp)
         if o.acc is not None and not o.acc_dirty:
             if loc is not None:
                 o.acc.update(fx, loc[0], loc[1], loc[2])
@@ -257,11 +289,10 @@ class RunTracker:
         self.open = None
         # an empty run (started and stopped with no fix between) gives no report and uses
         # no number, so runs are numbered 1, 2, ... as an offline split numbers them
-        if o.n > 0:
+        if o.fixes.n > 0:
             self.runs_done = o.run
-        if o.parts:
-            fx = FixArray.concat([p[0] for p in o.parts])
-            tp = np.concatenate([p[1] for p in o.parts])
+        if o.fixes.n:
+            fx, tp = o.fixes.arrays()
             # late fixes were appended out of order: the run is evaluated in time order
             if len(fx) > 1 and bool(np.any(np.diff(fx.t_ns) <= 0)):
                 fx, tp, _ = dedupe_sorted(fx, tp)
@@ -349,17 +380,12 @@ class RunTracker:
                 return out
             o = self.open
             after: list[tuple[FixArray, I64]] = []
-            if self.last_t_ns is not None and self.last_t_ns >= boundary_ns and o.parts:
-                keep: list[tuple[FixArray, I64]] = []
-                for fx, tp in o.parts:
-                    m = fx.t_ns < boundary_ns
-                    if m.all():
-                        keep.append((fx, tp))
-                    else:
-                        keep.append((fx.take(m), tp[m]))
-                        after.append((fx.take(~m), tp[~m]))
-                o.parts = keep
-                o.n = sum(len(p[0]) for p in keep)
+            if self.last_t_ns is not None and self.last_t_ns >= boundary_ns and o.fixes.n:
+                fx, tp = o.fixes.arrays()
+                m = fx.t_ns < boundary_ns
+                if not m.all():
+                    o.fixes.replace(fx.take(m), tp[m])
+                    after.append((fx.take(~m), tp[~m]))
                 o.acc_dirty = True
             out.append(self._end("control", boundary_ns))
             if self.mode == "auto" and self.spec is not None:
@@ -391,8 +417,7 @@ class RunTracker:
             return False
         if o.t_start_ns is not None and int(fx.t_ns[0]) < o.t_start_ns:
             return False
-        o.parts.append((fx, tp))
-        o.n += len(fx)
+        o.fixes.add(fx, tp)
         o.acc_dirty = True
         return True
 
@@ -410,16 +435,15 @@ class RunTracker:
             return None
         if o.acc_dirty:
             # late fixes or a split: rebuild from the run's fixes once (rare)
-            fx = FixArray.concat([p[0] for p in o.parts])
-            tp = np.concatenate([p[1] for p in o.parts])
-            fx, _tp, _ = dedupe_sorted(fx, tp)
-            o.parts = [(fx, _tp)]
+            fx, tp = o.fixes.arrays()
+            fx, tp, _ = dedupe_sorted(fx, tp)
+            o.fixes.replace(fx, tp)
             o.acc = self._new_acc(o.run)
             o.acc_dirty = False
             if o.acc is None:
                 return None
             o.acc.update(fx)
-        if o.n == 0:
+        if o.fixes.n == 0:
             return {}
         return dict(o.acc.snapshot())
 

@@ -661,46 +661,37 @@ def test_sorted_samples_fed_in_step_do_not_merge_together() -> None:
     assert len(sizes) > 10  # the structures really differ
 
 
-def test_run_parts_stay_few_keep_order_and_do_not_merge_in_step() -> None:
-    """An open run's fixes arrive a few at a time: its parts stay O(log n) arrays in order,
-    each fix is copied O(log n) times, and trackers of rovers fed in step merge their big
-    parts at different moments (no stall of every rover at once)."""
-    from evaluator.live_runs import _compact_parts
+def test_run_fixes_are_copied_once_stay_few_arrays_keep_order() -> None:
+    """An open run's fixes arrive a few at a time (and now and then a late one, or many at
+    once): they are written once into chunks of doubling size, so a run is O(log n + n /
+    chunk) arrays in the order added, and views handed out are never overwritten (a new
+    chunk costs an allocation per column, ~microseconds, whatever its size: rovers fed in
+    step may start theirs together)."""
+    from evaluator.live_runs import _CHUNK_MAX, RunFixes
 
-    # one run: 30,000 fixes in pieces of 4, compacted as RunTracker._append does
-    parts: list[tuple[FixArray, Any]] = []
-    copied = 0
-    for k in range(0, 30_000, 4):
-        t = np.arange(k, k + 4, dtype=np.int64)
-        parts.append((FixArray.from_columns(t_ns=t), t.copy()))
-        if len(parts) > 64:
-            before = [id(p[0]) for p in parts]
-            parts = _compact_parts(parts, 2048)
-            copied += sum(len(p[0]) for p in parts if id(p[0]) not in before)
-        assert len(parts) <= 65 + 16
-    whole = FixArray.concat([p[0] for p in parts])
-    assert np.array_equal(whole.t_ns, np.arange(30_000))
-    assert np.array_equal(np.concatenate([p[1] for p in parts]), np.arange(30_000))
-    assert copied <= 30_000 * 12  # O(log n) copies per fix, not O(n / 64)
-
-    # many trackers fed in step: big merges spread over steps
-    from evaluator.live_runs import RunTracker
-
-    trackers = [RunTracker(f"x{i}", None, TRIAL) for i in range(40)]
-    assert len({tr._big_rows for tr in trackers}) > 10
-    state: list[list[tuple[FixArray, Any]]] = [[] for _ in trackers]
-    worst = 0
-    piece = FixArray.from_columns(t_ns=np.zeros(4, dtype=np.int64))
-    tp = np.zeros(4, dtype=np.int64)
-    for _step in range(4000):
-        big = 0
-        for i, tr in enumerate(trackers):
-            ps = state[i]
-            ps.append((piece, tp))
-            if len(ps) > tr._fold_pieces:
-                top = max(len(p[0]) for p in ps)
-                ps = state[i] = _compact_parts(ps, tr._big_rows)
-                if max(len(p[0]) for p in ps) > max(top, 4096):
-                    big += 1
-        worst = max(worst, big)
-    assert worst <= 4, f"{worst} of {len(trackers)} trackers merged big parts in one step"
+    store = RunFixes()
+    early = []
+    sizes = [4] * 7000 + [1, 9000, 3] + [4] * 500
+    k = 0
+    for size in sizes:
+        t = np.arange(k, k + size, dtype=np.int64)
+        before = len(store.parts())
+        store.add(FixArray.from_columns(t_ns=t, seq=t), -t)
+        k += size
+        assert len(store.parts()) >= before  # nothing merged, nothing copied again
+        if k < 200:
+            early.append(store.parts()[-1][0].t_ns)
+    assert store.n == k
+    fx, tp = store.arrays()
+    assert np.array_equal(fx.t_ns, np.arange(k)) and np.array_equal(fx.seq, np.arange(k))
+    assert np.array_equal(tp, -np.arange(k))
+    ps = store.parts()
+    assert len(ps) <= 6 + k // (_CHUNK_MAX * 3 // 4) + 2
+    assert max(len(p[0]) for p in ps) == 9000  # a big addition is one chunk of its own
+    # views taken while the chunk was open still hold what they held
+    for v in early:
+        assert np.array_equal(v, np.arange(v[0], v[0] + len(v)))
+    store.replace(fx.take(slice(0, 10)), tp[:10])
+    assert store.n == 10 and len(store.parts()) == 1
+    store.add(FixArray.from_columns(t_ns=np.array([10])), np.array([-10]))
+    assert np.array_equal(store.arrays()[0].t_ns, np.arange(11))
