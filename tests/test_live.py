@@ -249,7 +249,7 @@ def plain_client(port: int) -> Any:
 def test_service_runs_duplicates_reorder_and_reevaluation(
     service: tuple[LiveEvaluator, Recorder, Path, Any],
 ) -> None:
-    ev, _rec, tmp, stop_all = service
+    ev, rec, tmp, stop_all = service
     trial = ev.trial
     outsider = plain_client(17501)
     live_msgs: list[dict[str, Any]] = []
@@ -282,6 +282,14 @@ def test_service_runs_duplicates_reorder_and_reevaluation(
                 course_deg=d["course_deg"],
             ).encode()  # fmt: skip
 
+        # the routes settle first: each rover's first fix again and again until both the
+        # evaluator and the recorder have some (a start control sent before the recorder's
+        # subscription reached the publisher would be missing from the recording)
+        deadline = time.monotonic() + 15
+        while (ev.fixes_total < 3 or rec.messages < 3) and time.monotonic() < deadline:
+            for r in fx:
+                pubs[r].put(fix_msg(r, 0))
+            time.sleep(0.05)
         held: list[bytes] = []
         for i in range(n):
             for r in fx:
