@@ -30,7 +30,11 @@ Measured:
   rest are Zenoh's own threads), and the in-process figure (no network: the evaluator's own
   work only), each the median of `--repeat` windows.
 
-    .venv/bin/python bench/bench_live.py [--quick]
+With `--finals-per-s N` the runs of N rovers a second are ended (and restarted) by control
+while the windows are measured, and the evaluator writes their report files (a child process
+does: evaluator/report_writer.py): the live latency with finals being computed and written.
+
+    .venv/bin/python bench/bench_live.py [--quick] [--pin 1] [--finals-per-s 10]
 The machine is shared (2 cores, other work running): figures are medians of windows.
 """
 
@@ -39,6 +43,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -256,12 +261,13 @@ class LiveWatch:
 
 
 def start_evaluator(
-    trial_file: Path, port: int, eid: str, rovers: str, live_hz: float
+    trial_file: Path, port: int, eid: str, rovers: str, live_hz: float, out: Path | None = None
 ) -> subprocess.Popen[bytes]:
     return subprocess.Popen(
         [PY, "-m", "navtest_cli.main", "-q", "evaluator", "--trial", str(trial_file), "--id", eid,
          "--rovers", rovers, "--live-hz", str(live_hz), "--no-default-endpoint",
-         "--listen", f"tcp/127.0.0.1:{port}", "--connect", f"tcp/127.0.0.1:{PORT}"],
+         "--listen", f"tcp/127.0.0.1:{port}", "--connect", f"tcp/127.0.0.1:{PORT}",
+         *(["--out", str(out)] if out is not None else [])],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
         preexec_fn=(lambda: os.sched_setaffinity(0, EVAL_CPUS)) if EVAL_CPUS else None,
     )  # fmt: skip
@@ -279,6 +285,41 @@ def start_gens(
             cwd=ROOT,
         ))  # fmt: skip
     return gens
+
+
+class RunEnder:
+    """Ends and restarts the runs of `per_s` rovers a second (a `stop` then a `start` control
+    each, round-robin), so finals are computed and report files written while the windows
+    are measured: the live latency of the other rovers must not suffer for it."""
+
+    def __init__(self, session: Any, ids: list[str], per_s: float) -> None:
+        from navtest import keys
+        from navtest.zconf import publisher_fix
+
+        self.per_s = per_s
+        self.ids = ids
+        self.pubs = {r: publisher_fix(session, keys.control("lb", r)) for r in ids}
+        self.sent = 0
+        self.stop = threading.Event()
+        self.th = threading.Thread(target=self._loop, daemon=True)
+        self.th.start()
+
+    def _loop(self) -> None:
+        from navtest import schema
+
+        i = 0
+        t0 = time.monotonic()
+        while not self.stop.wait(max(0.0, t0 + (self.sent + 1) / self.per_s - time.monotonic())):
+            r = self.ids[i % len(self.ids)]
+            i += 1
+            for action in ("stop", "start"):
+                c = schema.Control(rover=r, action=action, t_pub_ns=time.time_ns(), sender="bench")
+                self.pubs[r].put(c.encode())
+            self.sent += 1
+
+    def close(self) -> None:
+        self.stop.set()
+        self.th.join(5)
 
 
 def pct(xs: list[float], q: float) -> float:
@@ -567,6 +608,10 @@ def main() -> int:
                     "processes (generators, hub, watcher) on the other CPUs: the evaluator "
                     "then has one core of its own, as on a machine of its own")  # fmt: skip
     ap.add_argument("--inproc-only", action="store_true", help="only the in-process CPU figure")
+    ap.add_argument("--finals-per-s", type=float, default=0.0, metavar="N",
+                    help="while measuring, end (and restart) the runs of N rovers a second by "
+                    "control, the evaluator writing their report files (in "
+                    "/tmp/navtest-bench/reports)")  # fmt: skip
     ap.add_argument("--dump", default=None, metavar="DIR",
                     help="write each window's live messages and the probe's stalls to DIR "
                     "(JSON, for analysis)")  # fmt: skip
@@ -621,9 +666,14 @@ def main() -> int:
     ok = True
     procs: list[subprocess.Popen[bytes]] = []
     try:
-        ev = start_evaluator(trial_file, PORT + 1, "one", "*", a.live_hz)
+        out = None
+        if a.finals_per_s > 0:
+            out = tmp / "reports"
+            shutil.rmtree(out, ignore_errors=True)
+        ev = start_evaluator(trial_file, PORT + 1, "one", "*", a.live_hz, out)
         procs.append(ev)
         time.sleep(4.0)
+        ender = RunEnder(hub, ids, a.finals_per_s) if a.finals_per_s > 0 else None
         print(f"== one evaluator, {a.rovers} rovers x {a.rate:g} Hz, live at {a.live_hz} Hz "
               f"(machine: 2 cores shared with other work)")  # fmt: skip
         reps = []
@@ -645,6 +695,12 @@ def main() -> int:
                 ceiling = max(ceiling, rc["evaluated_fixes_per_s"])
                 break
         print(f"ceiling of one evaluator process: ~{ceiling:.0f} fixes/s")
+        if ender is not None:
+            ender.close()
+            n_dirs = sum(1 for _ in out.glob("*-run*")) if out is not None else 0
+            n_png = sum(1 for _ in out.glob("*-run*/*.png")) if out is not None else 0
+            print(f"runs ended by control: {ender.sent} ({a.finals_per_s:g} a second); report "
+                  f"directories written so far {n_dirs}, with a figure {n_png}")  # fmt: skip
         ev.terminate()
         ev.wait(30)
         procs.remove(ev)

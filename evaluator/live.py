@@ -5,8 +5,9 @@ streaming form, final reports at each run's end, a queryable for all of it, and 
 Threading: one main loop owns all state. It polls the fix and control FifoChannels (faster
 than callbacks), releases fixes in GNSS-time order through a small per-rover reorder buffer,
 and publishes what is due. The queryable's callback only reads a dict of ready-encoded
-payloads (`_cache`), so it never touches the state. Report files are written by a worker
-thread so figures never stall the main loop.
+payloads (`_cache`), so it never touches the state. Report files are written by a child
+process (evaluator.report_writer), so figures never hold the interpreter lock against the main
+loop.
 
 Ordering and duplicates: per rover, a fix already seen (same GNSS epoch) is a duplicate and
 dropped (counted). A fix whose seq follows the last released one passes at once; otherwise it
@@ -21,10 +22,8 @@ from __future__ import annotations
 import contextlib
 import gc
 import heapq
-import json
 import logging
 import math
-import queue
 import threading
 import time
 import zlib
@@ -38,18 +37,17 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from evaluator import live_engine
 from evaluator.backfill import BACKFILL_COUNTERS, BackfillConfig, BackfillManager, RoverBackfill
 from evaluator.live_runs import (
     RECENT_ROWS,
     RunSlice,
     RunTracker,
-    assemble_report,
     control_boundary_ns,
     rows_to_fixes,
     run_item,
 )
 from evaluator.paths import Match, match_many
+from evaluator.report_writer import ReportWriter
 from navtest import keys, schema
 from navtest.errors import NavtestError, SchemaError
 from navtest.fixes import FixArray
@@ -449,11 +447,10 @@ class LiveEvaluator:
         self.fixes_total = 0
         self._stop = threading.Event()
         self._cache: dict[str, bytes] = {}
-        self._finished: list[tuple[RoverSpec | None, dict[str, Any]]] = []
         self._pubs: dict[str, Any] = {}
         self._live_keys: dict[str, str] = {}
-        self._writer_q: queue.Queue[tuple[str, Any] | None] = queue.Queue()
-        self._writer: threading.Thread | None = None
+        #: report files of finished runs (a child process; evaluator.report_writer)
+        self._reports = ReportWriter(cfg.out_dir, cfg.trial) if cfg.out_dir is not None else None
         self.session: Any = None
         self.ready = threading.Event()
         self._rate_n = 0
@@ -872,16 +869,7 @@ class LiveEvaluator:
             self._pub(keys.eval_final(self.name, r.id), reliable=True).put(payload)
         except Exception as e:
             log.warning("final publish failed: %s", e)
-        if revision:
-            for i in range(len(self._finished) - 1, -1, -1):
-                it = self._finished[i][1]
-                if it.get("rover") == r.id and it.get("run") == sl.run:
-                    self._finished[i] = (r.spec, item)
-                    break
-            else:
-                self._finished.append((r.spec, item))
-        else:
-            self._finished.append((r.spec, item))
+        if not revision:
             log.info(
                 "%s run %d finished (%s -> %s): %d fixes",
                 r.id,
@@ -890,8 +878,8 @@ class LiveEvaluator:
                 sl.ended_by,
                 len(sl.fixes),
             )
-        if self.cfg.out_dir is not None:
-            self._writer_q.put(("run", (r.spec, item, sl.fixes)))
+        if self._reports is not None:
+            self._reports.submit(r.spec, item, sl.fixes)
         if self.on_final is not None:
             self.on_final(item)
         self._backfill.finalized(r, sl, revision)
@@ -935,41 +923,6 @@ class LiveEvaluator:
             log.warning("query %s failed: %s", q.key_expr, e)
 
     # ------------------------------------------------------------------ disk
-    def _writer_loop(self) -> None:
-        assert self.cfg.out_dir is not None
-        out = self.cfg.out_dir
-        while True:
-            job = self._writer_q.get()
-            if job is None:
-                return
-            kind, arg = job
-            try:
-                if kind == "run":
-                    spec, item, fixes = arg
-                    item = dict(item)
-                    series = _series_fn()
-                    if series is not None:
-                        rover = spec if spec is not None else RoverSpec(id=item["rover"])
-                        item["_series"] = series(fixes, rover, self.trial, self.trial.min_quality)
-                    rep = assemble_report(self.trial, [(spec, item)])
-                    d = out / f"{item['rover']}-run{int(item['run']):03d}"
-                    d.mkdir(parents=True, exist_ok=True)
-                    try:
-                        live_engine.write_report(rep, d)
-                    except NavtestError as e:
-                        log.warning("report files for %s: %s", d, e)
-                        (d / "report.json").write_text(json.dumps(rep, indent=2))
-                    self._write_summary()
-            except Exception as e:  # a full disk must not stop the evaluator
-                log.error("writing reports to %s failed: %s", out, e)
-
-    def _write_summary(self) -> None:
-        assert self.cfg.out_dir is not None
-        rep = assemble_report(self.trial, list(self._finished))
-        tmp = self.cfg.out_dir / "report.json.tmp"
-        tmp.write_text(json.dumps(rep, indent=2))
-        tmp.replace(self.cfg.out_dir / "report.json")
-
     # ------------------------------------------------------------------ main
     def stop(self) -> None:
         """Ask the main loop to finish (open runs end and are reported)."""
@@ -979,12 +932,8 @@ class LiveEvaluator:
         """Run until stop(); returns an exit code."""
         import zenoh
 
-        if self.cfg.out_dir is not None:
-            self.cfg.out_dir.mkdir(parents=True, exist_ok=True)
-            self._writer = threading.Thread(
-                target=self._writer_loop, name="report-writer", daemon=True
-            )
-            self._writer.start()
+        if self._reports is not None:
+            self._reports.start()
         self.session = open_session(self.cfg.zenoh)
         try:
             sub = self.session.declare_subscriber(self.fix_key, zenoh.handlers.FifoChannel(1 << 16))
@@ -1019,9 +968,8 @@ class LiveEvaluator:
             gc.unfreeze()  # what the loop froze is the collector's again (tests run in-process)
             with contextlib.suppress(Exception):
                 self.session.close()
-            if self._writer is not None:
-                self._writer_q.put(None)
-                self._writer.join(timeout=60)
+            if self._reports is not None:
+                self._reports.close()
         return 0
 
     def gc_tick(self, now: float) -> None:
@@ -1031,9 +979,9 @@ class LiveEvaluator:
         all of it: at 1,000 rovers passes took up to 24 ms (middle generation) and 88 ms
         (oldest), each a stall of every rover's live metrics. So what survived a second is
         moved out of its sight (`gc.freeze`, O(1)); young objects are still collected as
-        usual, and a full collection over everything runs every `_FULL_GC_S` (reference
-        cycles in the state were never seen; report figures made by the writer thread have
-        them)."""
+        usual, and a full collection over everything runs every `_FULL_GC_S` (~70 ms at 1,000
+        rovers: a safety net, as reference cycles in the state were never seen, and the
+        report figures, which make them, are drawn in a child process)."""
         if now < self._next_freeze:
             return
         if self._next_full_gc == math.inf:  # the first call
@@ -1135,16 +1083,6 @@ def _np_default(x: Any) -> Any:
         v = x.item()
         return None if isinstance(v, float) and not math.isfinite(v) else v
     raise TypeError(f"cannot pack {type(x).__name__}")
-
-
-def _series_fn() -> Any:
-    """The engine's per-run series for figures (optional: reports work without it)."""
-    try:
-        from evaluator import report
-
-        return getattr(report, "_series", None)
-    except ImportError:
-        return None
 
 
 def _jsonable(x: Any) -> Any:

@@ -33,6 +33,6 @@ def new_segmenter(rover: RoverSpec, trial: Trial) -> RunSegmenter | None:
     return RunSegmenter(rover, trial)
 
 
-def write_report(report: dict[str, Any], out_dir: Path) -> list[Path]:
-    """The engine's report writer (JSON + Markdown + figures)."""
-    return list(_write_report(report, out_dir))
+def write_report(report: dict[str, Any], out_dir: Path, *, figures: bool = True) -> list[Path]:
+    """The engine's report writer (JSON + Markdown + figures unless `figures` is False)."""
+    return list(_write_report(report, out_dir, figures=figures))

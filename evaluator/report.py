@@ -400,6 +400,14 @@ def summary_text(report: dict[str, Any]) -> str:
 # ------------------------------------------------------------------------------ figures
 
 
+def prepare_figures() -> None:
+    """Import matplotlib (Agg) ahead of the first figure (~0.3 s)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot
+
+
 def _figure_run(item: dict[str, Any], path: Path) -> None:
     """One PNG per run: planned vs actual path, error, distribution, speed, heading."""
     import matplotlib
@@ -562,19 +570,20 @@ def _model_from_desc(p: dict[str, Any]) -> Any:
     return None
 
 
-def write_report(report: dict[str, Any], out_dir: Path) -> list[Path]:
-    """Write report.json, report.md and one PNG figure per run/static test into `out_dir`
-    (created if missing); returns the paths written. Works on reports without per-run series
-    too (figures then show the planned path and the distribution only)."""
+def write_report(report: dict[str, Any], out_dir: Path, *, figures: bool = True) -> list[Path]:
+    """Write report.json, report.md and (unless `figures` is False) one PNG figure per
+    run/static test into `out_dir` (created if missing); returns the paths written. Works on
+    reports without per-run series too (figures then show the planned path and the
+    distribution only)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
-    for item in report.get("runs", []):
+    for item in report.get("runs", []) if figures else []:
         name = f"{_safe(item['rover'])}-run{item['run']}.png"
         _figure_run(item, out_dir / name)
         item["figure"] = name
         written.append(out_dir / name)
-    for item in report.get("static", []):
+    for item in report.get("static", []) if figures else []:
         name = f"{_safe(item['rover'])}-static{item.get('run', 1)}.png"
         _figure_static(item, out_dir / name)
         item["figure"] = name
