@@ -85,20 +85,20 @@ class RunFixes:
         self._n = e
         self.n += k
 
-    def _seal(self) -> None:
+    def _written(self) -> tuple[FixArray, I64]:
+        """Views of the open chunk's rows written so far."""
         n = self._n
-        if n:
-            self._sealed.append((FixArray(*[c[:n] for c in self._cols]), self._tp[:n]))
+        return FixArray(*[c[:n] for c in self._cols]), self._tp[:n]
+
+    def _seal(self) -> None:
+        if self._n:
+            self._sealed.append(self._written())
         self._n = 0
 
     def parts(self) -> list[tuple[FixArray, I64]]:
         """(fixes, publish times) chunks in order: views, which later `add`s leave as they are
         (they write past them or into a new chunk)."""
-        out = list(self._sealed)
-        if self._n:
-            n = self._n
-            out.append((FixArray(*[c[:n] for c in self._cols]), self._tp[:n]))
-        return out
+        return [*self._sealed, self._written()] if self._n else list(self._sealed)
 
     def arrays(self) -> tuple[FixArray, I64]:
         """Every fix and publish time, in the order added (copies)."""

@@ -40,8 +40,6 @@ FIGURE_BACKLOG = 32
 #: the all-runs report.json is rewritten at most this often (s) while runs keep coming
 SUMMARY_EVERY_S = 2.0
 
-Job = tuple[RoverSpec | None, dict[str, Any], FixArray]
-
 
 class ReportWriter:
     """The parent's side: `submit` finished runs, `close` at the end (waits for the files)."""
