@@ -342,16 +342,21 @@ def measure(
     gens = start_gens(ids, n_gen, rate, dur + warm_s + 2.0, trial_file)
     watch.fix_period_ns = round(1e9 / rate)
     try:
-        time.sleep(warm_s + 2.0)  # generators start, runs open, queues settle
-        watch.take()
-        c0 = [cpu_s(p.pid) for p in evals]
-        m0 = [cpu_s(p.pid, p.pid) for p in evals]  # the Python main thread
-        g0 = sum(cpu_s(g.pid) for g in gens)
-        h0 = cpu_s(os.getpid())  # this process: the hub session routing, and the watcher
-        # (fixes counted, the status's own publish time): rates over the evaluators' own
-        # status intervals, not over this window (statuses come once a second)
-        tot0 = {k: (v["fixes_total"], v["t_pub_ns"]) for k, v in watch.status.items()}
+        # the probe starts with the warm-up, so that its own start (two interpreters importing
+        # numpy, a few hundred ms of CPU on the generators' CPU) is not in the window: when it
+        # started 0.3 s before the window, some windows had a burst of late live messages in
+        # their first 400 ms that the stalls did not explain (853 of a window's 1,027
+        # messages >= 50 ms late, p99 266 ms against 38 ms without those 400 ms)
         with PauseProbe(enabled=PROBE, cpus=ALL_CPUS) as probe:
+            time.sleep(warm_s + 2.0)  # generators start, runs open, queues settle
+            watch.take()
+            c0 = [cpu_s(p.pid) for p in evals]
+            m0 = [cpu_s(p.pid, p.pid) for p in evals]  # the Python main thread
+            g0 = sum(cpu_s(g.pid) for g in gens)
+            h0 = cpu_s(os.getpid())  # this process: the hub session routing, and the watcher
+            # (fixes counted, the status's own publish time): rates over the evaluators' own
+            # status intervals, not over this window (statuses come once a second)
+            tot0 = {k: (v["fixes_total"], v["t_pub_ns"]) for k, v in watch.status.items()}
             t0 = time.monotonic()
             w0_ns = time.time_ns()
             time.sleep(dur)
