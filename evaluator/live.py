@@ -922,7 +922,6 @@ class LiveEvaluator:
         except Exception as e:  # never let a query kill the Zenoh thread
             log.warning("query %s failed: %s", q.key_expr, e)
 
-    # ------------------------------------------------------------------ disk
     # ------------------------------------------------------------------ main
     def stop(self) -> None:
         """Ask the main loop to finish (open runs end and are reported)."""
