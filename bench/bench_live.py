@@ -138,6 +138,7 @@ def generator(
     ]  # fmt: skip
     assert packb(templates[0]) == schema.decode(packb(templates[0]), schema.Fix).encode()
     time.sleep(1.5)  # let the new session's routes settle before the first fixes
+    print("publishing", flush=True)  # (the benchmark times its warm-up from this line)
     n_r = len(ids)
     period = 1.0 / rate_hz
     t_start = time.monotonic()
@@ -282,9 +283,25 @@ def start_gens(
         gens.append(subprocess.Popen(
             [PY, __file__, "--gen", json.dumps(share), "--gen-rate", str(rate),
              "--gen-duration", str(dur), "--trial-file", str(trial_file)],
-            cwd=ROOT,
+            cwd=ROOT, stdout=subprocess.PIPE,
         ))  # fmt: skip
     return gens
+
+
+def wait_publishing(gens: list[subprocess.Popen[bytes]], timeout_s: float = 30.0) -> float:
+    """Wait until every generator has said it publishes; returns the monotonic time of the
+    last one (a generator starting on a busy CPU takes a few seconds)."""
+    import select
+
+    deadline = time.monotonic() + timeout_s
+    waiting = {g.stdout.fileno(): g for g in gens if g.stdout is not None}
+    while waiting and time.monotonic() < deadline:
+        ready, _, _ = select.select(list(waiting), [], [], max(0.0, deadline - time.monotonic()))
+        for fd in ready:
+            line = waiting[fd].stdout.readline()  # type: ignore[union-attr]
+            if b"publishing" in line or not line:
+                del waiting[fd]
+    return time.monotonic()
 
 
 class RunEnder:
@@ -343,12 +360,17 @@ def measure(
     watch.fix_period_ns = round(1e9 / rate)
     try:
         # the probe starts with the warm-up, so that its own start (two interpreters importing
-        # numpy, a few hundred ms of CPU on the generators' CPU) is not in the window: when it
-        # started 0.3 s before the window, some windows had a burst of late live messages in
-        # their first 400 ms that the stalls did not explain (853 of a window's 1,027
-        # messages >= 50 ms late, p99 266 ms against 38 ms without those 400 ms)
+        # numpy, a few hundred ms of CPU on the generators' CPU) is not in the window
         with PauseProbe(enabled=PROBE, cpus=ALL_CPUS) as probe:
-            time.sleep(warm_s + 2.0)  # generators start, runs open, queues settle
+            # the warm-up counts from the generators' first fixes, not from their start: every
+            # rover's seq starts again at 0 with a new generator, so the evaluator holds its
+            # first fixes for the reorder window (1 s, as for a rover that restarted) and then
+            # releases them all at once, and a generator slow to start (a busy CPU) could push
+            # that release towards the window. (Some windows began with a burst of late
+            # messages showing fixes up to 680 ms old, against ~310 ms in the rest of the
+            # window; whether this was its cause is not established.)
+            t_pub = wait_publishing(gens)
+            time.sleep(max(0.0, t_pub + warm_s - time.monotonic()))
             watch.take()
             c0 = [cpu_s(p.pid) for p in evals]
             m0 = [cpu_s(p.pid, p.pid) for p in evals]  # the Python main thread
@@ -687,6 +709,15 @@ def main() -> int:
             show(f"target window {i + 1}/{a.repeat}", reps[-1])
         r = median_of(reps)
         show(f"target, median of {a.repeat} windows", r)
+        if PROBE:
+            # the windows in which the machine's stalls left the target within reach of an
+            # evaluator as busy as this one was (the queueing model at its measured load)
+            fair = [x for x in reps if x["queued_floor_p99_ms"] <= 50.0]
+            met_ev = sum(x["eval_latency_ms_p99"] < 50.0 for x in fair)
+            met_sub = sum(x["latency_ms_p99"] < 50.0 for x in fair)
+            print(f"windows whose stalls allowed p99 <= 50 ms at the evaluator's measured load "
+                  f"(the queueing model): {len(fair)} of {len(reps)}; p99 < 50 ms in "
+                  f"{met_ev} of them on the evaluator side, {met_sub} at the subscriber")  # fmt: skip
         ok &= (r["rovers_at_2hz"] >= 0.99 and r["latency_ms_p99"] < 50.0
                and r["cpu_cores"][0] < 1.0
                and r["evaluated_fixes_per_s"] >= 0.97 * r["offered_fixes_per_s"])  # fmt: skip
