@@ -291,13 +291,10 @@ class RunTracker:
         # no number, so runs are numbered 1, 2, ... as an offline split numbers them
         if o.fixes.n > 0:
             self.runs_done = o.run
-        if o.fixes.n:
-            fx, tp = o.fixes.arrays()
-            # late fixes were appended out of order: the run is evaluated in time order
-            if len(fx) > 1 and bool(np.any(np.diff(fx.t_ns) <= 0)):
-                fx, tp, _ = dedupe_sorted(fx, tp)
-        else:
-            fx, tp = FixArray.empty(0), np.zeros(0, dtype=np.int64)
+        fx, tp = o.fixes.arrays()
+        # late fixes were appended out of order: the run is evaluated in time order
+        if len(fx) > 1 and bool(np.any(np.diff(fx.t_ns) <= 0)):
+            fx, tp, _ = dedupe_sorted(fx, tp)
         return RunSlice(self.rover_id, o.run, fx, tp, o.started_by, by, o.t_start_ns, t_ns)
 
     def _idle(self, g: int, fx: FixArray, tp: I64) -> None:
@@ -379,23 +376,23 @@ class RunTracker:
             if self.open is None:
                 return out
             o = self.open
-            after: list[tuple[FixArray, I64]] = []
+            after: tuple[FixArray, I64] | None = None
             if self.last_t_ns is not None and self.last_t_ns >= boundary_ns and o.fixes.n:
                 fx, tp = o.fixes.arrays()
                 m = fx.t_ns < boundary_ns
                 if not m.all():
                     o.fixes.replace(fx.take(m), tp[m])
-                    after.append((fx.take(~m), tp[~m]))
+                    after = (fx.take(~m), tp[~m])
                 o.acc_dirty = True
             out.append(self._end("control", boundary_ns))
             if self.mode == "auto" and self.spec is not None:
                 # auto segmentation resumes from a fresh state after a stop
                 self.segmenter = live_engine.new_segmenter(self.spec, self.trial)
-            n_after = sum(len(p[0]) for p in after)
-            self.fed -= n_after
+            if after is not None:
+                self.fed -= len(after[0])
             self._seg_offset = self.fed
-            for fx, tp in after:  # a late stop: what followed it is fed again, as offline
-                out += self.feed(fx, tp)
+            if after is not None:  # a late stop: what followed it is fed again, as offline
+                out += self.feed(*after)
             return out
         if action == "start":
             if self.open is not None:
