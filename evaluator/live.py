@@ -69,7 +69,7 @@ SEEN_GENERATION = 1024
 #: per-rover arrival counters reported in a live final report's "live" section
 ARRIVAL_COUNTERS = (
     "received", "duplicates", "reordered", "late", "late_outside_run", "control_repeats",
-    *BACKFILL_COUNTERS,
+    "seq_restarts", *BACKFILL_COUNTERS,
 )  # fmt: skip
 
 
@@ -275,11 +275,22 @@ class RoverLive:
             self._late(row, now)
             self.dirty = True
             return
-        if row[11] < self.max_seq:
+        seq = row[11]
+        if seq <= self.last_seq and not self.heap:
+            # the seq went back (or stood still) while GNSS time went on: the receiver or its
+            # agent restarted, and a new sequence begins here. Nothing earlier can still be on
+            # its way, so it is released now, not held for the reorder window (which would
+            # stall the rover's live metrics for `reorder_s`, and, with many rovers behind one
+            # restarted agent, release all their fixes at once)
+            self.counts["seq_restarts"] += 1
+            self.max_seq = seq
+            self._release(row, now)
+            return
+        if seq < self.max_seq:
             self.counts["reordered"] += 1  # arrived after a fix with a later seq
         else:
-            self.max_seq = row[11]
-        if self.heap or (self.last_seq >= 0 and row[11] != self.last_seq + 1):
+            self.max_seq = seq
+        if self.heap or (self.last_seq >= 0 and seq != self.last_seq + 1):
             heapq.heappush(self.heap, (t, row[11], now, row))
             self.release(now, self.reorder_s)
         else:

@@ -195,6 +195,31 @@ def test_rover_reorder_dedupe_late() -> None:
     assert sequence_report(sl.fixes.seq)["gaps"] == [[7, 7]]
 
 
+def test_rover_restart_is_released_at_once_and_not_counted_as_reordering() -> None:
+    trial = demo("whole")
+    r = RoverLive("r2", trial.rover("r2"), trial, True, reorder_s=1.0)
+    t0 = 1_780_272_000_000_000_000
+    now = 100.0
+    for i in range(30):
+        r.arrive(_row(i, t0), now + 0.1 * i)
+    assert r.released[-1][11] == 29 and not r.heap
+    # the agent restarts: its seq begins again at 0 while GNSS time goes on
+    for k in range(5):
+        r.arrive(_row(30 + k, t0, seq=k), now + 3.0 + 0.1 * k)
+        assert not r.heap and r.released[-1][11] == k  # released as it came, not held 1 s
+    assert r.counts["seq_restarts"] == 1 and r.counts["reordered"] == 0
+    # the new sequence is a sequence like any: a gap in it is held for the reorder window
+    r.arrive(_row(36, t0, seq=6), now + 3.6)
+    assert r.heap and r.released[-1][11] == 4
+    r.arrive(_row(35, t0, seq=5), now + 3.7)  # the missing one, out of order
+    assert not r.heap and [x[11] for x in r.released[-3:]] == [4, 5, 6]
+    assert r.counts["reordered"] == 1 and r.counts["seq_restarts"] == 1
+    # a fix older than the restart is late, whatever its seq
+    before = _row(29, t0, seq=99)
+    r.arrive((before[0] + 1, *before[1:]), now + 3.8)
+    assert r.counts["late"] == 1 and r.counts["seq_restarts"] == 1
+
+
 # ---------------------------------------------------------------------------- over Zenoh
 
 
