@@ -346,56 +346,82 @@ def pct(xs: list[float], q: float) -> float:
     return s[min(len(s) - 1, int(q / 100.0 * len(s)))]
 
 
-def measure(
-    watch: LiveWatch,
-    evals: list[subprocess.Popen[bytes]],
-    ids: list[str],
-    rate: float,
-    n_gen: int,
-    dur: float,
-    trial_file: Path,
-    warm_s: float = 4.0,
-) -> dict[str, Any]:
-    gens = start_gens(ids, n_gen, rate, dur + warm_s + 2.0, trial_file)
+class Load:
+    """The generators of one offered rate, kept running across every window measured at it,
+    as a trial's rovers are: a new generator starts every rover's seq again, which the
+    evaluator takes as a restart of each (`seq_restarts`), and a generator's start (an
+    interpreter importing numpy, its session's routes) costs CPU that a window should not
+    see. They are ended (by their pids) when the windows are done."""
+
+    def __init__(
+        self, ids: list[str], n_gen: int, rate: float, trial_file: Path, windows: int,
+        dur: float, warm_s: float = 4.0,
+    ) -> None:  # fmt: skip
+        self.ids, self.rate, self.warm_s = ids, rate, warm_s
+        # long enough for every window and the work between them (the model, the dumps)
+        self.gens = start_gens(ids, n_gen, rate, warm_s + windows * (dur + 20.0), trial_file)
+        self.t_publishing: float | None = None
+
+    def __enter__(self) -> Load:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for g in self.gens:
+            if g.poll() is None:
+                g.terminate()
+        for g in self.gens:
+            try:
+                g.wait(30)
+            except subprocess.TimeoutExpired:
+                g.kill()
+                g.wait(5)
+
+    def settle(self) -> None:
+        """Before a window: the first waits for the generators' first fixes and the warm-up
+        after them; later ones only let the probe's own start pass (1 s)."""
+        if self.t_publishing is None:
+            # the warm-up counts from the generators' first fixes, not from their start (a
+            # generator starting on a busy CPU takes a few seconds)
+            self.t_publishing = wait_publishing(self.gens)
+            time.sleep(max(0.0, self.t_publishing + self.warm_s - time.monotonic()))
+        else:
+            time.sleep(1.0)
+        dead = [g.pid for g in self.gens if g.poll() is not None]
+        if dead:
+            raise RuntimeError(f"generator(s) {dead} ended before the window")
+
+
+def measure(watch: LiveWatch, evals: list[subprocess.Popen[bytes]], offered: Load, dur: float
+            ) -> dict[str, Any]:  # fmt: skip
+    ids, rate, gens = offered.ids, offered.rate, offered.gens
     watch.fix_period_ns = round(1e9 / rate)
-    try:
-        # the probe starts with the warm-up, so that its own start (two interpreters importing
-        # numpy, a few hundred ms of CPU on the generators' CPU) is not in the window
-        with PauseProbe(enabled=PROBE, cpus=ALL_CPUS) as probe:
-            # the warm-up counts from the generators' first fixes, not from their start: every
-            # rover's seq starts again at 0 with a new generator, so the evaluator holds its
-            # first fixes for the reorder window (1 s, as for a rover that restarted) and then
-            # releases them all at once, and a generator slow to start (a busy CPU) could push
-            # that release towards the window. (Some windows began with a burst of late
-            # messages showing fixes up to 680 ms old, against ~310 ms in the rest of the
-            # window; whether this was its cause is not established.)
-            t_pub = wait_publishing(gens)
-            time.sleep(max(0.0, t_pub + warm_s - time.monotonic()))
-            watch.take()
-            c0 = [cpu_s(p.pid) for p in evals]
-            m0 = [cpu_s(p.pid, p.pid) for p in evals]  # the Python main thread
-            g0 = sum(cpu_s(g.pid) for g in gens)
-            h0 = cpu_s(os.getpid())  # this process: the hub session routing, and the watcher
-            # (fixes counted, the status's own publish time): rates over the evaluators' own
-            # status intervals, not over this window (statuses come once a second)
-            tot0 = {k: (v["fixes_total"], v["t_pub_ns"]) for k, v in watch.status.items()}
-            t0 = time.monotonic()
-            w0_ns = time.time_ns()
-            time.sleep(dur)
-            t1 = time.monotonic()
-            w1_ns = time.time_ns()
-        c1 = [cpu_s(p.pid) for p in evals]
-        m1 = [cpu_s(p.pid, p.pid) for p in evals]
-        g1 = sum(cpu_s(g.pid) for g in gens)
-        h1 = cpu_s(os.getpid())
-        tot1 = {k: (v["fixes_total"], v["t_pub_ns"]) for k, v in watch.status.items()}
-        w = watch.take()
-        for k, v in sorted(watch.status.items()):
-            print(f"    evaluator {k}: rejects {v.get('rejects') or 'none'}, backfill "
-                  f"{ {x: y for x, y in (v.get('backfill') or {}).items() if y} or 'none'}")  # fmt: skip
-    finally:
-        for g in gens:
-            g.wait(60)
+    # the probe starts before the window (with the warm-up for the first), so that its own
+    # start (two interpreters importing numpy, a few hundred ms of CPU on the generators'
+    # CPU) is not in it
+    with PauseProbe(enabled=PROBE, cpus=ALL_CPUS) as probe:
+        offered.settle()
+        watch.take()
+        c0 = [cpu_s(p.pid) for p in evals]
+        m0 = [cpu_s(p.pid, p.pid) for p in evals]  # the Python main thread
+        g0 = sum(cpu_s(g.pid) for g in gens)
+        h0 = cpu_s(os.getpid())  # this process: the hub session routing, and the watcher
+        # (fixes counted, the status's own publish time): rates over the evaluators' own
+        # status intervals, not over this window (statuses come once a second)
+        tot0 = {k: (v["fixes_total"], v["t_pub_ns"]) for k, v in watch.status.items()}
+        t0 = time.monotonic()
+        w0_ns = time.time_ns()
+        time.sleep(dur)
+        t1 = time.monotonic()
+        w1_ns = time.time_ns()
+    c1 = [cpu_s(p.pid) for p in evals]
+    m1 = [cpu_s(p.pid, p.pid) for p in evals]
+    g1 = sum(cpu_s(g.pid) for g in gens)
+    h1 = cpu_s(os.getpid())
+    tot1 = {k: (v["fixes_total"], v["t_pub_ns"]) for k, v in watch.status.items()}
+    w = watch.take()
+    for k, v in sorted(watch.status.items()):
+        print(f"    evaluator {k}: rejects {v.get('rejects') or 'none'}, backfill "
+              f"{ {x: y for x, y in (v.get('backfill') or {}).items() if y} or 'none'}")  # fmt: skip
     span = t1 - t0
     lat = [x[2] for x in w]
     lat_all = [x[3] for x in w]
@@ -704,9 +730,10 @@ def main() -> int:
         print(f"== one evaluator, {a.rovers} rovers x {a.rate:g} Hz, live at {a.live_hz} Hz "
               f"(machine: 2 cores shared with other work)")  # fmt: skip
         reps = []
-        for i in range(a.repeat):
-            reps.append(measure(watch, [ev], ids, a.rate, a.generators, a.duration, trial_file))
-            show(f"target window {i + 1}/{a.repeat}", reps[-1])
+        with Load(ids, a.generators, a.rate, trial_file, a.repeat, a.duration) as load:
+            for i in range(a.repeat):
+                reps.append(measure(watch, [ev], load, a.duration))
+                show(f"target window {i + 1}/{a.repeat}", reps[-1])
         r = median_of(reps)
         show(f"target, median of {a.repeat} windows", r)
         if PROBE:
@@ -723,7 +750,8 @@ def main() -> int:
                and r["evaluated_fixes_per_s"] >= 0.97 * r["offered_fixes_per_s"])  # fmt: skip
         ceiling = r["evaluated_fixes_per_s"]
         for hz in [float(x) for x in a.ceiling.split(",") if x]:
-            rc = measure(watch, [ev], ids, hz, a.generators, a.duration, trial_file)
+            with Load(ids, a.generators, hz, trial_file, 1, a.duration) as load:
+                rc = measure(watch, [ev], load, a.duration)
             show(f"ceiling try {hz:g} Hz", rc)
             if rc["evaluated_fixes_per_s"] >= 0.97 * rc["offered_fixes_per_s"]:
                 ceiling = max(ceiling, rc["evaluated_fixes_per_s"])
@@ -750,7 +778,8 @@ def main() -> int:
             # 2-core machine the load generators leave no room to show 2 x the ceiling
             rates = [a.rate] + ([a.scaleout_rate] if a.scaleout_rate else [])
             for rate2 in rates:
-                r2 = measure(watch, [e1, e2], ids, rate2, a.generators, a.duration, trial_file)
+                with Load(ids, a.generators, rate2, trial_file, 1, a.duration) as load:
+                    r2 = measure(watch, [e1, e2], load, a.duration)
                 show(f"two evaluators ('a$*' and 'b$*'), {rate2:g} Hz per rover", r2)
     finally:
         for p in procs:
