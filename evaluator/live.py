@@ -1034,6 +1034,7 @@ class LiveEvaluator:
             now = time.monotonic()
             # a step every 10 ms: reorder-buffer releases, controls, backfill, and the live
             # metrics of rovers quiet for `_max_gap`
+            backlog = False  # live metrics left due by a full slice: no sleep this pass
             if now >= next_step:
                 try:
                     self.step(now, limit=_PUBLISH_SLICE)
@@ -1045,12 +1046,14 @@ class LiveEvaluator:
                 # live metrics that fell due leave within `_PUBLISH_WAIT_S`, not at the next
                 # step; a backlog (after a stall) goes out in slices with reception in between
                 try:
-                    self.publish_due(now, limit=_PUBLISH_SLICE)
+                    backlog = self.publish_due(now, limit=_PUBLISH_SLICE) == _PUBLISH_SLICE
                 except Exception as e:
                     self._reject("internal_error", f"live: {type(e).__name__}: {e}")
             if now >= next_status:
                 self._publish_status()
                 next_status = now + self.cfg.status_period_s
+            if backlog and self._due:
+                continue  # (a backlog drains without pauses, whatever the fixes do)
             if n == 0:
                 time.sleep(0.002)
             elif n < 64:
