@@ -205,6 +205,8 @@ class LiveWatch:
         self.window: list[tuple[float, str, float, float, float]] = []
         self.prev_fix: dict[str, int] = {}
         self.status: dict[str, dict[str, Any]] = {}
+        #: every status in the window, as received (`take_statuses`)
+        self.statuses: list[dict[str, Any]] = []
         self.fix_period_ns = 100_000_000
         self.stop = False
         self.th = threading.Thread(target=self._loop, daemon=True)
@@ -247,13 +249,21 @@ class LiveWatch:
                     break
                 d = unp(y.payload.to_bytes())
                 self.status[d["evaluator"]] = d
+                with self.lock:
+                    self.statuses.append(d)
             if n == 0:
                 time.sleep(0.002)
 
     def take(self) -> list[tuple[float, str, float, float, float]]:
         with self.lock:
             w, self.window = self.window, []
+            self.statuses = []
         return w
+
+    def take_statuses(self) -> list[dict[str, Any]]:
+        with self.lock:
+            st, self.statuses = self.statuses, []
+        return st
 
     def close(self) -> None:
         self.stop = True
@@ -391,6 +401,27 @@ class Load:
             raise RuntimeError(f"generator(s) {dead} ended before the window")
 
 
+def print_loop(statuses: list[dict[str, Any]]) -> None:
+    """The evaluators' own view of the window, from their statuses (`loop`, once a second):
+    their longest pass of work, and how old the newest fix read in a pass was at most. The
+    seconds in which fixes came in 50 ms old or more are listed with their longest pass: a
+    short one says the time was lost before the fixes reached the evaluator."""
+    for eid in sorted({d["evaluator"] for d in statuses}):
+        loops = [(d["t_pub_ns"], d.get("loop") or {}) for d in statuses if d["evaluator"] == eid]
+        if not loops or not loops[0][1]:
+            continue
+        t0 = loops[0][0]
+        lag = [lp.get("input_lag_max_ms", 0.0) for _t, lp in loops]
+        pas = [lp.get("pass_max_ms", 0.0) for _t, lp in loops]
+        late = [f"{(t - t0) / 1e9:.0f} s: lag {lp['input_lag_max_ms']:.0f}, pass "
+                f"{lp['pass_max_ms']:.0f}, due {lp.get('due_max', 0):.0f}"
+                for t, lp in loops if lp.get("input_lag_max_ms", 0.0) >= 50.0]  # fmt: skip
+        print(f"    evaluator {eid} loop, per second over {len(loops)} s: longest pass "
+              f"{max(pas):.1f} ms (median {statistics.median(pas):.1f}), newest fix read "
+              f"at most {max(lag):.1f} ms old (median {statistics.median(lag):.1f}); "
+              f"seconds >= 50 ms: {'; '.join(late) or 'none'}")  # fmt: skip
+
+
 def measure(watch: LiveWatch, evals: list[subprocess.Popen[bytes]], offered: Load, dur: float
             ) -> dict[str, Any]:  # fmt: skip
     ids, rate, gens = offered.ids, offered.rate, offered.gens
@@ -418,10 +449,12 @@ def measure(watch: LiveWatch, evals: list[subprocess.Popen[bytes]], offered: Loa
     g1 = sum(cpu_s(g.pid) for g in gens)
     h1 = cpu_s(os.getpid())
     tot1 = {k: (v["fixes_total"], v["t_pub_ns"]) for k, v in watch.status.items()}
+    statuses = watch.take_statuses()
     w = watch.take()
     for k, v in sorted(watch.status.items()):
         print(f"    evaluator {k}: rejects {v.get('rejects') or 'none'}, backfill "
               f"{ {x: y for x, y in (v.get('backfill') or {}).items() if y} or 'none'}")  # fmt: skip
+    print_loop(statuses)
     span = t1 - t0
     lat = [x[2] for x in w]
     lat_all = [x[3] for x in w]
@@ -458,6 +491,7 @@ def measure(watch: LiveWatch, evals: list[subprocess.Popen[bytes]], offered: Loa
             "w0_ns": w0_ns, "w1_ns": w1_ns, "eval_cpus": list(pinned), "load": load,
             # (receipt time s, rover, newest-fix latency ms, every-fix latency ms, evaluator-side ms)
             "messages": w,
+            "statuses": statuses,
             "per_cpu_gaps": {str(c["cpu"]): c["gaps"] for c in probe.per_cpu},
         }))  # fmt: skip
         print(f"    (messages and stalls written to {out})")

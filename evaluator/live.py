@@ -466,6 +466,12 @@ class LiveEvaluator:
         self.ready = threading.Event()
         self._rate_n = 0
         self._rate_t = time.monotonic()
+        #: the main loop's figures since the last status (EvaluatorStatus.loop)
+        self._last_tpub_ns = 0  # t_pub_ns of the latest fix read
+        self._passes = 0
+        self._pass_max_s = 0.0
+        self._lag_max_ns = 0
+        self._due_max = 0
         self.fixes_per_s = 0.0
         self.on_final: Callable[[dict[str, Any]], None] | None = None
         self._packb = msgpack.Packer(use_bin_type=True, default=_np_default).pack
@@ -593,6 +599,7 @@ class LiveEvaluator:
             assert r is not None
             self.fixes_total += 1
             self._rate_n += 1
+            self._last_tpub_ns = row[1][12]
             self._arrive(r, row[1], now)
             return
         try:
@@ -630,6 +637,7 @@ class LiveEvaluator:
             assert r is not None
             self.fixes_total += 1
             self._rate_n += 1
+            self._last_tpub_ns = f.t_pub_ns
             self._arrive(r, fix_row(f), now)
 
     def _arrive(self, r: RoverLive, row: tuple[Any, ...], now: float) -> None:
@@ -912,7 +920,15 @@ class LiveEvaluator:
             fixes_total=self.fixes_total,
             fixes_per_s=round(self.fixes_per_s, 1),
             backfill=self._backfill.status(),
+            loop={
+                "passes": self._passes,
+                "pass_max_ms": round(self._pass_max_s * 1e3, 2),
+                "input_lag_max_ms": round(self._lag_max_ns / 1e6, 2),
+                "due_max": self._due_max,
+            },
         )
+        self._passes = self._due_max = self._lag_max_ns = 0
+        self._pass_max_s = 0.0
         payload = st.encode()
         key = keys.evaluator_status(self.name, self.cfg.evaluator_id)
         self._cache[key] = payload
@@ -1009,7 +1025,7 @@ class LiveEvaluator:
         self._next_freeze = next_status + _FREEZE_S
         self._next_full_gc = next_status + _FULL_GC_S
         while not self._stop.is_set():
-            now = time.monotonic()
+            now = t_pass = time.monotonic()
             self.gc_tick(now)
             n = 0
             # a pass takes what has arrived (at most `_PASS_SAMPLES`), then publishes the live
@@ -1023,6 +1039,10 @@ class LiveEvaluator:
                 except Exception as e:  # a bug on one sample must not stop the service
                     self._reject("internal_error", f"{s.key_expr}: {type(e).__name__}: {e}")
                 n += 1
+            if n:
+                lag_ns = time.time_ns() - self._last_tpub_ns
+                if lag_ns > self._lag_max_ns:
+                    self._lag_max_ns = lag_ns
             while True:
                 c = csub.try_recv()
                 if c is None:
@@ -1042,6 +1062,8 @@ class LiveEvaluator:
                     self._reject("internal_error", f"step: {type(e).__name__}: {e}")
                 next_step = now + 0.01
             due = self._due
+            if len(due) > self._due_max:
+                self._due_max = len(due)
             if due and (len(due) >= _PUBLISH_BATCH or now - due[0].due_mono >= _PUBLISH_WAIT_S):
                 # live metrics that fell due leave within `_PUBLISH_WAIT_S`, not at the next
                 # step; a backlog (after a stall) goes out in slices with reception in between
@@ -1049,6 +1071,10 @@ class LiveEvaluator:
                     backlog = self.publish_due(now, limit=_PUBLISH_SLICE) == _PUBLISH_SLICE
                 except Exception as e:
                     self._reject("internal_error", f"live: {type(e).__name__}: {e}")
+            self._passes += 1
+            dt = time.monotonic() - t_pass
+            if dt > self._pass_max_s:
+                self._pass_max_s = dt
             if now >= next_status:
                 self._publish_status()
                 next_status = now + self.cfg.status_period_s

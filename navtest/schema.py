@@ -434,6 +434,13 @@ class EvaluatorStatus(Message):
     fixes_per_s: float = 0.0
     #: journal backfill and final-report revision counters (evaluator.backfill), all rovers
     backfill: dict[str, int] = field(default_factory=dict)
+    #: the main loop since the last status: `passes`; `pass_max_ms`, its longest pass (work,
+    #: not the pauses between passes); `input_lag_max_ms`, the oldest the newest fix read in a
+    #: pass was (the evaluator's clock minus the fix's t_pub_ns: it includes any offset
+    #: between the rover's clock and this one); `due_max`, the most rovers' live metrics due
+    #: at once. A long pass is time lost here; a large lag with short passes is time lost
+    #: before the fixes reached this process (network, router, the sender)
+    loop: dict[str, float] = field(default_factory=dict)
 
 
 # ----------------------------------------------------------------------------- query selectors

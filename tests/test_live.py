@@ -220,6 +220,72 @@ def test_rover_restart_is_released_at_once_and_not_counted_as_reordering() -> No
     assert r.counts["late"] == 1 and r.counts["seq_restarts"] == 1
 
 
+class _Payload:
+    def __init__(self, b: bytes) -> None:
+        self.b = b
+
+    def to_bytes(self) -> bytes:
+        return self.b
+
+
+class _Sample:
+    def __init__(self, key: str, b: bytes) -> None:
+        self.key_expr = key
+        self.payload = _Payload(b)
+
+
+class _FakeSub:
+    """try_recv like a Zenoh FIFO handler: the given samples, then nothing."""
+
+    def __init__(self, samples: list[_Sample]) -> None:
+        self.samples = samples
+
+    def try_recv(self) -> _Sample | None:
+        return self.samples.pop(0) if self.samples else None
+
+
+def test_status_reports_the_main_loop_and_the_input_lag() -> None:
+    trial = demo("whole")
+    ev = LiveEvaluator(EvaluatorConfig(trial=trial, evaluator_id="e1"))
+    sent: dict[str, list[bytes]] = {}
+
+    class Pub:
+        def __init__(self, key: str) -> None:
+            self.key = key
+
+        def put(self, payload: bytes) -> None:
+            sent.setdefault(self.key, []).append(payload)
+
+    ev._pub = lambda key, reliable=False: Pub(key)  # type: ignore[method-assign]
+    lag_ns = 300_000_000  # fixes published 300 ms before they are read
+    t0 = time.time_ns() - lag_ns
+    fixes = [
+        schema.Fix(rover=rid, seq=i, t_gnss_ns=t0 + i * 100_000_000, t_pub_ns=t0 + i,
+                   lat_deg=41.76, lon_deg=123.42, h_m=40.0, quality=4)
+        for i in range(3)
+        for rid in ("r1", "r2")
+    ]  # fmt: skip
+    samples = [_Sample(keys.rover_fix("lb", f.rover), f.encode()) for f in fixes]
+    ev.cfg.status_period_s = 0.05
+    th = threading.Thread(target=ev._loop, args=(_FakeSub(samples), _FakeSub([])))
+    th.start()
+    time.sleep(0.3)
+    ev.stop()
+    th.join(10)
+    statuses = [
+        schema.decode(b, schema.EvaluatorStatus) for b in sent[keys.evaluator_status(ev.name, "e1")]
+    ]
+    assert ev.fixes_total == 6
+    loops = [st.loop for st in statuses]
+    assert all(set(lp) == {"passes", "pass_max_ms", "input_lag_max_ms", "due_max"} for lp in loops)
+    # the period that read the fixes saw them 300 ms old; later periods read nothing
+    lags = [lp["input_lag_max_ms"] for lp in loops]
+    assert 300.0 <= max(lags) < 300.0 + 5_000.0
+    assert sorted(lags)[0] == 0.0
+    assert sum(lp["passes"] for lp in loops) >= 10 and all(lp["pass_max_ms"] >= 0 for lp in loops)
+    assert max(lp["pass_max_ms"] for lp in loops) > 0.0
+
+
 # ---------------------------------------------------------------------------- over Zenoh
 
 
