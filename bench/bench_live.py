@@ -55,7 +55,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
-from pauses import PauseProbe  # noqa: E402
+from pauses import SLOW_FACTOR, PauseProbe  # noqa: E402
 
 PY = sys.executable
 EVAL_CPUS: set[int] = set()  # --pin: the evaluators' CPUs (everything else: the others)
@@ -528,6 +528,7 @@ def measure(watch: LiveWatch, evals: list[subprocess.Popen[bytes]], offered: Loa
         "vm_pauses_over_50ms": mach["vm_pauses_over_50ms"],
         "eval_cpu_stalled_pct": 100.0 * ev_cpu_ms / (span * 1e3) if pinned else float("nan"),
         "eval_cpu_longest_ms": ev_cpu_longest if pinned else float("nan"),
+        "cpu_slow": {str(c): probe.slow(c, w0_ns, w1_ns) for c in probe.cpus} if PROBE else {},
         "floor_p99_ms": mach["floor_p99_ms"],
         "floor_share_over_50ms_pct": mach["share_over_50ms_pct"],
         "late_msgs": mach["late_events"],
@@ -588,6 +589,12 @@ def show(name: str, r: dict[str, Any]) -> None:
     if EVAL_CPUS:
         print(f"    the evaluator's CPU alone stood still {r['eval_cpu_stalled_pct']:.1f} % of "
               f"the window (longest {r['eval_cpu_longest_ms']:.0f} ms)")  # fmt: skip
+    if r.get("cpu_slow"):
+        print("    ran slow without standing still (the probe's timed work > "
+              f"{SLOW_FACTOR:g} x its median): "
+              + "; ".join(f"CPU {c} {v['slow_pct']:.1f} % of the window (longest "
+                          f"{v['longest_ms']:.0f} ms, speed p10 {v['speed_p10']:.2f})"
+                          for c, v in sorted(r["cpu_slow"].items())))  # fmt: skip
     sys.stdout.flush()
 
 
@@ -598,6 +605,9 @@ def median_of(runs: list[dict[str, Any]]) -> dict[str, Any]:
     for k, v in runs[0].items():
         if isinstance(v, list):
             out[k] = [statistics.median(r[k][i] for r in runs) for i in range(len(v))]
+        elif isinstance(v, dict):  # per CPU: figure by figure
+            out[k] = {c: {f: statistics.median(r[k][c][f] for r in runs) for f in x}
+                      for c, x in v.items()}  # fmt: skip
         elif k == "max_load_for_50ms":
             # NaN ("no evaluator could") ranks below every load
             xs = sorted((r[k] for r in runs), key=lambda x: -1.0 if x != x else x)

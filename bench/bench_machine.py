@@ -24,7 +24,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from pauses import PauseProbe, describe
+from pauses import SLOW_FACTOR, PauseProbe, describe
 
 SPIN = "import time\nwhile True: time.perf_counter()\n"
 
@@ -66,6 +66,7 @@ def main() -> int:
         rep = probe.report(t0, t1, targets_ms=(10.0, 50.0))
         rep["busy_processes"] = n
         rep["steal_ms_kernel"] = round(st1 - st0, 1)
+        rep["cpu_slow"] = {str(c): probe.slow(c, t0, t1) for c in probe.cpus}
         out.append(rep)
         print(f"load {n} busy process(es): " + describe(rep))
         print(
@@ -73,6 +74,15 @@ def main() -> int:
             f"hold past 10 ms: {rep['share_over_10ms_pct']:.2f} %, past 50 ms: "
             f"{rep['share_over_50ms_pct']:.2f} %; per CPU paused (ms): {rep['cpu_paused_ms']}; "
             f"kernel steal count {rep['steal_ms_kernel']:.0f} ms"
+        )
+        print(
+            "    ran slow without standing still (the probe's timed work > "
+            f"{SLOW_FACTOR:g} x its median): "
+            + "; ".join(
+                f"CPU {c} {v['slow_pct']:.1f} % (longest {v['longest_ms']:.0f} ms, speed p10 "
+                f"{v['speed_p10']:.2f})"
+                for c, v in sorted(rep["cpu_slow"].items())
+            )
         )
     if a.json:
         Path(a.json).write_text(json.dumps(out, indent=1))

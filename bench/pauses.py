@@ -48,6 +48,13 @@ import numpy.typing as npt
 
 THRESHOLD_MS = 3.0
 SLEEP_S = 0.001
+#: every this many wake-ups the probe also times a fixed piece of work (~40 us), to see the
+#: CPU run slower without standing still (the host sharing the core, its clock lowered): a
+#: server on such a CPU falls behind as surely as in a stall, and no wake-up is late
+WORK_EVERY = 10
+WORK_N = 1500
+#: a work sample this many times its CPU's median marks a slow spell (`PauseProbe.slow`)
+SLOW_FACTOR = 1.6
 
 
 def _probe_main(cpu: int, out: str, threshold_ms: float) -> int:
@@ -69,16 +76,28 @@ def _probe_main(cpu: int, out: str, threshold_ms: float) -> int:
     late_ns = int((SLEEP_S * 1e3 + threshold_ms) * 1e6)
     sleep_ns = int(SLEEP_S * 1e9)
     gaps: list[tuple[int, int]] = []
+    work: list[tuple[int, int]] = []  # (time.time_ns() at its start, its duration ns)
     t_start = time.time_ns()
     t = t_start
+    k = 0
+    clock = time.perf_counter_ns
     while not stop:
         time.sleep(SLEEP_S)
         t2 = time.time_ns()
         if t2 - t > late_ns:
             gaps.append((t + sleep_ns, t2))
+        k += 1
+        if k % WORK_EVERY == 0:
+            w0 = clock()
+            x = 0
+            for i in range(WORK_N):
+                x += i
+            work.append((t2, clock() - w0))
         t = t2
     Path(out).write_text(
-        json.dumps({"cpu": cpu, "fifo": fifo, "t0_ns": t_start, "t1_ns": t, "gaps": gaps})
+        json.dumps(
+            {"cpu": cpu, "fifo": fifo, "t0_ns": t_start, "t1_ns": t, "gaps": gaps, "work": work}
+        )
     )
     return 0
 
@@ -338,6 +357,42 @@ class PauseProbe:
                 round(100.0 * float(np.maximum(d - t, 0).sum()) / window_ms, 2) if d.size else 0.0
             )
         return rep
+
+    def slow(self, cpu: int, t0_ns: int, t1_ns: int) -> dict[str, float]:
+        """How much of [t0, t1] this CPU ran slow without standing still: the probe's timed
+        work took over `SLOW_FACTOR` times its median on that CPU (the probe runs SCHED_FIFO,
+        so nothing in the VM can have delayed it; samples in a stall are left out, as the
+        stalls count them). Each sample stands for the `WORK_EVERY` ms after it.
+        {"slow_pct", "longest_ms" (a run of slow samples), "speed_p10" (the 10th percentile
+        of median / duration: 1.0 at full speed)}."""
+        for d in self.per_cpu:
+            if d["cpu"] != cpu or not d.get("work"):
+                continue
+            w = np.asarray(d["work"], dtype=np.int64).reshape(-1, 2)
+            med = float(np.median(w[:, 1]))
+            sel = w[(w[:, 0] >= t0_ns) & (w[:, 0] < t1_ns)]
+            gaps = np.asarray(d["gaps"], dtype=np.int64).reshape(-1, 2)
+            if len(gaps) and len(sel):
+                # a sample whose work overlapped a stall measured the stall, not the speed
+                s0, s1 = sel[:, 0], sel[:, 0] + sel[:, 1]
+                hit = np.zeros(len(sel), dtype=bool)
+                for a, b in gaps:
+                    hit |= (s0 < b) & (s1 > a)
+                sel = sel[~hit]
+            if not len(sel):
+                return {"slow_pct": 0.0, "longest_ms": 0.0, "speed_p10": 1.0}
+            slow = sel[:, 1] > SLOW_FACTOR * med
+            longest = run = 0
+            for x in slow.tolist():
+                run = run + 1 if x else 0
+                longest = max(longest, run)
+            step_ms = WORK_EVERY * SLEEP_S * 1e3
+            return {
+                "slow_pct": round(100.0 * float(slow.mean()), 2),
+                "longest_ms": longest * step_ms,
+                "speed_p10": round(float(np.percentile(med / sel[:, 1], 10)), 2),
+            }
+        return {"slow_pct": 0.0, "longest_ms": 0.0, "speed_p10": 1.0}
 
     def stalls(self, t0_ns: int, t1_ns: int, cpus: tuple[int, ...] = ()) -> list[tuple[int, int]]:
         """The whole-VM pauses of [t0, t1], joined with the stalls of `cpus` (sorted, disjoint):
