@@ -195,6 +195,25 @@ def test_queued_waits_equal_an_event_by_event_queue(
         assert abs(float(np.quantile(got, q)) - pauses.floor_ms(d, window_ms, q)) < 0.5
 
 
+def test_slow_spells_from_the_timed_work() -> None:
+    ms = 1_000_000
+    # a sample every 10 ms of 40 us of work; 30-60 ms ran at a third of the speed, and the
+    # sample at 100 ms overlapped a stall (so it measured the stall, and is left out)
+    work = [(t * ms, 40_000) for t in range(0, 200, 10)]
+    for i in (3, 4, 5):
+        work[i] = (work[i][0], 120_000)
+    work[10] = (100 * ms, 5 * ms)
+    p = pauses.PauseProbe(enabled=False)
+    p.per_cpu = [{"cpu": 0, "fifo": True, "gaps": [(100 * ms + 1, 104 * ms)], "work": work},
+                 {"cpu": 1, "fifo": True, "gaps": [], "work": [(0, 40_000)] * 3}]  # fmt: skip
+    sl = p.slow(0, 0, 200 * ms)
+    assert sl["slow_pct"] == pytest.approx(100 * 3 / 19, abs=0.01)
+    assert sl["longest_ms"] == 30.0 and sl["speed_p10"] < 0.5
+    assert p.slow(0, 0, 30 * ms) == {"slow_pct": 0.0, "longest_ms": 0.0, "speed_p10": 1.0}
+    assert p.slow(1, 0, 10 * ms)["slow_pct"] == 0.0
+    assert p.slow(7, 0, 10 * ms)["slow_pct"] == 0.0  # a CPU not probed
+
+
 def test_probe_runs_and_reports() -> None:
     with pauses.PauseProbe() as probe:
         t0 = time.time_ns()
@@ -202,6 +221,7 @@ def test_probe_runs_and_reports() -> None:
         t1 = time.time_ns()
     rep = probe.report(t0, t1, targets_ms=(10.0, 50.0))
     assert len(probe.per_cpu) == len(probe.cpus)
+    assert all(len(d["work"]) >= 20 for d in probe.per_cpu)  # a sample every ~10 ms
     assert 0.9 <= rep["window_s"] <= 1.5
     assert 0.0 <= rep["vm_paused_pct"] <= 100.0
     assert set(rep) >= {"floor_p99_ms", "share_over_10ms_pct", "share_over_50ms_pct"}
