@@ -593,7 +593,8 @@ def show(name: str, r: dict[str, Any]) -> None:
         print("    ran slow without standing still (the probe's timed work > "
               f"{SLOW_FACTOR:g} x its median): "
               + "; ".join(f"CPU {c} {v['slow_pct']:.1f} % of the window (longest "
-                          f"{v['longest_ms']:.0f} ms, speed p10 {v['speed_p10']:.2f})"
+                          f"{v['longest_ms']:.0f} ms, speed p10 {v['speed_p10']:.2f}; its "
+                          f"timed work {v['work_us']:.1f} us)"
                           for c, v in sorted(r["cpu_slow"].items())))  # fmt: skip
     sys.stdout.flush()
 

@@ -80,7 +80,7 @@ def main() -> int:
             f"{SLOW_FACTOR:g} x its median): "
             + "; ".join(
                 f"CPU {c} {v['slow_pct']:.1f} % (longest {v['longest_ms']:.0f} ms, speed p10 "
-                f"{v['speed_p10']:.2f})"
+                f"{v['speed_p10']:.2f}; its timed work {v['work_us']:.1f} us)"
                 for c, v in sorted(rep["cpu_slow"].items())
             )
         )

@@ -364,7 +364,9 @@ class PauseProbe:
         so nothing in the VM can have delayed it; samples in a stall are left out, as the
         stalls count them). Each sample stands for the `WORK_EVERY` ms after it.
         {"slow_pct", "longest_ms" (a run of slow samples), "speed_p10" (the 10th percentile
-        of median / duration: 1.0 at full speed)}."""
+        of median / duration: 1.0 at full speed), "work_us" (the work's median in [t0, t1]:
+        compared across windows, how fast the CPU ran in each, which no share within one
+        window shows when the whole window ran slow)}."""
         for d in self.per_cpu:
             if d["cpu"] != cpu or not d.get("work"):
                 continue
@@ -380,7 +382,7 @@ class PauseProbe:
                     hit |= (s0 < b) & (s1 > a)
                 sel = sel[~hit]
             if not len(sel):
-                return {"slow_pct": 0.0, "longest_ms": 0.0, "speed_p10": 1.0}
+                return {"slow_pct": 0.0, "longest_ms": 0.0, "speed_p10": 1.0, "work_us": 0.0}
             slow = sel[:, 1] > SLOW_FACTOR * med
             longest = run = 0
             for x in slow.tolist():
@@ -391,8 +393,9 @@ class PauseProbe:
                 "slow_pct": round(100.0 * float(slow.mean()), 2),
                 "longest_ms": longest * step_ms,
                 "speed_p10": round(float(np.percentile(med / sel[:, 1], 10)), 2),
+                "work_us": round(float(np.median(sel[:, 1])) / 1e3, 1),
             }
-        return {"slow_pct": 0.0, "longest_ms": 0.0, "speed_p10": 1.0}
+        return {"slow_pct": 0.0, "longest_ms": 0.0, "speed_p10": 1.0, "work_us": 0.0}
 
     def stalls(self, t0_ns: int, t1_ns: int, cpus: tuple[int, ...] = ()) -> list[tuple[int, int]]:
         """The whole-VM pauses of [t0, t1], joined with the stalls of `cpus` (sorted, disjoint):

@@ -209,7 +209,10 @@ def test_slow_spells_from_the_timed_work() -> None:
     sl = p.slow(0, 0, 200 * ms)
     assert sl["slow_pct"] == pytest.approx(100 * 3 / 19, abs=0.01)
     assert sl["longest_ms"] == 30.0 and sl["speed_p10"] < 0.5
-    assert p.slow(0, 0, 30 * ms) == {"slow_pct": 0.0, "longest_ms": 0.0, "speed_p10": 1.0}
+    assert sl["work_us"] == 40.0
+    assert p.slow(0, 0, 30 * ms) == {
+        "slow_pct": 0.0, "longest_ms": 0.0, "speed_p10": 1.0, "work_us": 40.0
+    }  # fmt: skip
     assert p.slow(1, 0, 10 * ms)["slow_pct"] == 0.0
     assert p.slow(7, 0, 10 * ms)["slow_pct"] == 0.0  # a CPU not probed
 
