@@ -370,6 +370,8 @@ class SineModel(PathModel):
 
     kind = "sine"
     _TABLE = 4097
+    #: local minima of the global search's grid refined per point (see `_global`)
+    _GLOBAL_CANDIDATES = 8
 
     def __init__(self, spec: SinePath) -> None:
         self.spec = spec
@@ -496,16 +498,33 @@ class SineModel(PathModel):
                 sel = idx[j : j + max(1, 4_000_000 // int(count))]
                 grid = lo[sel, None] + (hi[sel] - lo[sel])[:, None] * np.linspace(0.0, 1.0, count)
                 dg = np.hypot(grid - u[sel, None], a * np.sin(k * grid) - v[sel, None])
-                best = np.argmin(dg, axis=1)
-                w0 = grid[np.arange(sel.size), best]
-                half = (hi[sel] - lo[sel]) / (count - 1)
-                wl = np.maximum(lo[sel], w0 - half)
-                wh = np.minimum(hi[sel], w0 + half)
-                w = self._newton(u[sel], v[sel], w0, wl, wh, 8)
-                d = np.hypot(w - u[sel], a * np.sin(k * w) - v[sel])
-                keep = dg[np.arange(sel.size), best] < d
-                w_best[sel] = np.where(keep, w0, w)
-                d_best[sel] = np.where(keep, dg[np.arange(sel.size), best], d)
+                # Far from the curve the lobes' minima differ by less than the grid's error
+                # (the distance bends by ~d x curvature between grid points), so the grid's
+                # best point may lie in the wrong lobe: every local minimum of the grid, up
+                # to `_GLOBAL_CANDIDATES` of the lowest, is refined and the closest kept
+                is_min = np.ones(dg.shape, dtype=bool)
+                is_min[:, 1:] &= dg[:, 1:] <= dg[:, :-1]
+                is_min[:, :-1] &= dg[:, :-1] <= dg[:, 1:]
+                n_c = min(self._GLOBAL_CANDIDATES, int(count))
+                cand = np.argpartition(np.where(is_min, dg, np.inf), n_c - 1, axis=1)[:, :n_c]
+                rows = np.arange(sel.size)[:, None]
+                w0 = grid[rows, cand]  # (points, candidates)
+                spacing = ((hi[sel] - lo[sel]) / (count - 1))[:, None]
+                uu = np.broadcast_to(u[sel, None], w0.shape).ravel()
+                vv = np.broadcast_to(v[sel, None], w0.shape).ravel()
+                wl = np.maximum(lo[sel, None], w0 - spacing).ravel()
+                wh = np.minimum(hi[sel, None], w0 + spacing).ravel()
+                w = self._newton(uu, vv, w0.ravel(), wl, wh, 8)
+                d = np.hypot(w - uu, a * np.sin(k * w) - vv).reshape(w0.shape)
+                w = w.reshape(w0.shape)
+                d_grid = dg[rows, cand]
+                # (Newton stays within a grid step of its start; a grid point closer than
+                # where it went is kept)
+                w = np.where(d_grid < d, w0, w)
+                d = np.minimum(d_grid, d)
+                pick = np.argmin(d, axis=1)
+                w_best[sel] = w[np.arange(sel.size), pick]
+                d_best[sel] = d[np.arange(sel.size), pick]
         return w_best, d_best
 
     def match(self, east_m: F64, north_m: F64) -> Match:

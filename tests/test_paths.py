@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from evaluator.paths import PathModel, PolylineModel, path_model, wrap_deg
@@ -177,6 +177,8 @@ def test_sine_perpendicular_known_offsets(
 
 @settings(max_examples=10, deadline=None)
 @given(seed=st.integers(0, 2**31), heading=fl(0, 360))
+# a point 87 m from the path, whose closest lobe the global grid's best point missed by 0.8 mm
+@example(seed=582130, heading=0.44921875)
 def test_sine_perpendicular_equals_brute_force(seed: int, heading: float) -> None:
     model = path_model(SinePath((3.0, 4.0), 2.0, 10.0, 60.0, heading))
     rng = np.random.default_rng(seed)
