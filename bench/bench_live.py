@@ -599,6 +599,14 @@ def show(name: str, r: dict[str, Any]) -> None:
     sys.stdout.flush()
 
 
+def sustained(r: dict[str, Any]) -> bool:
+    """A window kept up: it evaluated the fixes offered (97 %) with every rover's live
+    metrics at >= 2 Hz (99 % of the rovers)."""
+    return bool(
+        r["rovers_at_2hz"] >= 0.99 and r["evaluated_fixes_per_s"] >= 0.97 * r["offered_fixes_per_s"]
+    )
+
+
 def median_of(runs: list[dict[str, Any]]) -> dict[str, Any]:
     """Figure by figure median of repeated windows (the machine is shared: one window can
     catch another process's burst)."""
@@ -790,20 +798,25 @@ def main() -> int:
             print(f"windows whose stalls allowed p99 <= 50 ms at the evaluator's measured load "
                   f"(the queueing model): {len(fair)} of {len(reps)}; p99 < 50 ms in "
                   f"{met_ev} of them on the evaluator side, {met_sub} at the subscriber")  # fmt: skip
-        ok &= (r["rovers_at_2hz"] >= 0.99 and r["latency_ms_p99"] < 50.0
-               and r["cpu_cores"][0] < 1.0
-               and r["evaluated_fixes_per_s"] >= 0.97 * r["offered_fixes_per_s"])  # fmt: skip
-        ceiling = r["evaluated_fixes_per_s"]
+        ok &= sustained(r) and r["latency_ms_p99"] < 50.0 and r["cpu_cores"][0] < 1.0
+        # the ceiling: the most fixes/s evaluated with every rover's live metrics still at
+        # >= 2 Hz (the target's own terms); a rate that keeps up with the fixes but not with
+        # the live rate is reported beside it, not as the ceiling
+        ceiling = r["evaluated_fixes_per_s"] if sustained(r) else 0.0
+        beyond = ""
         for hz in [float(x) for x in a.ceiling.split(",") if x]:
             with Load(ids, a.generators, hz, trial_file, 1, a.duration) as load:
                 rc = measure(watch, [ev], load, a.duration)
             show(f"ceiling try {hz:g} Hz", rc)
-            if rc["evaluated_fixes_per_s"] >= 0.97 * rc["offered_fixes_per_s"]:
+            if sustained(rc):
                 ceiling = max(ceiling, rc["evaluated_fixes_per_s"])
             else:
-                ceiling = max(ceiling, rc["evaluated_fixes_per_s"])
+                beyond = (f" (at {rc['offered_fixes_per_s']:.0f} offered: "
+                          f"{rc['evaluated_fixes_per_s']:.0f} evaluated, slowest rover's live "
+                          f"{rc['live_hz_min']:.1f} Hz)")  # fmt: skip
                 break
-        print(f"ceiling of one evaluator process: ~{ceiling:.0f} fixes/s")
+        print(f"ceiling of one evaluator process (every rover's live metrics >= 2 Hz): "
+              f"~{ceiling:.0f} fixes/s{beyond}")  # fmt: skip
         if ender is not None:
             ender.close()
             n_dirs = sum(1 for _ in out.glob("*-run*")) if out is not None else 0
