@@ -400,20 +400,24 @@ def summary_text(report: dict[str, Any]) -> str:
 # ------------------------------------------------------------------------------ figures
 
 
-def prepare_figures() -> None:
-    """Import matplotlib (Agg) ahead of the first figure (~0.3 s)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot
-
-
-def _figure_run(item: dict[str, Any], path: Path) -> None:
-    """One PNG per run: planned vs actual path, error, distribution, speed, heading."""
+def _pyplot() -> Any:
+    """matplotlib.pyplot on the Agg backend (files only, no display)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    return plt
+
+
+def prepare_figures() -> None:
+    """Import matplotlib (Agg) ahead of the first figure (~0.3 s)."""
+    _pyplot()
+
+
+def _figure_run(item: dict[str, Any], path: Path) -> None:
+    """One PNG per run: planned vs actual path, error, distribution, speed, heading."""
+    plt = _pyplot()
 
     s = item.get("_series") or {}
     fig, axs = plt.subplots(3, 2, figsize=(12, 12), constrained_layout=True)
@@ -506,10 +510,7 @@ def _figure_run(item: dict[str, Any], path: Path) -> None:
 
 def _figure_static(item: dict[str, Any], path: Path) -> None:
     """One PNG per static test: target, capture radius, fixes, arrival means."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     fig, ax = plt.subplots(figsize=(7, 7), constrained_layout=True)
     tx, ty = item["target_m"]
