@@ -55,7 +55,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
-from pauses import SLOW_FACTOR, PauseProbe  # noqa: E402
+from pauses import SLOW_FACTOR, PauseProbe, end_procs  # noqa: E402
 
 PY = sys.executable
 EVAL_CPUS: set[int] = set()  # --pin: the evaluators' CPUs (everything else: the others)
@@ -376,15 +376,7 @@ class Load:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        for g in self.gens:
-            if g.poll() is None:
-                g.terminate()
-        for g in self.gens:
-            try:
-                g.wait(30)
-            except subprocess.TimeoutExpired:
-                g.kill()
-                g.wait(5)
+        end_procs(self.gens)
 
     def settle(self) -> None:
         """Before a window: the first waits for the generators' first fixes and the warm-up
@@ -823,8 +815,7 @@ def main() -> int:
             n_png = sum(1 for _ in out.glob("*-run*/*.png")) if out is not None else 0
             print(f"runs ended by control: {ender.sent} ({a.finals_per_s:g} a second); report "
                   f"directories written so far {n_dirs}, with a figure {n_png}")  # fmt: skip
-        ev.terminate()
-        ev.wait(30)
+        end_procs([ev])
         procs.remove(ev)
         if not a.no_scaleout:
             e1 = start_evaluator(trial_file, PORT + 2, "ea", "a$*", a.live_hz)
@@ -840,12 +831,7 @@ def main() -> int:
                     r2 = measure(watch, [e1, e2], load, a.duration)
                 show(f"two evaluators ('a$*' and 'b$*'), {rate2:g} Hz per rover", r2)
     finally:
-        for p in procs:
-            p.terminate()
-            try:
-                p.wait(30)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        end_procs(procs)
         watch.close()
         hub.close()
     print(("PASS" if ok else "FAIL") + ": >= 2 Hz live for every rover, p99 < 50 ms, < 1 core at "

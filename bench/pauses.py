@@ -55,6 +55,8 @@ WORK_EVERY = 10
 WORK_N = 1500
 #: a work sample this many times its CPU's median marks a slow spell (`PauseProbe.slow`)
 SLOW_FACTOR = 1.6
+#: `PauseProbe.slow` of a window without work samples
+_NOT_SLOW = {"slow_pct": 0.0, "longest_ms": 0.0, "speed_p10": 1.0, "work_us": 0.0}
 
 
 def _probe_main(cpu: int, out: str, threshold_ms: float) -> int:
@@ -100,6 +102,20 @@ def _probe_main(cpu: int, out: str, threshold_ms: float) -> int:
         )
     )
     return 0
+
+
+def end_procs(procs: list[subprocess.Popen[bytes]], timeout_s: float = 30.0) -> None:
+    """End child processes the benchmark started: SIGTERM to each still running, then wait;
+    one that has not ended after `timeout_s` is killed."""
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)
 
 
 def _intersect(a: list[tuple[int, int]], b: list[tuple[int, int]]) -> list[tuple[int, int]]:
@@ -287,14 +303,7 @@ class PauseProbe:
     def stop(self) -> None:
         if not self._procs:
             return
-        for p in self._procs:
-            p.send_signal(signal.SIGTERM)
-        for p in self._procs:
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
+        end_procs(self._procs, 10.0)
         self._procs = []
         self.per_cpu = []
         for cpu in self.cpus:
@@ -382,7 +391,7 @@ class PauseProbe:
                     hit |= (s0 < b) & (s1 > a)
                 sel = sel[~hit]
             if not len(sel):
-                return {"slow_pct": 0.0, "longest_ms": 0.0, "speed_p10": 1.0, "work_us": 0.0}
+                return dict(_NOT_SLOW)
             slow = sel[:, 1] > SLOW_FACTOR * med
             longest = run = 0
             for x in slow.tolist():
@@ -395,7 +404,7 @@ class PauseProbe:
                 "speed_p10": round(float(np.percentile(med / sel[:, 1], 10)), 2),
                 "work_us": round(float(np.median(sel[:, 1])) / 1e3, 1),
             }
-        return {"slow_pct": 0.0, "longest_ms": 0.0, "speed_p10": 1.0, "work_us": 0.0}
+        return dict(_NOT_SLOW)
 
     def stalls(self, t0_ns: int, t1_ns: int, cpus: tuple[int, ...] = ()) -> list[tuple[int, int]]:
         """The whole-VM pauses of [t0, t1], joined with the stalls of `cpus` (sorted, disjoint):
