@@ -79,7 +79,7 @@ class ReportWriter:
             )
             self.restarts += 1
             self.start()
-        self._q.put(("run", spec, item, fixes))
+        self._q.put((spec, item, fixes))
 
     def close(self, timeout_s: float = 120.0) -> None:
         """Let the child write what is queued, then end it (killed after `timeout_s`)."""
@@ -133,7 +133,7 @@ def writer_main(q: Any, out_dir: str, trial: Trial, parent_pid: int) -> None:
             if dirty:
                 w.summary()
             return
-        _kind, spec, item, fixes = job
+        spec, item, fixes = job
         try:
             waiting = q.qsize()
         except NotImplementedError:  # (not on Linux)
