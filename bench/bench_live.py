@@ -95,23 +95,14 @@ def write_trial(path: Path, n: int) -> None:
 # ------------------------------------------------------------------------------ generator
 
 
-def generator(
-    ids: list[str], rate_hz: float, duration_s: float, port: int, trial_file: str
-) -> None:
-    """Publish fixes for these rovers at rate_hz each for duration_s (runs in a child)."""
+def rover_tracks(
+    trial: Any, ids: list[str], rate_hz: float
+) -> list[tuple[list[float], list[float]]]:
+    """(lat, lon) in degrees of a loop of 600 fixes per rover: each drives its planned path
+    (`write_trial`'s lines and circles) at ~1.5 m/s, with 2 cm of noise."""
     import numpy as np
 
-    from navtest import keys, schema
-    from navtest.trial import load_trial
-    from navtest.zconf import ZenohOptions, open_session, publisher_fix
-
-    trial = load_trial(trial_file)
     frame = trial.frame()
-    s = open_session(
-        ZenohOptions(mode="peer", connect=(f"tcp/127.0.0.1:{port}",), default_endpoint=False)
-    )
-    pubs = [publisher_fix(s, keys.rover_fix("lb", r)) for r in ids]
-    # each rover drives its planned path at ~1.5 m/s: precompute a loop of positions
     tracks: list[tuple[list[float], list[float]]] = []
     for rid in ids:
         spec = trial.rover(rid)
@@ -119,15 +110,32 @@ def generator(
         p = spec.path
         k = np.arange(600)
         if p.kind == "circle":
-            cx, cy = p.center_m  # type: ignore[union-attr]
+            cx, cy = p.center_m
             a = k * (1.5 / rate_hz) / 10.0
             e, n = cx + 10.0 * np.sin(a), cy - 10.0 * np.cos(a)
         else:
-            (x0, y0), _ = p.from_m, p.to_m  # type: ignore[union-attr]
+            (x0, y0), _ = p.from_m, p.to_m
             e, n = x0 + k * (1.5 / rate_hz), np.full(600, y0)
         e = e + np.random.default_rng(len(tracks)).normal(0, 0.02, 600)
         lat, lon, _h = frame.to_geodetic(e, n, np.zeros(600))
         tracks.append((lat.tolist(), lon.tolist()))
+    return tracks
+
+
+def generator(
+    ids: list[str], rate_hz: float, duration_s: float, port: int, trial_file: str
+) -> None:
+    """Publish fixes for these rovers at rate_hz each for duration_s (runs in a child)."""
+    from navtest import keys, schema
+    from navtest.trial import load_trial
+    from navtest.zconf import ZenohOptions, open_session, publisher_fix
+
+    trial = load_trial(trial_file)
+    s = open_session(
+        ZenohOptions(mode="peer", connect=(f"tcp/127.0.0.1:{port}",), default_endpoint=False)
+    )
+    pubs = [publisher_fix(s, keys.rover_fix("lb", r)) for r in ids]
+    tracks = rover_tracks(trial, ids, rate_hz)
     import msgpack
 
     packb = msgpack.Packer(use_bin_type=True).pack
@@ -618,13 +626,21 @@ def median_of(runs: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def inproc(n_rovers: int, secs: float, live_hz: float) -> dict[str, float]:
+def inproc(
+    n_rovers: int, secs: float, live_hz: float, warmup_s: float = 0.0, windows: int = 1
+) -> list[dict[str, float]]:
     """CPU one evaluator's own work needs at n_rovers x 10 Hz, without Zenoh: fix payloads
     are handed to its sample handler on a simulated clock (10 ms steps, as its main loop)
     and its publications are counted, not sent. Independent of the network path and of the
-    load generators. Returns cores (CPU s per s of fixes), CPU s, wall s and live Hz per
-    rover (min, median)."""
-    import numpy as np
+    load generators. The payloads are packed as the run goes (not timed): the CPU is the
+    thread's own in the evaluator's calls. The rovers drive the generators' tracks.
+
+    The first `warmup_s` simulated seconds are fed but not measured: after its first few
+    seconds the evaluator is 10-25 % cheaper for a minute or so, while its per-rover state is
+    small, than later on (docs/live.md, "Ninth session"). Then `windows` windows of `secs` each. Returns, per window, cores (CPU s per s
+    of fixes), CPU s, wall s and live Hz per rover (min, median); the first entry is the
+    first `secs` of the warm-up when there is one (key "warmup": 1.0)."""
+    import msgpack
 
     from evaluator.live import EvaluatorConfig, LiveEvaluator
     from navtest import keys, schema
@@ -652,36 +668,61 @@ def inproc(n_rovers: int, secs: float, live_hz: float) -> dict[str, float]:
 
     ev._pub = _pub  # type: ignore[method-assign]
     ids = rover_ids(n_rovers)
-    lat0, lon0, _ = trial.frame().to_geodetic(np.array([5.0]), np.array([5.0]), np.array([0.0]))
+    tracks = rover_tracks(trial, ids, 10.0)
     t0 = 1_780_272_000_000_000_000
-    feed = []
-    for k in range(int(secs * 10)):
-        for i, r in enumerate(ids):
-            t = t0 + k * 100_000_000 + i * (100_000_000 // n_rovers)
-            f = schema.Fix(rover=r, seq=k, t_gnss_ns=t, t_pub_ns=t, lat_deg=float(lat0[0]) + k * 1e-6,
-                           lon_deg=float(lon0[0]), h_m=40.0, quality=4, speed_mps=1.5)  # fmt: skip
-            feed.append((keys.rover_fix("lb", r), f.encode(), (k * n_rovers + i) / (10 * n_rovers)))
+    pack = msgpack.Packer(use_bin_type=True).pack
+    tmpl = [
+        schema.Fix(rover=r, seq=0, t_gnss_ns=0, t_pub_ns=0, lat_deg=0.0, lon_deg=0.0, h_m=40.0,
+                   quality=4, speed_mps=1.5).to_dict()
+        for r in ids
+    ]  # fmt: skip
+    fkeys = [keys.rover_fix("lb", r) for r in ids]
     base = time.monotonic()
-    w0 = time.perf_counter()
-    c0 = time.process_time()
-    j, vt = 0, 0.0
-    while j < len(feed):
-        vt += 0.01  # the main loop's 10 ms step
-        while j < len(feed) and feed[j][2] <= vt:
-            ev.on_fix_sample(feed[j][0], feed[j][1], base + vt)
+    per_pass = n_rovers // 10  # 10 Hz per rover in 10 ms passes
+    spacing = 100_000_000 // n_rovers
+    out: list[dict[str, float]] = []
+    # (start, end) of each measured window in simulated seconds
+    spans = [(warmup_s + secs * w, warmup_s + secs * (w + 1)) for w in range(windows)]
+    if warmup_s >= secs:
+        spans.insert(0, (0.0, secs))
+    j, step, cpu, w0 = 0, 0, 0.0, 0.0
+    sent_at: dict[str, int] = {}
+    inside = False
+    while spans:
+        step += 1
+        vt = step * 0.01  # the main loop's 10 ms step
+        if not inside and vt > spans[0][0] + 1e-9:
+            inside, cpu, w0 = True, 0.0, time.perf_counter()
+            sent_at = dict(sent)
+        pls = []
+        for _ in range(per_pass):
+            i, k = j % n_rovers, j // n_rovers
+            m = tmpl[i]
+            m["seq"] = k
+            m["t_gnss_ns"] = m["t_pub_ns"] = t0 + k * 100_000_000 + i * spacing
+            m["lat_deg"], m["lon_deg"] = tracks[i][0][k % 600], tracks[i][1][k % 600]
+            pls.append((fkeys[i], pack(m)))
             j += 1
-        ev.step(base + vt)
-    cpu = time.process_time() - c0
-    wall = time.perf_counter() - w0
-    live = [sent.get(keys.eval_live("lb", r), 0) / secs for r in ids]
-    return {
-        "cores": cpu / secs,
-        "cpu_s": cpu,
-        "wall_s": wall,
-        "fixes_s": secs,
-        "live_hz_min": min(live),
-        "live_hz_median": statistics.median(live),
-    }
+        now = base + vt
+        c0 = time.thread_time()
+        for key, payload in pls:
+            ev.on_fix_sample(key, payload, now)
+        ev.step(now)
+        cpu += time.thread_time() - c0
+        if inside and vt >= spans[0][1] - 1e-9:
+            live = [
+                (sent.get(k_, 0) - sent_at.get(k_, 0)) / secs
+                for k_ in (keys.eval_live("lb", r) for r in ids)
+            ]
+            out.append({
+                "cores": cpu / secs, "cpu_s": cpu, "wall_s": time.perf_counter() - w0,
+                "fixes_s": secs, "live_hz_min": min(live),
+                "live_hz_median": statistics.median(live),
+                "warmup": 1.0 if spans[0][0] < warmup_s else 0.0, "t_sim_s": vt,
+            })  # fmt: skip
+            spans.pop(0)
+            inside = False
+    return out
 
 
 def main() -> int:
@@ -699,6 +740,10 @@ def main() -> int:
                     help="also run the two evaluators at this rate per rover (Hz)")  # fmt: skip
     ap.add_argument("--quick", action="store_true", help="100 rovers, short windows")
     ap.add_argument("--repeat", type=int, default=3, help="windows at the target rate (median)")
+    ap.add_argument("--warmup", type=float, default=60.0, metavar="S",
+                    help="seconds the evaluator evaluates the offered rate before the first "
+                    "window (and the in-process figure's simulated warm-up): in its first minute "
+                    "it is 10-25 %% cheaper than later")  # fmt: skip
     ap.add_argument("--no-probe", action="store_true",
                     help="no machine-pause probe beside the windows (bench/pauses.py)")  # fmt: skip
     ap.add_argument("--pin", type=int, default=None, metavar="CPU",
@@ -731,18 +776,23 @@ def main() -> int:
         EVAL_CPUS.add(a.pin)
         os.sched_setaffinity(0, cpus - {a.pin})  # inherited by the generators
     if a.quick:
-        a.rovers, a.duration, a.ceiling, a.repeat = 100, 5.0, "", 1
-    runs = [inproc(a.rovers, 5.0, a.live_hz) for _ in range(a.repeat)]
+        a.rovers, a.duration, a.ceiling, a.repeat, a.warmup = 100, 5.0, "", 1, 5.0
+    got = inproc(a.rovers, 5.0, a.live_hz, warmup_s=a.warmup, windows=a.repeat)
+    first = [r for r in got if r["warmup"]]
+    runs = [r for r in got if not r["warmup"]]
     ip = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
     cores = ip["cores"]
     each = ", ".join(f"{r['cores']:.2f}" for r in runs)
-    print(f"== in-process (no network), median of {a.repeat}: {a.rovers} rovers x 10 Hz "
-          f"({a.rovers * 10} fixes/s) with live metrics: {ip['cpu_s']:.2f} s CPU for "
-          f"{ip['fixes_s']:.0f} s of fixes (ran in {ip['wall_s']:.2f} s wall) = {cores:.2f} "
-          f"cores ({each}); live per rover min "
+    print(f"== in-process (no network), median of {a.repeat} windows after {a.warmup:g} s: "
+          f"{a.rovers} rovers x 10 Hz ({a.rovers * 10} fixes/s) with live metrics: "
+          f"{ip['cpu_s']:.2f} s CPU for {ip['fixes_s']:.0f} s of fixes (ran in "
+          f"{ip['wall_s']:.2f} s wall) = {cores:.2f} cores ({each}); live per rover min "
           f"{ip['live_hz_min']:.2f} Hz / median {ip['live_hz_median']:.2f} Hz -> one core "
           f"evaluates ~{a.rovers * 10 / cores:.0f} fixes/s (load average "
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")  # fmt: skip
+    if first:
+        print(f"   its first 5 s: {first[0]['cores']:.2f} cores (every rover's state created "
+              f"in them)")  # fmt: skip
     sys.stdout.flush()
     if a.inproc_only:
         return 0
@@ -775,7 +825,7 @@ def main() -> int:
         print(f"== one evaluator, {a.rovers} rovers x {a.rate:g} Hz, live at {a.live_hz} Hz "
               f"(machine: 2 cores shared with other work)")  # fmt: skip
         reps = []
-        with Load(ids, a.generators, a.rate, trial_file, a.repeat, a.duration) as load:
+        with Load(ids, a.generators, a.rate, trial_file, a.repeat, a.duration, a.warmup) as load:
             for i in range(a.repeat):
                 reps.append(measure(watch, [ev], load, a.duration))
                 show(f"target window {i + 1}/{a.repeat}", reps[-1])
@@ -826,8 +876,10 @@ def main() -> int:
             # capacity of N processes is N x one's ceiling given N cores; on this shared
             # 2-core machine the load generators leave no room to show 2 x the ceiling
             rates = [a.rate] + ([a.scaleout_rate] if a.scaleout_rate else [])
-            for rate2 in rates:
-                with Load(ids, a.generators, rate2, trial_file, 1, a.duration) as load:
+            for k, rate2 in enumerate(rates):
+                # fresh processes: the first rate warms them up as the target windows were
+                warm = a.warmup if k == 0 else 4.0
+                with Load(ids, a.generators, rate2, trial_file, 1, a.duration, warm) as load:
                     r2 = measure(watch, [e1, e2], load, a.duration)
                 show(f"two evaluators ('a$*' and 'b$*'), {rate2:g} Hz per rover", r2)
     finally:
