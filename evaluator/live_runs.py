@@ -51,25 +51,57 @@ RECENT_ROWS = 4096
 #: (np.empty: its pages are touched as it fills)
 _CHUNK_MIN = 64
 _CHUNK_MAX = 2048
+#: additions an open run keeps as given before writing them into its chunk (at 2.5 Hz of
+#: live metrics, ~13 s of a rover's fixes)
+_PENDING_PARTS = 32
 
 
 class RunFixes:
     """The fixes of an open run and their publish times, in the order they were added:
-    sealed chunks, and the open chunk being written in place (`add` copies each fix once)."""
+    sealed chunks, the open chunk being written in place, and the last few additions as
+    they were given (`add` keeps up to `_PENDING_PARTS` of them, then writes them into the
+    chunk at once: one copy of each fix, and one slice assignment per column for all of
+    them instead of one per addition).
 
-    __slots__ = ("_cols", "_n", "_sealed", "_tp", "n")
+    The arrays given to `add` must not change afterwards (FixArray's are views that nothing
+    writes through: the live evaluator's are slices of one conversion per pass)."""
+
+    __slots__ = ("_cols", "_n", "_pending", "_sealed", "_tp", "n")
 
     def __init__(self) -> None:
         self._sealed: list[tuple[FixArray, I64]] = []
         self._cols: list[npt.NDArray[Any]] = []
         self._tp: I64 = np.zeros(0, dtype=np.int64)
         self._n = 0  # rows written into the open chunk
+        self._pending: list[tuple[FixArray, I64]] = []
         self.n = 0  # rows in all
 
     def add(self, fx: FixArray, tp: I64) -> None:
         k = len(fx)
         if k == 0:
             return
+        self.n += k
+        if k >= _CHUNK_MIN:  # a large addition is written at once, after what waits
+            self._write_pending()
+            self._write(fx, tp)
+            return
+        self._pending.append((fx, tp))
+        if len(self._pending) >= _PENDING_PARTS:
+            self._write_pending()
+
+    def _write_pending(self) -> None:
+        pend = self._pending
+        if not pend:
+            return
+        self._pending = []
+        if len(pend) == 1:
+            self._write(*pend[0])
+            return
+        fx = FixArray.concat([p[0] for p in pend])
+        self._write(fx, np.concatenate([p[1] for p in pend]))
+
+    def _write(self, fx: FixArray, tp: I64) -> None:
+        k = len(fx)
         n = self._n
         cap = self._tp.shape[0]
         if n + k > cap:
@@ -83,7 +115,6 @@ class RunFixes:
             col[n:e] = getattr(fx, name)
         self._tp[n:e] = tp
         self._n = e
-        self.n += k
 
     def _written(self) -> tuple[FixArray, I64]:
         """Views of the open chunk's rows written so far."""
@@ -98,7 +129,8 @@ class RunFixes:
     def parts(self) -> list[tuple[FixArray, I64]]:
         """(fixes, publish times) chunks in order: views, which later `add`s leave as they are
         (they write past them or into a new chunk)."""
-        return [*self._sealed, self._written()] if self._n else list(self._sealed)
+        written = [self._written()] if self._n else []
+        return [*self._sealed, *written, *self._pending]
 
     def arrays(self) -> tuple[FixArray, I64]:
         """Every fix and publish time, in the order added (copies)."""
@@ -111,6 +143,7 @@ class RunFixes:
         """Hold exactly these fixes from now on (one sealed chunk)."""
         self._sealed = [(fx, tp)] if len(fx) else []
         self._cols, self._tp, self._n = [], np.zeros(0, dtype=np.int64), 0
+        self._pending = []
         self.n = len(fx)
 
 

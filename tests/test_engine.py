@@ -663,30 +663,39 @@ def test_sorted_samples_fed_in_step_do_not_merge_together() -> None:
 
 def test_run_fixes_are_copied_once_stay_few_arrays_keep_order() -> None:
     """An open run's fixes arrive a few at a time (and now and then a late one, or many at
-    once): they are written once into chunks of doubling size, so a run is O(log n + n /
-    chunk) arrays in the order added, and views handed out are never overwritten (a new
+    once): they are kept as given for a few additions, then written once into chunks of
+    doubling size, so a run is O(log n + n / chunk) arrays in the order added, and views
+    handed out are never overwritten (a new
     chunk costs an allocation per column, ~microseconds, whatever its size: rovers fed in
     step may start theirs together)."""
-    from evaluator.live_runs import _CHUNK_MAX, RunFixes
+    from evaluator.live_runs import _CHUNK_MAX, _PENDING_PARTS, RunFixes
 
     store = RunFixes()
     early = []
     sizes = [4] * 7000 + [1, 9000, 3] + [4] * 500
     k = 0
+    written: list[int] = []  # ids of the chunks written so far, in order
     for size in sizes:
         t = np.arange(k, k + size, dtype=np.int64)
-        before = len(store.parts())
         store.add(FixArray.from_columns(t_ns=t, seq=t), -t)
         k += size
-        assert len(store.parts()) >= before  # nothing merged, nothing copied again
+        ps = store.parts()
+        # the last additions are kept as given, at most _PENDING_PARTS of them
+        assert len(store._pending) < _PENDING_PARTS
+        assert all(a is b for a, b in zip(ps[len(ps) - len(store._pending) :], store._pending))
+        # the chunks before them are never merged or copied again: the sealed ones stay
+        # the same objects, in the same order
+        sealed = [id(p[0].t_ns.base) for p in store._sealed]
+        assert sealed[: len(written)] == written[: len(sealed)]
+        written = sealed
         if k < 200:
-            early.append(store.parts()[-1][0].t_ns)
+            early.append(ps[-1][0].t_ns)
     assert store.n == k
     fx, tp = store.arrays()
     assert np.array_equal(fx.t_ns, np.arange(k)) and np.array_equal(fx.seq, np.arange(k))
     assert np.array_equal(tp, -np.arange(k))
     ps = store.parts()
-    assert len(ps) <= 6 + k // (_CHUNK_MAX * 3 // 4) + 2
+    assert len(ps) <= 6 + k // (_CHUNK_MAX * 3 // 4) + 2 + _PENDING_PARTS
     assert max(len(p[0]) for p in ps) == 9000  # a big addition is one chunk of its own
     # views taken while the chunk was open still hold what they held
     for v in early:
