@@ -682,7 +682,9 @@ def test_run_fixes_are_copied_once_stay_few_arrays_keep_order() -> None:
         ps = store.parts()
         # the last additions are kept as given, at most _PENDING_PARTS of them
         assert len(store._pending) < _PENDING_PARTS
-        assert all(a is b for a, b in zip(ps[len(ps) - len(store._pending) :], store._pending))
+        assert all(
+            a is b for a, b in zip(ps[len(ps) - len(store._pending) :], store._pending, strict=True)
+        )
         # the chunks before them are never merged or copied again: the sealed ones stay
         # the same objects, in the same order
         sealed = [id(p[0].t_ns.base) for p in store._sealed]
