@@ -122,11 +122,28 @@ def rover_tracks(
     return tracks
 
 
+def fix_templates(ids: list[str]) -> list[dict[str, Any]]:
+    """One schema.Fix map per rover (quality 4, 1.5 m/s) whose seq, times and position the
+    sender fills in before packing each fix with msgpack (as `Fix.encode` would pack it)."""
+    import msgpack
+
+    from navtest import schema
+
+    out = [
+        schema.Fix(rover=r, seq=0, t_gnss_ns=0, t_pub_ns=0, lat_deg=0.0, lon_deg=0.0, h_m=40.0,
+                   quality=4, speed_mps=1.5).to_dict()
+        for r in ids
+    ]  # fmt: skip
+    packed = msgpack.packb(out[0], use_bin_type=True)
+    assert packed == schema.decode(packed, schema.Fix).encode()
+    return out
+
+
 def generator(
     ids: list[str], rate_hz: float, duration_s: float, port: int, trial_file: str
 ) -> None:
     """Publish fixes for these rovers at rate_hz each for duration_s (runs in a child)."""
-    from navtest import keys, schema
+    from navtest import keys
     from navtest.trial import load_trial
     from navtest.zconf import ZenohOptions, open_session, publisher_fix
 
@@ -139,12 +156,7 @@ def generator(
     import msgpack
 
     packb = msgpack.Packer(use_bin_type=True).pack
-    templates = [
-        schema.Fix(rover=r, seq=0, t_gnss_ns=0, t_pub_ns=0, lat_deg=0.0, lon_deg=0.0, h_m=40.0,
-                   quality=4, speed_mps=1.5).to_dict()
-        for r in ids
-    ]  # fmt: skip
-    assert packb(templates[0]) == schema.decode(packb(templates[0]), schema.Fix).encode()
+    templates = fix_templates(ids)
     time.sleep(1.5)  # let the new session's routes settle before the first fixes
     print("publishing", flush=True)  # (the benchmark times its warm-up from this line)
     n_r = len(ids)
@@ -643,7 +655,7 @@ def inproc(
     import msgpack
 
     from evaluator.live import EvaluatorConfig, LiveEvaluator
-    from navtest import keys, schema
+    from navtest import keys
     from navtest.trial import load_trial
 
     tf = Path("/tmp/navtest-bench") / f"live-{n_rovers}.toml"
@@ -671,11 +683,7 @@ def inproc(
     tracks = rover_tracks(trial, ids, 10.0)
     t0 = 1_780_272_000_000_000_000
     pack = msgpack.Packer(use_bin_type=True).pack
-    tmpl = [
-        schema.Fix(rover=r, seq=0, t_gnss_ns=0, t_pub_ns=0, lat_deg=0.0, lon_deg=0.0, h_m=40.0,
-                   quality=4, speed_mps=1.5).to_dict()
-        for r in ids
-    ]  # fmt: skip
+    tmpl = fix_templates(ids)
     fkeys = [keys.rover_fix("lb", r) for r in ids]
     base = time.monotonic()
     per_pass = n_rovers // 10  # 10 Hz per rover in 10 ms passes
