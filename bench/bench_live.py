@@ -50,12 +50,15 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 from pauses import SLOW_FACTOR, PauseProbe, end_procs  # noqa: E402
+
+if TYPE_CHECKING:
+    from navtest.trial import Trial
 
 PY = sys.executable
 EVAL_CPUS: set[int] = set()  # --pin: the evaluators' CPUs (everything else: the others)
@@ -96,7 +99,7 @@ def write_trial(path: Path, n: int) -> None:
 
 
 def rover_tracks(
-    trial: Any, ids: list[str], rate_hz: float
+    trial: Trial, ids: list[str], rate_hz: float
 ) -> list[tuple[list[float], list[float]]]:
     """(lat, lon) in degrees of a loop of 600 fixes per rover: each drives its planned path
     (`write_trial`'s lines and circles) at ~1.5 m/s, with 2 cm of noise."""
@@ -110,11 +113,11 @@ def rover_tracks(
         p = spec.path
         k = np.arange(600)
         if p.kind == "circle":
-            cx, cy = p.center_m
+            cx, cy = p.center_m  # type: ignore[union-attr]
             a = k * (1.5 / rate_hz) / 10.0
             e, n = cx + 10.0 * np.sin(a), cy - 10.0 * np.cos(a)
         else:
-            (x0, y0), _ = p.from_m, p.to_m
+            (x0, y0), _ = p.from_m, p.to_m  # type: ignore[union-attr]
             e, n = x0 + k * (1.5 / rate_hz), np.full(600, y0)
         e = e + np.random.default_rng(len(tracks)).normal(0, 0.02, 600)
         lat, lon, _h = frame.to_geodetic(e, n, np.zeros(600))
@@ -649,9 +652,10 @@ def inproc(
 
     The first `warmup_s` simulated seconds are fed but not measured: after its first few
     seconds the evaluator is 10-25 % cheaper for a minute or so, while its per-rover state is
-    small, than later on (docs/live.md, "Ninth session"). Then `windows` windows of `secs` each. Returns, per window, cores (CPU s per s
-    of fixes), CPU s, wall s and live Hz per rover (min, median); the first entry is the
-    first `secs` of the warm-up when there is one (key "warmup": 1.0)."""
+    small, than later on (docs/live.md, "Ninth session"). Then `windows` windows of `secs`
+    each. Returns, per window, cores (CPU s per s of fixes), CPU s, wall s and live Hz per
+    rover (min, median); the first entry is the first `secs` of the warm-up when there is
+    one (key "warmup": 1.0)."""
     import msgpack
 
     from evaluator.live import EvaluatorConfig, LiveEvaluator
