@@ -665,9 +665,8 @@ def test_run_fixes_are_copied_once_stay_few_arrays_keep_order() -> None:
     """An open run's fixes arrive a few at a time (and now and then a late one, or many at
     once): they are kept as given for a few additions, then written once into chunks of
     doubling size, so a run is O(log n + n / chunk) arrays in the order added, and views
-    handed out are never overwritten (a new
-    chunk costs an allocation per column, ~microseconds, whatever its size: rovers fed in
-    step may start theirs together)."""
+    handed out are never overwritten (a new chunk costs an allocation per column,
+    ~microseconds, whatever its size: rovers fed in step may start theirs together)."""
     from evaluator.live_runs import _CHUNK_MAX, _PENDING_PARTS, RunFixes
 
     store = RunFixes()
