@@ -55,7 +55,7 @@ from typing import TYPE_CHECKING, Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
-from pauses import SLOW_FACTOR, PauseProbe, end_procs  # noqa: E402
+from pauses import PauseProbe, describe_slow, end_procs  # noqa: E402
 
 if TYPE_CHECKING:
     from navtest.trial import Trial
@@ -605,12 +605,7 @@ def show(name: str, r: dict[str, Any]) -> None:
         print(f"    the evaluator's CPU alone stood still {r['eval_cpu_stalled_pct']:.1f} % of "
               f"the window (longest {r['eval_cpu_longest_ms']:.0f} ms)")  # fmt: skip
     if r.get("cpu_slow"):
-        print("    ran slow without standing still (the probe's timed work > "
-              f"{SLOW_FACTOR:g} x its median): "
-              + "; ".join(f"CPU {c} {v['slow_pct']:.1f} % of the window (longest "
-                          f"{v['longest_ms']:.0f} ms, speed p10 {v['speed_p10']:.2f}; its "
-                          f"timed work {v['work_us']:.1f} us)"
-                          for c, v in sorted(r["cpu_slow"].items())))  # fmt: skip
+        print("    " + describe_slow(r["cpu_slow"], " of the window"))
     sys.stdout.flush()
 
 

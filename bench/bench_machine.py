@@ -24,7 +24,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from pauses import SLOW_FACTOR, PauseProbe, describe
+from pauses import PauseProbe, describe, describe_slow
 
 SPIN = "import time\nwhile True: time.perf_counter()\n"
 
@@ -75,15 +75,7 @@ def main() -> int:
             f"{rep['share_over_50ms_pct']:.2f} %; per CPU paused (ms): {rep['cpu_paused_ms']}; "
             f"kernel steal count {rep['steal_ms_kernel']:.0f} ms"
         )
-        print(
-            "    ran slow without standing still (the probe's timed work > "
-            f"{SLOW_FACTOR:g} x its median): "
-            + "; ".join(
-                f"CPU {c} {v['slow_pct']:.1f} % (longest {v['longest_ms']:.0f} ms, speed p10 "
-                f"{v['speed_p10']:.2f}; its timed work {v['work_us']:.1f} us)"
-                for c, v in sorted(rep["cpu_slow"].items())
-            )
-        )
+        print("    " + describe_slow(rep["cpu_slow"]))
     if a.json:
         Path(a.json).write_text(json.dumps(out, indent=1))
     return 0

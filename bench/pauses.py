@@ -522,6 +522,20 @@ class PauseProbe:
         return rep
 
 
+def describe_slow(per_cpu: dict[str, dict[str, float]], share_of: str = "") -> str:
+    """One line of `PauseProbe.slow`'s figures for each CPU (keyed by CPU number);
+    `share_of` follows each share (e.g. " of the window")."""
+    return (
+        f"ran slow without standing still (the probe's timed work > {SLOW_FACTOR:g} x its "
+        "median): "
+        + "; ".join(
+            f"CPU {c} {v['slow_pct']:.1f} %{share_of} (longest {v['longest_ms']:.0f} ms, speed "
+            f"p10 {v['speed_p10']:.2f}; its timed work {v['work_us']:.1f} us)"
+            for c, v in sorted(per_cpu.items())
+        )
+    )
+
+
 def describe(rep: dict[str, Any], target_ms: float | None = None) -> str:
     """One line of the figures of `PauseProbe.report`."""
     s = (

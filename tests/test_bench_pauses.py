@@ -215,6 +215,11 @@ def test_slow_spells_from_the_timed_work() -> None:
     }  # fmt: skip
     assert p.slow(1, 0, 10 * ms)["slow_pct"] == 0.0
     assert p.slow(7, 0, 10 * ms)["slow_pct"] == 0.0  # a CPU not probed
+    line = pauses.describe_slow({"0": sl, "1": p.slow(1, 0, 10 * ms)}, " of the window")
+    assert (
+        "CPU 0 15.8 % of the window (longest 30 ms, speed p10 0.33; its timed work 40.0 us)" in line
+    )
+    assert line.startswith("ran slow without standing still (the probe's timed work > 1.6 x")
 
 
 def test_probe_runs_and_reports() -> None:
