@@ -415,6 +415,29 @@ def prepare_figures() -> None:
     _pyplot()
 
 
+#: a time plot's line breaks where consecutive plotted fixes lie more than this many times
+#: their median spacing apart (and at least `_GAP_MIN_S`): a spell below the quality
+#: threshold, or fixes lost, shows as a gap instead of a straight line across it
+_GAP_FACTOR = 5.0
+_GAP_MIN_S = 1.0
+
+
+def break_gaps(t_s: Any, y: Any) -> tuple[F64, F64]:
+    """(t, y) with a NaN point inserted in every gap of t (s) longer than `_GAP_FACTOR` times
+    the median step and `_GAP_MIN_S`, so that matplotlib breaks the line there."""
+    t = np.asarray(t_s, dtype=np.float64)
+    v = np.asarray(y, dtype=np.float64)
+    if t.size < 3:
+        return t, v
+    dt = np.diff(t)
+    lim = max(_GAP_FACTOR * float(np.median(dt)), _GAP_MIN_S)
+    at = np.flatnonzero(dt > lim) + 1
+    if at.size == 0:
+        return t, v
+    mid = 0.5 * (t[at - 1] + t[at])
+    return np.insert(t, at, mid), np.insert(v, at, np.nan)
+
+
 def _figure_run(item: dict[str, Any], path: Path) -> None:
     """One PNG per run: planned vs actual path, error, distribution, speed, heading."""
     plt = _pyplot()
@@ -463,7 +486,7 @@ def _figure_run(item: dict[str, Any], path: Path) -> None:
     ax.legend(loc="best", fontsize=8)
     ax = axs[0, 1]
     if "error_m" in s:
-        ax.plot(s["t_s"], s["error_m"], lw=0.8)
+        ax.plot(*break_gaps(s["t_s"], s["error_m"]), lw=0.8)
     ax.axhline(0, color="k", lw=0.5)
     ax.set_xlabel("time since first used fix (s)")
     ax.set_ylabel("signed error (m)")
@@ -479,13 +502,13 @@ def _figure_run(item: dict[str, Any], path: Path) -> None:
     ax.set_title("error distribution")
     ax = axs[1, 1]
     if "speed_mps" in s:
-        ax.plot(s["t_s"], np.asarray(s["speed_mps"]) * 3.6, lw=0.8)
+        ax.plot(*break_gaps(s["t_s"], np.asarray(s["speed_mps"]) * 3.6), lw=0.8)
     ax.set_xlabel("time since first used fix (s)")
     ax.set_ylabel(f"speed (km/h, {item['speed_source']})")
     ax.set_title("speed over time")
     ax = axs[2, 0]
     if "heading_error_deg" in s:
-        ax.plot(s["t_s"], s["heading_error_deg"], lw=0.8)
+        ax.plot(*break_gaps(s["t_s"], s["heading_error_deg"]), lw=0.8)
     ax.axhline(0, color="k", lw=0.5)
     ax.set_xlabel("time since first used fix (s)")
     ax.set_ylabel("heading deviation (deg)")

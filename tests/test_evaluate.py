@@ -10,6 +10,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from evaluator.example import offline_example
 from evaluator.offline import evaluate_inputs, parse_split
@@ -320,3 +322,55 @@ def test_recording_evaluates_like_its_logs(
     run = rep["runs"][0]
     assert run["fixes"]["total"] == len(fx)
     assert run["error_m"]["ex"] == pytest.approx(0.25, abs=1e-3)
+
+
+def test_time_plots_break_across_a_spell_below_quality(tmp_path: Path) -> None:
+    """A run whose fixes drop below the quality threshold for 10 s: the series drawn over time
+    break there (one NaN point in the gap) instead of a straight line across it."""
+    from evaluator.report import _series, break_gaps
+
+    trial_p = tmp_path / "syn.toml"
+    trial_p.write_text(LINE_TRIAL.format(runs=""))
+    trial = load_trial(trial_p)
+    rover = trial.rovers[0]
+    run = simulate_path_run(trial, rover, speed_mps=1.5, rate_hz=5.0, noise_m=0.01, seed=3)
+    q = run.fixes.quality.copy()
+    spell = slice(50, 100)  # fixes 50..99: 10 s at 5 Hz
+    q[spell] = 5  # rtk_float, below the trial's rtk_fixed
+    fixes = FixArray(**{**run.fixes.columns(), "quality": q})
+    s = _series(fixes, rover, trial, trial.min_quality)
+    t, e = break_gaps(s["t_s"], s["error_m"])
+    assert int(np.isnan(e).sum()) == 1
+    i = int(np.flatnonzero(np.isnan(e))[0])
+    # the break lies between the last fix before the spell and the first after it
+    assert t[i - 1] == pytest.approx(49 * 0.2) and t[i + 1] == pytest.approx(100 * 0.2)
+    assert t[i - 1] < t[i] < t[i + 1]
+    # the other points are the series as it was, in order
+    assert np.array_equal(np.delete(e, i), np.asarray(s["error_m"]))
+    # without the spell: no break
+    s_all = _series(run.fixes, rover, trial, trial.min_quality)
+    assert not np.isnan(break_gaps(s_all["t_s"], s_all["error_m"])[1]).any()
+
+
+@given(
+    st.lists(st.floats(0.01, 100.0), min_size=0, max_size=60),
+    st.floats(-1e3, 1e3),
+)
+@settings(max_examples=200, deadline=None)
+def test_break_gaps_keeps_every_point_and_breaks_only_long_gaps(
+    steps: list[float], t0: float
+) -> None:
+    from evaluator.report import _GAP_FACTOR, _GAP_MIN_S, break_gaps
+
+    t = t0 + np.concatenate([[0.0], np.cumsum(steps)]) if steps else np.zeros(0)
+    y = np.arange(t.size, dtype=np.float64)
+    tb, yb = break_gaps(t, y)
+    keep = ~np.isnan(yb)
+    assert np.array_equal(tb[keep], t) and np.array_equal(yb[keep], y)
+    assert np.all(np.diff(tb) >= 0)
+    n_breaks = int((~keep).sum())
+    if t.size >= 3:
+        lim = max(_GAP_FACTOR * float(np.median(np.diff(t))), _GAP_MIN_S)
+        assert n_breaks == int((np.diff(t) > lim).sum())
+    else:
+        assert n_breaks == 0
