@@ -214,7 +214,9 @@ class LineModel(PathModel):
         # formula (8) of the paper: positive left of P1 -> P2
         d = -(a * x + b * y + c) / h
         s = _clip((x - x1) * ux + (y - y1) * uy, 0.0, length_m)
-        return Match(d, np.broadcast_to(tangent, x.shape).astype(np.float64), s)
+        # (a copy: the caller's parameter column, or the one bearing for every point)
+        tan = np.full(x.shape, tangent) if np.ndim(tangent) == 0 else np.array(tangent, np.float64)
+        return Match(d, tan, s)
 
     def point_at(self, s_m: F64) -> tuple[F64, F64]:
         s = np.asarray(s_m, dtype=np.float64)
@@ -571,7 +573,11 @@ def match_many(
     bitwise the same result; other kinds one by one. A live evaluator matches every due
     rover's new fixes at once this way: numpy costs per call, and each rover has ~4 fixes."""
     out: list[Match | None] = [None] * len(models)
-    starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    # (plain Python for the bookkeeping: a call has a handful of models of ~4 points each,
+    # where each numpy call on tiny arrays costs more than the arithmetic)
+    starts = [0]
+    for c in counts:
+        starts.append(starts[-1] + c)
     # class -> (indices of its models, their parameters)
     groups: dict[type[PathModel], tuple[list[int], list[tuple[float, ...]]]] = {}
     for i, m in enumerate(models):
@@ -579,21 +585,22 @@ def match_many(
             continue
         params = m.match_params() if counts[i] else None
         if params is None:
-            sl = slice(int(starts[i]), int(starts[i + 1]))
-            out[i] = m.match(east_m[sl], north_m[sl])
+            out[i] = m.match(east_m[starts[i] : starts[i + 1]], north_m[starts[i] : starts[i + 1]])
         else:
             g = groups.setdefault(type(m), ([], []))
             g[0].append(i)
             g[1].append(params)
     for cls, (group, params_of) in groups.items():
-        k = np.array([counts[i] for i in group], dtype=np.int64)
-        # the group's points, in group order, and each point's model parameters
-        offs = np.concatenate([[0], np.cumsum(k)])
-        idx = np.repeat(starts[np.array(group)] - offs[:-1], k) + np.arange(int(offs[-1]))
-        cols = [np.repeat(np.array(c, dtype=np.float64), k) for c in zip(*params_of, strict=True)]
-        mt = cls.match_with(east_m[idx], north_m[idx], *cols)
-        for j, i in enumerate(group):
-            sl = slice(int(offs[j]), int(offs[j + 1]))
+        k = [counts[i] for i in group]
+        # the group's points, in group order, and each point's model parameters: one row of
+        # parameters per model, repeated for its points (one table, not one array per column)
+        idx = np.array([j for i in group for j in range(starts[i], starts[i + 1])], dtype=np.intp)
+        table = np.repeat(np.array(params_of, dtype=np.float64), k, axis=0)
+        mt = cls.match_with(east_m[idx], north_m[idx], *table.T)
+        pos = 0
+        for i, ki in zip(group, k, strict=True):
+            sl = slice(pos, pos + ki)
+            pos += ki
             out[i] = Match(mt.error_m[sl], mt.tangent_deg[sl], mt.s_m[sl])
     return out
 
