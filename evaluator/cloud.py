@@ -43,11 +43,17 @@ _INSTANCES = itertools.count()
 _GOLDEN = 0.6180339887498949
 
 
+def spread_fraction(k: int) -> float:
+    """A number in [0, 1) for the k-th instance of something, spread evenly over any number of
+    instances (the golden-ratio sequence)."""
+    return (k * _GOLDEN) % 1.0
+
+
 def spread_factor(k: int) -> float:
     """A factor in [0.75, 1.25) for the k-th instance of something, spread evenly over any
-    number of instances (the golden-ratio sequence): sizes that trigger merges, scaled by it,
-    make instances fed in step merge at different moments."""
-    return 0.75 + 0.5 * ((k * _GOLDEN) % 1.0)
+    number of instances (`spread_fraction`): sizes that trigger merges, scaled by it, make
+    instances fed in step merge at different moments."""
+    return 0.75 + 0.5 * spread_fraction(k)
 
 
 class SortedSamples:

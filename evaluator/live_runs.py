@@ -24,6 +24,7 @@ receivers with historical timestamps working.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 from collections import deque
@@ -34,6 +35,7 @@ import numpy as np
 import numpy.typing as npt
 
 from evaluator import live_engine
+from evaluator.cloud import spread_fraction
 from evaluator.paths import Match
 from navtest.errors import NavtestError
 from navtest.fixes import COLUMNS, FixArray
@@ -52,8 +54,14 @@ RECENT_ROWS = 4096
 _CHUNK_MIN = 64
 _CHUNK_MAX = 2048
 #: additions an open run keeps as given before writing them into its chunk (at 2.5 Hz of
-#: live metrics, ~13 s of a rover's fixes)
+#: live metrics, ~13 s of a rover's fixes). A run's first write comes after 1 to
+#: `_PENDING_PARTS` additions, spread evenly over the runs (`spread_fraction`): with the same
+#: count for all, the runs of rovers that started together all wrote in the same live
+#: period, every 32 publications (measured at 1,000 rovers x 10 Hz: 130-170 ms of extra work
+#: within ~0.6 s every 12.8 s, the live metrics queued behind it). Spreading the count
+#: itself (+-25 %) was not enough: counts with common multiples met again
 _PENDING_PARTS = 32
+_RUNS = itertools.count()
 
 
 class RunFixes:
@@ -66,7 +74,7 @@ class RunFixes:
     The arrays given to `add` must not change afterwards (FixArray's are views that nothing
     writes through: the live evaluator's are slices of one conversion per pass)."""
 
-    __slots__ = ("_cols", "_n", "_pending", "_sealed", "_tp", "n")
+    __slots__ = ("_cols", "_n", "_parts_max", "_pending", "_sealed", "_tp", "n")
 
     def __init__(self) -> None:
         self._sealed: list[tuple[FixArray, I64]] = []
@@ -74,6 +82,8 @@ class RunFixes:
         self._tp: I64 = np.zeros(0, dtype=np.int64)
         self._n = 0  # rows written into the open chunk
         self._pending: list[tuple[FixArray, I64]] = []
+        #: additions kept before the next write (the first: spread, see `_PENDING_PARTS`)
+        self._parts_max = 1 + int(_PENDING_PARTS * spread_fraction(next(_RUNS))) % _PENDING_PARTS
         self.n = 0  # rows in all
 
     def add(self, fx: FixArray, tp: I64) -> None:
@@ -86,7 +96,8 @@ class RunFixes:
             self._write(fx, tp)
             return
         self._pending.append((fx, tp))
-        if len(self._pending) >= _PENDING_PARTS:
+        if len(self._pending) >= self._parts_max:
+            self._parts_max = _PENDING_PARTS
             self._write_pending()
 
     def _write_pending(self) -> None:

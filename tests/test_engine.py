@@ -679,8 +679,8 @@ def test_run_fixes_are_copied_once_stay_few_arrays_keep_order() -> None:
         store.add(FixArray.from_columns(t_ns=t, seq=t), -t)
         k += size
         ps = store.parts()
-        # the last additions are kept as given, at most _PENDING_PARTS of them
-        assert len(store._pending) < _PENDING_PARTS
+        # the last additions are kept as given, fewer than _PENDING_PARTS of them
+        assert len(store._pending) < store._parts_max <= _PENDING_PARTS
         assert all(
             a is b for a, b in zip(ps[len(ps) - len(store._pending) :], store._pending, strict=True)
         )
@@ -696,7 +696,7 @@ def test_run_fixes_are_copied_once_stay_few_arrays_keep_order() -> None:
     assert np.array_equal(fx.t_ns, np.arange(k)) and np.array_equal(fx.seq, np.arange(k))
     assert np.array_equal(tp, -np.arange(k))
     ps = store.parts()
-    assert len(ps) <= 6 + k // (_CHUNK_MAX * 3 // 4) + 2 + _PENDING_PARTS
+    assert len(ps) <= 6 + k // (_CHUNK_MAX * 3 // 4) + 2 + store._parts_max
     assert max(len(p[0]) for p in ps) == 9000  # a big addition is one chunk of its own
     # views taken while the chunk was open still hold what they held
     for v in early:
@@ -705,3 +705,28 @@ def test_run_fixes_are_copied_once_stay_few_arrays_keep_order() -> None:
     assert store.n == 10 and len(store.parts()) == 1
     store.add(FixArray.from_columns(t_ns=np.array([10])), np.array([-10]))
     assert np.array_equal(store.arrays()[0].t_ns, np.arange(11))
+
+
+def test_run_fixes_of_runs_fed_in_step_write_at_different_additions() -> None:
+    """1,000 rovers' runs start together and get 4 fixes at every live publication: their
+    stores must not all write their kept additions in the same publication (measured: 130-170
+    ms of extra work within ~0.6 s every 32 publications), as the error samples' merges must
+    not (`test_sorted_samples_fed_in_step_do_not_merge_together`)."""
+    from evaluator.live_runs import RunFixes
+
+    stores = [RunFixes() for _ in range(1000)]
+    part = FixArray.from_columns(t_ns=np.arange(4, dtype=np.int64))
+    tp = np.arange(4, dtype=np.int64)
+    most = 0
+    for _ in range(200):
+        writing = 0
+        for st_ in stores:
+            before = len(st_._pending)
+            st_.add(part, tp)
+            writing += len(st_._pending) < before + 1  # it wrote what it kept
+        most = max(most, writing)
+    # first writes spread evenly over 1-32 additions, then every 32: ~1000 / 32 write in
+    # each publication (all 1,000 without the spread)
+    assert most <= 40, most
+    # and every store holds its fixes in order
+    assert all(np.array_equal(s.arrays()[0].t_ns, np.tile(np.arange(4), 200)) for s in stores[:5])
