@@ -68,8 +68,9 @@ class RunFixes:
     """The fixes of an open run and their publish times, in the order they were added:
     sealed chunks, the open chunk being written in place, and the last few additions as
     they were given (`add` keeps up to `_PENDING_PARTS` of them, then writes them into the
-    chunk at once: one copy of each fix, and one slice assignment per column for all of
-    them instead of one per addition).
+    chunk at once: one concatenation and one slice assignment per column for all of them
+    instead of one assignment per addition; the fixes are stored once, and copied twice on
+    the way, which measured no slower than concatenating straight into the chunk).
 
     The arrays given to `add` must not change afterwards (FixArray's are views that nothing
     writes through: the live evaluator's are slices of one conversion per pass)."""
