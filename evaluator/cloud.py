@@ -68,8 +68,8 @@ class SortedSamples:
     step do not all merge at once; query results do not depend on them.
     """
 
-    __slots__ = ("_at", "_prefix", "_runs", "_small_run", "_tail", "_tail_lo", "_tail_lo_n",
-                 "_tail_m", "_tail_max", "_tail_sum", "n")  # fmt: skip
+    __slots__ = ("_at", "_lin", "_prefix", "_runs", "_small_run", "_tail", "_tail_lo",
+                 "_tail_lo_n", "_tail_m", "_tail_max", "_tail_sum", "n")  # fmt: skip
 
     def __init__(self) -> None:
         self._runs: list[F64] = []
@@ -77,6 +77,11 @@ class SortedSamples:
         #: per run, the index `sum_abs_dev` last found for its m: the mean moves little
         #: between queries, so checking the two neighbours usually spares the search
         self._at: list[int] = []
+        #: sum |x - m| over the runs is linear in m between two consecutive samples of the
+        #: runs: (lo, hi, a, b) with sum = a * m + b for lo < m <= hi, from the last query
+        #: (the running mean moves little: most queries fall in the same interval). None
+        #: after the runs change
+        self._lin: tuple[float, float, int, float] | None = None
         self._tail: list[float] = []
         #: the tail's sum, and where the last `sum_abs_dev` split it: the `_tail_lo_n` samples
         #: below `_tail_m` (a prefix of the sorted tail) and their sum, kept up to date as
@@ -144,6 +149,7 @@ class SortedSamples:
         self._runs.append(run)
         self._prefix.append(np.concatenate([[0.0], np.cumsum(run)]))
         self._at.append(0)
+        self._lin = None
 
     def count_below_list(self, edges: list[float]) -> list[int]:
         """Number of samples strictly less than each edge (plain ints)."""
@@ -162,21 +168,36 @@ class SortedSamples:
         return np.asarray(self.count_below_list(edges.tolist()), dtype=np.int64)
 
     def sum_abs_dev(self, m: float) -> float:
-        """sum |x - m| over every sample, from the prefix sums of each run."""
+        """sum |x - m| over every sample, from the prefix sums of each run.
+
+        A run with i samples below m (prefix sum p_i, total P, size k) adds
+        (m i - p_i) + ((P - p_i) - m (k - i)) = m (2 i - k) + (P - 2 p_i); summed over the
+        runs, a m + b, the same for every m up to the next sample of a run (`_lin`)."""
         total = 0.0
-        at = self._at
-        for j, (run, pre) in enumerate(zip(self._runs, self._prefix, strict=True)):
-            # i = number of samples < m (searchsorted "left"); ndarray methods and .item():
-            # no numpy scalars, no wrapper overhead per run
-            i = at[j]
-            size = run.size
-            if not ((i == 0 or run.item(i - 1) < m) and (i == size or run.item(i) >= m)):
-                i = int(run.searchsorted(m, side="left"))
-                at[j] = i
-            p_i = pre.item(i)
-            below = m * i - p_i
-            above = (pre.item(-1) - p_i) - m * (size - i)
-            total += below + above
+        lin = self._lin
+        if lin is not None and lin[0] < m <= lin[1]:
+            total = lin[2] * m + lin[3]
+        elif self._runs:
+            a, b = 0, 0.0
+            lo, hi = -math.inf, math.inf
+            at = self._at
+            for j, (run, pre) in enumerate(zip(self._runs, self._prefix, strict=True)):
+                # i = number of samples < m (searchsorted "left"); ndarray methods and .item():
+                # no numpy scalars, no wrapper overhead per run
+                i = at[j]
+                size = run.size
+                below_ok = i == 0 or run.item(i - 1) < m
+                if not (below_ok and (i == size or run.item(i) >= m)):
+                    i = int(run.searchsorted(m, side="left"))
+                    at[j] = i
+                a += 2 * i - size
+                b += pre.item(-1) - 2.0 * pre.item(i)
+                if i > 0:
+                    lo = max(lo, run.item(i - 1))
+                if i < size:
+                    hi = min(hi, run.item(i))
+            self._lin = (lo, hi, a, b)
+            total = a * m + b
         tail = self._tail
         if tail:
             # the samples below m are tail[:i]; those below the last m were tail[:j], summed

@@ -221,6 +221,29 @@ def test_sum_abs_dev_of_a_tail_fed_a_few_at_a_time_equals_brute_force(
             assert acc.sum_abs_dev(m) == pytest.approx(want, rel=1e-9, abs=1e-9), (a, m)
 
 
+def test_sum_abs_dev_between_two_samples_reuses_the_runs_linear_form() -> None:
+    """Over the runs, sum |x - m| is a m + b between two consecutive samples: a query whose m
+    stays there (the running mean, moving little) reuses it, and the answer is the direct
+    sum; a query past the next sample recomputes it."""
+    rng = np.random.default_rng(3)
+    x = rng.normal(0.0, 0.01, 5000)
+    acc = SortedSamples()
+    acc.add(x)
+    assert not acc._tail  # (all in runs: the linear form covers every sample)
+    s = np.sort(x)
+    i = int(np.searchsorted(s, 0.0))
+    lo, hi = float(s[i - 1]), float(s[i])
+    m1, m2 = lo + 0.25 * (hi - lo), lo + 0.75 * (hi - lo)
+    assert acc.sum_abs_dev(m1) == pytest.approx(float(np.abs(x - m1).sum()), rel=1e-12)
+    lin = acc._lin
+    assert lin is not None and lin[0] == lo and lin[1] == hi
+    assert acc.sum_abs_dev(m2) == pytest.approx(float(np.abs(x - m2).sum()), rel=1e-12)
+    assert acc._lin is lin  # reused
+    m3 = float(s[i + 3])
+    assert acc.sum_abs_dev(m3) == pytest.approx(float(np.abs(x - m3).sum()), rel=1e-12)
+    assert acc._lin is not lin and acc._lin is not None and acc._lin[1] == m3
+
+
 def test_auto_bin_width_rule_and_papers_tables() -> None:
     assert auto_bin_width(0.031) == 0.01  # Table 1's max error -> 0.01 m bins
     assert auto_bin_width(3.939) == 1.0  # Table 3's max error -> the paper's 1 m bins
