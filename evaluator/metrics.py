@@ -182,7 +182,9 @@ class PathCore:
     ) -> None:
         """`update` for a few fixes, in plain Python floats: the same per-fix definitions as
         the vectorised pass above (numpy's per-call overhead would dominate the arithmetic;
-        the property tests feed single fixes and compare with the batch form)."""
+        the property tests feed single fixes and compare with the batch form). One loop
+        does the steps, speeds, the thinned track's curvature (`Curvature.update_floats`'s
+        triples and formula, inline: the same sums in the same order) and the course."""
         m = len(t_ns)
         first = self.n_used == 0
         if first:
@@ -193,62 +195,90 @@ class PathCore:
             pe, pn, pt = self._last_e, self._last_n, self.t_last_ns
         hyp = math.hypot
         isfin = math.isfinite
-        steps: list[float] = []
-        des: list[float] = []
-        dns: list[float] = []
-        keep_e: list[float] = []
-        keep_n: list[float] = []
+        # the thinned track's last two kept points, a then b (n_kept of them so far)
+        cv = self.curv
+        lim = cv.min_step_m
+        n_kept = len(cv._kx)
+        ax = ay = bx = by = 0.0
+        if n_kept >= 2:
+            ax, bx = cv._kx
+            ay, by = cv._ky
+        elif n_kept == 1:
+            bx, by = cv._kx[0], cv._ky[0]
+        k2, k_n = cv.sum_k2, cv.n
+        pos_max, pos_min = self.pos_max, self.pos_min
+        sog_max, sog_min, sog_all = self.sog_max, self.sog_min, self.sog_all
+        on_path = self.model is not None and mt is not None
+        tan: list[float] = mt.tangent_deg.tolist() if on_path and mt is not None else []
+        head: list[float] = []
+        n_rx = n_pos = 0
         length = 0.0
         for i in range(m):
             ei, ni, ti = e[i], n[i], t_ns[i]
             de, dn = ei - pe, ni - pn
             step = hyp(de, dn)
-            steps.append(step)
-            des.append(de)
-            dns.append(dn)
             length += step
             has_prev = i > 0 or not first
             if has_prev:
                 dt_s = float(ti - pt) * 1e-9
                 if dt_s > 0:
                     v = step / dt_s
-                    if v > self.pos_max:
-                        self.pos_max = v
-                    if v < self.pos_min:
-                        self.pos_min = v
-            if step >= MIN_STEP_M or not has_prev:
-                keep_e.append(ei)
-                keep_n.append(ni)
+                    if v > pos_max:
+                        pos_max = v
+                    if v < pos_min:
+                        pos_min = v
+            moved = has_prev and step >= MIN_STEP_M
+            if moved or not has_prev:  # a kept point: the triple (a, b, this one)
+                if n_kept >= 2:
+                    ab = hyp(bx - ax, by - ay)
+                    bc = hyp(ei - bx, ni - by)
+                    ac = hyp(ei - ax, ni - ay)
+                    if ab >= lim and bc >= lim and ac > 0:
+                        k = 2.0 * ((bx - ax) * (ni - by) - (by - ay) * (ei - bx)) / (ab * bc * ac)
+                        k2 += k * k
+                        k_n += 1
+                else:
+                    n_kept += 1
+                ax, ay, bx, by = bx, by, ei, ni
             sg = sog[i]
             if isfin(sg):
-                if sg > self.sog_max:
-                    self.sog_max = sg
-                if sg < self.sog_min:
-                    self.sog_min = sg
+                if sg > sog_max:
+                    sog_max = sg
+                if sg < sog_min:
+                    sog_min = sg
             else:
-                self.sog_all = False
+                sog_all = False
+            if on_path:
+                # course: receiver COG while moving, else the bearing from the previous fix
+                c = cog[i]
+                if isfin(c) and not (isfin(sg) and sg < COG_MIN_SPEED_MPS):
+                    n_rx += 1
+                elif moved:
+                    b = math.degrees(math.atan2(de, dn))
+                    c = b + 360.0 if b < 0.0 else b
+                    n_pos += 1
+                else:
+                    c = math.nan
+                if c == c:
+                    x = c - tan[i]
+                    head.append(x - 360.0 * math.ceil((x - 180.0) / 360.0))
             pe, pn, pt = ei, ni, ti
         self.length_m += length
-        self.curv.update_floats(keep_e, keep_n)
+        self.pos_max, self.pos_min = pos_max, pos_min
+        self.sog_max, self.sog_min, self.sog_all = sog_max, sog_min, sog_all
+        cv.sum_k2, cv.n = k2, k_n
+        if n_kept >= 2:
+            cv._kx, cv._ky = [ax, bx], [ay, by]
+        elif n_kept == 1:
+            cv._kx, cv._ky = [bx], [by]
         rx, ry = self.resampler.update_floats(e, n)
-        self.curv_rs.update_floats(rx, ry)
-        if self.model is not None and mt is not None:
+        if rx:
+            self.curv_rs.update_floats(rx, ry)
+        if on_path and mt is not None:
             err = mt.error_m.tolist()
-            tan = mt.tangent_deg.tolist()
             self.err.add_floats(err)
-            head: list[float] = []
-            for i in range(m):
-                c, sg = cog[i], sog[i]
-                if isfin(c) and not (isfin(sg) and sg < COG_MIN_SPEED_MPS):
-                    self.n_head_receiver += 1
-                elif (i > 0 or not first) and steps[i] >= MIN_STEP_M:
-                    b = math.degrees(math.atan2(des[i], dns[i]))
-                    c = b + 360.0 if b < 0.0 else b
-                    self.n_head_positions += 1
-                else:
-                    continue
-                x = c - tan[i]
-                head.append(x - 360.0 * math.ceil((x - 180.0) / 360.0))
+            self.n_head_receiver += n_rx
+            self.n_head_positions += n_pos
             self.head.add_floats(head)
             self.last_error_m = err[-1]
             self.last_s_m = float(mt.s_m[-1])
@@ -409,8 +439,30 @@ class RunAccumulator:
         k = len(fx)
         self.total += k
         if k <= FEW:
-            used_l = self._book_few(fx)
+            t_l = fx.t_ns.tolist()
+            used_l = self._book_few(fx, t_l)
             n_used = sum(used_l)
+            c = self._path
+            if (
+                n_used == k
+                and loc is not None
+                and c is not None
+                and (loc[2] is not None or self.model is None)
+            ):
+                # the live path (a few fixes, all used, located by the caller): plain
+                # floats from here on, each column converted once
+                e_l, n_l = loc[0].tolist(), loc[1].tolist()
+                if all(map(math.isfinite, e_l)) and all(map(math.isfinite, n_l)):
+                    c._update_few(
+                        t_l,
+                        e_l,
+                        n_l,
+                        fx.speed_mps.tolist(),
+                        fx.course_deg.tolist(),
+                        loc[2] if self.model is not None else None,
+                    )
+                    self._last_e, self._last_n = e_l[-1], n_l[-1]
+                    return
             # (the mask as an array only when it selects: numpy costs per call)
             used = _ALL if n_used == k else np.asarray(used_l, dtype=bool)
         else:
@@ -472,15 +524,16 @@ class RunAccumulator:
         )
         return used
 
-    def _book_few(self, fx: FixArray) -> list[bool]:
-        """`_book` for a few fixes, in plain Python (same counts, same used rule)."""
+    def _book_few(self, fx: FixArray, t_ns: list[int] | None = None) -> list[bool]:
+        """`_book` for a few fixes, in plain Python (same counts, same used rule); `t_ns`:
+        their GNSS times as a list when the caller has it."""
         by_q = self._by_q
         min_rank = self.min_rank
         used: list[bool] = []
         last_t = self._last_t_ns
         prev_seq = self._prev_seq
         for t, q, sq, lat, lon in zip(
-            fx.t_ns.tolist(),
+            fx.t_ns.tolist() if t_ns is None else t_ns,
             fx.quality.tolist(),
             fx.seq.tolist(),
             fx.lat_deg.tolist(),
