@@ -7,6 +7,7 @@ same per-point results as feeding it at once.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -191,7 +192,9 @@ class Resampler:
         ry = yy[base] + f * (yy[nxt] - yy[base])
         return rx, ry
 
-    def update_floats(self, x: list[float], y: list[float]) -> tuple[list[float], list[float]]:
+    def update_floats(
+        self, x: Sequence[float], y: Sequence[float]
+    ) -> tuple[list[float], list[float]]:
         """`update` for a few plain floats: the same arc length (one sequential sum) and the
         same interpolation, in Python."""
         if not x:

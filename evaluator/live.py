@@ -373,26 +373,42 @@ class RoverLive:
             self.released = [r for r in self.released if r[12] >= limit_t_pub]
         return rows
 
-    def feed_located(
-        self, fx: FixArray, tp: Any, east: Any, north: Any, mt: Match | None
+    def feed_rows(
+        self, rows: list[tuple[Any, ...]], east: list[float], north: list[float], mt: Match | None
     ) -> list[RunSlice]:
-        """Feed fixes whose ENU (m) and path match were computed by the caller (the same
-        frame and path model as the engine's, so the accumulator takes them as they are)."""
-        self._note_located(fx, east, north, None if mt is None else mt.error_m)
+        """Feed released rows as they are, with their ENU (m) as lists and their path match,
+        computed by the caller (the same frame and path model as the engine's, so the
+        accumulator takes them as they are; the live path: `RunTracker.feed_rows`)."""
+        self._note(
+            [row[11] for row in rows],
+            east[-1],
+            north[-1],
+            None if mt is None else mt.error_m.tolist(),
+        )
         if self.tracker is None:
             return []
-        return self.tracker.feed(fx, tp, (east, north, mt))
+        return self.tracker.feed_rows(rows, east, north, mt)
 
     def _note_located(self, fx: FixArray, east: Any, north: Any, err: Any) -> None:
-        e_last = None if err is None else float(err[-1])
-        self.last_enu = (
+        self._note(
+            fx.seq.tolist(),
             float(east[-1]),
             float(north[-1]),
+            None if err is None else err.tolist(),
+        )
+
+    def _note(
+        self, seqs: list[int], east_last: float, north_last: float, errs: list[float] | None
+    ) -> None:
+        """The latest position and error for viewers, and the errors since the last live
+        metrics (`recent_seq`, `recent_err`)."""
+        e_last = None if errs is None else errs[-1]
+        self.last_enu = (
+            east_last,
+            north_last,
             e_last if e_last is not None and math.isfinite(e_last) else None,
         )
-        if err is not None:
-            seqs: list[int] = fx.seq.tolist()
-            errs: list[float] = err.tolist()
+        if errs is not None:
             if not all(map(_isfinite, errs)):
                 fin = [_isfinite(x) for x in errs]
                 seqs = [x for x, ok in zip(seqs, fin, strict=True) if ok]
@@ -742,31 +758,38 @@ class LiveEvaluator:
             while len(fresh) < k // 2 and now - q[-1].due_mono < _FRESH_S:
                 fresh.append(q.pop())
         due = fresh + [q.popleft() for _ in range(k - len(fresh))]
-        batch: list[tuple[RoverLive, int]] = []
+        batch: list[tuple[RoverLive, list[tuple[Any, ...]]]] = []
         rows_all: list[tuple[Any, ...]] = []
         for r in due:
             r.queued = False
             rows = r.take(r.controls[0][1] if r.controls else None)
             if rows:
                 rows_all += rows
-                batch.append((r, len(rows)))
+                batch.append((r, rows))
         if batch:
-            # one conversion to columns and one ENU conversion for every due rover's new
-            # fixes (numpy and pyproj cost per call); each rover gets views of its rows
-            cat, tp_all = rows_to_fixes(rows_all)
-            e_all, n_all, _u = self._frame.to_enu(cat.lat_deg, cat.lon_deg, cat.h_m)
-            e_all, n_all = np.asarray(e_all), np.asarray(n_all)
-            # and one path match per path kind (evaluator.paths.match_many)
-            matches = match_many(
-                [self._models.get(r.id) for r, _n in batch], e_all, n_all, [n for _r, n in batch]
+            # one ENU conversion for every due rover's new fixes (pyproj costs per call), and
+            # one path match per path kind (evaluator.paths.match_many); each rover gets its
+            # rows as they are and their ENU as plain floats (`RunTracker.feed_rows`: no
+            # columns are built per rover)
+            e_all, n_all, _u = self._frame.to_enu(
+                np.array([row[1] for row in rows_all], dtype=np.float64),
+                np.array([row[2] for row in rows_all], dtype=np.float64),
+                np.array([row[3] for row in rows_all], dtype=np.float64),
             )
+            e_all, n_all = np.asarray(e_all), np.asarray(n_all)
+            matches = match_many(
+                [self._models.get(r.id) for r, _rows in batch],
+                e_all,
+                n_all,
+                [len(rows) for _r, rows in batch],
+            )
+            e_l: list[float] = e_all.tolist()
+            n_l: list[float] = n_all.tolist()
             pos = 0
-            for (r, n_fx), mt in zip(batch, matches, strict=True):
-                sl_r = slice(pos, pos + n_fx)
-                pos += n_fx
-                e, n = e_all[sl_r], n_all[sl_r]
-                fx = cat if n_fx == len(cat) else cat.take(sl_r)
-                for sl in r.feed_located(fx, tp_all[sl_r], e, n, mt):
+            for (r, rows), mt in zip(batch, matches, strict=True):
+                a = pos
+                pos += len(rows)
+                for sl in r.feed_rows(rows, e_l[a:pos], n_l[a:pos], mt):
                     self._finalize(r, sl)
         # payloads first, then every put back to back: a put that finds Zenoh's transmit
         # thread idle wakes it (a syscall of tens of microseconds on the development VM),

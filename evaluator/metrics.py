@@ -26,6 +26,7 @@ Per run of a path rover (all in the trial ENU frame, metres, seconds, degrees):
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -35,7 +36,7 @@ from evaluator.cloud import CloudAccumulator
 from evaluator.kinematics import FEW, MIN_STEP_M, Curvature, Resampler
 from evaluator.paths import Match, PathModel, bearing_deg, path_model, wrap_deg
 from evaluator.static import StaticCore
-from navtest.fixes import FixArray
+from navtest.fixes import COLUMNS, FixArray
 from navtest.quality import rank_of
 from navtest.trial import RoverSpec, Trial
 
@@ -71,6 +72,25 @@ def _f(x: float | None) -> float | None:
         return None
     x = float(x)
     return x if math.isfinite(x) else None
+
+
+#: a chunk of fixes waiting in `RunAccumulator._pending`: columns and (east_m, north_m,
+#: match) when the caller located them; or a list of row tuples and (east list, north list,
+#: match) (`RunAccumulator.update_rows`)
+_Pending = tuple[Any, Any]
+
+
+def _as_columns(p: _Pending) -> tuple[FixArray, tuple[F64, F64, Match | None] | None]:
+    """A pending chunk as columns (rows -> FixArray, ENU lists -> arrays)."""
+    rows, loc = p
+    if type(rows) is not list:
+        return p
+    cols = list(zip(*rows, strict=False))
+    fx = FixArray(
+        *[np.array(c, dtype=dt) for c, (dt, _fill) in zip(cols, COLUMNS.values(), strict=False)]
+    )
+    e_l, n_l, mt = loc
+    return fx, (np.array(e_l, dtype=np.float64), np.array(n_l, dtype=np.float64), mt)
 
 
 class PathCore:
@@ -173,11 +193,11 @@ class PathCore:
 
     def _update_few(
         self,
-        t_ns: list[int],
-        e: list[float],
-        n: list[float],
-        sog: list[float],
-        cog: list[float],
+        t_ns: Sequence[int],
+        e: Sequence[float],
+        n: Sequence[float],
+        sog: Sequence[float],
+        cog: Sequence[float],
         mt: Match | None,
     ) -> None:
         """`update` for a few fixes, in plain Python floats: the same per-fix definitions as
@@ -375,7 +395,9 @@ class RunAccumulator:
         self.kind = "static" if rover.static is not None else "path"
         self._path = PathCore(self.model, resample_m) if rover.static is None else None
         self._static = StaticCore(rover.static) if rover.static is not None else None
-        self._pending: list[tuple[FixArray, tuple[F64, F64, Match | None] | None]] = []
+        #: fixes given and not yet processed: columns (with the caller's ENU and match, or
+        #: None), or row tuples with their ENU as lists (`update_rows`)
+        self._pending: list[_Pending] = []
         self._n_pending = 0
         self.total = 0
         self._by_q = {"rtk_fixed": 0, "rtk_float": 0, "dgps": 0, "single": 0, "invalid": 0}
@@ -412,12 +434,33 @@ class RunAccumulator:
         if self._n_pending >= _PENDING_MAX:
             self._flush()
 
+    def update_rows(
+        self,
+        rows: list[tuple[Any, ...]],
+        east_m: list[float],
+        north_m: list[float],
+        match: Match | None,
+    ) -> None:
+        """`update` for fixes as row tuples (FixArray's columns in order; anything after
+        them is ignored) with their ENU (m) as lists and their path match (None without a
+        path), as the live evaluator has them. A few at a time stay plain Python values all
+        the way (no columns built for them); otherwise they become columns when flushed."""
+        if not rows:
+            return
+        self._pending.append((rows, (east_m, north_m, match)))
+        self._n_pending += len(rows)
+        if self._n_pending >= _PENDING_MAX:
+            self._flush()
+
     def _flush(self) -> None:
         if not self._pending:
             return
         pend = self._pending
         self._pending = []
         self._n_pending = 0
+        if len(pend) == 1 and type(pend[0][0]) is list and self._flush_rows(pend[0]):
+            return
+        pend = [_as_columns(p) for p in pend]
         if len(pend) == 1:
             fx, loc = pend[0]
         else:
@@ -498,6 +541,33 @@ class RunAccumulator:
             self._static.update(u.t_ns, e, n, u.speed_mps)
         self._last_e, self._last_n = float(e[-1]), float(n[-1])
 
+    def _flush_rows(self, entry: _Pending) -> bool:
+        """`_flush` of one `update_rows` chunk of a few fixes, every one used, with finite
+        positions, of a path or track rover: in plain Python values, the columns never built.
+        Returns False, having changed nothing, for any other chunk."""
+        rows, loc = entry
+        c = self._path
+        if type(rows) is not list or loc is None or c is None or len(rows) > FEW:
+            return False
+        e_l, n_l, mt = loc
+        if mt is None and self.model is not None:
+            return False
+        cols = list(zip(*rows, strict=False))
+        t_l, lat_l, lon_l, q_l, seq_l = cols[0], cols[1], cols[2], cols[4], cols[11]
+        min_rank, rank = self.min_rank, _RANK_OF_CODE
+        for q, lat, lon in zip(q_l, lat_l, lon_l, strict=True):
+            r = rank[q] if 0 <= q < len(rank) else 0
+            if not (r >= min_rank and abs(lat) <= 90.0 and -180.0 <= lon <= 360.0):
+                return False
+        if not (all(map(math.isfinite, e_l)) and all(map(math.isfinite, n_l))):
+            return False
+        k = len(rows)
+        self.total += k
+        self._book_lists(t_l, q_l, seq_l, lat_l, lon_l)
+        c._update_few(t_l, e_l, n_l, cols[8], cols[9], mt if self.model is not None else None)
+        self._last_e, self._last_n = e_l[-1], n_l[-1]
+        return True
+
     def _book(self, fx: FixArray) -> npt.NDArray[np.bool_]:
         """Counts by quality, sequence gaps and time order of new fixes; returns the used mask."""
         ranks = rank_of(fx.quality)
@@ -527,19 +597,29 @@ class RunAccumulator:
     def _book_few(self, fx: FixArray, t_ns: list[int] | None = None) -> list[bool]:
         """`_book` for a few fixes, in plain Python (same counts, same used rule); `t_ns`:
         their GNSS times as a list when the caller has it."""
-        by_q = self._by_q
-        min_rank = self.min_rank
-        used: list[bool] = []
-        last_t = self._last_t_ns
-        prev_seq = self._prev_seq
-        for t, q, sq, lat, lon in zip(
+        return self._book_lists(
             fx.t_ns.tolist() if t_ns is None else t_ns,
             fx.quality.tolist(),
             fx.seq.tolist(),
             fx.lat_deg.tolist(),
             fx.lon_deg.tolist(),
-            strict=True,
-        ):
+        )
+
+    def _book_lists(
+        self,
+        t_ns: Sequence[int],
+        quality: Sequence[int],
+        seq: Sequence[int],
+        lat_deg: Sequence[float],
+        lon_deg: Sequence[float],
+    ) -> list[bool]:
+        """`_book_few` on plain values, column by column."""
+        by_q = self._by_q
+        min_rank = self.min_rank
+        used: list[bool] = []
+        last_t = self._last_t_ns
+        prev_seq = self._prev_seq
+        for t, q, sq, lat, lon in zip(t_ns, quality, seq, lat_deg, lon_deg, strict=True):
             r = _RANK_OF_CODE[q] if 0 <= q < len(_RANK_OF_CODE) else 0
             by_q[_NAME_OF_RANK[r]] += 1
             if sq >= 0:

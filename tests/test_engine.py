@@ -515,6 +515,61 @@ def test_streaming_with_caller_enu_and_match_equals_batch(kind: str, cuts: list[
     _assert_close(batch, acc.snapshot())
 
 
+def _degraded(fx: FixArray, seed: int) -> FixArray:
+    """A run with what the live path meets: float and single fixes (not used), sequence gaps,
+    a fix back in time, missing speeds and courses, a rover standing still."""
+    rng = np.random.default_rng(seed)
+    cols = {k: v.copy() for k, v in fx.columns().items()}
+    m = len(fx)
+    cols["quality"][rng.random(m) < 0.05] = 5
+    cols["quality"][rng.random(m) < 0.03] = 1
+    cols["speed_mps"][rng.random(m) < 0.05] = np.nan
+    cols["course_deg"][rng.random(m) < 0.05] = np.nan
+    cols["seq"] = np.cumsum(1 + (rng.random(m) < 0.04)).astype(np.int64)
+    still = slice(m // 3, m // 3 + 12)  # a stop: steps under MIN_STEP_M, no curvature
+    cols["lat_deg"][still] = cols["lat_deg"][m // 3]
+    cols["lon_deg"][still] = cols["lon_deg"][m // 3]
+    if m > 10:
+        j = m // 2
+        cols["t_ns"][j], cols["t_ns"][j + 1] = cols["t_ns"][j + 1], cols["t_ns"][j]
+    return FixArray(**cols)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    kind=st.sampled_from(sorted(_RUNS)),
+    seed=st.integers(0, 2**31 - 1),
+    degraded=st.booleans(),
+)
+def test_streaming_from_located_rows_equals_batch(kind: str, seed: int, degraded: bool) -> None:
+    """As the live evaluator feeds it: row tuples a few at a time (now and then many), with
+    their ENU as lists and their path match (`update_rows`), a snapshot after most chunks.
+    The few-fix chunks stay plain Python values (`_flush_rows`); chunks with a fix not used
+    (float, single), many fixes, or chunks left pending together take the column path. The
+    result is the batch result, every path kind and the static rover."""
+    rng = np.random.default_rng(seed)
+    fx = _degraded(_RUNS[kind], seed) if degraded else _RUNS[kind]
+    rover = _rover(kind)
+    frame = TRIAL.frame()
+    model = path_model(rover.path) if rover.path is not None else None
+    acc = RunAccumulator(rover, TRIAL)
+    cols = [getattr(fx, k).tolist() for k in FixArray.__dataclass_fields__]
+    rows = list(zip(*cols, strict=True))
+    a = 0
+    while a < len(rows):
+        b = min(len(rows), a + (int(rng.integers(1, 7)) if rng.random() < 0.9 else 60))
+        part = fx.take(slice(a, b))
+        e, nn, _u = frame.to_enu(part.lat_deg, part.lon_deg, part.h_m)
+        mt = None if model is None else model.match(np.asarray(e), np.asarray(nn))
+        acc.update_rows(
+            [(*r, 0) for r in rows[a:b]], np.asarray(e).tolist(), np.asarray(nn).tolist(), mt
+        )
+        if rng.random() < 0.8:
+            acc.snapshot()
+        a = b
+    _assert_close(evaluate_run(fx, rover, TRIAL), acc.snapshot())
+
+
 def test_streaming_single_fixes_whole_run() -> None:
     fx = _RUNS["sine"]
     rover = _rover("sine")
@@ -728,6 +783,37 @@ def test_run_fixes_are_copied_once_stay_few_arrays_keep_order() -> None:
     assert store.n == 10 and len(store.parts()) == 1
     store.add(FixArray.from_columns(t_ns=np.array([10])), np.array([-10]))
     assert np.array_equal(store.arrays()[0].t_ns, np.arange(11))
+
+
+@settings(max_examples=30, deadline=None)
+@given(sizes=st.lists(st.tuples(st.booleans(), st.integers(1, 80)), min_size=1, max_size=120))
+def test_run_fixes_rows_and_columns_in_any_mix_keep_order(sizes: list[tuple[bool, int]]) -> None:
+    """The live path adds an open run's fixes as row tuples (`add_rows`: no columns built per
+    rover and publication), other paths as columns: in any mix, the run holds every fix
+    once, in the order added, column for column, before and after its writes."""
+    from evaluator.live_runs import RunFixes, rows_to_fixes
+
+    store = RunFixes()
+    k = 0
+    for as_rows, size in sizes:
+        t = list(range(k, k + size))
+        rows = [
+            (ti, 41.0 + ti * 1e-7, 123.0, 40.0, 4, 12, 0.9, 0.02, 1.5, 90.0, 1.0, ti, -ti)
+            for ti in t
+        ]
+        if as_rows:
+            store.add_rows(rows)
+        else:
+            store.add(*rows_to_fixes(rows))
+        k += size
+        assert store.n == k
+    fx, tp = store.arrays()
+    assert np.array_equal(fx.t_ns, np.arange(k)) and np.array_equal(fx.seq, np.arange(k))
+    assert np.array_equal(tp, -np.arange(k))
+    assert np.array_equal(fx.lat_deg, 41.0 + np.arange(k) * 1e-7)
+    assert fx.quality.dtype == np.int8 and bool((fx.quality == 4).all())
+    assert fx.sats.dtype == np.int16 and bool((fx.course_deg == 90.0).all())
+    assert sum(len(p[0]) for p in store.parts()) == k
 
 
 def test_run_fixes_of_runs_fed_in_step_write_at_different_additions() -> None:
