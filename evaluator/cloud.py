@@ -267,30 +267,19 @@ class CloudAccumulator:
         m2_b = 0.0
         sa = 0.0
         ma = -math.inf
-        if self._hist_w is not None:  # (the table's counts in the same loop)
+        for v in xs:
+            d = v - mean_b
+            m2_b += d * d
+            a = abs(v)
+            sa += a
+            if a > ma:
+                ma = a
+        self._combine(k, mean_b, m2_b, sa, ma)
+        self.samples.add_floats(xs)
+        if self._hist_w is not None:
             h, edges, br = self._hist, self._hist_edges, bisect.bisect_right
             for v in xs:
-                d = v - mean_b
-                m2_b += d * d
-                a = abs(v)
-                sa += a
-                if a > ma:
-                    ma = a
                 h[br(edges, v)] += 1
-        else:
-            for v in xs:
-                d = v - mean_b
-                m2_b += d * d
-                a = abs(v)
-                sa += a
-                if a > ma:
-                    ma = a
-        self._combine(k, mean_b, m2_b, sa, ma)
-        smp = self.samples
-        if k + len(smp._tail) <= smp._tail_max:
-            smp._to_tail(xs)
-        else:
-            smp.add_floats(xs)
 
     def _combine(self, k: int, mean_b: float, m2_b: float, sum_abs: float, max_abs: float) -> None:
         # Chan et al.'s pairwise combination of (n, mean, M2): stable for any split
