@@ -72,8 +72,9 @@ class RunFixes:
     instead of one assignment per addition; the fixes are stored once, and copied twice on
     the way, which measured no slower than concatenating straight into the chunk).
 
-    The arrays given to `add` must not change afterwards (FixArray's are views that nothing
-    writes through: the live evaluator's are slices of one conversion per pass)."""
+    The live evaluator adds row tuples (`add_rows`), which stay rows until the next write;
+    the arrays given to `add`, and the row lists given to `add_rows`, must not change
+    afterwards (nothing writes through FixArray's views; a released row list is handed over)."""
 
     __slots__ = ("_cols", "_n", "_parts_max", "_pending", "_sealed", "_tp", "n")
 
@@ -99,10 +100,7 @@ class RunFixes:
             self._write_pending()
             self._write(fx, tp)
             return
-        self._pending.append((fx, tp))
-        if len(self._pending) >= self._parts_max:
-            self._parts_max = _PENDING_PARTS
-            self._write_pending()
+        self._keep((fx, tp))
 
     def add_rows(self, rows: list[tuple[Any, ...]]) -> None:
         """`add` for fixes as row tuples (FixArray's columns in order, then t_pub_ns), kept
@@ -112,8 +110,15 @@ class RunFixes:
         if k == 0:
             return
         self.n += k
-        self._pending.append(rows)
-        if len(self._pending) >= self._parts_max or k >= _CHUNK_MIN:
+        self._keep(rows, write=k >= _CHUNK_MIN)
+
+    def _keep(
+        self, part: tuple[FixArray, I64] | list[tuple[Any, ...]], write: bool = False
+    ) -> None:
+        """Keep an addition as given; write what is kept once `_parts_max` additions wait
+        (or now, with `write`)."""
+        self._pending.append(part)
+        if write or len(self._pending) >= self._parts_max:
             self._parts_max = _PENDING_PARTS
             self._write_pending()
 
@@ -247,8 +252,7 @@ def rows_to_fixes(rows: list[tuple[Any, ...]]) -> tuple[FixArray, I64]:
     if not rows:
         return FixArray.empty(0), np.zeros(0, dtype=np.int64)
     cols = list(zip(*rows, strict=True))
-    arrays = {k: np.array(cols[i], dtype=COLUMNS[k][0]) for i, k in enumerate(COLS)}
-    return FixArray(**arrays), np.array(cols[len(COLS)], dtype=np.int64)
+    return FixArray.from_values(cols), np.array(cols[len(COLS)], dtype=np.int64)
 
 
 #: ENU east and north (m) of fixes and their match to the rover's path (None without a path)

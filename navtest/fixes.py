@@ -96,6 +96,17 @@ class FixArray:
                 cols[k].append(fill if v is None else v)
         return FixArray.from_columns(**cols) if recs else FixArray.empty(0)
 
+    @staticmethod
+    def from_values(cols: Sequence[Sequence[Any]]) -> FixArray:
+        """Build from plain values, one sequence per column in `COLUMNS` order, e.g.
+        `list(zip(*rows))` of row tuples (sequences after the last column are ignored)."""
+        return FixArray(
+            *[
+                np.array(c, dtype=dt)
+                for c, (dt, _f) in zip(cols[: len(COLUMNS)], COLUMNS.values(), strict=True)
+            ]
+        )
+
     def columns(self) -> dict[str, np.ndarray[Any, Any]]:
         """The arrays by column name."""
         return {f.name: getattr(self, f.name) for f in fields(self)}
