@@ -36,7 +36,7 @@ from evaluator.cloud import CloudAccumulator
 from evaluator.kinematics import FEW, MIN_STEP_M, Curvature, Resampler
 from evaluator.paths import Match, PathModel, bearing_deg, path_model, wrap_deg
 from evaluator.static import StaticCore
-from navtest.fixes import COLUMNS, FixArray
+from navtest.fixes import FixArray
 from navtest.quality import rank_of
 from navtest.trial import RoverSpec, Trial
 
@@ -85,12 +85,12 @@ def _as_columns(p: _Pending) -> tuple[FixArray, tuple[F64, F64, Match | None] | 
     rows, loc = p
     if type(rows) is not list:
         return p
-    cols = list(zip(*rows, strict=False))
-    fx = FixArray(
-        *[np.array(c, dtype=dt) for c, (dt, _fill) in zip(cols, COLUMNS.values(), strict=False)]
-    )
     e_l, n_l, mt = loc
-    return fx, (np.array(e_l, dtype=np.float64), np.array(n_l, dtype=np.float64), mt)
+    return FixArray.from_values(list(zip(*rows, strict=False))), (
+        np.array(e_l, dtype=np.float64),
+        np.array(n_l, dtype=np.float64),
+        mt,
+    )
 
 
 class PathCore:
@@ -458,7 +458,8 @@ class RunAccumulator:
         pend = self._pending
         self._pending = []
         self._n_pending = 0
-        if len(pend) == 1 and type(pend[0][0]) is list and self._flush_rows(pend[0]):
+        if len(pend) == 1 and type(pend[0][0]) is list and len(pend[0][0]) <= FEW:
+            self._flush_rows(*pend[0])
             return
         pend = [_as_columns(p) for p in pend]
         if len(pend) == 1:
@@ -482,38 +483,52 @@ class RunAccumulator:
         k = len(fx)
         self.total += k
         if k <= FEW:
-            t_l = fx.t_ns.tolist()
-            used_l = self._book_few(fx, t_l)
+            used_l = self._book_few(fx)
             n_used = sum(used_l)
-            c = self._path
-            if (
-                n_used == k
-                and loc is not None
-                and c is not None
-                and (loc[2] is not None or self.model is None)
-            ):
-                # the live path (a few fixes, all used, located by the caller): plain
-                # floats from here on, each column converted once
-                e_l, n_l = loc[0].tolist(), loc[1].tolist()
-                if all(map(math.isfinite, e_l)) and all(map(math.isfinite, n_l)):
-                    c._update_few(
-                        t_l,
-                        e_l,
-                        n_l,
-                        fx.speed_mps.tolist(),
-                        fx.course_deg.tolist(),
-                        loc[2] if self.model is not None else None,
-                    )
-                    self._last_e, self._last_n = e_l[-1], n_l[-1]
-                    return
             # (the mask as an array only when it selects: numpy costs per call)
             used = _ALL if n_used == k else np.asarray(used_l, dtype=bool)
         else:
             used = self._book(fx)
             n_used = int(np.count_nonzero(used))
+        self._use(fx, loc, used, n_used)
+
+    def _flush_rows(self, rows: list[tuple[Any, ...]], loc: Any) -> None:
+        """`_flush` of one `update_rows` chunk of a few fixes. When every one is used, has a
+        finite position and (on a path) its match, and the rover is a path or track rover,
+        in plain Python values, the columns never built; otherwise as columns (`_use`)."""
+        cols = list(zip(*rows, strict=False))
+        t_l = cols[0]
+        k = len(rows)
+        self.total += k
+        used_l = self._book_lists(t_l, cols[4], cols[11], cols[1], cols[2])
+        n_used = sum(used_l)
+        e_l, n_l, mt = loc
+        c = self._path
+        if (
+            n_used == k
+            and c is not None
+            and (mt is not None or self.model is None)
+            and all(map(math.isfinite, e_l))
+            and all(map(math.isfinite, n_l))
+        ):
+            c._update_few(t_l, e_l, n_l, cols[8], cols[9], mt if self.model is not None else None)
+            self._last_e, self._last_n = e_l[-1], n_l[-1]
+            return
+        fx, loc_c = _as_columns((rows, loc))
+        self._use(fx, loc_c, _ALL if n_used == k else np.asarray(used_l, dtype=bool), n_used)
+
+    def _use(
+        self,
+        fx: FixArray,
+        loc: tuple[F64, F64, Match | None] | None,
+        used: npt.NDArray[np.bool_],
+        n_used: int,
+    ) -> None:
+        """The used fixes of a booked chunk (`used`: their mask, `_ALL` when every one is)
+        into the path or static core."""
         if n_used == 0:
             return
-        every = n_used == k
+        every = n_used == len(fx)
         u = fx if every else fx.take(used)
         mt: Match | None = None
         if loc is not None:
@@ -541,33 +556,6 @@ class RunAccumulator:
             self._static.update(u.t_ns, e, n, u.speed_mps)
         self._last_e, self._last_n = float(e[-1]), float(n[-1])
 
-    def _flush_rows(self, entry: _Pending) -> bool:
-        """`_flush` of one `update_rows` chunk of a few fixes, every one used, with finite
-        positions, of a path or track rover: in plain Python values, the columns never built.
-        Returns False, having changed nothing, for any other chunk."""
-        rows, loc = entry
-        c = self._path
-        if type(rows) is not list or loc is None or c is None or len(rows) > FEW:
-            return False
-        e_l, n_l, mt = loc
-        if mt is None and self.model is not None:
-            return False
-        cols = list(zip(*rows, strict=False))
-        t_l, lat_l, lon_l, q_l, seq_l = cols[0], cols[1], cols[2], cols[4], cols[11]
-        min_rank, rank = self.min_rank, _RANK_OF_CODE
-        for q, lat, lon in zip(q_l, lat_l, lon_l, strict=True):
-            r = rank[q] if 0 <= q < len(rank) else 0
-            if not (r >= min_rank and abs(lat) <= 90.0 and -180.0 <= lon <= 360.0):
-                return False
-        if not (all(map(math.isfinite, e_l)) and all(map(math.isfinite, n_l))):
-            return False
-        k = len(rows)
-        self.total += k
-        self._book_lists(t_l, q_l, seq_l, lat_l, lon_l)
-        c._update_few(t_l, e_l, n_l, cols[8], cols[9], mt if self.model is not None else None)
-        self._last_e, self._last_n = e_l[-1], n_l[-1]
-        return True
-
     def _book(self, fx: FixArray) -> npt.NDArray[np.bool_]:
         """Counts by quality, sequence gaps and time order of new fixes; returns the used mask."""
         ranks = rank_of(fx.quality)
@@ -594,11 +582,10 @@ class RunAccumulator:
         )
         return used
 
-    def _book_few(self, fx: FixArray, t_ns: list[int] | None = None) -> list[bool]:
-        """`_book` for a few fixes, in plain Python (same counts, same used rule); `t_ns`:
-        their GNSS times as a list when the caller has it."""
+    def _book_few(self, fx: FixArray) -> list[bool]:
+        """`_book` for a few fixes, in plain Python (same counts, same used rule)."""
         return self._book_lists(
-            fx.t_ns.tolist() if t_ns is None else t_ns,
+            fx.t_ns.tolist(),
             fx.quality.tolist(),
             fx.seq.tolist(),
             fx.lat_deg.tolist(),
