@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import signal
+import socket
 import subprocess
 import threading
 import time
@@ -13,7 +15,16 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from navtest.errors import ConfigError
+
 log = logging.getLogger(__name__)
+
+#: a parent puts its PID here (see `child_env`) so that the navtest child it starts watches it
+PARENT_ENV = "NAVTEST_PARENT_PID"
+#: how often an orphan-watching child asks who its parent is (s)
+ORPHAN_POLL_S = 0.5
+#: how long an orphan gets for its clean shutdown after the SIGTERM before it exits hard (s)
+ORPHAN_GRACE_S = 60.0
 
 
 def stop_event() -> threading.Event:
@@ -29,13 +40,64 @@ def stop_event() -> threading.Event:
     return ev
 
 
+def child_env(base: dict[str, str] | None = None) -> dict[str, str]:
+    """A copy of `base` (default: os.environ) that tells a navtest child to watch this process
+    and stop cleanly when it dies (see `watch_parent_from_env`)."""
+    env = dict(os.environ if base is None else base)
+    env[PARENT_ENV] = str(os.getpid())
+    return env
+
+
+def watch_parent(
+    parent_pid: int, poll_s: float = ORPHAN_POLL_S, grace_s: float = ORPHAN_GRACE_S
+) -> threading.Thread:
+    """Watch `parent_pid` from a daemon thread; once this process is orphaned, send ourselves
+    SIGTERM (the normal clean shutdown: files finished, ports released), and exit hard if that
+    has not ended the process after `grace_s`. Returns the started thread."""
+    # getppid() polling rather than Linux's PR_SET_PDEATHSIG: the latter fires when the parent's
+    # spawning *thread* ends (not the process) and exists only on Linux; this works on any POSIX.
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(poll_s)
+        log.warning("parent process %d is gone: stopping (SIGTERM to ourselves)", parent_pid)
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(grace_s)
+        log.error("still running %.0f s after our parent died: exiting now", grace_s)
+        os._exit(1)
+
+    t = threading.Thread(target=watch, name="navtest-parent-watch", daemon=True)
+    t.start()
+    return t
+
+
+def watch_parent_from_env() -> threading.Thread | None:
+    """`watch_parent` of the PID in $NAVTEST_PARENT_PID when a parent set it (`child_env`);
+    the variable is removed so that our own children do not watch a grandparent."""
+    raw = os.environ.pop(PARENT_ENV, None)
+    if raw is None:
+        return None
+    try:
+        pid = int(raw)
+    except ValueError:
+        log.warning("%s=%r is not a PID: not watching the parent", PARENT_ENV, raw)
+        return None
+    return watch_parent(pid) if pid > 1 else None
+
+
 def spawn_logged(
     argv: list[str], log_path: Path, cwd: Path | None = None
 ) -> subprocess.Popen[bytes]:
-    """Start `argv` in its own session with stdout+stderr into `log_path` (tests, benches)."""
+    """Start `argv` in its own session with stdout+stderr into `log_path` (tests, benches);
+    a navtest child stops by itself when this process dies."""
     with log_path.open("wb") as f:
         return subprocess.Popen(
-            argv, cwd=cwd, stdout=f, stderr=subprocess.STDOUT, start_new_session=True
+            argv,
+            cwd=cwd,
+            stdout=f,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            env=child_env(),
         )
 
 
@@ -87,3 +149,79 @@ def pid_alive(pid: int) -> bool:
             return f.read().rsplit(")", 1)[-1].split()[0] != "Z"
     except OSError:
         return False
+
+
+def port_free(host: str, port: int) -> bool:
+    """True when a TCP server could listen on (host, port) now (SO_REUSEADDR, as servers bind:
+    a port in TIME_WAIT is free, one that a socket listens on is not)."""
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except socket.gaierror as e:
+        raise ConfigError(f"--host {host}: not an address of this machine ({e})") from e
+    for family, kind, proto, _name, addr in infos:
+        with socket.socket(family, kind, proto) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind(addr)
+            except OSError:
+                return False
+    return True
+
+
+def _listen_inodes(port: int) -> set[str]:
+    """Inodes of the sockets listening on TCP `port` (Linux /proc/net/tcp and tcp6)."""
+    inodes: set[str] = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            lines = Path(table).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            f = line.split()
+            # local_address is HEXIP:HEXPORT; state 0A is LISTEN
+            if len(f) > 9 and f[3] == "0A" and int(f[1].rsplit(":", 1)[1], 16) == port:
+                inodes.add(f[9])
+    return inodes
+
+
+def port_holder(port: int) -> str | None:
+    """Who listens on TCP `port`: "pid N (command line)" when this user can see the process,
+    else what `ss -ltnp` says, else None."""
+    inodes = _listen_inodes(port)
+    if inodes:
+        wanted = {f"socket:[{i}]" for i in inodes}
+        for d in Path("/proc").iterdir():
+            if not d.name.isdigit():
+                continue
+            try:
+                fds = list((d / "fd").iterdir())
+                if not any(os.readlink(fd) in wanted for fd in fds):
+                    continue
+                cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            except OSError:
+                continue  # gone, or another user's
+            return f"pid {d.name} ({cmd.strip()[:160]})"
+    ss = shutil.which("ss")
+    if ss is not None:
+        try:
+            r = subprocess.run(
+                [ss, "-Hltnp", f"sport = :{port}"], capture_output=True, text=True, timeout=5
+            )
+        except (OSError, subprocess.SubprocessError):
+            return None
+        users = " ".join(r.stdout.split()[5:]) if r.returncode == 0 else ""
+        if users:
+            return users
+    return None
+
+
+def require_free_port(host: str, port: int, flag: str = "--port") -> None:
+    """Raise ConfigError (one line: the port, who holds it, the `flag` to use) when a server
+    could not listen on (host, port)."""
+    if port_free(host, port):
+        return
+    holder = port_holder(port)
+    alt = next((p for p in range(port + 1, min(port + 200, 65536)) if port_free(host, p)), None)
+    by = f"by {holder}" if holder else "by a process this user cannot see"
+    use = f"stop it or use {flag} {alt}" if alt is not None else f"stop it or pick another {flag}"
+    raise ConfigError(f"port {port} on {host} is taken {by}: {use}")

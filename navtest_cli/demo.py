@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from navtest.errors import ConfigError, NavtestError
+from navtest.proc import child_env, require_free_port
 
 #: how long a child gets to exit after SIGINT before SIGTERM, then SIGKILL (s)
 STOP_GRACE_S = 15.0
@@ -111,7 +112,7 @@ class Child:
         self.log = self.log_path.open("a", encoding="utf-8")
         self.log.write(f"--- {time.strftime('%H:%M:%S')} starting: {' '.join(self.argv)}\n")
         self.log.flush()
-        env = dict(os.environ)
+        env = child_env()  # the child stops by itself if the demo dies (kill -9): no orphans
         env["PYTHONUNBUFFERED"] = "1"
         # own session: a terminal Ctrl-C reaches only the demo, which stops children in order
         self.proc = subprocess.Popen(
@@ -252,7 +253,7 @@ _URL_RE = re.compile(r"at (http://\S+)")
 
 
 def _viewer_url(viewer: Child, timeout_s: float = 20.0) -> str | None:
-    """The URL the viewer printed (it takes the next free port when asked for a busy one)."""
+    """The URL the viewer printed (None when it did not start in `timeout_s`)."""
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
         with contextlib.suppress(OSError):
@@ -295,6 +296,8 @@ def run(ns: argparse.Namespace) -> int:
         raise ConfigError(f"--duration {ns.duration}: expected seconds > 0")
     trial_arg = str(Path(ns.trial).resolve()) if ns.trial else str(DEMO_TRIAL)
     trial = load_trial(trial_arg)
+    if not ns.no_viewer:
+        require_free_port(ns.host, ns.port)  # one line naming the holder, before any child starts
     out.mkdir(parents=True, exist_ok=True)
     kids, base, viewer = build_children(ns, trial_arg, trial, out)
     outage_at, outage_s = plan_outage(ns.duration, ns.outage_at, ns.outage_s)

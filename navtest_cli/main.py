@@ -10,6 +10,7 @@ from collections.abc import Sequence
 
 from navtest import __version__
 from navtest.errors import NavtestError
+from navtest.proc import watch_parent_from_env
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -54,6 +55,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     for noisy in ("zenoh", "matplotlib", "websockets", "PIL", "asyncio"):
         logging.getLogger(noisy).setLevel(max(level, logging.WARNING))
+    watch_parent_from_env()  # started by a navtest parent: stop cleanly if it dies (no orphans)
     try:
         rc = args.func(args)
     except NavtestError as e:

@@ -10,6 +10,7 @@ import threading
 from typing import Any
 
 from navtest.errors import ConfigError
+from navtest.proc import require_free_port
 from navtest.trial import DEMO_TRIAL_PATH
 
 log = logging.getLogger("navtest.viewer")
@@ -47,8 +48,8 @@ def register(sub: Any) -> None:
         "--port",
         type=int,
         default=8080,
-        help="HTTP/websocket port (default 8080; the next "
-        "free port is used when it is taken, and the URL printed says which)",
+        help="HTTP/websocket port (default 8080; when it is taken the viewer says by what "
+        "and which --port is free, and exits 2)",
     )
     p.add_argument(
         "--recording",
@@ -95,6 +96,7 @@ def run(ns: argparse.Namespace) -> int:
     if not ns.error_range_m > 0:
         raise ConfigError(f"--error-range-m {ns.error_range_m}: expected a number > 0")
     trial = load_viewer_trial(ns.trial)
+    require_free_port(ns.host, ns.port)  # viser would silently move to the next port
     opts = ViewerOptions(error_limit_m=ns.error_range_m)
     stop = threading.Event()
 

@@ -21,6 +21,7 @@ from types import TracebackType
 from typing import Any
 
 from navtest.errors import ConfigError
+from navtest.proc import child_env
 
 
 class RouterProcess:
@@ -51,7 +52,8 @@ class RouterProcess:
             str(self.config_path),
             *extra_args,
         ]
-        self.env = dict(os.environ if env is None else env)
+        # the router stops by itself if this process dies (kill -9): no orphan holds its port
+        self.env = child_env(dict(os.environ) if env is None else env)
         # the router's own filter (navtest router's default) must not be overridden by a
         # RUST_LOG the test runner happens to have
         self.env.pop("RUST_LOG", None)
