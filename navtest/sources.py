@@ -579,6 +579,19 @@ class ChunkedDecoder:
         return bytes(out)
 
 
+def redact_url(url: str) -> str:
+    """`url` with the password of its user-info (`user:PASSWORD@`) replaced by ***, for
+    messages; works on malformed URLs too (no scheme, bad port, '/' or '@' in the password)."""
+    start = url.find("://")
+    start = 0 if start < 0 else start + 3
+    # the last '@' anywhere: an unencoded '/' or '@' in a password must not leak its tail
+    at = url.rfind("@", start)
+    colon = url.find(":", start, at)
+    if at < 0 or colon < 0:
+        return url
+    return url[: colon + 1] + "***" + url[at:]
+
+
 @dataclass(frozen=True)
 class NtripUrl:
     """A parsed `http://user:pass@caster:2101/MOUNT`."""
@@ -592,7 +605,11 @@ class NtripUrl:
     @staticmethod
     def parse(url: str) -> NtripUrl:
         """Parse and check; raises ConfigError naming what is wrong."""
-        u = urllib.parse.urlsplit(url)
+        try:
+            u = urllib.parse.urlsplit(url)
+        except ValueError as e:  # e.g. an unclosed IPv6 bracket
+            raise ConfigError(f"--ntrip {redact_url(url)!r}: not a URL ({e})") from None
+        url = redact_url(url)  # the messages below must not carry the password
         if u.scheme not in ("http", "ntrip"):
             raise ConfigError(
                 f"--ntrip {url!r}: expected http://user:pass@caster:2101/MOUNT (scheme http)"

@@ -7,6 +7,8 @@ import base64
 import contextlib
 import itertools
 import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -17,6 +19,8 @@ import pytest
 
 from navtest.errors import ConfigError, SourceError
 from navtest.sources import Backoff, ChunkedDecoder, NtripSource, NtripUrl, gga_sentence
+
+ROOT = Path(__file__).resolve().parent.parent
 
 PORT = 17910
 _ports = itertools.count(PORT)
@@ -117,6 +121,36 @@ def test_url_parsing() -> None:
     for bad in ("ftp://h/M", "http://h:2101/", "http:///M"):
         with pytest.raises(ConfigError, match="--ntrip"):
             NtripUrl.parse(bad)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        "ftp://me:s3cr3t@h/M",  # wrong scheme
+        "http://me:s3cr3t@h:2101/",  # no mountpoint
+        "http://me:s3cr3t@:2101/M",  # no host
+        "http://me:s3cr3t@h:21x01/M",  # bad port
+        "http://me:s3/cr3t@h/M",  # an unencoded '/' in the password
+        "http://me:s3@cr3t@h:99999/M",  # an unencoded '@' in the password
+        "http://me:s3cr3t@[::1/M",  # not a URL at all
+        "me:s3cr3t@h/M",  # no scheme
+    ],
+)
+def test_bad_url_errors_hide_the_password(bad: str) -> None:
+    with pytest.raises(ConfigError, match="--ntrip") as e:
+        NtripUrl.parse(bad)
+    msg = str(e.value)
+    assert "cr3t" not in msg and "s3" not in msg and "me:***@" in msg, msg
+
+
+def test_base_cli_bad_ntrip_url_hides_the_password() -> None:
+    r = subprocess.run(
+        [sys.executable, "-m", "navtest_cli.main", "base", "--trial", "tn", "--ntrip",
+         "http://me:s3cr3t@caster.example:bad/MP"],
+        cwd=ROOT, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert r.returncode == 2, r.stderr
+    assert "s3cr3t" not in r.stderr + r.stdout and "me:***@" in r.stderr, r.stderr
 
 
 def test_chunked_decoder_any_split() -> None:
