@@ -131,13 +131,79 @@ def test_cli_writes_block_router_config_and_passwords(
     assert main(["acl", str(tmp_path / "missing.toml")]) == 2
 
 
+def test_extra_clients_get_read_only_rules(capsys: pytest.CaptureFixture[str]) -> None:
+    trial = load_trial(DEMO)
+    acl = build_acl(trial, extra_clients=["dash"])
+    subjects = {s["id"]: s for s in acl["subjects"]}
+    assert subjects["client:dash"]["cert_common_names"] == ["dash"]
+    assert "client:dash" not in {s["id"] for s in build_acl(trial)["subjects"]}
+    ids = rule_ids(acl)
+    assert "dash.subscribe" in ids and "dash.query" in ids
+    writes = [r for r in _write_rules(acl, "dash") if r["messages"] != ["liveliness_token"]]
+    assert writes == [], "a --client may only read"
+    # `navtest acl --client` writes the same block; a bad or taken id is one line, exit 2
+    assert main(["acl", str(DEMO), "--client", "dash"]) == 0
+    body = "\n".join(ln for ln in capsys.readouterr().out.splitlines() if not ln.startswith("//"))
+    assert json.loads(body)["access_control"] == acl
+    for bad in ("r1", "da sh", "dash\n", "router"):
+        assert main(["acl", str(DEMO), "--client", bad]) == 2
+        assert "--client" in capsys.readouterr().err
+
+
 # ------------------------------------------------------------------------------ dynamic
+
+
+@pytest.mark.parametrize("granted", [True, False], ids=["with-client", "without"])
+def test_extra_client_reads_through_the_router_and_writes_nothing(
+    pki: Path, tmp_path: Path, granted: bool
+) -> None:
+    """A `certs init --client dash` certificate: with `navtest acl --client dash` it receives
+    the rovers' fixes but cannot publish control; without, the router gives it nothing."""
+    ep = f"tls/127.0.0.1:{next(_PORT)}"
+    cfg = router_config_dict(
+        load_trial(DEMO),
+        listen=[ep],
+        cert_dir=str(pki),
+        rest_http_port=None,
+        extra_clients=["dash"] if granted else [],
+    )
+
+    def client(cid: str) -> Any:
+        conf = client_config_dict(cid, connect=[ep], cert_dir=str(pki))
+        return zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+
+    with RouterProcess(cfg, tmp_path):
+        rover, dash, ev, viewer = (client(c) for c in ("r1", "dash", "evaluator", "viewer"))
+        try:
+            fixes, controls = Counter(), Counter()
+            s1 = dash.declare_subscriber(keys.rover_fix("demo"), fixes)
+            s2 = ev.declare_subscriber(keys.control_all("demo"), controls)
+            pub = rover.declare_publisher(keys.rover_fix("demo", "r1"))
+            ctl = dash.declare_publisher(keys.control("demo", "r1"))
+            vctl = viewer.declare_publisher(keys.control("demo", "r1"))
+            assert wait_until(lambda: bool(vctl.matching_status), 10.0)
+            if granted:
+                assert wait_until(lambda: bool(pub.matching_status), 10.0)
+            for i in range(10):
+                pub.put(b"fix-%d" % i)
+                ctl.put(b"ctl-%d" % i)
+                vctl.put(b"vctl-%d" % i)
+            # the viewer's controls arrive (the path works), the client's never do
+            assert wait_until(lambda: controls.count(b"vctl") == 10, 10.0)
+            wait_until(lambda: fixes.count(b"fix") == 10, 5.0 if granted else 1.0)
+            assert fixes.count(b"fix") == (10 if granted else 0)
+            assert controls.count(b"ctl") == 0
+            s1.undeclare()
+            s2.undeclare()
+        finally:
+            for s in (viewer, ev, dash, rover):
+                s.close()
 
 
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory: pytest.TempPathFactory) -> Path:
     d = tmp_path_factory.mktemp("certs")
-    init_certs(d, load_trial(DEMO))
+    init_certs(d, load_trial(DEMO), extra_clients=["dash"])
     return d
 
 

@@ -14,6 +14,8 @@ Default permission is deny; each principal gets exactly what its process needs:
     viewer       subscribes navtest/<t>/**; publishes navtest/<t>/control/** only;
                  queries navtest/<t>/eval/**
     operator     publishes  navtest/<t>/control/**; queries and subscribes navtest/<t>/eval/**
+    client <c>   (each `--client`) subscribes navtest/<t>/**; queries navtest/<t>/eval/**;
+                 writes nothing (a notebook, a dashboard)
 
 Flows are as the router sees them: `ingress` = from that client into the router, `egress` =
 from the router to that client. Two rules are easy to forget and silently break delivery
@@ -238,19 +240,21 @@ def build_acl(
     auth: str = "cert",
     advanced: bool = True,
     omit_rules: Sequence[str] = (),
+    extra_clients: Sequence[str] = (),
 ) -> dict[str, Any]:
     """The `access_control` block (a JSON-able dict) for `trial`.
 
     `auth` is "cert" (subjects by TLS client-certificate common name) or "usrpwd" (by Zenoh
     username). `advanced=False` leaves out the `@adv` rules (plain publishers only).
-    `omit_rules` drops rules by id (tests use it to prove each rule is needed)."""
+    `omit_rules` drops rules by id (tests use it to prove each rule is needed).
+    `extra_clients` are the read-only clients of `navtest certs init --client ID`."""
     if auth not in AUTH_MODES:
         raise ConfigError(f"auth {auth!r}: expected one of {', '.join(AUTH_MODES)}")
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
     scope = keys.trial_all(trial.name)
-    for p in principals(trial):
+    for p in principals(trial, extra_clients):
         prules = [
             r
             for r in rules_for(p, grants_for(trial, p), scope, advanced=advanced)

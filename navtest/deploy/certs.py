@@ -67,8 +67,9 @@ class Issued:
     new: bool
 
 
-def principals(trial: Trial) -> list[Principal]:
-    """Every client principal of a trial: its base, its rovers, then the services.
+def principals(trial: Trial, extra_clients: Sequence[str] = ()) -> list[Principal]:
+    """Every client principal of a trial: its base, its rovers, the services, then the
+    `extra_clients` (role "client": read-only, e.g. a notebook or a dashboard).
     Raises ConfigError when two would share a common name (the ACL could not tell them apart)."""
     out = [Principal("base", trial.base.id)]
     out += [Principal("rover", r.id) for r in trial.rovers]
@@ -83,6 +84,11 @@ def principals(trial: Trial) -> list[Principal]:
         if p.id == "router":
             raise ConfigError(f"{trial.source}: id 'router' is reserved for the router")
         seen[p.id] = p.role
+    for c in extra_clients:
+        if not ID_RE.fullmatch(c) or c in seen or c == "router":
+            raise ConfigError(f"--client {c!r}: expected a new id of letters, digits, '_-.'")
+        seen[c] = "client"
+        out.append(Principal("client", c))
     return out
 
 
@@ -260,11 +266,7 @@ def init_certs(
     if days <= 0:
         raise ConfigError(f"--days {days}: expected a positive number of days")
     _check_names(router_names, router_ips)
-    plist = principals(trial)
-    for c in extra_clients:
-        if not ID_RE.match(c) or c in {p.id for p in plist} or c == "router":
-            raise ConfigError(f"--client {c!r}: expected a new id of letters, digits, '_-.'")
-        plist.append(Principal("client", c))
+    plist = principals(trial, extra_clients)
     root = Path(out_dir)
     try:
         (root / "clients").mkdir(parents=True, exist_ok=True)

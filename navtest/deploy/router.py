@@ -46,8 +46,10 @@ def router_config_dict(
     advanced: bool = True,
     rest_http_port: str | None = "127.0.0.1:8000",
     omit_rules: Sequence[str] = (),
+    extra_clients: Sequence[str] = (),
 ) -> dict[str, Any]:
-    """The router's whole Zenoh configuration as a JSON-able dict.
+    """The router's whole Zenoh configuration as a JSON-able dict (`extra_clients`: the
+    read-only clients of `navtest certs init --client ID`, given their ACL rules).
 
     `auth`: "cert" = TLS on every link with mutual TLS (client certificates from `cert_dir`,
     the layout of `navtest certs init`); "usrpwd" = username/password from `dictionary_file`
@@ -94,6 +96,7 @@ def router_config_dict(
             auth="usrpwd" if auth == "usrpwd" else "cert",
             advanced=advanced,
             omit_rules=omit_rules,
+            extra_clients=extra_clients,
         )
     if rest_http_port:
         cfg["plugins"] = {"rest": {"http_port": rest_http_port}}
@@ -168,9 +171,11 @@ def write_deployment(
     listen: Sequence[str] = (f"tls/0.0.0.0:{ROUTER_PORT}",),
     cert_dir: str = CONTAINER_CERT_DIR,
     advanced: bool = True,
+    extra_clients: Sequence[str] = (),
 ) -> list[Path]:
-    """Write `router.json5`, `acl.json5` and `clients/<id>.json5` (one per principal) for the
-    TLS field deployment of `trial` into `out_dir`; returns the files written."""
+    """Write `router.json5`, `acl.json5` and `clients/<id>.json5` (one per principal, the
+    read-only `extra_clients` included) for the TLS field deployment of `trial` into
+    `out_dir`; returns the files written."""
     root = Path(out_dir)
     (root / "clients").mkdir(parents=True, exist_ok=True)
     hdr = (
@@ -179,13 +184,18 @@ def write_deployment(
     )
     written: list[Path] = []
     router = router_config_dict(
-        trial, listen=listen, auth="cert", cert_dir=cert_dir, advanced=advanced
+        trial,
+        listen=listen,
+        auth="cert",
+        cert_dir=cert_dir,
+        advanced=advanced,
+        extra_clients=extra_clients,
     )
     (root / "router.json5").write_text(to_json5(router, hdr))
     written.append(root / "router.json5")
     (root / "acl.json5").write_text(to_json5({"access_control": router["access_control"]}, hdr))
     written.append(root / "acl.json5")
-    for p in principals(trial):
+    for p in principals(trial, extra_clients):
         c = client_config_dict(p.id, connect=[router_endpoint], auth="cert", cert_dir=cert_dir)
         f = root / "clients" / f"{p.id}.json5"
         f.write_text(to_json5(c, hdr))
