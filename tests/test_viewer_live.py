@@ -176,6 +176,44 @@ def test_start_stop_buttons_send_control(live_app: Any) -> None:
     sub.undeclare()
 
 
+def test_read_only_viewer_has_no_controls_and_publishes_nothing() -> None:
+    """`navtest viewer --read-only` (a public screen): no Start/Stop buttons, and a forged GUI
+    event publishes no control, even with a control sender handed in by mistake."""
+    trial = load_trial(DEMO_TRIAL)
+    ep = "tcp/127.0.0.1:17621"
+    s_view = open_session(ZenohOptions(listen=(ep,), default_endpoint=False))
+    s_sub = open_session(ZenohOptions(connect=(ep,), default_endpoint=False))
+    app = None
+    got: list[schema.Control] = []
+    try:
+        sender = control_sender(s_view, trial.name, "viewer-test")
+        app = ViewerApp(trial, port=18621, send_control=sender, read_only=True)
+        sub = s_sub.declare_subscriber(
+            keys.control_all(trial.name),
+            lambda s: got.append(schema.decode(s.payload.to_bytes(), schema.Control)),
+        )
+        time.sleep(0.5)
+        sender("r1", "stop")  # the path works: a control sent directly arrives
+        t_end = time.monotonic() + 5.0
+        while not got and time.monotonic() < t_end:
+            time.sleep(0.05)
+        assert [(c.rover, c.action) for c in got] == [("r1", "stop")]
+        assert all(g.start is None and g.stop is None for g in app._gui.values())
+        for r in trial.rovers:  # what a click (or a forged GUI event) would call
+            app._control(r.id, "start")
+            app._control(r.id, "stop")
+        time.sleep(1.0)
+        assert len(got) == 1, got
+        assert all(rv.pending is None for rv in app.model.rovers.values())
+        assert "read-only" in app._header.content
+        sub.undeclare()
+    finally:
+        if app is not None:
+            app.stop()
+        s_sub.close()
+        s_view.close()
+
+
 def _run_cli(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "navtest_cli.main", "viewer", *args],

@@ -101,13 +101,16 @@ class ViewerApp:
         options: ViewerOptions | None = None,
         send_control: Callable[[str, str], None] | None = None,
         replay_mode: bool = False,
+        read_only: bool = False,
     ) -> None:
         import viser
 
         self.trial = trial
         self.opts = options or ViewerOptions()
         self.model = ViewerModel(trial)
-        self.send_control = send_control
+        #: a public screen: no Start/Stop buttons, and nothing is ever published
+        self.read_only = read_only
+        self.send_control = None if read_only else send_control
         self.replay_mode = replay_mode
         self.lock = threading.RLock()
         self.inbox: queue.SimpleQueue[Sample] = queue.SimpleQueue()
@@ -476,6 +479,8 @@ class ViewerApp:
     def _build_gui(self) -> None:
         gui = self.server.gui
         mode = "replay of a recording" if self.replay_mode else "live over Zenoh"
+        if self.read_only:
+            mode += " · read-only"
         self._header = gui.add_html(
             f'<div style="font-size:0.9em"><b>navtest · trial {self.trial.name}</b> · {mode}<br>'
             f"metrics use fixes ≥ {self.trial.min_quality}</div>"
@@ -597,13 +602,14 @@ class ViewerApp:
         g.folder = gui.add_folder(f"{rid} · {desc}", expand_by_default=len(self.trial.rovers) <= 6)
         with g.folder:
             g.status = gui.add_html(self._status_html(self.model.rover(rid)))
-            disabled = self.replay_mode or self.send_control is None
-            g.start = gui.add_button(
-                f"Start run {rid}", color="green", icon=None, disabled=disabled
-            )
-            g.stop = gui.add_button(f"Stop run {rid}", color="red", disabled=disabled)
-            g.start.on_click(lambda _e, r=rid: self._control(r, "start"))
-            g.stop.on_click(lambda _e, r=rid: self._control(r, "stop"))
+            if not self.read_only:
+                disabled = self.replay_mode or self.send_control is None
+                g.start = gui.add_button(
+                    f"Start run {rid}", color="green", icon=None, disabled=disabled
+                )
+                g.stop = gui.add_button(f"Stop run {rid}", color="red", disabled=disabled)
+                g.start.on_click(lambda _e, r=rid: self._control(r, "start"))
+                g.stop.on_click(lambda _e, r=rid: self._control(r, "stop"))
             g.zoom = gui.add_button(f"Zoom to {rid}", icon=None)
             g.zoom.on_click(lambda e, r=rid: self._zoom(r, e.client))
             g.table = gui.add_html(self._table_html(self.model.rover(rid)))
@@ -624,10 +630,11 @@ class ViewerApp:
             if self._selected is not None:
                 self._zoom(self._selected, client)
 
-        g.start = gui.add_button("Start run (selected)", color="green", disabled=disabled)
-        g.stop = gui.add_button("Stop run (selected)", color="red", disabled=disabled)
-        g.start.on_click(lambda _e: act("start"))
-        g.stop.on_click(lambda _e: act("stop"))
+        if not self.read_only:
+            g.start = gui.add_button("Start run (selected)", color="green", disabled=disabled)
+            g.stop = gui.add_button("Stop run (selected)", color="red", disabled=disabled)
+            g.start.on_click(lambda _e: act("start"))
+            g.stop.on_click(lambda _e: act("stop"))
         g.zoom = gui.add_button("Zoom to selected")
         g.zoom.on_click(lambda e: zoom(e.client))
         g.table = gui.add_html("")
@@ -681,7 +688,9 @@ class ViewerApp:
         )
 
     def _control(self, rid: str, action: str) -> None:
-        if self.send_control is None:
+        if self.read_only or self.send_control is None:
+            # a read-only screen has no buttons; a forged GUI event still publishes nothing
+            log.warning("ignored a run %s for %s: this viewer cannot control runs", action, rid)
             return
         try:
             self.send_control(rid, action)

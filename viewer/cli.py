@@ -31,8 +31,9 @@ def register(sub: Any) -> None:
         "per-rover panels (solution, correction age, run state with Start/Stop, the paper's "
         "metric table, error distribution, speed and heading). Live over Zenoh, or a "
         "recording with a timeline (--recording). Binds 127.0.0.1 by default: viser has no "
-        "authentication; see docs/viewer.md for remote access (SSH tunnel or an "
-        "authenticating reverse proxy).",
+        "authentication, so whoever reaches the page controls the runs; --read-only for a "
+        "public screen, docs/viewer.md for remote access (SSH tunnel or an authenticating "
+        "reverse proxy).",
     )
     p.add_argument(
         "--trial",
@@ -63,6 +64,12 @@ def register(sub: Any) -> None:
         default=0.3,
         help="the track colour scale spans ±this signed error in metres (default 0.3; "
         "changeable in the page)",
+    )
+    p.add_argument(
+        "--read-only",
+        action="store_true",
+        help="a public screen: no Start/Stop buttons and no control messages ever sent "
+        "(without it, whoever reaches the page can start and stop every rover's run)",
     )
     p.add_argument(
         "--duration",
@@ -111,7 +118,14 @@ def run(ns: argparse.Namespace) -> int:
         from viewer.replay import Replayer, load_recording
 
         rec = load_recording(ns.recording, trial.name)
-        app = ViewerApp(trial, host=ns.host, port=ns.port, options=opts, replay_mode=True)
+        app = ViewerApp(
+            trial,
+            host=ns.host,
+            port=ns.port,
+            options=opts,
+            replay_mode=True,
+            read_only=ns.read_only,
+        )
         replayer = Replayer(app, rec)
         step = replayer.step
         print(
@@ -128,17 +142,20 @@ def run(ns: argparse.Namespace) -> int:
             host=ns.host,
             port=ns.port,
             options=opts,
-            send_control=control_sender(session, trial.name, "viewer"),
+            send_control=None if ns.read_only else control_sender(session, trial.name, "viewer"),
+            read_only=ns.read_only,
         )
         subs = subscribe(app, session, trial.name)
         threading.Thread(target=query_history, args=(app, session, trial.name), daemon=True).start()
         step = None
         print(f"navtest viewer: trial {trial.name} at {app.url}", flush=True)
     if ns.host not in ("127.0.0.1", "localhost", "::1"):
+        can = "see the trial" if ns.read_only else "see the trial and start/stop every run"
         log.warning(
-            "serving on %s: anyone who can reach this address can see the trial and start/stop "
-            "runs (viser has no authentication); prefer an SSH tunnel, see docs/viewer.md",
+            "serving on %s: anyone who can reach this address can %s (viser has no "
+            "authentication); prefer an SSH tunnel or --read-only, see docs/viewer.md",
             ns.host,
+            can,
         )
     t = threading.Thread(target=app.run_forever, args=(step,), daemon=True)
     t.start()
