@@ -20,8 +20,9 @@ import pytest
 from navtest import keys, schema
 from navtest.trial import load_trial
 from navtest.zconf import ZenohOptions, open_session
-from viewer.app import ViewerApp, control_sender, subscribe
+from viewer.app import ViewerApp
 from viewer.cli import DEMO_TRIAL
+from viewer.link import control_sender, subscribe
 
 EP = "tcp/127.0.0.1:17620"
 ROOT = Path(__file__).resolve().parent.parent

@@ -443,3 +443,63 @@ def test_status_colours() -> None:
         evaluator_seen=True,
     )
     assert "RTK float" in h and panels.AMBER in h and "run 2" in h
+
+
+# ------------------------------------------------------------------ view (what the page shows)
+
+
+def test_intake_decodes_counts_bad_samples_and_keeps_order() -> None:
+    from viewer.view import Intake
+
+    trial = load_trial(DEMO_TRIAL)
+    model = ViewerModel(trial)
+    intake = Intake()
+    key = "navtest/demo/rover/r1/fix"
+    for i in range(1, 6):
+        intake.push(key, _fix(trial, "r1", i, float(i), 0.0, speed_mps=1.0).encode(), 10**18)
+    intake.push(key, b"\xc1 not msgpack", 10**18)
+    intake.push(key, _fix(trial, "r2", 9, 0.0, 0.0).encode(), 10**18)  # r2's fix on r1's key
+    intake.push(key, _fix(trial, "r1", 6, 6.0, 0.0).encode(), 10**18)
+    assert intake.drain(model) == 8
+    assert intake.rejects == {"rover:not_msgpack": 1, "rover:rover_mismatch": 1}
+    assert intake.fix_count == 6
+    assert model.rovers["r1"].track.seq.view.tolist() == [1, 2, 3, 4, 5, 6]
+    assert "r2" not in model.rovers or len(model.rovers["r2"].track) == 0
+
+
+def test_view_markers_plots_labels_and_static_scene() -> None:
+    from viewer import view
+
+    trial = load_trial(DEMO_TRIAL)
+    model = ViewerModel(trial)
+    fixes = [
+        _fix(trial, "r1", i, float(i), 0.0, speed_mps=2.0, course_deg=90.0) for i in range(1, 3001)
+    ]
+    model.add_fixes("r1", fixes, 10**18)
+    m = view.markers(model)
+    k = m.ids.index("r1")
+    assert m.scales[k] == 1.0 and m.positions[k, 0] == pytest.approx(3000.0, abs=1e-3)
+    assert all(m.scales[i] == 0 for i, rid in enumerate(m.ids) if rid != "r1")  # no fix yet
+    assert m.key() == view.markers(model).key()
+    # 300 s at 10 Hz thinned to 600 points, x = s before the newest fix, km/h
+    ps = view.plot_series(model.rovers["r1"].track, 300.0, 600)
+    assert ps.speed is not None and ps.heading is not None
+    assert len(ps.speed[0]) == 600 and ps.speed[0][-1] == 0.0 and ps.speed[0][0] >= -300.0
+    assert np.allclose(ps.speed[1], 7.2) and np.allclose(ps.heading[1], 90.0)
+    assert view.plot_series(model.rovers["r2"].track, 300.0, 600) == view.PlotSeries(None, None)
+    # the finished-runs dropdown: newest first, and back
+    labels = view.run_labels([("r1", 1), ("r2", 3)])
+    assert labels == ("r2 · run 3", "r1 · run 1")
+    assert [view.parse_run_label(x) for x in labels] == [("r2", 3), ("r1", 1)]
+    assert view.run_labels([]) == ("none yet",) and view.parse_run_label("none yet") is None
+    # the static scene: a label per rover's path or target, segments in two arrays
+    st = view.static_scene(trial, 1.0, labels_visible=True)
+    assert len(st.labels) == len(trial.rovers) and st.thin is not None and st.bold is not None
+    assert st.thin.shape[1:] == (2, 3) and st.bold.shape[1:] == (2, 3)
+    # zoom over r1's planned path; the camera looks at its middle
+    pos, look = view.zoom_target(trial, "r1", model.rovers["r1"].track) or ((0, 0, 0), (0, 0, 0))
+    spec = trial.rover("r1")
+    assert spec is not None and spec.path is not None
+    pts = geometry.planned_points(spec.path)
+    mid = (pts.min(axis=0) + pts.max(axis=0)) / 2
+    assert look[:2] == pytest.approx(tuple(mid)) and pos[2] > 0

@@ -90,13 +90,8 @@ def load_viewer_trial(arg: str) -> Any:
 
 def run(ns: argparse.Namespace) -> int:
     """Serve the viewer until Ctrl-C / SIGTERM (or --duration); returns the exit code."""
-    from viewer.app import (
-        ViewerApp,
-        ViewerOptions,
-        control_sender,
-        query_history,
-        subscribe,
-    )
+    from viewer.app import ViewerApp, ViewerOptions
+    from viewer.link import control_sender, query_history, subscribe
 
     if not 0 < ns.port < 65536:
         raise ConfigError(f"--port {ns.port}: expected 1..65535")
