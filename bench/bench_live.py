@@ -645,10 +645,9 @@ def inproc(
     load generators. The payloads are packed as the run goes (not timed): the CPU is the
     thread's own in the evaluator's calls. The rovers drive the generators' tracks.
 
-    The first `warmup_s` simulated seconds are fed but not measured: after its first few
-    seconds the evaluator is 10-25 % cheaper for a minute or so, while its per-rover state is
-    small, than later on (docs/live.md, "Ninth session"). Then `windows` windows of `secs`
-    each. Returns, per window, cores (CPU s per s of fixes), CPU s, wall s and live Hz per
+    The first `warmup_s` simulated seconds are fed but not measured: while its per-rover
+    state is still small the evaluator is cheaper than in a steady run, which a window must
+    measure. Then `windows` windows of `secs` each. Returns, per window, cores (CPU s per s of fixes), CPU s, wall s and live Hz per
     rover (min, median); the first entry is the first `secs` of the warm-up when there is
     one (key "warmup": 1.0)."""
     import msgpack
