@@ -51,14 +51,19 @@ def child_env(base: dict[str, str] | None = None) -> dict[str, str]:
 def watch_parent(
     parent_pid: int, poll_s: float = ORPHAN_POLL_S, grace_s: float = ORPHAN_GRACE_S
 ) -> threading.Thread:
-    """Watch `parent_pid` from a daemon thread; once this process is orphaned, send ourselves
-    SIGTERM (the normal clean shutdown: files finished, ports released), and exit hard if that
-    has not ended the process after `grace_s`. Returns the started thread."""
-    # getppid() polling rather than Linux's PR_SET_PDEATHSIG: the latter fires when the parent's
-    # spawning *thread* ends (not the process) and exists only on Linux; this works on any POSIX.
+    """Watch `parent_pid` from a daemon thread; once it is gone (or the process between us,
+    a wrapper such as `ip netns exec`, is), send ourselves SIGTERM (the normal clean shutdown:
+    files finished, ports released), and exit hard if that has not ended the process after
+    `grace_s`. Returns the started thread."""
+    # polled rather than Linux's PR_SET_PDEATHSIG: that fires when the parent's spawning
+    # *thread* ends (not the process) and exists only on Linux; this works on any POSIX
+    first_ppid = os.getppid()
+
+    def gone() -> bool:
+        return os.getppid() != first_ppid or not pid_alive(parent_pid)
 
     def watch() -> None:
-        while os.getppid() == parent_pid:
+        while not gone():
             time.sleep(poll_s)
         log.warning("parent process %d is gone: stopping (SIGTERM to ourselves)", parent_pid)
         os.kill(os.getpid(), signal.SIGTERM)
@@ -137,18 +142,22 @@ def wait_http(url: str, timeout_s: float = 30.0) -> bool:
 
 
 def pid_alive(pid: int) -> bool:
-    """True while process `pid` runs (a zombie awaiting its parent's wait() does not count)."""
+    """True while process `pid` runs (a zombie awaiting its parent's wait() does not count,
+    where /proc tells)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:
-        return True
+        pass  # another user's: it exists
     try:
         with open(f"/proc/{pid}/stat") as f:
             return f.read().rsplit(")", 1)[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        # gone since os.kill, or no /proc at all (not Linux), where os.kill decides
+        return not Path("/proc/self").exists()
     except OSError:
-        return False
+        return True
 
 
 def port_free(host: str, port: int) -> bool:

@@ -26,13 +26,25 @@ from viewer.cli import DEMO_TRIAL
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def _children_of(pid: int) -> list[int]:
+    try:
+        text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
+    except OSError:
+        return []
+    return [int(x) for x in text.split()]
+
+
 def _kill_all(pids: list[int]) -> None:
     for pid in pids:
         if pid_alive(pid):
             os.kill(pid, signal.SIGKILL)
 
 
-def test_child_stops_cleanly_when_its_parent_is_killed(tmp_path: Path) -> None:
+@pytest.mark.parametrize("wrapped", [False, True], ids=["direct", "through-a-shell"])
+def test_child_stops_cleanly_when_its_parent_is_killed(tmp_path: Path, wrapped: bool) -> None:
+    """Killed with `kill -9`, the parent leaves no child: started directly or through a
+    wrapper that stays between them (a shell that forks), the child runs its SIGTERM
+    handler within a second and exits; while the parent lives the child keeps running."""
     done = tmp_path / "child-finished"
     child = textwrap.dedent(
         f"""
@@ -51,8 +63,10 @@ def test_child_stops_cleanly_when_its_parent_is_killed(tmp_path: Path) -> None:
         f"""
         import subprocess, sys, time
         from navtest.proc import child_env
-        p = subprocess.Popen([sys.executable, "-c", {child!r}], env=child_env(),
-                             start_new_session=True)
+        argv = [sys.executable, "-c", {child!r}]
+        if {wrapped!r}:
+            argv = ["sh", "-c", '"$0" "$@"; echo wrapper done', *argv]
+        p = subprocess.Popen(argv, env=child_env(), start_new_session=True)
         print(p.pid, flush=True)
         time.sleep(600)
         """
@@ -62,6 +76,9 @@ def test_child_stops_cleanly_when_its_parent_is_killed(tmp_path: Path) -> None:
     )
     assert par.stdout is not None
     kid = int(par.stdout.readline())
+    if wrapped:  # the shell's own child is the navtest one
+        assert wait_until(lambda: bool(_children_of(kid)), 5.0)
+        kid = _children_of(kid)[0]
     try:
         time.sleep(1.0)
         assert pid_alive(kid) and not done.exists()  # a live parent: the child keeps running
