@@ -113,7 +113,7 @@ class Scene:
                 lab.name,
                 lab.text,
                 position=lab.position,
-                anchor=lab.anchor,  # type: ignore[arg-type]
+                anchor=lab.anchor,
                 font_screen_scale=lab.font_screen_scale,
                 visible=lab.visible,
             )

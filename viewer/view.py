@@ -13,7 +13,7 @@ import logging
 import math
 import queue
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -324,6 +324,20 @@ def markers(model: ViewerModel) -> Markers:
     return Markers(ids, pos, wxyz, rgb, scale)
 
 
+#: where a label's text sits relative to its position (viser's anchors)
+Anchor = Literal[
+    "top-left",
+    "top-center",
+    "top-right",
+    "center-left",
+    "center-center",
+    "center-right",
+    "bottom-left",
+    "bottom-center",
+    "bottom-right",
+]
+
+
 @dataclass(frozen=True)
 class Label:
     """A text label of the static scene."""
@@ -331,7 +345,7 @@ class Label:
     name: str
     text: str
     position: tuple[float, float, float]
-    anchor: str
+    anchor: Anchor
     font_screen_scale: float
     visible: bool
 
