@@ -29,7 +29,7 @@ import urllib.parse
 from abc import ABC, abstractmethod
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -600,7 +600,7 @@ class NtripUrl:
     port: int
     mount: str
     user: str
-    password: str
+    password: str = field(repr=False)  # kept out of repr(): logs and error messages
 
     @staticmethod
     def parse(url: str) -> NtripUrl:

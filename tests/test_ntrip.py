@@ -116,7 +116,7 @@ def test_url_parsing() -> None:
         "me",
         "s@cret",
     )
-    assert "s@cret" not in u.redacted()
+    assert "s@cret" not in u.redacted() and "s@cret" not in repr(u)
     assert NtripUrl.parse("http://h/M").port == 2101
     for bad in ("ftp://h/M", "http://h:2101/", "http:///M"):
         with pytest.raises(ConfigError, match="--ntrip"):
