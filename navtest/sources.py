@@ -34,6 +34,8 @@ from pathlib import Path
 from typing import Any
 
 from navtest.errors import ConfigError, SourceError
+from navtest.fixes import FixArray
+from navtest.logio.nmea import nmea_epochs, xor_checksum
 
 log = logging.getLogger("navtest.sources")
 
@@ -467,33 +469,7 @@ class FileSource(ByteSource):
 
 def nmea_checksum(body: str) -> str:
     """The two hex digits of an NMEA checksum over `body` (between '$' and '*')."""
-    c = 0
-    for ch in body.encode("ascii"):
-        c ^= ch
-    return f"{c:02X}"
-
-
-def nmea_sentence(body: str) -> bytes:
-    """A complete sentence: '$' + body + '*' + checksum + CRLF."""
-    return f"${body}*{nmea_checksum(body)}\r\n".encode("ascii")
-
-
-def nmea_lat_lon(lat_deg: float, lon_deg: float) -> tuple[str, str, str, str]:
-    """(ddmm.mmmmmmm, N|S, dddmm.mmmmmmm, E|W) with 7 decimals of minutes (~0.2 mm)."""
-    la, lo = abs(lat_deg), abs(lon_deg)
-    lat_d, lon_d = int(la), int(lo)
-    lat_m, lon_m = (la - lat_d) * 60.0, (lo - lon_d) * 60.0
-    # rounding may give 60.0000000 minutes
-    if round(lat_m, 7) >= 60.0:
-        lat_d, lat_m = lat_d + 1, 0.0
-    if round(lon_m, 7) >= 60.0:
-        lon_d, lon_m = lon_d + 1, 0.0
-    return (
-        f"{lat_d:02d}{lat_m:011.8f}"[:-1],
-        "N" if lat_deg >= 0 else "S",
-        f"{lon_d:03d}{lon_m:011.8f}"[:-1],
-        "E" if lon_deg >= 0 else "W",
-    )
+    return f"{xor_checksum(body.encode('ascii')):02X}"
 
 
 def gga_sentence(
@@ -510,19 +486,22 @@ def gga_sentence(
     station_id: int | None = None,
     talker: str = "GN",
 ) -> bytes:
-    """A GGA sentence. `h_m` is the ellipsoidal height; it is written as altitude above the
-    geoid (h - geoid_sep_m) plus the separation, as receivers do, so h = alt + sep."""
-    tod = t_utc_s % 86400.0
-    hh, rem = divmod(tod, 3600.0)
-    mm, ss = divmod(rem, 60.0)
-    lat, ns, lon, ew = nmea_lat_lon(lat_deg, lon_deg)
-    age = "" if corr_age_s is None else f"{min(corr_age_s, 999.0):.1f}"
-    sid = "" if station_id is None else f"{station_id:04d}"
-    body = (
-        f"{talker}GGA,{int(hh):02d}{int(mm):02d}{ss:05.2f},{lat},{ns},{lon},{ew},{quality},"
-        f"{sats:02d},{hdop:.2f},{h_m - geoid_sep_m:.4f},M,{geoid_sep_m:.4f},M,{age},{sid}"
+    """One GGA sentence (navtest.logio.nmea.nmea_epochs, the one NMEA writer). `h_m` is the
+    ellipsoidal height; it is written as altitude above the geoid (h - geoid_sep_m) plus the
+    separation, as receivers do, so h = alt + sep."""
+    fix = FixArray.from_columns(
+        t_ns=[round(t_utc_s * 1e9)],
+        lat_deg=[lat_deg],
+        lon_deg=[lon_deg],
+        h_m=[h_m],
+        quality=[quality],
+        sats=[sats],
+        hdop=[hdop],
+        corr_age_s=[math.nan if corr_age_s is None else corr_age_s],
     )
-    return nmea_sentence(body)
+    return nmea_epochs(
+        fix, sentences=("GGA",), talker=talker, geoid_sep_m=geoid_sep_m, station_id=station_id
+    )
 
 
 # ----------------------------------------------------------------------------- NTRIP

@@ -18,8 +18,7 @@ from pyubx2 import UBXMessage, UBXReader
 from navtest.errors import ParseError
 from navtest.fixes import FixArray
 from navtest.logio import StreamDecoder, parse_log_bytes, read_log
-from navtest.logio.nmea import parse_sentence, xor_checksum
-from navtest.logio.reader import _parse_stream
+from navtest.logio.nmea import xor_checksum
 from navtest.logio.ubx import pvt_quality
 from navtest.quality import count_by_quality
 from tests.conftest import DATA, needs_captures
@@ -111,7 +110,7 @@ def test_real_capture(data_dir: Path, name: str) -> None:
 
 def test_every_capture_parses_without_exception(data_dir: Path) -> None:
     for p in sorted(data_dir.glob("*/*")):
-        if p.suffix == ".md":
+        if p.suffix == ".md" or p.is_dir():
             continue
         fixes, rep = read_log(p)
         assert rep.bytes_total == p.stat().st_size
@@ -353,19 +352,58 @@ def test_unknown_format_is_a_clear_error() -> None:
         parse_log_bytes(b"hello world\nthis is not a log\n", "x.txt")
 
 
-def test_parse_sentence_reasons() -> None:
-    assert parse_sentence(gga("120000.00").strip())[0] == "GGA"
-    assert parse_sentence(nmea("GPGSV,1,1,00").strip()) == ("GSV", None)
+def _reasons(line: bytes) -> tuple[dict[str, int], dict[str, int]]:
+    """(messages, errors) of one line through the stream decoder."""
+    dec = StreamDecoder("x", max_pending=None, date_fallback="epoch")
+    dec.feed(line + b"\r\n")
+    dec.flush()
+    return dict(dec.messages), dict(dec.errors)
+
+
+def test_sentence_reasons() -> None:
+    assert _reasons(gga("120000.00").strip()) == ({"GGA": 1}, {})
+    assert _reasons(nmea("GPGSV,1,1,00").strip()) == ({"GSV": 1}, {})
     for line, reason in [
         (b"$GPGGA,1*00", "bad_checksum"),
-        (b"GPGGA,1*00", "bad_header"),
         (b"$GPGGA,120000", "truncated"),
+        (b"$GPGGA,120000*1", "truncated"),
+        (b"$G*GA,120000*1", "truncated"),
+        (nmea("GPgga,120000").strip(), "bad_header"),
+        (nmea("GP").strip(), "bad_header"),
         (nmea("GNRMC,120000.00,A,5327.0,N,00214.4,W,XXXXX,,060321,,,A").strip(), "bad_field"),
         (nmea("GNGGA,250000.00,,,,,0,,,,,,,,").strip(), "bad_field"),
+        (nmea("GNGGA,120000.00,9100.0,N,00214.4,W,1,5,,,,,,,").strip(), "bad_field"),
+        (nmea("GNGGA,120000.00,5327.0,N,18100.0,W,1,5,,,,,,,").strip(), "bad_field"),
+        (nmea("GNGGA,120000.00,5327.0,X,00214.4,W,1,5,,,,,,,").strip(), "bad_field"),
+        (nmea("GNGGA,120000.00,5327.0,N,00214.4,W,12,5,,,,,,,").strip(), "bad_field"),
+        (nmea("GNGGA,120000.00,5327.0,N,00214.4,W,1,99999,,,,,,,").strip(), "bad_field"),
+        (
+            nmea("GNGGA,120000.00,5327.0,N,00214.4,W,1,5,,1" + "0" * 30 + ",,,,,").strip(),
+            "bad_field",
+        ),
+        (nmea("GNGGA,120000.00,5327.0,N,00214.4,W,1").strip(), "bad_field"),
+        (nmea("GNRMC,120000.00,A,5327.0,N,00214.4,W,,,310221,,,A").strip(), "bad_field"),
+        (nmea("GNVTG,x,T,,M,1.0,N,,K,A").strip(), "bad_field"),
+        (nmea("GNGST,120000.00,,,,,y,0.1,").strip(), "bad_field"),
+        (nmea("GNXYZ,1").strip(), "unknown_sentence"),
+        (nmea("PXYZ,1").strip(), "proprietary_sentence"),
     ]:
-        with pytest.raises(Exception) as ei:
-            parse_sentence(line)
-        assert getattr(ei.value, "reason", None) == reason, line
+        messages, errors = _reasons(line)
+        assert errors == {reason: 1} and not messages, (line, errors, messages)
+
+
+def test_vtg_knots_only_count_without_kmh() -> None:
+    # km/h present: the knots field is not read; missing: knots are the speed
+    assert _reasons(nmea("GPVTG,10.0,T,,M,junk,N,3.6,K,A").strip()) == ({"VTG": 1}, {})
+    assert _reasons(nmea("GPVTG,10.0,T,,M,junk,N,,K,A").strip())[1] == {"bad_field": 1}
+
+
+def test_synthetic_log_counts() -> None:
+    fixes, rep = parse_log_bytes(SYNTH, "s")
+    assert rep.format == "nmea" and len(fixes) == 200
+    assert rep.messages == {"GGA": 200, "RMC": 133, "VTG": 40}
+    assert rep.errors["bad_checksum"] + rep.errors.get("bad_field", 0) == 12
+    assert rep.errors["garbage_bytes"] > 0
 
 
 # --------------------------------------------------------------------------------------------
@@ -395,17 +433,6 @@ def _synthetic_log(n: int = 200) -> bytes:
 
 
 SYNTH = _synthetic_log()
-
-
-def test_fast_path_equals_careful_path() -> None:
-    fast, rep_fast = parse_log_bytes(SYNTH, "s")
-    careful, rep_careful = _parse_stream(SYNTH, "s")
-    assert rep_fast.format == "nmea"
-    assert same(fast, careful)
-    assert rep_fast.errors == rep_careful.errors
-    assert rep_fast.messages == rep_careful.messages
-    assert rep_fast.notes == rep_careful.notes
-    assert len(fast) == 200
 
 
 @needs_captures
@@ -493,7 +520,7 @@ def test_random_bytes_never_crash_the_stream_decoder(data: bytes) -> None:
     assert dec.bytes_total == len(data)
 
 
-def test_stray_high_bytes_in_nmea_text_keep_the_fast_path_exact(data_dir: Path) -> None:
+def test_stray_high_bytes_in_nmea_text_cost_only_their_sentence(data_dir: Path) -> None:
     buf = bytearray((data_dir / "gpsd/nmea-rtk.log").read_bytes())
     for k, pos in enumerate(range(700, len(buf), 1500)):
         buf[pos] = 0x80 + (k * 37) % 0x50
@@ -503,9 +530,6 @@ def test_stray_high_bytes_in_nmea_text_keep_the_fast_path_exact(data_dir: Path) 
 
     assert detect_format(data) == "nmea"
     fast, rep = parse_log_bytes(data, "s")
-    careful, rep2 = _parse_stream(data, "s")
-    assert same(fast, careful)
-    assert rep.errors == rep2.errors and rep.messages == rep2.messages
     # a corrupted sentence is lost, but its epoch survives through the other one (GGA/RMC)
     assert rep.messages["GGA"] + rep.messages["RMC"] < 244 and len(fast) == 122
     assert rep.errors["garbage_bytes"] > 0

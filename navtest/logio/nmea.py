@@ -1,45 +1,54 @@
-"""NMEA 0183 sentences: the careful per-sentence parser and the vectorised bulk path.
+r"""NMEA 0183: the one sentence parser (vectorised, for files and live streams) and the writer.
 
-`parse_sentence(line)` checks one ``$TTFFF,...*hh`` sentence (header, checksum, field syntax)
-and returns a record (see records.py) or None for a valid sentence we do not use (GSV, GSA,
-TXT...), raising SentenceError(reason, message) otherwise. `fast_records(buf, starts, ends)`
-does the same for many GGA/RMC lines at once with numpy and reports which lines it could not
-take, so those go through `parse_sentence` and errors are reported exactly as the careful path
-would. Both use the same field rules, so they produce identical records.
+`parse_lines(buf, starts, ends)` parses the text lines buf[starts[i]:ends[i]] (no line end,
+no byte >= 0x80) at once with numpy and returns a `TextParse`: the records of the GGA, RMC,
+VTG and GST sentences (see records.py), the count per sentence type, each rejected sentence
+with its reason and position, and the pieces of text outside any sentence. The batch reader
+and the live StreamDecoder both call it (the stream on what each chunk completes), so a file
+and a stream cut anywhere give the same records.
 
-Accepted numbers: optional sign, digits, optional decimal point (``[+-]?(\\d+\\.?\\d*|\\.\\d+)``);
-anything else in a numeric field is "bad_field". An empty field is a missing value.
+Rules (the reason counted for a reject in brackets): a sentence runs from '$' to the next '$'
+or the line end, trailing spaces/tabs/CR/NUL removed; it ends in '*hh' [truncated]; its
+address is 3-10 of [A-Z0-9] [bad_header]; the XOR of the bytes between '$' and '*' is hh
+[bad_checksum]. Standard types we take nothing from are counted; others are rejected
+[unknown_sentence, proprietary_sentence]. GGA/RMC/VTG/GST fields: numbers are
+``[+-]?(\d+\.?\d*|\.\d+)`` of at most 24 characters, an empty field is missing; time
+hhmmss[.ss] < 24 h, (d)ddmm.mm with minutes < 60 and |lat| <= 90, |lon| <= 180, hemisphere
+N/S/E/W, quality 0..9, satellites 0..32767, ddmmyy a calendar date [bad_field]. A line longer
+than MAX_LINE is rejected whole [line_too_long].
+
+`nmea_epochs(fixes, ...)` writes GGA (+ RMC, GST) sentences of fixes: the one NMEA writer
+(simulated receivers, synthetic logs, the GGA a base station sends to a caster).
 """
 
 from __future__ import annotations
 
-import functools
 import math
 import re
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from navtest.fixes import FixArray
 from navtest.logio.records import (
     K_GGA,
     K_GST,
     K_RMC,
     K_VTG,
-    NO_TIME,
-    Record,
     Records,
-    day_of,
+    concat_records,
     days_from_civil,
+    empty_records,
 )
 
 KNOT_MPS = 1852.0 / 3600.0
 KMH_MPS = 1.0 / 3.6
-NAN = math.nan
+#: a text line longer than this is rejected whole (real sentences are < 100 bytes)
+MAX_LINE = 4096
 
 _NUM_RE = re.compile(rb"[+-]?(?:\d+\.?\d*|\.\d+)\Z")
-_ADDR_RE = re.compile(rb"[A-Z0-9]{3,10}\Z")
-_HEX = b"0123456789ABCDEFabcdef"
 
 #: standard sentence formatters we recognise but take nothing from (counted in messages)
 KNOWN_UNUSED = frozenset(
@@ -85,234 +94,64 @@ KNOWN_UNUSED = frozenset(
 USED = frozenset(("GGA", "RMC", "VTG", "GST"))
 
 # RMC/GNS mode indicator -> GGA quality code
-_MODE_QUALITY = {
-    b"A": 1,
-    b"D": 2,
-    b"P": 2,
-    b"R": 4,
-    b"F": 5,
-    b"E": 6,
-    b"M": 7,
-    b"S": 8,
-    b"N": 0,
-}
+_MODE_QUALITY = {b"A": 1, b"D": 2, b"P": 2, b"R": 4, b"F": 5, b"E": 6, b"M": 7, b"S": 8, b"N": 0}
+# GGA quality code -> RMC mode indicator (the writer)
+_QUALITY_MODE = "NADARFEMSD"
 
 # Days in each month (leap February allowed; validated against the year below).
 _MDAYS = (31, 29, 31, 30, 31, 30, 31, 31, 30, 31, 30, 31)
 
+_WS = np.zeros(256, dtype=bool)
+_WS[list(b" \t\r\n\x00")] = True
+_STRIP = np.zeros(256, dtype=bool)
+_STRIP[list(b" \t\r\x00")] = True
+_ADDR_OK = np.zeros(256, dtype=bool)
+_ADDR_OK[list(b"ABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789")] = True
+_HEXVAL = np.full(256, 255, dtype=np.int16)
+for _i, _c in enumerate(b"0123456789ABCDEF"):
+    _HEXVAL[_c] = _i
+for _i, _c in enumerate(b"abcdef"):
+    _HEXVAL[_c] = 10 + _i
 
-class SentenceError(Exception):
-    """A sentence was rejected; `reason` is the counter key."""
 
-    def __init__(self, reason: str, message: str, sentence_type: str = "") -> None:
-        super().__init__(message)
-        self.reason = reason
-        self.sentence_type = sentence_type
+def _code(name: bytes) -> int:
+    return (name[0] << 16) | (name[1] << 8) | name[2]
+
+
+_USED_CODE = {_code(n.encode()): n for n in USED}
+_UNUSED_CODES = np.array(sorted(_code(n.encode()) for n in KNOWN_UNUSED), dtype=np.int64)
+_CODE_NAMES = {_code(n.encode()): n for n in KNOWN_UNUSED | USED}
 
 
 def xor_checksum(data: bytes) -> int:
     """XOR of all bytes of `data` (the NMEA checksum of what lies between '$' and '*')."""
-    # Fold the bytes as one big integer: ~10 bigint ops instead of a per-byte Python loop.
-    x = int.from_bytes(data, "little")
-    k = 8
-    while (1 << k) <= x:
-        k <<= 1
-    while k > 8:
-        k >>= 1
-        x = (x >> k) ^ (x & ((1 << k) - 1))
-    return x & 0xFF
+    a = np.frombuffer(data, dtype=np.uint8)
+    return int(np.bitwise_xor.reduce(a)) if a.size else 0
 
 
-def _num(field: bytes, what: str) -> float:
-    if not field:
-        return NAN
-    if _NUM_RE.match(field) is None:
-        raise SentenceError("bad_field", f"{what} {field[:20]!r} is not a number")
-    return float(field)
+@dataclass
+class TextParse:
+    """What `parse_lines` found. Positions are indices into the parsed buffer.
 
-
-def _tod_ms(field: bytes) -> int:
-    """hhmmss[.sss] -> ms since midnight (same float arithmetic as the vectorised path)."""
-    v = _num(field, "time")
-    if v != v or v < 0:
-        raise SentenceError("bad_field", f"time {field[:20]!r} is not hhmmss.ss")
-    hh = math.floor(v / 10000.0)
-    mm = math.floor((v - hh * 10000.0) / 100.0)
-    ss = v - hh * 10000.0 - mm * 100.0
-    if hh >= 24 or mm >= 60 or ss >= 61.0:
-        raise SentenceError("bad_field", f"time {field[:20]!r} is not a valid hhmmss.ss")
-    return round(hh * 3_600_000.0 + mm * 60_000.0 + ss * 1000.0)
-
-
-def _coord(value: bytes, hemi: bytes, what: str, limit: float) -> float:
-    """ddmm.mmmm / dddmm.mmmm + hemisphere -> signed degrees."""
-    v = _num(value, what)
-    if v != v:
-        return NAN
-    if v < 0:
-        raise SentenceError("bad_field", f"{what} {value[:20]!r} is negative")
-    deg = math.floor(v / 100.0)
-    minutes = v - deg * 100.0
-    out = deg + minutes / 60.0
-    if minutes >= 60.0 or out > limit:
-        raise SentenceError("bad_field", f"{what} {value[:20]!r} is not a valid (d)ddmm.mm")
-    if hemi in (b"S", b"W"):
-        return -out
-    if hemi in (b"N", b"E"):
-        return out
-    raise SentenceError("bad_field", f"{what} hemisphere {hemi[:5]!r}, expected N/S or E/W")
-
-
-@functools.lru_cache(maxsize=64)
-def _date_day(field: bytes) -> int:
-    """ddmmyy -> days since 1970-01-01 (yy < 80 -> 20yy); -1 when empty. Cached: a live
-    receiver repeats one date all day (a rejected field raises again, uncached)."""
-    if not field:
-        return -1
-    if len(field) != 6 or not field.isdigit():
-        raise SentenceError("bad_field", f"date {field[:20]!r} is not ddmmyy")
-    d, m, y = int(field[0:2]), int(field[2:4]), int(field[4:6])
-    y += 2000 if y < 80 else 1900
-    if not (1 <= m <= 12 and 1 <= d <= _MDAYS[m - 1]) or (
-        m == 2 and d == 29 and not (y % 4 == 0 and (y % 100 != 0 or y % 400 == 0))
-    ):
-        raise SentenceError("bad_field", f"date {field[:20]!r} is not a calendar date")
-    return day_of(y, m, d)
-
-
-def _int_field(field: bytes, what: str) -> int:
-    v = _num(field, what)
-    if v != v:
-        return -1
-    if v != math.floor(v) or v < 0 or v > 32767:
-        raise SentenceError("bad_field", f"{what} {field[:20]!r} is not a count")
-    return int(v)
-
-
-def split_sentence(line: bytes) -> tuple[bytes, list[bytes]]:
-    """Check framing and checksum of one sentence (``$...*hh``, no line ending).
-
-    Returns (formatter, fields) where formatter is e.g. b"GGA" (talker removed) or the whole
-    address for proprietary sentences; raises SentenceError.
+    records: one row per GGA/RMC/VTG/GST sentence, in buffer order ("offset": its '$');
+    messages: count per sentence type taken (used or known-unused);
+    reject_pos/reject_reason/reject_text: each rejected sentence or line, in buffer order;
+    garbage_pos/garbage_bytes: pieces of text outside sentences (non-blank bytes counted);
+    sentence_pos: positions of every sentence, taken or rejected (these end a garbage run).
     """
-    if not line.startswith(b"$"):
-        raise SentenceError("bad_header", f"sentence does not start with '$': {line[:20]!r}")
-    star = line.rfind(b"*")
-    if star < 0 or len(line) - star < 3:
-        raise SentenceError("truncated", f"no '*hh' checksum at the end: {line[:40]!r}...")
-    tail = line[star + 1 :]
-    if len(tail) != 2 or tail[0] not in _HEX or tail[1] not in _HEX:
-        raise SentenceError("truncated", f"checksum {tail[:8]!r} is not two hex digits")
-    body = line[1:star]
-    want = int(tail, 16)
-    got = xor_checksum(body)
-    comma = body.find(b",")
-    addr = body if comma < 0 else body[:comma]
-    if _ADDR_RE.match(addr) is None:
-        raise SentenceError("bad_header", f"address {addr[:12]!r} is not an NMEA talker+type")
-    if got != want:
-        raise SentenceError(
-            "bad_checksum",
-            f"checksum *{tail.decode('ascii', 'replace')}, computed *{got:02X}: {line[:40]!r}",
-            addr.decode("ascii", "replace")[-3:],
-        )
-    fields = body.split(b",")[1:]
-    if addr.startswith(b"P"):
-        return addr, fields
-    return addr[2:] if len(addr) == 5 else addr, fields
+
+    records: Records
+    messages: dict[str, int] = field(default_factory=dict)
+    reject_pos: list[int] = field(default_factory=list)
+    reject_reason: list[str] = field(default_factory=list)
+    reject_text: list[str] = field(default_factory=list)
+    garbage_pos: npt.NDArray[np.int64] = field(default_factory=lambda: np.empty(0, np.int64))
+    garbage_bytes: npt.NDArray[np.int64] = field(default_factory=lambda: np.empty(0, np.int64))
+    sentence_pos: npt.NDArray[np.int64] = field(default_factory=lambda: np.empty(0, np.int64))
 
 
-def parse_sentence(line: bytes) -> tuple[str, Record | None]:
-    """Parse one sentence (no CR/LF). Returns (type name, record or None if unused).
-
-    Raises SentenceError with reason "bad_header", "truncated", "bad_checksum",
-    "unknown_sentence", "proprietary_sentence" or "bad_field".
-    """
-    fmt, f = split_sentence(line)
-    name = fmt.decode("ascii")
-    try:
-        if name == "GGA":
-            return name, _gga(f)
-        if name == "RMC":
-            return name, _rmc(f)
-        if name == "VTG":
-            return name, _vtg(f)
-        if name == "GST":
-            return name, _gst(f)
-    except SentenceError as e:
-        e.sentence_type = name
-        raise
-    except IndexError:
-        raise SentenceError("bad_field", f"{name} with only {len(f)} fields", name) from None
-    if name in KNOWN_UNUSED:
-        return name, None
-    if fmt.startswith(b"P"):
-        raise SentenceError("proprietary_sentence", f"proprietary sentence ${name}", name)
-    raise SentenceError("unknown_sentence", f"unknown sentence type {name!r}", name)
-
-
-def _need(f: list[bytes], n: int, name: str) -> None:
-    if len(f) < n:
-        raise SentenceError("bad_field", f"{name} with {len(f)} fields, expected at least {n}")
-
-
-def _gga(f: list[bytes]) -> Record:
-    _need(f, 14, "GGA")
-    tod = _tod_ms(f[0])
-    lat = _coord(f[1], f[2], "latitude", 90.0)
-    lon = _coord(f[3], f[4], "longitude", 180.0)
-    q = _int_field(f[5], "quality")
-    if q > 9:
-        raise SentenceError("bad_field", f"quality {f[5][:8]!r} is not 0..9")
-    q = max(q, 0)
-    sats = _int_field(f[6], "satellites")
-    hdop = _num(f[7], "hdop")
-    alt = _num(f[8], "altitude")
-    sep = _num(f[10], "geoid separation")
-    # GGA altitude is above the geoid; ellipsoidal height = altitude + separation.
-    h = alt + (0.0 if sep != sep else sep)
-    age = _num(f[12], "correction age")
-    return (K_GGA, tod, -1, NO_TIME, lat, lon, h, q, sats, hdop, NAN, NAN, NAN, age)
-
-
-def _rmc(f: list[bytes]) -> Record:
-    _need(f, 9, "RMC")
-    tod = _tod_ms(f[0])
-    lat = _coord(f[2], f[3], "latitude", 90.0)
-    lon = _coord(f[4], f[5], "longitude", 180.0)
-    sog = _num(f[6], "speed")
-    cog = _num(f[7], "course")
-    day = _date_day(f[8])
-    status = f[1]
-    mode = f[11] if len(f) > 11 else b""
-    q = _MODE_QUALITY.get(mode[:1], 0) if mode else (1 if status == b"A" else 0)
-    if status == b"V":
-        q = 0
-    return (K_RMC, tod, day, NO_TIME, lat, lon, NAN, q, -1, NAN, NAN, sog * KNOT_MPS, cog, NAN)
-
-
-def _vtg(f: list[bytes]) -> Record:
-    _need(f, 8, "VTG")
-    cog = _num(f[0], "course")
-    kmh = _num(f[6], "speed km/h")
-    speed = kmh * KMH_MPS if kmh == kmh else _num(f[4], "speed knots") * KNOT_MPS
-    return (K_VTG, -1, -1, NO_TIME, NAN, NAN, NAN, -1, -1, NAN, NAN, speed, cog, NAN)
-
-
-def _gst(f: list[bytes]) -> Record:
-    _need(f, 8, "GST")
-    tod = _tod_ms(f[0])
-    sd_lat = _num(f[5], "latitude sigma")
-    sd_lon = _num(f[6], "longitude sigma")
-    h_acc = math.hypot(sd_lat, sd_lon) if sd_lat == sd_lat and sd_lon == sd_lon else NAN
-    return (K_GST, tod, -1, NO_TIME, NAN, NAN, NAN, -1, -1, NAN, h_acc, NAN, NAN, NAN)
-
-
-# --------------------------------------------------------------------------------------------
-# Vectorised bulk path
-# --------------------------------------------------------------------------------------------
-
-_WIDTH = 24  # widest numeric field the fast path takes; wider ones go the careful way
+#: widest numeric field accepted (real receivers write < 16 characters); wider is bad_field
+_WIDTH = 24
 
 
 _NOT_NUMERIC = np.ones(256, dtype=bool)
@@ -374,9 +213,9 @@ def _field_matrix(
 def _digits_tod(
     buf: npt.NDArray[np.uint8], start: npt.NDArray[np.int64], length: npt.NDArray[np.int64]
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
-    """Time of day (ms) of hhmmss[.f[f[f]]] fields by digit arithmetic; other shapes and
-    invalid times through the float route. Same results as the careful `_tod_ms` (up to
-    3 decimals the value is a whole number of ms, so its float rounding cannot differ)."""
+    """Time of day (ms) of hhmmss[.f[f[f]]] fields by digit arithmetic; other shapes
+    through the float route (up to 3 decimals the value is a whole number of ms, so both
+    routes round alike). ok False for an empty or invalid time."""
     tod = np.full(start.shape[0], -1, dtype=np.int64)
     done = np.zeros(start.shape[0], dtype=bool)
     for width, rows in _by_length(length, (6, 7, 8, 9, 10)):
@@ -485,368 +324,509 @@ def _xor_ranges(
     return prefix(b) ^ prefix(a)
 
 
-def fast_records(
-    buf: npt.NDArray[np.uint8],
-    starts: npt.NDArray[np.int64],
-    ends: npt.NDArray[np.int64],
-    *,
-    ascii_only: bool = True,
-) -> tuple[dict[str, Records], npt.NDArray[np.bool_], dict[str, int]]:
-    """Vectorised parse of the lines buf[starts[i]:ends[i]] (no CR/LF) that are clean GGA or
-    RMC sentences. Returns ({"GGA": recs, "RMC": recs} with a "line" column = line index),
-    mask of lines taken, and per-type counts. Lines not taken must go to parse_sentence.
-    `ascii_only=False` says the buffer holds bytes >= 0x80: lines with any are not taken."""
-    n = starts.shape[0]
-    taken = np.zeros(n, dtype=bool)
-    out: dict[str, Records] = {}
-    counts: dict[str, int] = {}
-    if n == 0:
-        return out, taken, counts
+def _rstrip(
+    buf: npt.NDArray[np.uint8], lo: npt.NDArray[np.int64], hi: npt.NDArray[np.int64]
+) -> npt.NDArray[np.int64]:
+    """hi moved back over trailing spaces/tabs/CR/NUL, not below lo + 1 (linear: each pass
+    works only on the segments still ending in such a byte)."""
+    hi = hi.copy()
+    idx = np.flatnonzero(hi > lo + 1)
+    while idx.size:
+        idx = idx[_STRIP[buf[hi[idx] - 1]]]
+        hi[idx] -= 1
+        idx = idx[hi[idx] > lo[idx] + 1]
+    return hi
+
+
+class _Rejects:
+    """Rejected sentences of one parse, in no particular order (sorted at the end)."""
+
+    def __init__(self, buf: npt.NDArray[np.uint8]) -> None:
+        self.buf = buf
+        self.pos: list[int] = []
+        self.reason: list[str] = []
+        self.text: list[str] = []
+
+    def snippet(self, a: int, b: int) -> bytes:
+        return self.buf[a : min(b, a + 40)].tobytes()
+
+    def add(self, pos: int, reason: str, text: str) -> None:
+        self.pos.append(pos)
+        self.reason.append(reason)
+        self.text.append(text)
+
+
+def parse_lines(
+    buf: npt.NDArray[np.uint8], starts: npt.NDArray[np.int64], ends: npt.NDArray[np.int64]
+) -> TextParse:
+    """Parse the text lines buf[starts[i]:ends[i]] (ascending, disjoint, no b"\\n", no byte
+    >= 0x80). Returns a TextParse (see the module doc for the rules and reasons)."""
+    rej = _Rejects(buf)
+    starts = np.asarray(starts, dtype=np.int64)
+    ends = np.asarray(ends, dtype=np.int64)
+    too_long = np.flatnonzero(ends - starts > MAX_LINE)
+    for i in too_long.tolist():
+        a, b = int(starts[i]), int(ends[i])
+        rej.add(a, "line_too_long", f"a text line of {b - a} bytes (at most {MAX_LINE}) skipped")
+    if too_long.size:
+        keep = ends - starts <= MAX_LINE
+        starts, ends = starts[keep], ends[keep]
+    n_lines = starts.shape[0]
+    if n_lines == 0:
+        return _result(empty_records(0), {}, rej, np.empty(0, np.int64), *_no_garbage())
+    # -- sentences: '$' up to the next '$' of the line or its end --------------------------
+    dpos = np.flatnonzero(buf == 36).astype(np.int64)
+    li = np.searchsorted(starts, dpos, side="right") - 1
+    inside = li >= 0
+    inside[inside] = dpos[inside] < ends[li[inside]]
+    dpos, li = dpos[inside], li[inside]
+    seg_end = ends[li]
+    if dpos.size > 1:
+        same = li[1:] == li[:-1]
+        seg_end[:-1][same] = dpos[1:][same]
+    # -- garbage: text of a line before its first sentence ---------------------------------
+    pre_end = ends.copy()
+    if dpos.size:
+        first = np.ones(dpos.size, dtype=bool)
+        first[1:] = li[1:] != li[:-1]
+        pre_end[li[first]] = dpos[first]
+    g_lines = np.flatnonzero(pre_end > starts)
+    g_pos = starts[g_lines]
+    g_n = np.zeros(g_lines.size, dtype=np.int64)
+    if g_lines.size:
+        nonblank = np.concatenate(([0], np.cumsum(~_WS[buf], dtype=np.int64)))
+        g_n = nonblank[pre_end[g_lines]] - nonblank[g_pos]
+        keep_g = g_n > 0
+        g_pos, g_n = g_pos[keep_g], g_n[keep_g]
+    if dpos.size == 0:
+        return _result(empty_records(0), {}, rej, dpos, g_pos, g_n)
+    seg_end = _rstrip(buf, dpos, seg_end)
     L = buf.shape[0]
-    length = ends - starts
-    cand = (length >= 12) & (buf[starts] == 36)
-    star = ends - 3
-    cand &= buf[np.clip(star, 0, L - 1)] == 42
-    # checksum: XOR prefix over the buffer; xor(s+1 .. star-1) = X[star] ^ X[s+1]
-    got = _xor_ranges(buf, np.clip(starts + 1, 0, L), np.clip(star, 0, L))
-    hexval = np.full(256, 255, dtype=np.int16)
-    for i, c in enumerate(b"0123456789ABCDEF"):
-        hexval[c] = i
-    for i, c in enumerate(b"abcdef"):
-        hexval[c] = 10 + i
-    h1 = hexval[buf[np.clip(star + 1, 0, L - 1)]]
-    h2 = hexval[buf[np.clip(star + 2, 0, L - 1)]]
-    cand &= (h1 < 16) & (h2 < 16) & ((h1 * 16 + h2) == got)
-    # talker: two uppercase letters, then the formatter, then a comma
-    t1 = buf[np.clip(starts + 1, 0, L - 1)]
-    t2 = buf[np.clip(starts + 2, 0, L - 1)]
-    cand &= (t1 >= 65) & (t1 <= 90) & (t2 >= 65) & (t2 <= 90) & (t1 != 80)
-    cand &= buf[np.clip(starts + 6, 0, L - 1)] == 44
-    f3 = (
-        buf[np.clip(starts + 3, 0, L - 1)].astype(np.int32) << 16
-        | buf[np.clip(starts + 4, 0, L - 1)].astype(np.int32) << 8
-        | buf[np.clip(starts + 5, 0, L - 1)].astype(np.int32)
+    # -- framing: '*hh' at the end -----------------------------------------------------------
+    spos = np.flatnonzero(buf == 42).astype(np.int64)
+    k = np.searchsorted(spos, seg_end) - 1
+    star = np.where(k >= 0, spos[np.maximum(k, 0)] if spos.size else -1, -1)
+    star = np.where(star > dpos, star, -1)
+    ok = np.ones(dpos.size, dtype=bool)
+    bad = (star < 0) | (seg_end - star < 3)
+    for j in np.flatnonzero(bad).tolist():
+        a = int(dpos[j])
+        rej.add(a, "truncated", f"no '*hh' checksum at the end: {rej.snippet(a, seg_end[j])!r}...")
+    ok &= ~bad
+    h1 = _HEXVAL[buf[np.clip(star + 1, 0, L - 1)]]
+    h2 = _HEXVAL[buf[np.clip(star + 2, 0, L - 1)]]
+    bad = ok & ((seg_end - star != 3) | (h1 > 15) | (h2 > 15))
+    for j in np.flatnonzero(bad).tolist():
+        tail = buf[star[j] + 1 : min(seg_end[j], star[j] + 9)].tobytes()
+        rej.add(int(dpos[j]), "truncated", f"checksum {tail!r} is not two hex digits")
+    ok &= ~bad
+    # -- address: up to the first comma (or the '*') ---------------------------------------
+    cpos = np.flatnonzero(buf == 44).astype(np.int64)
+    kc = np.searchsorted(cpos, dpos)
+    fc = (
+        np.where(kc < cpos.size, cpos[np.minimum(kc, max(cpos.size - 1, 0))], L)
+        if cpos.size
+        else np.full(dpos.size, L)
     )
-    code_gga = (ord("G") << 16) | (ord("G") << 8) | ord("A")
-    code_rmc = (ord("R") << 16) | (ord("M") << 8) | ord("C")
-    # commas / '*' / '$' inside each line, via prefix counts over the buffer
-    comma_pos = np.flatnonzero(buf == 44)
-    first_comma = np.searchsorted(comma_pos, starts)
-    n_commas = np.searchsorted(comma_pos, star) - first_comma
-    # A '$' inside a line makes the careful path split it: such lines are not for us. (A
-    # second '*' needs no check: the careful path also takes the last one.)
-    n_lead = int(np.count_nonzero(buf[np.minimum(starts, L - 1)] == 36))
-    if int(np.count_nonzero(buf == 36)) != n_lead:
-        dollars = np.flatnonzero(buf == 36)
-        n_dollars = np.searchsorted(dollars, ends) - np.searchsorted(dollars, starts)
-        cand &= n_dollars == 1
-
-    if not ascii_only:
-        # the stream scanner ends a text line at such a byte: leave those lines to it
-        high = np.flatnonzero(buf >= 0x80)
-        cand &= np.searchsorted(high, ends) == np.searchsorted(high, starts)
-
-    for name, code, ncommas in (("GGA", code_gga, (14,)), ("RMC", code_rmc, (11, 12, 13))):
-        sel = np.flatnonzero(cand & (f3 == code) & np.isin(n_commas, ncommas))
+    addr_end = np.where((star >= 0) & (fc > star), star, fc)
+    addr_len = addr_end - dpos - 1
+    win = _windows(buf, 11)[np.minimum(dpos, max(L - 11, 0))] if L >= 11 else None
+    if win is None:
+        padded = np.concatenate((buf, np.zeros(11, np.uint8)))
+        win = _windows(padded, 11)[dpos]
+    col = np.arange(1, 11)[None, :]
+    addr_chars_ok = np.asarray((_ADDR_OK[win[:, 1:]] | (col > addr_len[:, None])).all(axis=1))
+    if L >= 11:
+        # sentences within 11 bytes of the buffer end: the window was shifted; check directly
+        for j in np.flatnonzero(dpos > L - 11).tolist():
+            a = int(dpos[j])
+            addr_chars_ok[j] = bool(_ADDR_OK[buf[a + 1 : int(addr_end[j])]].all())
+    bad = ok & ((addr_len < 3) | (addr_len > 10) | ~addr_chars_ok)
+    for j in np.flatnonzero(bad).tolist():
+        addr = buf[dpos[j] + 1 : min(addr_end[j], dpos[j] + 13)].tobytes()
+        rej.add(int(dpos[j]), "bad_header", f"address {addr!r} is not an NMEA talker+type")
+    ok &= ~bad
+    # -- checksum ----------------------------------------------------------------------------
+    got = _xor_ranges(buf, dpos + 1, np.maximum(star, dpos + 1))
+    bad = ok & ((h1 * 16 + h2) != got)
+    for j in np.flatnonzero(bad).tolist():
+        a = int(dpos[j])
+        rej.add(
+            a,
+            "bad_checksum",
+            f"checksum *{buf[star[j] + 1 : star[j] + 3].tobytes().decode('ascii', 'replace')}, "
+            f"computed *{int(got[j]):02X}: {rej.snippet(a, seg_end[j])!r}",
+        )
+    ok &= ~bad
+    # -- sentence type -----------------------------------------------------------------------
+    proprietary = buf[np.minimum(dpos + 1, L - 1)] == 80
+    fmt_at = np.where((addr_len == 5) & ~proprietary, dpos + 3, dpos + 1)
+    three = ok & ~proprietary & ((addr_len == 5) | (addr_len == 3))
+    code = np.full(dpos.size, -1, dtype=np.int64)
+    t = np.flatnonzero(three)
+    code[t] = (
+        buf[fmt_at[t]].astype(np.int64) << 16
+        | buf[fmt_at[t] + 1].astype(np.int64) << 8
+        | buf[fmt_at[t] + 2].astype(np.int64)
+    )
+    messages: dict[str, int] = {}
+    unused = three & np.isin(code, _UNUSED_CODES)
+    if unused.any():
+        codes, counts = np.unique(code[unused], return_counts=True)
+        for c, m in zip(codes.tolist(), counts.tolist(), strict=True):
+            messages[_CODE_NAMES[c]] = m
+    other = ok & ~unused & ~np.isin(code, list(_USED_CODE))
+    for j in np.flatnonzero(other).tolist():
+        a = int(dpos[j])
+        address = buf[a + 1 : addr_end[j]].tobytes().decode("ascii")
+        if proprietary[j]:
+            rej.add(a, "proprietary_sentence", f"proprietary sentence ${address}")
+        else:
+            fmt = address[2:] if len(address) == 5 else address
+            rej.add(a, "unknown_sentence", f"unknown sentence type {fmt!r}")
+    # -- the sentences we take ---------------------------------------------------------------
+    n_fields = np.searchsorted(cpos, np.maximum(star, 0)) - kc
+    tables: list[Records] = []
+    for c, name in _USED_CODE.items():
+        sel = np.flatnonzero(ok & (code == c))
         if sel.size == 0:
             continue
-        fc = first_comma[sel]
-        nc = n_commas[sel]
-        ncmax = int(nc.max())
-        jj = np.arange(ncmax + 1)
-        # column j: position of comma j of each line; column nc_i (and beyond): its '*'
-        bounds = np.where(
-            jj[None, :] < nc[:, None],
-            comma_pos[np.minimum(fc[:, None] + jj[None, :], comma_pos.shape[0] - 1)],
-            star[sel][:, None],
+        recs, good = _FIELD_PARSERS[name](
+            _Fields(buf, cpos, kc[sel], n_fields[sel], star[sel], dpos[sel], name, rej)
         )
+        if good.size:
+            recs["offset"] = dpos[sel[good]]
+            tables.append(recs)
+            messages[name] = messages.get(name, 0) + int(good.size)
+    if not tables:
+        records = empty_records(0)
+    elif len(tables) == 1:
+        records = tables[0]
+    else:
+        records = concat_records(tables)
+        order = np.argsort(records["offset"], kind="stable")
+        records = {k2: v[order] for k2, v in records.items()}
+    return _result(records, messages, rej, dpos, g_pos, g_n)
 
-        def field(j: int, bounds: Any = bounds, nc: Any = nc) -> tuple[Any, Any]:
-            """(start, length) of field j (0-based after the address) for the selected lines;
-            a field beyond the last comma has length 0."""
-            if j + 1 > bounds.shape[1] - 1:
-                z = np.zeros(bounds.shape[0], dtype=np.int64)
-                return z, z
-            a = bounds[:, j] + 1
-            ln = np.where(j < nc, bounds[:, j + 1] - a, 0)
-            return np.where(j < nc, a, 0), ln
 
-        def num(j: int) -> tuple[Any, Any]:
-            s, ln = field(j)
-            return _field_matrix(buf, s.astype(np.int64), ln.astype(np.int64))
+def _no_garbage() -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+    return np.empty(0, np.int64), np.empty(0, np.int64)
 
-        def count(j: int) -> tuple[Any, Any]:
-            s, ln = field(j)
-            return _digits_count(buf, s.astype(np.int64), ln.astype(np.int64))
 
-        def tod_of(j: int) -> tuple[Any, Any]:
-            s, ln = field(j)
-            return _digits_tod(buf, s.astype(np.int64), ln.astype(np.int64))
+def _result(
+    records: Records,
+    messages: dict[str, int],
+    rej: _Rejects,
+    sentence_pos: npt.NDArray[np.int64],
+    g_pos: npt.NDArray[np.int64],
+    g_n: npt.NDArray[np.int64],
+) -> TextParse:
+    order = sorted(range(len(rej.pos)), key=rej.pos.__getitem__)
+    return TextParse(
+        records=records,
+        messages=messages,
+        reject_pos=[rej.pos[i] for i in order],
+        reject_reason=[rej.reason[i] for i in order],
+        reject_text=[rej.text[i] for i in order],
+        garbage_pos=np.asarray(g_pos, dtype=np.int64),
+        garbage_bytes=np.asarray(g_n, dtype=np.int64),
+        sentence_pos=np.asarray(sentence_pos, dtype=np.int64),
+    )
 
-        def char(j: int) -> Any:
-            s, ln = field(j)
-            c = buf[np.clip(s, 0, L - 1)]
-            return np.where(ln == 1, c, np.where(ln == 0, 0, 255)).astype(np.uint8)
 
-        ok = np.ones(sel.size, dtype=bool)
-        m = sel.size
-        if name == "GGA":
-            tod, k = tod_of(0)
-            ok &= k
-            lat_v, k = num(1)
-            ok &= k
-            lat, k = _fast_coord(lat_v, char(2), ord("S"), ord("N"), 90.0)
-            ok &= k
-            lon_v, k = num(3)
-            ok &= k
-            lon, k = _fast_coord(lon_v, char(4), ord("W"), ord("E"), 180.0)
-            ok &= k
-            qv, k = count(5)
-            ok &= k & (np.isnan(qv) | ((qv == np.floor(qv)) & (qv >= 0) & (qv <= 9)))
-            sv, k = count(6)
-            ok &= k & (np.isnan(sv) | ((sv == np.floor(sv)) & (sv >= 0) & (sv <= 32767)))
-            hdop, k = num(7)
-            ok &= k
-            alt, k = num(8)
-            ok &= k
-            sep, k = num(10)
-            ok &= k
-            age, k = num(12)
-            ok &= k
-            recs: Records = {
-                "kind": np.full(m, K_GGA, np.int8),
-                "tod_ms": tod,
-                "day": np.full(m, -1, np.int64),
-                "t_ns": np.full(m, NO_TIME, np.int64),
-                "lat_deg": lat,
-                "lon_deg": lon,
-                "h_m": alt + np.where(np.isnan(sep), 0.0, sep),
-                "quality": np.where(np.isnan(qv), 0, qv).astype(np.int8),
-                "sats": np.where(np.isnan(sv), -1, sv).astype(np.int16),
-                "hdop": hdop,
-                "h_acc_m": np.full(m, np.nan),
-                "speed_mps": np.full(m, np.nan),
-                "course_deg": np.full(m, np.nan),
-                "corr_age_s": age,
-            }
-        else:
-            tod, k = tod_of(0)
-            ok &= k
-            status = char(1)
-            lat_v, k = num(2)
-            ok &= k
-            lat, k = _fast_coord(lat_v, char(3), ord("S"), ord("N"), 90.0)
-            ok &= k
-            lon_v, k = num(4)
-            ok &= k
-            lon, k = _fast_coord(lon_v, char(5), ord("W"), ord("E"), 180.0)
-            ok &= k
-            sog, k = num(6)
-            ok &= k
-            cog, k = num(7)
-            ok &= k
-            ds, dl = field(8)
-            ok &= (dl == 6) | (dl == 0)
-            dig = buf[np.clip(ds[:, None] + np.arange(6)[None, :], 0, L - 1)].astype(np.int64) - 48
-            ok &= ((dig >= 0) & (dig <= 9)).all(axis=1) | (dl == 0)
-            dd = dig[:, 0] * 10 + dig[:, 1]
-            mo = dig[:, 2] * 10 + dig[:, 3]
-            yy = dig[:, 4] * 10 + dig[:, 5]
-            yy = yy + np.where(yy < 80, 2000, 1900)
-            mdays = np.array((0, *_MDAYS), dtype=np.int64)
-            mo_c = np.clip(mo, 0, 12)
-            leap = (yy % 4 == 0) & ((yy % 100 != 0) | (yy % 400 == 0))
-            okd = (mo >= 1) & (mo <= 12) & (dd >= 1) & (dd <= mdays[mo_c])
-            okd &= ~((mo == 2) & (dd == 29) & ~leap)
-            ok &= okd | (dl == 0)
-            day = np.where(dl == 6, days_from_civil(yy, np.clip(mo, 1, 12), dd), -1)
-            # mode field (index 11) when present; its first character decides the quality
-            ms, ml = field(11)
-            mode = np.where(ml > 0, buf[np.clip(ms, 0, L - 1)], 0)
-            qtab = np.zeros(256, dtype=np.int8)
-            for ch, qq in _MODE_QUALITY.items():
-                qtab[ch[0]] = qq
-            q = np.where(ml > 0, qtab[mode], np.where(status == ord("A"), 1, 0))
-            q = np.where(status == ord("V"), 0, q)
-            recs = {
-                "kind": np.full(m, K_RMC, np.int8),
-                "tod_ms": tod,
-                "day": day.astype(np.int64),
-                "t_ns": np.full(m, NO_TIME, np.int64),
-                "lat_deg": lat,
-                "lon_deg": lon,
-                "h_m": np.full(m, np.nan),
-                "quality": q.astype(np.int8),
-                "sats": np.full(m, -1, np.int16),
-                "hdop": np.full(m, np.nan),
-                "h_acc_m": np.full(m, np.nan),
-                "speed_mps": sog * KNOT_MPS,
-                "course_deg": cog,
-                "corr_age_s": np.full(m, np.nan),
-            }
-        good = np.flatnonzero(ok)
-        recs = {k2_: v[good] for k2_, v in recs.items()}
-        recs["line"] = sel[good]
-        taken[sel[good]] = True
-        out[name] = recs
-        counts[name] = int(good.size)
-    return out, taken, counts
+class _Fields:
+    """Field access for m sentences of one type; records the first failing check of each."""
+
+    def __init__(
+        self,
+        buf: npt.NDArray[np.uint8],
+        cpos: npt.NDArray[np.int64],
+        kc: npt.NDArray[np.int64],
+        nf: npt.NDArray[np.int64],
+        star: npt.NDArray[np.int64],
+        dpos: npt.NDArray[np.int64],
+        name: str,
+        rej: _Rejects,
+    ) -> None:
+        self.buf, self.cpos, self.kc, self.nf, self.star = buf, cpos, kc, nf, star
+        self.dpos, self.name, self.rej = dpos, name, rej
+        self.m = kc.shape[0]
+        self.ok = np.ones(self.m, dtype=bool)
+        self.L = buf.shape[0]
+
+    def need(self, n: int) -> None:
+        bad = self.ok & (self.nf < n)
+        for j in np.flatnonzero(bad).tolist():
+            self.rej.add(
+                int(self.dpos[j]),
+                "bad_field",
+                f"{self.name} with {int(self.nf[j])} fields, expected at least {n}",
+            )
+        self.ok &= ~bad
+
+    def span(self, j: int) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+        """(start, length) of field j (0-based after the address); length 0 beyond the last."""
+        has = j < self.nf
+        ci = np.minimum(self.kc + j, self.cpos.shape[0] - 1)
+        a = self.cpos[ci] + 1
+        nxt = np.where(
+            j + 1 < self.nf, self.cpos[np.minimum(ci + 1, self.cpos.shape[0] - 1)], self.star
+        )
+        return np.where(has, a, 0), np.where(has, nxt - a, 0)
+
+    def check(self, good: npt.NDArray[np.bool_], j: int, what: str) -> None:
+        """Reject (bad_field) the sentences still ok whose check `good` failed on field j."""
+        bad = self.ok & ~good
+        if bad.any():
+            s, ln = self.span(j)
+            for r in np.flatnonzero(bad).tolist():
+                text = self.buf[s[r] : s[r] + min(int(ln[r]), 20)].tobytes()
+                self.rej.add(
+                    int(self.dpos[r]), "bad_field", f"{self.name} {what} {text!r} is not valid"
+                )
+            self.ok &= ~bad
+
+    def num(self, j: int, what: str) -> npt.NDArray[np.float64]:
+        s, ln = self.span(j)
+        v, k = _field_matrix(self.buf, s, ln)
+        self.check(k, j, what)
+        return v
+
+    def count(self, j: int, what: str, top: int) -> npt.NDArray[np.float64]:
+        s, ln = self.span(j)
+        v, k = _digits_count(self.buf, s, ln)
+        k &= np.isnan(v) | ((v == np.floor(v)) & (v >= 0) & (v <= top))
+        self.check(k, j, what)
+        return v
+
+    def tod(self, j: int) -> npt.NDArray[np.int64]:
+        s, ln = self.span(j)
+        v, k = _digits_tod(self.buf, s, ln)
+        self.check(k, j, "time")
+        return v
+
+    def char(self, j: int) -> npt.NDArray[np.uint8]:
+        """The field's one character; 0 when empty, 255 when longer."""
+        s, ln = self.span(j)
+        c = self.buf[np.clip(s, 0, self.L - 1)]
+        return np.where(ln == 1, c, np.where(ln == 0, 0, 255)).astype(np.uint8)
+
+    def coord(self, j: int, what: str, neg: str, pos: str, limit: float) -> npt.NDArray[np.float64]:
+        v = self.num(j, what)
+        out, k = _fast_coord(v, self.char(j + 1), ord(neg), ord(pos), limit)
+        self.check(k, j, what)
+        return out
+
+    def finish(self, recs: Records) -> tuple[Records, npt.NDArray[np.int64]]:
+        good = np.flatnonzero(self.ok)
+        return {k: v[good] for k, v in recs.items()}, good
+
+
+def _table(m: int, kind: int, **cols: Any) -> Records:
+    recs = empty_records(m)
+    recs["kind"][:] = kind
+    for k, v in cols.items():
+        recs[k] = np.asarray(v, dtype=recs[k].dtype) if np.ndim(v) else np.full(m, v, recs[k].dtype)
+    return recs
+
+
+def _gga(f: _Fields) -> tuple[Records, npt.NDArray[np.int64]]:
+    f.need(14)
+    tod = f.tod(0)
+    lat = f.coord(1, "latitude", "S", "N", 90.0)
+    lon = f.coord(3, "longitude", "W", "E", 180.0)
+    q = f.count(5, "quality", 9)
+    sats = f.count(6, "satellites", 32767)
+    hdop = f.num(7, "hdop")
+    alt = f.num(8, "altitude")
+    sep = f.num(10, "geoid separation")
+    age = f.num(12, "correction age")
+    # GGA altitude is above the geoid; ellipsoidal height = altitude + separation.
+    recs = _table(
+        f.m,
+        K_GGA,
+        tod_ms=tod,
+        lat_deg=lat,
+        lon_deg=lon,
+        h_m=alt + np.where(np.isnan(sep), 0.0, sep),
+        quality=np.where(np.isnan(q), 0, q),
+        sats=np.where(np.isnan(sats), -1, sats),
+        hdop=hdop,
+        corr_age_s=age,
+    )
+    return f.finish(recs)
+
+
+def _rmc(f: _Fields) -> tuple[Records, npt.NDArray[np.int64]]:
+    f.need(9)
+    tod = f.tod(0)
+    status = f.char(1)
+    lat = f.coord(2, "latitude", "S", "N", 90.0)
+    lon = f.coord(4, "longitude", "W", "E", 180.0)
+    sog = f.num(6, "speed")
+    cog = f.num(7, "course")
+    ds, dl = f.span(8)
+    L = f.L
+    dig = f.buf[np.clip(ds[:, None] + np.arange(6)[None, :], 0, L - 1)].astype(np.int64) - 48
+    okd = (dl == 6) & ((dig >= 0) & (dig <= 9)).all(axis=1)
+    dd = dig[:, 0] * 10 + dig[:, 1]
+    mo = dig[:, 2] * 10 + dig[:, 3]
+    yy = dig[:, 4] * 10 + dig[:, 5]
+    yy = yy + np.where(yy < 80, 2000, 1900)
+    mdays = np.array((0, *_MDAYS), dtype=np.int64)
+    leap = (yy % 4 == 0) & ((yy % 100 != 0) | (yy % 400 == 0))
+    okd &= (mo >= 1) & (mo <= 12) & (dd >= 1) & (dd <= mdays[np.clip(mo, 0, 12)])
+    okd &= ~((mo == 2) & (dd == 29) & ~leap)
+    f.check(okd | (dl == 0), 8, "date")
+    day = np.where(okd, days_from_civil(yy, np.clip(mo, 1, 12), np.clip(dd, 1, 31)), -1)
+    # mode field (index 11) when present; its first character decides the quality
+    ms, ml = f.span(11)
+    mode = np.where(ml > 0, f.buf[np.clip(ms, 0, L - 1)], 0)
+    qtab = np.zeros(256, dtype=np.int8)
+    for ch, qq in _MODE_QUALITY.items():
+        qtab[ch[0]] = qq
+    q = np.where(ml > 0, qtab[mode], np.where(status == ord("A"), 1, 0))
+    q = np.where(status == ord("V"), 0, q)
+    recs = _table(
+        f.m,
+        K_RMC,
+        tod_ms=tod,
+        day=day,
+        lat_deg=lat,
+        lon_deg=lon,
+        quality=q,
+        speed_mps=sog * KNOT_MPS,
+        course_deg=cog,
+    )
+    return f.finish(recs)
+
+
+def _vtg(f: _Fields) -> tuple[Records, npt.NDArray[np.int64]]:
+    f.need(8)
+    cog = f.num(0, "course")
+    kmh = f.num(6, "speed km/h")
+    knots_s, knots_l = f.span(4)
+    kn, k = _field_matrix(f.buf, knots_s, knots_l)
+    # the knots field counts only where km/h is missing
+    f.check(k | ~np.isnan(kmh), 4, "speed knots")
+    speed = np.where(np.isnan(kmh), kn * KNOT_MPS, kmh * KMH_MPS)
+    return f.finish(_table(f.m, K_VTG, speed_mps=speed, course_deg=cog))
+
+
+def _gst(f: _Fields) -> tuple[Records, npt.NDArray[np.int64]]:
+    f.need(8)
+    tod = f.tod(0)
+    sd_lat = f.num(5, "latitude sigma")
+    sd_lon = f.num(6, "longitude sigma")
+    return f.finish(_table(f.m, K_GST, tod_ms=tod, h_acc_m=np.hypot(sd_lat, sd_lon)))
+
+
+_FIELD_PARSERS = {"GGA": _gga, "RMC": _rmc, "VTG": _vtg, "GST": _gst}
 
 
 # --------------------------------------------------------------------------------------------
-# Fast path for the sentences of a live epoch
+# Writer
 # --------------------------------------------------------------------------------------------
 
-# One regex per sentence type accepts a subset of what the careful path accepts (plain
-# unsigned numbers, hemispheres present, the usual field counts); what it matches, the careful
-# path would take too, with the same values (same arithmetic below). Anything else, and any
-# range check that fails, goes to `parse_sentence`, so errors are reported exactly as before.
-_U = rb"(?:\d+\.?\d*|\.\d+)"  # unsigned number (a subset of _NUM_RE)
-_S = rb"-?" + _U  # signed
-_ANY = rb"[^,*]*"
-_HEAD = rb"\$(?:[A-OQ-Z0-9][A-Z0-9])"  # a talker not starting with P (proprietary)
-_TAIL = rb"\*([0-9A-Fa-f]{2})\Z"
-_FAST_GGA = re.compile(
-    _HEAD + rb"GGA,(\d{6}(?:\.\d*)?),(" + _U + rb"),([NS]),(" + _U + rb"),([EW]),(\d),(\d{1,4}),"
-    rb"("
-    + _U
-    + rb")?,("
-    + _S
-    + rb")?,"
-    + _ANY
-    + rb",("
-    + _S
-    + rb")?,"
-    + _ANY
-    + rb",("
-    + _U
-    + rb")?,"
-    + _ANY
-    + _TAIL
-)
-_FAST_RMC = re.compile(
-    _HEAD + rb"RMC,(\d{6}(?:\.\d*)?),(" + _ANY + rb"),(" + _U + rb"),([NS]),(" + _U + rb"),([EW]),"
-    rb"(" + _U + rb")?,(" + _U + rb")?,(\d{6})?," + _ANY + rb"," + _ANY + rb"(?:,(" + _ANY + rb"))?"
-    rb"(?:," + _ANY + rb")?" + _TAIL
-)
-_FAST_GST = re.compile(
-    _HEAD
-    + rb"GST,(\d{6}(?:\.\d*)?),"
-    + _ANY
-    + rb","
-    + _ANY
-    + rb","
-    + _ANY
-    + rb","
-    + _ANY
-    + rb",("
-    + _U
-    + rb")?,("
-    + _U
-    + rb")?,"
-    + _ANY
-    + _TAIL
-)
-_FAST_BY_TYPE = {b"GGA": _FAST_GGA, b"RMC": _FAST_RMC, b"GST": _FAST_GST}
+
+def _dm(value_deg: npt.NDArray[np.float64], deg_digits: int) -> list[str]:
+    """(d)ddmm.mmmmmmm fields (7 decimals of minutes, ~0.2 mm) of |value|."""
+    a = np.abs(np.where(np.isfinite(value_deg), value_deg, 0.0))
+    d = np.floor(a)
+    m = np.round((a - d) * 60.0, 7)
+    carry = m >= 60.0  # rounding can give 60.0000000 minutes: carry into the degrees
+    d = d + carry
+    m = np.where(carry, m - 60.0, m)
+    fmt = f"{{:0{deg_digits}d}}{{:010.7f}}"
+    return [fmt.format(int(x), float(y)) for x, y in zip(d.tolist(), m.tolist(), strict=True)]
 
 
-def _fnum(g: bytes | None) -> float:
-    return NAN if not g else float(g)
+def _opt(values: npt.NDArray[np.float64], fmt: str) -> list[str]:
+    return [format(v, fmt) if v == v else "" for v in values.tolist()]
 
 
-def _ftod(g: bytes) -> int:
-    """`_tod_ms` of a field known to be digits (-1: out of range, for the careful path)."""
-    v = float(g)
-    hh = math.floor(v / 10000.0)
-    mm = math.floor((v - hh * 10000.0) / 100.0)
-    ss = v - hh * 10000.0 - mm * 100.0
-    if hh >= 24 or mm >= 60 or ss >= 61.0:
-        return -1
-    return round(hh * 3_600_000.0 + mm * 60_000.0 + ss * 1000.0)
+def nmea_epochs(
+    fixes: FixArray,
+    *,
+    sentences: tuple[str, ...] = ("GGA", "RMC"),
+    talker: str = "GN",
+    geoid_sep_m: float = 0.0,
+    station_id: int | None = None,
+    v_acc_m: npt.NDArray[np.float64] | None = None,
+) -> bytes:
+    """NMEA 0183 sentences for each fix, in fix order: GGA, RMC and/or GST as `sentences`
+    lists them, checksummed, CRLF line ends. Returns the bytes.
 
-
-def _fcoord(g: bytes, hemi: bytes, limit: float) -> float:
-    """`_coord` of an unsigned number with a valid hemisphere (NaN: out of range)."""
-    v = float(g)
-    deg = math.floor(v / 100.0)
-    minutes = v - deg * 100.0
-    out = deg + minutes / 60.0
-    if minutes >= 60.0 or out > limit:
-        return NAN
-    return -out if hemi in (b"S", b"W") else out
-
-
-def fast_sentence(line: bytes) -> tuple[str, Record] | None:
-    """(type, record) of a clean GGA, RMC or GST sentence, exactly as `parse_sentence` gives
-    it, with one regex match instead of a check per field; None for anything else (then
-    `parse_sentence` decides, and reports any error)."""
-    rx = _FAST_BY_TYPE.get(line[3:6])
-    if rx is None:
-        return None
-    m = rx.match(line)
-    if m is None or int(m.group(rx.groups), 16) != xor_checksum(line[1:-3]):
-        return None
-    g = m.groups()
-    tod = _ftod(g[0])
-    if tod < 0:
-        return None
-    kind = line[3:6]
-    if kind == b"GGA":
-        lat = _fcoord(g[1], g[2], 90.0)
-        lon = _fcoord(g[3], g[4], 180.0)
-        if lat != lat or lon != lon:
-            return None
-        sep = _fnum(g[9])
-        h = _fnum(g[8]) + (0.0 if sep != sep else sep)
-        rec: Record = (
-            K_GGA,
-            tod,
-            -1,
-            NO_TIME,
-            lat,
-            lon,
-            h,
-            int(g[5]),
-            int(g[6]),
-            _fnum(g[7]),
-            NAN,
-            NAN,
-            NAN,
-            _fnum(g[10]),
+    GGA: UTC time, position, quality, satellites (0 when missing), hdop (99.99 when missing),
+    altitude = h_m - geoid_sep_m (so h reads back as h_m), correction age and `station_id`
+    when the age is known. RMC: status A (V for quality 0), speed in knots and course when
+    known, ddmmyy date, mode from the quality (R fixed, F float, D differential, A single).
+    GST: h_acc_m / sqrt(2) as the latitude and longitude sigma, `v_acc_m` as the height's.
+    """
+    n = len(fixes)
+    t_ns = fixes.t_ns
+    sec = t_ns // 1_000_000_000
+    cs = (t_ns % 1_000_000_000) // 10_000_000
+    days = sec // 86_400
+    tod = sec % 86_400
+    hh, mm, ss = tod // 3600, (tod % 3600) // 60, tod % 60
+    times = [
+        f"{h:02d}{m:02d}{s:02d}.{c:02d}"
+        for h, m, s, c in zip(hh.tolist(), mm.tolist(), ss.tolist(), cs.tolist(), strict=True)
+    ]
+    lat, lon = _dm(fixes.lat_deg, 2), _dm(fixes.lon_deg, 3)
+    ns_ = np.where(fixes.lat_deg < 0, "S", "N").tolist()
+    ew = np.where(fixes.lon_deg < 0, "W", "E").tolist()
+    q = np.clip(fixes.quality, 0, 9).tolist()
+    bodies: list[list[str]] = []
+    if "GGA" in sentences:
+        sats = np.where(fixes.sats >= 0, fixes.sats, 0).tolist()
+        hdop = np.where(np.isfinite(fixes.hdop), fixes.hdop, 99.99).tolist()
+        alt = (np.where(np.isfinite(fixes.h_m), fixes.h_m, 0.0) - geoid_sep_m).tolist()
+        age = _opt(np.minimum(fixes.corr_age_s, 999.0), ".1f")
+        sid = "" if station_id is None else f"{station_id:04d}"
+        bodies.append(
+            [
+                f"{talker}GGA,{times[i]},{lat[i]},{ns_[i]},{lon[i]},{ew[i]},{q[i]},"
+                f"{sats[i]:02d},{hdop[i]:.2f},{alt[i]:.4f},M,{geoid_sep_m:.4f},M,{age[i]},"
+                f"{sid if age[i] else ''}"
+                for i in range(n)
+            ]
         )
-        return "GGA", rec
-    if kind == b"RMC":
-        lat = _fcoord(g[2], g[3], 90.0)
-        lon = _fcoord(g[4], g[5], 180.0)
-        if lat != lat or lon != lon:
-            return None
-        try:
-            day = _date_day(g[8] or b"")
-        except SentenceError:
-            return None
-        status = g[1]
-        mode = g[9] or b""
-        q = _MODE_QUALITY.get(mode[:1], 0) if mode else (1 if status == b"A" else 0)
-        if status == b"V":
-            q = 0
-        sog = _fnum(g[6])
-        rec = (
-            K_RMC,
-            tod,
-            day,
-            NO_TIME,
-            lat,
-            lon,
-            NAN,
-            q,
-            -1,
-            NAN,
-            NAN,
-            sog * KNOT_MPS,
-            _fnum(g[7]),
-            NAN,
+    if "RMC" in sentences:
+        dates_np = (np.datetime64("1970-01-01") + days.astype("timedelta64[D]")).astype(str)
+        dates = [f"{d[8:10]}{d[5:7]}{d[2:4]}" for d in dates_np.tolist()]
+        sog = _opt(fixes.speed_mps / KNOT_MPS, ".3f")
+        cog = _opt(fixes.course_deg, ".2f")
+        bodies.append(
+            [
+                f"{talker}RMC,{times[i]},{'A' if q[i] else 'V'},{lat[i]},{ns_[i]},{lon[i]},"
+                f"{ew[i]},{sog[i]},{cog[i]},{dates[i]},,,{_QUALITY_MODE[q[i]]}"
+                for i in range(n)
+            ]
         )
-        return "RMC", rec
-    sd_lat, sd_lon = _fnum(g[1]), _fnum(g[2])
-    h_acc = math.hypot(sd_lat, sd_lon) if sd_lat == sd_lat and sd_lon == sd_lon else NAN
-    return "GST", (K_GST, tod, -1, NO_TIME, NAN, NAN, NAN, -1, -1, NAN, h_acc, NAN, NAN, NAN)
+    if "GST" in sentences:
+        sd = _opt(fixes.h_acc_m / math.sqrt(2.0), ".3f")
+        sv = _opt(np.full(n, np.nan) if v_acc_m is None else np.asarray(v_acc_m), ".3f")
+        bodies.append(
+            [
+                f"{talker}GST,{times[i]},{sd[i]},{sd[i]},{sd[i]},0.0,{sd[i]},{sd[i]},{sv[i]}"
+                for i in range(n)
+            ]
+        )
+    flat = [b for epoch in zip(*bodies, strict=True) for b in epoch]
+    return _with_checksums(flat)
+
+
+def _with_checksums(bodies: list[str]) -> bytes:
+    """'$' + body + '*HH\\r\\n' per body, the XOR checksums computed with numpy."""
+    if not bodies:
+        return b""
+    buf = np.frombuffer("".join(bodies).encode("ascii"), dtype=np.uint8)
+    lens = np.fromiter((len(b) for b in bodies), dtype=np.int64, count=len(bodies))
+    starts = np.concatenate([[0], np.cumsum(lens)[:-1]])
+    cs = np.bitwise_xor.reduceat(buf, starts)
+    cs = np.where(lens > 0, cs, 0)
+    return "".join(f"${b}*{c:02X}\r\n" for b, c in zip(bodies, cs.tolist(), strict=True)).encode(
+        "ascii"
+    )

@@ -1,10 +1,7 @@
 """Whole-file readers: the format is found from the content, then bytes -> (FixArray, report).
 
-* Binary content (any byte >= 0x80: UBX, RTCM3, usually mixed with NMEA) goes through
-  StreamDecoder, the same code rover_agent runs on a live receiver.
-* NMEA text takes the vectorised bulk path for clean GGA/RMC lines; every other line goes
-  through the careful per-sentence parser of StreamDecoder, so counts and error reports are
-  exactly those of the streaming path (a test checks stream == batch for random chunkings).
+* Receiver logs (NMEA text, UBX, RTCM3, any mix) go through StreamDecoder, the same code
+  rover_agent runs on a live receiver, fed in large chunks.
 * CSV of fixes (header row) and TUM trajectories are recognised from their first data line.
 """
 
@@ -18,16 +15,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 
 from navtest.errors import ParseError, SourceError
 from navtest.fixes import FixArray
 from navtest.frame import LocalFrame
 from navtest.logio import tum
-from navtest.logio.nmea import fast_records
-from navtest.logio.records import REC_NAMES, Records, concat_records, records_from_tuples
 from navtest.logio.report import MAX_EXAMPLES, InputReport
-from navtest.logio.stream import MAX_LINE, StreamDecoder
+from navtest.logio.stream import StreamDecoder
 from navtest.quality import QUALITY_NAMES
 
 _RTCM_START = re.compile(rb"\xd3[\x00-\x03]")
@@ -67,84 +61,16 @@ def skip_header(data: bytes) -> tuple[int, int]:
     return ls, lines
 
 
-def _parse_nmea_text(data: bytes, source: str) -> tuple[FixArray, InputReport]:
-    dec = StreamDecoder(source, max_pending=None, date_fallback="epoch")
-    dec.bytes_total = len(data)
-    start, header_lines = skip_header(data)
-    dec._in_header = False
-    parts: list[FixArray] = []
-    fast_counts: dict[str, int] = {}
-    pos = start
-    line0 = header_lines + 1
-    n = len(data)
-    while pos < n:
-        end = min(n, pos + CHUNK_BYTES)
-        if end < n:
-            nl = data.rfind(b"\n", pos, end)
-            end = data.find(b"\n", end) + 1 if nl < 0 else nl + 1
-            if end == 0:
-                end = n
-        chunk = data[pos:end]
-        buf = np.frombuffer(chunk, dtype=np.uint8)
-        nls = np.flatnonzero(buf == 10)
-        starts = np.concatenate(([0], nls + 1)).astype(np.int64)
-        ends = np.concatenate((nls, [buf.shape[0]])).astype(np.int64)
-        if starts[-1] >= buf.shape[0]:  # chunk ends with '\n': no last partial line
-            starts, ends = starts[:-1], ends[:-1]
-        if starts.size and int((ends - starts).max()) > MAX_LINE:
-            # the stream decoder cuts such lines; rare enough to hand the file over to it
-            return _parse_stream(data, source)
-        cr = (ends > starts) & (buf[np.maximum(ends - 1, 0)] == 13)
-        fast, taken, counts = fast_records(buf, starts, ends - cr, ascii_only=chunk.isascii())
-        for k, v in counts.items():
-            fast_counts[k] = fast_counts.get(k, 0) + v
-        # careful path for every line the fast path did not take
-        slow_rows: list[Any] = []
-        slow_lines: list[int] = []
-        for i in np.flatnonzero(~taken).tolist():
-            s, e = int(starts[i]), int(ends[i])
-            before = len(dec._records)
-            if chunk.isascii() or chunk[s:e].isascii():
-                dec.text_line(chunk[s:e], line0 + i, pos + s)
-            else:
-                # stray non-ASCII bytes (no frames: see detect_format): the stream scanner
-                e1 = e + 1 if e < len(chunk) else e
-                dec.scan_segment(chunk[s:e1], line0 + i, pos + s, final=e1 == e)
-            if len(dec._records) > before:
-                new = dec._records[before:]
-                slow_rows.extend(new)
-                slow_lines.extend([i] * len(new))
-        dec._records = []
-        tables: list[Records] = []
-        lines: list[npt.NDArray[np.int64]] = []
-        for recs in fast.values():
-            lines.append(recs.pop("line"))
-            tables.append(recs)
-        if slow_rows:
-            tables.append(records_from_tuples(slow_rows))
-            lines.append(np.asarray(slow_lines, dtype=np.int64))
-        if tables:
-            allrecs = concat_records(tables)
-            order = np.argsort(np.concatenate(lines), kind="stable")
-            allrecs = {k: allrecs[k][order] for k in REC_NAMES}
-            parts.append(dec.assembler.add(allrecs))
-        line0 += int(nls.shape[0])
-        pos = end
-    dec._end_garbage()
-    parts.append(dec.assembler.finish())
-    dec._note_fallback()
-    for k, v in fast_counts.items():
-        dec.messages[k] += v
-    fixes = FixArray.concat(parts)
-    dec.epochs = len(fixes)
-    return fixes, dec.report()
-
-
 def _parse_stream(data: bytes, source: str) -> tuple[FixArray, InputReport]:
+    """Receiver bytes of a whole file through the live StreamDecoder, fed in CHUNK_BYTES
+    pieces (bounds the temporary memory of the vectorised parse)."""
     dec = StreamDecoder(source, max_pending=None, date_fallback="epoch")
-    a = dec.feed_array(data)
-    b = dec.flush_array()
-    return FixArray.concat([a, b]), dec.report()
+    parts = []
+    view = memoryview(data)
+    for i in range(0, len(data), CHUNK_BYTES):
+        parts.append(dec.feed_array(view[i : i + CHUNK_BYTES]))
+    parts.append(dec.flush_array())
+    return FixArray.concat(parts), dec.report()
 
 
 # --------------------------------------------------------------------------------------------
@@ -465,10 +391,8 @@ def parse_log_bytes(
     none of the known formats or a TUM/CSV needs a frame that was not given.
     """
     kind = detect_format(data)
-    if kind == "stream":
+    if kind in ("stream", "nmea"):
         return _parse_stream(data, source)
-    if kind == "nmea":
-        return _parse_nmea_text(data, source)
     if kind == "csv":
         return parse_csv_bytes(data, source, frame=frame)
     if kind == "tum":

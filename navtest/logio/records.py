@@ -1,11 +1,10 @@
 """Message records and epoch assembly: decoded sentences/frames in, one fix per epoch out.
 
-Every parser (the careful per-sentence one, the vectorised NMEA bulk path, UBX) produces
-*records*: one row per useful message with the fields it carries and NaN / -1 for the rest.
+Every parser (NMEA's parse_lines, UBX NAV-PVT) produces *records*: one row per useful message with the fields it carries and NaN / -1 for the rest.
 `assemble` groups consecutive records of the same UTC time of day into epochs, merges their
-fields by a fixed priority, places the epochs on calendar days, and returns a FixArray. The
-batch readers call it once over a whole log; StreamDecoder calls it on each run of completed
-epochs with the carried `DayState`; both give the same fixes (tested for random chunkings).
+fields by a fixed priority, places the epochs on calendar days, and returns a FixArray.
+StreamDecoder (which the file readers run too) calls it on each run of completed epochs with
+the carried `DayState`, so any chunking gives the same fixes (tested for random chunkings).
 
 Records within SAME_EPOCH_MS (4 ms) of the previous record's time count as the same time.
 
@@ -64,10 +63,10 @@ REC_COLUMNS: tuple[tuple[str, type[np.generic], float | int], ...] = (
     ("speed_mps", np.float64, np.nan),
     ("course_deg", np.float64, np.nan),
     ("corr_age_s", np.float64, np.nan),
+    ("offset", np.int64, -1),  # byte offset of the message in its input
 )
 REC_NAMES = tuple(c[0] for c in REC_COLUMNS)
 
-Record = tuple[int, int, int, int, float, float, float, int, int, float, float, float, float, float]
 Records = dict[str, npt.NDArray[Any]]
 
 # Per fix column: record kinds in priority order.
@@ -91,12 +90,13 @@ def empty_records(n: int = 0) -> Records:
     return {name: np.full(n, fill, dtype=dt) for name, dt, fill in REC_COLUMNS}
 
 
-def records_from_tuples(rows: list[Record]) -> Records:
-    """Column arrays from record tuples (in REC_COLUMNS order)."""
-    if not rows:
-        return empty_records(0)
-    cols = list(zip(*rows, strict=True))
-    return {name: np.asarray(cols[i], dtype=dt) for i, (name, dt, _fill) in enumerate(REC_COLUMNS)}
+def records_from_dicts(rows: list[dict[str, Any]]) -> Records:
+    """A record table of rows given as {column: value} (missing columns: missing values)."""
+    out = empty_records(len(rows))
+    for name in REC_NAMES:
+        if rows and name in rows[0]:
+            out[name] = np.asarray([r[name] for r in rows], dtype=out[name].dtype)
+    return out
 
 
 def concat_records(parts: list[Records]) -> Records:
@@ -284,168 +284,3 @@ def assemble(
     sel = np.flatnonzero(is_fix)
     fixes = FixArray.from_columns(t_ns=t_ns[sel], **{k: v[sel] for k, v in cols.items()})
     return fixes, st, used_fallback
-
-
-# --------------------------------------------------------------------------------------------
-# Scalar path: the same assembly on record tuples, for the few records of a live epoch
-# --------------------------------------------------------------------------------------------
-
-#: one assembled fix as a tuple, in FIX_FIELDS order (missing: NaN floats, sats -1)
-FixRow = tuple[int, float, float, float, int, int, float, float, float, float, float]
-FIX_FIELDS = (
-    "t_ns",
-    "lat_deg",
-    "lon_deg",
-    "h_m",
-    "quality",
-    "sats",
-    "hdop",
-    "h_acc_m",
-    "speed_mps",
-    "course_deg",
-    "corr_age_s",
-)
-_NAN = float("nan")
-_COL = {name: i for i, name in enumerate(REC_NAMES)}
-# (record column index, kinds in priority order, is a float column, fill) per fix column
-# after t_ns, in FIX_FIELDS order: the rules of _PRIORITY, on tuples.
-_ROW_PRIORITY: tuple[tuple[int, tuple[int, ...], bool, float | int], ...] = tuple(
-    (_COL[c], _PRIORITY[c], c not in ("quality", "sats"), {"quality": 0, "sats": -1}.get(c, _NAN))
-    for c in FIX_FIELDS[1:]
-)
-_POSITION_KIND_SET = frozenset(_POSITION_KINDS)
-
-
-def split_epochs(rows: list[Record]) -> tuple[list[int], list[list[Record]]]:
-    """Group record tuples into epochs as `epoch_starts` does (nothing open before them).
-
-    Returns (index in `rows` of each epoch's first record, records of each epoch); records
-    before the first timed one belong to no epoch and are left out."""
-    starts: list[int] = []
-    epochs: list[list[Record]] = []
-    cur: list[Record] | None = None
-    prev = -1
-    hi = MS_PER_DAY - SAME_EPOCH_MS
-    for i, r in enumerate(rows):
-        tod = r[1]
-        if tod >= 0:
-            if prev < 0 or SAME_EPOCH_MS < (tod - prev) % MS_PER_DAY < hi:
-                cur = [r]
-                epochs.append(cur)
-                starts.append(i)
-                prev = tod
-                continue
-            prev = tod
-        if cur is not None:
-            cur.append(r)
-    return starts, epochs
-
-
-def _merge_epoch(ep: list[Record]) -> list[Any]:
-    """[fix columns after t_ns] of one epoch by the merge rules (first record of the
-    highest-priority kind carrying the value)."""
-    out: list[Any] = []
-    for c, kinds, is_float, fill in _ROW_PRIORITY:
-        v: Any = fill
-        for k in kinds:
-            for r in ep:
-                if r[0] == k:
-                    x = r[c]
-                    if (x == x) if is_float else (x >= 0):
-                        v = x
-                        break
-            else:
-                continue
-            break
-        out.append(v)
-    return out
-
-
-def assemble_rows(
-    rows: list[Record], state: DayState | None = None, *, fallback_day: int = 0
-) -> tuple[list[FixRow], DayState, bool]:
-    """`assemble` on record tuples, in plain Python: the same fixes (as FixRow tuples), new
-    state and used_fallback, several times faster for the handful of records of one live
-    epoch (numpy's per-call cost dominates there). Tested equal to `assemble`."""
-    st = DayState() if state is None else DayState(state.day, state.last_tod_ms, state.dated)
-    _starts, epochs = split_epochs(rows)
-    n_ep = len(epochs)
-    if n_ep == 0:
-        return [], st, False
-    tod = [ep[0][1] for ep in epochs]
-    own_day: list[int] = []
-    exact: list[int] = []
-    for ep in epochs:
-        d = -1
-        for k in (K_PVT, K_RMC):
-            d = next((r[2] for r in ep if r[0] == k and r[2] >= 0), -1)
-            if d >= 0:
-                break
-        own_day.append(d)
-        exact.append(next((r[3] for r in ep if r[0] == K_PVT and r[3] != NO_TIME), NO_TIME))
-    # Midnight: the time of day going backwards by more than 12 h means the next day.
-    cum: list[int] = []
-    c = 0
-    for j in range(n_ep):
-        before = tod[j - 1] if j else st.last_tod_ms
-        if before is not None and tod[j] < before - HALF_DAY_MS:
-            c += 1
-        cum.append(c)
-    day: list[int] = [0] * n_ep
-    used_fallback = False
-    dated = [j for j in range(n_ep) if own_day[j] >= 0]
-    if dated:
-        first = dated[0]
-        a = -1
-        for j in range(n_ep):
-            if own_day[j] >= 0:
-                a = j
-            if a >= 0:
-                day[j] = own_day[a] + cum[j] - cum[a]
-            elif st.day is not None:
-                day[j] = st.day + cum[j]
-            else:
-                day[j] = own_day[first] - (cum[first] - cum[j])
-        st.dated = True
-    elif st.day is not None:
-        day = [st.day + x for x in cum]
-    else:
-        day = [fallback_day + x - cum[0] for x in cum]
-        used_fallback = True
-    st.day = day[-1]
-    st.last_tod_ms = tod[-1]
-    fixes: list[FixRow] = []
-    for j, ep in enumerate(epochs):
-        if not any(r[0] in _POSITION_KIND_SET for r in ep):
-            continue
-        t_ns = exact[j] if exact[j] != NO_TIME else day[j] * NS_PER_DAY + tod[j] * 1_000_000
-        fixes.append((t_ns, *_merge_epoch(ep)))
-    return fixes, st, used_fallback
-
-
-def rows_of_records(recs: Records) -> list[Record]:
-    """Record tuples (Python scalars) of a record table."""
-    return list(zip(*(recs[name].tolist() for name in REC_NAMES), strict=True))
-
-
-def fixes_of_rows(rows: list[FixRow]) -> FixArray:
-    """A FixArray of FixRow tuples."""
-    if not rows:
-        return FixArray.empty(0)
-    cols = list(zip(*rows, strict=True))
-    return FixArray.from_columns(**{name: cols[i] for i, name in enumerate(FIX_FIELDS)})
-
-
-def rows_of_fixes(fixes: FixArray) -> list[FixRow]:
-    """FixRow tuples of a FixArray (its seq column is not kept)."""
-    return list(zip(*(getattr(fixes, name).tolist() for name in FIX_FIELDS), strict=True))
-
-
-def fix_dict(row: FixRow) -> dict[str, Any]:
-    """A FixRow as `FixArray.record` gives it: missing values (NaN, sats -1) as None, and
-    "seq" None."""
-    out: dict[str, Any] = {}
-    for name, x in zip(FIX_FIELDS, row, strict=True):
-        out[name] = None if x != x or (name == "sats" and x == -1) else x
-    out["seq"] = None
-    return out

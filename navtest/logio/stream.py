@@ -1,12 +1,18 @@
 """Incremental receiver-byte decoding: NMEA + UBX + RTCM3 in one stream, any chunking.
 
-`StreamDecoder` is what rover_agent runs on serial/TCP bytes and what the batch readers run on
-files that hold binary protocols. It splits the bytes into NMEA sentences (``$``..line end),
-UBX frames (0xB5 0x62) and RTCM3 frames (0xD3, via navtest.rtcm), counts everything else, and
-hands decoded records to `EpochAssembler`, which emits one fix per completed epoch.
+`StreamDecoder` is what rover_agent runs on serial/TCP bytes and what the file readers run on
+every receiver log (fed in large chunks). It splits the bytes into text lines (NMEA, parsed
+all at once per chunk by `nmea.parse_lines`), UBX frames (0xB5 0x62) and RTCM3 frames (0xD3,
+via navtest.rtcm), counts everything else, and hands the records, in stream order, to
+`EpochAssembler`, which emits one fix per completed epoch.
 
 Bad input never raises: it is counted per reason in `errors` (see docs/inputs.md), the first
-examples are kept in `error_examples` with line and byte offset, and decoding goes on.
+examples are kept in `error_examples` with line and byte offset, and decoding goes on. What
+is buffered stays bounded whatever arrives: a text line without an end is dropped once it is
+longer than MAX_LINE (counted "line_too_long"), a '#' header comment is dropped as it
+arrives, a frame waits for at most its declared length (UBX <= 8 kB, RTCM3 <= 1 kB), and an
+epoch keeps at most MAX_EPOCH_RECORDS records (the rest counted "stuck_time": a receiver
+repeating one time of day).
 """
 
 from __future__ import annotations
@@ -18,36 +24,30 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from navtest import rtcm
 from navtest.fixes import FixArray
 from navtest.logio import ubx
-from navtest.logio.nmea import SentenceError, fast_sentence, parse_sentence
+from navtest.logio.nmea import MAX_LINE, parse_lines
 from navtest.logio.records import (
     MS_PER_DAY,
     DayState,
-    FixRow,
-    Record,
     Records,
     assemble,
-    assemble_rows,
     concat_records,
+    empty_records,
     epoch_starts,
-    fix_dict,
-    fixes_of_rows,
-    records_from_tuples,
-    rows_of_records,
-    split_epochs,
+    records_from_dicts,
     take_records,
 )
 from navtest.logio.report import MAX_EXAMPLES, InputReport, format_of
 
-#: a text line longer than this without a line end is cut (real sentences are < 100 bytes)
-MAX_LINE = 4096
+#: records one epoch may hold (real receivers send < 20 per epoch: GGA, RMC, GST, VTG, PVT..)
+MAX_EPOCH_RECORDS = 64
 _TEXT_END = re.compile(rb"[\n\x80-\xff]")
 _NEXT_SYNC = re.compile(rb"[\n$\xb5\xd3]")
-_WS_BYTES = b" \t\r\n\x00"
-_WS = frozenset(_WS_BYTES)
+_WS = frozenset(b" \t\r\n\x00")
 
 NO_DATE_NOTE = (
     "no date in the input (no RMC date, no NAV-PVT with validDate): times of day were placed "
@@ -55,7 +55,7 @@ NO_DATE_NOTE = (
 )
 
 
-def _skip_after_bad(buf: bytearray, pos: int, total: int, final: bool, sync_len: int) -> int:
+def _skip_after_bad(buf: bytes, pos: int, total: int, final: bool, sync_len: int) -> int:
     """How many bytes to drop after a frame at pos failed its check: the whole frame when
     another frame or sentence starts right after it (its length was right, a payload byte
     was corrupted), else only the sync bytes, to resynchronise inside it. 0 = wait."""
@@ -64,7 +64,7 @@ def _skip_after_bad(buf: bytearray, pos: int, total: int, final: bool, sync_len:
         return 0
     if end >= len(buf):
         return total
-    nxt = bytes(buf[end : end + 2])
+    nxt = buf[end : end + 2]
     if nxt == ubx.SYNC or nxt[:1] in (b"$", b"\xd3"):
         return total
     return sync_len
@@ -78,34 +78,32 @@ def host_fallback_day(tod_ms: int) -> int:
     return int(best)
 
 
-#: below this many records an assembly runs on tuples in plain Python (`assemble_rows`), above
-#: it on columns with numpy (`assemble`); both give the same fixes
-SCALAR_MAX_ROWS = 256
-
-
 class EpochAssembler:
-    """Collects records and assembles completed epochs into fixes (see records.assemble).
+    """Collects records (column tables, in stream order) and assembles completed epochs into
+    fixes (see records.assemble).
 
     While no date is known, completed epochs are held (so that a date that arrives later
-    places them, as the batch reader does) up to `max_pending` epochs (None = no limit);
+    places them, as a whole-file read does) up to `max_pending` epochs (None = no limit);
     beyond that they are placed with `fallback_day` (days since 1970-01-01, or a function of
-    the first held epoch's time of day).
-
-    Records come as tuples (`add_rows`, the live path: a few per epoch) or as column tables
-    (`add`, the batch readers); they are kept as tuples while few, and each assembly runs the
-    scalar or the vectorised assembler by size. Both give the same fixes.
+    the first held epoch's time of day). An epoch keeps its first `max_epoch_records`
+    records; `dropped` lists (offset of the first dropped record, number dropped) per epoch
+    that overflowed, for the caller to report.
     """
 
     def __init__(
-        self, max_pending: int | None = None, fallback_day: int | Callable[[int], int] = 0
+        self,
+        max_pending: int | None = None,
+        fallback_day: int | Callable[[int], int] = 0,
+        max_epoch_records: int = MAX_EPOCH_RECORDS,
     ) -> None:
         self.max_pending = max_pending
         self.fallback_day = fallback_day
+        self.max_epoch_records = max_epoch_records
         self.state = DayState()
         self.used_fallback_day: int | None = None
-        self._open: list[Record] = []  # records of the epoch still open
-        self._held: list[list[Record] | Records] = []  # complete epochs waiting for a date
-        self._held_rows = 0
+        self.dropped: list[tuple[int, int]] = []
+        self._open = empty_records(0)  # records of the epoch still open
+        self._held: list[Records] = []  # complete epochs waiting for a date
         self._held_epochs = 0
 
     def _fallback(self, first_tod_ms: int) -> int:
@@ -113,127 +111,133 @@ class EpochAssembler:
             return self.fallback_day(first_tod_ms)
         return self.fallback_day
 
-    @staticmethod
-    def _first_tod(parts: list[list[Record] | Records]) -> int:
-        for p in parts:
-            if isinstance(p, list):
-                for r in p:
-                    if r[1] >= 0:
-                        return r[1]
-            else:
-                tod = p["tod_ms"][p["tod_ms"] >= 0]
-                if tod.size:
-                    return int(tod[0])
-        return 0
-
-    def _assemble(
-        self, parts: list[list[Record] | Records], n_rows: int
-    ) -> list[FixRow] | FixArray:
-        fb = self._fallback(self._first_tod(parts)) if self.state.day is None else 0
-        fixes: list[FixRow] | FixArray
-        if n_rows <= SCALAR_MAX_ROWS:
-            rows: list[Record] = []
-            for p in parts:
-                rows.extend(p if isinstance(p, list) else rows_of_records(p))
-            fixes, self.state, used = assemble_rows(rows, self.state, fallback_day=fb)
-        else:
-            tables = [records_from_tuples(p) if isinstance(p, list) else p for p in parts]
-            recs = tables[0] if len(tables) == 1 else concat_records(tables)
-            fixes, self.state, used = assemble(recs, self.state, fallback_day=fb)
+    def _assemble(self, parts: list[Records]) -> FixArray:
+        recs = parts[0] if len(parts) == 1 else concat_records(parts)
+        fb = 0
+        if self.state.day is None:
+            tod = recs["tod_ms"][recs["tod_ms"] >= 0]
+            fb = self._fallback(int(tod[0]) if tod.size else 0)
+        fixes, self.state, used = assemble(recs, self.state, fallback_day=fb)
         if used and self.used_fallback_day is None:
             self.used_fallback_day = fb
         return fixes
 
-    def _complete(self, starts: list[int], complete: list[Record] | Records, n: int) -> bool:
-        """Hold a run of complete epochs; True when the held ones can be assembled now."""
-        self._held.append(complete)
-        self._held_rows += n
-        self._held_epochs += len(starts) - 1
-        if isinstance(complete, list):
-            has_day = any(r[2] >= 0 for r in complete)
-        else:
-            has_day = bool((complete["day"] >= 0).any())
-        return (
-            self.state.day is not None
-            or has_day
-            or (self.max_pending is not None and self._held_epochs >= self.max_pending)
-        )
+    def _cap(self, pending: Records, starts: npt.NDArray[np.int64]) -> Records:
+        """`pending` without the records beyond the first max_epoch_records of an epoch (and
+        without records before the first epoch: they belong to none)."""
+        n = pending["kind"].shape[0]
+        if starts.size == 0:
+            return take_records(pending, slice(0, 0))
+        own_start = starts[np.maximum(np.searchsorted(starts, np.arange(n), side="right") - 1, 0)]
+        rank = np.arange(n) - own_start
+        over = rank >= self.max_epoch_records
+        keep = (np.arange(n) >= starts[0]) & ~over
+        if over.any():
+            first = over & (rank == self.max_epoch_records)
+            # an epoch already at its cap in the open part drops from its first new record
+            if not first.any() or np.flatnonzero(over)[0] < np.flatnonzero(first)[0]:
+                first[np.flatnonzero(over)[0]] = True
+            for eid_start in np.flatnonzero(first).tolist():
+                e = own_start[eid_start]
+                k = int(np.count_nonzero(over & (own_start == e)))
+                self.dropped.append((int(pending["offset"][eid_start]), k))
+        if keep.all():
+            return pending
+        return take_records(pending, keep)
 
-    def add_rows(self, rows: list[Record]) -> list[FixRow] | FixArray:
-        """Add record tuples (in stream order); return the fixes of epochs completed by them
-        (FixRow tuples, or a FixArray when they were many)."""
-        if not rows:
-            return []
-        pending = self._open + rows if self._open else rows
-        if len(pending) > SCALAR_MAX_ROWS:
-            return self.add(records_from_tuples(pending), _with_open=False)
-        starts, _ = split_epochs(pending)
-        if len(starts) < 2:
-            self._open = pending
-            return []
-        last = starts[-1]
-        complete = pending[:last]
-        self._open = pending[last:]
-        if not self._complete(starts, complete, last):
-            return []
-        return self._assemble(*self._take_held())
-
-    def add(self, recs: Records, *, _with_open: bool = True) -> FixArray:
+    def add(self, recs: Records) -> FixArray:
         """Add records (a column table, in stream order); return the fixes of epochs
         completed by them."""
         if recs["kind"].shape[0] == 0:
             return FixArray.empty(0)
-        if _with_open and self._open:
-            pending = concat_records([records_from_tuples(self._open), recs])
-        else:
-            pending = recs
+        pending = concat_records([self._open, recs]) if self._open["kind"].size else recs
         starts = np.flatnonzero(epoch_starts(pending))
+        if starts.size and (
+            starts[0] > 0
+            or np.diff(np.append(starts, pending["kind"].size)).max() > self.max_epoch_records
+        ):
+            pending = self._cap(pending, starts)
+            starts = np.flatnonzero(epoch_starts(pending))
         if starts.size < 2:
-            self._open = rows_of_records(pending)
+            self._open = pending
             return FixArray.empty(0)
         last = int(starts[-1])
         complete = take_records(pending, slice(0, last))
-        self._open = rows_of_records(take_records(pending, slice(last, None)))
-        if not self._complete(starts.tolist(), complete, last):
+        self._open = take_records(pending, slice(last, None))
+        self._held.append(complete)
+        self._held_epochs += int(starts.size) - 1
+        if not (
+            self.state.day is not None
+            or bool((complete["day"] >= 0).any())
+            or (self.max_pending is not None and self._held_epochs >= self.max_pending)
+        ):
             return FixArray.empty(0)
-        return _as_array(self._assemble(*self._take_held()))
+        return self._assemble(self._take_held())
 
-    def _take_held(self) -> tuple[list[list[Record] | Records], int]:
-        held, n = self._held, self._held_rows
-        self._held, self._held_rows, self._held_epochs = [], 0, 0
-        return held, n
-
-    def finish_rows(self) -> list[FixRow] | FixArray:
-        """End of input: assemble whatever is left (FixRow tuples or a FixArray)."""
-        self._held.append(self._open)
-        self._held_rows += len(self._open)
-        self._open = []
-        parts, n = self._take_held()
-        if n == 0:
-            return []
-        return self._assemble(parts, n)
+    def _take_held(self) -> list[Records]:
+        held = self._held
+        self._held, self._held_epochs = [], 0
+        return held
 
     def finish(self) -> FixArray:
         """End of input: assemble whatever is left."""
-        return _as_array(self.finish_rows())
+        parts = [*self._take_held(), self._open]
+        self._open = empty_records(0)
+        parts = [p for p in parts if p["kind"].size]
+        if not parts:
+            return FixArray.empty(0)
+        return self._assemble(parts)
 
 
-def _as_array(fixes: list[FixRow] | FixArray) -> FixArray:
-    return fixes if isinstance(fixes, FixArray) else fixes_of_rows(fixes)
+class _Scan:
+    """What one pass over the buffer found, in buffer positions: text spans to parse, binary
+    messages and records, rejects, garbage pieces, and the positions that end a garbage run."""
+
+    def __init__(self, data: bytes, base: int) -> None:
+        self.data = data
+        self.base = base
+        self.span_a: list[int] = []
+        self.span_b: list[int] = []
+        self.records: list[dict[str, Any]] = []
+        self.messages: Counter[str] = Counter()
+        self.rej_pos: list[int] = []
+        self.rej_reason: list[str] = []
+        self.rej_text: list[str] = []
+        self.g_pos: list[int] = []
+        self.g_n: list[int] = []
+        self.breaks: list[int] = []
+
+    def text(self, a: int, b: int) -> None:
+        self.span_a.append(a)
+        self.span_b.append(b)
+
+    def message(self, pos: int, name: str) -> None:
+        self.messages[name] += 1
+        self.breaks.append(pos)
+
+    def reject(self, pos: int, reason: str, text: str) -> None:
+        self.rej_pos.append(pos)
+        self.rej_reason.append(reason)
+        self.rej_text.append(text)
+
+    def garbage(self, pos: int, data: bytes) -> None:
+        k = len(data.translate(None, bytes(_WS)))
+        if k:
+            self.g_pos.append(pos)
+            self.g_n.append(k)
 
 
-def _as_dicts(fixes: list[FixRow] | FixArray) -> list[dict[str, Any]]:
-    if isinstance(fixes, FixArray):
-        return [fixes.record(i) for i in range(len(fixes))]
-    return [fix_dict(r) for r in fixes]
+def _as_dicts(fixes: FixArray) -> list[dict[str, Any]]:
+    return [fixes.record(i) for i in range(len(fixes))]
 
 
 class StreamDecoder:
     """Receiver bytes (NMEA / UBX / RTCM3, any chunking) -> fixes, one per epoch.
 
     `feed(data)` returns the epochs completed so far as dicts keyed by FixArray column names
-    (None = missing); `flush()` ends the stream and returns the last epoch. An epoch is
-    complete when a message of a later time arrives, so a fix is emitted one message late.
+    (None = missing); `flush()` ends the stream and returns the last epoch (`feed_array` /
+    `flush_array`: the same as a FixArray). An epoch is complete when a message of a later
+    time arrives, so a fix is emitted one message late.
 
     Without any date in the stream, epochs are held for up to `max_pending` epochs waiting
     for one, then placed on the host's current UTC date (`date_fallback="host"`, right for a
@@ -264,289 +268,319 @@ class StreamDecoder:
         self._base = 0  # stream offset of _buf[0]
         self._line = 1  # line number at _buf[0]
         self._in_header = True
-        self._records: list[Record] = []
-        self._garbage_start = -1
+        self._in_comment = False  # inside a '#' header line
+        self._skip_line = False  # inside a text line already rejected as too long
+        self._garbage_start = -1  # an open run of garbage: its offset, line, bytes
         self._garbage_line = 0
         self._garbage_n = 0
 
     # -- error bookkeeping ----------------------------------------------------------------
-    def _error(self, reason: str, message: str, line: int, offset: int) -> None:
-        self._end_garbage()
-        self.errors[reason] += 1
-        where = f"{self.source}:{line}@byte {offset}"
-        self.last_error = f"{where}: {reason}: {message}"
+    def _example(self, text: str) -> None:
+        self.last_error = text
         if len(self.error_examples) < MAX_EXAMPLES:
-            self.error_examples.append(self.last_error)
-
-    def _garbage(self, data: bytes | bytearray, line: int, offset: int) -> None:
-        n = len(bytes(data).translate(None, _WS_BYTES))
-        if not n:
-            return
-        self.errors["garbage_bytes"] += n
-        if self._garbage_n == 0:
-            self._garbage_start, self._garbage_line = offset, line
-        self._garbage_n += n
+            self.error_examples.append(text)
 
     def _end_garbage(self) -> None:
         if self._garbage_n:
             where = f"{self.source}:{self._garbage_line}@byte {self._garbage_start}"
-            self.last_error = (
+            self._example(
                 f"{where}: garbage_bytes: {self._garbage_n} byte(s) outside any NMEA sentence, "
                 "UBX or RTCM3 frame skipped"
             )
-            if len(self.error_examples) < MAX_EXAMPLES:
-                self.error_examples.append(self.last_error)
             self._garbage_n = 0
 
-    # -- text -----------------------------------------------------------------------------
-    def text_line(self, line: bytes, line_no: int, offset: int) -> None:
-        """Handle one text line (no b"\\n", no bytes >= 0x80): sentences and garbage.
-
-        A '$' inside a line starts a new sentence; what came before it is parsed as a
-        (probably truncated) sentence of its own.
-        """
-        i = 0
-        n = len(line)
-        while i < n:
-            d = line.find(b"$", i)
-            if d < 0:
-                self._garbage(line[i:], line_no, offset + i)
-                return
-            if d > i:
-                self._garbage(line[i:d], line_no, offset + i)
-            e = line.find(b"$", d + 1)
-            if e < 0:
-                e = n
-            seg = line[d:e].rstrip(b" \t\r\x00")
-            self.sentence(seg, line_no, offset + d)
-            i = e
-
-    def sentence(self, seg: bytes, line_no: int, offset: int) -> None:
-        """Parse one '$' sentence (no line ending) into a record, counting what it is."""
-        fast = fast_sentence(seg)
-        if fast is not None:  # a clean GGA/RMC/GST (the common case): same record
-            if self._garbage_n:
-                self._end_garbage()
-            self.messages[fast[0]] += 1
-            self._records.append(fast[1])
-            return
-        try:
-            name, rec = parse_sentence(seg)
-        except SentenceError as e:
-            self._error(e.reason, str(e), line_no, offset)
-            return
-        self._end_garbage()
-        self.messages[name] += 1
-        if rec is not None:
-            self._records.append(rec)
-
     # -- binary frames --------------------------------------------------------------------
-    def _ubx(self, buf: bytearray, pos: int, final: bool, line: int) -> int:
+    def _ubx(self, sc: _Scan, pos: int, final: bool) -> int:
         """Try a UBX frame at pos. Returns bytes consumed, or 0 to wait for more data."""
+        buf = sc.data
         n = len(buf)
-        off = self._base + pos
         if n - pos < 6:
             if not final:
                 return 0
-            self._error(
-                "truncated", f"stream ended inside a UBX header ({n - pos} bytes)", line, off
-            )
+            sc.reject(pos, "truncated", f"stream ended inside a UBX header ({n - pos} bytes)")
             return n - pos
         length = buf[pos + 4] | (buf[pos + 5] << 8)
         cls, mid = buf[pos + 2], buf[pos + 3]
         name = ubx.name_of(cls, mid)
         if length > ubx.MAX_PAYLOAD:
-            self._error(
+            sc.reject(
+                pos,
                 "bad_ubx_length",
                 f"{name} header claims a {length}-byte payload (at most {ubx.MAX_PAYLOAD}); "
                 "skipped the sync bytes",
-                line,
-                off,
             )
             return 2
         total = 8 + length
         if n - pos < total:
             if not final:
                 return 0
-            self._error(
-                "truncated",
-                f"stream ended inside {name} ({n - pos} of {total} bytes)",
-                line,
-                off,
-            )
+            sc.reject(pos, "truncated", f"stream ended inside {name} ({n - pos} of {total} bytes)")
             return 2
-        frame = bytes(buf[pos : pos + total])
+        frame = buf[pos : pos + total]
         ck = ubx.checksum(frame[2:-2])
         if ck != frame[-2:]:
             skip = _skip_after_bad(buf, pos, total, final, 2)
             if skip == 0:
                 return 0
-            self._error(
+            sc.reject(
+                pos,
                 "bad_ubx_checksum",
                 f"{name} checksum {frame[-2:].hex()}, computed {ck.hex()}; dropped "
                 + ("the frame" if skip == total else "2 bytes, resynchronising"),
-                line,
-                off,
             )
             return skip
-        self._end_garbage()
-        self.messages[name] += 1
+        sc.message(pos, name)
         if (cls, mid) == (0x01, 0x07):
             try:
                 rec = ubx.parse_nav_pvt(frame[6:-2])
             except ValueError as e:
-                self._error("bad_field", str(e), line, off)
+                sc.reject(pos, "bad_field", str(e))
             else:
                 if rec is not None:
-                    self._records.append(rec)
+                    rec["offset"] = self._base + pos
+                    sc.records.append(rec)
                 else:
                     self.errors["no_time"] += 1
         return total
 
-    def _rtcm(self, buf: bytearray, pos: int, final: bool, line: int) -> int:
+    def _rtcm(self, sc: _Scan, pos: int, final: bool) -> int:
         """Try an RTCM3 frame at pos. Returns bytes consumed, or 0 to wait for more data."""
+        buf = sc.data
         n = len(buf)
-        off = self._base + pos
         if n - pos < rtcm.HEADER_LEN:
             if not final:
                 return 0
-            self._garbage(buf[pos:], line, off)
+            sc.garbage(pos, buf[pos:])
             return n - pos
         if buf[pos + 1] & 0xFC:
             # not an RTCM3 header: a stray 0xD3 byte
-            self._garbage(buf[pos : pos + 1], line, off)
+            sc.garbage(pos, buf[pos : pos + 1])
             return 1
         length = ((buf[pos + 1] & 0x03) << 8) | buf[pos + 2]
         total = rtcm.HEADER_LEN + length + rtcm.CRC_LEN
         if n - pos < total:
             if not final:
                 return 0
-            self._error(
-                "truncated",
-                f"stream ended inside an RTCM3 frame ({n - pos} of {total} bytes)",
-                line,
-                off,
+            sc.reject(
+                pos, "truncated", f"stream ended inside an RTCM3 frame ({n - pos} of {total} bytes)"
             )
             return 1
-        frame = bytes(buf[pos : pos + total])
+        frame = buf[pos : pos + total]
         if rtcm.crc24q(frame) != 0:
             skip = _skip_after_bad(buf, pos, total, final, 1)
             if skip == 0:
                 return 0
             mt = rtcm.message_type(frame[3:-3])
-            self._error(
+            sc.reject(
+                pos,
                 "bad_crc",
                 f"RTCM3 frame (type {mt}, {length}-byte payload) fails CRC-24Q; dropped "
                 + ("the frame" if skip == total else "1 byte, resynchronising"),
-                line,
-                off,
             )
             return skip
-        self._end_garbage()
-        self.messages[f"RTCM3-{rtcm.message_type(frame[3:-3])}"] += 1
+        sc.message(pos, f"RTCM3-{rtcm.message_type(frame[3:-3])}")
         return total
 
     # -- main loop ------------------------------------------------------------------------
-    def _scan(self, final: bool) -> None:
-        buf = self._buf
-        n = len(buf)
+    def _scan(self, final: bool) -> FixArray:
+        """Decode what the buffer holds (all of it when `final`); return completed fixes."""
+        data = bytes(self._buf)
+        n = len(data)
+        sc = _Scan(data, self._base)
+        # positions of the bytes >= 0x80 (none in NMEA text: then no search at all)
+        highs = (
+            None if data.isascii() else np.flatnonzero(np.frombuffer(data, dtype=np.uint8) >= 0x80)
+        )
         pos = 0
-        line = self._line
         while pos < n:
-            b = buf[pos]
+            if self._skip_line:
+                m = _TEXT_END.search(data, pos)
+                if m is None:
+                    pos = n
+                    break
+                pos = m.start() + (data[m.start()] == 0x0A)
+                self._skip_line = False
+                continue
+            b = data[pos]
             if self._in_header:
                 # '#' comment lines (gpsd logs) and blank lines before the data are skipped
-                if b in _WS:
-                    used = 1
-                elif b == 0x23:
-                    nl = buf.find(b"\n", pos)
-                    if nl < 0 and not final:
+                if self._in_comment:
+                    nl = data.find(b"\n", pos)
+                    if nl < 0:
+                        pos = n
                         break
-                    used = (n if nl < 0 else nl + 1) - pos
-                else:
-                    self._in_header = False
+                    pos = nl + 1
+                    self._in_comment = False
                     continue
-            elif b == 0xB5 and pos + 1 < n and buf[pos + 1] == 0x62:
-                used = self._ubx(buf, pos, final, line)
+                if b in _WS:
+                    pos += 1
+                    continue
+                if b == 0x23:
+                    self._in_comment = True
+                    pos += 1
+                    continue
+                self._in_header = False
+            if b == 0xB5 and pos + 1 < n and data[pos + 1] == 0x62:
+                used = self._ubx(sc, pos, final)
             elif b == 0xB5 and pos + 1 >= n and not final:
                 break
             elif b == 0xD3:
-                used = self._rtcm(buf, pos, final, line)
+                used = self._rtcm(sc, pos, final)
             elif b >= 0x80:
-                m = _NEXT_SYNC.search(buf, pos + 1)
+                m = _NEXT_SYNC.search(data, pos + 1)
                 end = n if m is None else m.start()
-                self._garbage(buf[pos:end], line, self._base + pos)
+                sc.garbage(pos, data[pos:end])
                 used = end - pos
             else:
-                m = _TEXT_END.search(buf, pos)
-                if m is None:
-                    if not final and n - pos < MAX_LINE:
+                # a run of text up to the next byte >= 0x80; unless final, only whole lines
+                end = n
+                if highs is not None:
+                    k = int(np.searchsorted(highs, pos))
+                    end = int(highs[k]) if k < highs.size else n
+                if end == n and not final:
+                    nl = data.rfind(b"\n", pos, n)
+                    if nl < 0:
+                        if n - pos <= MAX_LINE:
+                            break  # wait for the rest of the line
+                        sc.reject(
+                            pos,
+                            "line_too_long",
+                            f"a text line of more than {MAX_LINE} bytes skipped to its end",
+                        )
+                        self._skip_line = True
+                        pos = n
                         break
-                    end = n
-                else:
-                    end = m.start()
-                if end - pos > MAX_LINE:
-                    end = pos + MAX_LINE
-                self.text_line(bytes(buf[pos:end]), line, self._base + pos)
+                    end = nl + 1
+                sc.text(pos, end)
                 used = end - pos
-                if end < n and buf[end] == 0x0A:
-                    used += 1
             if used == 0:
                 break
-            line += buf.count(b"\n", pos, pos + used)
             pos += used
+        if final:
+            self._in_comment = self._skip_line = False
+        fixes = self._book(sc, pos)
         if pos:
-            del buf[:pos]
+            del self._buf[:pos]
             self._base += pos
-        self._line = line
+            self._line += data.count(b"\n", 0, pos)
+        return fixes
 
-    def scan_segment(self, seg: bytes, line_no: int, offset: int, *, final: bool) -> None:
-        """Scan `seg` (whole lines at stream offset `offset`, holding no binary frame) as
-        the stream would; used by the batch reader for lines with stray non-ASCII bytes."""
-        self._buf = bytearray(seg)
-        self._base = offset
-        self._line = line_no
-        self._scan(final=final)
-        self._buf.clear()
+    def _book(self, sc: _Scan, consumed: int) -> FixArray:
+        """Parse the text of a scan, count and report everything, assemble its records."""
+        arr = np.frombuffer(sc.data, dtype=np.uint8)
+        nls = np.flatnonzero(arr[:consumed] == 10)
+        tables: list[Records] = []
+        g_pos = [np.asarray(sc.g_pos, dtype=np.int64)]
+        g_n = [np.asarray(sc.g_n, dtype=np.int64)]
+        breaks = [np.asarray(sc.breaks, dtype=np.int64)]
+        rej_pos, rej_reason, rej_text = sc.rej_pos, sc.rej_reason, sc.rej_text
+        if sc.span_a:
+            sa = np.asarray(sc.span_a, dtype=np.int64)
+            sb = np.asarray(sc.span_b, dtype=np.int64)
+            si = np.searchsorted(sa, nls, side="right") - 1
+            nl_in = nls[(si >= 0) & (nls < sb[np.maximum(si, 0)])]
+            starts = np.sort(np.concatenate((sa, nl_in + 1)))
+            ends = np.sort(np.concatenate((nl_in, sb)))
+            keep = ends > starts
+            tp = parse_lines(arr, starts[keep], ends[keep])
+            for k, v in tp.messages.items():
+                self.messages[k] += v
+            if tp.records["kind"].size:
+                tp.records["offset"] += self._base
+                tables.append(tp.records)
+            g_pos.append(tp.garbage_pos)
+            g_n.append(tp.garbage_bytes)
+            breaks.append(tp.sentence_pos)
+            if tp.reject_pos:
+                rej_pos = rej_pos + tp.reject_pos
+                rej_reason = rej_reason + tp.reject_reason
+                rej_text = rej_text + tp.reject_text
+        for k, v in sc.messages.items():
+            self.messages[k] += v
+        if sc.records:
+            tables.append(records_from_dicts(sc.records))
+        # reports, in stream order: rejects, and runs of garbage (a run ends at a message)
+        gp, gn = np.concatenate(g_pos), np.concatenate(g_n)
+        br = np.sort(np.concatenate([*breaks, np.asarray(rej_pos, dtype=np.int64)]))
+        events: list[tuple[int, int, str, str]] = []  # (pos, order, reason, text)
+        for i in sorted(range(len(rej_pos)), key=rej_pos.__getitem__):
+            events.append((rej_pos[i], 1, rej_reason[i], rej_text[i]))
+        if gp.size:
+            order = np.argsort(gp, kind="stable")
+            gp, gn = gp[order], gn[order]
+            self.errors["garbage_bytes"] += int(gn.sum())
+            run = np.searchsorted(br, gp)
+            newrun = np.ones(gp.size, dtype=bool)
+            newrun[1:] = run[1:] != run[:-1]
+            heads = np.flatnonzero(newrun)
+            totals = np.add.reduceat(gn, heads)
+            for h, tot in zip(heads.tolist(), totals.tolist(), strict=True):
+                events.append((int(gp[h]), 0, "", str(tot)))
+        events.sort(key=lambda e: (e[0], e[1]))
+        # a run of garbage goes on while no message lies between its pieces (a run left open
+        # at the end of the previous scan has seen no message of this one yet: 0)
+        last_r: int | None = 0 if self._garbage_n else None
+        for p, kind, reason, text in events:
+            if kind == 0:
+                r = int(np.searchsorted(br, p))
+                if not (self._garbage_n and last_r is not None and r == last_r):
+                    self._end_garbage()
+                    self._garbage_start = self._base + p
+                    self._garbage_line = self._line + int(np.searchsorted(nls, p))
+                self._garbage_n += int(text)
+                last_r = r
+                continue
+            self._end_garbage()
+            last_r = None
+            self.errors[reason] += 1
+            line = self._line + int(np.searchsorted(nls, p))
+            self._example(f"{self.source}:{line}@byte {self._base + p}: {reason}: {text}")
+        if self._garbage_n and last_r is not None and br.size > last_r:
+            self._end_garbage()
+        if not tables:
+            return FixArray.empty(0)
+        recs = tables[0] if len(tables) == 1 else concat_records(tables)
+        if len(tables) > 1:
+            recs = take_records(recs, np.argsort(recs["offset"], kind="stable"))
+        fixes = self.assembler.add(recs)
+        self._report_dropped()
+        return fixes
 
-    def _take(self) -> list[FixRow] | FixArray:
-        """Fixes of the epochs the records decoded so far complete."""
-        rows, self._records = self._records, []
-        fixes = self.assembler.add_rows(rows)
+    def _report_dropped(self) -> None:
+        for off, k in self.assembler.dropped:
+            self.errors["stuck_time"] += k
+            self._example(
+                f"{self.source}:@byte {off}: stuck_time: {k} message(s) beyond "
+                f"{self.assembler.max_epoch_records} with one time of day dropped"
+            )
+        self.assembler.dropped.clear()
+
+    def _finish(self) -> FixArray:
+        a = self._scan(final=True)
+        self._end_garbage()
+        b = self.assembler.finish()
+        self._report_dropped()
+        self._note_fallback()
+        fixes = FixArray.concat([a, b]) if len(a) and len(b) else (a if len(a) else b)
         self.epochs += len(fixes)
         return fixes
 
-    def _finish(self) -> list[FixRow] | FixArray:
-        self._scan(final=True)
-        self._end_garbage()
-        parts = [self._take(), self.assembler.finish_rows()]
-        self.epochs += len(parts[1])
-        self._note_fallback()
-        if not len(parts[0]):
-            return parts[1]
-        if not len(parts[1]):
-            return parts[0]
-        if isinstance(parts[0], list) and isinstance(parts[1], list):
-            return parts[0] + parts[1]
-        return FixArray.concat([_as_array(p) for p in parts])
-
-    def _feed(self, data: bytes | bytearray | memoryview) -> list[FixRow] | FixArray:
+    def _feed(self, data: bytes | bytearray | memoryview) -> FixArray:
         self.bytes_total += len(data)
         self._buf += data
-        self._scan(final=False)
-        if not self._records:
-            return []
-        fixes = self._take()
-        self._note_fallback()
+        fixes = self._scan(final=False)
+        self.epochs += len(fixes)
+        if len(fixes):
+            self._note_fallback()
         return fixes
 
     def feed_array(self, data: bytes | bytearray | memoryview) -> FixArray:
         """Like `feed`, but returns the completed fixes as a FixArray."""
-        return _as_array(self._feed(data))
+        return self._feed(data)
 
     def flush_array(self) -> FixArray:
         """Like `flush`, as a FixArray."""
-        return _as_array(self._finish())
+        return self._finish()
 
     def _note_fallback(self) -> None:
         fb = self.assembler.used_fallback_day

@@ -10,8 +10,9 @@ from __future__ import annotations
 import math
 import struct
 from itertools import accumulate
+from typing import Any
 
-from navtest.logio.records import K_PVT, NO_TIME, NS_PER_DAY, Record, day_of
+from navtest.logio.records import K_PVT, NO_TIME, NS_PER_DAY, day_of
 
 SYNC = b"\xb5\x62"
 #: the longest payload we accept; real receivers stay far below (bigger = a corrupt header)
@@ -93,9 +94,12 @@ def pvt_quality(fix_type: int, flags: int) -> int:
     return 1
 
 
-def parse_nav_pvt(payload: bytes) -> Record | None:
-    """A record from a NAV-PVT payload (92 bytes; longer is accepted, shorter raises
-    ValueError). None when the receiver has no valid UTC time of day yet."""
+def parse_nav_pvt(payload: bytes) -> dict[str, Any] | None:
+    """A record ({record column: value}, see records.REC_COLUMNS) from a NAV-PVT payload (92
+    bytes; longer is accepted). None when the receiver has no valid UTC time of day yet.
+    Raises ValueError for a short payload or a value out of its range (latitude beyond
+    +-90 deg, longitude beyond +-180 deg, height beyond +-100 km, negative ground speed,
+    heading beyond +-360 deg, nano beyond +-1 s)."""
     if len(payload) < 92:
         raise ValueError(f"NAV-PVT payload of {len(payload)} bytes, expected 92")
     (
@@ -130,6 +134,8 @@ def parse_nav_pvt(payload: bytes) -> Record | None:
         _flags3,
         *_rest,
     ) = _PVT.unpack_from(payload)
+    if not -1_000_000_000 <= nano <= 1_000_000_000:
+        raise ValueError(f"NAV-PVT nano {nano} is outside +-1e9 ns")
     valid_date = bool(valid & 0x01)
     valid_time = bool(valid & 0x02)
     if not valid_time or hour > 23 or minute > 59 or sec > 60:
@@ -149,23 +155,29 @@ def parse_nav_pvt(payload: bytes) -> Record | None:
         tod_ms = round(tod_ns / 1e6) % 86_400_000
     q = pvt_quality(fix_type, flags)
     has_pos = fix_type in (2, 3, 4) and bool(flags & 0x01)
+    if has_pos and not (abs(lat) <= 900_000_000 and abs(lon) <= 1_800_000_000):
+        raise ValueError(f"NAV-PVT position lat {lat / 1e7} deg, lon {lon / 1e7} deg out of range")
+    if has_pos and abs(height) > 100_000_000:
+        raise ValueError(f"NAV-PVT height {height / 1e3} m is beyond +-100 km")
+    if g_speed < 0 or abs(head_mot) > 36_000_000:
+        raise ValueError(
+            f"NAV-PVT ground speed {g_speed / 1e3} m/s / heading {head_mot / 1e5} deg out of range"
+        )
     lat_deg = lat / 1e7 if has_pos else math.nan
     lon_deg = lon / 1e7 if has_pos else math.nan
     # ellipsoidal height (not hMSL): FixArray.h_m is the WGS84 height, like GGA alt + sep
     h_m = height / 1e3 if has_pos else math.nan
-    return (
-        K_PVT,
-        tod_ms,
-        rec_day,
-        t_ns,
-        lat_deg,
-        lon_deg,
-        h_m,
-        q,
-        num_sv,
-        math.nan,
-        h_acc / 1e3,
-        g_speed / 1e3,
-        head_mot / 1e5,
-        math.nan,
-    )
+    return {
+        "kind": K_PVT,
+        "tod_ms": tod_ms,
+        "day": rec_day,
+        "t_ns": t_ns,
+        "lat_deg": lat_deg,
+        "lon_deg": lon_deg,
+        "h_m": h_m,
+        "quality": q,
+        "sats": num_sv,
+        "h_acc_m": h_acc / 1e3,
+        "speed_mps": g_speed / 1e3,
+        "course_deg": head_mot / 1e5,
+    }
