@@ -38,7 +38,6 @@ from navtest.logio.records import (
     K_RMC,
     K_VTG,
     Records,
-    concat_records,
     days_from_civil,
     empty_records,
 )
@@ -176,7 +175,15 @@ def _by_length(
 def _windows(buf: npt.NDArray[np.uint8], width: int) -> npt.NDArray[np.uint8]:
     """All `width`-byte windows of buf as a (len, width) view (no copy)."""
     padded = buf if buf.shape[0] >= width else np.concatenate((buf, np.zeros(width, np.uint8)))
-    return np.lib.stride_tricks.sliding_window_view(padded, width)
+    n = padded.shape[0] - width + 1
+    st = padded.strides[0]
+    return np.lib.stride_tricks.as_strided(padded, (n, width), (st, st), writeable=False)
+
+
+def _member(values: npt.NDArray[np.int64], table: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
+    """values in `table` (sorted, non-empty): np.isin without its set-up cost."""
+    i = np.minimum(np.searchsorted(table, values), table.shape[0] - 1)
+    return np.asarray(table[i] == values)
 
 
 def _field_matrix(
@@ -430,17 +437,9 @@ def parse_lines(
     )
     addr_end = np.where((star >= 0) & (fc > star), star, fc)
     addr_len = addr_end - dpos - 1
-    win = _windows(buf, 11)[np.minimum(dpos, max(L - 11, 0))] if L >= 11 else None
-    if win is None:
-        padded = np.concatenate((buf, np.zeros(11, np.uint8)))
-        win = _windows(padded, 11)[dpos]
-    col = np.arange(1, 11)[None, :]
-    addr_chars_ok = np.asarray((_ADDR_OK[win[:, 1:]] | (col > addr_len[:, None])).all(axis=1))
-    if L >= 11:
-        # sentences within 11 bytes of the buffer end: the window was shifted; check directly
-        for j in np.flatnonzero(dpos > L - 11).tolist():
-            a = int(dpos[j])
-            addr_chars_ok[j] = bool(_ADDR_OK[buf[a + 1 : int(addr_end[j])]].all())
+    col = np.arange(1, 11)
+    chars = buf[np.minimum(dpos[:, None] + col, L - 1)]
+    addr_chars_ok = np.asarray((_ADDR_OK[chars] | (col > addr_len[:, None])).all(axis=1))
     bad = ok & ((addr_len < 3) | (addr_len > 10) | ~addr_chars_ok)
     for j in np.flatnonzero(bad).tolist():
         addr = buf[dpos[j] + 1 : min(addr_end[j], dpos[j] + 13)].tobytes()
@@ -470,12 +469,12 @@ def parse_lines(
         | buf[fmt_at[t] + 2].astype(np.int64)
     )
     messages: dict[str, int] = {}
-    unused = three & np.isin(code, _UNUSED_CODES)
+    unused = three & _member(code, _UNUSED_CODES)
     if unused.any():
         codes, counts = np.unique(code[unused], return_counts=True)
         for c, m in zip(codes.tolist(), counts.tolist(), strict=True):
             messages[_CODE_NAMES[c]] = m
-    other = ok & ~unused & ~np.isin(code, list(_USED_CODE))
+    other = ok & ~unused & ~_member(code, _TAKEN_CODES)
     for j in np.flatnonzero(other).tolist():
         a = int(dpos[j])
         address = buf[a + 1 : addr_end[j]].tobytes().decode("ascii")
@@ -484,28 +483,16 @@ def parse_lines(
         else:
             fmt = address[2:] if len(address) == 5 else address
             rej.add(a, "unknown_sentence", f"unknown sentence type {fmt!r}")
-    # -- the sentences we take ---------------------------------------------------------------
-    n_fields = np.searchsorted(cpos, np.maximum(star, 0)) - kc
-    tables: list[Records] = []
-    for c, name in _USED_CODE.items():
-        sel = np.flatnonzero(ok & (code == c))
-        if sel.size == 0:
-            continue
-        recs, good = _FIELD_PARSERS[name](
-            _Fields(buf, cpos, kc[sel], n_fields[sel], star[sel], dpos[sel], name, rej)
-        )
-        if good.size:
-            recs["offset"] = dpos[sel[good]]
-            tables.append(recs)
-            messages[name] = messages.get(name, 0) + int(good.size)
-    if not tables:
-        records = empty_records(0)
-    elif len(tables) == 1:
-        records = tables[0]
-    else:
-        records = concat_records(tables)
-        order = np.argsort(records["offset"], kind="stable")
-        records = {k2: v[order] for k2, v in records.items()}
+    # -- the sentences we take: one table, in buffer order ---------------------------------
+    take = np.flatnonzero(ok & _member(code, _TAKEN_CODES))
+    records = empty_records(0)
+    if take.size:
+        kind = _KIND_OF[np.searchsorted(_TAKEN_CODES, code[take])]
+        n_fields = np.searchsorted(cpos, star[take]) - kc[take]
+        records = _take(buf, cpos, kc[take], n_fields, star[take], dpos[take], kind, rej)
+        names, counts = np.unique(records["kind"], return_counts=True)
+        for k, cnt in zip(names.tolist(), counts.tolist(), strict=True):
+            messages[_KIND_NAME[k]] = cnt
     return _result(records, messages, rej, dpos, g_pos, g_n)
 
 
@@ -534,194 +521,225 @@ def _result(
     )
 
 
-class _Fields:
-    """Field access for m sentences of one type; records the first failing check of each."""
+_KIND_NAME = {K_GGA: "GGA", K_RMC: "RMC", K_VTG: "VTG", K_GST: "GST"}
+_TAKEN_CODES = np.array(sorted(_code(n.encode()) for n in _KIND_NAME.values()), dtype=np.int64)
+_KIND_OF = np.array(
+    [next(k for k, n in _KIND_NAME.items() if _code(n.encode()) == c) for c in _TAKEN_CODES],
+    dtype=np.int8,
+)
+_NEED = {K_GGA: 14, K_RMC: 9, K_VTG: 8, K_GST: 8}
+_MODE_Q = np.zeros(256, dtype=np.int8)
+for _ch, _q in _MODE_QUALITY.items():
+    _MODE_Q[_ch[0]] = _q
+_MONTH_DAYS = np.array((0, *_MDAYS), dtype=np.int64)
 
-    def __init__(
-        self,
-        buf: npt.NDArray[np.uint8],
-        cpos: npt.NDArray[np.int64],
-        kc: npt.NDArray[np.int64],
-        nf: npt.NDArray[np.int64],
-        star: npt.NDArray[np.int64],
-        dpos: npt.NDArray[np.int64],
-        name: str,
-        rej: _Rejects,
-    ) -> None:
-        self.buf, self.cpos, self.kc, self.nf, self.star = buf, cpos, kc, nf, star
-        self.dpos, self.name, self.rej = dpos, name, rej
-        self.m = kc.shape[0]
-        self.ok = np.ones(self.m, dtype=bool)
-        self.L = buf.shape[0]
-
-    def need(self, n: int) -> None:
-        bad = self.ok & (self.nf < n)
-        for j in np.flatnonzero(bad).tolist():
-            self.rej.add(
-                int(self.dpos[j]),
-                "bad_field",
-                f"{self.name} with {int(self.nf[j])} fields, expected at least {n}",
-            )
-        self.ok &= ~bad
-
-    def span(self, j: int) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
-        """(start, length) of field j (0-based after the address); length 0 beyond the last."""
-        has = j < self.nf
-        ci = np.minimum(self.kc + j, self.cpos.shape[0] - 1)
-        a = self.cpos[ci] + 1
-        nxt = np.where(
-            j + 1 < self.nf, self.cpos[np.minimum(ci + 1, self.cpos.shape[0] - 1)], self.star
-        )
-        return np.where(has, a, 0), np.where(has, nxt - a, 0)
-
-    def check(self, good: npt.NDArray[np.bool_], j: int, what: str) -> None:
-        """Reject (bad_field) the sentences still ok whose check `good` failed on field j."""
-        bad = self.ok & ~good
-        if bad.any():
-            s, ln = self.span(j)
-            for r in np.flatnonzero(bad).tolist():
-                text = self.buf[s[r] : s[r] + min(int(ln[r]), 20)].tobytes()
-                self.rej.add(
-                    int(self.dpos[r]), "bad_field", f"{self.name} {what} {text!r} is not valid"
-                )
-            self.ok &= ~bad
-
-    def num(self, j: int, what: str) -> npt.NDArray[np.float64]:
-        s, ln = self.span(j)
-        v, k = _field_matrix(self.buf, s, ln)
-        self.check(k, j, what)
-        return v
-
-    def count(self, j: int, what: str, top: int) -> npt.NDArray[np.float64]:
-        s, ln = self.span(j)
-        v, k = _digits_count(self.buf, s, ln)
-        k &= np.isnan(v) | ((v == np.floor(v)) & (v >= 0) & (v <= top))
-        self.check(k, j, what)
-        return v
-
-    def tod(self, j: int) -> npt.NDArray[np.int64]:
-        s, ln = self.span(j)
-        v, k = _digits_tod(self.buf, s, ln)
-        self.check(k, j, "time")
-        return v
-
-    def char(self, j: int) -> npt.NDArray[np.uint8]:
-        """The field's one character; 0 when empty, 255 when longer."""
-        s, ln = self.span(j)
-        c = self.buf[np.clip(s, 0, self.L - 1)]
-        return np.where(ln == 1, c, np.where(ln == 0, 0, 255)).astype(np.uint8)
-
-    def coord(self, j: int, what: str, neg: str, pos: str, limit: float) -> npt.NDArray[np.float64]:
-        v = self.num(j, what)
-        out, k = _fast_coord(v, self.char(j + 1), ord(neg), ord(pos), limit)
-        self.check(k, j, what)
-        return out
-
-    def finish(self, recs: Records) -> tuple[Records, npt.NDArray[np.int64]]:
-        good = np.flatnonzero(self.ok)
-        return {k: v[good] for k, v in recs.items()}, good
+# Values read, per sentence kind: (slot, field index, how, what the message calls it), in the
+# order their checks run (a sentence is rejected for the first that fails). "num": a number;
+# "tod": hhmmss.ss; "q"/"sats": counts up to 9 / 32767; "char": one character (no check).
+_SLOTS: tuple[tuple[str, int, int, str, str], ...] = (
+    ("gga_tod", K_GGA, 0, "tod", "time"),
+    ("gga_lat", K_GGA, 1, "num", "latitude"),
+    ("gga_ns", K_GGA, 2, "char", ""),
+    ("gga_lon", K_GGA, 3, "num", "longitude"),
+    ("gga_ew", K_GGA, 4, "char", ""),
+    ("gga_q", K_GGA, 5, "q", "quality"),
+    ("gga_sats", K_GGA, 6, "sats", "satellites"),
+    ("gga_hdop", K_GGA, 7, "num", "hdop"),
+    ("gga_alt", K_GGA, 8, "num", "altitude"),
+    ("gga_sep", K_GGA, 10, "num", "geoid separation"),
+    ("gga_age", K_GGA, 12, "num", "correction age"),
+    ("rmc_tod", K_RMC, 0, "tod", "time"),
+    ("rmc_status", K_RMC, 1, "char", ""),
+    ("rmc_lat", K_RMC, 2, "num", "latitude"),
+    ("rmc_ns", K_RMC, 3, "char", ""),
+    ("rmc_lon", K_RMC, 4, "num", "longitude"),
+    ("rmc_ew", K_RMC, 5, "char", ""),
+    ("rmc_sog", K_RMC, 6, "num", "speed"),
+    ("rmc_cog", K_RMC, 7, "num", "course"),
+    ("rmc_date", K_RMC, 8, "date", "date"),
+    ("rmc_mode", K_RMC, 11, "first", ""),
+    ("vtg_cog", K_VTG, 0, "num", "course"),
+    ("vtg_kmh", K_VTG, 6, "num", "speed km/h"),
+    ("vtg_knots", K_VTG, 4, "num", "speed knots"),
+    ("gst_tod", K_GST, 0, "tod", "time"),
+    ("gst_sdlat", K_GST, 5, "num", "latitude sigma"),
+    ("gst_sdlon", K_GST, 6, "num", "longitude sigma"),
+)
 
 
-def _table(m: int, kind: int, **cols: Any) -> Records:
-    recs = empty_records(m)
-    recs["kind"][:] = kind
-    for k, v in cols.items():
-        recs[k] = np.asarray(v, dtype=recs[k].dtype) if np.ndim(v) else np.full(m, v, recs[k].dtype)
-    return recs
-
-
-def _gga(f: _Fields) -> tuple[Records, npt.NDArray[np.int64]]:
-    f.need(14)
-    tod = f.tod(0)
-    lat = f.coord(1, "latitude", "S", "N", 90.0)
-    lon = f.coord(3, "longitude", "W", "E", 180.0)
-    q = f.count(5, "quality", 9)
-    sats = f.count(6, "satellites", 32767)
-    hdop = f.num(7, "hdop")
-    alt = f.num(8, "altitude")
-    sep = f.num(10, "geoid separation")
-    age = f.num(12, "correction age")
-    # GGA altitude is above the geoid; ellipsoidal height = altitude + separation.
-    recs = _table(
-        f.m,
-        K_GGA,
-        tod_ms=tod,
-        lat_deg=lat,
-        lon_deg=lon,
-        h_m=alt + np.where(np.isnan(sep), 0.0, sep),
-        quality=np.where(np.isnan(q), 0, q),
-        sats=np.where(np.isnan(sats), -1, sats),
-        hdop=hdop,
-        corr_age_s=age,
+# per kind: (slot names, field indices); per way of reading: [(kind, slot columns)]
+_SLOTS_OF: dict[int, tuple[list[str], npt.NDArray[np.int64]]] = {
+    k: (
+        [sl[0] for sl in _SLOTS if sl[1] == k],
+        np.array([sl[2] for sl in _SLOTS if sl[1] == k], dtype=np.int64),
     )
-    return f.finish(recs)
+    for k in _KIND_NAME
+}
+_HOW_COLS: dict[str, list[tuple[int, list[int]]]] = {
+    how: [
+        (k, [c for c, sl in enumerate(sl2 for sl2 in _SLOTS if sl2[1] == k) if sl[3] in hows])
+        for k in _KIND_NAME
+    ]
+    for how, hows in (("num", ("num",)), ("tod", ("tod",)), ("q", ("q", "sats")))
+}
+_HOW_COLS = {h: [(k, cols) for k, cols in v if cols] for h, v in _HOW_COLS.items()}
 
 
-def _rmc(f: _Fields) -> tuple[Records, npt.NDArray[np.int64]]:
-    f.need(9)
-    tod = f.tod(0)
-    status = f.char(1)
-    lat = f.coord(2, "latitude", "S", "N", 90.0)
-    lon = f.coord(4, "longitude", "W", "E", 180.0)
-    sog = f.num(6, "speed")
-    cog = f.num(7, "course")
-    ds, dl = f.span(8)
-    L = f.L
-    dig = f.buf[np.clip(ds[:, None] + np.arange(6)[None, :], 0, L - 1)].astype(np.int64) - 48
+def _take(
+    buf: npt.NDArray[np.uint8],
+    cpos: npt.NDArray[np.int64],
+    kc: npt.NDArray[np.int64],
+    nf: npt.NDArray[np.int64],
+    star: npt.NDArray[np.int64],
+    dpos: npt.NDArray[np.int64],
+    kind: npt.NDArray[np.int8],
+    rej: _Rejects,
+) -> Records:
+    """Records of m framed GGA/RMC/VTG/GST sentences (`kind` each); rejects (bad_field) the
+    sentences with too few fields or a field that fails its check. Every value of every
+    sentence is read in one vectorised call per kind of field, whatever the mix."""
+    m = kind.shape[0]
+    L = buf.shape[0]
+    jj = np.arange(14)
+    ci = np.minimum(kc[:, None] + jj, cpos.shape[0] - 1)
+    # column j: position of comma j of each sentence, or its '*' (j >= number of fields)
+    bnd = np.where(jj < nf[:, None], cpos[ci], star[:, None])
+    rows_of = {k: np.flatnonzero(kind == k) for k in _KIND_NAME}
+    # where each slot's field lies: one (sentences x slots) gather per kind
+    spans: dict[str, tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.int64]]]
+    spans = {}
+    mats: dict[int, tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]] = {}
+    for k, (names, js) in _SLOTS_OF.items():
+        rows = rows_of[k]
+        sub = bnd[rows]
+        a = sub[:, js] + 1
+        ln = np.where(nf[rows, None] > js, sub[:, js + 1] - a, 0)
+        mats[k] = (a, ln)
+        for c, slot in enumerate(names):
+            spans[slot] = (rows, a[:, c], ln[:, c])
+    val: dict[str, npt.NDArray[Any]] = {}
+    good: dict[str, npt.NDArray[np.bool_]] = {}
+    for how, parse in (("num", _field_matrix), ("tod", _digits_tod), ("q", _digits_count)):
+        parts = [(k, cols) for k, cols in _HOW_COLS[how] if mats[k][0].shape[0]]
+        if not parts:
+            for k, cols in _HOW_COLS[how]:
+                for c in cols:
+                    val[_SLOTS_OF[k][0][c]] = np.empty(0)
+                    good[_SLOTS_OF[k][0][c]] = np.empty(0, dtype=bool)
+            continue
+        starts = np.concatenate([mats[k][0][:, cols].ravel() for k, cols in parts])
+        lens = np.concatenate([mats[k][1][:, cols].ravel() for k, cols in parts])
+        v, k_ok = parse(buf, starts, lens)
+        i = 0
+        done = set()
+        for k, cols in parts:
+            n = mats[k][0].shape[0] * len(cols)
+            vm = v[i : i + n].reshape(-1, len(cols))
+            km = k_ok[i : i + n].reshape(-1, len(cols))
+            i += n
+            for ci, c in enumerate(cols):
+                val[_SLOTS_OF[k][0][c]], good[_SLOTS_OF[k][0][c]] = vm[:, ci], km[:, ci]
+            done.add(k)
+        for k, cols in _HOW_COLS[how]:
+            if k not in done:
+                for c in cols:
+                    val[_SLOTS_OF[k][0][c]] = np.empty(0)
+                    good[_SLOTS_OF[k][0][c]] = np.empty(0, dtype=bool)
+    for slot, top in (("gga_q", 9), ("gga_sats", 32767)):
+        v = val[slot]
+        good[slot] = good[slot] & (np.isnan(v) | ((v == np.floor(v)) & (v >= 0) & (v <= top)))
+    for slot, _k, _j, how, _what in _SLOTS:
+        if how in ("char", "first"):
+            _rows, a, ln = spans[slot]
+            ch = buf[np.clip(a, 0, L - 1)]
+            one = ln == 1 if how == "char" else ln > 0
+            val[slot] = np.where(one, ch, np.where(ln == 0, 0, 255)).astype(np.uint8)
+    # coordinates: the hemisphere decides the sign and must be N/S, E/W
+    for lat, ns, lon, ew in (
+        ("gga_lat", "gga_ns", "gga_lon", "gga_ew"),
+        ("rmc_lat", "rmc_ns", "rmc_lon", "rmc_ew"),
+    ):
+        for value, hemi, neg, pos, limit in ((lat, ns, "S", "N", 90.0), (lon, ew, "W", "E", 180.0)):
+            out, k_ok = _fast_coord(val[value], val[hemi], ord(neg), ord(pos), limit)
+            val[value], good[value] = out, good[value] & k_ok
+    # RMC date ddmmyy: a calendar date or empty
+    _r, ds, dl = spans["rmc_date"]
+    dig = buf[np.clip(ds[:, None] + np.arange(6)[None, :], 0, L - 1)].astype(np.int64) - 48
     okd = (dl == 6) & ((dig >= 0) & (dig <= 9)).all(axis=1)
     dd = dig[:, 0] * 10 + dig[:, 1]
     mo = dig[:, 2] * 10 + dig[:, 3]
     yy = dig[:, 4] * 10 + dig[:, 5]
     yy = yy + np.where(yy < 80, 2000, 1900)
-    mdays = np.array((0, *_MDAYS), dtype=np.int64)
     leap = (yy % 4 == 0) & ((yy % 100 != 0) | (yy % 400 == 0))
-    okd &= (mo >= 1) & (mo <= 12) & (dd >= 1) & (dd <= mdays[np.clip(mo, 0, 12)])
+    okd &= (mo >= 1) & (mo <= 12) & (dd >= 1) & (dd <= _MONTH_DAYS[np.clip(mo, 0, 12)])
     okd &= ~((mo == 2) & (dd == 29) & ~leap)
-    f.check(okd | (dl == 0), 8, "date")
-    day = np.where(okd, days_from_civil(yy, np.clip(mo, 1, 12), np.clip(dd, 1, 31)), -1)
-    # mode field (index 11) when present; its first character decides the quality
-    ms, ml = f.span(11)
-    mode = np.where(ml > 0, f.buf[np.clip(ms, 0, L - 1)], 0)
-    qtab = np.zeros(256, dtype=np.int8)
-    for ch, qq in _MODE_QUALITY.items():
-        qtab[ch[0]] = qq
-    q = np.where(ml > 0, qtab[mode], np.where(status == ord("A"), 1, 0))
-    q = np.where(status == ord("V"), 0, q)
-    recs = _table(
-        f.m,
-        K_RMC,
-        tod_ms=tod,
-        day=day,
-        lat_deg=lat,
-        lon_deg=lon,
-        quality=q,
-        speed_mps=sog * KNOT_MPS,
-        course_deg=cog,
-    )
-    return f.finish(recs)
+    good["rmc_date"] = okd | (dl == 0)
+    val["rmc_date"] = np.where(okd, days_from_civil(yy, np.clip(mo, 1, 12), np.clip(dd, 1, 31)), -1)
+    # VTG: the knots field counts only where km/h is missing
+    good["vtg_knots"] = good["vtg_knots"] | ~np.isnan(val["vtg_kmh"])
+    # -- which sentences pass: too few fields first, then the first failing field ----------
+    need = np.zeros(m, dtype=np.int64)
+    for k, rows in rows_of.items():
+        need[rows] = _NEED[k]
+    alive = nf >= need
+    for r in np.flatnonzero(~alive).tolist():
+        name = _KIND_NAME[int(kind[r])]
+        rej.add(
+            int(dpos[r]),
+            "bad_field",
+            f"{name} with {int(nf[r])} fields, expected at least {int(need[r])}",
+        )
+    if not all(bool(g.all()) for g in good.values()):
+        for slot, k, _j, _how, what in _SLOTS:
+            if slot not in good:
+                continue
+            rows = rows_of[k]
+            bad = alive[rows] & ~good[slot]
+            if not bad.any():
+                continue
+            _rows, a, ln = spans[slot]
+            for i in np.flatnonzero(bad).tolist():
+                text = buf[a[i] : a[i] + min(int(ln[i]), 20)].tobytes()
+                r = int(rows[i])
+                rej.add(int(dpos[r]), "bad_field", f"{_KIND_NAME[k]} {what} {text!r} is not valid")
+                alive[r] = False
+    # -- the records ---------------------------------------------------------------------------
+    recs = empty_records(m)
+    recs["kind"][:] = kind
 
+    def put(col: str, slot: str, v: Any = None) -> None:
+        recs[col][spans[slot][0]] = val[slot] if v is None else v
 
-def _vtg(f: _Fields) -> tuple[Records, npt.NDArray[np.int64]]:
-    f.need(8)
-    cog = f.num(0, "course")
-    kmh = f.num(6, "speed km/h")
-    knots_s, knots_l = f.span(4)
-    kn, k = _field_matrix(f.buf, knots_s, knots_l)
-    # the knots field counts only where km/h is missing
-    f.check(k | ~np.isnan(kmh), 4, "speed knots")
-    speed = np.where(np.isnan(kmh), kn * KNOT_MPS, kmh * KMH_MPS)
-    return f.finish(_table(f.m, K_VTG, speed_mps=speed, course_deg=cog))
-
-
-def _gst(f: _Fields) -> tuple[Records, npt.NDArray[np.int64]]:
-    f.need(8)
-    tod = f.tod(0)
-    sd_lat = f.num(5, "latitude sigma")
-    sd_lon = f.num(6, "longitude sigma")
-    return f.finish(_table(f.m, K_GST, tod_ms=tod, h_acc_m=np.hypot(sd_lat, sd_lon)))
-
-
-_FIELD_PARSERS = {"GGA": _gga, "RMC": _rmc, "VTG": _vtg, "GST": _gst}
+    put("tod_ms", "gga_tod")
+    put("tod_ms", "rmc_tod")
+    put("tod_ms", "gst_tod")
+    put("lat_deg", "gga_lat")
+    put("lon_deg", "gga_lon")
+    put("lat_deg", "rmc_lat")
+    put("lon_deg", "rmc_lon")
+    # GGA altitude is above the geoid; ellipsoidal height = altitude + separation.
+    sep = val["gga_sep"]
+    put("h_m", "gga_alt", val["gga_alt"] + np.where(np.isnan(sep), 0.0, sep))
+    put("quality", "gga_q", np.where(np.isnan(val["gga_q"]), 0, val["gga_q"]))
+    put("sats", "gga_sats", np.where(np.isnan(val["gga_sats"]), -1, val["gga_sats"]))
+    put("hdop", "gga_hdop")
+    put("corr_age_s", "gga_age")
+    put("day", "rmc_date")
+    status, mode = val["rmc_status"], val["rmc_mode"]
+    # RMC quality: the mode indicator's when present, else from the status (V: no fix)
+    q = np.where(mode > 0, _MODE_Q[mode], np.where(status == ord("A"), 1, 0))
+    put("quality", "rmc_tod", np.where(status == ord("V"), 0, q))
+    put("speed_mps", "rmc_sog", val["rmc_sog"] * KNOT_MPS)
+    put("course_deg", "rmc_cog")
+    kmh = val["vtg_kmh"]
+    put("speed_mps", "vtg_kmh", np.where(np.isnan(kmh), val["vtg_knots"] * KNOT_MPS, kmh * KMH_MPS))
+    put("course_deg", "vtg_cog")
+    put("h_acc_m", "gst_sdlat", np.hypot(val["gst_sdlat"], val["gst_sdlon"]))
+    recs["offset"] = dpos
+    if alive.all():
+        return recs
+    keep = np.flatnonzero(alive)
+    return {k: v[keep] for k, v in recs.items()}
 
 
 # --------------------------------------------------------------------------------------------

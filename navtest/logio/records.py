@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from navtest.fixes import COLUMNS as FIX_COLUMNS
 from navtest.fixes import FixArray
 
 # record kinds
@@ -234,7 +235,7 @@ def assemble(
 
     cols: dict[str, npt.NDArray[Any]] = {}
     for col, kinds in _PRIORITY.items():
-        dt = FixArray.empty(0).columns()[col].dtype
+        dt = np.dtype(FIX_COLUMNS[col][0])
         fill: float | int = np.nan if dt.kind == "f" else (-1 if col == "sats" else 0)
         a = np.full(n_ep, fill, dtype=dt)
         e, i = first_per_epoch(col, kinds)
