@@ -16,6 +16,7 @@ import numpy.typing as npt
 
 from evaluator.paths import PathModel, bearing_deg, path_model
 from navtest.fixes import FixArray
+from navtest.logio.nmea import nmea_epochs
 from navtest.trial import PathSpec, RoverSpec, Trial
 
 F64 = npt.NDArray[np.float64]
@@ -192,73 +193,9 @@ def simulate_static(
     return SyntheticRun(fx, e, n, zero, zero, zero, ne, nn), arrivals
 
 
-def _dm(value_deg: F64, deg_digits: int) -> tuple[list[str], list[str]]:
-    """NMEA ddmm.mmmmmmmm fields and hemispheres for latitudes (2) or longitudes (3)."""
-    a = np.abs(value_deg)
-    d = np.floor(a).astype(np.int64)
-    m = (a - d) * 60.0
-    # rounding to 8 decimals can give 60.00000000 minutes: carry into the degrees
-    m = np.round(m, 8)
-    carry = m >= 60.0
-    d = d + carry
-    m = np.where(carry, m - 60.0, m)
-    fmt = f"{{:0{deg_digits}d}}{{:011.8f}}"
-    fields = [fmt.format(int(x), float(y)) for x, y in zip(d.tolist(), m.tolist(), strict=True)]
-    if deg_digits == 2:
-        hemi = np.where(value_deg < 0, "S", "N").tolist()
-    else:
-        hemi = np.where(value_deg < 0, "W", "E").tolist()
-    return fields, hemi
-
-
-def _with_checksums(bodies: list[str]) -> bytes:
-    """'$' + body + '*HH\\r\\n' per body, the XOR checksums computed with numpy."""
-    joined = "".join(bodies).encode("ascii")
-    buf = np.frombuffer(joined, dtype=np.uint8)
-    lens = np.fromiter((len(b) for b in bodies), dtype=np.int64, count=len(bodies))
-    starts = np.concatenate([[0], np.cumsum(lens)[:-1]])
-    cs = np.bitwise_xor.reduceat(buf, starts) if buf.size else np.empty(0, dtype=np.uint8)
-    return "".join(f"${b}*{c:02X}\r\n" for b, c in zip(bodies, cs.tolist(), strict=True)).encode(
-        "ascii"
-    )
-
-
 def nmea_log(fixes: FixArray, talker: str = "GN") -> bytes:
-    """An NMEA 0183 log of the fixes: one GGA and one RMC per fix (UTC time, date, SOG in
-    knots and COG when present), checksummed, CRLF line ends. Ellipsoidal height goes in the
-    GGA altitude with a zero geoid separation, so it reads back as the same height."""
-    t_ns = fixes.t_ns
-    sec = t_ns // 1_000_000_000
-    cs = (t_ns % 1_000_000_000) // 10_000_000
-    days = sec // 86_400
-    tod = sec % 86_400
-    hh, mm, ss = tod // 3600, (tod % 3600) // 60, tod % 60
-    times = [
-        f"{h:02d}{m:02d}{s:02d}.{c:02d}"
-        for h, m, s, c in zip(hh.tolist(), mm.tolist(), ss.tolist(), cs.tolist(), strict=True)
-    ]
-    dates_np = (np.datetime64("1970-01-01") + days.astype("timedelta64[D]")).astype(str)
-    dates = [f"{d[8:10]}{d[5:7]}{d[2:4]}" for d in dates_np.tolist()]
-    lat, ns_ = _dm(fixes.lat_deg, 2)
-    lon, ew = _dm(fixes.lon_deg, 3)
-    q = fixes.quality.tolist()
-    sats = np.where(fixes.sats >= 0, fixes.sats, 0).tolist()
-    hdop = np.where(np.isfinite(fixes.hdop), fixes.hdop, 99.9).tolist()
-    alt = np.where(np.isfinite(fixes.h_m), fixes.h_m, 0.0).tolist()
-    age = fixes.corr_age_s.tolist()
-    sog = fixes.speed_mps * (3600.0 / 1852.0)
-    sog_s = [f"{v:.3f}" if v == v else "" for v in sog.tolist()]
-    cog_s = [f"{v:.2f}" if v == v else "" for v in fixes.course_deg.tolist()]
-    bodies: list[str] = []
-    for i in range(len(fixes)):
-        a = f"{age[i]:.1f}" if age[i] == age[i] else ""
-        status = "A" if q[i] > 0 else "V"
-        bodies.append(
-            f"{talker}GGA,{times[i]},{lat[i]},{ns_[i]},{lon[i]},{ew[i]},{q[i]},{sats[i]:02d},"
-            f"{hdop[i]:.1f},{alt[i]:.4f},M,0.000,M,{a},0000"
-        )
-        bodies.append(
-            f"{talker}RMC,{times[i]},{status},{lat[i]},{ns_[i]},{lon[i]},{ew[i]},{sog_s[i]},"
-            f"{cog_s[i]},{dates[i]},,,D"
-        )
-    return _with_checksums(bodies)
+    """An NMEA 0183 log of the fixes: one GGA and one RMC per fix (navtest.logio.nmea's
+    writer: UTC time, date, SOG in knots and COG when present, checksummed, CRLF line ends).
+    Ellipsoidal height goes in the GGA altitude with a zero geoid separation, so it reads
+    back as the same height."""
+    return nmea_epochs(fixes, sentences=("GGA", "RMC"), talker=talker)

@@ -25,10 +25,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from navtest.fixes import FixArray
 from navtest.frame import LocalFrame
-from navtest.logio.nmea import xor_checksum
+from navtest.logio.nmea import nmea_epochs
 from navtest.rtcm import CRC_LEN, HEADER_LEN, PREAMBLE, RtcmFramer, crc24q
-from navtest.sources import ByteSource, nmea_lat_lon
+from navtest.sources import ByteSource
 from rover_agent.robot import NormalStream, Robot
 
 FIXED, FLOAT, SINGLE = 4, 5, 1
@@ -161,12 +162,6 @@ class EnuToGeodetic:
         return math.degrees(lat), math.degrees(math.atan2(y, x)), h
 
 
-def _sentence(body: str) -> bytes:
-    """'$' + body + '*' + checksum + CRLF (as navtest.sources.nmea_sentence)."""
-    b = body.encode("ascii")
-    return b"$%s*%02X\r\n" % (b, xor_checksum(b))
-
-
 def _whole_frames(data: bytes) -> list[tuple[int, bytes]] | None:
     """[(message type, frame)] when `data` is exactly a run of whole RTCM3 frames by their
     headers (as the agent writes them: each correction sample holds whole frames), else
@@ -230,8 +225,6 @@ class SimReceiver(ByteSource):
         self.sats = 18
         o = frame.origin
         self._geodetic = EnuToGeodetic(o.lat_deg, o.lon_deg, o.h_m)
-        self._date_day = -1
-        self._date = ""
         self._base_frame = b""
 
     # ------------------------------------------------------------------ corrections in
@@ -331,18 +324,6 @@ class SimReceiver(ByteSource):
         sats = self.sats
         hdop = 0.55 + 8.0 / sats * 0.1
         rtk = q in (FIXED, FLOAT)
-        tod = t_utc_s % 86400.0
-        hh, rem = divmod(tod, 3600.0)
-        mm, ss = divmod(rem, 60.0)
-        hms = f"{int(hh):02d}{int(mm):02d}{ss:05.2f}"
-        la, ns, lo, ew = nmea_lat_lon(lat, lon)
-        # GGA as navtest.sources.gga_sentence writes it (geoid separation 0: h = altitude)
-        age_f = f"{min(age, 999.0):.1f}" if rtk and age is not None else ""
-        sid_f = f"{sid:04d}" if rtk and sid is not None else ""
-        out = _sentence(
-            f"GNGGA,{hms},{la},{ns},{lo},{ew},{q},{sats:02d},{hdop:.2f},{h:.4f},M,0.0000,M,"
-            f"{age_f},{sid_f}"
-        )
         # speed and course over ground from the velocity with Doppler-level noise
         z = model.normal
         sn = model.p.speed_noise_mps
@@ -350,18 +331,25 @@ class SimReceiver(ByteSource):
         vn = st.v_mps * math.sin(st.yaw_rad) + sn * z()
         sog = math.hypot(ve, vn)
         cog = (math.degrees(math.atan2(ve, vn)) + 360.0) % 360.0
-        day = int(t_utc_s // 86400.0)
-        if day != self._date_day:
-            self._date_day = day
-            self._date = time.strftime("%d%m%y", time.gmtime(t_utc_s))
-        mode = "R" if q == FIXED else ("F" if q == FLOAT else "A")
-        course = f"{cog:.2f}" if sog > 0.05 else ""
-        out += _sentence(
-            f"GNRMC,{hms},A,{la},{ns},{lo},{ew},{sog / 0.514444:.3f},{course},{self._date},,,"
-            f"{mode},V"
+        fix = FixArray.from_columns(
+            t_ns=[round(t_utc_s * 1e9)],
+            lat_deg=[lat],
+            lon_deg=[lon],
+            h_m=[h],
+            quality=[q],
+            sats=[sats],
+            hdop=[hdop],
+            h_acc_m=[sig_h],
+            speed_mps=[sog],
+            course_deg=[cog if sog > 0.05 else math.nan],
+            corr_age_s=[min(age, 999.0) if rtk and age is not None else math.nan],
         )
-        s1 = f"{sig_h / math.sqrt(2.0):.3f}"
-        out += _sentence(f"GNGST,{hms},{s1},{s1},{s1},0.0,{s1},{s1},{sig_v:.3f}")
+        out = nmea_epochs(
+            fix,
+            sentences=("GGA", "RMC", "GST"),
+            station_id=sid if rtk else None,
+            v_acc_m=np.array([sig_v]),
+        )
         self.epochs += 1
         return out
 
