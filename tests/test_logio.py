@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import math
+import struct
 from collections import Counter
 from pathlib import Path
 
@@ -18,7 +19,9 @@ from pyubx2 import UBXMessage, UBXReader
 from navtest.errors import ParseError
 from navtest.fixes import FixArray
 from navtest.logio import StreamDecoder, parse_log_bytes, read_log
-from navtest.logio.nmea import xor_checksum
+from navtest.logio.nmea import MAX_LINE, xor_checksum
+from navtest.logio.stream import MAX_EPOCH_RECORDS
+from navtest.logio.ubx import checksum as pvt_checksum
 from navtest.logio.ubx import pvt_quality
 from navtest.quality import count_by_quality
 from tests.conftest import DATA, needs_captures
@@ -385,6 +388,7 @@ def test_sentence_reasons() -> None:
         (nmea("GNRMC,120000.00,A,5327.0,N,00214.4,W,,,310221,,,A").strip(), "bad_field"),
         (nmea("GNVTG,x,T,,M,1.0,N,,K,A").strip(), "bad_field"),
         (nmea("GNGST,120000.00,,,,,y,0.1,").strip(), "bad_field"),
+        (nmea("GNGGA,120000.00,5327.0,N,00214.4,W,1,5,,200000.0,M,,,,").strip(), "bad_field"),
         (nmea("GNXYZ,1").strip(), "unknown_sentence"),
         (nmea("PXYZ,1").strip(), "proprietary_sentence"),
     ]:
@@ -533,3 +537,119 @@ def test_stray_high_bytes_in_nmea_text_cost_only_their_sentence(data_dir: Path) 
     # a corrupted sentence is lost, but its epoch survives through the other one (GGA/RMC)
     assert rep.messages["GGA"] + rep.messages["RMC"] < 244 and len(fast) == 122
     assert rep.errors["garbage_bytes"] > 0
+
+
+# --------------------------------------------------------------------------------------------
+# every reader is linear and bounded; values out of range are rejects (issue 21)
+# --------------------------------------------------------------------------------------------
+
+
+def test_a_20_mb_line_without_newline_is_one_reject_at_its_offset() -> None:
+    head = gga("120000.00") + gga("120001.00")
+    data = head + b"$GNGGA," + b"1" * (20 << 20) + b"\n" + gga("120002.00")
+    fixes, rep = parse_log_bytes(data, "long.log")
+    assert len(fixes) == 3
+    assert rep.errors == {"line_too_long": 1}
+    assert rep.error_examples == [
+        f"long.log:3@byte {len(head)}: line_too_long: a text line longer than {MAX_LINE} bytes "
+        "skipped to its end"
+    ]
+    # streamed, the decoder holds at most one line's worth of bytes beyond the chunk
+    dec = StreamDecoder("s", max_pending=None, date_fallback="epoch")
+    held = 0
+    for i in range(0, len(data), 1 << 16):
+        dec.feed(data[i : i + (1 << 16)])
+        held = max(held, dec.buffered_bytes)
+    assert len(dec.flush()) == 3 and held <= MAX_LINE + (1 << 16)
+    assert dec.errors == Counter({"line_too_long": 1}) and dec.epochs == 3
+
+
+def test_a_header_comment_without_newline_is_not_buffered() -> None:
+    dec = StreamDecoder("s")
+    dec.feed(b"# gpsd header that never ends ")
+    for _ in range(200):
+        dec.feed(b"x" * (1 << 16))
+        assert dec.buffered_bytes == 0
+    # the comment ends; the data after it decodes
+    out = dec.feed(b"\n" + gga("120000.00") + rmc("120000.00") + gga("120001.00"))
+    assert len(out + dec.flush()) == 2 and not dec.errors
+
+
+def test_one_time_of_day_repeated_keeps_a_bounded_epoch() -> None:
+    dec = StreamDecoder("s", max_pending=None, date_fallback="epoch")
+    s = gga("120000.00")
+    n = 3000
+    for _ in range(n):
+        assert not dec.feed(s)
+        assert dec.open_records <= MAX_EPOCH_RECORDS
+    assert dec.errors == Counter({"stuck_time": n - MAX_EPOCH_RECORDS})
+    assert any("stuck_time" in ex and "@byte" in ex for ex in dec.error_examples)
+    out = dec.feed(gga("120001.00")) + dec.flush()
+    assert len(out) == 2
+    # in one piece, the same counts
+    fixes, rep = parse_log_bytes(s * n + gga("120001.00"), "x")
+    assert len(fixes) == 2 and rep.errors == {"stuck_time": n - MAX_EPOCH_RECORDS}
+
+
+@pytest.mark.parametrize(
+    ("row", "why"),
+    [
+        (b"4\r,5,6", "new-line character"),  # a bare carriage return inside a row
+        (b"99999999999999999999999,5,6", "int64"),
+        (b"1e300,5,6", "infinity"),
+        (b"4,214.0,6", "out of range"),
+        (b"4,45.0,-181", "out of range"),
+        (b"4,45.0,6,1e30", "satellite count"),
+        (b"4,45.0,6,-5", "satellite count"),
+        (b"4,45.0,6,3,inf", "infinite"),
+        (b"4,45.0,6,3,1,99999999999999999999999", "seq"),
+    ],
+)
+def test_csv_values_out_of_range_are_bad_rows(row: bytes, why: str) -> None:
+    cells = row.split(b",")
+    row = b",".join(cells + [b""] * (6 - len(cells)))
+    data = b"t_s,lat,lon,sats,hdop,seq\n1,45,6,,,\n" + row + b"\n7,45,6,,,\n"
+    fixes, rep = parse_log_bytes(data, "f.csv")
+    assert len(fixes) == 2 and rep.errors == {"bad_row": 1}, rep.error_examples
+    assert rep.error_examples[0].startswith("f.csv:3: bad_row:") and why in rep.error_examples[0]
+
+
+def _nav_pvt_frame(data_dir: Path) -> bytes:
+    data = (data_dir / "pyubx2/pygpsdata-MIXED.log").read_bytes()
+    i = data.index(b"\xb5\x62\x01\x07\x5c\x00")
+    return data[i : i + 100]
+
+
+@pytest.mark.parametrize(
+    ("offset", "value", "what"),
+    [
+        (24 + 4, 2_140_000_000, "position"),  # lat +214 deg
+        (24 + 4, -2_140_000_000, "position"),  # lat -214 deg
+        (24, 1_900_000_000, "position"),  # lon 190 deg
+        (32, 200_000_000, "height"),  # 200 km
+        (60, -5, "ground speed"),
+        (64, 40_000_000, "heading"),
+        (16, 2_000_000_000, "nano"),
+    ],
+)
+def test_nav_pvt_values_out_of_range_are_bad_fields(
+    data_dir: Path, offset: int, value: int, what: str
+) -> None:
+    frame = bytearray(_nav_pvt_frame(data_dir))
+    good, rep0 = parse_log_bytes(bytes(frame), "p.ubx")
+    assert len(good) == 1 and not rep0.errors
+    payload = bytearray(frame[6:-2])
+    struct.pack_into("<i", payload, offset, value)
+    body = bytes(frame[2:6]) + bytes(payload)
+    bad = b"\xb5\x62" + body + pvt_checksum(body)
+    fixes, rep = parse_log_bytes(bad + bytes(frame), "p.ubx")
+    assert len(fixes) == 1 and rep.errors == {"bad_field": 1}
+    assert what in rep.error_examples[0] and "p.ubx:1@byte 0" in rep.error_examples[0]
+
+
+def test_tum_values_out_of_range_name_the_row() -> None:
+    with pytest.raises(ParseError, match="data row 2: latitude") as ei:
+        parse_log_bytes(b"# timestamp lat lon h\n1 2 3 4 0 0 0 1\n2 214 3 4 0 0 0 1\n", "t.tum")
+    assert ei.value.reason == "out_of_range"
+    with pytest.raises(ParseError, match="int64 nanosecond"):
+        parse_log_bytes(b"# timestamp lat lon h\n1e300 2 3 4 0 0 0 1\n", "t.tum")

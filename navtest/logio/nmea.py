@@ -14,7 +14,7 @@ address is 3-10 of [A-Z0-9] [bad_header]; the XOR of the bytes between '$' and '
 [unknown_sentence, proprietary_sentence]. GGA/RMC/VTG/GST fields: numbers are
 ``[+-]?(\d+\.?\d*|\.\d+)`` of at most 24 characters, an empty field is missing; time
 hhmmss[.ss] < 24 h, (d)ddmm.mm with minutes < 60 and |lat| <= 90, |lon| <= 180, hemisphere
-N/S/E/W, quality 0..9, satellites 0..32767, ddmmyy a calendar date [bad_field]. A line longer
+N/S/E/W, |altitude| and |geoid separation| <= 100 km, quality 0..9, satellites 0..32767, ddmmyy a calendar date [bad_field]. A line longer
 than MAX_LINE is rejected whole [line_too_long].
 
 `nmea_epochs(fixes, ...)` writes GGA (+ RMC, GST) sentences of fixes: the one NMEA writer
@@ -44,8 +44,11 @@ from navtest.logio.records import (
 
 KNOT_MPS = 1852.0 / 3600.0
 KMH_MPS = 1.0 / 3.6
+#: the largest |altitude| or |geoid separation| a GGA may give (m)
+MAX_HEIGHT_M = 100_000.0
 #: a text line longer than this is rejected whole (real sentences are < 100 bytes)
 MAX_LINE = 4096
+LINE_TOO_LONG = f"a text line longer than {MAX_LINE} bytes skipped to its end"
 
 _NUM_RE = re.compile(rb"[+-]?(?:\d+\.?\d*|\.\d+)\Z")
 
@@ -373,8 +376,7 @@ def parse_lines(
     ends = np.asarray(ends, dtype=np.int64)
     too_long = np.flatnonzero(ends - starts > MAX_LINE)
     for i in too_long.tolist():
-        a, b = int(starts[i]), int(ends[i])
-        rej.add(a, "line_too_long", f"a text line of {b - a} bytes (at most {MAX_LINE}) skipped")
+        rej.add(int(starts[i]), "line_too_long", LINE_TOO_LONG)
     if too_long.size:
         keep = ends - starts <= MAX_LINE
         starts, ends = starts[keep], ends[keep]
@@ -645,6 +647,9 @@ def _take(
                 for c in cols:
                     val[_SLOTS_OF[k][0][c]] = np.empty(0)
                     good[_SLOTS_OF[k][0][c]] = np.empty(0, dtype=bool)
+    # heights beyond any vehicle's (a corrupt field): bad_field, like a latitude of 91
+    for slot, limit in (("gga_alt", MAX_HEIGHT_M), ("gga_sep", MAX_HEIGHT_M)):
+        good[slot] = good[slot] & ~(np.abs(val[slot]) > limit)
     for slot, top in (("gga_q", 9), ("gga_sats", 32767)):
         v = val[slot]
         good[slot] = good[slot] & (np.isnan(v) | ((v == np.floor(v)) & (v >= 0) & (v <= top)))

@@ -8,7 +8,6 @@
 from __future__ import annotations
 
 import csv
-import io
 import math
 import re
 from pathlib import Path
@@ -150,6 +149,45 @@ def _csv_float(text: str) -> float:
     return math.nan if t == "" or t.lower() in ("nan", "none", "null", "na") else float(t)
 
 
+_INT64 = 1 << 63
+#: largest |east|, |north|, |up| of an ENU CSV row (further is not a place in a trial frame)
+MAX_ENU_M = 1e7
+
+
+def _bad_row(rep: InputReport, source: str, row_no: int, why: str) -> None:
+    rep.errors["bad_row"] = rep.errors.get("bad_row", 0) + 1
+    if len(rep.error_examples) < MAX_EXAMPLES:
+        rep.error_examples.append(f"{source}:{row_no}: bad_row: {why}")
+
+
+def _check_csv_row(
+    t_ns: int,
+    a: float,
+    b: float,
+    c: float,
+    enu: bool,
+    sats: int,
+    seq: int,
+    vals: tuple[float, ...],
+) -> None:
+    """Raise ValueError for a value out of its range: a time beyond int64 nanoseconds, a
+    latitude beyond +-90 deg or longitude beyond +-180 deg (east/north/up beyond MAX_ENU_M),
+    an infinite number, a satellite count beyond 0..32767, a negative or too large seq."""
+    if not -_INT64 < t_ns < _INT64:
+        raise ValueError(f"time {t_ns} ns is beyond the int64 nanosecond range")
+    if any(math.isinf(x) for x in (a, b, c, *vals)):
+        raise ValueError("a value is infinite")
+    if enu:
+        if max(abs(a), abs(b), abs(c)) > MAX_ENU_M:
+            raise ValueError(f"east/north/up ({a}, {b}, {c}) m beyond {MAX_ENU_M:g} m")
+    elif abs(a) > 90.0 or abs(b) > 180.0:
+        raise ValueError(f"latitude {a} / longitude {b} deg out of range")
+    if not -1 <= sats <= 32767:
+        raise ValueError(f"satellite count {sats} is not 0..32767")
+    if not -1 <= seq < _INT64:
+        raise ValueError(f"seq {seq} is not 0..2^63-1")
+
+
 def parse_csv_bytes(
     data: bytes, source: str = "<bytes>", *, frame: LocalFrame | None = None
 ) -> tuple[FixArray, InputReport]:
@@ -167,11 +205,15 @@ def parse_csv_bytes(
         if sample.count(";") > sample.count(",")
         else ("\t" if "\t" in sample.split("\n")[0] and "," not in sample.split("\n")[0] else ",")
     )
-    reader = csv.reader(io.StringIO(text), delimiter=delim)
+    # one item per line (a bare CR inside a line stays in it: that row is then bad_row)
+    lines = [ln[:-1] if ln.endswith("\r") else ln for ln in text.split("\n")]
+    reader = csv.reader(iter(lines), delimiter=delim)
     try:
         header = next(reader)
     except StopIteration:
         raise ParseError("bad_header", "CSV without a header row", source=source) from None
+    except csv.Error as e:
+        raise ParseError("bad_header", f"CSV header row: {e}", source=source) from None
     cols: dict[str, int] = {}
     unknown = []
     for i, name in enumerate(header):
@@ -224,7 +266,15 @@ def parse_csv_bytes(
         )
     }
     pa, pb, pc = ("east_m", "north_m", "up_m") if enu else ("lat_deg", "lon_deg", "h_m")
-    for row_no, row in enumerate(reader, start=hdr_line + 1):
+    while True:
+        try:
+            row = next(reader)
+        except StopIteration:
+            break
+        except csv.Error as e:
+            _bad_row(rep, source, hdr_line + reader.line_num - 1, str(e))
+            continue
+        row_no = hdr_line + reader.line_num - 1
         if not row or all(not c.strip() for c in row):
             continue
         if row[0].lstrip().startswith("#"):
@@ -256,10 +306,9 @@ def parse_csv_bytes(
                 _csv_float(get("corr_age_s")),
             )
             seq = int(get("seq")) if get("seq").strip() else -1
+            _check_csv_row(t, a, b, c, enu, sats, seq, vals)
         except (ValueError, OverflowError) as e:
-            rep.errors["bad_row"] = rep.errors.get("bad_row", 0) + 1
-            if len(rep.error_examples) < MAX_EXAMPLES:
-                rep.error_examples.append(f"{source}:{row_no}: bad_row: {e}")
+            _bad_row(rep, source, row_no, str(e))
             continue
         out["t_ns"].append(t)
         out["a"].append(a)
@@ -330,7 +379,8 @@ def tum_to_fixes(
     """Fixes from a TUM trajectory: lat/lon files directly, ENU metres through `frame`.
 
     TUM has no solution type: quality is set to 4 (RTK fixed). Raises ParseError
-    ("needs_frame") for an ENU trajectory without a frame.
+    ("needs_frame") for an ENU trajectory without a frame, ("out_of_range") naming the first
+    row whose time or position is out of range.
     """
     if traj.latlon:
         lat, lon, h = traj.xyz_m[:, 0], traj.xyz_m[:, 1], traj.xyz_m[:, 2]
@@ -344,6 +394,22 @@ def tum_to_fixes(
             )
         lat, lon, h = frame.to_geodetic(traj.xyz_m[:, 0], traj.xyz_m[:, 1], traj.xyz_m[:, 2])
     n = len(traj)
+    bad = np.abs(traj.t_s) >= _INT64 / 1e9
+    what = "timestamp beyond the int64 nanosecond range"
+    if traj.latlon:
+        bad2 = (np.abs(traj.xyz_m[:, 0]) > 90.0) | (np.abs(traj.xyz_m[:, 1]) > 180.0)
+        what2 = "latitude beyond +-90 deg or longitude beyond +-180 deg"
+    else:
+        bad2 = np.abs(traj.xyz_m).max(axis=1, initial=0.0) > MAX_ENU_M
+        what2 = f"x, y or z beyond {MAX_ENU_M:g} m"
+    for mask, why in ((bad, what), (bad2, what2)):
+        if mask.any():
+            row = int(np.flatnonzero(mask)[0])
+            raise ParseError(
+                "out_of_range",
+                f"data row {row + 1}: {why}: {float(traj.t_s[row])} {traj.xyz_m[row].tolist()}",
+                source=source,
+            )
     return FixArray.from_columns(
         t_ns=np.rint(traj.t_s * 1e9).astype(np.int64),
         lat_deg=np.asarray(lat, dtype=np.float64),

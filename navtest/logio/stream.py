@@ -29,7 +29,7 @@ import numpy.typing as npt
 from navtest import rtcm
 from navtest.fixes import FixArray
 from navtest.logio import ubx
-from navtest.logio.nmea import MAX_LINE, parse_lines
+from navtest.logio.nmea import LINE_TOO_LONG, MAX_LINE, parse_lines
 from navtest.logio.records import (
     MS_PER_DAY,
     DayState,
@@ -274,6 +274,16 @@ class StreamDecoder:
         self._garbage_line = 0
         self._garbage_n = 0
 
+    @property
+    def buffered_bytes(self) -> int:
+        """Bytes held waiting for the rest of a line or frame (bounded: see module doc)."""
+        return len(self._buf)
+
+    @property
+    def open_records(self) -> int:
+        """Records of the epoch still open (at most MAX_EPOCH_RECORDS)."""
+        return int(self.assembler._open["kind"].shape[0])
+
     # -- error bookkeeping ----------------------------------------------------------------
     def _example(self, text: str) -> None:
         self.last_error = text
@@ -445,7 +455,7 @@ class StreamDecoder:
                         sc.reject(
                             pos,
                             "line_too_long",
-                            f"a text line of more than {MAX_LINE} bytes skipped to its end",
+                            LINE_TOO_LONG,
                         )
                         self._skip_line = True
                         pos = n
