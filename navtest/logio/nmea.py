@@ -603,6 +603,8 @@ def _take(
     m = kind.shape[0]
     L = buf.shape[0]
     jj = np.arange(14)
+    if cpos.shape[0] == 0:  # no comma anywhere: every sentence has 0 fields
+        cpos = np.zeros(1, dtype=np.int64)
     ci = np.minimum(kc[:, None] + jj, cpos.shape[0] - 1)
     # column j: position of comma j of each sentence, or its '*' (j >= number of fields)
     bnd = np.where(jj < nf[:, None], cpos[ci], star[:, None])
