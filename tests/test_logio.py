@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import math
+import struct
 from collections import Counter
 from pathlib import Path
 
@@ -18,8 +19,9 @@ from pyubx2 import UBXMessage, UBXReader
 from navtest.errors import ParseError
 from navtest.fixes import FixArray
 from navtest.logio import StreamDecoder, parse_log_bytes, read_log
-from navtest.logio.nmea import parse_sentence, xor_checksum
-from navtest.logio.reader import _parse_stream
+from navtest.logio.nmea import MAX_LINE, xor_checksum
+from navtest.logio.stream import MAX_EPOCH_RECORDS
+from navtest.logio.ubx import checksum as pvt_checksum
 from navtest.logio.ubx import pvt_quality
 from navtest.quality import count_by_quality
 from tests.conftest import DATA, needs_captures
@@ -111,7 +113,7 @@ def test_real_capture(data_dir: Path, name: str) -> None:
 
 def test_every_capture_parses_without_exception(data_dir: Path) -> None:
     for p in sorted(data_dir.glob("*/*")):
-        if p.suffix == ".md":
+        if p.suffix == ".md" or p.is_dir():
             continue
         fixes, rep = read_log(p)
         assert rep.bytes_total == p.stat().st_size
@@ -353,19 +355,59 @@ def test_unknown_format_is_a_clear_error() -> None:
         parse_log_bytes(b"hello world\nthis is not a log\n", "x.txt")
 
 
-def test_parse_sentence_reasons() -> None:
-    assert parse_sentence(gga("120000.00").strip())[0] == "GGA"
-    assert parse_sentence(nmea("GPGSV,1,1,00").strip()) == ("GSV", None)
+def _reasons(line: bytes) -> tuple[dict[str, int], dict[str, int]]:
+    """(messages, errors) of one line through the stream decoder."""
+    dec = StreamDecoder("x", max_pending=None, date_fallback="epoch")
+    dec.feed(line + b"\r\n")
+    dec.flush()
+    return dict(dec.messages), dict(dec.errors)
+
+
+def test_sentence_reasons() -> None:
+    assert _reasons(gga("120000.00").strip()) == ({"GGA": 1}, {})
+    assert _reasons(nmea("GPGSV,1,1,00").strip()) == ({"GSV": 1}, {})
     for line, reason in [
         (b"$GPGGA,1*00", "bad_checksum"),
-        (b"GPGGA,1*00", "bad_header"),
         (b"$GPGGA,120000", "truncated"),
+        (b"$GPGGA,120000*1", "truncated"),
+        (b"$G*GA,120000*1", "truncated"),
+        (nmea("GPgga,120000").strip(), "bad_header"),
+        (nmea("GP").strip(), "bad_header"),
         (nmea("GNRMC,120000.00,A,5327.0,N,00214.4,W,XXXXX,,060321,,,A").strip(), "bad_field"),
         (nmea("GNGGA,250000.00,,,,,0,,,,,,,,").strip(), "bad_field"),
+        (nmea("GNGGA,120000.00,9100.0,N,00214.4,W,1,5,,,,,,,").strip(), "bad_field"),
+        (nmea("GNGGA,120000.00,5327.0,N,18100.0,W,1,5,,,,,,,").strip(), "bad_field"),
+        (nmea("GNGGA,120000.00,5327.0,X,00214.4,W,1,5,,,,,,,").strip(), "bad_field"),
+        (nmea("GNGGA,120000.00,5327.0,N,00214.4,W,12,5,,,,,,,").strip(), "bad_field"),
+        (nmea("GNGGA,120000.00,5327.0,N,00214.4,W,1,99999,,,,,,,").strip(), "bad_field"),
+        (
+            nmea("GNGGA,120000.00,5327.0,N,00214.4,W,1,5,,1" + "0" * 30 + ",,,,,").strip(),
+            "bad_field",
+        ),
+        (nmea("GNGGA,120000.00,5327.0,N,00214.4,W,1").strip(), "bad_field"),
+        (nmea("GNRMC,120000.00,A,5327.0,N,00214.4,W,,,310221,,,A").strip(), "bad_field"),
+        (nmea("GNVTG,x,T,,M,1.0,N,,K,A").strip(), "bad_field"),
+        (nmea("GNGST,120000.00,,,,,y,0.1,").strip(), "bad_field"),
+        (nmea("GNGGA,120000.00,5327.0,N,00214.4,W,1,5,,200000.0,M,,,,").strip(), "bad_field"),
+        (nmea("GNXYZ,1").strip(), "unknown_sentence"),
+        (nmea("PXYZ,1").strip(), "proprietary_sentence"),
     ]:
-        with pytest.raises(Exception) as ei:
-            parse_sentence(line)
-        assert getattr(ei.value, "reason", None) == reason, line
+        messages, errors = _reasons(line)
+        assert errors == {reason: 1} and not messages, (line, errors, messages)
+
+
+def test_vtg_knots_only_count_without_kmh() -> None:
+    # km/h present: the knots field is not read; missing: knots are the speed
+    assert _reasons(nmea("GPVTG,10.0,T,,M,junk,N,3.6,K,A").strip()) == ({"VTG": 1}, {})
+    assert _reasons(nmea("GPVTG,10.0,T,,M,junk,N,,K,A").strip())[1] == {"bad_field": 1}
+
+
+def test_synthetic_log_counts() -> None:
+    fixes, rep = parse_log_bytes(SYNTH, "s")
+    assert rep.format == "nmea" and len(fixes) == 200
+    assert rep.messages == {"GGA": 200, "RMC": 133, "VTG": 40}
+    assert rep.errors["bad_checksum"] + rep.errors.get("bad_field", 0) == 12
+    assert rep.errors["garbage_bytes"] > 0
 
 
 # --------------------------------------------------------------------------------------------
@@ -395,17 +437,6 @@ def _synthetic_log(n: int = 200) -> bytes:
 
 
 SYNTH = _synthetic_log()
-
-
-def test_fast_path_equals_careful_path() -> None:
-    fast, rep_fast = parse_log_bytes(SYNTH, "s")
-    careful, rep_careful = _parse_stream(SYNTH, "s")
-    assert rep_fast.format == "nmea"
-    assert same(fast, careful)
-    assert rep_fast.errors == rep_careful.errors
-    assert rep_fast.messages == rep_careful.messages
-    assert rep_fast.notes == rep_careful.notes
-    assert len(fast) == 200
 
 
 @needs_captures
@@ -493,7 +524,7 @@ def test_random_bytes_never_crash_the_stream_decoder(data: bytes) -> None:
     assert dec.bytes_total == len(data)
 
 
-def test_stray_high_bytes_in_nmea_text_keep_the_fast_path_exact(data_dir: Path) -> None:
+def test_stray_high_bytes_in_nmea_text_cost_only_their_sentence(data_dir: Path) -> None:
     buf = bytearray((data_dir / "gpsd/nmea-rtk.log").read_bytes())
     for k, pos in enumerate(range(700, len(buf), 1500)):
         buf[pos] = 0x80 + (k * 37) % 0x50
@@ -503,9 +534,122 @@ def test_stray_high_bytes_in_nmea_text_keep_the_fast_path_exact(data_dir: Path) 
 
     assert detect_format(data) == "nmea"
     fast, rep = parse_log_bytes(data, "s")
-    careful, rep2 = _parse_stream(data, "s")
-    assert same(fast, careful)
-    assert rep.errors == rep2.errors and rep.messages == rep2.messages
     # a corrupted sentence is lost, but its epoch survives through the other one (GGA/RMC)
     assert rep.messages["GGA"] + rep.messages["RMC"] < 244 and len(fast) == 122
     assert rep.errors["garbage_bytes"] > 0
+
+
+# --------------------------------------------------------------------------------------------
+# every reader is linear and bounded; values out of range are rejects (issue 21)
+# --------------------------------------------------------------------------------------------
+
+
+def test_a_20_mb_line_without_newline_is_one_reject_at_its_offset() -> None:
+    head = gga("120000.00") + gga("120001.00")
+    data = head + b"$GNGGA," + b"1" * (20 << 20) + b"\n" + gga("120002.00")
+    fixes, rep = parse_log_bytes(data, "long.log")
+    assert len(fixes) == 3
+    assert rep.errors == {"line_too_long": 1}
+    assert rep.error_examples == [
+        f"long.log:3@byte {len(head)}: line_too_long: a text line longer than {MAX_LINE} bytes "
+        "skipped to its end"
+    ]
+    # streamed, the decoder holds at most one line's worth of bytes beyond the chunk
+    dec = StreamDecoder("s", max_pending=None, date_fallback="epoch")
+    held = 0
+    for i in range(0, len(data), 1 << 16):
+        dec.feed(data[i : i + (1 << 16)])
+        held = max(held, dec.buffered_bytes)
+    assert len(dec.flush()) == 3 and held <= MAX_LINE + (1 << 16)
+    assert dec.errors == Counter({"line_too_long": 1}) and dec.epochs == 3
+
+
+def test_a_header_comment_without_newline_is_not_buffered() -> None:
+    dec = StreamDecoder("s")
+    dec.feed(b"# gpsd header that never ends ")
+    for _ in range(200):
+        dec.feed(b"x" * (1 << 16))
+        assert dec.buffered_bytes == 0
+    # the comment ends; the data after it decodes
+    out = dec.feed(b"\n" + gga("120000.00") + rmc("120000.00") + gga("120001.00"))
+    assert len(out + dec.flush()) == 2 and not dec.errors
+
+
+def test_one_time_of_day_repeated_keeps_a_bounded_epoch() -> None:
+    dec = StreamDecoder("s", max_pending=None, date_fallback="epoch")
+    s = gga("120000.00")
+    n = 3000
+    for _ in range(n):
+        assert not dec.feed(s)
+        assert dec.open_records <= MAX_EPOCH_RECORDS
+    assert dec.errors == Counter({"stuck_time": n - MAX_EPOCH_RECORDS})
+    assert any("stuck_time" in ex and "@byte" in ex for ex in dec.error_examples)
+    out = dec.feed(gga("120001.00")) + dec.flush()
+    assert len(out) == 2
+    # in one piece, the same counts
+    fixes, rep = parse_log_bytes(s * n + gga("120001.00"), "x")
+    assert len(fixes) == 2 and rep.errors == {"stuck_time": n - MAX_EPOCH_RECORDS}
+
+
+@pytest.mark.parametrize(
+    ("row", "why"),
+    [
+        (b"4\r,5,6", "new-line character"),  # a bare carriage return inside a row
+        (b"99999999999999999999999,5,6", "int64"),
+        (b"1e300,5,6", "infinity"),
+        (b"4,214.0,6", "out of range"),
+        (b"4,45.0,-181", "out of range"),
+        (b"4,45.0,6,1e30", "satellite count"),
+        (b"4,45.0,6,-5", "satellite count"),
+        (b"4,45.0,6,3,inf", "infinite"),
+        (b"4,45.0,6,3,1,99999999999999999999999", "seq"),
+    ],
+)
+def test_csv_values_out_of_range_are_bad_rows(row: bytes, why: str) -> None:
+    cells = row.split(b",")
+    row = b",".join(cells + [b""] * (6 - len(cells)))
+    data = b"t_s,lat,lon,sats,hdop,seq\n1,45,6,,,\n" + row + b"\n7,45,6,,,\n"
+    fixes, rep = parse_log_bytes(data, "f.csv")
+    assert len(fixes) == 2 and rep.errors == {"bad_row": 1}, rep.error_examples
+    assert rep.error_examples[0].startswith("f.csv:3: bad_row:") and why in rep.error_examples[0]
+
+
+def _nav_pvt_frame(data_dir: Path) -> bytes:
+    data = (data_dir / "pyubx2/pygpsdata-MIXED.log").read_bytes()
+    i = data.index(b"\xb5\x62\x01\x07\x5c\x00")
+    return data[i : i + 100]
+
+
+@pytest.mark.parametrize(
+    ("offset", "value", "what"),
+    [
+        (24 + 4, 2_140_000_000, "position"),  # lat +214 deg
+        (24 + 4, -2_140_000_000, "position"),  # lat -214 deg
+        (24, 1_900_000_000, "position"),  # lon 190 deg
+        (32, 200_000_000, "height"),  # 200 km
+        (60, -5, "ground speed"),
+        (64, 40_000_000, "heading"),
+        (16, 2_000_000_000, "nano"),
+    ],
+)
+def test_nav_pvt_values_out_of_range_are_bad_fields(
+    data_dir: Path, offset: int, value: int, what: str
+) -> None:
+    frame = bytearray(_nav_pvt_frame(data_dir))
+    good, rep0 = parse_log_bytes(bytes(frame), "p.ubx")
+    assert len(good) == 1 and not rep0.errors
+    payload = bytearray(frame[6:-2])
+    struct.pack_into("<i", payload, offset, value)
+    body = bytes(frame[2:6]) + bytes(payload)
+    bad = b"\xb5\x62" + body + pvt_checksum(body)
+    fixes, rep = parse_log_bytes(bad + bytes(frame), "p.ubx")
+    assert len(fixes) == 1 and rep.errors == {"bad_field": 1}
+    assert what in rep.error_examples[0] and "p.ubx:1@byte 0" in rep.error_examples[0]
+
+
+def test_tum_values_out_of_range_name_the_row() -> None:
+    with pytest.raises(ParseError, match="data row 2: latitude") as ei:
+        parse_log_bytes(b"# timestamp lat lon h\n1 2 3 4 0 0 0 1\n2 214 3 4 0 0 0 1\n", "t.tum")
+    assert ei.value.reason == "out_of_range"
+    with pytest.raises(ParseError, match="int64 nanosecond"):
+        parse_log_bytes(b"# timestamp lat lon h\n1e300 2 3 4 0 0 0 1\n", "t.tum")

@@ -1,33 +1,26 @@
 """Whole-file readers: the format is found from the content, then bytes -> (FixArray, report).
 
-* Binary content (any byte >= 0x80: UBX, RTCM3, usually mixed with NMEA) goes through
-  StreamDecoder, the same code rover_agent runs on a live receiver.
-* NMEA text takes the vectorised bulk path for clean GGA/RMC lines; every other line goes
-  through the careful per-sentence parser of StreamDecoder, so counts and error reports are
-  exactly those of the streaming path (a test checks stream == batch for random chunkings).
+* Receiver logs (NMEA text, UBX, RTCM3, any mix) go through StreamDecoder, the same code
+  rover_agent runs on a live receiver, fed in large chunks.
 * CSV of fixes (header row) and TUM trajectories are recognised from their first data line.
 """
 
 from __future__ import annotations
 
 import csv
-import io
 import math
 import re
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 
 from navtest.errors import ParseError, SourceError
 from navtest.fixes import FixArray
 from navtest.frame import LocalFrame
 from navtest.logio import tum
-from navtest.logio.nmea import fast_records
-from navtest.logio.records import REC_NAMES, Records, concat_records, records_from_tuples
 from navtest.logio.report import MAX_EXAMPLES, InputReport
-from navtest.logio.stream import MAX_LINE, StreamDecoder
+from navtest.logio.stream import StreamDecoder
 from navtest.quality import QUALITY_NAMES
 
 _RTCM_START = re.compile(rb"\xd3[\x00-\x03]")
@@ -67,84 +60,16 @@ def skip_header(data: bytes) -> tuple[int, int]:
     return ls, lines
 
 
-def _parse_nmea_text(data: bytes, source: str) -> tuple[FixArray, InputReport]:
-    dec = StreamDecoder(source, max_pending=None, date_fallback="epoch")
-    dec.bytes_total = len(data)
-    start, header_lines = skip_header(data)
-    dec._in_header = False
-    parts: list[FixArray] = []
-    fast_counts: dict[str, int] = {}
-    pos = start
-    line0 = header_lines + 1
-    n = len(data)
-    while pos < n:
-        end = min(n, pos + CHUNK_BYTES)
-        if end < n:
-            nl = data.rfind(b"\n", pos, end)
-            end = data.find(b"\n", end) + 1 if nl < 0 else nl + 1
-            if end == 0:
-                end = n
-        chunk = data[pos:end]
-        buf = np.frombuffer(chunk, dtype=np.uint8)
-        nls = np.flatnonzero(buf == 10)
-        starts = np.concatenate(([0], nls + 1)).astype(np.int64)
-        ends = np.concatenate((nls, [buf.shape[0]])).astype(np.int64)
-        if starts[-1] >= buf.shape[0]:  # chunk ends with '\n': no last partial line
-            starts, ends = starts[:-1], ends[:-1]
-        if starts.size and int((ends - starts).max()) > MAX_LINE:
-            # the stream decoder cuts such lines; rare enough to hand the file over to it
-            return _parse_stream(data, source)
-        cr = (ends > starts) & (buf[np.maximum(ends - 1, 0)] == 13)
-        fast, taken, counts = fast_records(buf, starts, ends - cr, ascii_only=chunk.isascii())
-        for k, v in counts.items():
-            fast_counts[k] = fast_counts.get(k, 0) + v
-        # careful path for every line the fast path did not take
-        slow_rows: list[Any] = []
-        slow_lines: list[int] = []
-        for i in np.flatnonzero(~taken).tolist():
-            s, e = int(starts[i]), int(ends[i])
-            before = len(dec._records)
-            if chunk.isascii() or chunk[s:e].isascii():
-                dec.text_line(chunk[s:e], line0 + i, pos + s)
-            else:
-                # stray non-ASCII bytes (no frames: see detect_format): the stream scanner
-                e1 = e + 1 if e < len(chunk) else e
-                dec.scan_segment(chunk[s:e1], line0 + i, pos + s, final=e1 == e)
-            if len(dec._records) > before:
-                new = dec._records[before:]
-                slow_rows.extend(new)
-                slow_lines.extend([i] * len(new))
-        dec._records = []
-        tables: list[Records] = []
-        lines: list[npt.NDArray[np.int64]] = []
-        for recs in fast.values():
-            lines.append(recs.pop("line"))
-            tables.append(recs)
-        if slow_rows:
-            tables.append(records_from_tuples(slow_rows))
-            lines.append(np.asarray(slow_lines, dtype=np.int64))
-        if tables:
-            allrecs = concat_records(tables)
-            order = np.argsort(np.concatenate(lines), kind="stable")
-            allrecs = {k: allrecs[k][order] for k in REC_NAMES}
-            parts.append(dec.assembler.add(allrecs))
-        line0 += int(nls.shape[0])
-        pos = end
-    dec._end_garbage()
-    parts.append(dec.assembler.finish())
-    dec._note_fallback()
-    for k, v in fast_counts.items():
-        dec.messages[k] += v
-    fixes = FixArray.concat(parts)
-    dec.epochs = len(fixes)
-    return fixes, dec.report()
-
-
 def _parse_stream(data: bytes, source: str) -> tuple[FixArray, InputReport]:
+    """Receiver bytes of a whole file through the live StreamDecoder, fed in CHUNK_BYTES
+    pieces (bounds the temporary memory of the vectorised parse)."""
     dec = StreamDecoder(source, max_pending=None, date_fallback="epoch")
-    a = dec.feed_array(data)
-    b = dec.flush_array()
-    return FixArray.concat([a, b]), dec.report()
+    parts = []
+    view = memoryview(data)
+    for i in range(0, len(data), CHUNK_BYTES):
+        parts.append(dec.feed_array(view[i : i + CHUNK_BYTES]))
+    parts.append(dec.flush_array())
+    return FixArray.concat(parts), dec.report()
 
 
 # --------------------------------------------------------------------------------------------
@@ -224,6 +149,45 @@ def _csv_float(text: str) -> float:
     return math.nan if t == "" or t.lower() in ("nan", "none", "null", "na") else float(t)
 
 
+_INT64 = 1 << 63
+#: largest |east|, |north|, |up| of an ENU CSV row (further is not a place in a trial frame)
+MAX_ENU_M = 1e7
+
+
+def _bad_row(rep: InputReport, source: str, row_no: int, why: str) -> None:
+    rep.errors["bad_row"] = rep.errors.get("bad_row", 0) + 1
+    if len(rep.error_examples) < MAX_EXAMPLES:
+        rep.error_examples.append(f"{source}:{row_no}: bad_row: {why}")
+
+
+def _check_csv_row(
+    t_ns: int,
+    a: float,
+    b: float,
+    c: float,
+    enu: bool,
+    sats: int,
+    seq: int,
+    vals: tuple[float, ...],
+) -> None:
+    """Raise ValueError for a value out of its range: a time beyond int64 nanoseconds, a
+    latitude beyond +-90 deg or longitude beyond +-180 deg (east/north/up beyond MAX_ENU_M),
+    an infinite number, a satellite count beyond 0..32767, a negative or too large seq."""
+    if not -_INT64 < t_ns < _INT64:
+        raise ValueError(f"time {t_ns} ns is beyond the int64 nanosecond range")
+    if any(math.isinf(x) for x in (a, b, c, *vals)):
+        raise ValueError("a value is infinite")
+    if enu:
+        if max(abs(a), abs(b), abs(c)) > MAX_ENU_M:
+            raise ValueError(f"east/north/up ({a}, {b}, {c}) m beyond {MAX_ENU_M:g} m")
+    elif abs(a) > 90.0 or abs(b) > 180.0:
+        raise ValueError(f"latitude {a} / longitude {b} deg out of range")
+    if not -1 <= sats <= 32767:
+        raise ValueError(f"satellite count {sats} is not 0..32767")
+    if not -1 <= seq < _INT64:
+        raise ValueError(f"seq {seq} is not 0..2^63-1")
+
+
 def parse_csv_bytes(
     data: bytes, source: str = "<bytes>", *, frame: LocalFrame | None = None
 ) -> tuple[FixArray, InputReport]:
@@ -241,11 +205,15 @@ def parse_csv_bytes(
         if sample.count(";") > sample.count(",")
         else ("\t" if "\t" in sample.split("\n")[0] and "," not in sample.split("\n")[0] else ",")
     )
-    reader = csv.reader(io.StringIO(text), delimiter=delim)
+    # one item per line (a bare CR inside a line stays in it: that row is then bad_row)
+    lines = [ln[:-1] if ln.endswith("\r") else ln for ln in text.split("\n")]
+    reader = csv.reader(iter(lines), delimiter=delim)
     try:
         header = next(reader)
     except StopIteration:
         raise ParseError("bad_header", "CSV without a header row", source=source) from None
+    except csv.Error as e:
+        raise ParseError("bad_header", f"CSV header row: {e}", source=source) from None
     cols: dict[str, int] = {}
     unknown = []
     for i, name in enumerate(header):
@@ -298,7 +266,15 @@ def parse_csv_bytes(
         )
     }
     pa, pb, pc = ("east_m", "north_m", "up_m") if enu else ("lat_deg", "lon_deg", "h_m")
-    for row_no, row in enumerate(reader, start=hdr_line + 1):
+    while True:
+        try:
+            row = next(reader)
+        except StopIteration:
+            break
+        except csv.Error as e:
+            _bad_row(rep, source, hdr_line + reader.line_num - 1, str(e))
+            continue
+        row_no = hdr_line + reader.line_num - 1
         if not row or all(not c.strip() for c in row):
             continue
         if row[0].lstrip().startswith("#"):
@@ -330,10 +306,9 @@ def parse_csv_bytes(
                 _csv_float(get("corr_age_s")),
             )
             seq = int(get("seq")) if get("seq").strip() else -1
+            _check_csv_row(t, a, b, c, enu, sats, seq, vals)
         except (ValueError, OverflowError) as e:
-            rep.errors["bad_row"] = rep.errors.get("bad_row", 0) + 1
-            if len(rep.error_examples) < MAX_EXAMPLES:
-                rep.error_examples.append(f"{source}:{row_no}: bad_row: {e}")
+            _bad_row(rep, source, row_no, str(e))
             continue
         out["t_ns"].append(t)
         out["a"].append(a)
@@ -404,7 +379,8 @@ def tum_to_fixes(
     """Fixes from a TUM trajectory: lat/lon files directly, ENU metres through `frame`.
 
     TUM has no solution type: quality is set to 4 (RTK fixed). Raises ParseError
-    ("needs_frame") for an ENU trajectory without a frame.
+    ("needs_frame") for an ENU trajectory without a frame, ("out_of_range") naming the first
+    row whose time or position is out of range.
     """
     if traj.latlon:
         lat, lon, h = traj.xyz_m[:, 0], traj.xyz_m[:, 1], traj.xyz_m[:, 2]
@@ -418,6 +394,22 @@ def tum_to_fixes(
             )
         lat, lon, h = frame.to_geodetic(traj.xyz_m[:, 0], traj.xyz_m[:, 1], traj.xyz_m[:, 2])
     n = len(traj)
+    bad = np.abs(traj.t_s) >= _INT64 / 1e9
+    what = "timestamp beyond the int64 nanosecond range"
+    if traj.latlon:
+        bad2 = (np.abs(traj.xyz_m[:, 0]) > 90.0) | (np.abs(traj.xyz_m[:, 1]) > 180.0)
+        what2 = "latitude beyond +-90 deg or longitude beyond +-180 deg"
+    else:
+        bad2 = np.abs(traj.xyz_m).max(axis=1, initial=0.0) > MAX_ENU_M
+        what2 = f"x, y or z beyond {MAX_ENU_M:g} m"
+    for mask, why in ((bad, what), (bad2, what2)):
+        if mask.any():
+            row = int(np.flatnonzero(mask)[0])
+            raise ParseError(
+                "out_of_range",
+                f"data row {row + 1}: {why}: {float(traj.t_s[row])} {traj.xyz_m[row].tolist()}",
+                source=source,
+            )
     return FixArray.from_columns(
         t_ns=np.rint(traj.t_s * 1e9).astype(np.int64),
         lat_deg=np.asarray(lat, dtype=np.float64),
@@ -465,10 +457,8 @@ def parse_log_bytes(
     none of the known formats or a TUM/CSV needs a frame that was not given.
     """
     kind = detect_format(data)
-    if kind == "stream":
+    if kind in ("stream", "nmea"):
         return _parse_stream(data, source)
-    if kind == "nmea":
-        return _parse_nmea_text(data, source)
     if kind == "csv":
         return parse_csv_bytes(data, source, frame=frame)
     if kind == "tum":
