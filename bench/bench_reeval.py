@@ -4,7 +4,7 @@ Generates (once, cached in --dir) a recording in the recorder's convention: 20 r
 four planned path kinds, 50,000 fixes each at 10 Hz, every rover's runs started and stopped by
 recorded control messages, plus a Foxglove LocationFix channel per rover (as `navtest record`
 writes). Then a fresh child process reads it and evaluates every run exactly as the live
-evaluator would (`navtest.mcapio.read_recording` + `evaluator.live_runs.evaluate_recording`),
+evaluator would (`navtest.recording.read_recording` + `evaluator.live_runs.evaluate_recording`),
 and reports wall time, the read/evaluate split and its peak RSS. For scale, the mcap package's
 generic stream reader over the same file (messages only, no decoding) is timed too.
 
@@ -54,7 +54,7 @@ def generate(path: Path, trial_file: Path, n_fixes: int, n_rovers: int, runs: in
 
     from evaluator.synthetic import T0_NS, simulate_path_run
     from navtest import schema
-    from navtest.mcapio import RecordingWriter
+    from navtest.recording import RecordingWriter
     from navtest.trial import load_trial
 
     trial = load_trial(trial_file)
@@ -99,7 +99,7 @@ CHILD = r"""
 import json, resource, sys, time
 sys.path.insert(0, sys.argv[3])
 t0 = time.perf_counter()
-from navtest.mcapio import read_recording
+from navtest.recording import read_recording
 from navtest.trial import load_trial
 from evaluator.live_runs import evaluate_recording
 t_imp = time.perf_counter()

@@ -39,7 +39,7 @@ from evaluator.cloud import spread_fraction
 from evaluator.paths import Match
 from navtest.errors import NavtestError
 from navtest.fixes import COLUMNS, FixArray
-from navtest.mcapio import ControlRecord, Recording
+from navtest.recording import ControlRecord, Recording
 from navtest.trial import RoverSpec, Trial
 
 log = logging.getLogger("navtest.evaluator")

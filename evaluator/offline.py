@@ -116,11 +116,11 @@ def read_input(path: Path, trial: Trial) -> tuple[FixArray, Any]:
 def read_recording_items(path: Path) -> list[tuple[str, FixArray, Any]]:
     """An MCAP recording or rover journal -> (rover, fixes, input report) per rover."""
     try:
-        from navtest import mcapio
+        from navtest import recording
         from navtest.logio import InputReport
     except ImportError as e:
-        raise NavtestError(f"{path}: MCAP reading (navtest.mcapio) is not available") from e
-    fixes_by_rover = mcapio.read_fixes(path)
+        raise NavtestError(f"{path}: MCAP reading (navtest.recording) is not available") from e
+    fixes_by_rover = recording.read_fixes(path)
     items: list[tuple[str, FixArray, Any]] = []
     for rover, fx in sorted(fixes_by_rover.items()):
         inp = InputReport(
@@ -212,7 +212,7 @@ def _recording_as_live(
     messages, automatic rule), or None when that part of navtest is not installed."""
     try:
         from evaluator.live_runs import evaluate_recording
-        from navtest.mcapio import read_recording
+        from navtest.recording import read_recording
     except ImportError:
         return None
     eff = dataclasses.replace(

@@ -1,4 +1,4 @@
-"""`navtest record`: every sample on a trial's keys into MCAP (navtest.mcapio convention).
+"""`navtest record`: every sample on a trial's keys into MCAP (navtest.recording convention).
 
 One FifoChannel subscription on `navtest/<trial>/**`; each sample is written with its exact
 payload, receipt time as log time and the sender's `t_pub_ns` as publish time. Fixes also go
@@ -21,7 +21,7 @@ from pathlib import Path
 import msgpack
 
 from navtest import keys
-from navtest.mcapio import DEFAULT_CHUNK_SIZE, RecordingWriter, peek_type
+from navtest.recording import DEFAULT_CHUNK_SIZE, RecordingWriter, peek_type
 from navtest.zconf import ZenohOptions, open_session
 
 log = logging.getLogger("navtest.record")

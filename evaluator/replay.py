@@ -18,7 +18,7 @@ from typing import Any
 
 from navtest import keys
 from navtest.errors import NavtestError
-from navtest.mcapio import LOCATION_FIX_SCHEMA_NAME, Recording, iter_messages
+from navtest.recording import LOCATION_FIX_SCHEMA_NAME, Recording, iter_messages
 from navtest.zconf import ZenohOptions, open_session, publisher_fix, publisher_lossy
 
 log = logging.getLogger("navtest.replay")

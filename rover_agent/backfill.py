@@ -151,11 +151,11 @@ def journal_find(
 ) -> tuple[dict[int, bytes], dict[str, int]]:
     """seq -> payload of journaled fixes on `topic` that answer `req`, for the seqs in `want`
     (files in the order given; the first found of a seq wins). Every complete chunk of a file
-    cut short (or still being written) is used (navtest.mcapio's reader, as for recordings).
+    cut short (or still being written) is used (navtest.recording's reader, as for recordings).
     Returns (found, errors by reason: journal_truncated, journal_unreadable,
     journal_bad_payload, journal_<reader reason>)."""
     from navtest.errors import NavtestError
-    from navtest.mcapio import Recording, iter_messages
+    from navtest.recording import Recording, iter_messages
 
     found: dict[int, bytes] = {}
     errors: Counter[str] = Counter()

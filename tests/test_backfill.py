@@ -21,7 +21,7 @@ from navtest import keys, schema
 from navtest.errors import ConfigError, SchemaError
 from navtest.fixes import FixArray
 from navtest.journal import Journal
-from navtest.mcapio import ControlRecord, Recording
+from navtest.recording import ControlRecord, Recording
 from navtest.schema import MAX_REQUEST_SPAN, BackfillRequest, parse_request
 from rover_agent.agent import encode_fix
 from rover_agent.backfill import (

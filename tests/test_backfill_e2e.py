@@ -19,8 +19,8 @@ from test_e2e import NAVTEST, ROOT, Procs, procs  # noqa: F401 (procs is a fixtu
 
 from evaluator.live_cli import send_control
 from evaluator.live_runs import evaluate_recording
-from navtest.mcapio import read_recording
 from navtest.proc import wait_until
+from navtest.recording import read_recording
 from navtest.trial import load_trial
 from navtest.zconf import ZenohOptions
 

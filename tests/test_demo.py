@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from navtest import mcapio
+from navtest import recording
 from navtest.proc import pid_alive
 from navtest.trial import load_trial
 from viewer.cli import DEMO_TRIAL
@@ -80,7 +80,7 @@ def test_demo_duration_reports_recording_no_leftovers(tmp_path: Path) -> None:
         assert reps, f"no report for {r.id}:\n{stdout}\n{logs}"
         rep = json.loads(reps[0].read_text())
         assert rep["schema"] == "navtest.report/1"
-    rec = mcapio.read_recording(out / "recording.mcap")
+    rec = recording.read_recording(out / "recording.mcap")
     assert not rec.truncated and not rec.errors, rec.errors
     for r in trial.rovers:
         n = len(rec.fixes.get(r.id, ()))

@@ -20,7 +20,7 @@ import msgpack
 import pytest
 
 from evaluator.live_runs import evaluate_recording
-from navtest.mcapio import read_recording
+from navtest.recording import read_recording
 from navtest.trial import load_trial
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -285,14 +285,14 @@ def test_offline_example(tmp_path: Path) -> None:
 def test_recording_evaluates_like_its_logs(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    mcapio = pytest.importorskip("navtest.mcapio")
+    recording = pytest.importorskip("navtest.recording")
     from navtest import keys, schema
 
     trial_p, _log, truth = _synthetic_log(tmp_path)
     trial = load_trial(trial_p)
     fx = truth[0].fixes
     rec = tmp_path / "rec.mcap"
-    w = mcapio.RecordingWriter(rec)
+    w = recording.RecordingWriter(rec)
     for i in range(len(fx)):
         r = fx.record(i)
         msg = schema.Fix(

@@ -30,7 +30,7 @@ from evaluator.recorder import Recorder, RecorderConfig
 from evaluator.synthetic import simulate_path_run
 from navtest import keys, schema
 from navtest.fixes import FixArray
-from navtest.mcapio import ControlRecord, read_recording
+from navtest.recording import ControlRecord, read_recording
 from navtest.trial import Trial, load_trial
 from navtest.zconf import ZenohOptions, open_session, publisher_fix
 
@@ -453,7 +453,7 @@ def test_auto_mode_service_equals_offline_without_network() -> None:
     test, fixes arriving with duplicates and local reordering; the finals at shutdown equal
     the re-evaluation of the same fixes."""
     from evaluator.synthetic import simulate_static
-    from navtest.mcapio import Recording
+    from navtest.recording import Recording
 
     trial = demo("auto")
     ev, finals = unplugged_evaluator(EvaluatorConfig(trial=trial, reorder_s=0.5))

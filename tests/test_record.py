@@ -14,7 +14,7 @@ from typing import Any
 import pytest
 
 from navtest import keys, schema
-from navtest.mcapio import read_recording
+from navtest.recording import read_recording
 from navtest.zconf import ZenohOptions, open_session, publisher_fix
 
 ROOT = Path(__file__).resolve().parent.parent

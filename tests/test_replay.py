@@ -18,7 +18,7 @@ from evaluator.live_runs import evaluate_recording
 from evaluator.replay import target_key
 from evaluator.synthetic import simulate_path_run
 from navtest import schema
-from navtest.mcapio import RecordingWriter, read_recording
+from navtest.recording import RecordingWriter, read_recording
 from navtest.trial import load_trial
 from navtest.zconf import ZenohOptions
 

@@ -9,7 +9,7 @@ from typing import Any
 
 import pytest
 
-from navtest import keys, mcapio, schema
+from navtest import keys, recording, schema
 from navtest.errors import SourceError
 from navtest.trial import load_trial
 from viewer.app import ViewerApp
@@ -21,7 +21,7 @@ T0 = 1_800_000_000 * 10**9
 
 def _write(path: Path, trial: Any, n: int = 300, chunk: int = 2048) -> None:
     fr = trial.frame()
-    w = mcapio.RecordingWriter(path, chunk_size=chunk)
+    w = recording.RecordingWriter(path, chunk_size=chunk)
     try:
         for i in range(1, n + 1):
             t = T0 + i * 100_000_000  # 10 Hz for n/10 s

@@ -55,7 +55,7 @@ def load_recording(path: str | Path, trial: str | None = None) -> Recording:
     """Read a recording's msgpack messages for a trial (all trials when None): a file, or a
     folder of rotated files. Raises SourceError when nothing can be read; a truncated tail
     (a crash) is tolerated and flagged."""
-    from navtest import mcapio
+    from navtest import recording
 
     p = Path(path)
     if not p.exists():
@@ -65,9 +65,9 @@ def load_recording(path: str | Path, trial: str | None = None) -> Recording:
     ks: list[str] = []
     ps: list[bytes] = []
     skipped = 0
-    info = mcapio.Recording()
+    info = recording.Recording()
     try:
-        for m in mcapio.iter_messages(p, info):
+        for m in recording.iter_messages(p, info):
             topic = m.topic
             if m.encoding != "msgpack" or (prefix is not None and not topic.startswith(prefix)):
                 skipped += 1

@@ -1,4 +1,4 @@
-"""navtest.mcapio: the write convention, the fast reader against the generic mcap reader,
+"""navtest.recording: the write convention, the fast reader against the generic mcap reader,
 damaged files (truncated, corrupt chunk, garbage payloads). No network."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from navtest import schema
 from navtest.errors import NavtestError
-from navtest.mcapio import (
+from navtest.recording import (
     LOCATION_FIX_SCHEMA_NAME,
     RecordingWriter,
     iter_messages,
@@ -162,7 +162,7 @@ def test_corrupt_chunk_and_garbage_payloads_are_counted(tmp_path: Path) -> None:
             w.write("navtest/t/rover/r1/fix", msgpack.packb(odd), msg_type="fix", log_time_ns=i)
     w.close()
     rec = read_recording(p)
-    assert rec.errors["not_msgpack"] == 1 and rec.errors["fix_bad_field"] == 1
+    assert rec.errors["fix_not_msgpack"] == 1 and rec.errors["fix_bad_field"] == 1
     assert len(rec.fixes["r1"]) == 401
     # flip bytes inside a chunk in the middle: that chunk is skipped (CRC), the rest read
     data = bytearray(p.read_bytes())
