@@ -6,7 +6,9 @@ recorded control messages, plus a Foxglove LocationFix channel per rover (as `na
 writes). Then a fresh child process reads it and evaluates every run exactly as the live
 evaluator would (`navtest.recording.read_recording` + `evaluator.live_runs.evaluate_recording`),
 and reports wall time, the read/evaluate split and its peak RSS. For scale, the mcap package's
-generic stream reader over the same file (messages only, no decoding) is timed too.
+own readers over the same file are timed too (no decoding): its StreamReader yielding every
+message, and its StreamReader yielding whole chunks with each chunk's records parsed by the
+library (`breakup_chunk`). They are why navtest.recording.reader walks records itself.
 
     .venv/bin/python bench/bench_reeval.py [--fixes 1000000] [--dir /tmp/navtest-bench]
 Exits 1 when a target is missed.
@@ -131,6 +133,25 @@ def generic_read_s(path: Path) -> tuple[float, int]:
     return time.perf_counter() - t0, n
 
 
+def library_chunks_s(path: Path) -> tuple[float, float, int]:
+    """The mcap package reading chunks: (seconds for its top-level records with chunks left
+    whole, seconds with each chunk's records parsed by `breakup_chunk` too, messages)."""
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    t0 = time.perf_counter()
+    chunks = []
+    with path.open("rb") as f:
+        for r in StreamReader(f, emit_chunks=True).records:
+            if isinstance(r, Chunk):
+                chunks.append(r)
+    t_top = time.perf_counter() - t0
+    n = 0
+    for c in chunks:
+        n += sum(1 for m in breakup_chunk(c) if type(m).__name__ == "Message")
+    return t_top, time.perf_counter() - t0, n
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -171,6 +192,9 @@ def main() -> int:
         g_s, g_n = generic_read_s(rec)
         print(f"mcap generic StreamReader, records only (no msgpack decoding): {g_s:.2f} s for "
               f"{g_n} messages; ours reads+decodes {g_s / med['read_s']:.1f}x faster")  # fmt: skip
+        c_top, c_all, c_n = library_chunks_s(rec)
+        print(f"mcap StreamReader(emit_chunks=True): top-level records {c_top:.2f} s; with "
+              f"breakup_chunk of every chunk {c_all:.2f} s for {c_n} messages")  # fmt: skip
     best = results[0]
     ok = best["total_s"] < 5.0 and med["maxrss_mb"] < 1024
     print(f"  best run {best['total_s']:.2f} s wall, {best['cpu_s']:.2f} s CPU")

@@ -3,6 +3,8 @@ rotation by size, and what it records opens with the mcap package. Zenoh ports 1
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import signal
 import subprocess
@@ -35,9 +37,11 @@ def out_glob(out: Path) -> list[Path]:
     return sorted(out.parent.glob(out.stem + "*.mcap"))
 
 
-def publish_fixes(port: int, n: int, rate_hz: float, out: Path) -> tuple[list[int], Any]:
-    """Publish n fixes of rover r1 at rate_hz once the recorder subscribes; returns the
-    wall time (ns) each was published."""
+def publish_fixes(
+    port: int, n: int, rate_hz: float, out: Path, north_step_m: float = 0.0
+) -> tuple[list[int], Any]:
+    """Publish n fixes of rover r1 at rate_hz (each `north_step_m` north of the one before)
+    once the recorder subscribes; returns the wall time (ns) each was published."""
     s = open_session(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",), default_endpoint=False))
     pub = publisher_fix(s, keys.rover_fix("rec", "r1"))
     t_end = time.monotonic() + 20
@@ -66,7 +70,8 @@ def publish_fixes(port: int, n: int, rate_hz: float, out: Path) -> tuple[list[in
     for i in range(n):
         now = time.time_ns()
         f = schema.Fix(rover="r1", seq=i, t_gnss_ns=t0 + i * 20_000_000, t_pub_ns=now,
-                       lat_deg=41.76, lon_deg=123.42, h_m=40.0, quality=4)  # fmt: skip
+                       lat_deg=41.76 + i * north_step_m / 111_050.0, lon_deg=123.42, h_m=40.0,
+                       quality=4)  # fmt: skip
         pub.put(f.encode())
         sent.append(now)
         time.sleep(1.0 / rate_hz)
@@ -97,6 +102,99 @@ def test_kill_9_loses_at_most_the_last_chunk(tmp_path: Path) -> None:
     # everything older than flush period + margin before the kill was on disk
     assert all(t > t_kill - 1_500_000_000 for t in lost), (len(seqs), len(sent))
     assert first + len(seqs) >= 150 - 50 * 1.5
+
+
+TRIAL = """
+name = "rec"
+origin = { lat_deg = 41.7600, lon_deg = 123.4200, h_m = 40.0 }
+[[rover]]
+id = "r1"
+path = { kind = "line", from_m = [0.0, 0.0], to_m = [0.0, 60.0] }
+"""
+
+
+def evaluate_json(trial: Path, mcap: Path, out: Path) -> dict[str, Any]:
+    r = subprocess.run(
+        [*NAVTEST, "evaluate", "--trial", str(trial), str(mcap), "--json", str(out)],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    d: dict[str, Any] = json.loads(out.read_text())
+    return d
+
+
+def without_file_names(d: Any, names: tuple[str, ...]) -> Any:
+    """The report with the recording's file name replaced (it is the one thing that differs)."""
+    if isinstance(d, dict):
+        return {k: without_file_names(v, names) for k, v in d.items()}
+    if isinstance(d, list):
+        return [without_file_names(v, names) for v in d]
+    if isinstance(d, str):
+        for n in names:
+            d = d.replace(n, "FILE")
+    return d
+
+
+def test_kill_9_then_recover_gives_a_valid_file_and_the_same_report(tmp_path: Path) -> None:
+    """kill -9 in the middle of recording: every complete chunk is readable, `navtest recover`
+    writes a valid indexed MCAP (summary, statistics, chunk index) with every readable message,
+    and `navtest evaluate` reports the same on the crashed file and on its recovered copy."""
+    from mcap.reader import make_reader
+    from mcap.stream_reader import StreamReader
+
+    out = tmp_path / "crash.mcap"
+    p = start_recorder(17542, out)
+    try:
+        _sent, s = publish_fixes(17542, 200, 50.0, out, north_step_m=0.25)
+        p.send_signal(signal.SIGKILL)  # by its PID, mid-recording
+        p.wait(10)
+        s.close()
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait(5)
+    crashed = read_recording(out)
+    assert crashed.truncated and len(crashed.fixes["r1"]) > 100
+    with out.open("rb") as f:  # the mcap package reads the same complete chunks
+        n_lib = 0
+        with contextlib.suppress(Exception):  # it raises at the cut
+            for r in StreamReader(f, emit_chunks=True).records:
+                n_lib += type(r).__name__ == "Chunk"
+    assert crashed.chunks == n_lib > 0
+    fixed = tmp_path / "fixed.mcap"
+    r = subprocess.run([*NAVTEST, "recover", str(out), "-o", str(fixed)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert f"kept {crashed.messages} messages" in r.stdout, r.stdout
+    assert "dropped: truncated 1" in r.stdout
+    with fixed.open("rb") as f:
+        rd = make_reader(f)
+        summary = rd.get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert summary.statistics.message_count == crashed.messages
+        assert summary.chunk_indexes
+        n_fix = sum(1 for _s, c, _m in rd.iter_messages() if c.topic.endswith("/r1/fix"))
+    rec2 = read_recording(fixed)
+    assert not rec2.errors and not rec2.truncated
+    assert n_fix == len(rec2.fixes["r1"]) == len(crashed.fixes["r1"])
+    assert rec2.fixes["r1"].seq.tolist() == crashed.fixes["r1"].seq.tolist()
+    trial = tmp_path / "rec.toml"
+    trial.write_text(TRIAL)
+    a = evaluate_json(trial, out, tmp_path / "a.json")
+    b = evaluate_json(trial, fixed, tmp_path / "b.json")
+    names = (str(out), str(fixed), out.name, fixed.name)
+    a, b = without_file_names(a, names), without_file_names(b, names)
+    # the input section says how the file read: cut on the crashed file, clean on its copy
+    damage = ("chunks", "truncated", "errors", "error_examples")
+    assert a["input"][0]["truncated"] and not b["input"][0]["truncated"]
+    for inp in a["input"] + b["input"]:
+        for k in damage:
+            inp.pop(k, None)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert a[k] == b[k], k
+    r1 = next(r for r in a["runs"] if r["rover"] == "r1")
+    assert r1["fixes"]["total"] == len(crashed.fixes["r1"])
 
 
 def test_rotation_and_clean_stop(tmp_path: Path) -> None:

@@ -242,3 +242,71 @@ def test_iter_messages_keeps_payload_bytes(tmp_path: Path) -> None:
     write(p, fixes)
     got = [m.data for m in iter_messages(p) if m.schema_name == "navtest.fix"]
     assert got == [f.encode() for f in fixes]
+
+
+def _records(data: bytes) -> list[tuple[int, int, int]]:
+    """(opcode, file offset, length) of the top-level records of an MCAP file."""
+    pos, out = 8, []
+    while pos + 9 <= len(data):
+        op = data[pos]
+        ln = int.from_bytes(data[pos + 1 : pos + 9], "little")
+        out.append((op, pos, ln))
+        pos += 9 + ln
+    return out
+
+
+def test_chunk_declaring_a_huge_size_is_refused_and_counted(tmp_path: Path) -> None:
+    """64 KB of zstd that inflates to 2 GB: the chunk's declared size is over the cap, so it
+    is skipped (counted, with its byte offset) without inflating; the other chunks are read."""
+    import struct
+    import tracemalloc
+
+    import zstandard
+
+    from navtest.recording import MAX_CHUNK_BYTES
+
+    p = tmp_path / "a.mcap"
+    write(p, [make_fix("r1", i) for i in range(600)], chunk=8 * 1024)
+    data = p.read_bytes()
+    chunks = [(pos, ln) for op, pos, ln in _records(data) if op == 0x06]
+    pos, ln = chunks[1]
+    usize = 2 << 30
+    bomb = zstandard.ZstdCompressor(level=19).compress(b"\0" * (64 << 20))
+    body = struct.pack("<QQQI", 0, 0, usize, 0) + struct.pack("<I", 4) + b"zstd"
+    body += struct.pack("<Q", len(bomb)) + bomb
+    rec_bytes = bytes([0x06]) + struct.pack("<Q", len(body)) + body
+    q = tmp_path / "bomb.mcap"
+    q.write_bytes(data[:pos] + rec_bytes + data[pos + 9 + ln :])
+    assert usize > MAX_CHUNK_BYTES
+    tracemalloc.start()
+    rec = read_recording(q)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert rec.errors["chunk_too_large"] == 1
+    assert any(f"@byte {pos}" in e and "chunk declares" in e for e in rec.error_examples)
+    assert peak < 64 << 20
+    assert 0 < len(rec.fixes["r1"]) < 600  # the other chunks are read
+
+
+@pytest.mark.parametrize("op", [0x03, 0x04, 0x05])
+def test_short_schema_channel_and_message_records_are_counted(tmp_path: Path, op: int) -> None:
+    """Short schema, channel or message records (a fuzz finding: struct.error, a BufferError)
+    are counted as bad_record with their byte offset; the rest of the file is read."""
+    import struct
+
+    p = tmp_path / "a.mcap"
+    write(p, [make_fix("r1", i) for i in range(300)], chunk=8 * 1024, comp="none")
+    data = p.read_bytes()
+    # a short record of each length 0..5 placed before the first chunk
+    first_chunk = next(pos for o, pos, _ln in _records(data) if o == 0x06)
+    junk = b"".join(bytes([op]) + struct.pack("<Q", n) + b"\x07" * n for n in range(6))
+    q = tmp_path / "short.mcap"
+    q.write_bytes(data[:first_chunk] + junk + data[first_chunk:])
+    rec = read_recording(q)
+    n_bad = 6 if op != 0x05 else 0  # loose short messages: counted below
+    assert rec.errors["bad_record"] >= n_bad
+    assert len(rec.fixes["r1"]) == 300
+    if op != 0x05:
+        assert any(f"@byte {first_chunk}" in e for e in rec.error_examples)
+    else:
+        assert rec.errors["bad_record"] == 6

@@ -169,6 +169,9 @@ class McapReader:
         self.channels: dict[int, ChannelInfo] = {}
         #: end of the last complete record (what a recovery keeps), bytes from the start
         self.good_end = 0
+        #: the Header record's profile and library (None until met)
+        self.profile: str | None = None
+        self.library: str | None = None
 
     def _bad(self, reason: str, pos: int, what: str) -> None:
         self.log.error(reason, f"{self.path}@byte {pos}: {what}")
@@ -295,6 +298,12 @@ class McapReader:
                 loose = -1
             if op in (OP_SCHEMA, OP_CHANNEL):
                 self._record(op, mm[pos + 9 : end], pos)
+            elif op == OP_HEADER:
+                try:
+                    b = _Body(mm[pos + 9 : end])
+                    self.profile, self.library = b.string(), b.string()
+                except RecordError as e:
+                    self._bad("bad_record", pos, f"header record of {ln} bytes: {e}")
             elif op == OP_CHUNK:
                 region = self._decompress(mm[pos + 9 : end], pos)
                 index, end = self._message_index(mm, end, size)
