@@ -12,6 +12,7 @@ import os
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from navtest.errors import NavtestError
 from navtest.recording.convention import DEFAULT_CHUNK_SIZE, LIBRARY, PROFILE
@@ -77,7 +78,7 @@ def recover(
         raise NavtestError(f"{out}: cannot write: {e.strerror or e}") from e
     try:
         with f:
-            w = Writer(f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+            w: Any = Writer(f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
             started = False
             schema_ids: dict[int, int] = {}
             channel_ids: dict[int, int] = {}
