@@ -286,6 +286,18 @@ def test_chunk_declaring_a_huge_size_is_refused_and_counted(tmp_path: Path) -> N
     assert any(f"@byte {pos}" in e and "chunk declares" in e for e in rec.error_examples)
     assert peak < 64 << 20
     assert 0 < len(rec.fixes["r1"]) < 600  # the other chunks are read
+    # a modest declared size, but a frame that says (and holds) 64 MB: stopped at the
+    # declared size, counted as a bad chunk
+    body = struct.pack("<QQQI", 0, 0, 1000, 0) + struct.pack("<I", 4) + b"zstd"
+    body += struct.pack("<Q", len(bomb)) + bomb
+    rec_bytes = bytes([0x06]) + struct.pack("<Q", len(body)) + body
+    q.write_bytes(data[:pos] + rec_bytes + data[pos + 9 + ln :])
+    tracemalloc.start()
+    rec = read_recording(q)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert rec.errors["bad_chunk"] == 1 and peak < 16 << 20
+    assert 0 < len(rec.fixes["r1"]) < 600
 
 
 @pytest.mark.parametrize("op", [0x03, 0x04, 0x05])

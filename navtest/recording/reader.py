@@ -1,10 +1,9 @@
 """Reading MCAP files record by record: schemas, channels and the messages of every chunk.
 
 This is navtest's one MCAP reader (recordings, rover journals, replay, recovery). It walks the
-file's records itself instead of using the `mcap` package's readers because those parse each
-record in Python (bench/bench_reeval.py: about 6 us per message, 1 us per message-index entry,
-13 s for a 1,000,000-fix recording against the 5 s re-evaluation target); here a chunk's
-messages are located from its Message Index with numpy, checked against the chunk's bytes.
+records itself because the `mcap` package's readers parse every record in Python and cannot
+re-evaluate a 1,000,000-fix recording within 5 s (bench/bench_reeval.py times both); here a
+chunk's messages are located from its Message Index with numpy, checked against its bytes.
 
 Damage is counted, never raised: a file cut short (a crash, `kill -9`) gives every complete
 chunk; a chunk that cannot be decompressed, fails its CRC, or declares more than
@@ -221,7 +220,17 @@ class McapReader:
             elif comp == "zstd":
                 import zstandard
 
-                out = zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
+                # streamed with a bound: a one-shot decompress sizes its output from the
+                # frame's own content size, which a hostile frame sets to gigabytes
+                zr = zstandard.ZstdDecompressor().stream_reader(data, read_across_frames=True)
+                parts, got = [], 0
+                while got <= usize:
+                    part = zr.read(usize + 1 - got)
+                    if not part:
+                        break
+                    parts.append(part)
+                    got += len(part)
+                out = b"".join(parts)
             elif comp == "lz4":
                 import lz4.frame
 
