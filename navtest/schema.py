@@ -19,11 +19,17 @@ import types
 import typing
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, TypeVar, Union, get_args, get_origin
+from typing import TYPE_CHECKING, Any, ClassVar, TypeVar, Union, get_args, get_origin
 
 import msgpack
 
 from navtest.errors import SchemaError
+
+if TYPE_CHECKING:
+    import numpy as np
+    import numpy.typing as npt
+
+    from navtest.fixes import FixArray
 
 ENCODING = "application/msgpack"
 
@@ -555,9 +561,9 @@ class DecodedFixes:
     times (ns since the Unix epoch), `index[rover]` the position of each in the batch;
     `rejects` (position in the batch, the SchemaError) of every payload that failed."""
 
-    fixes: dict[str, Any]
-    t_pub_ns: dict[str, Any]
-    index: dict[str, Any]
+    fixes: dict[str, FixArray]
+    t_pub_ns: dict[str, npt.NDArray[np.int64]]
+    index: dict[str, npt.NDArray[np.int64]]
     rejects: list[tuple[int, SchemaError]]
 
 
@@ -717,7 +723,9 @@ def _too_large(f: Fix) -> str:
     return f"field 't_pub_ns': got {f.t_pub_ns}, expected a value below 2^63"
 
 
-def decode_fixes(data: bytes, start: Any, end: Any) -> DecodedFixes:
+def decode_fixes(
+    data: bytes, start: npt.NDArray[np.int64], end: npt.NDArray[np.int64]
+) -> DecodedFixes:
     """Decode the fix payloads `data[start[i]:end[i]]` (numpy int64 offsets) at once.
 
     Returns a DecodedFixes (per rover, payload order) equal to calling `decode(p, Fix)` on
@@ -821,9 +829,9 @@ def decode_fixes(data: bytes, start: Any, end: Any) -> DecodedFixes:
             rejects.append((i, SchemaError("bad_field", f"fix: {_too_large(f)}")))
             continue
         by_rover.setdefault(f.rover, []).append(np.array([i], dtype=np.int64))
-    fixes: dict[str, Any] = {}
-    pubs: dict[str, Any] = {}
-    index: dict[str, Any] = {}
+    fixes: dict[str, FixArray] = {}
+    pubs: dict[str, npt.NDArray[np.int64]] = {}
+    index: dict[str, npt.NDArray[np.int64]] = {}
     for rover, parts in by_rover.items():
         idx = np.sort(np.concatenate(parts))
         fixes[rover] = FixArray(**{c: a[idx] for c, a in cols.items()})

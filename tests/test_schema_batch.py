@@ -1,0 +1,118 @@
+"""`navtest.schema.decode_fixes` (many fix payloads at once) equals `schema.decode` on each:
+the same fixes, the same rejects with the same reasons, for any mix of value encodings."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import msgpack
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from navtest import schema
+
+T0 = 1_780_272_000_000_000_000
+
+ints = st.one_of(st.integers(-5, 300), st.integers(0, 2**64 - 1), st.integers(-(2**63), -1))
+floats = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-200, 400))
+fix_maps = st.fixed_dictionaries(
+    {
+        "type": st.sampled_from(["fix", "fix", "fix", "rtcm"]),
+        "v": st.sampled_from([1, 1, 1, 2]),
+        "rover": st.one_of(st.sampled_from(["r1", "r2", "r\x00", "r\n", ""]), st.integers(0, 3)),
+        "seq": ints,
+        "t_gnss_ns": st.one_of(st.just(T0), ints),
+        "t_pub_ns": st.one_of(st.just(T0), ints),
+        "lat_deg": st.one_of(st.floats(-90, 90), floats),
+        "lon_deg": st.one_of(st.floats(-180, 360), floats),
+        "h_m": floats,
+        "quality": st.one_of(st.integers(0, 9), ints),
+        "sats": st.one_of(st.none(), st.integers(0, 40), ints),
+        "hdop": st.one_of(st.none(), floats),
+        "h_acc_m": st.one_of(st.none(), floats),
+        "speed_mps": st.one_of(st.none(), floats),
+        "course_deg": st.one_of(st.none(), floats),
+        "corr_age_s": st.one_of(st.none(), floats),
+        "base": st.one_of(st.none(), st.sampled_from(["b1", "base"]), st.integers(0, 1)),
+    }
+)
+
+
+def payload(d: dict[str, Any], drop: int) -> bytes:
+    """The map packed in field order (the canonical layout), or with one key dropped."""
+    if drop >= 0:
+        d = {k: v for i, (k, v) in enumerate(d.items()) if i != drop % len(d)}
+    return bytes(msgpack.packb(d))
+
+
+@settings(max_examples=150, deadline=None, derandomize=True)
+@given(st.lists(st.tuples(fix_maps, st.integers(-40, 20), st.booleans()), min_size=1, max_size=40))
+def test_decode_fixes_equals_decode(items: list[tuple[dict[str, Any], int, bool]]) -> None:
+    valid = schema.Fix(rover="r1", seq=1, t_gnss_ns=T0, t_pub_ns=T0, lat_deg=1.0, lon_deg=2.0)
+    ps: list[bytes] = []
+    for d, drop, good in items:
+        ps.append(valid.encode() if good else payload(d, drop))  # many rows of one layout
+    ps.append(b"\xc1 not msgpack")
+    ends = np.cumsum([len(p) for p in ps]).astype(np.int64)
+    starts = ends - np.array([len(p) for p in ps], dtype=np.int64)
+    got = schema.decode_fixes(b"".join(ps), starts, ends)
+    rejects = dict(got.rejects)
+    rows: dict[int, tuple[str, int]] = {}
+    for rover, idx in got.index.items():
+        for j, i in enumerate(idx.tolist()):
+            rows[i] = (rover, j)
+    for i, p in enumerate(ps):
+        try:
+            f = schema.decode(p, schema.Fix)
+        except schema.SchemaError as e:
+            assert i in rejects and rejects[i].reason == e.reason, (i, p)
+            continue
+        if i in rejects:  # valid for the schema, too large for a FixArray column
+            assert rejects[i].reason == "bad_field" and "expected a value in" in str(rejects[i])
+            continue
+        rover, j = rows[i]
+        fx = got.fixes[rover]
+        assert rover == f.rover
+        assert fx.seq[j] == f.seq and fx.t_ns[j] == f.t_gnss_ns
+        assert got.t_pub_ns[rover][j] == f.t_pub_ns
+        assert fx.lat_deg[j] == f.lat_deg and fx.lon_deg[j] == f.lon_deg and fx.h_m[j] == f.h_m
+        assert fx.quality[j] == f.quality
+        assert fx.sats[j] == (-1 if f.sats is None else f.sats)
+        for col in ("hdop", "h_acc_m", "speed_mps", "course_deg", "corr_age_s"):
+            v = getattr(f, col)
+            assert (np.isnan(getattr(fx, col)[j]) and v is None) or getattr(fx, col)[j] == v
+    assert len(rows) + len(rejects) == len(ps)
+
+
+def test_vectorised_rows_with_bad_values_get_the_schema_error() -> None:
+    """Rows of one canonical layout (decoded together) whose values fail a validator are
+    rejected with the error `schema.decode` gives; the others are kept."""
+    good = [
+        schema.Fix(
+            rover="r1",
+            seq=1000 + i,
+            t_gnss_ns=T0 + i,
+            t_pub_ns=T0,
+            lat_deg=41.0,
+            lon_deg=123.0,
+            quality=4,
+            sats=20,
+            hdop=0.5,
+        )
+        for i in range(50)
+    ]
+    bad = [
+        {**good[0].to_dict(), "lat_deg": 95.0},
+        {**good[0].to_dict(), "lon_deg": float("nan")},
+        {**good[0].to_dict(), "quality": 12},
+        {**good[0].to_dict(), "sats": 40_000},
+    ]
+    ps = [f.encode() for f in good] + [bytes(msgpack.packb(d)) for d in bad]
+    assert len({len(p) for p in ps[:-1]}) == 1  # one layout: decoded in bulk
+    ends = np.cumsum([len(p) for p in ps]).astype(np.int64)
+    got = schema.decode_fixes(b"".join(ps), ends - [len(p) for p in ps], ends)
+    assert len(got.fixes["r1"]) == 50
+    assert [i for i, _e in got.rejects] == [50, 51, 52, 53]
+    assert all(e.reason == "bad_field" for _i, e in got.rejects)
+    assert "lat_deg" in str(got.rejects[0][1]) and "sats" in str(got.rejects[3][1])
