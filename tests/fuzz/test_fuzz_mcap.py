@@ -113,6 +113,7 @@ def mutated(draw: Callable[..., object]) -> bytes:
 
 
 def _read(path: Path, data: bytes, slowest: list[float]) -> None:
+    slowest[1] += 1
     path.write_bytes(data)
     t0 = time.perf_counter()
     try:
@@ -126,8 +127,9 @@ def _read(path: Path, data: bytes, slowest: list[float]) -> None:
     slowest[0] = max(slowest[0], time.perf_counter() - t0)
 
 
-def _run(max_examples: int) -> float:
-    slowest = [0.0]
+def _run(max_examples: int) -> tuple[float, int]:
+    """(the slowest input's seconds, inputs run) of `max_examples` mutated recordings."""
+    slowest = [0.0, 0.0]
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "f.mcap"
 
@@ -143,7 +145,7 @@ def _run(max_examples: int) -> float:
             _read(path, data, slowest)
 
         one()
-    return slowest[0]
+    return slowest[0], int(slowest[1])
 
 
 def test_seeds_read_cleanly() -> None:
@@ -161,9 +163,11 @@ def test_fuzz_mcap_reader() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3600)
 def test_fuzz_mcap_reader_long() -> None:
     """100,000 mutated recordings; prints the slowest input's time."""
     t0 = time.perf_counter()
-    slowest = _run(100_000)
-    print(f"mcap fuzz: 100000 inputs in {time.perf_counter() - t0:.0f} s, slowest {slowest:.3f} s")
+    slowest, n = _run(100_000)
+    print(f"mcap fuzz: {n} inputs in {time.perf_counter() - t0:.0f} s, slowest {slowest:.3f} s")
+    assert n >= 100_000
     assert slowest < 5.0  # each input is a small file: seconds would be a runaway
