@@ -322,3 +322,45 @@ def test_short_schema_channel_and_message_records_are_counted(tmp_path: Path, op
         assert any(f"@byte {first_chunk}" in e for e in rec.error_examples)
     else:
         assert rec.errors["bad_record"] == 6
+
+
+def test_recover_keeps_every_readable_chunk_and_says_what_it_dropped(tmp_path: Path) -> None:
+    """A file cut short with a corrupt chunk inside: the copy holds every message of the
+    readable chunks (payloads unchanged), is valid and indexed, and the result counts the
+    corrupt chunk and the cut."""
+    import subprocess
+    import sys
+
+    from mcap.reader import make_reader
+
+    from navtest.recording.recover import recover
+
+    p = tmp_path / "a.mcap"
+    write(p, [make_fix("r1", i) for i in range(800)], chunk=4 * 1024)
+    data = bytearray(p.read_bytes())
+    chunks = [(pos, ln) for op, pos, ln in _records(bytes(data)) if op == 0x06]
+    c_pos, c_len = chunks[3]
+    mid = c_pos + 9 + c_len - 20
+    data[mid : mid + 4] = bytes(b ^ 0xFF for b in data[mid : mid + 4])
+    q = tmp_path / "crashed.mcap"
+    q.write_bytes(bytes(data[: chunks[-2][0] + 100]))
+    before = read_recording(q)
+    res = recover(q)
+    assert res.output == tmp_path / "crashed.recovered.mcap"
+    assert res.messages == before.messages and res.dropped["truncated"] == 1
+    assert res.dropped["bad_crc"] + res.dropped["bad_chunk"] == 1 and res.tail_bytes > 0
+    after = read_recording(res.output)
+    assert not after.errors
+    assert after.fixes["r1"].seq.tolist() == before.fixes["r1"].seq.tolist()
+    with res.output.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    assert summary.statistics.message_count == res.messages and summary.chunk_indexes
+    assert [m.data for m in iter_messages(res.output)] == [m.data for m in iter_messages(q)]
+    # the CLI: one line, exit 2 on a user's mistake
+    cli = [sys.executable, "-m", "navtest_cli.main", "recover"]
+    r = subprocess.run([*cli, str(tmp_path / "none.mcap")], capture_output=True, text=True)
+    assert r.returncode == 2 and "cannot read recording" in r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = subprocess.run([*cli, str(q), "-o", str(q)], capture_output=True, text=True)
+    assert r.returncode == 2 and "another file" in r.stderr
