@@ -1,4 +1,4 @@
-"""navtest.mcapio: the write convention, the fast reader against the generic mcap reader,
+"""navtest.recording: the write convention, the fast reader against the generic mcap reader,
 damaged files (truncated, corrupt chunk, garbage payloads). No network."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from navtest import schema
 from navtest.errors import NavtestError
-from navtest.mcapio import (
+from navtest.recording import (
     LOCATION_FIX_SCHEMA_NAME,
     RecordingWriter,
     iter_messages,
@@ -162,7 +162,7 @@ def test_corrupt_chunk_and_garbage_payloads_are_counted(tmp_path: Path) -> None:
             w.write("navtest/t/rover/r1/fix", msgpack.packb(odd), msg_type="fix", log_time_ns=i)
     w.close()
     rec = read_recording(p)
-    assert rec.errors["not_msgpack"] == 1 and rec.errors["fix_bad_field"] == 1
+    assert rec.errors["fix_not_msgpack"] == 1 and rec.errors["fix_bad_field"] == 1
     assert len(rec.fixes["r1"]) == 401
     # flip bytes inside a chunk in the middle: that chunk is skipped (CRC), the rest read
     data = bytearray(p.read_bytes())
@@ -242,3 +242,125 @@ def test_iter_messages_keeps_payload_bytes(tmp_path: Path) -> None:
     write(p, fixes)
     got = [m.data for m in iter_messages(p) if m.schema_name == "navtest.fix"]
     assert got == [f.encode() for f in fixes]
+
+
+def _records(data: bytes) -> list[tuple[int, int, int]]:
+    """(opcode, file offset, length) of the top-level records of an MCAP file."""
+    pos, out = 8, []
+    while pos + 9 <= len(data):
+        op = data[pos]
+        ln = int.from_bytes(data[pos + 1 : pos + 9], "little")
+        out.append((op, pos, ln))
+        pos += 9 + ln
+    return out
+
+
+def test_chunk_declaring_a_huge_size_is_refused_and_counted(tmp_path: Path) -> None:
+    """64 KB of zstd that inflates to 2 GB: the chunk's declared size is over the cap, so it
+    is skipped (counted, with its byte offset) without inflating; the other chunks are read."""
+    import struct
+    import tracemalloc
+
+    import zstandard
+
+    from navtest.recording import MAX_CHUNK_BYTES
+
+    p = tmp_path / "a.mcap"
+    write(p, [make_fix("r1", i) for i in range(600)], chunk=8 * 1024)
+    data = p.read_bytes()
+    chunks = [(pos, ln) for op, pos, ln in _records(data) if op == 0x06]
+    pos, ln = chunks[1]
+    usize = 2 << 30
+    bomb = zstandard.ZstdCompressor(level=19).compress(b"\0" * (64 << 20))
+    body = struct.pack("<QQQI", 0, 0, usize, 0) + struct.pack("<I", 4) + b"zstd"
+    body += struct.pack("<Q", len(bomb)) + bomb
+    rec_bytes = bytes([0x06]) + struct.pack("<Q", len(body)) + body
+    q = tmp_path / "bomb.mcap"
+    q.write_bytes(data[:pos] + rec_bytes + data[pos + 9 + ln :])
+    assert usize > MAX_CHUNK_BYTES
+    tracemalloc.start()
+    rec = read_recording(q)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert rec.errors["chunk_too_large"] == 1
+    assert any(f"@byte {pos}" in e and "chunk declares" in e for e in rec.error_examples)
+    assert peak < 64 << 20
+    assert 0 < len(rec.fixes["r1"]) < 600  # the other chunks are read
+    # a modest declared size, but a frame that says (and holds) 64 MB: stopped at the
+    # declared size, counted as a bad chunk
+    body = struct.pack("<QQQI", 0, 0, 1000, 0) + struct.pack("<I", 4) + b"zstd"
+    body += struct.pack("<Q", len(bomb)) + bomb
+    rec_bytes = bytes([0x06]) + struct.pack("<Q", len(body)) + body
+    q.write_bytes(data[:pos] + rec_bytes + data[pos + 9 + ln :])
+    tracemalloc.start()
+    rec = read_recording(q)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert rec.errors["bad_chunk"] == 1 and peak < 16 << 20
+    assert 0 < len(rec.fixes["r1"]) < 600
+
+
+@pytest.mark.parametrize("op", [0x03, 0x04, 0x05])
+def test_short_schema_channel_and_message_records_are_counted(tmp_path: Path, op: int) -> None:
+    """Short schema, channel or message records (a fuzz finding: struct.error, a BufferError)
+    are counted as bad_record with their byte offset; the rest of the file is read."""
+    import struct
+
+    p = tmp_path / "a.mcap"
+    write(p, [make_fix("r1", i) for i in range(300)], chunk=8 * 1024, comp="none")
+    data = p.read_bytes()
+    # a short record of each length 0..5 placed before the first chunk
+    first_chunk = next(pos for o, pos, _ln in _records(data) if o == 0x06)
+    junk = b"".join(bytes([op]) + struct.pack("<Q", n) + b"\x07" * n for n in range(6))
+    q = tmp_path / "short.mcap"
+    q.write_bytes(data[:first_chunk] + junk + data[first_chunk:])
+    rec = read_recording(q)
+    n_bad = 6 if op != 0x05 else 0  # loose short messages: counted below
+    assert rec.errors["bad_record"] >= n_bad
+    assert len(rec.fixes["r1"]) == 300
+    if op != 0x05:
+        assert any(f"@byte {first_chunk}" in e for e in rec.error_examples)
+    else:
+        assert rec.errors["bad_record"] == 6
+
+
+def test_recover_keeps_every_readable_chunk_and_says_what_it_dropped(tmp_path: Path) -> None:
+    """A file cut short with a corrupt chunk inside: the copy holds every message of the
+    readable chunks (payloads unchanged), is valid and indexed, and the result counts the
+    corrupt chunk and the cut."""
+    import subprocess
+    import sys
+
+    from mcap.reader import make_reader
+
+    from navtest.recording.recover import recover
+
+    p = tmp_path / "a.mcap"
+    write(p, [make_fix("r1", i) for i in range(800)], chunk=4 * 1024)
+    data = bytearray(p.read_bytes())
+    chunks = [(pos, ln) for op, pos, ln in _records(bytes(data)) if op == 0x06]
+    c_pos, c_len = chunks[3]
+    mid = c_pos + 9 + c_len - 20
+    data[mid : mid + 4] = bytes(b ^ 0xFF for b in data[mid : mid + 4])
+    q = tmp_path / "crashed.mcap"
+    q.write_bytes(bytes(data[: chunks[-2][0] + 100]))
+    before = read_recording(q)
+    res = recover(q)
+    assert res.output == tmp_path / "crashed.recovered.mcap"
+    assert res.messages == before.messages and res.dropped["truncated"] == 1
+    assert res.dropped["bad_crc"] + res.dropped["bad_chunk"] == 1 and res.tail_bytes > 0
+    after = read_recording(res.output)
+    assert not after.errors
+    assert after.fixes["r1"].seq.tolist() == before.fixes["r1"].seq.tolist()
+    with res.output.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    assert summary.statistics.message_count == res.messages and summary.chunk_indexes
+    assert [m.data for m in iter_messages(res.output)] == [m.data for m in iter_messages(q)]
+    # the CLI: one line, exit 2 on a user's mistake
+    cli = [sys.executable, "-m", "navtest_cli.main", "recover"]
+    r = subprocess.run([*cli, str(tmp_path / "none.mcap")], capture_output=True, text=True)
+    assert r.returncode == 2 and "cannot read recording" in r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = subprocess.run([*cli, str(q), "-o", str(q)], capture_output=True, text=True)
+    assert r.returncode == 2 and "another file" in r.stderr
