@@ -40,7 +40,6 @@ import dataclasses
 import logging
 import math
 import queue
-import time
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -51,6 +50,7 @@ import numpy as np
 from evaluator.live_runs import RunSlice, dedupe_sorted, rows_to_fixes
 from navtest import keys
 from navtest.fixes import FixArray
+from navtest.ratelog import RateLog
 from navtest.schema import BackfillRequest
 
 log = logging.getLogger("navtest.evaluator")
@@ -195,8 +195,7 @@ class RoverBackfill:
         #: spans of finished runs whose fixes were let go (late fixes there are counted)
         self.expired: deque[tuple[int, int, bool, int]] = deque(maxlen=256)
         self.wake: Callable[[RoverBackfill], None] | None = None
-        self._log_t: dict[str, float] = {}
-        self._log_n: Counter[str] = Counter()
+        self._ratelog = RateLog(log, 5.0, prefix=rover_id)
 
     # ------------------------------------------------------------------ bookkeeping
     def count(self, key: str, n: int = 1) -> None:
@@ -207,14 +206,7 @@ class RoverBackfill:
 
     def log_limited(self, kind: str, level: int, msg: str, *args: Any) -> None:
         """One line per rover and kind every 5 s at most (with how many were not logged)."""
-        now = time.monotonic()
-        self._log_n[kind] += 1
-        if now - self._log_t.get(kind, -math.inf) >= 5.0:
-            n = self._log_n.pop(kind)
-            self._log_t[kind] = now
-            log.log(
-                level, "%s: " + msg + (f" ({n - 1} more like it)" if n > 1 else ""), self.id, *args
-            )
+        self._ratelog.hit(kind, level, msg, *args)
 
     @property
     def busy(self) -> bool:

@@ -51,6 +51,7 @@ from evaluator.report_writer import ReportWriter
 from navtest import keys, schema
 from navtest.errors import NavtestError, SchemaError
 from navtest.fixes import FixArray
+from navtest.ratelog import RateLog, TokenBucket
 from navtest.trial import ID_RE, RoverSpec, Trial
 from navtest.zconf import ZenohOptions, open_session, publisher_fix, publisher_lossy
 
@@ -69,8 +70,21 @@ SEEN_GENERATION = 1024
 #: per-rover arrival counters reported in a live final report's "live" section
 ARRIVAL_COUNTERS = (
     "received", "duplicates", "reordered", "late", "late_outside_run", "control_repeats",
-    "seq_restarts", *BACKFILL_COUNTERS,
+    "seq_restarts", "time_future", "time_past", "controls_rate_limited", *BACKFILL_COUNTERS,
 )  # fmt: skip
+
+#: defaults of the bounds on what the network may send (EvaluatorConfig): without the
+#: router's access control any peer may publish on any key, so nothing a message says may
+#: grow the state or the work without limit. One day either way of GNSS time: a week-number
+#: rollover or a bad first fix is off by years, an unsynchronised clock by minutes
+MAX_AHEAD_S = 86_400.0
+MAX_BEHIND_S = 86_400.0
+MAX_UNKNOWN_ROVERS = 64
+#: a fix is ~200 bytes, a backfill FixBatch of 500 fixes ~80 KB
+MAX_PAYLOAD_BYTES = 1 << 20
+#: controls handled per second (all rovers) and in a burst; per rover a tenth of each
+CONTROL_RATE_HZ = 50.0
+CONTROL_BURST = 200
 
 
 #: the LiveMetrics envelope (its fields are written in schema order in `_publish_live`)
@@ -100,6 +114,10 @@ _PUBLISH_BATCH = 16
 
 #: in a backlog of due live metrics, those due for less than this (s) go out first
 _FRESH_S = 0.02
+
+#: distinct controls remembered per rover to drop repeats (`navtest run` repeats a control a
+#: few times within seconds)
+_CONTROL_IDS = 256
 
 #: GNSS and publish times and sequence numbers are kept in int64 columns
 _I64_END = 1 << 63
@@ -194,6 +212,21 @@ class EvaluatorConfig:
     recent_errors: bool = True
     #: journal backfill of seq gaps and revisions of finals by late fixes (evaluator.backfill)
     backfill: BackfillConfig = field(default_factory=BackfillConfig)
+    #: a fix whose GNSS time is more than this ahead of the evaluator's clock is rejected
+    #: (`time_future`), one more than `max_behind_s` older than the rover's newest released
+    #: fix too (`time_past`); s
+    max_ahead_s: float = MAX_AHEAD_S
+    max_behind_s: float = MAX_BEHIND_S
+    #: rovers the trial does not list tracked at most; fixes and controls of more are
+    #: rejected (`unknown_rover_cap`)
+    max_unknown_rovers: int = MAX_UNKNOWN_ROVERS
+    #: a fix or control payload larger than this (bytes) is rejected before it is decoded
+    #: (`payload_too_large`)
+    max_payload_bytes: int = MAX_PAYLOAD_BYTES
+    #: controls handled per second on average and in a burst (all rovers; each rover a tenth
+    #: of both, at least 2/s and 10); more are rejected (`control_rate`) before decoding
+    control_rate_hz: float = CONTROL_RATE_HZ
+    control_burst: int = CONTROL_BURST
 
 
 class RoverLive:
@@ -231,7 +264,11 @@ class RoverLive:
         self.recent_t = array("q")
         self.recent_p = array("q")
         self.controls: deque[tuple[str, int, float, str]] = deque()
+        #: the latest `_CONTROL_IDS` distinct controls (repeats are dropped), as a set and in
+        #: arrival order; and this rover's control rate limit (made at its first control)
         self.control_ids: set[tuple[str, int, str]] = set()
+        self.control_order: deque[tuple[str, int, str]] = deque()
+        self.control_bucket: TokenBucket | None = None
         self.counts: Counter[str] = Counter()
         #: seq gaps, backfill requests, finished runs kept for revisions (evaluator.backfill)
         self.backfill = RoverBackfill(rover_id, self.counts)
@@ -470,7 +507,17 @@ class LiveEvaluator:
         self.name = cfg.trial.name
         self.rovers: dict[str, RoverLive] = {}
         self.rejects: Counter[str] = Counter()
-        self.reject_log_t: dict[str, float] = {}
+        self._reject_log = RateLog(log, 5.0)
+        #: failures of one rover's or run's computation (final, live, shutdown) by where,
+        #: isolated so the other rovers go on (EvaluatorStatus.errors)
+        self.errors: Counter[str] = Counter()
+        self._error_log = RateLog(log, 5.0)
+        self._unknown_log = RateLog(log, 5.0)
+        self._control_log = RateLog(log, 1.0)
+        self._unknown_n = 0
+        self._ahead_ns = round(cfg.max_ahead_s * 1e9)
+        self._behind_ns = round(cfg.max_behind_s * 1e9)
+        self._controls = TokenBucket(cfg.control_rate_hz, cfg.control_burst)
         self.fixes_total = 0
         self._stop = threading.Event()
         self._cache: dict[str, bytes] = {}
@@ -563,6 +610,11 @@ class LiveEvaluator:
         if create_only_if_mine and not self._mine(rover_id):
             return None
         spec = self.trial.rover(rover_id)
+        if spec is None:
+            # ids come from the network: each costs tens of KB of state, so only so many
+            if self._unknown_n >= self.cfg.max_unknown_rovers:
+                return None
+            self._unknown_n += 1
         evaluate = spec is not None or self.cfg.evaluate_unknown
         r = RoverLive(rover_id, spec, self.trial, evaluate, self.cfg.reorder_s, self._locate)
         r.pub_phase_ns = int(_phase_of(rover_id) * self._period_ns)
@@ -570,20 +622,38 @@ class LiveEvaluator:
         self.rovers[rover_id] = r
         self._by_pub.append((r.last_pub, r))
         if spec is None:
-            log.warning(
-                "rover %r is not in trial %s: %s",
-                rover_id,
-                self.trial.source,
+            self._unknown_log.hit(
+                "unknown_rover", logging.WARNING, "rover %r is not in trial %s: %s (%d of %d)",
+                rover_id, self.trial.source,
                 "evaluated against no path" if evaluate else "listed only",
-            )
+                self._unknown_n, self.cfg.max_unknown_rovers,
+            )  # fmt: skip
         return r
+
+    def _capped(self, key: str, rover_id: str) -> None:
+        self._reject(
+            "unknown_rover_cap",
+            f"{key}: rover {rover_id!r} is not in the trial and {self._unknown_n} such rovers "
+            "are tracked already (--max-unknown-rovers)",
+        )
 
     def _reject(self, reason: str, detail: str) -> None:
         self.rejects[reason] += 1
-        now = time.monotonic()
-        if now - self.reject_log_t.get(reason, 0.0) > 5.0:  # one line per reason per 5 s
-            self.reject_log_t[reason] = now
-            log.warning("rejected (%s, %d so far): %s", reason, self.rejects[reason], detail)
+        # one line per reason per 5 s (a flood costs counting, not logging)
+        self._reject_log.hit(
+            reason, logging.WARNING, "rejected (%s, %d so far): %s", reason,
+            self.rejects[reason], detail,
+        )  # fmt: skip
+
+    def _failed(self, where: str, rover: str, run: int | None, e: BaseException) -> None:
+        """One rover's (or run's) computation raised: counted by where, logged with the
+        rover and run (rate-limited, with the traceback), and the others go on."""
+        self.errors[where] += 1
+        self._error_log.hit(
+            f"{where}:{type(e).__name__}", logging.ERROR,
+            "%s failed for rover %s run %s: %s: %s", where, rover,
+            "-" if run is None else run, type(e).__name__, e, exc_info=e,
+        )  # fmt: skip
 
     def _pub(self, key: str, reliable: bool = False) -> Any:
         p = self._pubs.get(key)
@@ -599,6 +669,9 @@ class LiveEvaluator:
     # ------------------------------------------------------------------ inputs
     def on_fix_sample(self, key: str, payload: bytes, now: float) -> None:
         """Decode and route one sample from a rover's fix key."""
+        if len(payload) > self.cfg.max_payload_bytes:
+            self._reject_large(key, len(payload))
+            return
         key_rover = self._key_ids.get(key)
         if key_rover is None:
             parts = key.split("/")
@@ -612,7 +685,9 @@ class LiveEvaluator:
         row = _fast_fix_row(payload)
         if row is not None and row[0] == key_rover:
             r = self._rover(key_rover)
-            assert r is not None
+            if r is None:
+                self._capped(key, key_rover)
+                return
             self.fixes_total += 1
             self._rate_n += 1
             self._last_tpub_ns = row[1][12]
@@ -650,7 +725,9 @@ class LiveEvaluator:
                 )
                 continue
             r = self._rover(f.rover)
-            assert r is not None
+            if r is None:
+                self._capped(key, f.rover)
+                return
             self.fixes_total += 1
             self._rate_n += 1
             self._last_tpub_ns = f.t_pub_ns
@@ -658,11 +735,37 @@ class LiveEvaluator:
 
     def _arrive(self, r: RoverLive, row: tuple[Any, ...], now: float) -> None:
         """A validated fix row for rover r: into its reorder buffer or released; the rover
-        is watched by the step while fixes wait, and queued when its live metrics fall due."""
+        is watched by the step while fixes wait, and queued when its live metrics fall due.
+        A GNSS time far from the evaluator's clock (ahead) or from the rover's newest released
+        fix (behind) is rejected: kept, it would make every later real fix `late` (ahead) or
+        stretch a run over years (behind)."""
+        t = row[0]
+        if t > time.time_ns() + self._ahead_ns:
+            self._reject_time(r, "time_future", row, "ahead of this evaluator's clock")
+            return
+        if t < r.last_t - self._behind_ns:
+            self._reject_time(r, "time_past", row, "behind the rover's newest fix")
+            return
         r.arrive(row, now)
         if r.heap:
             self._held[r.id] = r
         self._queue_if_fresh(r)
+
+    def _reject_time(self, r: RoverLive, reason: str, row: tuple[Any, ...], what: str) -> None:
+        r.counts[reason] += 1
+        bound = self.cfg.max_ahead_s if reason == "time_future" else self.cfg.max_behind_s
+        self._reject(
+            reason,
+            f"rover {r.id}: fix seq {row[11]} at GNSS time {row[0]} ns is more than {bound:g} s "
+            f"{what} (newest released {r.last_t if r.last_t >= 0 else '-'} ns): left out",
+        )
+
+    def _reject_large(self, key: str, n: int) -> None:
+        self._reject(
+            "payload_too_large",
+            f"{key}: payload of {n} bytes, expected at most {self.cfg.max_payload_bytes} "
+            "(--max-payload-bytes): not decoded",
+        )
 
     def _queue_if_fresh(self, r: RoverLive) -> None:
         """Queue r's live metrics if its newest released fix lies in a later live period of
@@ -686,7 +789,13 @@ class LiveEvaluator:
             self._due.append(r)
 
     def on_control_sample(self, key: str, payload: bytes, now: float) -> None:
-        """A run control request."""
+        """A run control request (rate-limited: a flood costs a counter per control)."""
+        if len(payload) > self.cfg.max_payload_bytes:
+            self._reject("control_payload_too_large", f"{key}: payload of {len(payload)} bytes")
+            return
+        if not self._controls.take(now):
+            self._reject("control_rate", f"{key}: more than {self.cfg.control_rate_hz:g}/s")
+            return
         try:
             c = schema.decode(payload, schema.Control)
         except SchemaError as e:
@@ -698,15 +807,31 @@ class LiveEvaluator:
         if c.rover not in self.rovers and not self._mine(c.rover):
             return  # another evaluator's rover (see --rovers)
         r = self._rover(c.rover)
-        assert r is not None
+        if r is None:
+            self._capped(key, c.rover)
+            return
         ident = (c.action, c.t_pub_ns, c.sender)
         if ident in r.control_ids:
             # the same request again (`navtest run` repeats itself so every subscriber,
             # the recorder too, surely gets it): once is enough
             r.counts["control_repeats"] += 1
             return
+        if r.control_bucket is None:
+            r.control_bucket = TokenBucket(
+                max(2.0, self.cfg.control_rate_hz / 10), max(10.0, self.cfg.control_burst / 10)
+            )
+        if not r.control_bucket.take(now):
+            r.counts["controls_rate_limited"] += 1
+            self._reject("control_rate", f"{key}: too many controls for rover {c.rover!r}")
+            return
         r.control_ids.add(ident)
-        log.info("control %s for %s from %r", c.action, c.rover, c.sender or "?")
+        r.control_order.append(ident)
+        if len(r.control_order) > _CONTROL_IDS:  # (bounded: idents come from the network)
+            r.control_ids.discard(r.control_order.popleft())
+        self._control_log.hit(
+            f"control:{c.rover}", logging.INFO, "control %s for %s from %r", c.action, c.rover,
+            c.sender or "?",
+        )  # fmt: skip
         r.controls.append((c.action, c.t_pub_ns, now, c.sender))
         self._held[r.id] = r
 
@@ -789,14 +914,22 @@ class LiveEvaluator:
             for (r, rows), mt in zip(batch, matches, strict=True):
                 a = pos
                 pos += len(rows)
-                for sl in r.feed_rows(rows, e_l[a:pos], n_l[a:pos], mt):
+                try:
+                    slices = r.feed_rows(rows, e_l[a:pos], n_l[a:pos], mt)
+                except Exception as e:  # one rover's failure must not cost the others theirs
+                    self._failed("live", r.id, None if r.tracker is None else r.tracker.run_no, e)
+                    continue
+                for sl in slices:
                     self._finalize(r, sl)
         # payloads first, then every put back to back: a put that finds Zenoh's transmit
         # thread idle wakes it (a syscall of tens of microseconds on the development VM),
         # the ones right behind it usually do not
         out: list[tuple[str, bytes]] = []
         for r in due:
-            self._publish_live(r, now, out)
+            try:
+                self._publish_live(r, now, out)
+            except Exception as e:
+                self._failed("live", r.id, None if r.tracker is None else r.tracker.run_no, e)
         for key, payload in out:
             self._put_live(key, payload)
         return k
@@ -821,6 +954,9 @@ class LiveEvaluator:
                 metrics = tr.snapshot() or {}
             except NavtestError as e:
                 metrics = {"error": str(e)}
+            except Exception as e:  # this rover's bug: its live metrics say so, others go on
+                self._failed("live", r.id, tr.run_no, e)
+                metrics = {"error": f"{type(e).__name__}: {e}"}
         elif tr is not None and tr.last_final is not None:
             state = "finished"
             metrics = tr.last_final
@@ -879,7 +1015,15 @@ class LiveEvaluator:
 
     def _finalize(self, r: RoverLive, sl: RunSlice, revision: int = 0) -> None:
         """Evaluate a finished run and publish its final (`revision` > 0: again, recomputed
-        with late fixes; evaluator.backfill), cache it, write its files."""
+        with late fixes; evaluator.backfill), cache it, write its files. A failure other
+        than ours (a bug, bad numbers) costs this run's final only: counted (`errors.final`)
+        and logged with the rover and run."""
+        try:
+            self._finalize_run(r, sl, revision)
+        except Exception as e:
+            self._failed("final", r.id, sl.run, e)
+
+    def _finalize_run(self, r: RoverLive, sl: RunSlice, revision: int) -> None:
         tr = r.tracker
         if len(sl.fixes) == 0:
             log.info("%s run %d ended (%s) with no fixes: no report", r.id, sl.run, sl.ended_by)
@@ -943,6 +1087,7 @@ class LiveEvaluator:
             fixes_total=self.fixes_total,
             fixes_per_s=round(self.fixes_per_s, 1),
             backfill=self._backfill.status(),
+            errors=dict(self.errors),
             loop={
                 "passes": self._passes,
                 "pass_max_ms": round(self._pass_max_s * 1e3, 2),
@@ -1058,7 +1203,11 @@ class LiveEvaluator:
                 if s is None:
                     break
                 try:
-                    self.on_fix_sample(str(s.key_expr), s.payload.to_bytes(), now)
+                    pl = s.payload
+                    if len(pl) > self.cfg.max_payload_bytes:  # (not even copied)
+                        self._reject_large(str(s.key_expr), len(pl))
+                    else:
+                        self.on_fix_sample(str(s.key_expr), pl.to_bytes(), now)
                 except Exception as e:  # a bug on one sample must not stop the service
                     self._reject("internal_error", f"{s.key_expr}: {type(e).__name__}: {e}")
                 n += 1
@@ -1110,23 +1259,38 @@ class LiveEvaluator:
                 # (polling one sample at a time costs more CPU than the fixes themselves)
                 time.sleep(0.001)
 
+    def _shutdown_rover(self, r: RoverLive, now: float) -> None:
+        """End of service for one rover: held fixes and controls applied, its open run
+        finished and reported, its last live metrics published."""
+        r.release(now, 0.0)
+        while r.controls:
+            action, t_c, _arr, _s = r.controls.popleft()
+            for sl in r.apply_control(action, t_c):
+                self._finalize(r, sl)
+        for sl in r.flush():
+            self._finalize(r, sl)
+        if r.tracker is not None:
+            for sl in r.tracker.finish():
+                self._finalize(r, sl)
+        self._publish_live(r, time.monotonic())
+
     def _shutdown(self) -> None:
         # backfill replies that came in and revisions still settling go out first
-        self._backfill.tick(time.monotonic(), force=True)
+        try:
+            self._backfill.tick(time.monotonic(), force=True)
+        except Exception as e:
+            self._failed("shutdown", "*", None, e)
         now = time.monotonic() + 1e6  # everything held is released, every control applied
         for r in self.rovers.values():
-            r.release(now, 0.0)
-            while r.controls:
-                action, t_c, _arr, _s = r.controls.popleft()
-                for sl in r.apply_control(action, t_c):
-                    self._finalize(r, sl)
-            for sl in r.flush():
-                self._finalize(r, sl)
-            if r.tracker is not None:
-                for sl in r.tracker.finish():
-                    self._finalize(r, sl)
-            self._publish_live(r, time.monotonic())
-        self._backfill.tick(time.monotonic(), force=True)  # late fixes the release let go
+            # each rover on its own: one's failure must not cost the others their finals
+            try:
+                self._shutdown_rover(r, now)
+            except Exception as e:
+                self._failed("shutdown", r.id, None if r.tracker is None else r.tracker.run_no, e)
+        try:
+            self._backfill.tick(time.monotonic(), force=True)  # late fixes the release let go
+        except Exception as e:
+            self._failed("shutdown", "*", None, e)
         self._publish_status()
         time.sleep(0.2)  # let the last finals leave before the session closes
 

@@ -434,6 +434,9 @@ class EvaluatorStatus(Message):
     fixes_per_s: float = 0.0
     #: journal backfill and final-report revision counters (evaluator.backfill), all rovers
     backfill: dict[str, int] = field(default_factory=dict)
+    #: failures of one rover's or run's computation since start, by where (`final`, `live`,
+    #: `shutdown`): each cost that rover's report or live metrics only, the others went on
+    errors: dict[str, int] = field(default_factory=dict)
     #: the main loop since the last status: `passes`; `pass_max_ms`, its longest pass (work,
     #: not the pauses between passes); `input_lag_max_ms`, the oldest the newest fix read in a
     #: pass was (the evaluator's clock minus the fix's t_pub_ns: it includes any offset
