@@ -79,7 +79,7 @@ ARRIVAL_COUNTERS = (
 #: rollover or a bad first fix is off by years, an unsynchronised clock by minutes
 MAX_AHEAD_S = 86_400.0
 MAX_BEHIND_S = 86_400.0
-MAX_UNKNOWN_ROVERS = 64
+MAX_UNKNOWN_ROVERS = 256
 #: a fix is ~200 bytes, a backfill FixBatch of 500 fixes ~80 KB
 MAX_PAYLOAD_BYTES = 1 << 20
 #: controls handled per second (all rovers) and in a burst; per rover a tenth of each
@@ -1203,11 +1203,7 @@ class LiveEvaluator:
                 if s is None:
                     break
                 try:
-                    pl = s.payload
-                    if len(pl) > self.cfg.max_payload_bytes:  # (not even copied)
-                        self._reject_large(str(s.key_expr), len(pl))
-                    else:
-                        self.on_fix_sample(str(s.key_expr), pl.to_bytes(), now)
+                    self.on_fix_sample(str(s.key_expr), s.payload.to_bytes(), now)
                 except Exception as e:  # a bug on one sample must not stop the service
                     self._reject("internal_error", f"{s.key_expr}: {type(e).__name__}: {e}")
                 n += 1

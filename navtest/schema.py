@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+import reprlib
 import types
 import typing
 from collections.abc import Callable
@@ -30,10 +31,6 @@ ENCODING = "application/msgpack"
 M = TypeVar("M", bound="Message")
 
 _REGISTRY: dict[str, type[Message]] = {}
-
-
-def _finite(v: float) -> str | None:
-    return None if math.isfinite(v) else "a finite number"
 
 
 def _range(lo: float, hi: float) -> Callable[[Any], str | None]:
@@ -114,7 +111,8 @@ def _type_ok(tp: Any, v: Any) -> tuple[bool, Any]:
     if tp is float:
         if isinstance(v, bool) or not isinstance(v, int | float):
             return False, v
-        return True, float(v)
+        f = float(v)  # (an int too large for a float: inf, refused below)
+        return math.isfinite(f), f
     if tp is int:
         return (isinstance(v, int) and not isinstance(v, bool)), v
     if tp is bool:
@@ -155,6 +153,41 @@ def _type_ok(tp: Any, v: Any) -> tuple[bool, Any]:
     return isinstance(v, tp), v
 
 
+_REPR = reprlib.Repr()
+_REPR.maxlevel = 3
+_REPR.maxstring = 60
+_REPR.maxother = 60
+
+
+def _short(v: Any) -> str:
+    """A short repr of a received value for an error message (bounded in length and depth:
+    values come from the network, nested as deep as msgpack allows)."""
+    return _REPR.repr(v)[:80]
+
+
+def _nonfinite_field(d: dict[Any, Any]) -> str | None:
+    """The first field of a decoded map holding a NaN or infinity at any depth, else None
+    (iterative: nesting is as deep as the sender likes)."""
+    for name, v in d.items():
+        stack = [v]
+        while stack:
+            x = stack.pop()
+            if isinstance(x, float):
+                if not math.isfinite(x):
+                    return str(name)
+            elif isinstance(x, dict):
+                stack.extend(x.keys())
+                stack.extend(x.values())
+            elif isinstance(x, list):
+                stack.extend(x)
+    return None
+
+
+#: how a msgpack float64 / float32 whose exponent is all ones (NaN, inf) or nearly so begins:
+#: payloads holding none of these need no search for non-finite numbers (the usual case)
+_NONFINITE_MARKS = (b"\xcb\x7f", b"\xcb\xff", b"\xca\x7f", b"\xca\xff")
+
+
 def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
 
@@ -187,36 +220,50 @@ def from_dict(d: Any, expect: type[M] | None = None) -> M:
                 "missing_field", f"{tname}: field {name!r} is missing (expected {_type_name(tp)})"
             )
         v = d[name]
-        ok, cv = _type_ok(tp, v)
+        try:
+            ok, cv = _type_ok(tp, v)
+        except OverflowError:  # (an int too large for a float)
+            ok, cv = False, v
         if not ok:
+            expected = _type_name(tp)
+            if not isinstance(v, bool) and isinstance(v, int | float) and tp is float:
+                expected = "a finite number"
+            elif get_origin(tp) in (list, tuple, dict):
+                expected += " (numbers finite)"
             raise SchemaError(
                 "bad_field",
-                f"{tname}: field {name!r}: got {type(v).__name__} {v!r:.60}, expected {_type_name(tp)}",
+                f"{tname}: field {name!r}: got {type(v).__name__} {_short(v)}, expected {expected}",
             )
-        if isinstance(cv, float):
-            why = _finite(cv)
-            if why:
-                raise SchemaError(
-                    "bad_field", f"{tname}: field {name!r}: got {cv!r}, expected {why}"
-                )
         if chk is not None:
             why = chk(cv)
             if why:
                 raise SchemaError(
-                    "bad_field", f"{tname}: field {name!r}: got {cv!r:.60}, expected {why}"
+                    "bad_field", f"{tname}: field {name!r}: got {_short(cv)}, expected {why}"
                 )
         kwargs[name] = cv
     return cls(**kwargs)  # type: ignore[return-value]
 
 
 def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = None) -> M:
-    """Decode and validate msgpack bytes; raises SchemaError with a reason and a clear message."""
+    """Decode and validate msgpack bytes; raises SchemaError with a reason and a clear message
+    (and nothing else, whatever the bytes). Numbers are finite everywhere in a message, inside
+    free-form maps too (`FixBatch.fixes`, `LiveMetrics.metrics`): a NaN would not survive a
+    round trip (it equals nothing), and senders write nil for a missing value."""
+    b = bytes(payload)
     try:
-        d = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=False)
+        d = msgpack.unpackb(b, raw=False, strict_map_key=False)
     except Exception as e:  # msgpack raises several unrelated types for bad input
         raise SchemaError(
             "not_msgpack", f"payload of {len(payload)} bytes is not msgpack: {e}"
         ) from e
+    if isinstance(d, dict) and any(m in b for m in _NONFINITE_MARKS):
+        name = _nonfinite_field(d)
+        if name is not None:
+            raise SchemaError(
+                "bad_field",
+                f"{_short(d.get('type'))}: field {name[:40]!r}: holds a NaN or infinity, "
+                "expected finite numbers (nil for a missing value)",
+            )
     return from_dict(d, expect)
 
 
