@@ -77,6 +77,7 @@ def _cmd_evaluator(ns: argparse.Namespace) -> int:
         grace_s=ns.grace_s,
         evaluate_unknown=not ns.ignore_unknown,
         backfill=_backfill_config(ns),
+        **_bounds_config(ns),
     )
     ev = LiveEvaluator(cfg)
     _install_signals(ev.stop)
@@ -84,6 +85,25 @@ def _cmd_evaluator(ns: argparse.Namespace) -> int:
     if cfg.out_dir is not None:
         print(f"navtest evaluator: reports in {cfg.out_dir}", file=sys.stderr)
     return rc
+
+
+def _bounds_config(ns: argparse.Namespace) -> dict[str, Any]:
+    """The bounds on what peers may send that were given (EvaluatorConfig fields), checked."""
+    out: dict[str, Any] = {}
+    for flag, key, lo in (
+        ("--max-ahead-s", "max_ahead_s", 0.0),
+        ("--max-behind-s", "max_behind_s", 0.0),
+        ("--max-unknown-rovers", "max_unknown_rovers", -1),
+        ("--max-payload-bytes", "max_payload_bytes", 1023),
+        ("--control-rate-hz", "control_rate_hz", 0.0),
+    ):
+        v = getattr(ns, key)
+        if v is None:
+            continue
+        if not v > lo:
+            raise ConfigError(f"{flag} {v}: expected a value > {lo}")
+        out[key] = v
+    return out
 
 
 def _backfill_config(ns: argparse.Namespace) -> Any:
@@ -296,6 +316,49 @@ def register(sub: Any) -> None:
         "--ignore-unknown",
         action="store_true",
         help="list rovers the trial does not name, but do not evaluate them",
+    )
+    # (defaults None: EvaluatorConfig's own apply; evaluator.live is not imported to build
+    # the parser)
+    b = p.add_argument_group(
+        "bounds on what any peer may send (each refusal is counted in the status's rejects)"
+    )
+    b.add_argument(
+        "--max-ahead-s",
+        type=float,
+        default=None,
+        metavar="S",
+        help="refuse a fix whose GNSS time is this far ahead of this machine's clock "
+        "(time_future; default one day)",
+    )
+    b.add_argument(
+        "--max-behind-s",
+        type=float,
+        default=None,
+        metavar="S",
+        help="refuse a fix this much older than the rover's newest (time_past; default one day)",
+    )
+    b.add_argument(
+        "--max-unknown-rovers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="track at most this many rovers the trial does not list "
+        "(unknown_rover_cap; default 256)",
+    )
+    b.add_argument(
+        "--max-payload-bytes",
+        type=int,
+        default=None,
+        metavar="N",
+        help="refuse larger fix and control payloads undecoded (payload_too_large; default 1 MiB)",
+    )
+    b.add_argument(
+        "--control-rate-hz",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="handle at most this many controls a second, a tenth of it per rover "
+        "(control_rate; default 50)",
     )
     g = p.add_argument_group("journal backfill and revised finals")
     g.add_argument(
