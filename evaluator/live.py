@@ -223,8 +223,9 @@ class EvaluatorConfig:
     #: a fix or control payload larger than this (bytes) is rejected before it is decoded
     #: (`payload_too_large`)
     max_payload_bytes: int = MAX_PAYLOAD_BYTES
-    #: controls handled per second on average and in a burst (all rovers; each rover a tenth
-    #: of both, at least 2/s and 10); more are rejected (`control_rate`) before decoding
+    #: controls handled per second on average and in a burst (all rovers, the burst at least
+    #: two per trial rover; each rover a tenth of both, at least 2/s and 10); more are
+    #: rejected (`control_rate`) before decoding
     control_rate_hz: float = CONTROL_RATE_HZ
     control_burst: int = CONTROL_BURST
 
@@ -517,7 +518,10 @@ class LiveEvaluator:
         self._unknown_n = 0
         self._ahead_ns = round(cfg.max_ahead_s * 1e9)
         self._behind_ns = round(cfg.max_behind_s * 1e9)
-        self._controls = TokenBucket(cfg.control_rate_hz, cfg.control_burst)
+        # (a burst holds a start or stop of every rover of the trial at once, and a repeat)
+        self._controls = TokenBucket(
+            cfg.control_rate_hz, max(cfg.control_burst, 2 * len(cfg.trial.rovers))
+        )
         self.fixes_total = 0
         self._stop = threading.Event()
         self._cache: dict[str, bytes] = {}
