@@ -21,6 +21,10 @@ MIN_STEP_M = 0.01
 #: inputs up to this many points take the plain-Python path of the same computation
 FEW = 16
 _EMPTY: F64 = np.empty(0)
+_NAN1: F64 = np.array([math.nan])
+#: the resampler fills a step between two fixes with at most this many points; a longer step
+#: is a gap in the data, not a driven curve (and filling it would cost without bound)
+MAX_POINTS_PER_STEP = 256
 
 
 class WindowSpeed:
@@ -132,7 +136,11 @@ class Resampler:
     """Points every `spacing_m` of arc length along a polyline fed in pieces.
 
     The cumulative arc length is one sequential sum, continued exactly across pieces, so the
-    resampled points do not depend on how the input was split.
+    resampled points do not depend on how the input was split. A step between two vertices
+    longer than `MAX_POINTS_PER_STEP` spacings (a gap in the data, not a driven curve) is not
+    filled: the resampled track breaks there (a NaN point, which no curvature triple spans)
+    and starts afresh at the vertex after it, so the number of points is bounded by
+    `MAX_POINTS_PER_STEP` per vertex whatever the geometry.
     """
 
     def __init__(self, spacing_m: float) -> None:
@@ -141,12 +149,18 @@ class Resampler:
                 f"resample spacing must be a positive number of metres, got {spacing_m}"
             )
         self.spacing_m = spacing_m
+        self.max_step_m = MAX_POINTS_PER_STEP * spacing_m
         self._last: tuple[float, float] | None = None
         self._s_end = 0.0
         self._next_j = 0
 
+    def _restart(self) -> None:
+        self._last = None
+        self._s_end = 0.0
+        self._next_j = 0
+
     def update(self, x: F64, y: F64) -> tuple[F64, F64]:
-        """The resampled points reached by these new polyline vertices."""
+        """The resampled points reached by these new polyline vertices (NaN marks a break)."""
         if x.size == 0:
             return np.empty(0), np.empty(0)
         if x.size <= FEW:
@@ -154,6 +168,34 @@ class Resampler:
             if not fx:
                 return _EMPTY, _EMPTY
             return np.array(fx), np.array(fy)
+        if self._last is None:
+            step = np.concatenate([[0.0], np.hypot(x[1:] - x[:-1], y[1:] - y[:-1])])
+        else:
+            px = np.concatenate([[self._last[0]], x[:-1]])
+            py = np.concatenate([[self._last[1]], y[:-1]])
+            step = np.hypot(x - px, y - py)
+        long = np.flatnonzero(step > self.max_step_m)
+        if long.size == 0:
+            return self._piece(x, y)
+        xs: list[F64] = []
+        ys: list[F64] = []
+        a = 0
+        for i in long.tolist():
+            if i > a:
+                rx, ry = self._piece(x[a:i], y[a:i])
+                xs.append(rx)
+                ys.append(ry)
+            xs.append(_NAN1)
+            ys.append(_NAN1)
+            self._restart()
+            a = i
+        rx, ry = self._piece(x[a:], y[a:])
+        xs.append(rx)
+        ys.append(ry)
+        return np.concatenate(xs), np.concatenate(ys)
+
+    def _piece(self, x: F64, y: F64) -> tuple[F64, F64]:
+        """`update` of vertices with no step longer than `max_step_m`."""
         if self._last is None:
             xx, yy = x, y
             s = np.cumsum(np.concatenate([[0.0], np.hypot((x[1:] - x[:-1]), (y[1:] - y[:-1]))]))
@@ -195,10 +237,39 @@ class Resampler:
     def update_floats(
         self, x: Sequence[float], y: Sequence[float]
     ) -> tuple[list[float], list[float]]:
-        """`update` for a few plain floats: the same arc length (one sequential sum) and the
-        same interpolation, in Python."""
+        """`update` for a few plain floats: the same arc length (one sequential sum), the same
+        interpolation and the same breaks, in Python."""
         if not x:
             return [], []
+        lim = self.max_step_m
+        hyp = math.hypot
+        prev = self._last
+        cut: list[int] = []
+        for i in range(len(x)):
+            if prev is not None and hyp(x[i] - prev[0], y[i] - prev[1]) > lim:
+                cut.append(i)
+            prev = (x[i], y[i])
+        if not cut:
+            return self._piece_floats(x, y)
+        rx: list[float] = []
+        ry: list[float] = []
+        a = 0
+        for i in cut:
+            if i > a:
+                px, py = self._piece_floats(x[a:i], y[a:i])
+                rx += px
+                ry += py
+            rx.append(math.nan)
+            ry.append(math.nan)
+            self._restart()
+            a = i
+        px, py = self._piece_floats(x[a:], y[a:])
+        return rx + px, ry + py
+
+    def _piece_floats(
+        self, x: Sequence[float], y: Sequence[float]
+    ) -> tuple[list[float], list[float]]:
+        """`update_floats` of vertices with no step longer than `max_step_m`."""
         if self._last is None:
             xx, yy = x, y
             s = [0.0]

@@ -34,6 +34,7 @@ import numpy.typing as npt
 
 from evaluator.cloud import CloudAccumulator
 from evaluator.kinematics import FEW, MIN_STEP_M, Curvature, Resampler
+from evaluator.outliers import OutlierFilter
 from evaluator.paths import Match, PathModel, bearing_deg, path_model, wrap_deg
 from evaluator.static import StaticCore
 from navtest.fixes import FixArray
@@ -409,6 +410,8 @@ class RunAccumulator:
         self._prev_seq: int | None = None
         self.out_of_order = 0
         self.bad_positions = 0
+        #: the outlier rule (evaluator.outliers) over this run's fixes with a position
+        self.outliers = OutlierFilter()
 
     # ---------------------------------------------------------------- feeding
     def update(
@@ -577,9 +580,9 @@ class RunAccumulator:
         self.out_of_order += back
         self._last_t_ns = int(t[-1])
         lat, lon = fx.lat_deg, fx.lon_deg
-        used: npt.NDArray[np.bool_] = (
-            (ranks >= self.min_rank) & (np.abs(lat) <= 90.0) & (lon >= -180.0) & (lon <= 360.0)
-        )
+        has_pos = (ranks >= 1) & (np.abs(lat) <= 90.0) & (lon >= -180.0) & (lon <= 360.0)
+        fine = self.outliers.update(t, lat, lon, has_pos) == 0
+        used: npt.NDArray[np.bool_] = has_pos & fine & (ranks >= self.min_rank)
         return used
 
     def _book_few(self, fx: FixArray) -> list[bool]:
@@ -606,6 +609,7 @@ class RunAccumulator:
         used: list[bool] = []
         last_t = self._last_t_ns
         prev_seq = self._prev_seq
+        judge = self.outliers.update_lists
         for t, q, sq, lat, lon in zip(t_ns, quality, seq, lat_deg, lon_deg, strict=True):
             r = _RANK_OF_CODE[q] if 0 <= q < len(_RANK_OF_CODE) else 0
             by_q[_NAME_OF_RANK[r]] += 1
@@ -617,7 +621,8 @@ class RunAccumulator:
             if last_t is not None and t < last_t:
                 self.out_of_order += 1
             last_t = t
-            used.append(r >= min_rank and abs(lat) <= 90.0 and -180.0 <= lon <= 360.0)
+            has_pos = r >= 1 and abs(lat) <= 90.0 and -180.0 <= lon <= 360.0
+            used.append(has_pos and judge((t,), (lat,), (lon,))[0] == 0 and r >= min_rank)
         self._prev_seq = prev_seq
         self._last_t_ns = last_t
         return used
@@ -674,6 +679,7 @@ class RunAccumulator:
             "seq_gaps": self.seq_gaps,
         }
         fixes["out_of_order"] = self.out_of_order
+        fixes["outliers"] = dict(self.outliers.counts)
         notes: list[str] = []
         if self.model is None and self._static is None:
             notes.append("rover not in the trial file: track metrics only, no path errors")
@@ -685,6 +691,13 @@ class RunAccumulator:
             notes.append(
                 f"{self.out_of_order} fixes went back in GNSS time (given out of order): "
                 "speeds, length and curvature assume time order"
+            )
+        n_out = self.outliers.total
+        if n_out:
+            why = ", ".join(f"{k} {v}" for k, v in self.outliers.counts.items() if v)
+            notes.append(
+                f"{n_out} outlier fixes left out of every metric ({why}): a position no "
+                "vehicle can reach or a GNSS time far outside the run"
             )
         if self.bad_positions:
             notes.append(f"{self.bad_positions} fixes with positions outside the frame left out")

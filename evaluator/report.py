@@ -18,6 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from evaluator.metrics import DEFAULT_RESAMPLE_M, SCHEMA, evaluate_run
+from evaluator.outliers import OutlierFilter
 from evaluator.paths import bearing_deg, path_model, wrap_deg
 from evaluator.runs import segment_runs, split_by_windows
 from navtest.fixes import FixArray
@@ -71,6 +72,11 @@ def _series(fixes: FixArray, rover: RoverSpec, trial: Trial, min_quality: str) -
         & np.isfinite(fixes.lon_deg)
     )
     valid = np.isfinite(fixes.lat_deg) & np.isfinite(fixes.lon_deg)
+    # outliers (evaluator.outliers) are left out of the figures as of every metric
+    has_pos = valid & (rank_of(fixes.quality) >= 1)
+    fine = OutlierFilter().update(fixes.t_ns, fixes.lat_deg, fixes.lon_deg, has_pos) == 0
+    valid &= fine
+    used &= fine
     frame = trial.frame()
     out: dict[str, Any] = {}
     vi = np.flatnonzero(valid & ~used)

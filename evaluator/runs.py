@@ -1,7 +1,8 @@
 """Splitting a rover's fixes into runs: whole, automatic (`trial.runs.mode == "auto"`), or
 by time windows. The automatic rule (also used live, through `RunSegmenter`):
 
-- only fixes with a valid position (quality not invalid, finite lat/lon) take part;
+- only fixes with a valid position (quality not invalid, finite lat/lon) that are not outliers
+  (`evaluator.outliers`) take part;
 - a fix is *moving* when its speed (receiver SOG, else displacement over >= 1 s) exceeds
   `trial.runs.moving_speed_mps`; *at the start* when within `trial.runs.start_radius_m` of the
   path's start point;
@@ -34,6 +35,7 @@ import numpy as np
 import numpy.typing as npt
 
 from evaluator.kinematics import WindowSpeed
+from evaluator.outliers import OutlierFilter
 from evaluator.paths import PathModel, path_model
 from navtest.errors import EvaluationError
 from navtest.fixes import FixArray
@@ -73,6 +75,7 @@ class RunSegmenter:
         self._start = self.model.start_m
         self._end = self.model.end_m
         self._speed = WindowSpeed(1.0)
+        self._outliers = OutlierFilter()
         self.n_seen = 0
         self.running = False
         self.run_start: int | None = None
@@ -103,7 +106,9 @@ class RunSegmenter:
         m = len(fixes)
         base = self.n_seen
         self.n_seen += m
-        idx = np.flatnonzero(_valid_mask(fixes))
+        valid = _valid_mask(fixes)
+        valid &= self._outliers.update(fixes.t_ns, fixes.lat_deg, fixes.lon_deg, valid) == 0
+        idx = np.flatnonzero(valid)
         if idx.size == 0:
             return []
         t = fixes.t_ns[idx]
@@ -243,8 +248,9 @@ class RunSegmenter:
 
 
 def _valid_mask(fixes: FixArray) -> npt.NDArray[np.bool_]:
+    lat, lon = fixes.lat_deg, fixes.lon_deg
     return np.asarray(
-        (rank_of(fixes.quality) >= 1) & np.isfinite(fixes.lat_deg) & np.isfinite(fixes.lon_deg)
+        (rank_of(fixes.quality) >= 1) & (np.abs(lat) <= 90.0) & (lon >= -180.0) & (lon <= 360.0)
     )
 
 

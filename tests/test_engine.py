@@ -517,7 +517,7 @@ def test_streaming_with_caller_enu_and_match_equals_batch(kind: str, cuts: list[
 
 def _degraded(fx: FixArray, seed: int) -> FixArray:
     """A run with what the live path meets: float and single fixes (not used), sequence gaps,
-    a fix back in time, missing speeds and courses, a rover standing still."""
+    a fix back in time, missing speeds and courses, a rover standing still, an outlier."""
     rng = np.random.default_rng(seed)
     cols = {k: v.copy() for k, v in fx.columns().items()}
     m = len(fx)
@@ -529,6 +529,9 @@ def _degraded(fx: FixArray, seed: int) -> FixArray:
     still = slice(m // 3, m // 3 + 12)  # a stop: steps under MIN_STEP_M, no curvature
     cols["lat_deg"][still] = cols["lat_deg"][m // 3]
     cols["lon_deg"][still] = cols["lon_deg"][m // 3]
+    # an outlier (evaluator.outliers): latitude 0, longitude 0 with RTK fixed quality
+    cols["lat_deg"][m // 4], cols["lon_deg"][m // 4] = 0.0, 0.0
+    cols["quality"][m // 4] = 4
     if m > 10:
         j = m // 2
         cols["t_ns"][j], cols["t_ns"][j + 1] = cols["t_ns"][j + 1], cols["t_ns"][j]
