@@ -209,6 +209,65 @@ class SortedSamples:
             total += (m * i - lo) + (hi - m * (len(tail) - i))
         return total
 
+    def count_sum_below(self, v: float, inclusive: bool = False) -> tuple[int, float]:
+        """(number, sum) of the samples below v (at or below v when `inclusive`)."""
+        side: Any = "right" if inclusive else "left"
+        cnt, tot = 0, 0.0
+        for run, pre in zip(self._runs, self._prefix, strict=True):
+            i = int(run.searchsorted(v, side=side))
+            cnt += i
+            tot += pre.item(i)
+        tail = self._tail
+        if tail:
+            i = bisect.bisect_right(tail, v) if inclusive else bisect.bisect_left(tail, v)
+            cnt += i
+            tot += sum(tail[:i])
+        return cnt, tot
+
+    def total(self) -> float:
+        """The sum of every sample."""
+        return sum(pre.item(-1) for pre in self._prefix) + self._tail_sum
+
+    def kth(self, k: int) -> float:
+        """The k-th smallest sample (0-based), without merging the runs: a binary search
+        over the indices of each run (largest first) for the value whose rank brackets k;
+        O(runs^2 log n) searchsorted calls."""
+        if not 0 <= k < self.n:
+            raise IndexError(f"rank {k} outside 0..{self.n - 1}")
+        arrays = list(self._runs)
+        if self._tail:
+            arrays.append(np.asarray(self._tail, dtype=np.float64))
+        for a in sorted(arrays, key=len, reverse=True):
+            lo, hi = 0, int(a.size)
+            while lo < hi:
+                mid = (lo + hi) // 2
+                v = a.item(mid)
+                lt = sum(int(b.searchsorted(v, side="left")) for b in arrays)
+                if k < lt:
+                    hi = mid
+                    continue
+                le = sum(int(b.searchsorted(v, side="right")) for b in arrays)
+                if k >= le:
+                    lo = mid + 1
+                else:
+                    return float(v)
+        raise AssertionError("unreachable: the k-th sample is in some run")
+
+    def quantile(self, q: float) -> float | None:
+        """numpy's default (linear) percentile q in [0, 1] of the samples; None when empty."""
+        n = self.n
+        if n == 0:
+            return None
+        pos = q * (n - 1)
+        i = math.floor(pos)
+        f = pos - i
+        a = self.kth(i)
+        if f == 0.0 or i + 1 >= n:
+            return a
+        b = self.kth(i + 1)
+        # numpy's lerp: exact at both ends
+        return b - (b - a) * (1.0 - f) if f >= 0.5 else a + (b - a) * f
+
     def values(self) -> F64:
         """Every sample, sorted (a copy)."""
         if not self._runs and not self._tail:
@@ -219,10 +278,15 @@ class SortedSamples:
 class CloudAccumulator:
     """Streaming cloud model + histogram of one sample stream (e.g. signed errors in m)."""
 
-    __slots__ = ("_hist", "_hist_edges", "_hist_w", "_m2", "_mean", "max_abs", "n", "samples",
-                 "sum_abs")  # fmt: skip
+    __slots__ = ("_cos", "_hist", "_hist_edges", "_hist_w", "_m2", "_mean", "_sin", "circular",
+                 "max_abs", "n", "samples", "sum_abs")  # fmt: skip
 
-    def __init__(self) -> None:
+    def __init__(self, circular: bool = False) -> None:
+        #: samples are angles in degrees, wrapped to (-180, 180]: `stats` takes them about
+        #: their circular mean (see `stats`)
+        self.circular = circular
+        self._sin = 0.0
+        self._cos = 0.0
         self.samples = SortedSamples()
         self.n = 0
         self._mean = 0.0
@@ -250,6 +314,10 @@ class CloudAccumulator:
         m2_b = float((d * d).sum())
         ax = np.abs(x)
         self._combine(k, mean_b, m2_b, float(ax.sum()), float(ax.max()))
+        if self.circular:
+            r = np.radians(x)
+            self._sin += float(np.sin(r).sum())
+            self._cos += float(np.cos(r).sum())
         self.samples.add(x)
         if self._hist_w is not None:
             # bin of x = number of edges <= x (bins are half-open [lo, hi))
@@ -275,6 +343,11 @@ class CloudAccumulator:
             if a > ma:
                 ma = a
         self._combine(k, mean_b, m2_b, sa, ma)
+        if self.circular:
+            for v in xs:
+                r = math.radians(v)
+                self._sin += math.sin(r)
+                self._cos += math.cos(r)
         self.samples.add_floats(xs)
         if self._hist_w is not None:
             h, edges, br = self._hist, self._hist_edges, bisect.bisect_right
@@ -293,7 +366,15 @@ class CloudAccumulator:
             self.max_abs = max_abs
 
     def stats(self) -> dict[str, Any]:
-        """{"n", "max_abs", "mean_abs", "ex", "en", "s2", "he", "he_clamped"}; figures None if n < 2."""
+        """{"n", "max_abs", "mean_abs", "ex", "en", "s2", "he", "he_clamped", "he_abs"};
+        figures None if n < 2.
+
+        For a circular accumulator (angles in degrees in (-180, 180]) Ex, En, S^2 and He are
+        those of the samples unwrapped about their circular mean c = atan2(sum sin, sum cos):
+        d' = c + wrap(d - c), and Ex is wrapped to (-180, 180]. Samples within 180 degrees of
+        c are unchanged, so for small spreads these are the plain figures exactly; the rest
+        (a prefix or a suffix of the sorted samples) move by 360, which the prefix sums give
+        without a pass over the samples."""
         n = self.n
         out: dict[str, Any] = {
             "n": n,
@@ -304,13 +385,39 @@ class CloudAccumulator:
             "s2": None,
             "he": None,
             "he_clamped": False,
+            "he_abs": None,
         }
         if n < 2:
             return out
         ex = self._mean
-        en = SQRT_HALF_PI * self.samples.sum_abs_dev(ex) / n
-        s2 = self._m2 / (n - 1)
+        m2 = self._m2
+        en_sum: float | None = None
+        if self.circular:
+            c = math.degrees(math.atan2(self._sin, self._cos))
+            sm = self.samples
+            if c >= 0.0:
+                thr, delta = c - 180.0, 360.0
+                k, s_a = sm.count_sum_below(thr, inclusive=True)
+            else:
+                thr, delta = c + 180.0, -360.0
+                k_le, s_le = sm.count_sum_below(thr, inclusive=True)
+                k, s_a = n - k_le, sm.total() - s_le
+            if k:
+                # the shifted set A: d' = d + delta there; mean, M2 and sum |d' - m| follow
+                mu = ex + delta * k / n
+                m2 = m2 + 2.0 * delta * (s_a - k * ex) + delta * delta * k * (n - k) / n
+                below = delta > 0.0
+                part_mu = self._abs_dev_part(mu, thr, below)
+                part_sh = self._abs_dev_part(mu - delta, thr, below)
+                en_sum = sm.sum_abs_dev(mu) - part_mu + part_sh
+                ex = mu
+        if en_sum is None:
+            en_sum = self.samples.sum_abs_dev(ex)
+        en = SQRT_HALF_PI * en_sum / n
+        s2 = max(m2, 0.0) / (n - 1)
         diff = s2 - en * en
+        if self.circular:
+            ex = ex - 360.0 * math.ceil((ex - 180.0) / 360.0)
         out.update(
             max_abs=self.max_abs,
             mean_abs=self.sum_abs / n,
@@ -319,8 +426,17 @@ class CloudAccumulator:
             s2=s2,
             he=math.sqrt(diff) if diff >= 0.0 else 0.0,
             he_clamped=diff < 0.0,
+            he_abs=math.sqrt(abs(diff)),
         )
         return out
+
+    def _abs_dev_part(self, m: float, thr: float, below: bool) -> float:
+        """sum |x - m| over the samples x <= thr (`below`) or x > thr (not `below`)."""
+        sm = self.samples
+        c_a, s_a = sm.count_sum_below(thr, inclusive=True)
+        c_b, s_b = sm.count_sum_below(min(thr, m), inclusive=True)
+        part = (m * c_b - s_b) + ((s_a - s_b) - m * (c_a - c_b))
+        return part if below else sm.sum_abs_dev(m) - part
 
     def distribution(self, bin_width_m: float | None) -> dict[str, Any]:
         """The error distribution table: 9 bins of `bin_width_m` centred on 0 plus two tails.
@@ -348,6 +464,46 @@ class CloudAccumulator:
             "edges_m": list(edges_m),
             "counts": counts,
             "probability": prob,
+        }
+
+
+class AbsAccumulator:
+    """Streaming statistics of |x| testers quote beside the cloud model: n, mean |x|, RMS,
+    the 50th and 95th percentiles of |x| (numpy's default linear rule) and max |x|."""
+
+    __slots__ = ("max_abs", "n", "samples", "sum_abs", "sum_sq")
+
+    def __init__(self) -> None:
+        self.samples = SortedSamples()
+        self.n = 0
+        self.sum_abs = 0.0
+        self.sum_sq = 0.0
+        self.max_abs = -math.inf
+
+    def add(self, x: F64) -> None:
+        """Add samples (finite floats; their absolute values are kept)."""
+        if x.size == 0:
+            return
+        ax = np.abs(x)
+        self.n += int(ax.size)
+        self.sum_abs += float(ax.sum())
+        self.sum_sq += float((ax * ax).sum())
+        self.max_abs = max(self.max_abs, float(ax.max()))
+        self.samples.add(ax)
+
+    def stats(self) -> dict[str, Any]:
+        """{"n", "mean_abs", "rms", "p50_abs", "p95_abs", "max"}; figures None when n == 0."""
+        n = self.n
+        if n == 0:
+            return {"n": 0, "mean_abs": None, "rms": None, "p50_abs": None, "p95_abs": None,
+                    "max": None}  # fmt: skip
+        return {
+            "n": n,
+            "mean_abs": self.sum_abs / n,
+            "rms": math.sqrt(self.sum_sq / n),
+            "p50_abs": self.samples.quantile(0.50),
+            "p95_abs": self.samples.quantile(0.95),
+            "max": self.max_abs,
         }
 
 

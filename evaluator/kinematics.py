@@ -67,6 +67,101 @@ class WindowSpeed:
         return np.asarray(v, dtype=np.float64)
 
 
+class StretchWindow:
+    """Displacement of each point over a window of at least `window_s` seconds, within a
+    stretch of consecutive used fixes.
+
+    For point i: the latest earlier point j of the same stretch with t_j <= t_i - window; a
+    point with no such j (the first `window_s` of a stretch) has none. A stretch ends where a
+    fix below the quality threshold lies between two used ones, or where GNSS time goes back
+    (`brk`, the caller's), so a spell of float fixes is never spanned by a chord. Averaging over a second keeps receiver noise (about
+    1 cm per fix) from dominating speeds and headings of slow rovers logged at 5-20 Hz.
+    """
+
+    def __init__(self, window_s: float = 1.0) -> None:
+        self.window_ns = round(window_s * 1e9)
+        self._t = np.empty(0, dtype=np.int64)
+        self._e = np.empty(0)
+        self._n = np.empty(0)
+
+    def update(
+        self, t_ns: I64, east_m: F64, north_m: F64, brk: npt.NDArray[np.bool_]
+    ) -> tuple[F64, F64, F64, npt.NDArray[np.bool_]]:
+        """(d_east_m, d_north_m, dt_s, ok) from each new point's window start to it; `brk[i]`
+        says a stretch ends before point i. Where not ok the other values are meaningless."""
+        m = int(t_ns.size)
+        if m == 0:
+            return _EMPTY, _EMPTY, _EMPTY, np.zeros(0, dtype=bool)
+        sid = np.cumsum(brk)
+        h = int(self._t.size)
+        tt = np.concatenate([self._t, t_ns])
+        ee = np.concatenate([self._e, east_m])
+        nn = np.concatenate([self._n, north_m])
+        ss = np.concatenate([np.zeros(h, dtype=sid.dtype), sid])
+        # a search key that increases across stretches (times only increase within one):
+        # each stretch's times from its first, laid end to end more than a window apart, so
+        # a window reaching back before its stretch lands in another one (and is refused)
+        starts = np.flatnonzero(np.concatenate([[True], ss[1:] != ss[:-1]]))
+        first_of = np.repeat(starts, np.diff(np.concatenate([starts, [tt.size]])))
+        rel = tt - tt[first_of]
+        span = np.maximum.reduceat(rel, starts) + self.window_ns + 1
+        base = np.concatenate([[0], np.cumsum(span)[:-1]])
+        key = rel + np.repeat(base, np.diff(np.concatenate([starts, [tt.size]])))
+        kn = key[h:]
+        j = np.searchsorted(key, kn - self.window_ns, side="right") - 1
+        jc = np.maximum(j, 0)
+        ok = (j >= 0) & (ss[jc] == ss[h:])
+        de = east_m - ee[jc]
+        dn = north_m - nn[jc]
+        dt_s = (t_ns - tt[jc]).astype(np.float64) * 1e-9
+        # keep the last stretch's points a future window may start at
+        first_last = int(starts[-1])
+        keep = max(
+            first_last, int(np.searchsorted(key, key[-1] - self.window_ns, side="right")) - 1
+        )
+        self._t, self._e, self._n = tt[keep:], ee[keep:], nn[keep:]
+        return de, dn, dt_s, ok
+
+
+def thin_by_kept(
+    x: F64, y: F64, last: tuple[float, float] | None, min_step_m: float
+) -> npt.NDArray[np.bool_]:
+    """Mask of the points kept when each point must be at least `min_step_m` from the
+    previously *kept* one (`last`, None before the first): dense slow logs keep every k-th
+    point instead of losing all of them. Vectorised where every step is long enough (each
+    point is then kept); a plain loop only from the first short step on."""
+    m = int(x.size)
+    keep = np.ones(m, dtype=bool)
+    if m == 0:
+        return keep
+    if last is None:
+        px = np.concatenate([[x[0]], x[:-1]])
+        py = np.concatenate([[y[0]], y[:-1]])
+    else:
+        px = np.concatenate([[last[0]], x[:-1]])
+        py = np.concatenate([[last[1]], y[:-1]])
+    short = np.hypot(x - px, y - py) < min_step_m
+    if last is None:
+        short[0] = False
+    i0 = int(np.argmax(short)) if bool(short.any()) else m
+    if i0 == m:
+        return keep
+    xs, ys = x.tolist(), y.tolist()
+    if i0 > 0:
+        kx, ky = xs[i0 - 1], ys[i0 - 1]
+    else:
+        assert last is not None
+        kx, ky = last
+    hyp = math.hypot
+    out = keep.tolist()
+    for i in range(i0, m):
+        if hyp(xs[i] - kx, ys[i] - ky) >= min_step_m:
+            kx, ky = xs[i], ys[i]
+        else:
+            out[i] = False
+    return np.asarray(out, dtype=bool)
+
+
 class Curvature:
     """Running sum of squared three-point curvature k = 1 / circumradius (signed, 1/m).
 

@@ -26,14 +26,20 @@ Per run of a path rover (all in the trial ENU frame, metres, seconds, degrees):
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from evaluator.cloud import CloudAccumulator
-from evaluator.kinematics import FEW, MIN_STEP_M, Curvature, Resampler
+from evaluator.cloud import AbsAccumulator, CloudAccumulator
+from evaluator.kinematics import (
+    FEW,
+    MIN_STEP_M,
+    Curvature,
+    Resampler,
+    StretchWindow,
+    thin_by_kept,
+)
 from evaluator.outliers import OutlierFilter
 from evaluator.paths import Match, PathModel, bearing_deg, path_model, wrap_deg
 from evaluator.static import StaticCore
@@ -49,6 +55,10 @@ DEFAULT_RESAMPLE_M = 0.5
 #: receiver course over ground is ignored below this speed over ground (m/s): at a standstill
 #: receivers report a course of noise (or hold the last one)
 COG_MIN_SPEED_MPS = 0.01
+#: speeds and bearings from positions are taken over at least this many seconds (s)
+SPEED_WINDOW_S = 1.0
+#: quality rank of rtk_fixed (navtest.quality.rank_of)
+_RANK_FIXED = 4
 #: pending fixes are processed in one vectorised pass once this many have queued up
 _PENDING_MAX = 4096
 
@@ -59,11 +69,7 @@ _NAME_OF_RANK = {r: name for name, r in _RANK_ORDER}
 _RANK_OF_CODE: tuple[int, ...] = tuple(int(r) for r in rank_of(np.arange(10)))
 
 
-#: `RunAccumulator._flush`'s mask when every fix is used (never indexed with)
-_ALL: npt.NDArray[np.bool_] = np.ones(0, dtype=bool)
-
-
-def _take_match(mt: Match, sel: npt.NDArray[np.bool_]) -> Match:
+def _take_match(mt: Match, sel: npt.NDArray[Any]) -> Match:
     return Match(mt.error_m[sel], mt.tangent_deg[sel], mt.s_m[sel])
 
 
@@ -95,73 +101,152 @@ def _as_columns(p: _Pending) -> tuple[FixArray, tuple[F64, F64, Match | None] | 
 
 
 class PathCore:
-    """Streaming metrics of a run along a planned path (or of a bare track when path is None)."""
+    """Streaming metrics of a run along a planned path (or of a bare track when path is None).
+
+    Fed the run's fixes that have a position and are not outliers (`update`), each marked used
+    (at or above the quality threshold) or not: T, P_L (with its bridged part) and the
+    availability figures span all of them; speeds, curvature, the cloud models and the
+    distribution use the used ones; the per-quality errors each quality's own fixes."""
 
     def __init__(self, model: PathModel | None, resample_m: float) -> None:
         self.model = model
         self.resample_m = resample_m
         self.n_used = 0
+        self.n_pos = 0
+        #: first and last fix with a position (T), and the last used one
         self.t_first_ns: int | None = None
         self.t_last_ns: int | None = None
-        self._last_e = math.nan
-        self._last_n = math.nan
+        self.t_last_used_ns: int | None = None
+        # the previous fix with a position: ENU, time, receiver speed, used
+        self._prev: tuple[float, float, int, float, bool] | None = None
+        #: an unused fix came after the latest used one (the next used fix starts a stretch)
+        self._gap = False
+        self._last_used: tuple[float, float] | None = None
         self.length_m = 0.0
+        self.length_bridged_m = 0.0
         self.sog_all = True
         self.sog_max = -math.inf
         self.sog_min = math.inf
         self.pos_max = -math.inf
         self.pos_min = math.inf
+        self._window = StretchWindow(SPEED_WINDOW_S)
         self.curv = Curvature(MIN_STEP_M)
+        self._kept_last: tuple[float, float] | None = None
+        self.curv_points = 0
         self.curv_rs = Curvature(MIN_STEP_M)
         self.resampler = Resampler(resample_m)
         self.err = CloudAccumulator()
-        self.head = CloudAccumulator()
+        self.err_abs = AbsAccumulator()
+        self.by_q: dict[int, AbsAccumulator] = {}
+        self.head = CloudAccumulator(circular=True)
         self.n_head_receiver = 0
         self.n_head_positions = 0
         self.last_error_m: float | None = None
         self.last_s_m: float | None = None
+        # availability: time (ns) at rtk_fixed, first fixed fix, start of the open loss
+        self._fixed_ns = 0
+        self._t_first_fixed: int | None = None
+        self._loss_t: int | None = None
+        self._prev_fixed: bool | None = None
+        self.refix_s: list[float] = []
 
     def update(
-        self, t_ns: I64, e: F64, n: F64, sog: F64, cog: F64, match: Match | None = None
+        self,
+        t_ns: I64,
+        e: F64,
+        n: F64,
+        sog: F64,
+        cog: F64,
+        rank: npt.NDArray[np.int64],
+        used: npt.NDArray[np.bool_],
+        match: Match | None = None,
     ) -> None:
-        """Add used fixes in GNSS-time order: times (ns), ENU (m), SOG (m/s), COG (deg), and
-        optionally their match to the path (`model.match(e, n)`, when the caller has it)."""
+        """Add fixes with a position in GNSS-time order: times (ns), ENU (m), SOG (m/s), COG
+        (deg), quality rank (navtest.quality), whether each is used, and optionally their
+        match to the path (`model.match(e, n)`, when the caller has it)."""
         m = int(t_ns.size)
         if m == 0:
             return
-        if m <= FEW:
-            mt_few = None
-            if self.model is not None:
-                mt_few = match if match is not None else self.model.match(e, n)
-            self._update_few(
-                t_ns.tolist(), e.tolist(), n.tolist(), sog.tolist(), cog.tolist(), mt_few
-            )
-            return
-        first = self.n_used == 0
-        if first:
+        if self.model is not None and match is None:
+            match = self.model.match(e, n)
+        # ---- T, P_L over every fix with a position
+        if self._prev is None:
             self.t_first_ns = int(t_ns[0])
-            pe = np.concatenate([[e[0]], e])
-            pn = np.concatenate([[n[0]], n])
-            pt = np.concatenate([[t_ns[0]], t_ns])
+            pe = np.concatenate([[e[0]], e[:-1]])
+            pn = np.concatenate([[n[0]], n[:-1]])
+            pt = np.concatenate([[t_ns[0]], t_ns[:-1]])
+            pv = np.concatenate([[sog[0]], sog[:-1]])
+            pu = np.concatenate([[used[0]], used[:-1]])
         else:
-            assert self.t_last_ns is not None
-            pe = np.concatenate([[self._last_e], e])
-            pn = np.concatenate([[self._last_n], n])
-            pt = np.concatenate([[self.t_last_ns], t_ns])
-        de, dn = (pe[1:] - pe[:-1]), (pn[1:] - pn[:-1])
-        step = np.hypot(de, dn)
-        dt_s = (pt[1:] - pt[:-1]).astype(np.float64) * 1e-9
-        has_prev = np.ones(m, dtype=bool)
-        if first:
-            has_prev[0] = False
-        # the first fix's step is 0 (it is paired with itself), so the sum needs no mask
+            q = self._prev
+            pe = np.concatenate([[q[0]], e[:-1]])
+            pn = np.concatenate([[q[1]], n[:-1]])
+            pt = np.concatenate([[q[2]], t_ns[:-1]])
+            pv = np.concatenate([[q[3]], sog[:-1]])
+            pu = np.concatenate([[q[4]], used[:-1]])
+        dist = np.hypot(e - pe, n - pn)
+        dt_ns = t_ns - pt
+        dt_s = dt_ns.astype(np.float64) * 1e-9
+        both = used & pu
+        with np.errstate(invalid="ignore"):
+            trap = 0.5 * (sog + pv) * dt_s
+        bridged = np.where(np.isfinite(trap), trap, dist)
+        step = np.where(both, dist, bridged)
+        if self._prev is None:
+            step[0] = 0.0
         self.length_m += float(step.sum())
-        # speeds from positions: pairs of consecutive used fixes with a positive time step
-        okv = has_prev & (dt_s > 0)
-        if okv.any():
-            v = step[okv] / dt_s[okv]
-            self.pos_max = max(self.pos_max, float(v.max()))
-            self.pos_min = min(self.pos_min, float(v.min()))
+        self.length_bridged_m += float(step[~both].sum())
+        self.n_pos += m
+        self.t_last_ns = int(t_ns[-1])
+        # ---- availability (every fix with a position)
+        fixed = rank >= _RANK_FIXED
+        pf = np.concatenate([[bool(self._prev_fixed)], fixed[:-1]])
+        # (the run's first fix has dt 0: paired with itself)
+        self._fixed_ns += int(dt_ns[pf].sum())
+        if self._t_first_fixed is None and bool(fixed.any()):
+            self._t_first_fixed = int(t_ns[int(np.argmax(fixed))])
+        change = np.flatnonzero(fixed != pf)
+        if self._prev_fixed is None and change.size and change[0] == 0:
+            change = change[1:]  # the run's first fix changes nothing
+        for i in change.tolist():
+            if fixed[i]:
+                if self._loss_t is not None:
+                    self.refix_s.append((int(t_ns[i]) - self._loss_t) * 1e-9)
+                self._loss_t = None
+            else:  # the fix before was rtk_fixed: a loss begins
+                self._loss_t = int(t_ns[i])
+        self._prev_fixed = bool(fixed[-1])
+        # ---- errors of every fix by quality
+        if match is not None:
+            for r in np.unique(rank).tolist():
+                acc = self.by_q.get(r)
+                if acc is None:
+                    acc = self.by_q[r] = AbsAccumulator()
+                acc.add(match.error_m[rank == r])
+        # ---- the used fixes
+        ui = np.flatnonzero(used)
+        k = int(ui.size)
+        # a stretch of used fixes ends at an unused one
+        if k:
+            tu = t_ns[ui]
+            brk = np.concatenate([[self._gap or int(ui[0]) > 0], np.diff(ui) > 1])
+            # (and where GNSS time goes back: a window needs time order)
+            brk[1:] |= tu[1:] < tu[:-1]
+            if self.t_last_used_ns is not None and int(tu[0]) < self.t_last_used_ns:
+                brk[0] = True
+            self._use(t_ns[ui], e[ui], n[ui], sog[ui], cog[ui], brk,
+                      None if match is None else _take_match(match, ui))  # fmt: skip
+            self._gap = bool(ui[-1] < m - 1)
+        elif m:
+            self._gap = True
+        self._prev = (float(e[-1]), float(n[-1]), int(t_ns[-1]), float(sog[-1]), bool(used[-1]))
+
+    def _use(
+        self, t_ns: I64, e: F64, n: F64, sog: F64, cog: F64, brk: npt.NDArray[np.bool_],
+        mt: Match | None,
+    ) -> None:  # fmt: skip
+        m = int(t_ns.size)
+        # receiver speeds, and speeds and bearings from positions over the window
         fin = np.isfinite(sog)
         n_fin = int(np.count_nonzero(fin))
         if n_fin < m:
@@ -170,142 +255,38 @@ class PathCore:
             sf = sog if n_fin == m else sog[fin]
             self.sog_max = max(self.sog_max, float(sf.max()))
             self.sog_min = min(self.sog_min, float(sf.min()))
-        # curvature on the thinned track, and on the resampled one
-        keep = (step >= MIN_STEP_M) | ~has_prev
-        self.curv.update(e[keep], n[keep])
+        de, dn, dt_s, ok = self._window.update(t_ns, e, n, brk)
+        disp = np.hypot(de, dn)
+        okv = ok & (dt_s > 0)
+        if okv.any():
+            v = disp[okv] / dt_s[okv]
+            self.pos_max = max(self.pos_max, float(v.max()))
+            self.pos_min = min(self.pos_min, float(v.min()))
+        # raw curvature on the track thinned by distance from the previous kept point
+        keep = thin_by_kept(e, n, self._kept_last, MIN_STEP_M)
+        ke, kn = e[keep], n[keep]
+        if ke.size:
+            self.curv.update(ke, kn)
+            self.curv_points += int(ke.size)
+            self._kept_last = (float(ke[-1]), float(kn[-1]))
         rx, ry = self.resampler.update(e, n)
         self.curv_rs.update(rx, ry)
-        if self.model is not None:
-            mt = match if match is not None else self.model.match(e, n)
+        if mt is not None:
             self.err.add(mt.error_m)
-            # course: receiver COG while moving, else the bearing from the previous used fix
+            self.err_abs.add(mt.error_m)
+            # course: receiver COG while moving, else the bearing over the speed window
             use_cog = np.isfinite(cog) & ~(np.isfinite(sog) & (sog < COG_MIN_SPEED_MPS))
-            pos_ok = has_prev & (step >= MIN_STEP_M)
+            pos_ok = ok & (disp >= MIN_STEP_M)
             course = np.where(use_cog, cog, np.where(pos_ok, bearing_deg(de, dn), np.nan))
-            ok = np.isfinite(course)
+            okc = np.isfinite(course)
             self.n_head_receiver += int(np.count_nonzero(use_cog))
-            self.n_head_positions += int(np.count_nonzero(ok & ~use_cog))
-            self.head.add(wrap_deg(course[ok] - mt.tangent_deg[ok]))
+            self.n_head_positions += int(np.count_nonzero(okc & ~use_cog))
+            self.head.add(wrap_deg(course[okc] - mt.tangent_deg[okc]))
             self.last_error_m = float(mt.error_m[-1])
             self.last_s_m = float(mt.s_m[-1])
         self.n_used += m
-        self.t_last_ns = int(t_ns[-1])
-        self._last_e, self._last_n = float(e[-1]), float(n[-1])
-
-    def _update_few(
-        self,
-        t_ns: Sequence[int],
-        e: Sequence[float],
-        n: Sequence[float],
-        sog: Sequence[float],
-        cog: Sequence[float],
-        mt: Match | None,
-    ) -> None:
-        """`update` for a few fixes, in plain Python floats: the same per-fix definitions as
-        the vectorised pass above (numpy's per-call overhead would dominate the arithmetic;
-        the property tests feed single fixes and compare with the batch form). One loop
-        does the steps, speeds, the thinned track's curvature (`Curvature.update_floats`'s
-        triples and formula, inline: the same sums in the same order) and the course."""
-        m = len(t_ns)
-        first = self.n_used == 0
-        if first:
-            self.t_first_ns = t_ns[0]
-            pe, pn, pt = e[0], n[0], t_ns[0]
-        else:
-            assert self.t_last_ns is not None
-            pe, pn, pt = self._last_e, self._last_n, self.t_last_ns
-        hyp = math.hypot
-        isfin = math.isfinite
-        # the thinned track's last two kept points, a then b (n_kept of them so far)
-        cv = self.curv
-        lim = cv.min_step_m
-        n_kept = len(cv._kx)
-        ax = ay = bx = by = 0.0
-        if n_kept >= 2:
-            ax, bx = cv._kx
-            ay, by = cv._ky
-        elif n_kept == 1:
-            bx, by = cv._kx[0], cv._ky[0]
-        k2, k_n = cv.sum_k2, cv.n
-        pos_max, pos_min = self.pos_max, self.pos_min
-        sog_max, sog_min, sog_all = self.sog_max, self.sog_min, self.sog_all
-        on_path = self.model is not None and mt is not None
-        tan: list[float] = mt.tangent_deg.tolist() if on_path and mt is not None else []
-        head: list[float] = []
-        n_rx = n_pos = 0
-        length = 0.0
-        for i in range(m):
-            ei, ni, ti = e[i], n[i], t_ns[i]
-            de, dn = ei - pe, ni - pn
-            step = hyp(de, dn)
-            length += step
-            has_prev = i > 0 or not first
-            if has_prev:
-                dt_s = float(ti - pt) * 1e-9
-                if dt_s > 0:
-                    v = step / dt_s
-                    if v > pos_max:
-                        pos_max = v
-                    if v < pos_min:
-                        pos_min = v
-            moved = has_prev and step >= MIN_STEP_M
-            if moved or not has_prev:  # a kept point: the triple (a, b, this one)
-                if n_kept >= 2:
-                    ab = hyp(bx - ax, by - ay)
-                    bc = hyp(ei - bx, ni - by)
-                    ac = hyp(ei - ax, ni - ay)
-                    if ab >= lim and bc >= lim and ac > 0:
-                        k = 2.0 * ((bx - ax) * (ni - by) - (by - ay) * (ei - bx)) / (ab * bc * ac)
-                        k2 += k * k
-                        k_n += 1
-                else:
-                    n_kept += 1
-                ax, ay, bx, by = bx, by, ei, ni
-            sg = sog[i]
-            if isfin(sg):
-                if sg > sog_max:
-                    sog_max = sg
-                if sg < sog_min:
-                    sog_min = sg
-            else:
-                sog_all = False
-            if on_path:
-                # course: receiver COG while moving, else the bearing from the previous fix
-                c = cog[i]
-                if isfin(c) and not (isfin(sg) and sg < COG_MIN_SPEED_MPS):
-                    n_rx += 1
-                elif moved:
-                    b = math.degrees(math.atan2(de, dn))
-                    c = b + 360.0 if b < 0.0 else b
-                    n_pos += 1
-                else:
-                    c = math.nan
-                if c == c:
-                    x = c - tan[i]
-                    head.append(x - 360.0 * math.ceil((x - 180.0) / 360.0))
-            pe, pn, pt = ei, ni, ti
-        self.length_m += length
-        self.pos_max, self.pos_min = pos_max, pos_min
-        self.sog_max, self.sog_min, self.sog_all = sog_max, sog_min, sog_all
-        cv.sum_k2, cv.n = k2, k_n
-        if n_kept >= 2:
-            cv._kx, cv._ky = [ax, bx], [ay, by]
-        elif n_kept == 1:
-            cv._kx, cv._ky = [bx], [by]
-        rx, ry = self.resampler.update_floats(e, n)
-        if rx:
-            self.curv_rs.update_floats(rx, ry)
-        if on_path and mt is not None:
-            err = mt.error_m.tolist()
-            self.err.add_floats(err)
-            self.n_head_receiver += n_rx
-            self.n_head_positions += n_pos
-            self.head.add_floats(head)
-            self.last_error_m = err[-1]
-            self.last_s_m = float(mt.s_m[-1])
-        self.n_used += m
-        self.t_last_ns = t_ns[-1]
-        self._last_e, self._last_n = e[-1], n[-1]
+        self.t_last_used_ns = int(t_ns[-1])
+        self._last_used = (float(e[-1]), float(n[-1]))
 
     def heading_source(self) -> str | None:
         """'receiver', 'positions', 'mixed', or None without heading samples."""
@@ -326,29 +307,58 @@ class PathCore:
         avg = self.length_m / duration if duration else None
         speed_mps = {"max": _f(vmax), "min": _f(vmin), "avg": _f(avg)}
         speed_kmh = {k: (None if v is None else v * 3.6) for k, v in speed_mps.items()}
+        ttf = None
+        if self._t_first_fixed is not None and self.t_first_ns is not None:
+            ttf = (self._t_first_fixed - self.t_first_ns) * 1e-9
         out: dict[str, Any] = {
             "t_start_ns": self.t_first_ns,
             "t_end_ns": self.t_last_ns,
             "speed_source": "receiver" if receiver else "positions",
+            "speed_window_s": SPEED_WINDOW_S,
             "heading_source": self.heading_source(),
             "duration_s": duration,
             "length_m": self.length_m,
+            "length_bridged_m": self.length_bridged_m,
             "speed_kmh": speed_kmh,
             "speed_mps": speed_mps,
             "curvature_energy": self.curv.energy(),
+            "curvature_points": self.curv_points,
             "curvature_energy_resampled": self.curv_rs.energy(),
             "curvature_resample_m": self.resample_m,
+            "availability": {
+                "fixed_share": (
+                    self._fixed_ns / (self.t_last_ns - self.t_first_ns)
+                    if self.t_first_ns is not None
+                    and self.t_last_ns is not None
+                    and self.t_last_ns > self.t_first_ns
+                    else None
+                ),
+                "time_to_first_fixed_s": ttf,
+                "refix_s": list(self.refix_s),
+            },
         }
         es = self.err.stats()
+        ea = self.err_abs.stats()
         out["error_m"] = {
             "n": es["n"],
             "max": es["max_abs"],
             "mean_abs": es["mean_abs"],
+            "rms": ea["rms"] if es["n"] >= 2 else None,
+            "p50_abs": ea["p50_abs"] if es["n"] >= 2 else None,
+            "p95_abs": ea["p95_abs"] if es["n"] >= 2 else None,
             "ex": es["ex"],
             "en": es["en"],
             "he": es["he"],
             "he_clamped": es["he_clamped"],
+            "he_abs": es["he_abs"],
         }
+        byq: dict[str, Any] = {}
+        for r in sorted(self.by_q, reverse=True):
+            if r <= 0:
+                continue
+            st = self.by_q[r].stats()
+            byq[_NAME_OF_RANK[r]] = {k: st[k] for k in ("n", "mean_abs", "rms", "p95_abs", "max")}
+        out["by_quality_error_m"] = byq
         hs = self.head.stats()
         out["heading_error_deg"] = {
             "n": hs["n"],
@@ -358,6 +368,7 @@ class PathCore:
             "en": hs["en"],
             "he": hs["he"],
             "he_clamped": hs["he_clamped"],
+            "he_abs": hs["he_abs"],
         }
         out["distribution"] = self.err.distribution(bin_width_m)
         return out
@@ -458,13 +469,9 @@ class RunAccumulator:
     def _flush(self) -> None:
         if not self._pending:
             return
-        pend = self._pending
+        pend = [_as_columns(p) for p in self._pending]
         self._pending = []
         self._n_pending = 0
-        if len(pend) == 1 and type(pend[0][0]) is list and len(pend[0][0]) <= FEW:
-            self._flush_rows(*pend[0])
-            return
-        pend = [_as_columns(p) for p in pend]
         if len(pend) == 1:
             fx, loc = pend[0]
         else:
@@ -486,81 +493,57 @@ class RunAccumulator:
         k = len(fx)
         self.total += k
         if k <= FEW:
-            used_l = self._book_few(fx)
-            n_used = sum(used_l)
-            # (the mask as an array only when it selects: numpy costs per call)
-            used = _ALL if n_used == k else np.asarray(used_l, dtype=bool)
+            valid_l, used_l = self._book_few(fx)
+            valid = np.asarray(valid_l, dtype=bool)
+            used = np.asarray(used_l, dtype=bool)
         else:
-            used = self._book(fx)
-            n_used = int(np.count_nonzero(used))
-        self._use(fx, loc, used, n_used)
-
-    def _flush_rows(self, rows: list[tuple[Any, ...]], loc: Any) -> None:
-        """`_flush` of one `update_rows` chunk of a few fixes. When every one is used, has a
-        finite position and (on a path) its match, and the rover is a path or track rover,
-        in plain Python values, the columns never built; otherwise as columns (`_use`)."""
-        cols = list(zip(*rows, strict=False))
-        t_l = cols[0]
-        k = len(rows)
-        self.total += k
-        used_l = self._book_lists(t_l, cols[4], cols[11], cols[1], cols[2])
-        n_used = sum(used_l)
-        e_l, n_l, mt = loc
-        c = self._path
-        if (
-            n_used == k
-            and c is not None
-            and (mt is not None or self.model is None)
-            and all(map(math.isfinite, e_l))
-            and all(map(math.isfinite, n_l))
-        ):
-            c._update_few(t_l, e_l, n_l, cols[8], cols[9], mt if self.model is not None else None)
-            self._last_e, self._last_n = e_l[-1], n_l[-1]
-            return
-        fx, loc_c = _as_columns((rows, loc))
-        self._use(fx, loc_c, _ALL if n_used == k else np.asarray(used_l, dtype=bool), n_used)
+            valid, used = self._book(fx)
+        self._use(fx, loc, valid, used)
 
     def _use(
         self,
         fx: FixArray,
         loc: tuple[F64, F64, Match | None] | None,
+        valid: npt.NDArray[np.bool_],
         used: npt.NDArray[np.bool_],
-        n_used: int,
     ) -> None:
-        """The used fixes of a booked chunk (`used`: their mask, `_ALL` when every one is)
-        into the path or static core."""
-        if n_used == 0:
+        """The booked chunk's fixes with a position that are not outliers (`valid`), marked
+        `used`, into the path core; the used ones into the static core."""
+        vi = np.flatnonzero(valid)
+        if vi.size == 0:
             return
-        every = n_used == len(fx)
-        u = fx if every else fx.take(used)
+        u = fx.take(vi)
+        used_v = used[vi]
         mt: Match | None = None
         if loc is not None:
-            e, n = (loc[0], loc[1]) if every else (loc[0][used], loc[1][used])
+            e, n = loc[0][vi], loc[1][vi]
             if loc[2] is not None and self.model is not None:
-                mt = loc[2] if every else _take_match(loc[2], used)
+                mt = _take_match(loc[2], vi)
         else:
             e, n, _up = self.frame.to_enu(u.lat_deg, u.lon_deg, u.h_m)
             e, n = np.asarray(e, dtype=np.float64), np.asarray(n, dtype=np.float64)
-        if n_used <= FEW:
-            finite = all(map(math.isfinite, e.tolist())) and all(map(math.isfinite, n.tolist()))
-        else:
-            finite = bool(np.isfinite(e).all() and np.isfinite(n).all())
-        if not finite:
+        ok = np.isfinite(e) & np.isfinite(n)
+        if not bool(ok.all()):
             # a position pyproj cannot place (never seen with valid lat/lon): left out, counted
-            ok = np.isfinite(e) & np.isfinite(n)
-            self.bad_positions += int(np.count_nonzero(~ok))
-            u, e, n = u.take(ok), e[ok], n[ok]
+            self.bad_positions += int(np.count_nonzero(~ok & used_v))
+            u, e, n, used_v = u.take(ok), e[ok], n[ok], used_v[ok]
             mt = None if mt is None else _take_match(mt, ok)
             if len(u) == 0:
                 return
         if self._path is not None:
-            self._path.update(u.t_ns, e, n, u.speed_mps, u.course_deg, mt)
+            rank = rank_of(u.quality).astype(np.int64)
+            self._path.update(u.t_ns, e, n, u.speed_mps, u.course_deg, rank, used_v, mt)
+        si = np.flatnonzero(used_v)
+        if si.size == 0:
+            return
         if self._static is not None:
-            self._static.update(u.t_ns, e, n, u.speed_mps)
-        self._last_e, self._last_n = float(e[-1]), float(n[-1])
+            us = u.take(si)
+            self._static.update(us.t_ns, e[si], n[si], us.speed_mps)
+        self._last_e, self._last_n = float(e[si[-1]]), float(n[si[-1]])
 
-    def _book(self, fx: FixArray) -> npt.NDArray[np.bool_]:
-        """Counts by quality, sequence gaps and time order of new fixes; returns the used mask."""
+    def _book(self, fx: FixArray) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
+        """Counts by quality, sequence gaps, time order and outliers of new fixes; returns the
+        masks of the fixes with a position that are not outliers, and of the used ones."""
         ranks = rank_of(fx.quality)
         counts = np.bincount(ranks, minlength=5).tolist()
         for name, r in _RANK_ORDER:
@@ -581,36 +564,27 @@ class RunAccumulator:
         self._last_t_ns = int(t[-1])
         lat, lon = fx.lat_deg, fx.lon_deg
         has_pos = (ranks >= 1) & (np.abs(lat) <= 90.0) & (lon >= -180.0) & (lon <= 360.0)
-        fine = self.outliers.update(t, lat, lon, has_pos) == 0
-        used: npt.NDArray[np.bool_] = has_pos & fine & (ranks >= self.min_rank)
-        return used
+        valid = has_pos & (self.outliers.update(t, lat, lon, has_pos) == 0)
+        used: npt.NDArray[np.bool_] = valid & (ranks >= self.min_rank)
+        return valid, used
 
-    def _book_few(self, fx: FixArray) -> list[bool]:
-        """`_book` for a few fixes, in plain Python (same counts, same used rule)."""
-        return self._book_lists(
+    def _book_few(self, fx: FixArray) -> tuple[list[bool], list[bool]]:
+        """`_book` for a few fixes, in plain Python (same counts, same rules)."""
+        by_q = self._by_q
+        min_rank = self.min_rank
+        valid: list[bool] = []
+        used: list[bool] = []
+        last_t = self._last_t_ns
+        prev_seq = self._prev_seq
+        judge = self.outliers.update_lists
+        for t, q, sq, lat, lon in zip(
             fx.t_ns.tolist(),
             fx.quality.tolist(),
             fx.seq.tolist(),
             fx.lat_deg.tolist(),
             fx.lon_deg.tolist(),
-        )
-
-    def _book_lists(
-        self,
-        t_ns: Sequence[int],
-        quality: Sequence[int],
-        seq: Sequence[int],
-        lat_deg: Sequence[float],
-        lon_deg: Sequence[float],
-    ) -> list[bool]:
-        """`_book_few` on plain values, column by column."""
-        by_q = self._by_q
-        min_rank = self.min_rank
-        used: list[bool] = []
-        last_t = self._last_t_ns
-        prev_seq = self._prev_seq
-        judge = self.outliers.update_lists
-        for t, q, sq, lat, lon in zip(t_ns, quality, seq, lat_deg, lon_deg, strict=True):
+            strict=True,
+        ):
             r = _RANK_OF_CODE[q] if 0 <= q < len(_RANK_OF_CODE) else 0
             by_q[_NAME_OF_RANK[r]] += 1
             if sq >= 0:
@@ -622,10 +596,12 @@ class RunAccumulator:
                 self.out_of_order += 1
             last_t = t
             has_pos = r >= 1 and abs(lat) <= 90.0 and -180.0 <= lon <= 360.0
-            used.append(has_pos and judge((t,), (lat,), (lon,))[0] == 0 and r >= min_rank)
+            ok = has_pos and judge((t,), (lat,), (lon,))[0] == 0
+            valid.append(ok)
+            used.append(ok and r >= min_rank)
         self._prev_seq = prev_seq
         self._last_t_ns = last_t
-        return used
+        return valid, used
 
     # ---------------------------------------------------------------- reading
     @property

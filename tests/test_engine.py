@@ -374,8 +374,13 @@ def test_no_usable_fix_gives_nulls_and_valid_json() -> None:
     fx = FixArray(**{**run.fixes.columns(), "quality": np.ones(len(run.fixes), dtype=np.int8)})
     rep = evaluate_run(fx, rover, TRIAL)
     assert rep["fixes"]["used"] == 0
-    assert rep["error_m"]["ex"] is None and rep["duration_s"] is None
+    assert rep["error_m"]["ex"] is None and rep["error_m"]["p95_abs"] is None
+    # T and P_L span the run's fixes whatever their quality: all of it bridged here
+    assert rep["duration_s"] == pytest.approx((len(fx) - 1) / 5.0)
+    assert rep["length_bridged_m"] == rep["length_m"] > 0
     assert rep["speed_kmh"]["max"] is None
+    assert rep["by_quality_error_m"]["single"]["n"] == len(fx)
+    assert rep["availability"]["fixed_share"] == 0.0
     assert all(p is None for p in rep["distribution"]["probability"])
     json.dumps(public_report({"runs": [rep]}), allow_nan=False)
     one = evaluate_run(run.fixes.take(slice(0, 1)), rover, TRIAL)
