@@ -5,18 +5,23 @@ by time windows. The automatic rule (also used live, through `RunSegmenter`):
   (`evaluator.outliers`) take part;
 - a fix is *moving* when its speed (receiver SOG, else displacement over >= 1 s) exceeds
   `trial.runs.moving_speed_mps`; *at the start* when within `trial.runs.start_radius_m` of the
-  path's start point;
+  path's start point. Unset (the default), both follow the path's size so that a small slow
+  path splits as well as a big one: start radius = 10 % of the path length within
+  [0.2 m, 2 m] (`start_radius_for`), moving threshold = the path length / 200 s within
+  [0.02, 0.2] m/s (`moving_speed_for`);
+- a fix is *at rest* when its speed is at most `REST_SHARE` (1/4) of the moving threshold;
+  between the two (a slow, uneven hand or robot) it is on its way, neither at rest nor moving;
 - a run STARTS when the rover leaves the start moving: at the first fix outside the start zone
-  that is moving and whose previous valid fix was inside it. The run begins at the last
-  stationary fix in the start zone before the rover set off (the start of the streak of moving
+  that is moving and whose previous valid fix was inside it. The run begins at the last fix
+  at rest in the start zone before the rover set off (the start of the streak of not-at-rest
   fixes inside the zone that led out of it), so no metre of the path is lost;
 - an open path (line, sine, open polyline) run ENDS at the first fix whose matched arc
   position reaches the path's end, or, once the rover came within the start radius of the end
-  point (past half the path), at the first fix there that stops, or at the last fix before
+  point (past half the path), at the first fix there at rest, or at the last fix before
   it leaves that zone;
 - a closed path (circle, polygon, closed polyline) run ENDS after one full loop: at the first
   fix where the progress along the path since the run's start (arc-position steps wrapped to
-  +-half the length, summed) reaches the path length, or where the rover stops in the start
+  +-half the length, summed) reaches the path length, or where the rover is at rest in the start
   zone with less than a start radius of the loop to go;
 - the end fix belongs to the run; the next run can start at the fix after it at the earliest;
 - at the end of the data (`RunSegmenter.finish()`, and offline) a run in progress is closed at
@@ -70,8 +75,13 @@ class RunSegmenter:
             raise EvaluationError(f"rover {rover.id!r}: automatic runs need a planned path")
         self.model: PathModel = path_model(rover.path)
         self.frame = trial.frame()
-        self.start_radius_m = trial.runs.start_radius_m
-        self.moving_mps = trial.runs.moving_speed_mps
+        ro = trial.runs
+        self.start_radius_m = (
+            ro.start_radius_m if ro.start_radius_m is not None else start_radius_for(self.model)
+        )
+        self.moving_mps = (
+            ro.moving_speed_mps if ro.moving_speed_mps is not None else moving_speed_for(self.model)
+        )
         self._start = self.model.start_m
         self._end = self.model.end_m
         self._speed = WindowSpeed(1.0)
@@ -115,7 +125,11 @@ class RunSegmenter:
         e, n, _u = self.frame.to_enu(fixes.lat_deg[idx], fixes.lon_deg[idx], fixes.h_m[idx])
         sog = fixes.speed_mps[idx]
         v_pos = self._speed.update(t, e, n)
-        moving = np.where(np.isfinite(sog), sog, v_pos) > self.moving_mps
+        speed = np.where(np.isfinite(sog), sog, v_pos)
+        moving = speed > self.moving_mps
+        # at rest: well below the moving threshold (a slow, uneven hand or robot between the
+        # two is still on its way: it neither starts a run late nor ends one early)
+        rest = ~(speed > REST_SHARE * self.moving_mps)
         in_start = np.hypot(e - self._start[0], n - self._start[1]) <= self.start_radius_m
         in_end = np.hypot(e - self._end[0], n - self._end[1]) <= self.start_radius_m
         s = self.model.match(e, n).s_m
@@ -132,7 +146,7 @@ class RunSegmenter:
                 if j > i:
                     # the candidate start: the last stationary in-zone fix before the streak
                     # of moving in-zone fixes (or the streak's first fix if it drove in)
-                    bad = np.flatnonzero(~(in_start[i:j] & moving[i:j]))
+                    bad = np.flatnonzero(~(in_start[i:j] & ~rest[i:j]))
                     if bad.size:
                         g = i + int(bad[-1])
                         if in_start[g]:
@@ -158,7 +172,7 @@ class RunSegmenter:
                 events.append(RunEvent("start", start, self._cand_t_ns))
                 i = j
                 continue
-            found = self._find_end(s[i:], in_end[i:], moving[i:], length)
+            found = self._find_end(s[i:], in_end[i:], ~rest[i:], length)
             if found is None:
                 self._prev_in_start = bool(in_start[k - 1])
                 break
@@ -245,6 +259,33 @@ class RunSegmenter:
                 if cand is not None and (best is None or cand[0] < best[0]):
                     best = cand
         return best
+
+
+#: a fix is at rest below this share of the moving threshold
+REST_SHARE = 0.25
+#: automatic start radius: this share of the path's length, within the bounds below (m)
+START_RADIUS_SHARE = 0.1
+START_RADIUS_MIN_M = 0.2
+START_RADIUS_MAX_M = 2.0
+#: automatic moving threshold: the speed that drives the path in this many seconds, within the
+#: bounds below (m/s)
+MOVING_PATH_S = 200.0
+MOVING_MIN_MPS = 0.02
+MOVING_MAX_MPS = 0.2
+
+
+def start_radius_for(model: PathModel) -> float:
+    """The automatic start radius (m): 10 % of the path's length, at least 0.2 m (well
+    above RTK noise) and at most 2 m: 2 m for paths of 20 m and more, 0.62 m for the paper's
+    0.98 m circle."""
+    return min(START_RADIUS_MAX_M, max(START_RADIUS_MIN_M, START_RADIUS_SHARE * model.length_m))
+
+
+def moving_speed_for(model: PathModel) -> float:
+    """The automatic moving threshold (m/s): the speed that drives the path in 200 s, at
+    least 0.02 m/s (above the ~1.4 cm/s that 1 cm of noise makes over a second) and at most
+    0.2 m/s: 0.2 m/s for paths of 40 m and more, 0.031 m/s for the paper's 0.98 m circle."""
+    return min(MOVING_MAX_MPS, max(MOVING_MIN_MPS, model.length_m / MOVING_PATH_S))
 
 
 def _valid_mask(fixes: FixArray) -> npt.NDArray[np.bool_]:

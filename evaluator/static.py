@@ -5,7 +5,9 @@ An arrival is a stationary episode: consecutive used fixes that are all within
 ground when the fix has it, else the displacement over >= 1 s, see `WindowSpeed`), lasting at
 least `min_dwell_s` from its first to its last fix. Its position is the mean of its fixes.
 The X (east), Y (north) and total (Euclidean) errors of the arrival positions are summarised
-by max |x|, Ex, En, He (cloud model over the arrivals).
+by max |x|, Ex, En, He (cloud model over the arrivals). The arrivals' total (radial) errors r
+also give `radial_m`: CEP50 and R95 (numpy's linear 50th and 95th percentiles of r), DRMS =
+sqrt(mean r^2) and 2DRMS = 2 DRMS.
 """
 
 from __future__ import annotations
@@ -130,7 +132,20 @@ class StaticCore:
                 "en": c["en"],
                 "he": c["he"],
                 "he_clamped": c["he_clamped"],
+                "he_abs": c["he_abs"],
             }
+
+        r = np.array([a["total_error_m"] for a in arr], dtype=np.float64)
+        radial: dict[str, Any] = {"n": int(r.size), "cep50": None, "r95": None, "drms": None,
+                                  "drms2": None}  # fmt: skip
+        if r.size:
+            drms = float(np.sqrt(np.mean(r * r)))
+            radial.update(
+                cep50=float(np.percentile(r, 50)),
+                r95=float(np.percentile(r, 95)),
+                drms=drms,
+                drms2=2.0 * drms,
+            )
 
         return {
             "target_m": [self.target[0], self.target[1]],
@@ -143,4 +158,5 @@ class StaticCore:
             "x_error_m": stats("x_error_m"),
             "y_error_m": stats("y_error_m"),
             "total_error_m": stats("total_error_m"),
+            "radial_m": radial,
         }

@@ -63,9 +63,13 @@ def _to_fixes(
     quality: int | npt.NDArray[np.int8],
     noise_m: float,
     rng: np.random.Generator,
+    noise_corr: float = 0.0,
 ) -> tuple[FixArray, F64, F64]:
     ne = rng.normal(0.0, noise_m, e.shape) if noise_m > 0 else np.zeros_like(e)
     nn = rng.normal(0.0, noise_m, e.shape) if noise_m > 0 else np.zeros_like(e)
+    if noise_corr > 0.0 and e.size:
+        # AR(1) noise of the same standard deviation, correlation noise_corr between fixes
+        ne, nn = _ar1(ne, noise_corr), _ar1(nn, noise_corr)
     lat, lon, h = trial.frame().to_geodetic(e + ne, n + nn, np.zeros_like(e))
     q = np.broadcast_to(np.asarray(quality, dtype=np.int8), e.shape).copy()
     fx = FixArray.from_columns(
@@ -85,6 +89,18 @@ def _to_fixes(
     return fx, ne, nn
 
 
+def _ar1(white: F64, rho: float) -> F64:
+    """White noise made AR(1) with correlation rho, keeping its standard deviation."""
+    out = np.empty_like(white)
+    k = math.sqrt(1.0 - rho * rho)
+    acc = float(white[0])
+    out[0] = acc
+    for i, w in enumerate(white[1:].tolist(), start=1):
+        acc = rho * acc + k * w
+        out[i] = acc
+    return out
+
+
 def simulate_path_run(
     trial: Trial,
     rover: RoverSpec | PathModel,
@@ -101,20 +117,40 @@ def simulate_path_run(
     t0_ns: int = T0_NS,
     seed: int = 0,
     n_fixes: int | None = None,
+    speed_wave_mps: float = 0.0,
+    speed_wave_s: float = 20.0,
+    stand_before_s: float = 0.0,
+    stand_after_s: float = 0.0,
+    wander_scale_m: float = 15.0,
+    sog_noise_mps: float = 0.0,
+    noise_corr_s: float = 0.0,
 ) -> SyntheticRun:
     """Drive `loops` times along a path (closed) or once start-to-end (open).
 
-    The rover holds `bias_m` + smooth wander (std `tracking_error_m`) to the LEFT of the path;
-    fixes at `rate_hz` carry Gaussian noise of `noise_m` per axis, receiver SOG/COG of the true
-    motion when asked, and GGA quality `quality`. `n_fixes` overrides the count (then the
-    speed is kept and the path is repeated as needed: for benchmarks).
+    The rover holds `bias_m` + smooth wander (std `tracking_error_m`, wavelengths of about
+    `wander_scale_m`) to the LEFT of the path; fixes at `rate_hz` carry Gaussian noise of
+    `noise_m` per axis, receiver SOG (plus |N(0, `sog_noise_mps`)|) and COG of the true motion
+    when asked, and GGA quality `quality`. `n_fixes` overrides the count (then the speed is
+    kept and the path is repeated as needed: for benchmarks). With `speed_wave_mps` the speed
+    along the path varies as speed_mps + speed_wave_mps x (a smooth random wave of period
+    about `speed_wave_s`, in [-1, 1]), as a hand-turned bar or a robot's controller does;
+    `stand_before_s` and `stand_after_s` add fixes of the rover standing at the start and at
+    the end. `noise_corr_s` > 0 makes the receiver noise an AR(1) process with that
+    correlation time (RTK errors drift over seconds rather than jump from fix to fix).
     """
     model = rover if isinstance(rover, PathModel) else path_model(_need_path(rover))
     rng = np.random.default_rng(seed)
     total = model.length_m * (loops if model.closed else 1.0)
     dt = 1.0 / rate_hz
-    count = n_fixes if n_fixes is not None else math.floor(total / (speed_mps * dt)) + 1
-    dist = np.arange(count, dtype=np.float64) * speed_mps * dt
+    if speed_wave_mps > 0.0 or stand_before_s > 0.0 or stand_after_s > 0.0:
+        dist = _profile(total, speed_mps, speed_wave_mps, speed_wave_s, dt, rng)
+        before = np.zeros(round(stand_before_s * rate_hz))
+        after = np.full(round(stand_after_s * rate_hz), dist[-1])
+        dist = np.concatenate([before, dist, after])
+        count = int(dist.size)
+    else:
+        count = n_fixes if n_fixes is not None else math.floor(total / (speed_mps * dt)) + 1
+        dist = np.arange(count, dtype=np.float64) * speed_mps * dt
     if model.closed:
         s = np.mod(dist, model.length_m)
     elif n_fixes is not None:
@@ -123,16 +159,37 @@ def simulate_path_run(
         s = np.where(ph <= model.length_m, ph, 2 * model.length_m - ph)
     else:
         s = np.minimum(dist, model.length_m)
-    left = bias_m + _wander(dist, tracking_error_m, rng)
+    left = bias_m + _wander(dist, tracking_error_m, rng, wander_scale_m)
     e, n = model.offset_points(s, left)
     t_ns = t0_ns + np.round(np.arange(count) * dt * 1e9).astype(np.int64)
     de = np.gradient(e) if count > 1 else np.zeros(count)
     dn = np.gradient(n) if count > 1 else np.zeros(count)
     speed = np.hypot(de, dn) / dt if receiver_speed else None
+    if speed is not None and sog_noise_mps > 0.0:
+        speed = speed + np.abs(rng.normal(0.0, sog_noise_mps, count))
     course = bearing_deg(de, dn) if receiver_course else None
-    fx, ne, nn = _to_fixes(trial, t_ns, e, n, speed, course, quality, noise_m, rng)
+    rho = math.exp(-dt / noise_corr_s) if noise_corr_s > 0.0 else 0.0
+    fx, ne, nn = _to_fixes(trial, t_ns, e, n, speed, course, quality, noise_m, rng, rho)
     truth = model.left_sign * left
     return SyntheticRun(fx, e, n, s, left, np.asarray(truth, dtype=np.float64), ne, nn)
+
+
+def _profile(
+    total_m: float, speed_mps: float, wave_mps: float, wave_s: float, dt: float,
+    rng: np.random.Generator,
+) -> F64:  # fmt: skip
+    """Distances (m) along the path at steps of dt from 0 to total_m, at the speed
+    speed_mps + wave_mps x w(t), w a smooth random wave in [-1, 1] (two sinusoids of periods
+    about wave_s), scaled so that total_m takes total_m / speed_mps seconds."""
+    p1, p2 = wave_s * rng.uniform(0.8, 1.2), wave_s * rng.uniform(0.35, 0.6)
+    f1, f2 = rng.uniform(0.0, 2.0 * math.pi, 2)
+    steps = max(1, round(total_m / (speed_mps * dt)))
+    t = np.arange(steps, dtype=np.float64) * dt
+    w = 0.6 * np.sin(2 * math.pi * t / p1 + f1) + 0.4 * np.sin(2 * math.pi * t / p2 + f2)
+    v = np.maximum(0.0, speed_mps + wave_mps * w)
+    # scaled so that the run takes exactly `steps` steps (T = total_m / speed_mps)
+    d = np.cumsum(v * dt)
+    return np.concatenate([[0.0], d * (total_m / d[-1])])
 
 
 def _need_path(rover: RoverSpec) -> PathSpec:

@@ -117,10 +117,12 @@ class RunOptions:
     end at path end / one loop), or "whole" (everything is one run)."""
 
     mode: str = "auto"
-    #: auto mode: distance to the path start that counts as "at the start" (m)
-    start_radius_m: float = 2.0
-    #: auto mode: speed above which the rover counts as moving (m/s)
-    moving_speed_mps: float = 0.2
+    #: auto mode: distance to the path start that counts as "at the start" (m); None: derived
+    #: from the path's size (evaluator.runs.start_radius_for)
+    start_radius_m: float | None = None
+    #: auto mode: speed above which the rover counts as moving (m/s); None: derived from the
+    #: path's size (evaluator.runs.moving_speed_for)
+    moving_speed_mps: float | None = None
 
 
 @dataclass(frozen=True)
@@ -420,12 +422,12 @@ def parse_trial(data: Mapping[str, Any], source: str = "<memory>") -> Trial:
         _check_keys(ctx, "runs", rv, set(), {"mode", "start_radius_m", "moving_speed_mps"})
         runs = RunOptions(
             mode=_str(ctx, "runs.mode", rv.get("mode", "auto"), ("auto", "control", "whole")),
-            start_radius_m=_num(
-                ctx, "runs.start_radius_m", rv.get("start_radius_m", 2.0), positive=True
-            ),
-            moving_speed_mps=_num(
-                ctx, "runs.moving_speed_mps", rv.get("moving_speed_mps", 0.2), positive=True
-            ),
+            start_radius_m=None
+            if rv.get("start_radius_m") is None
+            else _num(ctx, "runs.start_radius_m", rv["start_radius_m"], positive=True),
+            moving_speed_mps=None
+            if rv.get("moving_speed_mps") is None
+            else _num(ctx, "runs.moving_speed_mps", rv["moving_speed_mps"], positive=True),
         )
     base = BaseSpec()
     if "base" in data:
