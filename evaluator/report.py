@@ -232,16 +232,36 @@ def run_table(item: dict[str, Any]) -> str:
         ("Ex (expectation of e)", "m", _num(er["ex"])),
         ("En (entropy of e)", "m", _num(er["en"])),
         (
-            "He (hyper-entropy of e)",
+            "He = sqrt(S² - En²) (hyper-entropy of e)",
             "m",
-            _num(er["he"]) + (" (clamped)" if er["he_clamped"] else ""),
+            _num(er["he"]) + (" (clamped to 0: S² < En²)" if er["he_clamped"] else ""),
+        ),
+        (
+            "He_abs = sqrt(\\|S² - En²\\|) (the paper's Table 3 convention)",
+            "m",
+            _num(er.get("he_abs")),
+        ),
+        ("RMS of e", "m", _num(er.get("rms"))),
+        (
+            "50th / 95th percentile of \\|e\\|",
+            "m",
+            f"{_num(er.get('p50_abs'))} / {_num(er.get('p95_abs'))}",
         ),
         ("Maximum heading deviation", "deg", _num(hd["max_abs"], 2)),
         ("Mean heading deviation", "deg", _num(hd["mean_abs"], 2)),
-        ("Heading Ex / En / He", "deg", " / ".join(_num(hd[k], 2) for k in ("ex", "en", "he"))),
+        (
+            "Heading Ex / En / He / He_abs (about the circular mean)",
+            "deg",
+            " / ".join(_num(hd.get(k), 2) for k in ("ex", "en", "he", "he_abs")),
+        ),
         ("Total time T", "s", _num(item["duration_s"], 1)),
         ("Path length P_L", "m", _num(item["length_m"])),
-        ("Curvature energy B_E", "1/m²", _num(item["curvature_energy"])),
+        ("of which bridged (below min_quality)", "m", _num(item.get("length_bridged_m"))),
+        (
+            f"Curvature energy B_E ({item.get('curvature_points', 'n/a')} points)",
+            "1/m²",
+            _num(item["curvature_energy"]),
+        ),
         (
             f"B_E resampled every {item.get('curvature_resample_m', DEFAULT_RESAMPLE_M)} m",
             "1/m²",
@@ -250,6 +270,32 @@ def run_table(item: dict[str, Any]) -> str:
     ]
     lines = ["| Metric | Unit | Value |", "| --- | --- | ---: |"]
     lines += [f"| {a} | {u} | {v} |" for a, u, v in rows]
+    return "\n".join(lines)
+
+
+def availability_table(item: dict[str, Any]) -> str:
+    """RTK availability over the run and the error by solution type (a short table each)."""
+    av = item.get("availability") or {}
+    share = av.get("fixed_share")
+    refix = av.get("refix_s") or []
+    lines = ["| Availability | Unit | Value |", "| --- | --- | ---: |"]
+    lines.append(
+        f"| Time at RTK fixed | % of T | {_num(None if share is None else 100 * share, 1)} |"
+    )
+    lines.append(f"| Time to first fixed | s | {_num(av.get('time_to_first_fixed_s'), 1)} |")
+    lines.append(
+        f"| Re-fix times ({len(refix)} losses of fixed) | s | "
+        f"{', '.join(_num(x, 1) for x in refix) or 'none'} |"
+    )
+    byq = item.get("by_quality_error_m") or {}
+    if byq:
+        lines += ["", "| Error by fix quality (m) | n | mean \\|e\\| | RMS | p95 \\|e\\| | max \\|e\\| |",
+                  "| --- | ---: | ---: | ---: | ---: | ---: |"]  # fmt: skip
+        for q, st in byq.items():
+            lines.append(
+                f"| {q} | {st['n']} | {_num(st['mean_abs'])} | {_num(st['rms'])} | "
+                f"{_num(st['p95_abs'])} | {_num(st['max'])} |"
+            )
     return "\n".join(lines)
 
 
@@ -268,7 +314,10 @@ def distribution_table(dist: dict[str, Any]) -> str:
 
 def static_table(item: dict[str, Any]) -> str:
     """The static single-point test: max, Ex, En, He of the X, Y and total errors (m)."""
-    lines = ["| Error (m) | Max | Ex | En | He |", "| --- | ---: | ---: | ---: | ---: |"]
+    lines = [
+        "| Error (m) | Max | Ex | En | He | He_abs |",
+        "| --- | ---: | ---: | ---: | ---: | ---: |",
+    ]
     for key, lab in (
         ("x_error_m", "X (east)"),
         ("y_error_m", "Y (north)"),
@@ -277,18 +326,32 @@ def static_table(item: dict[str, Any]) -> str:
         s = item[key]
         he = _num(s["he"], 4) + (" (clamped)" if s.get("he_clamped") else "")
         lines.append(
-            f"| {lab} | {_num(s['max'], 4)} | {_num(s['ex'], 4)} | {_num(s['en'], 4)} | {he} |"
+            f"| {lab} | {_num(s['max'], 4)} | {_num(s['ex'], 4)} | {_num(s['en'], 4)} | {he} | "
+            f"{_num(s.get('he_abs'), 4)} |"
         )
+    r = item.get("radial_m")
+    if r:
+        lines += [
+            "",
+            "| Radial error of the arrivals (m) | n | CEP50 | R95 | DRMS | 2DRMS |",
+            "| --- | ---: | ---: | ---: | ---: | ---: |",
+            f"| Total | {r['n']} | {_num(r['cep50'], 4)} | {_num(r['r95'], 4)} | "
+            f"{_num(r['drms'], 4)} | {_num(r['drms2'], 4)} |",
+        ]
     return "\n".join(lines)
 
 
 def _fix_line(fx: dict[str, Any]) -> str:
     bq = fx["by_quality"]
     parts = ", ".join(f"{k} {v}" for k, v in bq.items())
-    return (
+    out = (
         f"Fixes: {fx['total']} total, {fx['used']} used (at or above {fx.get('min_quality', '?')}); "
         f"by quality: {parts}."
     )
+    outl = {k: v for k, v in (fx.get("outliers") or {}).items() if v}
+    if outl:
+        out += " Outliers left out: " + ", ".join(f"{k} {v}" for k, v in outl.items()) + "."
+    return out
 
 
 def render_markdown(report: dict[str, Any]) -> str:
@@ -308,6 +371,8 @@ def render_markdown(report: dict[str, Any]) -> str:
         )
         out.append("")
         out.append(run_table(item))
+        out.append("")
+        out.append(availability_table(item))
         out.append("")
         out.append(distribution_table(item["distribution"]))
         out.append("")

@@ -56,6 +56,19 @@ def register(sub: Any) -> None:
         help="run the bundled offline example (no processes) and print its report",
     )
     p.add_argument(
+        "--scenario",
+        choices=("demo", "paper"),
+        default="demo",
+        help="with --offline: 'demo' (the bundled example) or 'paper' (the seed paper's two "
+        "experiments simulated end to end, printed beside its Tables 1-4)",
+    )
+    p.add_argument(
+        "--json",
+        default=None,
+        metavar="OUT.json",
+        help="with --offline: also write the report JSON here",
+    )
+    p.add_argument(
         "--out",
         default=None,
         metavar="DIR",
@@ -265,14 +278,28 @@ def _viewer_url(viewer: Child, timeout_s: float = 20.0) -> str | None:
     return None
 
 
-def run_offline(out: Path) -> int:
-    """`navtest demo --offline`: the engine's bundled example, report printed."""
+def run_offline(out: Path, scenario: str = "demo", json_path: Path | None = None) -> int:
+    """`navtest demo --offline`: the engine's bundled example (or, with scenario "paper",
+    the paper's two experiments beside its tables), report printed."""
     try:
-        from evaluator.example import offline_example  # type: ignore[import-not-found,unused-ignore]
+        from evaluator.example import (  # type: ignore[import-not-found,unused-ignore]
+            offline_example,
+            paper_example,
+        )
     except ImportError as e:
         raise NavtestError(f"the offline example is not available in this install: {e}") from e
     out.mkdir(parents=True, exist_ok=True)
-    report = offline_example(out)
+    report = paper_example(out) if scenario == "paper" else offline_example(out)
+    if json_path is not None:
+        try:
+            json_path.parent.mkdir(parents=True, exist_ok=True)
+            json_path.write_text(
+                json.dumps({k: v for k, v in report.items() if k != "summary"}, indent=2,
+                           allow_nan=False) + "\n",
+                encoding="utf-8",
+            )  # fmt: skip
+        except OSError as e:
+            raise ConfigError(f"--json {json_path}: cannot write: {e}") from e
     summary = report.get("summary") if isinstance(report, dict) else None
     if isinstance(summary, str) and summary:
         print(summary)  # the paper's table, one line per run
@@ -290,7 +317,9 @@ def run(ns: argparse.Namespace) -> int:
 
     out = Path(ns.out) if ns.out else default_out_dir()
     if ns.offline:
-        return run_offline(out)
+        return run_offline(out, ns.scenario, Path(ns.json) if ns.json else None)
+    if ns.scenario != "demo" or ns.json:
+        raise ConfigError("--scenario and --json go with --offline")
     if ns.duration is not None and not ns.duration > 0:
         raise ConfigError(f"--duration {ns.duration}: expected seconds > 0")
     trial_arg = str(Path(ns.trial).resolve()) if ns.trial else str(DEMO_TRIAL)

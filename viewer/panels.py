@@ -222,6 +222,10 @@ def metric_rows(metrics: dict[str, Any]) -> list[tuple[str, str, str]]:
                         "m",
                     )
                 )
+        r = metrics.get("radial_m")
+        if isinstance(r, dict) and r.get("n"):
+            rows.append(("CEP50 / R95", f"{fmt(r.get('cep50'))} / {fmt(r.get('r95'))}", "m"))
+            rows.append(("DRMS / 2DRMS", f"{fmt(r.get('drms'))} / {fmt(r.get('drms2'))}", "m"))
         return rows
     sp = metrics.get("speed_kmh")
     rows.append(("Max speed", fmt(_get(sp, "max")), "km/h"))
@@ -229,6 +233,8 @@ def metric_rows(metrics: dict[str, Any]) -> list[tuple[str, str, str]]:
     rows.append(("Avg speed", fmt(_get(sp, "avg")), "km/h"))
     rows.append(("T (time)", fmt(metrics.get("duration_s"), 1), "s"))
     rows.append(("P_L (length)", fmt(metrics.get("length_m"), 2), "m"))
+    if metrics.get("length_bridged_m"):
+        rows.append(("  of which bridged", fmt(metrics.get("length_bridged_m"), 2), "m"))
     rows.append(("B_E (curv. energy)", fmt(metrics.get("curvature_energy")), "1/m²"))
     if metrics.get("curvature_energy_resampled") is not None:
         rows.append(("B_E resampled", fmt(metrics.get("curvature_energy_resampled")), "1/m²"))
@@ -239,6 +245,11 @@ def metric_rows(metrics: dict[str, Any]) -> list[tuple[str, str, str]]:
     if _get(em, "he_clamped") is True:
         he += "*"
     rows.append(("Ex / En / He", f"{fmt(_get(em, 'ex'))} / {fmt(_get(em, 'en'))} / {he}", "m"))
+    if _get(em, "he_abs") is not None:
+        rows.append(("He_abs √|S²−En²|", fmt(_get(em, "he_abs")), "m"))
+    if _get(em, "rms") is not None:
+        rows.append(("RMS / p50 / p95 |e|", " / ".join(
+            fmt(_get(em, k)) for k in ("rms", "p50_abs", "p95_abs")), "m"))  # fmt: skip
     hd = metrics.get("heading_error_deg")
     rows.append(
         (
@@ -247,9 +258,29 @@ def metric_rows(metrics: dict[str, Any]) -> list[tuple[str, str, str]]:
             "deg",
         )
     )
+    if _get(hd, "en") is not None:
+        rows.append(
+            ("Heading err. Ex / En", f"{fmt(_get(hd, 'ex'), 2)} / {fmt(_get(hd, 'en'), 2)}", "deg")
+        )
+    av = metrics.get("availability")
+    if isinstance(av, dict):
+        share = av.get("fixed_share")
+        rows.append(("RTK fixed", fmt(None if share is None else 100.0 * share, 1), "% of T"))
+        refix = av.get("refix_s")
+        if isinstance(refix, list) and refix:
+            rows.append((f"Re-fix ({len(refix)} losses) max", fmt(max(refix), 1), "s"))
+    byq = metrics.get("by_quality_error_m")
+    if isinstance(byq, dict):
+        for q, st in byq.items():
+            if q != "rtk_fixed" and isinstance(st, dict):
+                rows.append((f"{q} |e| mean / p95", f"{fmt(st.get('mean_abs'))} / "
+                             f"{fmt(st.get('p95_abs'))}", "m"))  # fmt: skip
     fx = metrics.get("fixes")
     if isinstance(fx, dict):
         rows.append(("Fixes used / total", f"{fmt(fx.get('used'))} / {fmt(fx.get('total'))}", ""))
+        out = fx.get("outliers")
+        if isinstance(out, dict) and any(out.values()):
+            rows.append(("Outliers left out", fmt(sum(int(v) for v in out.values())), ""))
     return rows
 
 
