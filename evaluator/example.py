@@ -9,7 +9,13 @@ from typing import Any
 
 import numpy as np
 
-from evaluator.report import build_report, public_report, summary_text, write_report
+from evaluator.report import (
+    assemble_report,
+    build_report,
+    public_report,
+    summary_text,
+    write_report,
+)
 from evaluator.synthetic import simulate_path_run, simulate_static
 from navtest.fixes import FixArray
 from navtest.trial import DEMO_TRIAL_PATH, Trial, load_trial
@@ -136,7 +142,7 @@ def load_scenario(path: Path | str) -> tuple[Trial, dict[str, dict[str, Any]]]:
 _SIM_KEYS = {
     "rate_hz", "speed_mps", "speed_wave_mps", "speed_wave_s", "loops", "error_bias_m",
     "tracking_error_m", "wander_scale_m", "noise_m", "sog_noise_mps", "stand_before_s",
-    "stand_after_s", "quality", "noise_corr_s",
+    "stand_after_s", "quality", "noise_corr_s", "bin_width_m",
 }  # fmt: skip
 
 
@@ -241,7 +247,19 @@ def paper_example(
             log.write_bytes(simulate_scenario_log(trial, rover.id, params[rover.id], seed + k))
             fixes, inp = read_input(log, trial)
             items.append((rover.id, fixes, inp))
-        report = build_report(trial, items, split="auto")
+        # each experiment with its table's bin width (Tables 2 and 4: 0.02 m and 1 m)
+        parts = [
+            build_report(trial, [it], split="auto", bin_width_m=params[it[0]].get("bin_width_m"))
+            for it in items
+        ]
+        report = assemble_report(
+            trial,
+            [r for p in parts for r in p["runs"]],
+            [r for p in parts for r in p["static"]],
+            [r for p in parts for r in p["input"]],
+            [r for p in parts for r in p["notes"]],
+        )
+        report["split"] = "auto"
         if out_dir is not None:
             write_report(report, Path(out_dir))
     pub = public_report(report)
