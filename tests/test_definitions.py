@@ -16,7 +16,7 @@ from evaluator.example import PAPER_SCENARIO, load_scenario, paper_example
 from evaluator.metrics import RunAccumulator, evaluate_run
 from evaluator.runs import RunSegmenter, segment_runs
 from evaluator.static import StaticCore
-from evaluator.synthetic import T0_NS, simulate_path_run, simulate_static
+from evaluator.synthetic import simulate_path_run, simulate_static
 from navtest.fixes import FixArray
 from navtest.frame import Origin
 from navtest.trial import CirclePath, LinePath, RoverSpec, StaticSpec, Trial
@@ -251,7 +251,7 @@ def test_papers_experiments_simulated_land_near_tables_1_to_4(tmp_path: Path) ->
     NMEA, the log reader and the engine, one run each by the automatic rule; the figures that
     the simulation's parameters come from land near the paper's (the distribution tables and
     the noise-dominated B_E are compared in the closing note, not asserted)."""
-    trial, params = load_scenario(PAPER_SCENARIO)
+    _trial, params = load_scenario(PAPER_SCENARIO)
     assert set(params) == {"selfcheck", "field"}
     rep = paper_example(tmp_path)
     assert sorted(p.name for p in tmp_path.glob("*.nmea")) == ["field.nmea", "selfcheck.nmea"]
