@@ -7,20 +7,25 @@ floating-point summation order (~1e-12 relative), which a property test checks. 
 processed once (vectorised per chunk, with a few carried points); the cloud-model samples sit
 in sorted runs so a snapshot costs O(log^2 n), not a pass over the history.
 
-Per run of a path rover (all in the trial ENU frame, metres, seconds, degrees):
-- used fixes: quality rank >= trial.min_quality, finite lat/lon;
-- length_m: sum of horizontal distances between consecutive used fixes;
-- duration_s: GNSS time of the last used fix minus the first;
-- speeds: receiver speed over ground when every used fix has it, else distance / time between
-  consecutive used fixes; max and min over the used fixes; avg = length_m / duration_s;
-- curvature_energy: mean k^2 of three-point curvature over consecutive used fixes, skipping
-  points closer than MIN_STEP_M; curvature_energy_resampled: the same on the track resampled
-  every `resample_m` metres of arc length;
-- error_m: signed error to the planned path (see evaluator.paths) with max |e|, mean |e| and
-  the cloud model Ex, En, He; distribution: 9 bins + 2 tails;
+Per run of a path rover (all in the trial ENU frame, metres, seconds, degrees; the exact
+definitions are in docs/metrics.md):
+- fixes with a position: quality not invalid, lat/lon finite and in range, not an outlier
+  (evaluator.outliers); used fixes: those at or above trial.min_quality;
+- duration_s T: first to last fix with a position, whatever its quality; length_m P_L over
+  the same span, steps touching an unused fix bridged with the receiver speeds' trapezoid
+  (length_bridged_m);
+- speeds: receiver speed over ground when every used fix has it, else the displacement over
+  >= 1 s within a stretch of consecutive used fixes; avg = length_m / duration_s;
+- curvature_energy: mean k^2 of three-point curvature over the used fixes thinned by distance
+  from the previous kept point (curvature_points of them); curvature_energy_resampled: the
+  same on the track resampled every `resample_m` metres of arc length;
+- error_m: signed error to the planned path (see evaluator.paths): max |e|, mean |e|, RMS,
+  50th/95th percentiles of |e| and the cloud model Ex, En, He, He_abs; distribution: 9 bins +
+  2 tails; by_quality_error_m: |e| statistics per solution type over all fixes with a
+  position; availability: share of T at rtk_fixed, time to first fixed, re-fix times;
 - heading_error_deg: course (receiver course over ground when the fix has it and is moving,
-  else the bearing from the previous used fix) minus the path tangent at the matched point,
-  wrapped to (-180, 180].
+  else the bearing over the speed window) minus the path tangent at the matched point,
+  wrapped to (-180, 180], its cloud figures about the circular mean.
 """
 
 from __future__ import annotations
