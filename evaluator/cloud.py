@@ -68,8 +68,8 @@ class SortedSamples:
     step do not all merge at once; query results do not depend on them.
     """
 
-    __slots__ = ("_at", "_lin", "_prefix", "_runs", "_small_run", "_tail", "_tail_lo",
-                 "_tail_lo_n", "_tail_m", "_tail_max", "_tail_sum", "n")  # fmt: skip
+    __slots__ = ("_at", "_lin", "_merged", "_prefix", "_runs", "_small_run", "_tail",
+                 "_tail_lo", "_tail_lo_n", "_tail_m", "_tail_max", "_tail_sum", "n")  # fmt: skip
 
     def __init__(self) -> None:
         self._runs: list[F64] = []
@@ -83,6 +83,9 @@ class SortedSamples:
         #: after the runs change
         self._lin: tuple[float, float, int, float] | None = None
         self._tail: list[float] = []
+        #: every sample of the runs as one sorted array, built by the first `kth` after the
+        #: runs changed (None until then)
+        self._merged: F64 | None = None
         #: the tail's sum, and where the last `sum_abs_dev` split it: the `_tail_lo_n` samples
         #: below `_tail_m` (a prefix of the sorted tail) and their sum, kept up to date as
         #: samples come, so a query sums only the samples between the last m and the new one
@@ -150,6 +153,7 @@ class SortedSamples:
         self._prefix.append(np.concatenate([[0.0], np.cumsum(run)]))
         self._at.append(0)
         self._lin = None
+        self._merged = None
 
     def count_below_list(self, edges: list[float]) -> list[int]:
         """Number of samples strictly less than each edge (plain ints)."""
@@ -229,29 +233,30 @@ class SortedSamples:
         return sum(pre.item(-1) for pre in self._prefix) + self._tail_sum
 
     def kth(self, k: int) -> float:
-        """The k-th smallest sample (0-based), without merging the runs: a binary search
-        over the indices of each run (largest first) for the value whose rank brackets k;
-        O(runs^2 log n) searchsorted calls."""
+        """The k-th smallest sample (0-based): the runs merged once into one sorted array
+        (kept until the runs change, which happens every ~`_TAIL_MAX` samples), then the k-th
+        of two sorted sequences (that array and the short tail) by a binary search over how
+        many tail samples come first: O(log tail) once merged."""
         if not 0 <= k < self.n:
             raise IndexError(f"rank {k} outside 0..{self.n - 1}")
-        arrays = list(self._runs)
-        if self._tail:
-            arrays.append(np.asarray(self._tail, dtype=np.float64))
-        for a in sorted(arrays, key=len, reverse=True):
-            lo, hi = 0, int(a.size)
-            while lo < hi:
-                mid = (lo + hi) // 2
-                v = a.item(mid)
-                lt = sum(int(b.searchsorted(v, side="left")) for b in arrays)
-                if k < lt:
-                    hi = mid
-                    continue
-                le = sum(int(b.searchsorted(v, side="right")) for b in arrays)
-                if k >= le:
-                    lo = mid + 1
-                else:
-                    return float(v)
-        raise AssertionError("unreachable: the k-th sample is in some run")
+        a = self._merged
+        if a is None:
+            a = self._merged = np.sort(np.concatenate(self._runs)) if self._runs else np.empty(0)
+        b = self._tail
+        na, nb = int(a.size), len(b)
+        want = k + 1  # the answer is the largest of the `want` smallest samples
+        lo, hi = max(0, want - na), min(want, nb)
+        while True:
+            j = (lo + hi) // 2  # tail samples among the `want` smallest
+            i = want - j
+            if j > 0 and i < na and b[j - 1] > a.item(i):
+                hi = j - 1
+            elif i > 0 and j < nb and a.item(i - 1) > b[j]:
+                lo = j + 1
+            else:
+                x = a.item(i - 1) if i > 0 else -math.inf
+                y = b[j - 1] if j > 0 else -math.inf
+                return float(max(x, y))
 
     def quantile(self, q: float) -> float | None:
         """numpy's default (linear) percentile q in [0, 1] of the samples; None when empty."""
@@ -471,9 +476,11 @@ class AbsAccumulator:
     """Streaming statistics of |x| testers quote beside the cloud model: n, mean |x|, RMS,
     the 50th and 95th percentiles of |x| (numpy's default linear rule) and max |x|."""
 
-    __slots__ = ("max_abs", "n", "samples", "sum_abs", "sum_sq")
+    __slots__ = ("_cached", "max_abs", "n", "samples", "sum_abs", "sum_sq")
 
     def __init__(self) -> None:
+        #: the last `stats()` and the sample count it was for (live snapshots repeat)
+        self._cached: tuple[int, dict[str, Any]] | None = None
         self.samples = SortedSamples()
         self.n = 0
         self.sum_abs = 0.0
@@ -497,7 +504,9 @@ class AbsAccumulator:
         if n == 0:
             return {"n": 0, "mean_abs": None, "rms": None, "p50_abs": None, "p95_abs": None,
                     "max": None}  # fmt: skip
-        return {
+        if self._cached is not None and self._cached[0] == n:
+            return dict(self._cached[1])
+        out = {
             "n": n,
             "mean_abs": self.sum_abs / n,
             "rms": math.sqrt(self.sum_sq / n),
@@ -505,6 +514,8 @@ class AbsAccumulator:
             "p95_abs": self.samples.quantile(0.95),
             "max": self.max_abs,
         }
+        self._cached = (n, out)
+        return dict(out)
 
 
 @functools.lru_cache(maxsize=64)

@@ -92,8 +92,24 @@ class StretchWindow:
         m = int(t_ns.size)
         if m == 0:
             return _EMPTY, _EMPTY, _EMPTY, np.zeros(0, dtype=bool)
-        sid = np.cumsum(brk)
         h = int(self._t.size)
+        if not brk.any():
+            # one stretch continued (the common case): times increase, search them directly
+            tt = np.concatenate([self._t, t_ns]) if h else t_ns
+            ee = np.concatenate([self._e, east_m]) if h else east_m
+            nn = np.concatenate([self._n, north_m]) if h else north_m
+            j = tt.searchsorted(t_ns - self.window_ns, side="right") - 1
+            ok = j >= 0
+            jc = np.maximum(j, 0)
+            keep = max(0, int(tt.searchsorted(tt[-1] - self.window_ns, side="right")) - 1)
+            self._t, self._e, self._n = tt[keep:], ee[keep:], nn[keep:]
+            return (
+                east_m - ee[jc],
+                north_m - nn[jc],
+                (t_ns - tt[jc]).astype(np.float64) * 1e-9,
+                ok,
+            )
+        sid = np.cumsum(brk)
         tt = np.concatenate([self._t, t_ns])
         ee = np.concatenate([self._e, east_m])
         nn = np.concatenate([self._n, north_m])

@@ -30,6 +30,7 @@ definitions are in docs/metrics.md):
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import Any
 
@@ -143,6 +144,8 @@ class PathCore:
         self.err = CloudAccumulator()
         self.err_abs = AbsAccumulator()
         self.by_q: dict[int, AbsAccumulator] = {}
+        #: the quality whose per-quality figures are `err_abs` itself (see `update`)
+        self._byq_shared: int | None = None
         self.head = CloudAccumulator(circular=True)
         self.n_head_receiver = 0
         self.n_head_positions = 0
@@ -223,11 +226,26 @@ class PathCore:
         self._prev_fixed = bool(fixed[-1])
         # ---- errors of every fix by quality
         if match is not None:
-            for r in np.unique(rank).tolist():
-                acc = self.by_q.get(r)
-                if acc is None:
-                    acc = self.by_q[r] = AbsAccumulator()
-                acc.add(match.error_m[rank == r])
+            r0 = int(rank[0])
+            one = bool((rank == r0).all())
+            if (
+                one
+                and bool(used.all())
+                and self._byq_shared in (None, r0)
+                and not (self._byq_shared is None and self.n_pos > m)
+            ):
+                # every fix so far used and of one quality: its figures are error_m's own
+                # (`err_abs`), shared until another quality or an unused fix comes
+                self._byq_shared = r0
+            else:
+                if self._byq_shared is not None:
+                    self.by_q[self._byq_shared] = copy.deepcopy(self.err_abs)
+                    self._byq_shared = None
+                for r in [r0] if one else np.unique(rank).tolist():
+                    acc = self.by_q.get(r)
+                    if acc is None:
+                        acc = self.by_q[r] = AbsAccumulator()
+                    acc.add(match.error_m[rank == r])
         # ---- the used fixes
         ui = np.flatnonzero(used)
         k = int(ui.size)
@@ -358,10 +376,13 @@ class PathCore:
             "he_abs": es["he_abs"],
         }
         byq: dict[str, Any] = {}
-        for r in sorted(self.by_q, reverse=True):
+        accs = dict(self.by_q)
+        if self._byq_shared is not None:
+            accs[self._byq_shared] = self.err_abs
+        for r in sorted(accs, reverse=True):
             if r <= 0:
                 continue
-            st = self.by_q[r].stats()
+            st = accs[r].stats()
             byq[_NAME_OF_RANK[r]] = {k: st[k] for k in ("n", "mean_abs", "rms", "p95_abs", "max")}
         out["by_quality_error_m"] = byq
         hs = self.head.stats()
@@ -517,13 +538,14 @@ class RunAccumulator:
         vi = np.flatnonzero(valid)
         if vi.size == 0:
             return
-        u = fx.take(vi)
-        used_v = used[vi]
+        every = vi.size == len(fx)
+        u = fx if every else fx.take(vi)
+        used_v = used if every else used[vi]
         mt: Match | None = None
         if loc is not None:
-            e, n = loc[0][vi], loc[1][vi]
+            e, n = (loc[0], loc[1]) if every else (loc[0][vi], loc[1][vi])
             if loc[2] is not None and self.model is not None:
-                mt = _take_match(loc[2], vi)
+                mt = loc[2] if every else _take_match(loc[2], vi)
         else:
             e, n, _up = self.frame.to_enu(u.lat_deg, u.lon_deg, u.h_m)
             e, n = np.asarray(e, dtype=np.float64), np.asarray(n, dtype=np.float64)

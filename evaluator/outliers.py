@@ -84,7 +84,9 @@ def _one(t0: int, la0: float, lo0: float, t: int, la: float, lo: float) -> int:
     dt = t - t0
     if dt > _MAX_DT_NS or dt < -_MAX_DT_NS:
         return TIME_JUMP
-    d = float(_dist_m(la0, lo0, la, lo))
+    dlon = (lo - lo0 + 180.0) % 360.0 - 180.0
+    c = math.cos((la + la0) * (0.5 * _RAD))
+    d = EARTH_RADIUS_M * math.hypot((la - la0) * _RAD, dlon * _RAD * c)
     if d > MAX_SPEED_MPS * abs(dt) * 1e-9 + JUMP_SLACK_M:
         return POSITION_JUMP
     return OK
