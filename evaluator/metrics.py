@@ -14,8 +14,9 @@ definitions are in docs/metrics.md):
 - duration_s T: first to last fix with a position, whatever its quality; length_m P_L over
   the same span, steps touching an unused fix bridged with the receiver speeds' trapezoid
   (length_bridged_m);
-- speeds: receiver speed over ground when every used fix has it, else the displacement over
-  >= 1 s within a stretch of consecutive used fixes; avg = length_m / duration_s;
+- speeds: receiver speed over ground when every fix with a position has it (max and min over
+  those fixes), else the displacement over >= 1 s within a stretch of consecutive used
+  fixes; avg = length_m / duration_s;
 - curvature_energy: mean k^2 of three-point curvature over the used fixes thinned by distance
   from the previous kept point (curvature_points of them); curvature_energy_resampled: the
   same on the track resampled every `resample_m` metres of arc length;
@@ -206,6 +207,16 @@ class PathCore:
         self.length_bridged_m += float(step[~both].sum())
         self.n_pos += m
         self.t_last_ns = int(t_ns[-1])
+        # receiver speeds over the same fixes as T and P_L (a speed over ground does not
+        # depend on the RTK solution), so P_L / T lies between their min and max
+        fin = np.isfinite(sog)
+        n_fin = int(np.count_nonzero(fin))
+        if n_fin < m:
+            self.sog_all = False
+        if n_fin:
+            sf = sog if n_fin == m else sog[fin]
+            self.sog_max = max(self.sog_max, float(sf.max()))
+            self.sog_min = min(self.sog_min, float(sf.min()))
         # ---- availability (every fix with a position)
         fixed = rank >= _RANK_FIXED
         pf = np.concatenate([[bool(self._prev_fixed)], fixed[:-1]])
@@ -269,15 +280,7 @@ class PathCore:
         mt: Match | None,
     ) -> None:  # fmt: skip
         m = int(t_ns.size)
-        # receiver speeds, and speeds and bearings from positions over the window
-        fin = np.isfinite(sog)
-        n_fin = int(np.count_nonzero(fin))
-        if n_fin < m:
-            self.sog_all = False
-        if n_fin:
-            sf = sog if n_fin == m else sog[fin]
-            self.sog_max = max(self.sog_max, float(sf.max()))
-            self.sog_min = min(self.sog_min, float(sf.min()))
+        # speeds and bearings from positions over the window
         de, dn, dt_s, ok = self._window.update(t_ns, e, n, brk)
         disp = np.hypot(de, dn)
         okv = ok & (dt_s > 0)
@@ -325,7 +328,7 @@ class PathCore:
         duration = None
         if self.t_first_ns is not None and self.t_last_ns is not None:
             duration = (self.t_last_ns - self.t_first_ns) * 1e-9
-        receiver = self.n_used > 0 and self.sog_all
+        receiver = self.n_pos > 0 and self.sog_all
         vmax, vmin = (self.sog_max, self.sog_min) if receiver else (self.pos_max, self.pos_min)
         avg = self.length_m / duration if duration else None
         speed_mps = {"max": _f(vmax), "min": _f(vmin), "avg": _f(avg)}

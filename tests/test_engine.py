@@ -378,7 +378,9 @@ def test_no_usable_fix_gives_nulls_and_valid_json() -> None:
     # T and P_L span the run's fixes whatever their quality: all of it bridged here
     assert rep["duration_s"] == pytest.approx((len(fx) - 1) / 5.0)
     assert rep["length_bridged_m"] == rep["length_m"] > 0
-    assert rep["speed_kmh"]["max"] is None
+    # receiver speeds over the same fixes (a speed over ground needs no RTK solution)
+    assert rep["speed_source"] == "receiver"
+    assert rep["speed_kmh"]["max"] == pytest.approx(1.5 * 3.6, rel=1e-3)
     assert rep["by_quality_error_m"]["single"]["n"] == len(fx)
     assert rep["availability"]["fixed_share"] == 0.0
     assert all(p is None for p in rep["distribution"]["probability"])
