@@ -77,6 +77,9 @@ def offline_example(
             tracking_error_m=rover.sim.tracking_error_m * (3.0 if big else 1.0),
             noise_m=0.015,
             seed=seed + k,
+            # the quadrilateral's robot rounds its corners (an offset held across a corner
+            # would jump 1-2 m in one fix: speeds of twice the robot's)
+            turn_s=3.0 if big else 0.0,
         )
         items.append((rover.id, _degrade(run.fixes, rng, 0.05), None))
     report = build_report(tr, items)
@@ -142,7 +145,7 @@ def load_scenario(path: Path | str) -> tuple[Trial, dict[str, dict[str, Any]]]:
 _SIM_KEYS = {
     "rate_hz", "speed_mps", "speed_wave_mps", "speed_wave_s", "loops", "error_bias_m",
     "tracking_error_m", "wander_scale_m", "noise_m", "sog_noise_mps", "stand_before_s",
-    "stand_after_s", "quality", "noise_corr_s", "bin_width_m",
+    "stand_after_s", "quality", "noise_corr_s", "bin_width_m", "turn_s",
 }  # fmt: skip
 
 
@@ -177,6 +180,7 @@ def simulate_scenario_log(trial: Trial, rover_id: str, params: dict[str, Any], s
         wander_scale_m=float(params.get("wander_scale_m", 15.0)),
         sog_noise_mps=float(params.get("sog_noise_mps", 0.0)),
         noise_corr_s=float(params.get("noise_corr_s", 0.0)),
+        turn_s=float(params.get("turn_s", 0.0)),
     )
     return nmea_log(run.fixes)
 

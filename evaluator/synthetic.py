@@ -124,6 +124,7 @@ def simulate_path_run(
     wander_scale_m: float = 15.0,
     sog_noise_mps: float = 0.0,
     noise_corr_s: float = 0.0,
+    turn_s: float = 0.0,
 ) -> SyntheticRun:
     """Drive `loops` times along a path (closed) or once start-to-end (open).
 
@@ -137,6 +138,8 @@ def simulate_path_run(
     `stand_before_s` and `stand_after_s` add fixes of the rover standing at the start and at
     the end. `noise_corr_s` > 0 makes the receiver noise an AR(1) process with that
     correlation time (RTK errors drift over seconds rather than jump from fix to fix).
+    `turn_s` > 0 turns the offset's direction over about that many seconds, so a rover
+    holding an offset rounds a polygon's corners rather than jumping across them.
     """
     model = rover if isinstance(rover, PathModel) else path_model(_need_path(rover))
     rng = np.random.default_rng(seed)
@@ -160,7 +163,20 @@ def simulate_path_run(
     else:
         s = np.minimum(dist, model.length_m)
     left = bias_m + _wander(dist, tracking_error_m, rng, wander_scale_m)
-    e, n = model.offset_points(s, left)
+    if turn_s > 0.0 and count > 2:
+        # the offset's direction (the path's left normal) turned over about turn_s seconds:
+        # a robot holding an offset rounds a polygon's corner instead of jumping across it
+        pe, pn = model.point_at(s)
+        b = np.radians(model.tangent_at(s))
+        w = max(1, round(turn_s * rate_hz / 2))
+        kernel = np.ones(2 * w + 1) / (2 * w + 1)
+        cx = np.convolve(np.pad(-np.cos(b), w, mode="edge"), kernel, mode="valid")
+        cy = np.convolve(np.pad(np.sin(b), w, mode="edge"), kernel, mode="valid")
+        norm = np.hypot(cx, cy)
+        norm = np.where(norm > 1e-9, norm, 1.0)
+        e, n = pe + left * cx / norm, pn + left * cy / norm
+    else:
+        e, n = model.offset_points(s, left)
     t_ns = t0_ns + np.round(np.arange(count) * dt * 1e9).astype(np.int64)
     de = np.gradient(e) if count > 1 else np.zeros(count)
     dn = np.gradient(n) if count > 1 else np.zeros(count)
@@ -171,6 +187,9 @@ def simulate_path_run(
     rho = math.exp(-dt / noise_corr_s) if noise_corr_s > 0.0 else 0.0
     fx, ne, nn = _to_fixes(trial, t_ns, e, n, speed, course, quality, noise_m, rng, rho)
     truth = model.left_sign * left
+    if turn_s > 0.0 and count > 2:
+        # rounded corners: the truth is the engine's error of the noise-free positions
+        truth = model.match(e, n).error_m
     return SyntheticRun(fx, e, n, s, left, np.asarray(truth, dtype=np.float64), ne, nn)
 
 
