@@ -68,8 +68,8 @@ class SortedSamples:
     step do not all merge at once; query results do not depend on them.
     """
 
-    __slots__ = ("_at", "_lin", "_prefix", "_runs", "_small_run", "_tail", "_tail_lo",
-                 "_tail_lo_n", "_tail_m", "_tail_max", "_tail_sum", "n")  # fmt: skip
+    __slots__ = ("_at", "_lin", "_merged", "_prefix", "_runs", "_small_run", "_tail",
+                 "_tail_lo", "_tail_lo_n", "_tail_m", "_tail_max", "_tail_sum", "n")  # fmt: skip
 
     def __init__(self) -> None:
         self._runs: list[F64] = []
@@ -83,6 +83,9 @@ class SortedSamples:
         #: after the runs change
         self._lin: tuple[float, float, int, float] | None = None
         self._tail: list[float] = []
+        #: every sample of the runs as one sorted array, built by the first `kth` after the
+        #: runs changed (None until then)
+        self._merged: F64 | None = None
         #: the tail's sum, and where the last `sum_abs_dev` split it: the `_tail_lo_n` samples
         #: below `_tail_m` (a prefix of the sorted tail) and their sum, kept up to date as
         #: samples come, so a query sums only the samples between the last m and the new one
@@ -150,6 +153,7 @@ class SortedSamples:
         self._prefix.append(np.concatenate([[0.0], np.cumsum(run)]))
         self._at.append(0)
         self._lin = None
+        self._merged = None
 
     def count_below_list(self, edges: list[float]) -> list[int]:
         """Number of samples strictly less than each edge (plain ints)."""
@@ -209,6 +213,66 @@ class SortedSamples:
             total += (m * i - lo) + (hi - m * (len(tail) - i))
         return total
 
+    def count_sum_below(self, v: float, inclusive: bool = False) -> tuple[int, float]:
+        """(number, sum) of the samples below v (at or below v when `inclusive`)."""
+        side: Any = "right" if inclusive else "left"
+        cnt, tot = 0, 0.0
+        for run, pre in zip(self._runs, self._prefix, strict=True):
+            i = int(run.searchsorted(v, side=side))
+            cnt += i
+            tot += pre.item(i)
+        tail = self._tail
+        if tail:
+            i = bisect.bisect_right(tail, v) if inclusive else bisect.bisect_left(tail, v)
+            cnt += i
+            tot += sum(tail[:i])
+        return cnt, tot
+
+    def total(self) -> float:
+        """The sum of every sample."""
+        return sum(pre.item(-1) for pre in self._prefix) + self._tail_sum
+
+    def kth(self, k: int) -> float:
+        """The k-th smallest sample (0-based): the runs merged once into one sorted array
+        (kept until the runs change, which happens every ~`_TAIL_MAX` samples), then the k-th
+        of two sorted sequences (that array and the short tail) by a binary search over how
+        many tail samples come first: O(log tail) once merged."""
+        if not 0 <= k < self.n:
+            raise IndexError(f"rank {k} outside 0..{self.n - 1}")
+        a = self._merged
+        if a is None:
+            a = self._merged = np.sort(np.concatenate(self._runs)) if self._runs else np.empty(0)
+        b = self._tail
+        na, nb = int(a.size), len(b)
+        want = k + 1  # the answer is the largest of the `want` smallest samples
+        lo, hi = max(0, want - na), min(want, nb)
+        while True:
+            j = (lo + hi) // 2  # tail samples among the `want` smallest
+            i = want - j
+            if j > 0 and i < na and b[j - 1] > a.item(i):
+                hi = j - 1
+            elif i > 0 and j < nb and a.item(i - 1) > b[j]:
+                lo = j + 1
+            else:
+                x = a.item(i - 1) if i > 0 else -math.inf
+                y = b[j - 1] if j > 0 else -math.inf
+                return float(max(x, y))
+
+    def quantile(self, q: float) -> float | None:
+        """numpy's default (linear) percentile q in [0, 1] of the samples; None when empty."""
+        n = self.n
+        if n == 0:
+            return None
+        pos = q * (n - 1)
+        i = math.floor(pos)
+        f = pos - i
+        a = self.kth(i)
+        if f == 0.0 or i + 1 >= n:
+            return a
+        b = self.kth(i + 1)
+        # numpy's lerp: exact at both ends
+        return b - (b - a) * (1.0 - f) if f >= 0.5 else a + (b - a) * f
+
     def values(self) -> F64:
         """Every sample, sorted (a copy)."""
         if not self._runs and not self._tail:
@@ -219,10 +283,15 @@ class SortedSamples:
 class CloudAccumulator:
     """Streaming cloud model + histogram of one sample stream (e.g. signed errors in m)."""
 
-    __slots__ = ("_hist", "_hist_edges", "_hist_w", "_m2", "_mean", "max_abs", "n", "samples",
-                 "sum_abs")  # fmt: skip
+    __slots__ = ("_cos", "_hist", "_hist_edges", "_hist_w", "_m2", "_mean", "_sin", "circular",
+                 "max_abs", "n", "samples", "sum_abs")  # fmt: skip
 
-    def __init__(self) -> None:
+    def __init__(self, circular: bool = False) -> None:
+        #: samples are angles in degrees, wrapped to (-180, 180]: `stats` takes them about
+        #: their circular mean (see `stats`)
+        self.circular = circular
+        self._sin = 0.0
+        self._cos = 0.0
         self.samples = SortedSamples()
         self.n = 0
         self._mean = 0.0
@@ -250,6 +319,10 @@ class CloudAccumulator:
         m2_b = float((d * d).sum())
         ax = np.abs(x)
         self._combine(k, mean_b, m2_b, float(ax.sum()), float(ax.max()))
+        if self.circular:
+            r = np.radians(x)
+            self._sin += float(np.sin(r).sum())
+            self._cos += float(np.cos(r).sum())
         self.samples.add(x)
         if self._hist_w is not None:
             # bin of x = number of edges <= x (bins are half-open [lo, hi))
@@ -275,6 +348,11 @@ class CloudAccumulator:
             if a > ma:
                 ma = a
         self._combine(k, mean_b, m2_b, sa, ma)
+        if self.circular:
+            for v in xs:
+                r = math.radians(v)
+                self._sin += math.sin(r)
+                self._cos += math.cos(r)
         self.samples.add_floats(xs)
         if self._hist_w is not None:
             h, edges, br = self._hist, self._hist_edges, bisect.bisect_right
@@ -293,7 +371,15 @@ class CloudAccumulator:
             self.max_abs = max_abs
 
     def stats(self) -> dict[str, Any]:
-        """{"n", "max_abs", "mean_abs", "ex", "en", "s2", "he", "he_clamped"}; figures None if n < 2."""
+        """{"n", "max_abs", "mean_abs", "ex", "en", "s2", "he", "he_clamped", "he_abs"};
+        figures None if n < 2.
+
+        For a circular accumulator (angles in degrees in (-180, 180]) Ex, En, S^2 and He are
+        those of the samples unwrapped about their circular mean c = atan2(sum sin, sum cos):
+        d' = c + wrap(d - c), and Ex is wrapped to (-180, 180]. Samples within 180 degrees of
+        c are unchanged, so for small spreads these are the plain figures exactly; the rest
+        (a prefix or a suffix of the sorted samples) move by 360, which the prefix sums give
+        without a pass over the samples."""
         n = self.n
         out: dict[str, Any] = {
             "n": n,
@@ -304,13 +390,39 @@ class CloudAccumulator:
             "s2": None,
             "he": None,
             "he_clamped": False,
+            "he_abs": None,
         }
         if n < 2:
             return out
         ex = self._mean
-        en = SQRT_HALF_PI * self.samples.sum_abs_dev(ex) / n
-        s2 = self._m2 / (n - 1)
+        m2 = self._m2
+        en_sum: float | None = None
+        if self.circular:
+            c = math.degrees(math.atan2(self._sin, self._cos))
+            sm = self.samples
+            if c >= 0.0:
+                thr, delta = c - 180.0, 360.0
+                k, s_a = sm.count_sum_below(thr, inclusive=True)
+            else:
+                thr, delta = c + 180.0, -360.0
+                k_le, s_le = sm.count_sum_below(thr, inclusive=True)
+                k, s_a = n - k_le, sm.total() - s_le
+            if k:
+                # the shifted set A: d' = d + delta there; mean, M2 and sum |d' - m| follow
+                mu = ex + delta * k / n
+                m2 = m2 + 2.0 * delta * (s_a - k * ex) + delta * delta * k * (n - k) / n
+                below = delta > 0.0
+                part_mu = self._abs_dev_part(mu, thr, below)
+                part_sh = self._abs_dev_part(mu - delta, thr, below)
+                en_sum = sm.sum_abs_dev(mu) - part_mu + part_sh
+                ex = mu
+        if en_sum is None:
+            en_sum = self.samples.sum_abs_dev(ex)
+        en = SQRT_HALF_PI * en_sum / n
+        s2 = max(m2, 0.0) / (n - 1)
         diff = s2 - en * en
+        if self.circular:
+            ex = ex - 360.0 * math.ceil((ex - 180.0) / 360.0)
         out.update(
             max_abs=self.max_abs,
             mean_abs=self.sum_abs / n,
@@ -319,8 +431,17 @@ class CloudAccumulator:
             s2=s2,
             he=math.sqrt(diff) if diff >= 0.0 else 0.0,
             he_clamped=diff < 0.0,
+            he_abs=math.sqrt(abs(diff)),
         )
         return out
+
+    def _abs_dev_part(self, m: float, thr: float, below: bool) -> float:
+        """sum |x - m| over the samples x <= thr (`below`) or x > thr (not `below`)."""
+        sm = self.samples
+        c_a, s_a = sm.count_sum_below(thr, inclusive=True)
+        c_b, s_b = sm.count_sum_below(min(thr, m), inclusive=True)
+        part = (m * c_b - s_b) + ((s_a - s_b) - m * (c_a - c_b))
+        return part if below else sm.sum_abs_dev(m) - part
 
     def distribution(self, bin_width_m: float | None) -> dict[str, Any]:
         """The error distribution table: 9 bins of `bin_width_m` centred on 0 plus two tails.
@@ -349,6 +470,52 @@ class CloudAccumulator:
             "counts": counts,
             "probability": prob,
         }
+
+
+class AbsAccumulator:
+    """Streaming statistics of |x| testers quote beside the cloud model: n, mean |x|, RMS,
+    the 50th and 95th percentiles of |x| (numpy's default linear rule) and max |x|."""
+
+    __slots__ = ("_cached", "max_abs", "n", "samples", "sum_abs", "sum_sq")
+
+    def __init__(self) -> None:
+        #: the last `stats()` and the sample count it was for (live snapshots repeat)
+        self._cached: tuple[int, dict[str, Any]] | None = None
+        self.samples = SortedSamples()
+        self.n = 0
+        self.sum_abs = 0.0
+        self.sum_sq = 0.0
+        self.max_abs = -math.inf
+
+    def add(self, x: F64) -> None:
+        """Add samples (finite floats; their absolute values are kept)."""
+        if x.size == 0:
+            return
+        ax = np.abs(x)
+        self.n += int(ax.size)
+        self.sum_abs += float(ax.sum())
+        self.sum_sq += float((ax * ax).sum())
+        self.max_abs = max(self.max_abs, float(ax.max()))
+        self.samples.add(ax)
+
+    def stats(self) -> dict[str, Any]:
+        """{"n", "mean_abs", "rms", "p50_abs", "p95_abs", "max"}; figures None when n == 0."""
+        n = self.n
+        if n == 0:
+            return {"n": 0, "mean_abs": None, "rms": None, "p50_abs": None, "p95_abs": None,
+                    "max": None}  # fmt: skip
+        if self._cached is not None and self._cached[0] == n:
+            return dict(self._cached[1])
+        out = {
+            "n": n,
+            "mean_abs": self.sum_abs / n,
+            "rms": math.sqrt(self.sum_sq / n),
+            "p50_abs": self.samples.quantile(0.50),
+            "p95_abs": self.samples.quantile(0.95),
+            "max": self.max_abs,
+        }
+        self._cached = (n, out)
+        return dict(out)
 
 
 @functools.lru_cache(maxsize=64)

@@ -21,6 +21,10 @@ MIN_STEP_M = 0.01
 #: inputs up to this many points take the plain-Python path of the same computation
 FEW = 16
 _EMPTY: F64 = np.empty(0)
+_NAN1: F64 = np.array([math.nan])
+#: the resampler fills a step between two fixes with at most this many points; a longer step
+#: is a gap in the data, not a driven curve (and filling it would cost without bound)
+MAX_POINTS_PER_STEP = 256
 
 
 class WindowSpeed:
@@ -61,6 +65,117 @@ class WindowSpeed:
         keep = max(0, int(np.searchsorted(tt, tt[-1] - self.window_ns, side="right")) - 1)
         self._t, self._e, self._n = tt[keep:], ee[keep:], nn[keep:]
         return np.asarray(v, dtype=np.float64)
+
+
+class StretchWindow:
+    """Displacement of each point over a window of at least `window_s` seconds, within a
+    stretch of consecutive used fixes.
+
+    For point i: the latest earlier point j of the same stretch with t_j <= t_i - window; a
+    point with no such j (the first `window_s` of a stretch) has none. A stretch ends where a
+    fix below the quality threshold lies between two used ones, or where GNSS time goes back
+    (`brk`, the caller's), so a spell of float fixes is never spanned by a chord. Averaging over a second keeps receiver noise (about
+    1 cm per fix) from dominating speeds and headings of slow rovers logged at 5-20 Hz.
+    """
+
+    def __init__(self, window_s: float = 1.0) -> None:
+        self.window_ns = round(window_s * 1e9)
+        self._t = np.empty(0, dtype=np.int64)
+        self._e = np.empty(0)
+        self._n = np.empty(0)
+
+    def update(
+        self, t_ns: I64, east_m: F64, north_m: F64, brk: npt.NDArray[np.bool_]
+    ) -> tuple[F64, F64, F64, npt.NDArray[np.bool_]]:
+        """(d_east_m, d_north_m, dt_s, ok) from each new point's window start to it; `brk[i]`
+        says a stretch ends before point i. Where not ok the other values are meaningless."""
+        m = int(t_ns.size)
+        if m == 0:
+            return _EMPTY, _EMPTY, _EMPTY, np.zeros(0, dtype=bool)
+        h = int(self._t.size)
+        if not brk.any():
+            # one stretch continued (the common case): times increase, search them directly
+            tt = np.concatenate([self._t, t_ns]) if h else t_ns
+            ee = np.concatenate([self._e, east_m]) if h else east_m
+            nn = np.concatenate([self._n, north_m]) if h else north_m
+            j = tt.searchsorted(t_ns - self.window_ns, side="right") - 1
+            ok = j >= 0
+            jc = np.maximum(j, 0)
+            keep = max(0, int(tt.searchsorted(tt[-1] - self.window_ns, side="right")) - 1)
+            self._t, self._e, self._n = tt[keep:], ee[keep:], nn[keep:]
+            return (
+                east_m - ee[jc],
+                north_m - nn[jc],
+                (t_ns - tt[jc]).astype(np.float64) * 1e-9,
+                ok,
+            )
+        sid = np.cumsum(brk)
+        tt = np.concatenate([self._t, t_ns])
+        ee = np.concatenate([self._e, east_m])
+        nn = np.concatenate([self._n, north_m])
+        ss = np.concatenate([np.zeros(h, dtype=sid.dtype), sid])
+        # a search key that increases across stretches (times only increase within one):
+        # each stretch's times from its first, laid end to end more than a window apart, so
+        # a window reaching back before its stretch lands in another one (and is refused)
+        starts = np.flatnonzero(np.concatenate([[True], ss[1:] != ss[:-1]]))
+        first_of = np.repeat(starts, np.diff(np.concatenate([starts, [tt.size]])))
+        rel = tt - tt[first_of]
+        span = np.maximum.reduceat(rel, starts) + self.window_ns + 1
+        base = np.concatenate([[0], np.cumsum(span)[:-1]])
+        key = rel + np.repeat(base, np.diff(np.concatenate([starts, [tt.size]])))
+        kn = key[h:]
+        j = np.searchsorted(key, kn - self.window_ns, side="right") - 1
+        jc = np.maximum(j, 0)
+        ok = (j >= 0) & (ss[jc] == ss[h:])
+        de = east_m - ee[jc]
+        dn = north_m - nn[jc]
+        dt_s = (t_ns - tt[jc]).astype(np.float64) * 1e-9
+        # keep the last stretch's points a future window may start at
+        first_last = int(starts[-1])
+        keep = max(
+            first_last, int(np.searchsorted(key, key[-1] - self.window_ns, side="right")) - 1
+        )
+        self._t, self._e, self._n = tt[keep:], ee[keep:], nn[keep:]
+        return de, dn, dt_s, ok
+
+
+def thin_by_kept(
+    x: F64, y: F64, last: tuple[float, float] | None, min_step_m: float
+) -> npt.NDArray[np.bool_]:
+    """Mask of the points kept when each point must be at least `min_step_m` from the
+    previously *kept* one (`last`, None before the first): dense slow logs keep every k-th
+    point instead of losing all of them. Vectorised where every step is long enough (each
+    point is then kept); a plain loop only from the first short step on."""
+    m = int(x.size)
+    keep = np.ones(m, dtype=bool)
+    if m == 0:
+        return keep
+    if last is None:
+        px = np.concatenate([[x[0]], x[:-1]])
+        py = np.concatenate([[y[0]], y[:-1]])
+    else:
+        px = np.concatenate([[last[0]], x[:-1]])
+        py = np.concatenate([[last[1]], y[:-1]])
+    short = np.hypot(x - px, y - py) < min_step_m
+    if last is None:
+        short[0] = False
+    i0 = int(np.argmax(short)) if bool(short.any()) else m
+    if i0 == m:
+        return keep
+    xs, ys = x.tolist(), y.tolist()
+    if i0 > 0:
+        kx, ky = xs[i0 - 1], ys[i0 - 1]
+    else:
+        assert last is not None
+        kx, ky = last
+    hyp = math.hypot
+    out = keep.tolist()
+    for i in range(i0, m):
+        if hyp(xs[i] - kx, ys[i] - ky) >= min_step_m:
+            kx, ky = xs[i], ys[i]
+        else:
+            out[i] = False
+    return np.asarray(out, dtype=bool)
 
 
 class Curvature:
@@ -132,7 +247,11 @@ class Resampler:
     """Points every `spacing_m` of arc length along a polyline fed in pieces.
 
     The cumulative arc length is one sequential sum, continued exactly across pieces, so the
-    resampled points do not depend on how the input was split.
+    resampled points do not depend on how the input was split. A step between two vertices
+    longer than `MAX_POINTS_PER_STEP` spacings (a gap in the data, not a driven curve) is not
+    filled: the resampled track breaks there (a NaN point, which no curvature triple spans)
+    and starts afresh at the vertex after it, so the number of points is bounded by
+    `MAX_POINTS_PER_STEP` per vertex whatever the geometry.
     """
 
     def __init__(self, spacing_m: float) -> None:
@@ -141,12 +260,18 @@ class Resampler:
                 f"resample spacing must be a positive number of metres, got {spacing_m}"
             )
         self.spacing_m = spacing_m
+        self.max_step_m = MAX_POINTS_PER_STEP * spacing_m
         self._last: tuple[float, float] | None = None
         self._s_end = 0.0
         self._next_j = 0
 
+    def _restart(self) -> None:
+        self._last = None
+        self._s_end = 0.0
+        self._next_j = 0
+
     def update(self, x: F64, y: F64) -> tuple[F64, F64]:
-        """The resampled points reached by these new polyline vertices."""
+        """The resampled points reached by these new polyline vertices (NaN marks a break)."""
         if x.size == 0:
             return np.empty(0), np.empty(0)
         if x.size <= FEW:
@@ -154,6 +279,34 @@ class Resampler:
             if not fx:
                 return _EMPTY, _EMPTY
             return np.array(fx), np.array(fy)
+        if self._last is None:
+            step = np.concatenate([[0.0], np.hypot(x[1:] - x[:-1], y[1:] - y[:-1])])
+        else:
+            px = np.concatenate([[self._last[0]], x[:-1]])
+            py = np.concatenate([[self._last[1]], y[:-1]])
+            step = np.hypot(x - px, y - py)
+        long = np.flatnonzero(step > self.max_step_m)
+        if long.size == 0:
+            return self._piece(x, y)
+        xs: list[F64] = []
+        ys: list[F64] = []
+        a = 0
+        for i in long.tolist():
+            if i > a:
+                rx, ry = self._piece(x[a:i], y[a:i])
+                xs.append(rx)
+                ys.append(ry)
+            xs.append(_NAN1)
+            ys.append(_NAN1)
+            self._restart()
+            a = i
+        rx, ry = self._piece(x[a:], y[a:])
+        xs.append(rx)
+        ys.append(ry)
+        return np.concatenate(xs), np.concatenate(ys)
+
+    def _piece(self, x: F64, y: F64) -> tuple[F64, F64]:
+        """`update` of vertices with no step longer than `max_step_m`."""
         if self._last is None:
             xx, yy = x, y
             s = np.cumsum(np.concatenate([[0.0], np.hypot((x[1:] - x[:-1]), (y[1:] - y[:-1]))]))
@@ -195,10 +348,39 @@ class Resampler:
     def update_floats(
         self, x: Sequence[float], y: Sequence[float]
     ) -> tuple[list[float], list[float]]:
-        """`update` for a few plain floats: the same arc length (one sequential sum) and the
-        same interpolation, in Python."""
+        """`update` for a few plain floats: the same arc length (one sequential sum), the same
+        interpolation and the same breaks, in Python."""
         if not x:
             return [], []
+        lim = self.max_step_m
+        hyp = math.hypot
+        prev = self._last
+        cut: list[int] = []
+        for i in range(len(x)):
+            if prev is not None and hyp(x[i] - prev[0], y[i] - prev[1]) > lim:
+                cut.append(i)
+            prev = (x[i], y[i])
+        if not cut:
+            return self._piece_floats(x, y)
+        rx: list[float] = []
+        ry: list[float] = []
+        a = 0
+        for i in cut:
+            if i > a:
+                px, py = self._piece_floats(x[a:i], y[a:i])
+                rx += px
+                ry += py
+            rx.append(math.nan)
+            ry.append(math.nan)
+            self._restart()
+            a = i
+        px, py = self._piece_floats(x[a:], y[a:])
+        return rx + px, ry + py
+
+    def _piece_floats(
+        self, x: Sequence[float], y: Sequence[float]
+    ) -> tuple[list[float], list[float]]:
+        """`update_floats` of vertices with no step longer than `max_step_m`."""
         if self._last is None:
             xx, yy = x, y
             s = [0.0]

@@ -374,8 +374,15 @@ def test_no_usable_fix_gives_nulls_and_valid_json() -> None:
     fx = FixArray(**{**run.fixes.columns(), "quality": np.ones(len(run.fixes), dtype=np.int8)})
     rep = evaluate_run(fx, rover, TRIAL)
     assert rep["fixes"]["used"] == 0
-    assert rep["error_m"]["ex"] is None and rep["duration_s"] is None
-    assert rep["speed_kmh"]["max"] is None
+    assert rep["error_m"]["ex"] is None and rep["error_m"]["p95_abs"] is None
+    # T and P_L span the run's fixes whatever their quality: all of it bridged here
+    assert rep["duration_s"] == pytest.approx((len(fx) - 1) / 5.0)
+    assert rep["length_bridged_m"] == rep["length_m"] > 0
+    # receiver speeds over the same fixes (a speed over ground needs no RTK solution)
+    assert rep["speed_source"] == "receiver"
+    assert rep["speed_kmh"]["max"] == pytest.approx(1.5 * 3.6, rel=1e-3)
+    assert rep["by_quality_error_m"]["single"]["n"] == len(fx)
+    assert rep["availability"]["fixed_share"] == 0.0
     assert all(p is None for p in rep["distribution"]["probability"])
     json.dumps(public_report({"runs": [rep]}), allow_nan=False)
     one = evaluate_run(run.fixes.take(slice(0, 1)), rover, TRIAL)
@@ -517,7 +524,7 @@ def test_streaming_with_caller_enu_and_match_equals_batch(kind: str, cuts: list[
 
 def _degraded(fx: FixArray, seed: int) -> FixArray:
     """A run with what the live path meets: float and single fixes (not used), sequence gaps,
-    a fix back in time, missing speeds and courses, a rover standing still."""
+    a fix back in time, missing speeds and courses, a rover standing still, an outlier."""
     rng = np.random.default_rng(seed)
     cols = {k: v.copy() for k, v in fx.columns().items()}
     m = len(fx)
@@ -529,6 +536,9 @@ def _degraded(fx: FixArray, seed: int) -> FixArray:
     still = slice(m // 3, m // 3 + 12)  # a stop: steps under MIN_STEP_M, no curvature
     cols["lat_deg"][still] = cols["lat_deg"][m // 3]
     cols["lon_deg"][still] = cols["lon_deg"][m // 3]
+    # an outlier (evaluator.outliers): latitude 0, longitude 0 with RTK fixed quality
+    cols["lat_deg"][m // 4], cols["lon_deg"][m // 4] = 0.0, 0.0
+    cols["quality"][m // 4] = 4
     if m > 10:
         j = m // 2
         cols["t_ns"][j], cols["t_ns"][j + 1] = cols["t_ns"][j + 1], cols["t_ns"][j]
