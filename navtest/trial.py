@@ -15,7 +15,10 @@ from navtest.errors import TrialError
 from navtest.frame import LocalFrame, Origin
 from navtest.quality import RANK_BY_NAME
 
-ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+#: ids (trial name, rover, base) as they appear in key expressions and the ACL. \A...\Z,
+#: not ^...$: `$` also matches before a trailing newline, so "r1\n" passed `ID_RE.match`
+#: (found by fuzzing). Every caller's `.match` is a full match with this pattern.
+ID_RE = re.compile(r"\A[A-Za-z0-9][A-Za-z0-9_.-]{0,63}\Z")
 Point = tuple[float, float]
 
 
@@ -169,10 +172,18 @@ class Trial:
 # --------------------------------------------------------------------------- loading
 
 
+def valid_id(text: object) -> bool:
+    """True when `text` is a whole id: 1-64 of letters, digits, '_', '-', '.', starting with
+    a letter or digit (nothing before or after, no newline)."""
+    return isinstance(text, str) and ID_RE.fullmatch(text) is not None
+
+
 class _Ctx:
-    def __init__(self, source: str) -> None:
+    def __init__(self, source: str, base_dir: Path | None = None) -> None:
         self.source = source
         self.frame: LocalFrame | None = None
+        #: where `file = ...` references are relative to (the trial file's folder)
+        self.base_dir = base_dir if base_dir is not None else Path(".")
 
     def err(self, key: str, msg: str) -> TrialError:
         return TrialError(f"{self.source}: key '{key}': {msg}")
@@ -193,8 +204,14 @@ def _check_keys(
 
 
 def _num(ctx: _Ctx, key: str, v: Any, *, positive: bool = False, nonneg: bool = False) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-        raise ctx.err(key, f"expected a finite number, got {v!r}")
+    # (an int beyond float range would make math.isfinite raise OverflowError)
+    if (
+        isinstance(v, bool)
+        or not isinstance(v, int | float)
+        or (isinstance(v, int) and abs(v) > 2**1023)
+        or not math.isfinite(v)
+    ):
+        raise ctx.err(key, f"expected a finite number, got {v!r:.40}")
     if positive and v <= 0:
         raise ctx.err(key, f"expected a number > 0, got {v!r}")
     if nonneg and v < 0:
@@ -236,9 +253,49 @@ def _points(ctx: _Ctx, key: str, v: Any, minimum: int) -> tuple[Point, ...]:
     return pts
 
 
+def _file_ref(ctx: _Ctx, key: str, v: Mapping[str, Any]) -> tuple[Path, str | int | None]:
+    """The `file` (relative to the trial file) and `feature` keys of a path or static table."""
+    f = v["file"]
+    if not isinstance(f, str) or not f:
+        raise ctx.err(
+            f"{key}.file", f"expected a file name (relative to the trial file), got {f!r}"
+        )
+    feature = v.get("feature")
+    if feature is not None and (
+        isinstance(feature, bool) or not isinstance(feature, str | int) or feature == ""
+    ):
+        raise ctx.err(
+            f"{key}.feature", f"expected a feature name or a 0-based index, got {feature!r}"
+        )
+    if isinstance(feature, int) and feature < 0:
+        raise ctx.err(f"{key}.feature", f"expected an index >= 0, got {feature}")
+    return ctx.base_dir / f, feature
+
+
+def _path_from_file(ctx: _Ctx, key: str, v: Mapping[str, Any]) -> PathSpec:
+    """`path = { file = "mission.plan", feature = ..., kind = ..., closed = ... }`."""
+    from navtest.pathio import PATH_KINDS, PathFileError, path_spec
+
+    _check_keys(ctx, key, v, {"file"}, {"feature", "kind", "closed"})
+    file, feature = _file_ref(ctx, key, v)
+    kind = None
+    if "kind" in v:
+        kind = _str(ctx, f"{key}.kind", v["kind"], PATH_KINDS)
+    closed = v.get("closed")
+    if closed is not None and not isinstance(closed, bool):
+        raise ctx.err(f"{key}.closed", f"expected true or false, got {closed!r}")
+    assert ctx.frame is not None
+    try:
+        return path_spec(file, ctx.frame, feature=feature, kind=kind, closed=closed)
+    except PathFileError as e:
+        raise ctx.err(f"{key}.file", str(e)) from None
+
+
 def _path(ctx: _Ctx, key: str, v: Any) -> PathSpec:
     if not isinstance(v, Mapping):
-        raise ctx.err(key, f"expected a table with a 'kind', got {v!r}")
+        raise ctx.err(key, f"expected a table with a 'kind' or a 'file', got {v!r}")
+    if "file" in v:
+        return _path_from_file(ctx, key, v)
     kind = _str(
         ctx, f"{key}.kind", v.get("kind"), ("circle", "line", "polygon", "polyline", "sine")
     )
@@ -311,7 +368,7 @@ def _rover(ctx: _Ctx, i: int, v: Any) -> RoverSpec:
         raise ctx.err(key, f"expected a table, got {v!r}")
     _check_keys(ctx, key, v, {"id"}, {"path", "static", "sim"})
     rid = _str(ctx, f"{key}.id", v["id"])
-    if not ID_RE.match(rid):
+    if not valid_id(rid):
         raise ctx.err(f"{key}.id", f"expected letters, digits, '_', '-', '.', got {rid!r}")
     if ("path" in v) == ("static" in v):
         raise ctx.err(key, "expected exactly one of 'path' or 'static'")
@@ -321,15 +378,33 @@ def _rover(ctx: _Ctx, i: int, v: Any) -> RoverSpec:
         s = v["static"]
         if not isinstance(s, Mapping):
             raise ctx.err(f"{key}.static", f"expected a table, got {s!r}")
-        _check_keys(
-            ctx,
-            f"{key}.static",
-            s,
-            {"target_m"},
-            {"capture_radius_m", "speed_threshold_mps", "min_dwell_s"},
-        )
+        if "file" in s:
+            from navtest.pathio import PathFileError, static_target
+
+            _check_keys(
+                ctx,
+                f"{key}.static",
+                s,
+                {"file"},
+                {"feature", "capture_radius_m", "speed_threshold_mps", "min_dwell_s"},
+            )
+            file, feature = _file_ref(ctx, f"{key}.static", s)
+            assert ctx.frame is not None
+            try:
+                target = static_target(file, ctx.frame, feature=feature)
+            except PathFileError as e:
+                raise ctx.err(f"{key}.static.file", str(e)) from None
+        else:
+            _check_keys(
+                ctx,
+                f"{key}.static",
+                s,
+                {"target_m"},
+                {"capture_radius_m", "speed_threshold_mps", "min_dwell_s"},
+            )
+            target = _point(ctx, f"{key}.static.target_m", s["target_m"])
         static = StaticSpec(
-            target_m=_point(ctx, f"{key}.static.target_m", s["target_m"]),
+            target_m=target,
             capture_radius_m=_num(
                 ctx, f"{key}.static.capture_radius_m", s.get("capture_radius_m", 1.0), positive=True
             ),
@@ -381,14 +456,17 @@ def _rover(ctx: _Ctx, i: int, v: Any) -> RoverSpec:
     return RoverSpec(rid, path, static, sim)
 
 
-def parse_trial(data: Mapping[str, Any], source: str = "<memory>") -> Trial:
-    """Validate a decoded TOML mapping into a Trial; raises TrialError naming source and key."""
-    ctx = _Ctx(source)
+def parse_trial(
+    data: Mapping[str, Any], source: str = "<memory>", base_dir: Path | None = None
+) -> Trial:
+    """Validate a decoded TOML mapping into a Trial; raises TrialError naming source and key.
+    `base_dir`: where path files (`file = ...`) are looked up (default: the current folder)."""
+    ctx = _Ctx(source, base_dir)
     _check_keys(
         ctx, "", data, {"name", "origin"}, {"min_quality", "bin_width_m", "rover", "runs", "base"}
     )
     name = _str(ctx, "name", data["name"])
-    if not ID_RE.match(name):
+    if not valid_id(name):
         raise ctx.err(
             "name",
             f"expected letters, digits, '_', '-', '.' (used in key expressions), got {name!r}",
@@ -434,7 +512,7 @@ def parse_trial(data: Mapping[str, Any], source: str = "<memory>") -> Trial:
             raise ctx.err("base", f"expected a table, got {bv!r}")
         _check_keys(ctx, "base", bv, set(), {"id", "antenna"})
         bid = _str(ctx, "base.id", bv.get("id", "base1"))
-        if not ID_RE.match(bid):
+        if not valid_id(bid):
             raise ctx.err("base.id", f"expected letters, digits, '_', '-', '.', got {bid!r}")
         base = BaseSpec(
             bid, _origin(ctx, "base.antenna", bv["antenna"]) if "antenna" in bv else None
@@ -455,7 +533,9 @@ def load_trial(path: str | Path) -> Trial:
         raise TrialError(f"{p}: not UTF-8 text at byte {e.start}") from e
     except tomllib.TOMLDecodeError as e:
         raise TrialError(f"{p}: invalid TOML: {e}") from e
-    return parse_trial(data, str(p))
+    except RecursionError:
+        raise TrialError(f"{p}: invalid TOML: nested too deeply") from None
+    return parse_trial(data, str(p), p.parent)
 
 
 def trial_or_name(arg: str) -> Trial | str:
@@ -463,7 +543,7 @@ def trial_or_name(arg: str) -> Trial | str:
     p = Path(arg)
     if p.suffix == ".toml" or p.is_file():
         return load_trial(p)
-    if not ID_RE.match(arg):
+    if not valid_id(arg):
         raise TrialError(
             f"--trial {arg!r}: expected a trial file or a name of letters, digits, '_', '-', '.'"
         )
