@@ -61,7 +61,12 @@ def _cmd_evaluator(ns: argparse.Namespace) -> int:
 
     if ns.live_hz < 2.0:
         raise ConfigError(f"--live-hz {ns.live_hz}: expected at least 2 (the live contract)")
-    trial = load_trial_arg(ns.trial)
+    if ns.path:  # one planned path for --path-rover ids (--trial is then just the name)
+        from navtest.pathio import trial_from_path
+
+        trial = trial_from_path(ns.path, ns.path_rover or ["r1"], name=trial_name_arg(ns.trial))
+    else:
+        trial = load_trial_arg(ns.trial)
     if ns.runs:
         import dataclasses
 
@@ -263,6 +268,15 @@ def register(sub: Any) -> None:
         "--out DIR), answer `get` on navtest/<trial>/eval/**.",
     )
     _trial_arg(p, True)
+    p.add_argument(
+        "--path",
+        metavar="FILE[#FEATURE]",
+        help="instead of a trial file: the rovers of --path-rover drive this planned path "
+        "(origin its first vertex; --trial then only names the trial)",
+    )
+    p.add_argument(
+        "--path-rover", action="append", default=[], metavar="ID", help="with --path (default r1)"
+    )
     p.add_argument("--id", default="eval1", help="this evaluator's id (status key; default eval1)")
     p.add_argument(
         "--rovers",

@@ -99,8 +99,13 @@ def _is_mcap(path: Path) -> bool:
         raise SourceError(f"{path}: cannot read: {e.strerror or e}") from e
 
 
-def read_input(path: Path, trial: Trial) -> tuple[FixArray, Any]:
-    """One receiver log (format found from the content) -> (fixes, InputReport)."""
+def read_input(path: Path, trial: Trial, topic: str | None = None) -> tuple[FixArray, Any]:
+    """One receiver log or ROS bag (format found from the content) -> (fixes, InputReport).
+    `topic`: a bag's NavSatFix / LocationFix topic (needed when it has several)."""
+    from navtest.logio.rosbag import is_bag, read_bag
+
+    if is_bag(path):
+        return read_bag(path, topic=topic, options=trial.ros)
     if not path.is_file():
         raise SourceError(f"{path}: no such file")
     try:
@@ -143,8 +148,10 @@ def evaluate_inputs(
     min_quality: str | None = None,
     bin_width_m: float | None = None,
     series: bool = True,
+    topic: str | None = None,
 ) -> dict[str, Any]:
     """Read every log (`(rover, path)`) and recording and build the trial report.
+    `topic`: the fix topic of ROS bag logs (see navtest.logio.rosbag).
 
     `split` None means the default (`default_split`). Malformed input is counted per file and
     reason in report["input"]; raises NavtestError only for unreadable files.
@@ -169,8 +176,10 @@ def evaluate_inputs(
             items += read_recording_items(rec)
         else:
             recorded.append(sub)
+    from navtest.logio.rosbag import is_bag
+
     for rover, path in logs:
-        if _is_mcap(path) if path.is_file() else False:
+        if path.is_file() and _is_mcap(path) and not is_bag(path):
             # a rover's journal given as --log: its fixes of that rover (or of its only rover)
             got = read_recording_items(path)
             mine = [it for it in got if it[0] == rover]
@@ -183,7 +192,7 @@ def evaluate_inputs(
                 )
             items += mine
             continue
-        fx, inp = read_input(path, trial)
+        fx, inp = read_input(path, trial, topic)
         items.append((rover, fx, inp))
     report = build_report(
         trial, items, split=split, min_quality=min_quality, bin_width_m=bin_width_m, series=series

@@ -18,18 +18,37 @@ def register(sub: Any) -> None:
         description=(
             "Evaluate each rover's fixes against its planned path (or static target) and print "
             "the paper's metrics. Inputs: --log ROVER=FILE (NMEA, UBX, mixed NMEA/UBX/RTCM3, "
-            "CSV or TUM; format found from the content) and/or MCAP recordings. Malformed input "
+            "CSV, TUM or a ROS bag; format found from the content) and/or MCAP recordings. "
+            "Paths: --trial TRIAL.toml, or --path FILE for one planned path for every rover. Malformed input "
             "is counted per file and reason (stderr and the JSON 'input' section)."
         ),
     )
     p.add_argument("recordings", nargs="*", metavar="FILE.mcap", help="MCAP recordings or journals")
-    p.add_argument("--trial", required=True, metavar="TRIAL.toml", help="trial file")
+    p.add_argument("--trial", metavar="TRIAL.toml", help="trial file")
+    p.add_argument(
+        "--path",
+        metavar="FILE[#FEATURE]",
+        help="instead of --trial: every --log rover drives this planned path (GeoJSON, KML, "
+        "GPX, QGC .plan or WPL, AgOpenGPS field, lat/lon CSV; FEATURE a name or 0-based "
+        "index); the origin is its first vertex, min_quality rtk_fixed",
+    )
+    p.add_argument(
+        "--topic",
+        metavar="NAME",
+        help="the NavSatFix / LocationFix topic of ROS bag logs (needed when a bag has several)",
+    )
     p.add_argument(
         "--log",
         action="append",
         default=[],
         metavar="ROVER=FILE",
         help="a receiver log of one rover (repeatable)",
+    )
+    p.add_argument(
+        "--ros-gbas-quality",
+        choices=("rtk_fixed", "rtk_float", "dgps"),
+        help="quality of a ROS NavSatFix STATUS_GBAS_FIX (RTK fixed or float: NavSatFix "
+        "cannot tell; default: the trial's ros_gbas_quality, else rtk_float)",
     )
     p.add_argument("--json", metavar="OUT.json", help="write the report JSON here")
     p.add_argument("--out", metavar="DIR", help="write report.json, report.md and figures here")
@@ -86,10 +105,25 @@ def _evaluate(ns: argparse.Namespace) -> int:
     from navtest.errors import ConfigError
     from navtest.trial import load_trial
 
-    trial = load_trial(ns.trial)
     logs = [parse_log_arg(x) for x in ns.log]
     if not logs and not ns.recordings:
         raise ConfigError("nothing to evaluate: give --log ROVER=FILE and/or FILE.mcap")
+    if (ns.trial is None) == (ns.path is None):
+        raise ConfigError("give the planned paths: --trial TRIAL.toml or --path FILE[#FEATURE]")
+    if ns.path is not None:
+        from navtest.pathio import trial_from_path
+
+        if ns.recordings:
+            raise ConfigError("--path evaluates --log files; give recordings with --trial")
+        trial = trial_from_path(ns.path, [r for r, _p in logs])
+    else:
+        trial = load_trial(ns.trial)
+    if ns.ros_gbas_quality:
+        import dataclasses
+
+        trial = dataclasses.replace(
+            trial, ros=dataclasses.replace(trial.ros, gbas_quality=ns.ros_gbas_quality)
+        )
     split = parse_split(ns.split) if ns.split else None
     report = evaluate_inputs(
         trial,
@@ -99,6 +133,7 @@ def _evaluate(ns: argparse.Namespace) -> int:
         min_quality=ns.min_quality,
         bin_width_m=ns.bin_width,
         series=bool(ns.out),
+        topic=ns.topic,
     )
     for line in input_error_lines(report):
         print(f"navtest evaluate: {line}", file=sys.stderr)

@@ -135,6 +135,16 @@ class BaseSpec:
 
 
 @dataclass(frozen=True)
+class RosOptions:
+    """How ROS NavSatFix status maps to quality (navtest.logio.rosbag): STATUS_GBAS_FIX (RTK
+    fixed or float: NavSatFix cannot tell) counts as `gbas_quality`; with `fixed_max_std_m`,
+    a GBAS fix with a known covariance and a horizontal std (m) at most that is RTK fixed."""
+
+    gbas_quality: str = "rtk_float"
+    fixed_max_std_m: float | None = None
+
+
+@dataclass(frozen=True)
 class Trial:
     """A whole trial: name, ENU origin, quality threshold, rovers."""
 
@@ -146,6 +156,8 @@ class Trial:
     runs: RunOptions = field(default_factory=RunOptions)
     base: BaseSpec = field(default_factory=BaseSpec)
     source: str = "<memory>"
+    #: trial keys `ros_gbas_quality`, `ros_fixed_max_std_m` (ROS bag logs)
+    ros: RosOptions = field(default_factory=RosOptions)
 
     @property
     def min_rank(self) -> int:
@@ -463,7 +475,19 @@ def parse_trial(
     `base_dir`: where path files (`file = ...`) are looked up (default: the current folder)."""
     ctx = _Ctx(source, base_dir)
     _check_keys(
-        ctx, "", data, {"name", "origin"}, {"min_quality", "bin_width_m", "rover", "runs", "base"}
+        ctx,
+        "",
+        data,
+        {"name", "origin"},
+        {
+            "min_quality",
+            "bin_width_m",
+            "rover",
+            "runs",
+            "base",
+            "ros_gbas_quality",
+            "ros_fixed_max_std_m",
+        },
     )
     name = _str(ctx, "name", data["name"])
     if not valid_id(name):
@@ -517,7 +541,20 @@ def parse_trial(
         base = BaseSpec(
             bid, _origin(ctx, "base.antenna", bv["antenna"]) if "antenna" in bv else None
         )
-    return Trial(name, origin, mq, bin_width, rovers, runs, base, source)
+    ros = RosOptions(
+        gbas_quality=_str(
+            ctx,
+            "ros_gbas_quality",
+            data.get("ros_gbas_quality", "rtk_float"),
+            ("rtk_fixed", "rtk_float", "dgps"),
+        ),
+        fixed_max_std_m=(
+            None
+            if data.get("ros_fixed_max_std_m") is None
+            else _num(ctx, "ros_fixed_max_std_m", data["ros_fixed_max_std_m"], positive=True)
+        ),
+    )
+    return Trial(name, origin, mq, bin_width, rovers, runs, base, source, ros)
 
 
 def load_trial(path: str | Path) -> Trial:

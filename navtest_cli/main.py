@@ -18,6 +18,7 @@ def build_parser() -> argparse.ArgumentParser:
     import evaluator.cli
     import navtest.deploy.cli
     import navtest_cli.demo
+    import navtest_cli.trial_cli
     import rover_agent.cli
     import viewer.cli
 
@@ -39,6 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     rover_agent.cli.register(sub)
     viewer.cli.register(sub)
     navtest.deploy.cli.register(sub)
+    navtest_cli.trial_cli.register(sub)
     return p
 
 

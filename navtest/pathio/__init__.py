@@ -15,10 +15,19 @@ from pathlib import Path
 
 import numpy as np
 
-from navtest.frame import LocalFrame
+from navtest.frame import LocalFrame, Origin
 from navtest.pathio import agopengps, csvpath, geojson, gpx, kml, qgc_plan, qgc_wpl
 from navtest.pathio.base import Feature, PathFileError
-from navtest.trial import LinePath, PathSpec, Point, PolygonPath, PolylinePath
+from navtest.trial import (
+    LinePath,
+    PathSpec,
+    Point,
+    PolygonPath,
+    PolylinePath,
+    RoverSpec,
+    Trial,
+    valid_id,
+)
 
 __all__ = [
     "Feature",
@@ -27,7 +36,9 @@ __all__ = [
     "path_spec",
     "read_path_file",
     "select_feature",
+    "split_path_arg",
     "static_target",
+    "trial_from_path",
 ]
 
 #: a path file larger than this is refused (the largest real ones are a few MB)
@@ -228,3 +239,44 @@ def static_target(
     _i, f = select_feature(feats, feature, ("point",), str(path))
     e, n, _u = frame.to_enu(f.lat_deg[:1], f.lon_deg[:1], None)
     return (float(e[0]), float(n[0]))
+
+
+def split_path_arg(arg: str) -> tuple[Path, str | int | None]:
+    """`FILE[#FEATURE]` -> (file, feature): a name, or an index when all digits. A file
+    whose own name holds '#' is taken whole when it exists."""
+    p = Path(arg)
+    if p.exists() or "#" not in arg:
+        return p, None
+    file, _sep, feat = arg.rpartition("#")
+    if not feat:
+        return Path(file), None
+    return Path(file), int(feat) if feat.isdigit() else feat
+
+
+def trial_from_path(
+    arg: str,
+    rover_ids: list[str],
+    *,
+    name: str | None = None,
+    min_quality: str = "rtk_fixed",
+) -> Trial:
+    """A trial with every rover driving the path of `arg` (`FILE[#FEATURE]`): the origin is
+    the feature's first vertex (height 0), the name `name` or the file's stem made an id."""
+    file, feature = split_path_arg(arg)
+    _fmt, feats = read_path_file(file)
+    _i, f = select_feature(feats, feature, ("line", "polygon"), str(file))
+    origin = Origin(float(f.lat_deg[0]), float(f.lon_deg[0]), 0.0)
+    spec = path_spec(file, LocalFrame(origin), feature=feature)
+    for rid in rover_ids:
+        if not valid_id(rid):
+            raise PathFileError(
+                f"rover id {rid!r}: expected 1-64 letters, digits, '_', '-', '.' "
+                "(starting with a letter or digit)"
+            )
+    if name is None:
+        stem = "".join(ch if ch.isalnum() or ch in "_-." else "_" for ch in file.stem)
+        name = stem.lstrip("_-.")[:64] or "path"
+    if not valid_id(name):
+        raise PathFileError(f"trial name {name!r}: expected letters, digits, '_', '-', '.'")
+    rovers = tuple(RoverSpec(rid, path=spec) for rid in dict.fromkeys(rover_ids))
+    return Trial(name, origin, min_quality, None, rovers, source=f"{file} (--path)")
