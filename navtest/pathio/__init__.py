@@ -105,9 +105,14 @@ def _json(data: bytes, path: Path) -> object:
 def read_path_file(path: str | Path) -> tuple[str, list[Feature]]:
     """(format, features in file order) of a path file or AgOpenGPS field folder."""
     p = Path(path)
-    if not p.exists():
-        raise PathFileError(f"{p}: no such path file")
-    fmt = detect_path_format(p)
+    try:
+        if not p.exists():
+            raise PathFileError(f"{p}: no such path file")
+        if not (p.is_file() or p.is_dir()):
+            raise PathFileError(f"{p}: not a regular file or a folder")
+        fmt = detect_path_format(p)
+    except (OSError, ValueError) as e:  # a name too long, with a NUL byte, ...
+        raise PathFileError(f"{str(p)[:200]}: cannot open path file: {e}") from None
     src = str(p)
     try:
         if fmt == "agopengps":
@@ -128,6 +133,8 @@ def read_path_file(path: str | Path) -> tuple[str, list[Feature]]:
         return fmt, csvpath.read(text, src)
     except RecursionError:
         raise PathFileError(f"{p}: nested too deeply to read") from None
+    except OSError as e:
+        raise PathFileError(f"{p}: cannot read path file: {e.strerror or e}") from None
 
 
 def _describe(features: list[Feature]) -> str:

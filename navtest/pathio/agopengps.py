@@ -68,8 +68,8 @@ def _pair(text: str, src: str, no: int) -> tuple[float, float]:
 
 def _int(text: str, src: str, no: int) -> int:
     v = parse_float(text.strip(), src, f"line {no}")
-    if v != int(v) or v < 0:
-        raise PathFileError(f"{src}:{no}: expected a count, got {text!r}")
+    if not (0 <= v < 2**62 and v == int(v)):
+        raise PathFileError(f"{src}:{no}: expected a count, got {text!r:.40}")
     return int(v)
 
 
@@ -101,11 +101,9 @@ def read(folder: Path) -> list[Feature]:
             b = _pair(lines[i + 3], src, i + 4)
             mode = _int(lines[i + 5], src, i + 6)
             n = _int(lines[i + 7], src, i + 8)
-            pts = [
-                _pair(lines[i + 8 + k], src, i + 9 + k) for k in range(n) if i + 8 + k < len(lines)
-            ]
-            if len(pts) != n:
+            if i + 8 + n > len(lines):
                 raise PathFileError(f"{src}:{i + 8}: track {name!r} declares {n} points, file ends")
+            pts = [_pair(lines[i + 8 + k], src, i + 9 + k) for k in range(n)]
             i += 8 + n
             ab = mode == TRACK_MODE_AB or n < 2
             lat, lon = to_wgs([a, b] if ab else pts)
@@ -124,11 +122,9 @@ def read(folder: Path) -> list[Feature]:
             if i + 1 >= len(lines):
                 raise PathFileError(f"{src}:{i + 1}: truncated boundary")
             n = _int(lines[i + 1], src, i + 2)
-            pts = [
-                _pair(lines[i + 2 + j], src, i + 3 + j) for j in range(n) if i + 2 + j < len(lines)
-            ]
-            if len(pts) != n:
+            if i + 2 + n > len(lines):
                 raise PathFileError(f"{src}:{i + 2}: boundary declares {n} points, file ends")
+            pts = [_pair(lines[i + 2 + j], src, i + 3 + j) for j in range(n)]
             i += 2 + n
             if pts:
                 lat, lon = to_wgs(pts)

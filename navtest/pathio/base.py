@@ -74,4 +74,22 @@ def parse_float(text: str, source: str, where: str) -> float:
     try:
         return float(text)
     except ValueError:
-        raise PathFileError(f"{source}: {where}: expected a number, got {text!r}") from None
+        raise PathFileError(f"{source}: {where}: expected a number, got {text!r:.40}") from None
+
+
+def parse_int(text: str, source: str, where: str) -> int:
+    """A whole number (written as an integer or a float such as "16.0"), or PathFileError."""
+    v = parse_float(text, source, where)
+    if not (abs(v) < 2**62 and v == int(v)):
+        raise PathFileError(f"{source}: {where}: expected a whole number, got {text!r:.40}")
+    return int(v)
+
+
+def as_float(v: object) -> float | None:
+    """A JSON number as a float (None for anything else, or one beyond float range)."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return None
+    try:
+        return float(v)
+    except OverflowError:
+        return None

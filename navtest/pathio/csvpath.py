@@ -42,12 +42,18 @@ def read(text: str, source: str) -> list[Feature]:
         return []
     d = _delim(rows[0][1])
     header = [c.strip().lower() for c in next(csv.reader([rows[0][1]], delimiter=d))]
-    ilat = next(i for i, c in enumerate(header) if c in LAT_NAMES)
-    ilon = next(i for i, c in enumerate(header) if c in LON_NAMES)
+    ilat = next((i for i, c in enumerate(header) if c in LAT_NAMES), None)
+    ilon = next((i for i, c in enumerate(header) if c in LON_NAMES), None)
+    if ilat is None or ilon is None:
+        raise PathFileError(f"{source}:{rows[0][0]}: header without lat and lon columns")
     iname = header.index("name") if "name" in header else None
     groups: list[tuple[str | None, list[float], list[float]]] = []
     body = "\n".join(ln for _no, ln in rows[1:])
-    for (no, _ln), rec in zip(rows[1:], csv.reader(io.StringIO(body), delimiter=d), strict=False):
+    try:
+        recs = list(csv.reader(io.StringIO(body), delimiter=d))
+    except csv.Error as e:
+        raise PathFileError(f"{source}: malformed CSV: {e}") from None
+    for (no, _ln), rec in zip(rows[1:], recs, strict=False):
         if len(rec) <= max(ilat, ilon):
             raise PathFileError(f"{source}:{no}: expected {len(header)} columns, got {len(rec)}")
         name = rec[iname].strip() if iname is not None and iname < len(rec) else None

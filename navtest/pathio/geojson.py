@@ -8,7 +8,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from navtest.pathio.base import Feature, PathFileError, make_feature
+from navtest.pathio.base import Feature, PathFileError, as_float, make_feature
 
 GEOMETRY_TYPES = (
     "Point",
@@ -32,12 +32,11 @@ def _coords(source: str, name: str | None, pts: Any, what: str) -> tuple[list[fl
         raise PathFileError(
             f"{source}: feature {name!r}: {what}: expected a list of [lon, lat] positions"
         )
-    try:
-        lon = [float(p[0]) for p in pts]
-        lat = [float(p[1]) for p in pts]
-    except (TypeError, ValueError):
-        raise PathFileError(f"{source}: feature {name!r}: {what}: non-numeric position") from None
-    return lat, lon
+    lon = [as_float(p[0]) for p in pts]
+    lat = [as_float(p[1]) for p in pts]
+    if None in lon or None in lat:
+        raise PathFileError(f"{source}: feature {name!r}: {what}: non-numeric position")
+    return lat, lon  # type: ignore[return-value]
 
 
 def _geometry(source: str, name: str | None, g: Any, out: list[Feature]) -> None:

@@ -14,8 +14,8 @@ def read(text: str, source: str) -> list[Feature]:
     """Features of a GPX document: tracks' segments, then routes, then waypoints."""
     try:
         doc = gpxpy.parse(text)
-    except (gpxpy.gpx.GPXException, ValueError) as e:
-        raise PathFileError(f"{source}: invalid GPX: {e}") from None
+    except Exception as e:  # gpxpy raises several kinds on malformed input (not only its own)
+        raise PathFileError(f"{source}: invalid GPX: {str(e)[:200]}") from None
     out: list[Feature] = []
     for trk in doc.tracks:
         segs = [s for s in trk.segments if s.points]

@@ -20,8 +20,8 @@ def parse_xml(data: bytes, source: str) -> etree._Element:
     """The root element of an XML document (no entities, no network), or PathFileError."""
     try:
         return etree.fromstring(data, parser=_PARSER)
-    except etree.XMLSyntaxError as e:
-        raise PathFileError(f"{source}: invalid XML: {e}") from None
+    except (etree.XMLSyntaxError, ValueError) as e:
+        raise PathFileError(f"{source}: invalid XML: {str(e)[:200]}") from None
 
 
 def _tuples(text: str, source: str, name: str | None) -> tuple[list[float], list[float]]:

@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from navtest.pathio.base import Feature, PathFileError, make_feature
+from navtest.pathio.base import Feature, PathFileError, as_float, make_feature
 
 #: MAV_CMD_NAV_* commands that carry a position the vehicle goes to
 NAV_COMMANDS = frozenset({16, 17, 18, 19, 21, 22, 31, 82, 84, 85})
@@ -26,15 +26,13 @@ def looks_like(doc: Any) -> bool:
     )
 
 
-def _num(v: Any) -> float | None:
-    if isinstance(v, int | float) and not isinstance(v, bool):
-        return float(v)
-    return None
+def _list(v: Any) -> list[Any]:
+    return v if isinstance(v, list) else []
 
 
 def _latlon(pair: Any) -> tuple[float, float] | None:
     if isinstance(pair, list) and len(pair) >= 2:
-        a, b = _num(pair[0]), _num(pair[1])
+        a, b = as_float(pair[0]), as_float(pair[1])
         if a is not None and b is not None:
             return a, b
     return None
@@ -52,11 +50,11 @@ def _items(items: Any, source: str, out: list[tuple[float, float]]) -> None:
             if isinstance(tsc, Mapping) and "Items" in tsc:
                 _items(tsc["Items"], source, out)
             elif kind == "StructureScan":
-                poly = [p for p in map(_latlon, it.get("polygon") or []) if p is not None]
+                poly = [p for p in map(_latlon, _list(it.get("polygon"))) if p is not None]
                 out.extend(poly + poly[:1])
             continue
         cmd = it.get("command")
-        if cmd not in NAV_COMMANDS or it.get("frame") == FRAME_MISSION:
+        if not isinstance(cmd, int) or cmd not in NAV_COMMANDS or it.get("frame") == FRAME_MISSION:
             continue
         params = it.get("params")
         pos = None
@@ -82,9 +80,9 @@ def read(doc: Any, source: str) -> list[Feature]:
         )
     fence = doc.get("geoFence")
     if isinstance(fence, Mapping):
-        for i, poly in enumerate(fence.get("polygons") or []):
+        for i, poly in enumerate(_list(fence.get("polygons"))):
             ring = poly.get("polygon") if isinstance(poly, Mapping) else None
-            vs = [p for p in map(_latlon, ring or []) if p is not None]
+            vs = [p for p in map(_latlon, _list(ring)) if p is not None]
             if vs:
                 out.append(
                     make_feature(
@@ -93,7 +91,7 @@ def read(doc: Any, source: str) -> list[Feature]:
                 )
     rally = doc.get("rallyPoints")
     if isinstance(rally, Mapping):
-        for i, p in enumerate(rally.get("points") or []):
+        for i, p in enumerate(_list(rally.get("points"))):
             q = _latlon(p)
             if q is not None:
                 out.append(make_feature(source, f"rally[{i}]", "point", [q[0]], [q[1]]))

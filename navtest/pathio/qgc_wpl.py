@@ -5,7 +5,7 @@ feature named "mission" (see qgc_plan.NAV_COMMANDS)."""
 
 from __future__ import annotations
 
-from navtest.pathio.base import Feature, PathFileError, make_feature, parse_float
+from navtest.pathio.base import Feature, PathFileError, make_feature, parse_float, parse_int
 from navtest.pathio.qgc_plan import FRAME_MISSION, NAV_COMMANDS
 
 MAGIC = "QGC WPL"
@@ -30,11 +30,11 @@ def read(text: str, source: str) -> list[Feature]:
                 f"{source}:{no}: expected 12 tab-separated fields "
                 f"(seq current frame command p1-p4 lat lon alt autocontinue), got {len(f)}"
             )
-        seq = int(parse_float(f[0], source, f"line {no} seq"))
+        seq = parse_int(f[0], source, f"line {no} seq")
         if seq == 0:
             continue  # home
-        cmd = int(parse_float(f[3], source, f"line {no} command"))
-        frame = int(parse_float(f[2], source, f"line {no} frame"))
+        cmd = parse_int(f[3], source, f"line {no} command")
+        frame = parse_int(f[2], source, f"line {no} frame")
         if cmd not in NAV_COMMANDS or frame == FRAME_MISSION:
             continue
         la = parse_float(f[8], source, f"line {no} latitude")
