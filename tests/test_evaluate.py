@@ -94,7 +94,15 @@ def test_nmea_rtk_quality_thresholds(
 
 def test_every_real_capture_evaluates(real_trial: Path, data_dir: Path) -> None:
     trial = load_trial(real_trial)
-    files = sorted(p for p in data_dir.rglob("*") if p.is_file() and p.name != "README.md")
+    # receiver captures only: planned-path files (paths/) are not logs, and the ROS bags
+    # (ros/) have tests of their own (test_rosbag.py)
+    files = sorted(
+        p
+        for p in data_dir.rglob("*")
+        if p.is_file()
+        and p.name != "README.md"
+        and p.relative_to(data_dir).parts[0] not in ("paths", "ros")
+    )
     assert len(files) >= 20
     logs = [("r1", p) for p in files] + [("s1", p) for p in files[:3]]
     rep = evaluate_inputs(trial, logs, min_quality="single", series=False)

@@ -111,7 +111,7 @@ def test_real_capture(data_dir: Path, name: str) -> None:
 
 def test_every_capture_parses_without_exception(data_dir: Path) -> None:
     for p in sorted(data_dir.glob("*/*")):
-        if p.suffix == ".md":
+        if p.suffix == ".md" or p.is_dir():  # paths/ holds folders of path files
             continue
         fixes, rep = read_log(p)
         assert rep.bytes_total == p.stat().st_size
