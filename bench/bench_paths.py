@@ -5,7 +5,8 @@ field boundary of 10,000 vertices (a wavy ring, point-in-polygon signs); fixes a
 with 5 cm noise plus 1 % outliers tens of metres off. Times the indexed matcher (what
 `PolylineModel.match` runs), median of --repeat runs, and checks it equals brute force on a
 sample (brute force on all 1e10 pairs would take minutes: its time is extrapolated from the
-sample, and printed as such).
+sample, and printed as such). CPU time is printed beside wall time: on a shared machine it is
+the steadier figure.
 Usage: python bench/bench_paths.py [--fixes N] [--vertices M] [--repeat R]
 """
 
@@ -54,12 +55,15 @@ def main() -> None:
     for name, model in _paths(a.vertices).items():
         x, y = _fixes(model, a.fixes, rng)
         times = []
+        cpu = []
         for _ in range(a.repeat):
             model._grid_cache = None  # time the index build too
             model._band_cache = None
             t0 = time.perf_counter()
+            c0 = time.process_time()
             got = model.match(x, y)
             times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
         med = statistics.median(times)
         worst = max(worst, med)
         pick = rng.choice(a.fixes, 2000, replace=False)
@@ -72,7 +76,8 @@ def main() -> None:
         )
         print(
             f"{name}: {a.fixes:,} fixes x {a.vertices:,} vertices: indexed "
-            f"median {med:.2f} s (runs {', '.join(f'{t:.2f}' for t in times)}); "
+            f"median {med:.2f} s wall (runs {', '.join(f'{t:.2f}' for t in times)}), "
+            f"{statistics.median(cpu):.2f} s CPU; "
             f"brute force extrapolated from 2,000 fixes {brute_s:.0f} s; "
             f"equal to brute force on the sample: {same}"
         )

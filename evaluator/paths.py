@@ -487,7 +487,8 @@ class PolylineModel(PathModel):
         far = np.abs(self.match_brute(x[pick], y[pick]).error_m)
         far = far[np.isfinite(far)]
         q90 = float(np.quantile(far, 0.9)) if far.size else 0.0
-        cell = max(float(np.median(self.seg_len)), 2.5 * q90, extent / 4096.0)
+        # (at most 65536 cells a side: cell keys stay far inside int64)
+        cell = max(float(np.median(self.seg_len)), 2.5 * q90, extent / 65536.0)
         grids = []
         while True:
             grids.append(_SegmentGrid(self.ax, self.ay, self.dx, self.dy, cell))
@@ -567,14 +568,14 @@ class PolylineModel(PathModel):
             cnt = count[lo:hi].ravel()
             total = int(cnt.sum())
             if total:
-                entry = np.repeat(np.arange(cnt.shape[0]), cnt)
+                # position in the grid's lists of each (point, candidate) pair
                 first = np.cumsum(cnt) - cnt
-                seg = grid.segs[
-                    np.repeat(start[lo:hi].ravel(), cnt) + (np.arange(total) - first[entry])
-                ]
-                pt = entry // 4
-                px = x[lo:hi][pt] - self.ax[seg]
-                py = y[lo:hi][pt] - self.ay[seg]
+                at = np.repeat(start[lo:hi].ravel() - first, cnt) + np.arange(total)
+                seg = grid.segs[at]
+                pp = per_point[lo:hi]
+                pt = np.repeat(np.arange(hi - lo), pp)
+                px = np.repeat(x[lo:hi], pp) - self.ax[seg]
+                py = np.repeat(y[lo:hi], pp) - self.ay[seg]
                 sdx = self.dx[seg]
                 sdy = self.dy[seg]
                 t = _clip((px * sdx + py * sdy) / self.len2[seg], 0.0, 1.0)
