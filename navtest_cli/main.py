@@ -20,6 +20,7 @@ def build_parser() -> argparse.ArgumentParser:
     import navtest.deploy.cli
     import navtest_cli.demo
     import navtest_cli.recover
+    import navtest_cli.trial_cli
     import rover_agent.cli
     import viewer.cli
 
@@ -42,6 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     viewer.cli.register(sub)
     navtest.deploy.cli.register(sub)
     navtest_cli.recover.register(sub)
+    navtest_cli.trial_cli.register(sub)
     return p
 
 

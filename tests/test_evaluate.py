@@ -94,7 +94,8 @@ def test_nmea_rtk_quality_thresholds(
 
 def test_every_real_capture_evaluates(real_trial: Path, data_dir: Path) -> None:
     trial = load_trial(real_trial)
-    # receiver logs (paths/ and ros/ hold planned paths and bags for other readers)
+    # receiver captures only: planned-path files (paths/) are not logs, and the ROS bags
+    # (ros/) have tests of their own (test_rosbag.py)
     files = sorted(
         p
         for p in data_dir.rglob("*")
