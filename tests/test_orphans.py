@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from navtest import mcapio
+from navtest import recording
 from navtest.proc import pid_alive, port_free, port_holder, wait_until
 from navtest.trial import load_trial
 from viewer.cli import DEMO_TRIAL
@@ -153,7 +153,7 @@ def test_demo_killed_hard_leaves_no_orphans(tmp_path: Path) -> None:
         assert "exiting now" not in text, f"{f.name}:\n{text[-1500:]}"
     assert took_s < 30.0
     # the recorder finished its file: readable to the end, every rover's fixes in it
-    rec = mcapio.read_recording(out / "recording.mcap")
+    rec = recording.read_recording(out / "recording.mcap")
     assert not rec.truncated and not rec.errors, rec.errors
     for r in trial.rovers:
         assert len(rec.fixes.get(r.id, ())) > 0, f"no fixes of {r.id} recorded"
