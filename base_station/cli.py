@@ -113,6 +113,7 @@ def cmd_base(ns: argparse.Namespace) -> int:
     from navtest import sources, zconf
     from navtest.errors import ConfigError
     from navtest.trial import ID_RE, resolve_trial
+    from navtest.zlink import LinkWatch
 
     trial, trial_name = resolve_trial(ns.trial)
     base_id = ns.id or (trial.base.id if trial is not None else "base1")
@@ -148,6 +149,7 @@ def cmd_base(ns: argparse.Namespace) -> int:
             raise ConfigError(f"--station-id {sid}: expected 0..4095")
         source = SimBaseSource(antenna, station_id=sid, msm=ns.msm)
     session = zconf.open_session(zconf.options_from_args(ns))
+    links = LinkWatch(session)
     from navtest.proc import stop_event
 
     stop = stop_event()
@@ -163,6 +165,7 @@ def cmd_base(ns: argparse.Namespace) -> int:
         source,
         status_period_s=max(0.1, ns.status_period),
         outage=outage,
+        links=links,
     )
     log.info("base %s of trial %s: %s -> %s", base_id, trial_name, source.name, station.key_rtcm)
     try:
@@ -177,5 +180,6 @@ def cmd_base(ns: argparse.Namespace) -> int:
             station.frames_published,
             dict(station.framer.errors) or "none",
         )
+        links.close()
         session.close()
     return 0

@@ -23,6 +23,7 @@ from navtest import keys, schema
 from navtest.frame import Origin
 from navtest.rtcm import RtcmFrame, RtcmFramer, frame_payload
 from navtest.sources import ByteSource
+from navtest.zlink import LinkWatch
 
 log = logging.getLogger("navtest.base")
 
@@ -75,6 +76,7 @@ class BaseStation:
         max_batch_s: float = 0.5,
         rate_window_s: float = 10.0,
         outage: tuple[float, float] | None = None,
+        links: LinkWatch | None = None,
     ) -> None:
         self.session = session
         self.trial = trial
@@ -83,6 +85,8 @@ class BaseStation:
         self.status_period_s = status_period_s
         self.quiet_s = quiet_s
         self.max_batch_s = max_batch_s
+        #: the Zenoh link state of the session, for the status
+        self.links = links
         self.framer = RtcmFramer(source.name)
         self.key_rtcm = keys.base_rtcm(trial, base_id)
         self.key_status = keys.base_status(trial, base_id)
@@ -207,6 +211,11 @@ class BaseStation:
             errors=dict(errs),
             detail=detail,
             outage=self.in_outage(now),
+            source_reconnects=src.reconnects,
+            source_error=src.last_error,
+            zenoh_state=self.links.state if self.links is not None else "",
+            zenoh_reconnects=self.links.reconnects if self.links is not None else 0,
+            zenoh_error=self.links.last_error if self.links is not None else "",
         )
 
     def in_outage(self, now: float) -> bool:

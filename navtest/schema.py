@@ -392,6 +392,14 @@ class BaseStatus(Message):
     detail: str = ""
     #: true while the demo's scripted outage holds corrections back
     outage: bool = False
+    #: times the source's link came back after a failure; its last failure ("" if none)
+    source_reconnects: int = 0
+    source_error: str = ""
+    #: Zenoh links of the process: connected | disconnected ("" when not told); returns
+    #: after losing every link; the last link lost
+    zenoh_state: str = ""
+    zenoh_reconnects: int = 0
+    zenoh_error: str = ""
 
 
 @register
@@ -418,6 +426,14 @@ class RoverStatus(Message):
     journal: str | None = None
     #: journal backfill served (requests, fixes_from_ring, fixes_from_journal, error_*)
     backfill: dict[str, int] = field(default_factory=dict)
+    #: times the receiver link came back after a failure; its last failure ("" if none)
+    source_reconnects: int = 0
+    source_error: str = ""
+    #: Zenoh links of the process: connected | disconnected ("" when not told); returns
+    #: after losing every link; the last link lost
+    zenoh_state: str = ""
+    zenoh_reconnects: int = 0
+    zenoh_error: str = ""
 
 
 @register

@@ -4,8 +4,9 @@ file replay (recorded pace or `rate` x).
 
 Every source reconnects by itself with exponential back-off: `read()` never raises for an I/O
 problem; it counts the problem in `errors` (reason -> count), keeps a one-line description in
-`detail`, logs it once per attempt, sets `state` to "reconnecting" and returns ``b""`` until the
-link is back. `state` is one of: starting, connected, reconnecting, eof (file replay done),
+`detail` (and in `last_error`, which stays after the link is back), logs it (once per reason
+every FAULT_LOG_S while the link stays down), sets `state` to "reconnecting" and returns ``b""``
+until the link is back (`reconnects` counts the returns). `state` is one of: starting, connected, reconnecting, eof (file replay done),
 stopped (closed). `write()` sends bytes to the device (corrections to a receiver); while the link
 is down the bytes are dropped and counted under "write_dropped" (corrections are superseded by
 the next epoch, so queueing stale ones would only hurt).
@@ -36,11 +37,14 @@ from typing import Any
 from navtest.errors import ConfigError, SourceError
 from navtest.fixes import FixArray
 from navtest.logio.nmea import nmea_epochs, xor_checksum
+from navtest.ratelog import RateLog
 
 log = logging.getLogger("navtest.sources")
 
 #: bytes returned per read at most
 READ_SIZE = 65536
+#: while a link stays down, its failures are logged once per reason this often (s)
+FAULT_LOG_S = 30.0
 
 
 # ----------------------------------------------------------------------------- back-off
@@ -90,7 +94,10 @@ class ByteSource(ABC):
         self.bytes_in = 0
         self.bytes_out = 0
         self.connects = 0
+        #: the latest failure, kept after the link is back (`detail` says the current state)
+        self.last_error = ""
         self.backoff = backoff or Backoff()
+        self._fault_log = RateLog(log, FAULT_LOG_S, name)
         self._lock = threading.RLock()
         self._connected = False
         self._next_attempt = 0.0
@@ -122,6 +129,11 @@ class ByteSource(ABC):
         return self._connected
 
     @property
+    def reconnects(self) -> int:
+        """Times the link came back after the first connection."""
+        return max(0, self.connects - 1)
+
+    @property
     def eof(self) -> bool:
         """True when a finite source (a file) has delivered everything."""
         return self.state == "eof"
@@ -131,8 +143,11 @@ class ByteSource(ABC):
         self.errors[reason] += 1
         delay = 0.0 if self._retry_now else self.backoff.next_delay_s()
         self._retry_now = False
+        self.last_error = message
         self.detail = f"{message}; retrying in {delay:.1f} s"
-        log.warning("%s: %s", self.name, self.detail)
+        # a device unplugged for an hour is retried every few seconds: one line per reason
+        # every FAULT_LOG_S while the link stays down
+        self._fault_log.hit(reason, logging.WARNING, "%s", self.detail)
         with self._lock:
             self._connected = False
             with contextlib.suppress(Exception):
@@ -158,6 +173,7 @@ class ByteSource(ABC):
             return False
         self.connects += 1
         self.backoff.reset()
+        self._fault_log = RateLog(log, FAULT_LOG_S, self.name)
         self.state = "connected"
         self.detail = ""
         log.info("%s: connected", self.name)
@@ -218,12 +234,16 @@ class ByteSource(ABC):
 
 
 class SerialSource(ByteSource):
-    """A serial port (or a pty) through pyserial, 8N1 at `baud`."""
+    """A serial port (or a pty) through pyserial, 8N1 at `baud`. A device that goes away (USB
+    unplugged, EIO) is reopened by its path, which a udev symlink such as /dev/serial/by-id/...
+    keeps across plugging; retries back off only to `RETRY_MAX_S` (opening a local device
+    costs nothing, and a receiver plugged back should be read at once)."""
 
     kind = "serial"
+    RETRY_MAX_S = 2.0
 
     def __init__(self, device: str, baud: int = 115200, backoff: Backoff | None = None) -> None:
-        super().__init__(f"serial:{device}@{baud}", backoff)
+        super().__init__(f"serial:{device}@{baud}", backoff or Backoff(max_s=self.RETRY_MAX_S))
         if baud <= 0:
             raise ConfigError(f"--baud {baud}: expected a positive baud rate such as 115200")
         self.device = device

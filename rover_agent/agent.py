@@ -19,7 +19,7 @@ import logging
 import math
 import threading
 import time
-from collections import Counter, deque
+from collections import Counter
 from collections.abc import Callable
 from typing import Any
 
@@ -30,6 +30,7 @@ from navtest.errors import SchemaError
 from navtest.journal import Journal
 from navtest.quality import name_of
 from navtest.sources import ByteSource
+from navtest.zlink import LinkWatch
 
 log = logging.getLogger("navtest.rover")
 
@@ -154,14 +155,13 @@ class CorrectionHub:
             a._reject(reason, key, message)
 
     def on_sample(self, key: str, payload: bytes) -> None:
-        """Decode one sample once; give it to every rover that takes its base (each rover's
-        receipt time is when it is handed the correction, after the rovers before it)."""
+        """Decode one sample once; give it to every rover that takes its base."""
         msg = decode_correction(payload, key, self._reject)
         if msg is None:
             return
         for a in self.agents:
             if a.corr_key_matches(msg.base):
-                a.take_correction(key, msg, time.time_ns())
+                a.take_correction(msg)
 
     def start(self) -> None:
         """Declare the shared subscriber."""
@@ -191,6 +191,7 @@ class RoverAgent:
         status_period_s: float = 1.0,
         switch_after_s: float = 10.0,
         epoch_gap_s: float = 0.0,
+        links: LinkWatch | None = None,
     ) -> None:
         from navtest.logio import StreamDecoder
 
@@ -203,6 +204,8 @@ class RoverAgent:
         self.status_period_s = status_period_s
         self.switch_after_s = switch_after_s
         self.epoch_gap_s = epoch_gap_s
+        #: the Zenoh link state of the session, for the status (shared by a process's rovers)
+        self.links = links
         self.decoder = StreamDecoder(source.name)
         self.key_fix = keys.rover_fix(trial, rover_id)
         self.key_status = keys.rover_status(trial, rover_id)
@@ -221,10 +224,6 @@ class RoverAgent:
         self._pub_status: Any = None
         self._sub: Any = None
         self._last_reject_log: dict[str, float] = {}
-        #: latency samples (s) base publish -> receipt, for the benchmark
-        #: (receipt time ns, latency s) of corrections, for the benchmark (keep_latency)
-        self.corr_latency_s: deque[tuple[int, float]] = deque(maxlen=100_000)
-        self.keep_latency = False
         #: corrections come from a CorrectionHub (one subscriber for every rover of a process)
         self.shared_corrections = False
         #: journal backfill (rover_agent.backfill.BackfillServer; set by backfill.attach)
@@ -246,14 +245,13 @@ class RoverAgent:
 
     def on_correction(self, key: str, payload: bytes) -> None:
         """Handle one sample from the rtcm key: validate, pick the base, write to receiver."""
-        t_rx = time.time_ns()
         msg = decode_correction(payload, key, self._reject)
         if msg is not None:
-            self.take_correction(key, msg, t_rx)
+            self.take_correction(msg)
 
-    def take_correction(self, key: str, msg: schema.RtcmCorrection, t_rx_ns: int) -> None:
+    def take_correction(self, msg: schema.RtcmCorrection) -> None:
         """One validated correction (decoded once per process when several rovers share
-        it): pick the base, write its frames to the receiver. t_rx_ns: receipt (Unix ns)."""
+        it): pick the base, write its frames to the receiver."""
         now = time.monotonic()
         with self._mx:
             if self.base_filter is None:
@@ -266,8 +264,6 @@ class RoverAgent:
                     self.active_base = msg.base
             self._last_corr_t = now
             self.corrections_in += 1
-            if self.keep_latency:
-                self.corr_latency_s.append((t_rx_ns, (t_rx_ns - msg.t_pub_ns) / 1e9))
         data = b"".join(msg.frames)
         self.correction_bytes += len(data)
         self.source.write(data)
@@ -340,6 +336,11 @@ class RoverAgent:
             last_seq=self.seq - 1,
             journal=str(self.journal.path) if self.journal and self.journal.path else None,
             backfill=dict(self.backfill.counts) if self.backfill is not None else {},
+            source_reconnects=self.source.reconnects,
+            source_error=self.source.last_error,
+            zenoh_state=self.links.state if self.links is not None else "",
+            zenoh_reconnects=self.links.reconnects if self.links is not None else 0,
+            zenoh_error=self.links.last_error if self.links is not None else "",
         )
 
     def start(self) -> None:

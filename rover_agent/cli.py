@@ -121,13 +121,6 @@ def register(sub: Any) -> None:
         "latency; default 0: an epoch ends when the next starts)",
     )
     p.add_argument(
-        "--latency-log",
-        metavar="FILE",
-        default=None,
-        help="diagnostics: at exit write [receipt time ns, latency ms] of every correction "
-        "(base publish -> receipt) as JSON to FILE (used by bench/bench_corrections.py)",
-    )
-    p.add_argument(
         "--status-period", type=float, default=1.0, help="seconds between status messages"
     )
     zconf.add_zenoh_args(p)
@@ -210,12 +203,11 @@ def cmd_rover(ns: argparse.Namespace) -> int:
     """Run the rover agent until SIGINT/SIGTERM (or the end of a --file with --exit-at-eof).
     With `--also`, further simulated rovers run in this process (one thread each, one
     shared Zenoh session), each with its own publishers, subscriber, decoder and journal."""
-    import json
-
     from navtest import sources, zconf
     from navtest.errors import ConfigError
     from navtest.journal import Journal, default_journal_dir
     from navtest.trial import ID_RE
+    from navtest.zlink import LinkWatch
     from rover_agent.agent import CorrectionHub, RoverAgent
 
     # A waiting thread gets the GIL after at most the switch interval (default 5 ms): the
@@ -255,6 +247,7 @@ def cmd_rover(ns: argparse.Namespace) -> int:
     built = [(rid, make_source(rid)) for rid in ids]
     jdir = None if ns.no_journal else (Path(ns.journal) if ns.journal else default_journal_dir())
     session = zconf.open_session(zconf.options_from_args(ns))
+    links = LinkWatch(session)
     from navtest.proc import stop_event
 
     stop = stop_event()
@@ -270,8 +263,8 @@ def cmd_rover(ns: argparse.Namespace) -> int:
             journal=journal,
             status_period_s=max(0.1, ns.status_period),
             epoch_gap_s=max(0.0, ns.epoch_gap),
+            links=links,
         )
-        agent.keep_latency = ns.latency_log is not None
         agents.append(agent)
         log.info(
             "rover %s of trial %s: %s -> %s (corrections from %s; journal %s)",
@@ -310,8 +303,6 @@ def cmd_rover(ns: argparse.Namespace) -> int:
                 dict(a.counts),
                 a.status().rejects or "none",
             )
+        links.close()
         session.close()
-        if ns.latency_log:
-            lat = [[t, round(x * 1e3, 4)] for a in agents for t, x in a.corr_latency_s]
-            Path(ns.latency_log).write_text(json.dumps(lat))
     return 0

@@ -85,8 +85,6 @@ def _agents(session: _Session, base: str | None) -> list[RoverAgent]:
 def test_one_subscriber_feeds_every_rover_byte_exact() -> None:
     s = _Session()
     agents = _agents(s, None)
-    for a in agents:
-        a.keep_latency = True
     hub = CorrectionHub(s, agents)
     hub.start()
     assert [k for k, _ in s.subs] == [keys.base_rtcm("t1", "*")]
@@ -96,7 +94,6 @@ def test_one_subscriber_feeds_every_rover_byte_exact() -> None:
     for a in agents:
         assert a.source.written == [fr + fr]  # type: ignore[attr-defined]
         assert a.corrections_in == 1 and a.active_base == "b1"
-        assert len(a.corr_latency_s) == 1 and a.corr_latency_s[0][1] >= 0.0
     # the rovers' own start() declares no second subscriber
     for a in agents:
         a.session = s

@@ -184,3 +184,42 @@ def test_serial_source_missing_device_retries() -> None:
     assert "/dev/does-not-exist-navtest" in src.detail
     with pytest.raises(ConfigError, match="baud"):
         SerialSource("/dev/null", 0)
+
+
+def test_serial_source_reopens_its_path_after_an_unplug(tmp_path: Path) -> None:
+    """The pty behind the device path closes (EIO on the port) and a new one takes the path:
+    the source counts the loss, retries with a back-off capped at RETRY_MAX_S and reads
+    the new device; `last_error` stays after the link is back."""
+    dev = tmp_path / "ttyGNSS"
+
+    def plug() -> int:
+        master, slave = os.openpty()
+        tmp = dev.with_suffix(".new")
+        tmp.symlink_to(os.ttyname(slave))
+        tmp.replace(dev)
+        os.close(slave)
+        return master
+
+    master = plug()
+    src = SerialSource(str(dev), 115200)
+    assert src.backoff.max_s == SerialSource.RETRY_MAX_S
+    src.backoff.initial_s = 0.05
+    try:
+        assert src.read(0.05) == b"" and src.state == "connected"  # (opening flushes input)
+        os.write(master, b"one\r\n")
+        assert _read_until(src, 5) == b"one\r\n"
+        os.close(master)
+        dev.unlink()
+        assert _read_until(src, 1, 0.5) == b""
+        assert src.state == "reconnecting" and src.errors["disconnected"] == 1
+        assert src.errors["connect_failed"] >= 1 and str(dev) in src.last_error
+        master = plug()
+        deadline = time.monotonic() + 5
+        while src.state != "connected" and time.monotonic() < deadline:
+            src.read(0.05)
+        os.write(master, b"two\r\n")
+        assert _read_until(src, 5, 5.0) == b"two\r\n"
+        assert src.state == "connected" and src.reconnects == 1 and str(dev) in src.last_error
+    finally:
+        src.close()
+        os.close(master)
