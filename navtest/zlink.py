@@ -12,7 +12,10 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
+
+from navtest.zconf import ZenohOptions, open_session
 
 log = logging.getLogger("navtest.zlink")
 
@@ -71,3 +74,69 @@ class LinkWatch:
             self._listener.undeclare()
         except Exception as e:  # a closed session: nothing left to follow
             log.debug("link listener undeclare: %s", e)
+
+
+class SessionOpener:
+    """Opens a Zenoh session on a thread, so that a process can work before its router is up:
+    a client's open waits for the router, and a rover must go on reading its receiver and
+    journaling its fixes meanwhile. `on_open(session, links)` runs on that thread once the
+    session is open; a failure to open (or in `on_open`) is kept in `error` and sets `stop`."""
+
+    def __init__(
+        self,
+        opts: ZenohOptions,
+        on_open: Callable[[Any, LinkWatch], None],
+        stop: threading.Event,
+    ) -> None:
+        self.opts = opts
+        self.on_open = on_open
+        self.stop = stop
+        self.session: Any = None
+        self.links: LinkWatch | None = None
+        self.error: Exception | None = None
+        self._mx = threading.Lock()
+        self._closed = False
+        self._thread = threading.Thread(target=self._open, name="zenoh-open", daemon=True)
+
+    def start(self) -> SessionOpener:
+        """Start opening; returns self."""
+        self._thread.start()
+        return self
+
+    def _open(self) -> None:
+        t0 = time.monotonic()
+        try:
+            session = open_session(self.opts)
+        except Exception as e:
+            self.error = e
+            self.stop.set()
+            return
+        with self._mx:
+            if self._closed:  # stopped while waiting for the router
+                session.close()
+                return
+            self.session = session
+            self.links = LinkWatch(session)
+        if time.monotonic() - t0 > 1.0:
+            log.info("Zenoh session open after %.1f s", time.monotonic() - t0)
+        try:
+            self.on_open(session, self.links)
+        except Exception as e:
+            log.error("cannot declare on the Zenoh session: %s", e)
+            self.error = e
+            self.stop.set()
+
+    def wait(self, timeout_s: float) -> bool:
+        """True once the session is open (False after `timeout_s`, or when opening failed)."""
+        self._thread.join(timeout_s)
+        return self.session is not None
+
+    def close(self) -> None:
+        """Close the session (if it opened; one still opening is closed when it does)."""
+        with self._mx:
+            self._closed = True
+            session, links = self.session, self.links
+        if links is not None:
+            links.close()
+        if session is not None:
+            session.close()

@@ -221,6 +221,7 @@ class RoverAgent:
         self._last_corr_t: float | None = None  # monotonic
         self._mx = threading.Lock()
         self._pub_fix: Any = None
+        self._online_mx = threading.Lock()
         self._pub_status: Any = None
         self._sub: Any = None
         self._last_reject_log: dict[str, float] = {}
@@ -291,8 +292,9 @@ class RoverAgent:
             self._reject(getattr(e, "reason", "bad_fix"), self.source.name, str(e))
             return None
         payload = encode_fix(fix)
-        if self.drop_seq is None or not self.drop_seq(fix.seq):
-            self._pub_fix.put(payload)
+        pub = self._pub_fix  # None until the Zenoh session is open (journaled all the same)
+        if pub is not None and (self.drop_seq is None or not self.drop_seq(fix.seq)):
+            pub.put(payload)
         if self.backfill is not None:
             self.backfill.keep(fix.seq, fix.t_gnss_ns, payload)
         if self.journal is not None:
@@ -344,23 +346,34 @@ class RoverAgent:
         )
 
     def start(self) -> None:
-        """Declare publishers and (unless a CorrectionHub feeds this rover) the corrections
-        subscriber."""
+        """Declare on `self.session`: the publishers, the corrections subscriber (unless a
+        CorrectionHub feeds this rover) and the backfill queryable."""
         from navtest import zconf
 
-        self._pub_fix = zconf.publisher_fix(self.session, self.key_fix)
+        pub_fix = zconf.publisher_fix(self.session, self.key_fix)
         self._pub_status = zconf.publisher_lossy(self.session, self.key_status, express=False)
-        if self.shared_corrections:
-            return
-        self._sub = self.session.declare_subscriber(
-            self.key_rtcm, guarded_callback(self.on_correction, self._reject)
-        )
+        if not self.shared_corrections:
+            self._sub = self.session.declare_subscriber(
+                self.key_rtcm, guarded_callback(self.on_correction, self._reject)
+            )
+        if self.backfill is not None:
+            self.backfill.start(self.session, pub_fix.put)
+        self._pub_fix = pub_fix
+
+    def go_online(self, session: Any) -> None:
+        """Start publishing on `session`, opened while `run` was already reading (a Zenoh
+        client waits for its router at open): the fixes before were journaled only, and the
+        backfill serves them."""
+        with self._online_mx:
+            if self._pub_fix is None:
+                self.session = session
+                self.start()
 
     def run(self, stop: threading.Event, *, exit_on_eof: bool = False) -> None:
-        """Read, decode, publish until `stop` (or the end of a file with exit_on_eof)."""
-        self.start()
-        if self.backfill is not None:
-            self.backfill.start(self.session, self._pub_fix.put)
+        """Read, decode, publish until `stop` (or the end of a file with exit_on_eof). With
+        no session yet (None) fixes are journaled until `go_online`."""
+        if self.session is not None:
+            self.go_online(self.session)
         next_status = time.monotonic()
         # The decoder completes an epoch when the next one starts (one epoch late). Most
         # receivers send an epoch's sentences in one burst, so with epoch_gap_s > 0 a line
@@ -393,7 +406,7 @@ class RoverAgent:
                     if exit_on_eof:
                         break
                 now = time.monotonic()
-                if now >= next_status:
+                if now >= next_status and self._pub_status is not None:
                     self._pub_status.put(self.status().encode())
                     next_status = now + self.status_period_s
                 if self.journal is not None:
@@ -408,4 +421,5 @@ class RoverAgent:
             self.source.close()
             if self.journal is not None:
                 self.journal.close()
-            self._pub_status.put(self.status().encode())
+            if self._pub_status is not None:
+                self._pub_status.put(self.status().encode())

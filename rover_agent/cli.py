@@ -204,10 +204,10 @@ def cmd_rover(ns: argparse.Namespace) -> int:
     With `--also`, further simulated rovers run in this process (one thread each, one
     shared Zenoh session), each with its own publishers, subscriber, decoder and journal."""
     from navtest import sources, zconf
-    from navtest.errors import ConfigError
+    from navtest.errors import ConfigError, NavtestError
     from navtest.journal import Journal, default_journal_dir
     from navtest.trial import ID_RE
-    from navtest.zlink import LinkWatch
+    from navtest.zlink import LinkWatch, SessionOpener
     from rover_agent.agent import CorrectionHub, RoverAgent
 
     # A waiting thread gets the GIL after at most the switch interval (default 5 ms): the
@@ -246,8 +246,8 @@ def cmd_rover(ns: argparse.Namespace) -> int:
         raise ConfigError(f"--backfill-keep {ns.backfill_keep}: expected >= 0")
     built = [(rid, make_source(rid)) for rid in ids]
     jdir = None if ns.no_journal else (Path(ns.journal) if ns.journal else default_journal_dir())
-    session = zconf.open_session(zconf.options_from_args(ns))
-    links = LinkWatch(session)
+    opts = zconf.options_from_args(ns)
+    zconf.build_config(opts)  # a bad Zenoh flag or file fails here, before anything starts
     from navtest.proc import stop_event
 
     stop = stop_event()
@@ -255,7 +255,7 @@ def cmd_rover(ns: argparse.Namespace) -> int:
     for rid, source in built:
         journal = Journal(jdir, trial_name, rid, rotate=ns.journal_rotate) if jdir else None
         agent = RoverAgent(
-            session,
+            None,  # the session comes from the opener below
             trial_name,
             rid,
             source,
@@ -263,7 +263,6 @@ def cmd_rover(ns: argparse.Namespace) -> int:
             journal=journal,
             status_period_s=max(0.1, ns.status_period),
             epoch_gap_s=max(0.0, ns.epoch_gap),
-            links=links,
         )
         agents.append(agent)
         log.info(
@@ -278,9 +277,22 @@ def cmd_rover(ns: argparse.Namespace) -> int:
     for a in agents:
         attach(a, keep=ns.backfill_keep, drop_seq=ns.drop_seq, enabled=not ns.no_backfill)
     # several rovers in one process: one corrections subscriber for all (decoded once)
-    hub = CorrectionHub(session, agents) if len(agents) > 1 else None
-    if hub is not None:
-        hub.start()
+    hub = CorrectionHub(None, agents) if len(agents) > 1 else None
+
+    def on_open(session: Any, links: LinkWatch) -> None:
+        for a in agents:
+            a.links = links
+        if hub is not None:
+            hub.session = session
+            hub.start()
+        for a in agents:
+            a.go_online(session)
+
+    # A client waits at open until its router is up: the rovers read, decode and journal
+    # meanwhile (the backfill serves those fixes once the session is open).
+    opener = SessionOpener(opts, on_open, stop).start()
+    if not opener.wait(2.0) and opener.error is None:
+        log.warning("no Zenoh session yet (router not up?): journaling until it opens")
     threads = [
         threading.Thread(target=a.run, args=(stop,), name=f"rover-{a.rover_id}", daemon=True)
         for a in agents[1:]
@@ -303,6 +315,9 @@ def cmd_rover(ns: argparse.Namespace) -> int:
                 dict(a.counts),
                 a.status().rejects or "none",
             )
-        links.close()
-        session.close()
+        opener.close()
+    if opener.error is not None:
+        if isinstance(opener.error, NavtestError):
+            raise opener.error
+        raise ConfigError(f"Zenoh session: {opener.error}") from opener.error
     return 0

@@ -360,3 +360,46 @@ def test_ntrip_caster_drops_and_returns(procs: Procs, tmp_path: Path) -> None:
         if caster is not None and caster.poll() is None:
             caster.kill()
             caster.wait(5)
+
+
+def test_rover_started_before_its_router(procs: Procs, tmp_path: Path) -> None:
+    """A rover (client) starts while its router is down: it reads and journals at once, and
+    once the router is up, publishes and serves every fix made before through the backfill.
+    Stopped before any router came up, it still exits cleanly."""
+    port = free_port()
+    jdir = tmp_path / "journal"
+    early = procs.start(
+        "early", "rover", "--sim", "--id", "r2", "--trial", "demo", "--no-journal",
+        *_client_args(port),
+    )  # fmt: skip
+    procs.start(
+        "rover", "rover", "--sim", "--id", "r1", "--trial", "demo", "--journal", str(jdir),
+        "--status-period", "0.5", *_client_args(port),
+    )  # fmt: skip
+    assert wait_until(lambda: "journaling until it opens" in procs.log("early"), 20)
+    assert procs.stop(early) == 0  # no router ever: SIGTERM still ends it at once
+    assert wait_until(lambda: "journaling until it opens" in procs.log("rover"), 20)
+    time.sleep(2.0)  # 10 fixes at 5 Hz with no router
+    router = Router(port, tmp_path)
+    z: Any = None
+    try:
+        router.start()
+        z = _client(port)
+        col = Collector(z, "navtest/demo/rover/r1/**")
+        col.wait(lambda c: len(c.decoded("/fix")) >= 3, 20, "fixes once the router is up")
+        first = min(f["seq"] for f in col.decoded("/fix"))
+        assert first >= 10, f"fixes before the router came up: expected >= 10, got {first}"
+        got: set[int] = set()
+        for reply in z.get(f"{keys.rover_journal('demo', 'r1')}?from=0;to={first - 1}", timeout=10):
+            got |= {
+                f["seq"] for f in schema.decode(reply.ok.payload.to_bytes(), schema.FixBatch).fixes
+            }
+        assert got == set(range(first))
+        col.wait(lambda c: bool(c.decoded("/status")), 10, "status")
+        st = col.decoded("/status")[-1]
+        assert st["zenoh_state"] == "connected" and st["zenoh_reconnects"] == 0, st
+    finally:
+        if z is not None:
+            z.close()
+        procs.stop_all()
+        router.stop()
