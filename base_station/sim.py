@@ -10,10 +10,10 @@ BeiDou (multiple-message bit set on all but the last), 1005 with the antenna pos
 from __future__ import annotations
 
 import math
-import time
 
 from base_station.rtcmgen import Sky, geodetic_to_ecef, msg_1005, msg_1230, msg_msm
 from navtest.frame import Origin
+from navtest.pacing import Pacer
 from navtest.sources import ByteSource
 
 GPS_EPOCH_UNIX_S = 315_964_800
@@ -56,13 +56,14 @@ class SimBaseSource(ByteSource):
         self.constellations = constellations
         self._ecef = geodetic_to_ecef(antenna)
         self._sky = Sky(seed=station_id + 7)
-        self._next_epoch = 0.0
+        # epochs on the UTC grid, as a receiver does; after a stall the missed ones are
+        # skipped, not burst (the first epoch carries 1005 and 1230)
+        self._pace = Pacer(self.period_s, max_behind_s=0.0)
         self._last_arp = -math.inf
         self.epochs = 0
 
     def _connect(self) -> None:
-        # epochs on the UTC grid, as a receiver does (the first one carries 1005 and 1230)
-        self._next_epoch = math.ceil(time.time() / self.period_s) * self.period_s
+        self._pace.restart()
 
     def epoch_bytes(self, t_unix_s: float) -> bytes:
         """The frames of one epoch at Unix time t (1005/1230 when due, then the MSMs)."""
@@ -89,17 +90,8 @@ class SimBaseSource(ByteSource):
         return bytes(out)
 
     def _read_raw(self, timeout_s: float) -> bytes:
-        now = time.time()
-        wait = self._next_epoch - now
-        if wait > 0:
-            if wait > timeout_s:
-                time.sleep(timeout_s)
-                return b""
-            time.sleep(wait)
-        t = self._next_epoch
-        # next epoch on the UTC grid; after a stall skip missed epochs rather than burst them
-        self._next_epoch = (math.floor(time.time() / self.period_s) + 1) * self.period_s
-        return self.epoch_bytes(t)
+        t = self._pace.wait(timeout_s)
+        return b"" if t is None else self.epoch_bytes(t)
 
     def _write_raw(self, data: bytes) -> int:
         return len(data)

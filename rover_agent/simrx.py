@@ -28,6 +28,7 @@ import numpy as np
 from navtest.fixes import FixArray
 from navtest.frame import LocalFrame
 from navtest.logio.nmea import nmea_epochs
+from navtest.pacing import Pacer
 from navtest.rtcm import CRC_LEN, HEADER_LEN, PREAMBLE, RtcmFramer, crc24q
 from navtest.sources import ByteSource
 from rover_agent.robot import NormalStream, Robot
@@ -219,7 +220,8 @@ class SimReceiver(ByteSource):
         self.base_enu_m: tuple[float, float, float] | None = None
         self.station_id: int | None = None
         self._last_obs_t: float | None = None
-        self._next_epoch = 0.0
+        # epochs on the UTC grid, released after the output delay
+        self._pace = Pacer(self.period_s, delay_s=output_delay_s, max_behind_s=1.0)
         self._t_truth = 0.0
         self.epochs = 0
         self.sats = 18
@@ -298,9 +300,8 @@ class SimReceiver(ByteSource):
     # ------------------------------------------------------------------ NMEA out
 
     def _connect(self) -> None:
-        now = time.time()
-        self._next_epoch = math.ceil(now / self.period_s) * self.period_s
-        self._t_truth = now
+        self._pace.restart()
+        self._t_truth = time.time()
 
     def epoch(self, t_utc_s: float) -> bytes:
         """Step the robot to t and return the NMEA of that epoch (GGA, RMC, GST)."""
@@ -354,18 +355,8 @@ class SimReceiver(ByteSource):
         return out
 
     def _read_raw(self, timeout_s: float) -> bytes:
-        wait = self._next_epoch + self.output_delay_s - time.time()
-        if wait > 0:
-            if wait > timeout_s:
-                time.sleep(timeout_s)
-                return b""
-            time.sleep(wait)
-        t = self._next_epoch
-        self._next_epoch = t + self.period_s
-        if time.time() - self._next_epoch - self.output_delay_s > 1.0:
-            # stalled (suspended process): resume on the grid instead of bursting epochs
-            self._next_epoch = math.ceil(time.time() / self.period_s) * self.period_s
-        return self.epoch(t)
+        t = self._pace.wait(timeout_s)
+        return b"" if t is None else self.epoch(t)
 
     def _disconnect(self) -> None:
         pass

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from navtest import keys, schema
+from navtest.pacing import Pacer
 from navtest.trial import CirclePath, RoverSpec, Trial
 from viewer import geometry
 
@@ -214,9 +215,15 @@ class Feed:
     def run(self) -> None:
         """Publish until stop(): fixes at rate_hz, live metrics at 2 Hz, statuses at 1 Hz."""
         period = 1.0 / self.rate_hz
-        t_next = time.monotonic()
+        pace = Pacer(
+            period,
+            on_grid=False,
+            max_behind_s=math.inf,
+            clock=time.monotonic,
+            sleep=self.stop_ev.wait,
+        )
         t_live = t_status = 0.0
-        while not self.stop_ev.is_set():
+        while pace.wait() is not None and not self.stop_ev.is_set():
             now = time.monotonic()
             now_ns = time.time_ns()
             with self.lock:
@@ -271,8 +278,6 @@ class Feed:
                                 base="base1",
                             ).encode(),
                         )
-            t_next += period
-            self.stop_ev.wait(max(0.0, t_next - time.monotonic()))
 
     def stop(self) -> None:
         """Stop publishing."""
