@@ -1,21 +1,23 @@
-"""One simulated base feeding N simulated rovers (real `navtest rover --sim` processes) at R Hz.
+"""One simulated base feeding N rover agents (real `navtest rover` processes) at R Hz, measured
+from outside the product: each rover reads a receiver that the benchmark plays (a TCP server,
+`--tcp`, sending one GGA epoch per 1/R s) and writes the base's corrections to it, as it
+would to a real receiver.
 
 Measures, over a window after every rover is up:
-- correction latency base publish -> rover receipt (each rover logs t_rx - t_pub of every
-  correction; same host clock): p50, p99, max, in ms (target p99 < 10 ms);
+- correction latency base publish -> receiver: the time the corrections' bytes reach the
+  benchmark's receiver minus `t_pub_ns` of the `rtcm` message that carried them (the
+  benchmark's own subscriber reads it; same host clock): p50, p99, max, in ms (target
+  p99 < 10 ms); beside it, the same corrections' latency at that subscriber;
 - fix publish rate held and loss: a subscriber counts each rover's fixes and gaps in its
-  sequence numbers (target: N x R fixes/s, 0 lost);
+  sequence numbers (target: N x R fixes/s, 0 lost), and the fixes' latency from `t_pub_ns`;
 - CPU per rover process from /proc/PID/stat (utime + stime), % of one core.
 
 Topology: `--topology router` (default; the field layout: a Zenoh router, every process a
 client of it) or `peer` (every process a peer connected to the base's listener, as the demo).
-`--per-process K` runs K simulated rovers per `navtest rover` process (`--also`: one Zenoh
-session and ONE corrections subscriber per process, as a vehicle computer hosting several
-receivers would), so 100 rovers need 100/K processes.
 `--floor` first measures the same fan-out with N do-nothing subscriber processes (bare
 zenoh-python, no navtest code): the latency floor of N processes on this machine.
 Usage: .venv/bin/python bench/bench_corrections.py [--rovers 100] [--rate 10] [--duration 30]
-       [--per-process 10] [--floor]
+       [--floor]
 Exits 1 when p99 >= 10 ms or any fix was lost. On a shared 2-core machine numbers are noisy.
 """
 
@@ -24,7 +26,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import selectors
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -38,6 +42,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from pauses import PauseProbe, describe
+
+from navtest.pacing import Pacer
+from navtest.rtcm import RtcmFramer
+from navtest.sources import nmea_checksum
 
 ROOT = Path(__file__).resolve().parent.parent
 PORT = 17480
@@ -183,6 +191,148 @@ def write_trial(path: Path, n: int, rate_hz: float) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
+def gga(t_utc_s: float, lat_deg: float, lon_deg: float) -> bytes:
+    """One GGA sentence (RTK fixed) at a UTC time; position in degrees north and east."""
+    tod = t_utc_s % 86400.0
+    hh, rem = divmod(tod, 3600.0)
+    mm, ss = divmod(rem, 60.0)
+    la_d, la_m = divmod(lat_deg * 60.0, 60.0)
+    lo_d, lo_m = divmod(lon_deg * 60.0, 60.0)
+    body = (
+        f"GNGGA,{int(hh):02d}{int(mm):02d}{ss:05.2f},{int(la_d):02d}{la_m:010.7f},N,"
+        f"{int(lo_d):03d}{lo_m:010.7f},E,4,20,0.6,40.000,M,0.000,M,1.0,0000"
+    )
+    return f"${body}*{nmea_checksum(body)}\r\n".encode()
+
+
+#: output latency of the played receivers after each epoch (s), one of these per connection
+OUTPUT_DELAYS_S = (0.02, 0.03, 0.04, 0.05, 0.06)
+
+
+class ReceiverHub:
+    """The rovers' receivers, played by the benchmark: a TCP server on 127.0.0.1 that each
+    rover reaches with `--tcp`. Every connection gets one GGA epoch per period (on the UTC
+    grid, 20-60 ms late as receivers output them) and its received bytes are framed (RTCM3)
+    and timed: `arrivals` holds (receipt time ns, frame bytes) of every frame a rover wrote
+    to its receiver."""
+
+    def __init__(self, port: int, rate_hz: float) -> None:
+        self.srv = socket.create_server(("127.0.0.1", port), backlog=1024)
+        self.srv.setblocking(False)
+        self.rate_hz = rate_hz
+        self.sel = selectors.DefaultSelector()
+        self.sel.register(self.srv, selectors.EVENT_READ)
+        self.mx = threading.Lock()
+        self.conns: list[socket.socket] = []
+        self.framers: dict[int, RtcmFramer] = {}
+        self.arrivals: list[tuple[int, bytes]] = []
+        self.send_blocked = 0
+        self.stop_ev = threading.Event()
+        self.threads = [
+            threading.Thread(target=self._io, daemon=True),
+            threading.Thread(target=self._send, daemon=True),
+        ]
+        for t in self.threads:
+            t.start()
+
+    def _io(self) -> None:
+        while not self.stop_ev.is_set():
+            for key, _ev in self.sel.select(0.2):
+                sock = key.fileobj
+                assert isinstance(sock, socket.socket)
+                if sock is self.srv:
+                    try:
+                        c, _ = self.srv.accept()
+                    except BlockingIOError:
+                        continue
+                    c.setblocking(False)
+                    c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                    self.framers[c.fileno()] = RtcmFramer("rover")
+                    self.sel.register(c, selectors.EVENT_READ)
+                    with self.mx:
+                        self.conns.append(c)
+                    continue
+                try:
+                    data = sock.recv(65536)
+                except (BlockingIOError, InterruptedError):
+                    continue
+                except OSError:
+                    data = b""
+                t_rx = time.time_ns()
+                if not data:
+                    self.sel.unregister(sock)
+                    with self.mx:
+                        self.conns.remove(sock)
+                    sock.close()
+                    continue
+                frames = self.framers[sock.fileno()].feed(data)
+                with self.mx:
+                    self.arrivals += [(t_rx, fr.data) for fr in frames]
+
+    def _send(self) -> None:
+        # A receiver outputs an epoch some tens of ms after its time (the simulated one too):
+        # connection i gets it OUTPUT_DELAYS_S[i % 5] late.
+        pace = Pacer(1.0 / self.rate_hz, delay_s=OUTPUT_DELAYS_S[0], sleep=self.stop_ev.wait)
+        while not self.stop_ev.is_set():
+            t = pace.wait(0.5)
+            if t is None:
+                continue
+            with self.mx:
+                conns = list(self.conns)
+            for g, delay_s in enumerate(OUTPUT_DELAYS_S):
+                self.stop_ev.wait(max(0.0, t + delay_s - time.time()))
+                for i in range(g, len(conns), len(OUTPUT_DELAYS_S)):
+                    try:
+                        conns[i].send(gga(t, 41.76 + i * 1e-5, 123.42))
+                    except (BlockingIOError, InterruptedError):
+                        self.send_blocked += 1
+                    except OSError:
+                        pass
+
+    def close(self) -> None:
+        """Stop both threads, close every socket."""
+        self.stop_ev.set()
+        for t in self.threads:
+            t.join(5)
+        with self.mx:
+            for c in self.conns:
+                c.close()
+        self.srv.close()
+
+
+class CorrectionTimes:
+    """`t_pub_ns` of every correction the base published, by the bytes of its last frame (an
+    MSM carrying the epoch time: unique per epoch)."""
+
+    def __init__(self) -> None:
+        self.mx = threading.Lock()
+        self.t_pub_ns: dict[bytes, int] = {}
+        #: the benchmark's own receipt of each correction (ms after t_pub_ns)
+        self.own_ms: list[float] = []
+
+    def on(self, sample: Any) -> None:
+        t_rx = time.time_ns()
+        d = msgpack.unpackb(sample.payload.to_bytes())
+        with self.mx:
+            self.t_pub_ns[bytes(d["frames"][-1])] = int(d["t_pub_ns"])
+            self.own_ms.append((t_rx - int(d["t_pub_ns"])) / 1e6)
+
+    def latencies_ms(
+        self, arrivals: list[tuple[int, bytes]], w0_ns: int, w1_ns: int
+    ) -> tuple[list[float], list[int]]:
+        """(latency ms, receipt time ns) of each correction's arrival at a receiver within
+        [w0_ns, w1_ns]."""
+        lat: list[float] = []
+        t_rx: list[int] = []
+        with self.mx:
+            for t, fr in arrivals:
+                t_pub = self.t_pub_ns.get(fr)
+                if t_pub is not None and w0_ns <= t <= w1_ns:
+                    lat.append((t - t_pub) / 1e6)
+                    t_rx.append(t)
+        return lat, t_rx
+
+
 class FixCounter:
     """Counts fixes and sequence gaps per rover."""
 
@@ -221,13 +371,6 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--topology", choices=("router", "peer"), default="router")
     ap.add_argument(
-        "--per-process",
-        type=int,
-        default=1,
-        help="simulated rovers per rover process (`navtest rover --also`; default 1 = one "
-        "process per rover, as in the field)",
-    )
-    ap.add_argument(
         "--floor",
         action="store_true",
         help="first measure bare zenoh-python fan-out to as many do-nothing processes",
@@ -239,7 +382,7 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="navtest-bench-"))
     floor_fig = None
     if a.floor:
-        nproc = -(-a.rovers // max(1, a.per_process))
+        nproc = a.rovers
         floor_fig = floor(nproc, min(a.duration, 20.0), tmp, a.topology)
         via = "through a router" if a.topology == "router" else "from a peer's session"
         print(
@@ -283,25 +426,27 @@ def main() -> int:
         z: Any = zenoh.open(c)
         counter = FixCounter()
         sub = z.declare_subscriber("navtest/bench/rover/*/fix", counter.on)
+        corr = CorrectionTimes()
+        sub_corr = z.declare_subscriber("navtest/bench/base/*/rtcm", corr.on)
+        hub = ReceiverHub(PORT + 2, a.rate)
         rovers: list[subprocess.Popen[bytes]] = []
         t_start = time.monotonic()
-        k = max(1, a.per_process)
-        for i in range(0, a.rovers, k):
-            also = [x for j in range(i + 1, min(i + k, a.rovers)) for x in ("--also", f"r{j}")]
+        for i in range(a.rovers):
             rovers.append(
                 subprocess.Popen(
                     [
                         *navtest,
                         "rover",
-                        "--sim",
+                        "--tcp",
+                        f"127.0.0.1:{PORT + 2}",
                         "--id",
                         f"r{i}",
-                        *also,
                         "--trial",
                         str(trial),
                         "--no-journal",
-                        "--latency-log",
-                        str(tmp / f"lat_r{i}.json"),
+                        # a receiver sends an epoch in one burst: end it when the line is quiet
+                        "--epoch-gap",
+                        "0.01",
                         *zflags,
                     ],
                     cwd=ROOT,
@@ -342,32 +487,24 @@ def main() -> int:
             p.send_signal(signal.SIGTERM)
         for p in rovers:
             p.wait(30)
+        hub.close()
         sub.undeclare()
+        sub_corr.undeclare()
         z.close()
         z = None
-        lat = []
-        t_rx = []
-        for i in range(a.rovers):
-            f = tmp / f"lat_r{i}.json"
-            if f.exists():
-                for t, x in json.loads(f.read_text()):
-                    if w0_ns <= t <= w1_ns:
-                        lat.append(x)
-                        t_rx.append(t)
+        lat, t_rx = corr.latencies_ms(hub.arrivals, w0_ns, w1_ns)
         lat_a = np.array(lat)
+        own = np.array(corr.own_ms)
         # which receipts had the whole VM stand still between publication and receipt
         mach = probe.attribute(lat_a, t_rx, w0_ns, w1_ns, 10.0)
         rates = np.array([(c1.get(r, 0) - c0.get(r, 0)) / dt for r in c1])
         lost = sum(g1.values()) - sum(g0.values())
         lost_total = sum(g1.values())
-        # CPU per simulated rover: a process running k rovers counts k times its share
-        cpu = np.array([(cpu1[p] - cpu0[p]) / dt * 100.0 / k for p in cpu0])
+        cpu = np.array([(cpu1[p] - cpu0[p]) / dt * 100.0 for p in cpu0])
         fig = {
             "rovers": a.rovers,
             "rate_hz": a.rate,
             "topology": a.topology,
-            "rovers_per_process": k,
-            "processes": len(rovers),
             "window_s": round(dt, 1),
             "startup_s": round(up_s, 1),
             "corr_latency_ms": {
@@ -375,6 +512,10 @@ def main() -> int:
                 "p50": float(np.percentile(lat_a, 50)),
                 "p99": float(np.percentile(lat_a, 99)),
                 "max": float(lat_a.max()),
+            },
+            "corr_own_receipt_ms": {
+                "p50": float(np.percentile(own, 50)),
+                "p99": float(np.percentile(own, 99)),
             },
             "fix_latency_ms": {
                 "p50": float(np.percentile(fix_lat, 50)),
@@ -400,14 +541,19 @@ def main() -> int:
             "machine": mach,
         }
         print(
-            f"{a.rovers} rovers x {a.rate:g} Hz in {len(rovers)} processes, {a.topology} "
+            f"{a.rovers} rover processes x {a.rate:g} Hz, {a.topology} "
             f"topology, window {dt:.0f} s "
             f"(all up after {up_s:.0f} s; machine shared, 2 cores, loadavg {os.getloadavg()[0]:.1f})"
         )
         cl = fig["corr_latency_ms"]
         print(
-            f"correction latency base publish -> rover receipt: p50 {cl['p50']:.2f} ms, "
+            f"correction latency base publish -> receiver: p50 {cl['p50']:.2f} ms, "
             f"p99 {cl['p99']:.2f} ms, max {cl['max']:.1f} ms ({cl['n']} samples)"
+        )
+        co = fig["corr_own_receipt_ms"]
+        print(
+            f"(the same corrections at the benchmark's own subscriber: p50 {co['p50']:.2f} ms, "
+            f"p99 {co['p99']:.2f} ms)"
         )
         fr = fig["fix_rate_hz_per_rover"]
         print(
@@ -421,7 +567,7 @@ def main() -> int:
         )
         cp = fig["cpu_per_rover_pct"]
         print(
-            f"CPU per simulated rover: mean {cp['mean']:.2f} % of a core (median {cp['median']:.2f}, "
+            f"CPU per rover process: mean {cp['mean']:.2f} % of a core (median {cp['median']:.2f}, "
             f"max {cp['max']:.2f}); base {fig['cpu_base_pct']:.2f} %"
         )
         print(describe(mach, 10.0))
