@@ -214,9 +214,7 @@ class RoverAgent:
         self.published = 0
         self.counts: Counter[str] = Counter()
         self.rejects: Counter[str] = Counter()
-        self.rejects_by_key: Counter[str] = Counter()
         self.corrections_in = 0
-        self.correction_bytes = 0
         self.active_base: str | None = base
         self._last_corr_t: float | None = None  # monotonic
         self._mx = threading.Lock()
@@ -237,7 +235,6 @@ class RoverAgent:
     def _reject(self, reason: str, key: str, message: str) -> None:
         with self._mx:
             self.rejects[reason] += 1
-            self.rejects_by_key[f"{reason}@{key}"] += 1
         now = time.monotonic()
         if now - self._last_reject_log.get(reason, -1e9) >= 5.0:
             # one line per reason every 5 s at most: a flood of junk must not flood the log
@@ -266,7 +263,6 @@ class RoverAgent:
             self._last_corr_t = now
             self.corrections_in += 1
         data = b"".join(msg.frames)
-        self.correction_bytes += len(data)
         self.source.write(data)
 
     def corr_key_matches(self, base: str) -> bool:
