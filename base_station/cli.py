@@ -111,9 +111,9 @@ def cmd_base(ns: argparse.Namespace) -> int:
     from base_station.sim import SimBaseSource
     from base_station.station import BaseStation, rtcm_schedule
     from navtest import sources, zconf
-    from navtest.errors import ConfigError
+    from navtest.errors import ConfigError, NavtestError
     from navtest.trial import ID_RE, resolve_trial
-    from navtest.zlink import LinkWatch
+    from navtest.zlink import LinkWatch, SessionOpener
 
     trial, trial_name = resolve_trial(ns.trial)
     base_id = ns.id or (trial.base.id if trial is not None else "base1")
@@ -148,8 +148,8 @@ def cmd_base(ns: argparse.Namespace) -> int:
         if not 0 <= sid <= 4095:
             raise ConfigError(f"--station-id {sid}: expected 0..4095")
         source = SimBaseSource(antenna, station_id=sid, msm=ns.msm)
-    session = zconf.open_session(zconf.options_from_args(ns))
-    links = LinkWatch(session)
+    opts = zconf.options_from_args(ns)
+    zconf.build_config(opts)  # a bad Zenoh flag or file fails here, before anything starts
     from navtest.proc import stop_event
 
     stop = stop_event()
@@ -159,15 +159,23 @@ def cmd_base(ns: argparse.Namespace) -> int:
             raise ConfigError("--outage-at must be >= 0 and --outage-s > 0")
         outage = (ns.outage_at, ns.outage_s)
     station = BaseStation(
-        session,
+        None,  # the session comes from the opener below
         trial_name,
         base_id,
         source,
         status_period_s=max(0.1, ns.status_period),
         outage=outage,
-        links=links,
     )
     log.info("base %s of trial %s: %s -> %s", base_id, trial_name, source.name, station.key_rtcm)
+
+    def on_open(session: Any, links: LinkWatch) -> None:
+        station.links = links
+        station.go_online(session)
+
+    # a client waits at open until its router is up: SIGINT/SIGTERM must still stop us
+    opener = SessionOpener(opts, on_open, stop).start()
+    if not opener.wait(2.0) and opener.error is None:
+        log.warning("no Zenoh session yet (router not up?): publishing once it opens")
     try:
         station.run(
             stop, exit_on_eof=bool(ns.exit_at_eof), wait_subscriber_s=max(0.0, ns.wait_subscriber)
@@ -180,6 +188,9 @@ def cmd_base(ns: argparse.Namespace) -> int:
             station.frames_published,
             dict(station.framer.errors) or "none",
         )
-        links.close()
-        session.close()
+        opener.close()
+    if opener.error is not None:
+        if isinstance(opener.error, NavtestError):
+            raise opener.error
+        raise ConfigError(f"Zenoh session: {opener.error}") from opener.error
     return 0

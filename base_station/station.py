@@ -91,6 +91,7 @@ class BaseStation:
         self.key_rtcm = keys.base_rtcm(trial, base_id)
         self.key_status = keys.base_status(trial, base_id)
         self._pub_rtcm: Any = None
+        self._online_mx = threading.Lock()
         self._pub_status: Any = None
         self.seq = 0
         self.frames_published = 0
@@ -228,10 +229,28 @@ class BaseStation:
     # ------------------------------------------------------------------ the loop
 
     def publish(self, frames: list[RtcmFrame]) -> None:
-        """Publish one epoch."""
-        assert self._pub_rtcm is not None
-        self._pub_rtcm.put(self.correction(frames).encode())
+        """Publish one epoch (counted as "no_session" before the Zenoh session is open)."""
+        pub = self._pub_rtcm
+        if pub is None:
+            self.errors["no_session"] += 1
+            return
+        pub.put(self.correction(frames).encode())
         self.frames_published += len(frames)
+
+    def start(self) -> None:
+        """Declare the publishers on `self.session`."""
+        from navtest import zconf
+
+        self._pub_status = zconf.publisher_lossy(self.session, self.key_status, express=False)
+        self._pub_rtcm = zconf.publisher_lossy(self.session, self.key_rtcm)
+
+    def go_online(self, session: Any) -> None:
+        """Start publishing on `session`, opened while `run` was already reading (a Zenoh
+        client waits for its router at open)."""
+        with self._online_mx:
+            if self._pub_rtcm is None:
+                self.session = session
+                self.start()
 
     def run(
         self, stop: threading.Event, *, exit_on_eof: bool = False, wait_subscriber_s: float = 0.0
@@ -239,17 +258,16 @@ class BaseStation:
         """Read, frame, publish until `stop` is set (or the file ends, with exit_on_eof).
         With wait_subscriber_s > 0 the source is not read until a subscriber of the
         corrections key is matched (or that many seconds passed): a file replay then starts
-        when someone listens."""
-        from navtest import zconf
-
-        self._pub_rtcm = zconf.publisher_lossy(self.session, self.key_rtcm)
-        self._pub_status = zconf.publisher_lossy(self.session, self.key_status, express=False)
+        when someone listens. With no session yet (None) nothing is published until
+        `go_online`."""
+        if self.session is not None:
+            self.go_online(self.session)
         deadline = time.monotonic() + wait_subscriber_s
         while (
             wait_subscriber_s > 0
             and not stop.is_set()
             and time.monotonic() < deadline
-            and not self._pub_rtcm.matching_status.matching
+            and (self._pub_rtcm is None or not self._pub_rtcm.matching_status.matching)
         ):
             time.sleep(0.02)
         next_status = time.monotonic()
@@ -263,7 +281,7 @@ class BaseStation:
                         self.epochs_held_back += 1
                     else:
                         self.publish(epoch)
-                if now >= next_status:
+                if now >= next_status and self._pub_status is not None:
                     self._pub_status.put(self.status(now).encode())
                     next_status = now + self.status_period_s
                 if self.source.eof:
@@ -287,7 +305,8 @@ class BaseStation:
                 self._batch = []
             self.source.close()
             # a last status so subscribers see "stopped"
-            self._pub_status.put(self.status(time.monotonic()).encode())
+            if self._pub_status is not None:
+                self._pub_status.put(self.status(time.monotonic()).encode())
 
 
 def rtcm_schedule(data: bytes) -> list[tuple[int, float]]:

@@ -403,3 +403,31 @@ def test_rover_started_before_its_router(procs: Procs, tmp_path: Path) -> None:
             z.close()
         procs.stop_all()
         router.stop()
+
+
+def test_base_waiting_for_its_router_stops_on_sigterm(procs: Procs, tmp_path: Path) -> None:
+    """A base (client) whose router is not up reads its source and stops cleanly on SIGTERM
+    (no Zenoh call holds the main thread); once the router is up, it publishes."""
+    port = free_port()
+    early = procs.start("early", "base", "--trial", "demo", *_client_args(port))
+    assert wait_until(lambda: "publishing once it opens" in procs.log("early"), 20)
+    assert procs.stop(early) == 0
+    base = procs.start("base", "base", "--trial", "demo", "--status-period", "0.3",
+                       *_client_args(port))  # fmt: skip
+    assert wait_until(lambda: "publishing once it opens" in procs.log("base"), 20)
+    router = Router(port, tmp_path)
+    z: Any = None
+    try:
+        router.start()
+        z = _client(port)
+        col = Collector(z, "navtest/demo/base/base1/**")
+        col.wait(lambda c: len(c.decoded("/rtcm")) >= 2, 20, "corrections once the router is up")
+        col.wait(lambda c: bool(c.decoded("/status")), 10, "status")
+        st = col.decoded("/status")[-1]
+        assert st["zenoh_state"] == "connected" and st["errors"].get("no_session", 0) >= 1, st
+        assert procs.stop(base) == 0
+    finally:
+        if z is not None:
+            z.close()
+        procs.stop_all()
+        router.stop()
