@@ -21,6 +21,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import msgpack
@@ -229,6 +230,16 @@ class RoverAgent:
         self.backfill: Any = None
         #: fault injection for tests (--drop-seq): seq -> withhold from publication
         self.drop_seq: Callable[[int], bool] | None = None
+        #: the journal of this rover's previous run (its undelivered tail is published once
+        #: the session is open; the journal opens its own file at the first write)
+        self._previous_journal: Path | None = None
+        if journal is not None:
+            from rover_agent.backfill import journal_files
+
+            files = journal_files(journal.dir)
+            self._previous_journal = files[0] if files else None
+        #: fixes of the previous run published again at start (see `republish_previous`)
+        self.republished = 0
 
     # ------------------------------------------------------------------ corrections in
 
@@ -333,13 +344,32 @@ class RoverAgent:
             fixes_published=self.published,
             last_seq=self.seq - 1,
             journal=str(self.journal.path) if self.journal and self.journal.path else None,
-            backfill=dict(self.backfill.counts) if self.backfill is not None else {},
+            backfill={
+                **(self.backfill.counts if self.backfill is not None else {}),
+                **({"republished_at_start": self.republished} if self.republished else {}),
+            },
             source_reconnects=self.source.reconnects,
             source_error=self.source.last_error,
             zenoh_state=self.links.state if self.links is not None else "",
             zenoh_reconnects=self.links.reconnects if self.links is not None else 0,
             zenoh_error=self.links.last_error if self.links is not None else "",
         )
+
+    def _put_status(self) -> None:
+        """Publish the status and journal it (the journal's statuses say when the rover had a
+        Zenoh link: `republish_previous` of the next run reads them)."""
+        st = self.status()
+        payload = st.encode()
+        if self._pub_status is not None:
+            self._pub_status.put(payload)
+        if self.journal is not None:
+            self.journal.write(
+                self.key_status,
+                schema.RoverStatus,
+                payload,
+                log_time_ns=st.t_pub_ns,
+                publish_time_ns=st.t_pub_ns,
+            )
 
     def start(self) -> None:
         """Declare on `self.session`: the publishers, the corrections subscriber (unless a
@@ -361,9 +391,43 @@ class RoverAgent:
         client waits for its router at open): the fixes before were journaled only, and the
         backfill serves them."""
         with self._online_mx:
-            if self._pub_fix is None:
-                self.session = session
-                self.start()
+            if self._pub_fix is not None:
+                return
+            self.session = session
+            self.start()
+        if self._previous_journal is not None:
+            threading.Thread(
+                target=self.republish_previous, name=f"republish-{self.rover_id}", daemon=True
+            ).start()
+
+    def republish_previous(self, wait_match_s: float = 10.0) -> int:
+        """Publish (as fix batches on the fix key, like a backfill with publish=1) the fixes
+        of the previous run's journal that may never have reached anyone: those made after
+        its last status that saw a Zenoh link, e.g. a rover killed while its router was
+        down, whose restart begins a new seq count that no backfill request would cover.
+        Waits up to `wait_match_s` for a subscriber first. Returns how many fixes."""
+        from rover_agent.backfill import encode_batches, undelivered
+
+        path = self._previous_journal
+        pub = self._pub_fix
+        if path is None or pub is None:
+            return 0
+        payloads = undelivered(path, self.key_fix, self.key_status)
+        if not payloads:
+            return 0
+        deadline = time.monotonic() + wait_match_s
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.1)
+        for batch in encode_batches(self.rover_id, payloads):
+            pub.put(batch)
+        self.republished = len(payloads)
+        log.info(
+            "%s: %d fixes of the previous run (%s) made after its last Zenoh link, published",
+            self.rover_id,
+            len(payloads),
+            path.name,
+        )
+        return len(payloads)
 
     def run(self, stop: threading.Event, *, exit_on_eof: bool = False) -> None:
         """Read, decode, publish until `stop` (or the end of a file with exit_on_eof). With
@@ -402,8 +466,8 @@ class RoverAgent:
                     if exit_on_eof:
                         break
                 now = time.monotonic()
-                if now >= next_status and self._pub_status is not None:
-                    self._pub_status.put(self.status().encode())
+                if now >= next_status:
+                    self._put_status()
                     next_status = now + self.status_period_s
                 if self.journal is not None:
                     self.journal.maybe_flush()
@@ -415,7 +479,6 @@ class RoverAgent:
             for rec in self.decoder.flush():
                 self.publish_record(rec)
             self.source.close()
+            self._put_status()
             if self.journal is not None:
                 self.journal.close()
-            if self._pub_status is not None:
-                self._pub_status.put(self.status().encode())

@@ -194,6 +194,36 @@ def journal_find(
     return found, dict(errors)
 
 
+def undelivered(path: Path, fix_topic: str, status_topic: str) -> list[bytes]:
+    """The fixes of one journal file (an earlier run of the rover) that may never have reached
+    anyone: those journaled after the last status of that run that saw a Zenoh link (all of
+    them when none did). The agent journals its statuses for this; a file without statuses
+    (written before they were journaled) gives none. Payloads in file order."""
+    from navtest.errors import NavtestError
+    from navtest.recording import Recording, iter_messages
+
+    fixes: list[tuple[int, bytes]] = []
+    linked_ns: int | None = None
+    statuses = 0
+    try:
+        for m in iter_messages(path, Recording()):
+            if m.topic == fix_topic:
+                fixes.append((m.log_time_ns, m.data))
+            elif m.topic == status_topic:
+                statuses += 1
+                try:
+                    linked = msgpack.unpackb(m.data).get("zenoh_state") == "connected"
+                except (ValueError, TypeError, AttributeError):  # not a status map
+                    continue
+                if linked:
+                    linked_ns = m.log_time_ns
+    except (NavtestError, OSError) as e:  # a file cut short: what came before the cut
+        log.info("journal %s read up to a fault: %s", path, e)
+    if not statuses:
+        return []
+    return [p for t, p in fixes if linked_ns is None or t > linked_ns]
+
+
 def encode_batches(
     rover: str, payloads: Sequence[bytes], *, max_per: int = MAX_FIXES_PER_REPLY
 ) -> list[bytes]:

@@ -20,6 +20,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import pytest
 import zenoh
 from test_base import ROOT, Collector, Procs, open_zenoh, procs, zargs
@@ -426,6 +427,83 @@ def test_base_waiting_for_its_router_stops_on_sigterm(procs: Procs, tmp_path: Pa
         st = col.decoded("/status")[-1]
         assert st["zenoh_state"] == "connected" and st["errors"].get("no_session", 0) >= 1, st
         assert procs.stop(base) == 0
+    finally:
+        if z is not None:
+            z.close()
+        procs.stop_all()
+        router.stop()
+
+
+def test_undelivered_tail_of_a_journal(tmp_path: Path) -> None:
+    """The fixes journaled after the last status that saw a Zenoh link; all of them when no
+    status did; none from a journal without statuses."""
+    from navtest.journal import Journal
+    from rover_agent.backfill import undelivered
+
+    fix_key, st_key = keys.rover_fix("tu", "r1"), keys.rover_status("tu", "r1")
+
+    def journal(name: str, states: dict[int, str]) -> Path:
+        j = Journal(tmp_path / name, "tu", "r1", flush_interval_s=0.0)
+        for k in range(10):
+            t = (1_797_000_000 + k) * 10**9
+            fix = schema.Fix(rover="r1", seq=k, t_gnss_ns=t, t_pub_ns=t, lat_deg=41.0,
+                             lon_deg=123.0, h_m=0.0, quality=4)  # fmt: skip
+            j.write(fix_key, schema.Fix, fix.encode(), log_time_ns=t, publish_time_ns=t)
+            if k in states:
+                st = schema.RoverStatus(rover="r1", t_pub_ns=t + 1, zenoh_state=states[k])
+                j.write(st_key, schema.RoverStatus, st.encode(), log_time_ns=t + 1,
+                        publish_time_ns=t + 1)  # fmt: skip
+        j.close()
+        assert j.path is not None
+        return j.path
+
+    def seqs(path: Path) -> list[int]:
+        return [schema.decode(p, schema.Fix).seq for p in undelivered(path, fix_key, st_key)]
+
+    assert seqs(journal("a", {2: "connected", 5: "connected", 7: "disconnected"})) == [6, 7, 8, 9]
+    assert seqs(journal("b", {3: "disconnected", 8: ""})) == list(range(10))
+    assert seqs(journal("c", {})) == []
+
+
+def test_rover_killed_while_its_router_is_down(procs: Procs, tmp_path: Path) -> None:
+    """The router goes away, the rover journals on and is then killed (`kill -9`); started
+    again once the router is back, it begins a new seq count that no backfill request would
+    reach back from, so it publishes the previous run's fixes made after its last Zenoh link
+    itself: each of them reaches a subscriber."""
+    port = free_port()
+    router = Router(port, tmp_path)
+    router.start()
+    jdir = tmp_path / "journal"
+    args = ("rover", "--sim", "--id", "r1", "--trial", "demo", "--journal", str(jdir),
+            "--status-period", "0.5", *_client_args(port))  # fmt: skip
+    z: Any = None
+    try:
+        z = _client(port)
+        col = Collector(z, keys.rover_fix("demo", "r1"))
+        first = procs.start("rover", *args)
+        col.wait(lambda c: len(c.decoded()) >= 5, 40, "fixes before the fault")
+        router.kill()
+        live_last = max(f["t_gnss_ns"] for f in col.decoded())
+        time.sleep(3.0)  # 15 fixes journaled, published to no one
+        os.kill(first.pid, signal.SIGKILL)
+        first.wait(10)
+        old = sorted(jdir.rglob("*.mcap"))
+        assert len(old) == 1
+        router.start()
+        procs.start("rover2", *args)
+
+        def batched(c: Collector) -> set[int]:
+            return {f["t_gnss_ns"] for d in c.decoded() if d.get("type") == "fix_batch"
+                    for f in d["fixes"]}  # fmt: skip
+
+        lost = {
+            msgpack.unpackb(m.data)["t_gnss_ns"]
+            for m in iter_messages(old[0], Recording())
+            if m.topic.endswith("/fix") and msgpack.unpackb(m.data)["t_gnss_ns"] > live_last
+        }
+        assert len(lost) >= 10, f"too few journaled fixes of the outage to prove anything: {lost}"
+        col.wait(lambda c: lost <= batched(c), 30, "the previous run's outage fixes")
+        assert "made after its last Zenoh link, published" in procs.log("rover2")
     finally:
         if z is not None:
             z.close()

@@ -145,9 +145,13 @@ def test_serial_receiver_through_pty(
     with open(files[0], "rb") as fh:
         r = make_reader(fh)
         assert r.get_header().library == "navtest"
-        msgs = [(ch.topic, sc.name if sc else "", m) for sc, ch, m in r.iter_messages()]
-    assert {t for t, _n, _m in msgs} == {"navtest/tp/rover/rp/fix"}
-    assert {n for _t, n, _m in msgs} == {"navtest.fix"}
+        every = [(ch.topic, sc.name if sc else "", m) for sc, ch, m in r.iter_messages()]
+    # fixes, and the statuses that say when the rover had a Zenoh link
+    assert {(t, n) for t, n, _m in every} == {
+        ("navtest/tp/rover/rp/fix", "navtest.fix"),
+        ("navtest/tp/rover/rp/status", "navtest.rover_status"),
+    }
+    msgs = [x for x in every if x[0].endswith("/fix")]
     published = {p for k, p, _t in col.items if k.endswith("/fix")}
     assert {m.data for _t, _n, m in msgs} == published
     assert [m.sequence for _t, _n, m in msgs] == list(range(122))

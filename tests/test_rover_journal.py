@@ -25,8 +25,9 @@ def _read_complete_chunks(path: Path) -> list[bytes]:
     out: list[bytes] = []
     with open(path, "rb") as f:
         try:
-            for _s, _c, m in NonSeekingReader(f).iter_messages(log_time_order=False):
-                out.append(m.data)
+            for _s, c, m in NonSeekingReader(f).iter_messages(log_time_order=False):
+                if c.topic.endswith("/fix"):  # (the rover journals its statuses too)
+                    out.append(m.data)
         except Exception:  # a file cut short raises after its last complete chunk
             pass
     return out

@@ -71,7 +71,9 @@ def test_soak_five_rovers_20hz(procs: Procs, tmp_path: Path) -> None:
         files = list((jdir / "demo" / r).glob("*.mcap"))
         assert len(files) == 1
         with open(files[0], "rb") as fh:
-            journaled = [m.data for _s, _c, m in make_reader(fh).iter_messages()]
+            journaled = [
+                m.data for _s, c, m in make_reader(fh).iter_messages() if c.topic.endswith("/fix")
+            ]
         published = [pl for k, pl, _t in col.items if k.endswith(f"/{r}/fix")]
         # the journal starts with the first fix; the subscriber may have missed none after
         assert journaled[-len(published) :] == published

@@ -1,0 +1,246 @@
+"""Soak with random faults (slow; sized by the environment):
+
+    NAVTEST_SOAK_S=600 NAVTEST_SOAK_ROVERS=20 pytest -m slow -s tests/test_soak_faults.py
+
+A router, a simulated base, N simulated rovers at 10 Hz (one process each, journaling), the
+live evaluator and the recorder, all clients of the router, run for NAVTEST_SOAK_S seconds
+(default 60) while a fault strikes every NAVTEST_SOAK_FAULT_S seconds (default 5), drawn with
+NAVTEST_SOAK_SEED: a rover or the base killed with `kill -9` and started again (same command
+line), a rover stalled (SIGSTOP for 2 s), garbage published on a rover's fix key and on the base's
+corrections key; once, midway, the router is killed with `kill -9` and restarted on its port.
+
+At the end (after a settling time for the backfill): every fix any rover journaled is in the
+recording (0 lost), no process died that the test did not kill, and each process's RSS,
+sampled every 2 s from RSS_FROM_S after it started (a restarted rover's series goes on with
+the new process), ends within 1.5 x (or 50 MB over) its first sample. The viewer (read-only)
+watches too unless NAVTEST_SOAK_VIEWER=0. The figures go to stdout and to soak.json in the
+test's directory. Not injected here: `kill -9` of the evaluator and of the recorder (their
+own recovery, `navtest recover`, is tested apart) and link cuts (need network namespaces:
+tests/test_netns.py)."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import pytest
+from test_base import Procs, procs
+from test_reconnect import Router, _client, _client_args, free_port
+
+from navtest import keys
+from navtest.recording import Recording, iter_messages
+
+__all__ = ["procs"]  # the fixture, imported from test_base
+
+SOAK_S = float(os.environ.get("NAVTEST_SOAK_S", "60"))
+ROVERS = int(os.environ.get("NAVTEST_SOAK_ROVERS", "4"))
+FAULT_S = float(os.environ.get("NAVTEST_SOAK_FAULT_S", "5"))
+SEED = int(os.environ.get("NAVTEST_SOAK_SEED", "21"))
+VIEWER = os.environ.get("NAVTEST_SOAK_VIEWER", "1") != "0"
+SETTLE_S = 20.0
+#: RSS is compared from this long after a process started (imports and warm-up before)
+RSS_FROM_S = 10.0
+
+
+def _rss_kb(pid: int) -> int | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def _write_trial(path: Path, n: int) -> list[str]:
+    ids = [f"s{i}" for i in range(n)]
+    lines = [
+        'name = "soak"',
+        "origin = { lat_deg = 41.76, lon_deg = 123.42, h_m = 40.0 }",
+        'min_quality = "rtk_fixed"',
+        "[runs]",
+        'mode = "auto"',
+        "[base]",
+        'id = "b1"',
+    ]
+    for i, rid in enumerate(ids):
+        cx, cy = (i % 5) * 30.0, (i // 5) * 30.0
+        lines += [
+            "[[rover]]",
+            f'id = "{rid}"',
+            f'path = {{ kind = "circle", center_m = [{cx}, {cy}], radius_m = 10.0 }}',
+            "sim = { speed_mps = 1.5, rate_hz = 10.0, tracking_error_m = 0.05 }",
+        ]
+    path.write_text("\n".join(lines) + "\n")
+    return ids
+
+
+def _fix_keys(paths: list[Path], trial: str) -> tuple[set[tuple[str, int]], int]:
+    """(rover, GNSS time ns) of every decodable fix (or fix batch) on a rover's fix key in
+    these files, and how many payloads there were neither (the injected garbage)."""
+    found: set[tuple[str, int]] = set()
+    junk = 0
+    prefix = f"navtest/{trial}/rover/"
+    for p in paths:
+        for m in iter_messages(p, Recording()):
+            if not (m.topic.startswith(prefix) and m.topic.endswith("/fix")):
+                continue
+            try:
+                d = msgpack.unpackb(m.data)
+                # a backfill comes back as fix_batch messages on the same key
+                items = d["fixes"] if d.get("type") == "fix_batch" else [d]
+                found |= {(str(f["rover"]), int(f["t_gnss_ns"])) for f in items}
+            except Exception:
+                junk += 1
+    return found, junk
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(int(SOAK_S + SETTLE_S + 240))
+def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
+    rng = random.Random(SEED)
+    port = free_port()
+    trial_file = tmp_path / "soak.toml"
+    ids = _write_trial(trial_file, ROVERS)
+    jdir = tmp_path / "journal"
+    rec_path = tmp_path / "soak.mcap"
+    router = Router(port, tmp_path)
+    router.start()
+    zc = _client_args(port)
+    t = str(trial_file)
+    base_args = ("base", "--trial", t, *zc)
+    rover_args = {r: ("rover", "--sim", "--id", r, "--trial", t, "--journal", str(jdir), *zc)
+                  for r in ids}  # fmt: skip
+    live: dict[str, Any] = {
+        "recorder": procs.start("recorder", "record", "--trial", t, "-o", str(rec_path), *zc),
+        "evaluator": procs.start(
+            "evaluator", "evaluator", "--trial", t, "--out", str(tmp_path / "reports"), *zc
+        ),
+        "base": procs.start("base", *base_args),
+    }
+    if VIEWER:
+        live["viewer"] = procs.start(
+            "viewer", "viewer", "--trial", t, "--port", str(free_port()), "--read-only", *zc
+        )
+    for r in ids:
+        live[r] = procs.start(r, *rover_args[r])
+    started = dict.fromkeys(live, time.monotonic())
+    faults: Counter[str] = Counter()
+    rss: dict[str, list[int]] = {"router": []}
+    died: list[str] = []
+    z = _client(port)
+    junk_pub = 0
+    try:
+        t0 = router_up = time.monotonic()
+        router_done = False
+        next_fault = t0 + FAULT_S
+        next_rss = t0
+        while time.monotonic() - t0 < SOAK_S:
+            now = time.monotonic()
+            if now >= next_rss:
+                next_rss = now + 2.0
+                assert router.proc is not None
+                pids = {k: p.pid for k, p in live.items() if now - started[k] >= RSS_FROM_S}
+                if now - router_up >= RSS_FROM_S:
+                    pids["router"] = router.proc.pid
+                for name, pid in pids.items():
+                    kb = _rss_kb(pid)
+                    if kb is not None:
+                        rss.setdefault(name, []).append(kb)
+            for name, p in live.items():
+                if p.poll() is not None and name not in died:
+                    died.append(name)
+            if not router_done and now - t0 >= SOAK_S / 2:
+                router_done = True
+                router.kill()
+                time.sleep(2.0)
+                router.start()
+                router_up = time.monotonic()
+                faults["router_kill9_restart"] += 1
+            elif now >= next_fault:
+                next_fault = now + FAULT_S
+                kind = rng.choice(
+                    ("rover_kill9_restart", "rover_stall", "garbage", "base_kill9_restart")
+                )
+                r = rng.choice(ids)
+                if kind == "base_kill9_restart":
+                    os.kill(live["base"].pid, signal.SIGKILL)
+                    live["base"].wait(10)
+                    live["base"] = procs.start(f"base-{faults[kind]}", *base_args)
+                    started["base"] = time.monotonic()
+                elif kind == "rover_kill9_restart":
+                    os.kill(live[r].pid, signal.SIGKILL)
+                    live[r].wait(10)
+                    live[r] = procs.start(f"{r}-{faults[kind]}", *rover_args[r])
+                    started[r] = time.monotonic()
+                elif kind == "rover_stall":
+                    os.kill(live[r].pid, signal.SIGSTOP)
+                    time.sleep(2.0)
+                    os.kill(live[r].pid, signal.SIGCONT)
+                else:
+                    z.put(keys.rover_fix("soak", r), b"\xc1 not msgpack")
+                    z.put(keys.rover_fix("soak", r), msgpack.packb({"type": "fix", "v": 1}))
+                    z.put(keys.base_rtcm("soak", "b1"), b"\xd3\x00\x05garbage")
+                    junk_pub += 2
+                faults[kind] += 1
+            time.sleep(0.2)
+        time.sleep(SETTLE_S)  # gaps found, asked for and republished
+        for name, p in live.items():
+            if p.poll() is not None and name not in died:
+                died.append(name)
+    finally:
+        z.close()
+        # the producers first, so that the recorder still takes their last fixes
+        for name in (*ids, "base", "evaluator", "recorder"):
+            if name in live:
+                procs.stop(live[name], 20)
+                if name == "base":
+                    time.sleep(1.0)
+        procs.stop_all()
+        router.stop()
+
+    journaled, _ = _fix_keys(sorted(jdir.rglob("*.mcap")), "soak")
+    recorded, junk = _fix_keys([rec_path], "soak")
+    lost = journaled - recorded
+    lost_by_rover = Counter(r for r, _t in lost)
+    report = {
+        "duration_s": SOAK_S,
+        "rovers": ROVERS,
+        "seed": SEED,
+        "faults": dict(faults),
+        "fixes_journaled": len(journaled),
+        "fixes_recorded": len(recorded & journaled),
+        "fixes_lost": len(lost),
+        "lost_by_rover": dict(lost_by_rover),
+        "garbage_recorded_on_fix_keys": junk,
+        "garbage_published_on_fix_keys": junk_pub,
+        "died_unplanned": died,
+        "rss_mb": {
+            k: {
+                "first": round(v[0] / 1024, 1),
+                "peak": round(max(v) / 1024, 1),
+                "last": round(v[-1] / 1024, 1),
+                "samples": len(v),
+            }
+            for k, v in sorted(rss.items())
+            if v
+        },
+    }
+    (tmp_path / "soak.json").write_text(json.dumps(report, indent=1))
+    print(json.dumps(report, indent=1))
+    assert not died, f"processes died that the test did not kill: {died}"
+    assert journaled, "no fix journaled"
+    assert not lost, f"{len(lost)} journaled fixes not in the recording: {dict(lost_by_rover)}"
+    grew = {
+        k: v
+        for k, v in report["rss_mb"].items()
+        if v["last"] > max(1.5 * v["first"], v["first"] + 50)
+    }
+    assert not grew, f"RSS grew: {grew}"
