@@ -1,5 +1,5 @@
-"""The rover's local MCAP journal: every fix it published, so an outage of the network loses
-nothing (a later backfill reads it back).
+"""The rover's local MCAP journal: every fix it published (and its statuses), so an outage of
+the network loses nothing (a later backfill reads it back).
 
 Layout: `<dir>/<trial>/<rover>/<trial>_<rover>_<YYYYmmddTHHMMSSZ>.mcap`, one file per run of
 the process (`rotate="run"`) or per UTC hour (`rotate="hour"`). Durability: zstd chunks of at

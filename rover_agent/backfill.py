@@ -26,6 +26,11 @@ only fixes inside them are returned, so a restarted rover never answers with ano
 run's fixes of the same seq, and a gap lost before a restart is still found in the older
 journal file. Without bounds the newest fix of each seq wins (ring, then newest file first).
 
+A rover killed while it had no Zenoh link starts again with a new seq count, so no request
+reaches back to what its previous run journaled meanwhile: `undelivered` finds those fixes
+(after that run's last journaled status that saw a link) and the agent publishes them once at
+start, the same way as `publish=1`.
+
 Queries are answered on a worker thread (reading a journal can take a while; Zenoh's callback
 threads must not wait on disk).
 """
