@@ -155,27 +155,25 @@ def simulate_path_run(
     else:
         count = n_fixes if n_fixes is not None else math.floor(total / (speed_mps * dt)) + 1
         dist = np.arange(count, dtype=np.float64) * speed_mps * dt
-    if model.closed:
-        s = np.mod(dist, model.length_m)
-    elif n_fixes is not None:
-        # bounce back and forth along an open path
-        ph = np.mod(dist, 2 * model.length_m)
-        s = np.where(ph <= model.length_m, ph, 2 * model.length_m - ph)
-    else:
-        s = np.minimum(dist, model.length_m)
+    s = _path_position(model, dist, n_fixes)
     left = bias_m + _wander(dist, tracking_error_m, rng, wander_scale_m)
+    dist_planned, left_planned = dist, left
     if turn_s > 0.0 and count > 2:
         # the offset's direction (the path's left normal) turned over about turn_s seconds:
         # a robot holding an offset rounds a polygon's corner instead of jumping across it
-        pe, pn = model.point_at(s)
-        b = np.radians(model.tangent_at(s))
         w = max(1, round(turn_s * rate_hz / 2))
-        kernel = np.ones(2 * w + 1) / (2 * w + 1)
-        cx = np.convolve(np.pad(-np.cos(b), w, mode="edge"), kernel, mode="valid")
-        cy = np.convolve(np.pad(np.sin(b), w, mode="edge"), kernel, mode="valid")
-        norm = np.hypot(cx, cy)
-        norm = np.where(norm > 1e-9, norm, 1.0)
-        e, n = pe + left * cx / norm, pn + left * cy / norm
+        e, n = _rounded_track(model, s, left, w)
+        # ... at its own pace: re-timed so that the speed profile holds along the rover's own
+        # track (not along the planned path, which would race the outside of a corner and
+        # crawl round the inside); T stays, the track's length is the rover's
+        for _ in range(2):
+            arc = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(e), np.diff(n)))])
+            if arc[-1] <= 0.0 or dist_planned[-1] <= 0.0:
+                break
+            dist = np.interp(dist_planned * (arc[-1] / dist_planned[-1]), arc, dist)
+            s = _path_position(model, dist, n_fixes)
+            left = np.interp(dist, dist_planned, left_planned)
+            e, n = _rounded_track(model, s, left, w)
     else:
         e, n = model.offset_points(s, left)
     t_ns = t0_ns + np.round(np.arange(count) * dt * 1e9).astype(np.int64)
@@ -192,6 +190,30 @@ def simulate_path_run(
         # rounded corners: the truth is the engine's error of the noise-free positions
         truth = model.match(e, n).error_m
     return SyntheticRun(fx, e, n, s, left, np.asarray(truth, dtype=np.float64), ne, nn)
+
+
+def _path_position(model: PathModel, dist: F64, n_fixes: int | None) -> F64:
+    """Arc position (m) on the path of each driven distance: round a closed path, bouncing
+    back and forth along an open one for benchmarks (`n_fixes`), else stopping at its end."""
+    if model.closed:
+        return np.mod(dist, model.length_m)
+    if n_fixes is not None:
+        ph = np.mod(dist, 2 * model.length_m)
+        return np.where(ph <= model.length_m, ph, 2 * model.length_m - ph)
+    return np.minimum(dist, model.length_m)
+
+
+def _rounded_track(model: PathModel, s: F64, left: F64, w: int) -> tuple[F64, F64]:
+    """Points `left` m to the left of the path at arc positions `s`, the left normal's
+    direction averaged over 2w + 1 fixes (corners rounded)."""
+    pe, pn = model.point_at(s)
+    b = np.radians(model.tangent_at(s))
+    kernel = np.ones(2 * w + 1) / (2 * w + 1)
+    cx = np.convolve(np.pad(-np.cos(b), w, mode="edge"), kernel, mode="valid")
+    cy = np.convolve(np.pad(np.sin(b), w, mode="edge"), kernel, mode="valid")
+    norm = np.hypot(cx, cy)
+    norm = np.where(norm > 1e-9, norm, 1.0)
+    return pe + left * cx / norm, pn + left * cy / norm
 
 
 def _profile(
