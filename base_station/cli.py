@@ -6,25 +6,25 @@ import argparse
 import logging
 from typing import Any
 
+from navtest.cliargs import Subcommands, add_command, add_status_period_arg, add_trial_arg
+
 log = logging.getLogger("navtest.base")
 
 
-def register(sub: Any) -> None:
+def register(sub: Subcommands) -> None:
     """Add `navtest base` to the `navtest` parser."""
     from navtest import zconf
 
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "base",
+        cmd_base,
         help="base station: RTCM3 corrections from a receiver, caster, file or simulator",
         description="Read RTCM3 from a source, check every frame (CRC-24Q), publish each epoch's "
         "frames byte-exact on navtest/<trial>/base/<id>/rtcm and a status once a second on "
         "navtest/<trial>/base/<id>/status. Without a source option the simulator runs.",
     )
-    p.add_argument(
-        "--trial",
-        default="demo",
-        help="trial file (TOML) or bare trial name (default: demo, the embedded trial)",
-    )
+    add_trial_arg(p)
     p.add_argument("--id", default=None, help="base id (default: the trial's base id, or base1)")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--sim", action="store_true", help="simulated base receiver (default)")
@@ -82,11 +82,8 @@ def register(sub: Any) -> None:
         metavar="S",
         help="length of the scripted outage (default 40 s); status shows outage=true meanwhile",
     )
-    p.add_argument(
-        "--status-period", type=float, default=1.0, help="seconds between status messages"
-    )
+    add_status_period_arg(p)
     zconf.add_zenoh_args(p)
-    p.set_defaults(func=cmd_base)
 
 
 def _antenna(ns: argparse.Namespace, trial: Any) -> Any:

@@ -3,12 +3,11 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 from evaluator import live_cli, offline_cli
+from navtest.cliargs import Subcommands
 
 
-def register(sub: Any) -> None:
+def register(sub: Subcommands) -> None:
     """Add the evaluator's subcommands to the `navtest` parser."""
     offline_cli.register(sub)
     live_cli.register(sub)

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from navtest.cliargs import Subcommands, add_command, add_trial_arg
 from navtest.errors import ConfigError
 from navtest.zconf import add_zenoh_args, options_from_args
 
@@ -21,10 +22,9 @@ log = logging.getLogger("navtest.evaluator")
 
 
 def _trial_arg(p: argparse.ArgumentParser, required_file: bool) -> None:
-    p.add_argument(
-        "--trial",
-        default="demo",
-        help="trial file (TOML)"
+    add_trial_arg(
+        p,
+        "trial file (TOML)"
         + ("" if required_file else " or bare trial name")
         + " (default: demo, the embedded demo trial)",
     )
@@ -277,10 +277,12 @@ def _cmd_replay(ns: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------------- registration
 
 
-def register(sub: Any) -> None:
+def register(sub: Subcommands) -> None:
     """Add `evaluator`, `run`, `record` and `replay` to the `navtest` parser."""
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "evaluator",
+        _cmd_evaluator,
         help="live evaluator: metrics of every rover while it drives, final reports",
         description="Subscribe to every rover of the trial (one wildcard subscription), "
         "segment runs (control messages or automatically), publish live metrics on "
@@ -404,10 +406,11 @@ def register(sub: Any) -> None:
         "(default 300; 0: never revise)",
     )
     add_zenoh_args(p)
-    p.set_defaults(func=_cmd_evaluator)
 
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "run",
+        _cmd_run,
         help="start or stop a rover's run (control message to the evaluator)",
         description="Publish a run control (navtest/<trial>/control/<rover>).",
     )
@@ -422,10 +425,11 @@ def register(sub: Any) -> None:
         help="seconds to wait for the evaluator to confirm (default 5)",
     )
     add_zenoh_args(p)
-    p.set_defaults(func=_cmd_run)
 
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "record",
+        _cmd_record,
         help="record every sample of a trial to MCAP",
         description="Record everything on navtest/<trial>/** into MCAP (one channel per key, "
         "msgpack with schemas, plus a Foxglove LocationFix channel per rover). Chunks are "
@@ -446,10 +450,11 @@ def register(sub: Any) -> None:
         "--no-location-fix", action="store_true", help="no Foxglove LocationFix channels"
     )
     add_zenoh_args(p)
-    p.set_defaults(func=_cmd_record)
 
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "replay",
+        _cmd_replay,
         help="republish a recording onto Zenoh at its recorded pace (or faster)",
         description="Republish the messages of a recording (payloads unchanged) on their keys "
         "at recorded pace x --rate; the evaluator's own output (eval/**, evaluator/**) is left "
@@ -465,4 +470,3 @@ def register(sub: Any) -> None:
         "--wait", type=float, default=2.0, help="seconds to wait for a subscriber before starting"
     )
     add_zenoh_args(p)
-    p.set_defaults(func=_cmd_replay)

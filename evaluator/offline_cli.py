@@ -7,13 +7,16 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Any
+
+from navtest.cliargs import Subcommands, add_command
 
 
-def register(sub: Any) -> None:
+def register(sub: Subcommands) -> None:
     """Add `navtest evaluate` and `navtest ape` to the `navtest` parser."""
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "evaluate",
+        _evaluate,
         help="evaluate receiver logs or an MCAP recording against the trial's planned paths",
         description=(
             "Evaluate each rover's fixes against its planned path (or static target) and print "
@@ -68,10 +71,11 @@ def register(sub: Any) -> None:
         "when the trial file sets [runs] mode = 'auto')",
     )
     p.add_argument("--markdown", action="store_true", help="print the Markdown report instead")
-    p.set_defaults(func=_evaluate)
 
-    a = sub.add_parser(
+    a = add_command(
+        sub,
         "ape",
+        _ape,
         help="absolute pose error (translation) of a TUM estimate against a TUM reference",
         description=(
             "evo-style APE: poses associated by nearest timestamp (max difference 0.01 s), no "
@@ -96,7 +100,6 @@ def register(sub: Any) -> None:
         "--t-max-diff", type=float, default=0.01, metavar="S", help="max timestamp difference (s)"
     )
     a.add_argument("--t-offset", type=float, default=0.0, metavar="S", help="add to EST times (s)")
-    a.set_defaults(func=_ape)
 
 
 def _evaluate(ns: argparse.Namespace) -> int:

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
+from navtest.cliargs import Subcommands, add_command
 from navtest.errors import ConfigError, NavtestError
 from navtest.proc import child_env, require_free_port
 
@@ -32,10 +33,12 @@ STOP_GRACE_S = 15.0
 KILL_GRACE_S = 3.0
 
 
-def register(sub: Any) -> None:
+def register(sub: Subcommands) -> None:
     """Add `navtest demo`."""
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "demo",
+        run,
         help="run a complete simulated multi-robot trial (base, rovers, evaluator, recorder, viewer)",
         description="Start a simulated base, one simulated rover per rover of the trial (the "
         "embedded demo: circle, line, quadrilateral, sine and a static-point test), the live "
@@ -102,7 +105,6 @@ def register(sub: Any) -> None:
         help="use this loopback endpoint instead of the embedded default tcp/127.0.0.1:7447 "
         "(the recorder listens on it, the others connect): for tests and parallel demos",
     )
-    p.set_defaults(func=run)
 
 
 @dataclass

@@ -9,6 +9,7 @@ import sys
 from collections.abc import Sequence
 
 from navtest import __version__
+from navtest.cliargs import add_actions
 from navtest.errors import NavtestError
 from navtest.proc import watch_parent_from_env
 
@@ -34,16 +35,18 @@ def build_parser() -> argparse.ArgumentParser:
         "-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)"
     )
     p.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
-    sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    sub.required = True
-    navtest_cli.demo.register(sub)
-    evaluator.cli.register(sub)
-    base_station.cli.register(sub)
-    rover_agent.cli.register(sub)
-    viewer.cli.register(sub)
-    navtest.deploy.cli.register(sub)
-    navtest_cli.recover.register(sub)
-    navtest_cli.trial_cli.register(sub)
+    sub = add_actions(p, "command", metavar="COMMAND")
+    for component in (
+        navtest_cli.demo,
+        evaluator.cli,
+        base_station.cli,
+        rover_agent.cli,
+        viewer.cli,
+        navtest.deploy.cli,
+        navtest_cli.recover,
+        navtest_cli.trial_cli,
+    ):
+        component.register(sub)
     return p
 
 

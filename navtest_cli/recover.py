@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
+
+from navtest.cliargs import Subcommands, add_command
 
 
 def _cmd_recover(ns: argparse.Namespace) -> int:
@@ -16,10 +17,12 @@ def _cmd_recover(ns: argparse.Namespace) -> int:
     return 0
 
 
-def register(sub: Any) -> None:
+def register(sub: Subcommands) -> None:
     """Add `recover` to the `navtest` parser."""
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "recover",
+        _cmd_recover,
         help="rewrite a crashed (cut short) MCAP recording as a valid, indexed file",
         description="Read every complete chunk of a recording cut short (a crash, kill -9) and "
         "write its messages, unchanged, to a valid MCAP file with summary, statistics and "
@@ -29,4 +32,3 @@ def register(sub: Any) -> None:
     p.add_argument(
         "-o", "--output", metavar="OUT.mcap", help="output file (default: FILE.recovered.mcap)"
     )
-    p.set_defaults(func=_cmd_recover)

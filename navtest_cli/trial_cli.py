@@ -15,10 +15,12 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from navtest.cliargs import Subcommands, add_actions, add_command
+
 F64 = npt.NDArray[np.float64]
 
 
-def register(sub: Any) -> None:
+def register(sub: Subcommands) -> None:
     """Add `navtest trial new` and `navtest trial teach` to the `navtest` parser."""
     p = sub.add_parser(
         "trial",
@@ -27,10 +29,11 @@ def register(sub: Any) -> None:
         "trial file whose rovers drive a path from a mission, map or field file; `teach` turns "
         "a carefully driven log into a planned path (GeoJSON).",
     )
-    tsub = p.add_subparsers(dest="trial_command", metavar="ACTION")
-    tsub.required = True
-    n = tsub.add_parser(
+    tsub = add_actions(p, "trial_command")
+    n = add_command(
+        tsub,
         "new",
+        _new,
         help="write a commented trial file whose rovers drive a path file's path",
         description="Write a trial file (TOML) that `navtest evaluate --trial` and the live "
         "evaluator load: origin at the path's first vertex, each rover's path a `file = ...` "
@@ -52,9 +55,10 @@ def register(sub: Any) -> None:
     n.add_argument("--name", help="the trial name (default: the path file's stem)")
     n.add_argument("-o", "--output", metavar="TRIAL.toml", help="write here (default: stdout)")
     n.add_argument("--force", action="store_true", help="overwrite an existing output file")
-    n.set_defaults(func=_new)
-    t = tsub.add_parser(
+    t = add_command(
+        tsub,
         "teach",
+        _teach,
         help="turn a reference drive (a receiver log or ROS bag) into a planned path",
         description="The log's used fixes (at or above --min-quality), simplified so that "
         "every fix lies within --tolerance-m of the result (Douglas-Peucker), written as a "
@@ -84,7 +88,6 @@ def register(sub: Any) -> None:
         default="rtk_float",
         help="quality of a ROS NavSatFix STATUS_GBAS_FIX (default rtk_float)",
     )
-    t.set_defaults(func=_teach)
 
 
 def _toml_str(s: str) -> str:

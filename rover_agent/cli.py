@@ -9,15 +9,19 @@ import threading
 from pathlib import Path
 from typing import Any
 
+from navtest.cliargs import Subcommands, add_command, add_status_period_arg, add_trial_arg
+
 log = logging.getLogger("navtest.rover")
 
 
-def register(sub: Any) -> None:
+def register(sub: Subcommands) -> None:
     """Add `navtest rover` to the `navtest` parser."""
     from navtest import zconf
 
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "rover",
+        cmd_rover,
         help="rover agent: fixes from a receiver (or the simulator) to Zenoh, corrections back",
         description="Parse a receiver's NMEA/UBX into fixes, publish each on "
         "navtest/<trial>/rover/<id>/fix (reliable) and journal it to MCAP; write the base's "
@@ -33,11 +37,7 @@ def register(sub: Any) -> None:
         help="--sim: also simulate this rover of the trial in the same process (repeatable; "
         "for scale tests: one Zenoh session, one thread per rover)",
     )
-    p.add_argument(
-        "--trial",
-        default="demo",
-        help="trial file (TOML) or bare trial name (default: demo, the embedded trial)",
-    )
+    add_trial_arg(p)
     src = p.add_mutually_exclusive_group()
     src.add_argument("--sim", action="store_true", help="simulated robot + receiver")
     src.add_argument("--serial", metavar="DEV", help="serial port of the receiver")
@@ -127,11 +127,8 @@ def register(sub: Any) -> None:
         help="diagnostics: at exit write [receipt time ns, latency ms] of every correction "
         "(base publish -> receipt) as JSON to FILE (used by bench/bench_corrections.py)",
     )
-    p.add_argument(
-        "--status-period", type=float, default=1.0, help="seconds between status messages"
-    )
+    add_status_period_arg(p)
     zconf.add_zenoh_args(p)
-    p.set_defaults(func=cmd_rover)
 
 
 def nmea_schedule(data: bytes) -> list[tuple[int, float]]:

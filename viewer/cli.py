@@ -9,6 +9,7 @@ import signal
 import threading
 from typing import Any
 
+from navtest.cliargs import Subcommands, add_command, add_trial_arg
 from navtest.errors import ConfigError
 from navtest.proc import require_free_port
 from navtest.trial import DEMO_TRIAL_PATH
@@ -19,12 +20,14 @@ log = logging.getLogger("navtest.viewer")
 DEMO_TRIAL = DEMO_TRIAL_PATH
 
 
-def register(sub: Any) -> None:
+def register(sub: Subcommands) -> None:
     """Add `navtest viewer` to the `navtest` parser."""
     from navtest.zconf import add_zenoh_args
 
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "viewer",
+        run,
         help="browser viewer (viser): paths, errors, metrics, run control, replay",
         description="Serve a 3D browser view of a trial: planned paths, each rover's track "
         "coloured by the evaluator's signed error, markers with heading, the base station, "
@@ -35,11 +38,7 @@ def register(sub: Any) -> None:
         "public screen, docs/viewer.md for remote access (SSH tunnel or an authenticating "
         "reverse proxy).",
     )
-    p.add_argument(
-        "--trial",
-        default="demo",
-        help="trial file (TOML) whose paths to draw; 'demo' = the embedded demo trial",
-    )
+    add_trial_arg(p, "trial file (TOML) whose paths to draw; 'demo' = the embedded demo trial")
     p.add_argument(
         "--host",
         default="127.0.0.1",
@@ -78,7 +77,6 @@ def register(sub: Any) -> None:
         help="exit after this many seconds (scripts, tests)",
     )
     add_zenoh_args(p)
-    p.set_defaults(func=run)
 
 
 def load_viewer_trial(arg: str) -> Any:

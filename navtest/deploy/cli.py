@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from navtest.cliargs import Subcommands, add_actions, add_command
 from navtest.zconf import add_zenoh_args, options_from_args
 
 log = logging.getLogger("navtest.deploy")
@@ -26,10 +27,12 @@ def _load(path: str | None) -> Any:
     return load_trial(path or DEMO_TRIAL_PATH)
 
 
-def register(sub: Any) -> None:
+def register(sub: Subcommands) -> None:
     """Add the deployment subcommands to the `navtest` parser."""
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "router",
+        _router,
         help="run a Zenoh router (a Python mode: router session) until SIGINT/SIGTERM",
         description="Run a Zenoh router from Python for deployments without zenohd. "
         "Listens on loopback (tcp/127.0.0.1:7447) unless --listen or --config say otherwise; "
@@ -60,13 +63,13 @@ def register(sub: Any) -> None:
         help="do not log access-control decisions (they are logged once per key and face, "
         "and every denied message)",
     )
-    p.set_defaults(func=_router)
 
     c = sub.add_parser("certs", help="private CA and TLS certificates for a deployment")
-    csub = c.add_subparsers(dest="certs_command", metavar="ACTION")
-    csub.required = True
-    ci = csub.add_parser(
+    csub = add_actions(c, "certs_command")
+    ci = add_command(
+        csub,
         "init",
+        _certs_init,
         help="create the CA, the router's and one client certificate per principal",
         description="Create (or complete) DIR with a private CA, the router's certificate "
         "(serverAuth, SAN = --router-name/--router-ip) and one client certificate "
@@ -98,10 +101,11 @@ def register(sub: Any) -> None:
     )
     ci.add_argument("--days", type=int, default=825, help="validity of the leaf certificates")
     ci.add_argument("--renew", action="store_true", help="re-issue every leaf certificate")
-    ci.set_defaults(func=_certs_init)
 
-    a = sub.add_parser(
+    a = add_command(
+        sub,
         "acl",
+        _acl,
         help="generate the router's access_control block from a trial file",
         description="Print (or write) the Zenoh access_control block for TRIAL: subjects by "
         "certificate common name (or username with --usrpwd), each principal allowed only its "
@@ -157,10 +161,11 @@ def register(sub: Any) -> None:
         metavar="ENDPOINT",
         help="with --deploy: the endpoint clients connect to (default tls/router:7447)",
     )
-    a.set_defaults(func=_acl)
 
-    h = sub.add_parser(
+    h = add_command(
+        sub,
         "health",
+        _health,
         help="healthcheck: exit 0 when a key delivers a sample (or a URL answers) in time",
     )
     add_zenoh_args(h)
@@ -173,7 +178,6 @@ def register(sub: Any) -> None:
     )
     h.add_argument("--max-age", type=float, default=60.0, help="--fresh: seconds (default 60)")
     h.add_argument("--timeout", type=float, default=10.0, help="seconds (default 10)")
-    h.set_defaults(func=_health)
 
 
 def _router(ns: argparse.Namespace) -> int:
