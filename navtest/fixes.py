@@ -34,6 +34,8 @@ COLUMNS: dict[str, tuple[type[np.generic], float | int]] = {
     "corr_age_s": (np.float64, np.nan),
     "seq": (np.int64, -1),
 }
+#: the column names in order: FixArray's fields (its positional arguments)
+COLUMN_NAMES: tuple[str, ...] = tuple(COLUMNS)
 
 
 @dataclass(frozen=True, slots=True)
@@ -114,7 +116,7 @@ class FixArray:
     def take(self, index: slice | npt.NDArray[np.bool_] | npt.NDArray[np.integer]) -> FixArray:
         """A new FixArray with the rows selected by a boolean mask, slice or index array (a
         slice gives views of these arrays, not copies)."""
-        return FixArray(*[getattr(self, k)[index] for k in _NAMES])
+        return FixArray(*[getattr(self, k)[index] for k in COLUMN_NAMES])
 
     def sorted_by_time(self) -> FixArray:
         """Stable sort by t_ns."""
@@ -126,7 +128,7 @@ class FixArray:
         """Concatenate fix arrays in order."""
         if not parts:
             return FixArray.empty(0)
-        return FixArray(*[np.concatenate([getattr(p, k) for p in parts]) for k in _NAMES])
+        return FixArray(*[np.concatenate([getattr(p, k) for p in parts]) for k in COLUMN_NAMES])
 
     def record(self, i: int) -> dict[str, Any]:
         """Row i as a plain dict (missing values as None)."""
@@ -138,10 +140,6 @@ class FixArray:
             else:
                 out[k] = x
         return out
-
-
-#: the columns in FixArray's field order (its positional arguments)
-_NAMES: tuple[str, ...] = tuple(COLUMNS)
 
 
 class FixBuilder:

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from navtest.errors import ParseError, SourceError
-from navtest.fixes import FixArray
+from navtest.fixes import COLUMN_NAMES, COLUMNS, FixArray
 from navtest.frame import LocalFrame
 from navtest.logio import tum
 from navtest.logio.report import MAX_EXAMPLES, InputReport
@@ -150,6 +150,11 @@ def _csv_float(text: str) -> float:
 
 
 _INT64 = 1 << 63
+_POSITION = ("lat_deg", "lon_deg", "h_m")
+#: the float columns a CSV row gives by their FixArray names (NaN when absent)
+_CSV_FLOATS = tuple(
+    k for k, (dt, _fill) in COLUMNS.items() if dt is np.float64 and k not in _POSITION
+)
 #: largest |east|, |north|, |up| of an ENU CSV row (further is not a place in a trial frame)
 MAX_ENU_M = 1e7
 
@@ -248,24 +253,10 @@ def parse_csv_bytes(
         )
     if unknown:
         rep.notes.append(f"CSV columns ignored: {', '.join(unknown)}")
-    out: dict[str, list[Any]] = {
-        k: []
-        for k in (
-            "t_ns",
-            "a",
-            "b",
-            "c",
-            "quality",
-            "sats",
-            "hdop",
-            "h_acc_m",
-            "speed_mps",
-            "course_deg",
-            "corr_age_s",
-            "seq",
-        )
-    }
-    pa, pb, pc = ("east_m", "north_m", "up_m") if enu else ("lat_deg", "lon_deg", "h_m")
+    # one list per FixArray column; in an ENU CSV the position columns hold east/north/up
+    # until the frame converts them below
+    out: dict[str, list[Any]] = {k: [] for k in COLUMN_NAMES}
+    pa, pb, pc = ("east_m", "north_m", "up_m") if enu else _POSITION
     while True:
         try:
             row = next(reader)
@@ -292,64 +283,26 @@ def parse_csv_bytes(
             c = _csv_float(get(pc)) if pc in cols else (0.0 if enu else math.nan)
             q = _csv_quality(get("quality")) if "quality" in cols and get("quality").strip() else 4
             sats = int(_csv_float(get("sats"))) if get("sats").strip() else -1
-            if "speed_mps" in cols:
-                spd = _csv_float(get("speed_mps"))
-            elif "speed_kmh" in cols:
-                spd = _csv_float(get("speed_kmh")) / 3.6
-            else:
-                spd = math.nan
-            vals = (
-                _csv_float(get("hdop")),
-                _csv_float(get("h_acc_m")),
-                spd,
-                _csv_float(get("course_deg")),
-                _csv_float(get("corr_age_s")),
-            )
+            floats = {k: _csv_float(get(k)) for k in _CSV_FLOATS}
+            if "speed_mps" not in cols and "speed_kmh" in cols:
+                floats["speed_mps"] = _csv_float(get("speed_kmh")) / 3.6
             seq = int(get("seq")) if get("seq").strip() else -1
-            _check_csv_row(t, a, b, c, enu, sats, seq, vals)
+            _check_csv_row(t, a, b, c, enu, sats, seq, tuple(floats.values()))
         except (ValueError, OverflowError) as e:
             _bad_row(rep, source, row_no, str(e))
             continue
-        out["t_ns"].append(t)
-        out["a"].append(a)
-        out["b"].append(b)
-        out["c"].append(c)
-        out["quality"].append(q)
-        out["sats"].append(sats)
-        for k, v in zip(
-            ("hdop", "h_acc_m", "speed_mps", "course_deg", "corr_age_s"), vals, strict=True
-        ):
+        fix = {"t_ns": t, "lat_deg": a, "lon_deg": b, "h_m": c, "quality": q, "sats": sats}
+        fix.update(floats, seq=seq)
+        for k, v in fix.items():
             out[k].append(v)
-        out["seq"].append(seq)
     if "quality" not in cols:
         rep.notes.append(ASSUMED_QUALITY_NOTE.format(what="the CSV"))
-    a_arr = np.asarray(out["a"], dtype=np.float64)
-    b_arr = np.asarray(out["b"], dtype=np.float64)
-    c_arr = np.asarray(out["c"], dtype=np.float64)
+    arrays = {k: np.asarray(v, dtype=COLUMNS[k][0]) for k, v in out.items()}
     if enu:
         assert frame is not None
-        lat, lon, h = frame.to_geodetic(a_arr, b_arr, c_arr)
-    else:
-        lat, lon, h = a_arr, b_arr, c_arr
-    fixes = FixArray.from_columns(
-        t_ns=np.asarray(out["t_ns"], dtype=np.int64),
-        lat_deg=lat,
-        lon_deg=lon,
-        h_m=h,
-        **{
-            k: out[k]
-            for k in (
-                "quality",
-                "sats",
-                "hdop",
-                "h_acc_m",
-                "speed_mps",
-                "course_deg",
-                "corr_age_s",
-                "seq",
-            )
-        },
-    )
+        geodetic = frame.to_geodetic(*(arrays[k] for k in _POSITION))
+        arrays.update(zip(_POSITION, geodetic, strict=True))
+    fixes = FixArray.from_columns(**arrays)
     rep.epochs = len(fixes)
     rep.messages = {"csv_row": len(fixes)}
     return fixes, rep

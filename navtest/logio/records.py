@@ -48,22 +48,19 @@ HALF_DAY_MS = 43_200_000
 SAME_EPOCH_MS = 4
 NO_TIME = np.iinfo(np.int64).min
 
-#: record columns in tuple order, with dtype and missing value
+#: record columns in tuple order, with dtype and missing value: the message's time, then the
+#: fix columns a message measures (navtest.fixes.COLUMNS but t_ns and seq; a missing quality
+#: is -1 here, as 0 is a fix saying "invalid"), then where the message stood
 REC_COLUMNS: tuple[tuple[str, type[np.generic], float | int], ...] = (
     ("kind", np.int8, 0),
     ("tod_ms", np.int64, -1),  # UTC time of day, ms; -1 = none (VTG)
     ("day", np.int64, -1),  # own date as days since 1970-01-01; -1 = none
     ("t_ns", np.int64, NO_TIME),  # exact UTC time (NAV-PVT); NO_TIME = none
-    ("lat_deg", np.float64, np.nan),
-    ("lon_deg", np.float64, np.nan),
-    ("h_m", np.float64, np.nan),
-    ("quality", np.int8, -1),
-    ("sats", np.int16, -1),
-    ("hdop", np.float64, np.nan),
-    ("h_acc_m", np.float64, np.nan),
-    ("speed_mps", np.float64, np.nan),
-    ("course_deg", np.float64, np.nan),
-    ("corr_age_s", np.float64, np.nan),
+    *(
+        (name, dt, -1 if name == "quality" else fill)
+        for name, (dt, fill) in FIX_COLUMNS.items()
+        if name not in ("t_ns", "seq")
+    ),
     ("offset", np.int64, -1),  # byte offset of the message in its input
 )
 REC_NAMES = tuple(c[0] for c in REC_COLUMNS)
@@ -235,8 +232,7 @@ def assemble(
 
     cols: dict[str, npt.NDArray[Any]] = {}
     for col, kinds in _PRIORITY.items():
-        dt = np.dtype(FIX_COLUMNS[col][0])
-        fill: float | int = np.nan if dt.kind == "f" else (-1 if col == "sats" else 0)
+        dt, fill = FIX_COLUMNS[col]
         a = np.full(n_ep, fill, dtype=dt)
         e, i = first_per_epoch(col, kinds)
         a[e] = recs[col][i]
