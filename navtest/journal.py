@@ -25,6 +25,7 @@ from typing import IO, Any
 
 from navtest import schema
 from navtest.errors import ConfigError
+from navtest.ratelog import RateLog
 
 log = logging.getLogger("navtest.journal")
 
@@ -71,6 +72,7 @@ class Journal:
         self.files: list[Path] = []
         self.messages = 0
         self.errors = 0
+        self._error_log = RateLog(log, 5.0)
         self._writer: Any = None
         self._stream: IO[bytes] | None = None
         self._schemas: dict[str, int] = {}
@@ -147,10 +149,11 @@ class Journal:
             self.messages += 1
             self._dirty = True
         except OSError as e:
-            # a full disk must not stop the rover publishing: count, log once per burst
+            # a full disk must not stop the rover publishing: count, log at most every 5 s
             self.errors += 1
-            if self.errors == 1 or self.errors % 1000 == 0:
-                log.error("journal %s: write failed (%d so far): %s", self.path, self.errors, e)
+            self._error_log.hit(
+                "write", logging.ERROR, "journal %s: write failed: %s", self.path, e
+            )
         self.maybe_flush()
 
     def maybe_flush(self, now: float | None = None) -> None:
@@ -171,7 +174,9 @@ class Journal:
             self._dirty = False
         except OSError as e:
             self.errors += 1
-            log.error("journal %s: flush failed: %s", self.path, e)
+            self._error_log.hit(
+                "flush", logging.ERROR, "journal %s: flush failed: %s", self.path, e
+            )
 
     def _close(self) -> None:
         if self._writer is not None:

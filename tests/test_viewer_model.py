@@ -467,6 +467,19 @@ def test_intake_decodes_counts_bad_samples_and_keeps_order() -> None:
     assert "r2" not in model.rovers or len(model.rovers["r2"].track) == 0
 
 
+def test_intake_counts_a_flood_of_bad_samples_in_one_log_line(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    from viewer.view import Intake
+
+    intake = Intake()
+    with caplog.at_level("WARNING", logger="navtest.viewer"):
+        for _ in range(10_000):
+            intake.reject("navtest/demo/rover/r1/fix", "not_msgpack", "junk")
+    assert intake.rejects == {"rover:not_msgpack": 10_000}
+    assert len(caplog.records) == 1
+
+
 def test_view_markers_plots_labels_and_static_scene() -> None:
     from viewer import view
 

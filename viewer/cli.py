@@ -163,5 +163,5 @@ def run(ns: argparse.Namespace) -> int:
                     s.undeclare()
             session.close()
     if app.rejects:
-        log.info("rejected messages by reason: %s", app.rejects)
+        log.info("rejected messages by reason: %s", dict(app.rejects))
     return 0

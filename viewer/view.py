@@ -20,6 +20,7 @@ import numpy.typing as npt
 
 from navtest import schema
 from navtest.errors import SchemaError
+from navtest.ratelog import RateLog
 from navtest.trial import CirclePath, LinePath, PolygonPath, PolylinePath, SinePath, Trial
 from viewer import geometry, panels
 from viewer.model import BaseView, RoverView, Track, ViewerModel, solution_name
@@ -46,7 +47,9 @@ class Intake:
 
     def __init__(self) -> None:
         self.inbox: queue.SimpleQueue[Sample] = queue.SimpleQueue()
-        self.rejects: dict[str, int] = {}
+        self._reject_log = RateLog(log, 5.0)
+        #: refused samples by "<kind>:<reason>" since the start
+        self.rejects: dict[str, int] = self._reject_log.counts
         #: fixes applied so far (the page's fixes/s)
         self.fix_count = 0
 
@@ -55,13 +58,16 @@ class Intake:
         self.inbox.put((key, payload, rx_ns))
 
     def reject(self, key: str, reason: str, detail: str) -> None:
-        """Count a refused sample; logged the first time and every 1000th per reason."""
+        """Count a refused sample; logged at most once per kind and reason every 5 s."""
         kind = key.split("/")[2] if key.count("/") >= 3 else "?"
-        k = f"{kind}:{reason}"
-        n = self.rejects.get(k, 0) + 1
-        self.rejects[k] = n
-        if n == 1 or n % 1000 == 0:
-            log.warning("rejected message on %s (%s, %d so far): %s", key, reason, n, detail)
+        self._reject_log.hit(
+            f"{kind}:{reason}",
+            logging.WARNING,
+            "rejected message on %s (%s): %s",
+            key,
+            reason,
+            detail,
+        )
 
     def drain(self, model: ViewerModel, limit: int = 200_000) -> int:
         """Decode and apply up to `limit` queued samples to `model`; returns how many were
