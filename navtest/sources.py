@@ -75,6 +75,21 @@ class Disconnected(Exception):
     """Raised by a source's raw I/O when the link is gone (the base class reconnects)."""
 
 
+def recv_some(s: socket.socket, timeout_s: float, peer: str) -> bytes:
+    """Up to READ_SIZE bytes from socket `s`, b"" when none come within timeout_s; raises
+    Disconnected (naming `peer`) when the connection is lost or closed."""
+    s.settimeout(timeout_s)
+    try:
+        data = s.recv(READ_SIZE)
+    except TimeoutError:
+        return b""
+    except OSError as e:
+        raise Disconnected(f"connection to {peer} lost: {e}") from e
+    if not data:
+        raise Disconnected(f"{peer} closed the connection")
+    return data
+
+
 class ByteSource(ABC):
     """A reconnecting byte stream. Subclasses implement `_connect`, `_read_raw`, `_write_raw`
     and `_disconnect`; this class adds back-off, counters, state and thread safety between
@@ -306,16 +321,7 @@ class TcpSource(ByteSource):
         s = self._sock
         if s is None:
             raise Disconnected("not connected")
-        s.settimeout(timeout_s)
-        try:
-            data = s.recv(READ_SIZE)
-        except TimeoutError:
-            return b""
-        except OSError as e:
-            raise Disconnected(f"connection to {self.host}:{self.port} lost: {e}") from e
-        if not data:
-            raise Disconnected(f"{self.host}:{self.port} closed the connection")
-        return data
+        return recv_some(s, timeout_s, f"{self.host}:{self.port}")
 
     def _write_raw(self, data: bytes) -> int:
         s = self._sock
@@ -835,15 +841,9 @@ class NtripSource(ByteSource):
         if self._pending:
             out, self._pending = self._pending, b""
             return out
-        s.settimeout(timeout_s)
-        try:
-            raw = s.recv(READ_SIZE)
-        except TimeoutError:
-            return b""
-        except OSError as e:
-            raise Disconnected(f"connection to caster lost: {e}") from e
+        raw = recv_some(s, timeout_s, f"caster {self.url.host}:{self.url.port}")
         if not raw:
-            raise Disconnected(f"caster {self.url.host}:{self.url.port} closed the connection")
+            return b""
         data = self._chunked.feed(raw) if self._chunked else raw
         if self._chunked is not None and self._chunked.done:
             raise Disconnected("caster ended the NTRIP v2 stream")
