@@ -106,7 +106,7 @@ def spawn_logged(
         )
 
 
-def stop_process(p: subprocess.Popen[bytes] | None, timeout_s: float = 10.0) -> None:
+def stop_process(p: subprocess.Popen[Any] | None, timeout_s: float = 10.0) -> None:
     """SIGINT (a clean shutdown) for a process we started, SIGKILL after `timeout_s`."""
     if p is None or p.poll() is not None:
         return

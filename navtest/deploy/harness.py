@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import threading
@@ -21,7 +20,7 @@ from types import TracebackType
 from typing import Any
 
 from navtest.errors import ConfigError
-from navtest.proc import child_env
+from navtest.proc import child_env, stop_process
 
 
 class RouterProcess:
@@ -113,13 +112,7 @@ class RouterProcess:
         p = self.proc
         if p is None:
             return None
-        if p.poll() is None:
-            p.send_signal(signal.SIGINT)
-            try:
-                p.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
+        stop_process(p, timeout_s)
         if self._reader is not None:
             self._reader.join(2)
         return p.returncode
