@@ -17,6 +17,7 @@ from typing import Any
 from evaluator.report import Split, build_report
 from navtest.errors import ConfigError, NavtestError, SourceError
 from navtest.fixes import FixArray
+from navtest.logio.report import read_input_bytes
 from navtest.trial import Trial
 
 MCAP_MAGIC = b"\x89MCAP"
@@ -92,11 +93,7 @@ def default_split(trial: Trial) -> tuple[Split, list[str]]:
 
 
 def _is_mcap(path: Path) -> bool:
-    try:
-        with path.open("rb") as f:
-            return f.read(5) == MCAP_MAGIC
-    except OSError as e:
-        raise SourceError(f"{path}: cannot read: {e.strerror or e}") from e
+    return read_input_bytes(path, len(MCAP_MAGIC)) == MCAP_MAGIC
 
 
 def read_input(path: Path, trial: Trial, topic: str | None = None) -> tuple[FixArray, Any]:

@@ -15,11 +15,11 @@ from typing import Any
 
 import numpy as np
 
-from navtest.errors import ParseError, SourceError
+from navtest.errors import ParseError
 from navtest.fixes import COLUMN_NAMES, COLUMNS, FixArray
 from navtest.frame import LocalFrame
 from navtest.logio import tum
-from navtest.logio.report import MAX_EXAMPLES, InputReport
+from navtest.logio.report import MAX_EXAMPLES, InputReport, read_input_bytes
 from navtest.logio.stream import StreamDecoder
 from navtest.quality import QUALITY_NAMES
 
@@ -452,8 +452,4 @@ def read_log(
     unknown format (malformed content inside a known format is only counted).
     """
     p = Path(path)
-    try:
-        data = p.read_bytes()
-    except OSError as e:
-        raise SourceError(f"{p}: cannot read: {e.strerror or e}") from e
-    return parse_log_bytes(data, str(p), frame=frame, latlon=latlon)
+    return parse_log_bytes(read_input_bytes(p), str(p), frame=frame, latlon=latlon)

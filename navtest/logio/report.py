@@ -1,13 +1,29 @@
-"""InputReport: what a reader found in one input (counts per message type and error reason)."""
+"""InputReport: what a reader found in one input (counts per message type and error reason),
+and the one way an input file is read."""
 
 from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
+
+from navtest.errors import SourceError
 
 #: how many error examples a report keeps
 MAX_EXAMPLES = 20
+
+
+def read_input_bytes(path: Path, limit: int | None = None) -> bytes:
+    """The bytes of input file `path` (only its first `limit` bytes when given); raises
+    SourceError naming the file and why it cannot be read."""
+    try:
+        if limit is None:
+            return path.read_bytes()
+        with path.open("rb") as f:
+            return f.read(limit)
+    except OSError as e:
+        raise SourceError(f"{path}: cannot read: {e.strerror or e}") from e
 
 
 @dataclass

@@ -22,9 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from navtest.errors import ParseError, SourceError
+from navtest.errors import ParseError
 from navtest.fixes import FixArray
-from navtest.logio.report import InputReport
+from navtest.logio.report import InputReport, read_input_bytes
 from navtest.quality import QUALITY_NAMES
 from navtest.trial import RosOptions
 
@@ -38,11 +38,7 @@ COV_UNKNOWN = 0
 
 
 def _head(path: Path, n: int = 16) -> bytes:
-    try:
-        with path.open("rb") as f:
-            return f.read(n)
-    except OSError as e:
-        raise SourceError(f"{path}: cannot read: {e.strerror or e}") from e
+    return read_input_bytes(path, n)
 
 
 def _mcap_is_bag(path: Path) -> bool:

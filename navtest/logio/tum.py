@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from navtest.errors import ParseError, SourceError
+from navtest.errors import ParseError
+from navtest.logio.report import read_input_bytes
 
 F64 = npt.NDArray[np.float64]
 
@@ -214,11 +215,7 @@ def read_tum(path: str | Path, latlon: bool | None = None) -> TumTrajectory:
     Raises ParseError naming file and line on malformed content, SourceError if unreadable.
     """
     p = Path(path)
-    try:
-        data = p.read_bytes()
-    except OSError as e:
-        raise SourceError(f"{p}: cannot read: {e.strerror or e}") from e
-    return parse_tum_bytes(data, str(p), latlon=latlon)
+    return parse_tum_bytes(read_input_bytes(p), str(p), latlon=latlon)
 
 
 def looks_like_tum(head: bytes) -> bool:
