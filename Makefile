@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 BIN := $(VENV)/bin
 DEMO_ARGS ?=
 
-.PHONY: demo test test-fast lint typecheck bench clean test-deps
+.PHONY: demo test test-fast fuzz lint typecheck bench clean test-deps
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -33,12 +33,16 @@ test-deps: $(STAMP)
 RERUNS := --reruns 2 --reruns-delay 2
 
 test: lint typecheck test-deps
-	$(BIN)/python -m pytest -q -m "not slow" $(RERUNS) tests
-	$(BIN)/python -m pytest -q -m "slow" $(RERUNS) tests
+	$(BIN)/python -m pytest -q -m "not slow and not fuzz_long" $(RERUNS) tests
+	$(BIN)/python -m pytest -q -m "slow and not fuzz_long" $(RERUNS) tests
 
 # The fast default run while developing.
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not slow" tests
+	$(BIN)/python -m pytest -q -m "not slow and not fuzz_long" tests
+
+# The long fuzz runs: >= 100,000 inputs per target, in shards (hours on 2 cores; not in CI).
+fuzz: $(STAMP)
+	$(BIN)/python -m pytest -q -s -m fuzz_long tests/fuzz
 
 bench: $(STAMP)
 	@for b in bench/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done

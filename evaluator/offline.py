@@ -18,9 +18,8 @@ from evaluator.report import Split, build_report
 from navtest.errors import ConfigError, NavtestError, SourceError
 from navtest.fixes import FixArray
 from navtest.logio.report import read_input_bytes
+from navtest.recording.convention import MAGIC
 from navtest.trial import Trial
-
-MCAP_MAGIC = b"\x89MCAP"
 
 
 def parse_log_arg(arg: str) -> tuple[str, Path]:
@@ -93,7 +92,7 @@ def default_split(trial: Trial) -> tuple[Split, list[str]]:
 
 
 def _is_mcap(path: Path) -> bool:
-    return read_input_bytes(path, len(MCAP_MAGIC)) == MCAP_MAGIC
+    return read_input_bytes(path, len(MAGIC)) == MAGIC
 
 
 def read_input(path: Path, trial: Trial, topic: str | None = None) -> tuple[FixArray, Any]:

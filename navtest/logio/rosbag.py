@@ -26,13 +26,13 @@ from navtest.errors import ParseError
 from navtest.fixes import FixArray
 from navtest.logio.report import InputReport, read_input_bytes
 from navtest.quality import QUALITY_NAMES
+from navtest.recording.convention import MAGIC
 from navtest.trial import RosOptions
 
 NAVSATFIX_TYPES = ("sensor_msgs/msg/NavSatFix", "sensor_msgs/NavSatFix")
 LOCATIONFIX = "foxglove.LocationFix"
 ROS1_MAGIC = b"#ROSBAG V2.0"
 SQLITE_MAGIC = b"SQLite format 3\x00"
-MCAP_MAGIC = b"\x89MCAP"
 #: NavSatFix position_covariance_type COVARIANCE_TYPE_UNKNOWN
 COV_UNKNOWN = 0
 
@@ -72,7 +72,7 @@ def is_bag(path: Path) -> bool:
     head = _head(path)
     if head.startswith(ROS1_MAGIC) or head.startswith(SQLITE_MAGIC):
         return True
-    return head.startswith(MCAP_MAGIC) and _mcap_is_bag(path)
+    return head.startswith(MAGIC) and _mcap_is_bag(path)
 
 
 def _quality(status: int, std_m: float, cov_type: int, opt: RosOptions) -> int:
@@ -247,7 +247,7 @@ def read_bag(
     opt = options or RosOptions()
     rows = _Rows()
     got = None
-    if p.is_file() and _head(p).startswith(MCAP_MAGIC):
+    if p.is_file() and _head(p).startswith(MAGIC):
         got = _read_foxglove(p, topic, opt, rows)
     if got is None:
         got = _read_ros(p, topic, opt, rows)

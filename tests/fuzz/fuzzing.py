@@ -2,14 +2,16 @@
 per-input CPU limit, and strategies that mutate real seed files and split byte streams.
 
 A target is one `check(input)` function that raises AssertionError for a finding, made into
-two tests by `fuzz_tests`:
+three tests by `fuzz_tests`:
 
-    test_reader, test_reader_slow = fuzz_tests(my_inputs(), check)
+    test_reader, test_reader_ci, test_reader_long = fuzz_tests(my_inputs(), check)
 
-`test_reader` runs FAST_EXAMPLES inputs in the default run (derandomized: the same inputs on
-every run, so CI is repeatable); `test_reader_slow` (`@pytest.mark.slow`) runs SLOW_EXAMPLES
-in SLOW_SHARDS shards, shard k seeded with k (repeatable too, and the shards can run in
-parallel: `pytest 'tests/fuzz/test_x.py::test_reader_slow[3]'`). No example database. Each input must finish within
+`test_reader` runs FAST_EXAMPLES inputs in the default run and `test_reader_ci`
+(`@pytest.mark.slow`, so in CI's `make test`) CI_EXAMPLES, both derandomized (the same inputs
+on every run, so CI is repeatable); `test_reader_long` (`@pytest.mark.fuzz_long`, `make fuzz`)
+runs LONG_EXAMPLES in LONG_SHARDS shards, shard k seeded with k (repeatable too, and the shards
+can run in parallel: `pytest 'tests/fuzz/test_x.py::test_reader_long[3]'`). No example
+database. Each input must finish within
 MAX_INPUT_CPU_S of CPU time (CPU, not wall: the machines are shared). A run prints one line:
 target, inputs, seconds, slowest input. NAVTEST_FUZZ_EXAMPLES overrides FAST_EXAMPLES.
 """
@@ -29,9 +31,10 @@ from tests.conftest import DATA
 
 T = TypeVar("T")
 
-FAST_EXAMPLES = int(os.environ.get("NAVTEST_FUZZ_EXAMPLES", "2000"))
-SLOW_EXAMPLES = 100_000
-SLOW_SHARDS = 20
+FAST_EXAMPLES = int(os.environ.get("NAVTEST_FUZZ_EXAMPLES", "300"))
+CI_EXAMPLES = 3000
+LONG_EXAMPLES = 100_000
+LONG_SHARDS = 20
 MAX_INPUT_CPU_S = 1.0
 
 
@@ -54,9 +57,11 @@ def fuzz_tests(
     check: Callable[[T], None],
     *,
     fast: int = FAST_EXAMPLES,
-    slow: int = SLOW_EXAMPLES,
-) -> tuple[Callable[[], None], Callable[[], None]]:
-    """(default-run test, slow-marked test) running `check` on `fast` / `slow` inputs."""
+    ci: int = CI_EXAMPLES,
+    long: int = LONG_EXAMPLES,
+) -> tuple[Callable[[], None], Callable[[], None], Callable[[int], None]]:
+    """(default-run test, slow-marked CI test, sharded fuzz_long test) running `check` on
+    `fast` / `ci` / `long` inputs."""
     name = getattr(check, "__name__", "fuzz")
 
     def run(n: int, shard: int | None = None) -> None:
@@ -86,11 +91,17 @@ def fuzz_tests(
         run(fast)
 
     @pytest.mark.slow
-    @pytest.mark.parametrize("shard", range(SLOW_SHARDS))
-    def test_slow(shard: int) -> None:
-        run(-(-slow // SLOW_SHARDS), shard)
+    @pytest.mark.timeout(1200)
+    def test_ci() -> None:
+        run(ci)
 
-    return test_fast, test_slow
+    @pytest.mark.fuzz_long
+    @pytest.mark.timeout(3600)
+    @pytest.mark.parametrize("shard", range(LONG_SHARDS))
+    def test_long(shard: int) -> None:
+        run(-(-long // LONG_SHARDS), shard)
+
+    return test_fast, test_ci, test_long
 
 
 def seed_files(*patterns: str) -> list[bytes]:

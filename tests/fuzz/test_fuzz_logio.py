@@ -44,4 +44,4 @@ def receiver_log(case: tuple[bytes, bool]) -> None:
     json.dumps(rep.to_json())
 
 
-test_receiver_log, test_receiver_log_slow = fuzz_tests(INPUTS, receiver_log)
+test_receiver_log, test_receiver_log_ci, test_receiver_log_long = fuzz_tests(INPUTS, receiver_log)

@@ -24,6 +24,7 @@ from hypothesis import strategies as st
 from navtest import schema
 from navtest.errors import NavtestError
 from navtest.recording import RecordingWriter, iter_messages, read_recording
+from tests.fuzz.fuzzing import CI_EXAMPLES, FAST_EXAMPLES, LONG_EXAMPLES
 
 T0 = 1_780_272_000_000_000_000
 
@@ -158,16 +159,23 @@ def test_seeds_read_cleanly() -> None:
 
 
 def test_fuzz_mcap_reader() -> None:
-    """A few thousand mutated recordings: nothing but NavtestError escapes."""
-    _run(3000)
+    """Mutated recordings: nothing but NavtestError escapes."""
+    _run(FAST_EXAMPLES)
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(3600)
+@pytest.mark.timeout(1200)
+def test_fuzz_mcap_reader_ci() -> None:
+    """A few thousand mutated recordings (CI)."""
+    _run(CI_EXAMPLES)
+
+
+@pytest.mark.fuzz_long
+@pytest.mark.timeout(3600 * 4)
 def test_fuzz_mcap_reader_long() -> None:
     """100,000 mutated recordings; prints the slowest input's time."""
     t0 = time.perf_counter()
-    slowest, n = _run(100_000)
+    slowest, n = _run(LONG_EXAMPLES)
     print(f"mcap fuzz: {n} inputs in {time.perf_counter() - t0:.0f} s, slowest {slowest:.3f} s")
-    assert n >= 100_000
+    assert n >= LONG_EXAMPLES
     assert slowest < 5.0  # each input is a small file: seconds would be a runaway

@@ -53,4 +53,4 @@ def rtcm_framer(case: tuple[bytes, list[bytes]]) -> None:
     assert f.frames == len(frames) and f.bytes_total == len(data)
 
 
-test_rtcm_framer, test_rtcm_framer_slow = fuzz_tests(INPUTS, rtcm_framer)
+test_rtcm_framer, test_rtcm_framer_ci, test_rtcm_framer_long = fuzz_tests(INPUTS, rtcm_framer)

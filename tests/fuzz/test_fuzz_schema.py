@@ -23,6 +23,7 @@ from hypothesis import strategies as st
 
 from navtest import schema
 from navtest.errors import SchemaError
+from tests.fuzz.fuzzing import CI_EXAMPLES, FAST_EXAMPLES, LONG_EXAMPLES
 
 TYPES = schema.message_types()
 _I64 = (1 << 63) - 1
@@ -179,10 +180,11 @@ def hostile(draw: st.DrawFn) -> bytes:
 # ------------------------------------------------------------------------ targets
 
 _FAST = settings(
-    max_examples=2000, derandomize=True, deadline=None, database=None,
+    max_examples=FAST_EXAMPLES, derandomize=True, deadline=None, database=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
 )  # fmt: skip
-_SLOW = settings(_FAST, max_examples=100_000)
+_CI = settings(_FAST, max_examples=CI_EXAMPLES)
+_LONG = settings(_FAST, max_examples=LONG_EXAMPLES)
 
 
 @_FAST
@@ -198,14 +200,32 @@ def test_decode_raises_only_schema_error(payload: bytes) -> None:
 
 
 @pytest.mark.slow
-@_SLOW
+@pytest.mark.timeout(1200)
+@_CI
+@given(any_message)
+def test_every_valid_message_round_trips_ci(m: schema.Message) -> None:
+    check_round_trip(m)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1200)
+@_CI
+@given(hostile())
+def test_decode_raises_only_schema_error_ci(payload: bytes) -> None:
+    check_decode(payload)
+
+
+@pytest.mark.fuzz_long
+@pytest.mark.timeout(3600 * 4)
+@_LONG
 @given(any_message)
 def test_every_valid_message_round_trips_long(m: schema.Message) -> None:
     check_round_trip(m)
 
 
-@pytest.mark.slow
-@_SLOW
+@pytest.mark.fuzz_long
+@pytest.mark.timeout(3600 * 4)
+@_LONG
 @given(hostile())
 def test_decode_raises_only_schema_error_long(payload: bytes) -> None:
     check_decode(payload)

@@ -46,4 +46,6 @@ def stream_decoder(case: tuple[bytes, list[bytes]]) -> None:
     assert dec.epochs == one.epochs == cols[0].shape[0]
 
 
-test_stream_decoder, test_stream_decoder_slow = fuzz_tests(INPUTS, stream_decoder)
+test_stream_decoder, test_stream_decoder_ci, test_stream_decoder_long = fuzz_tests(
+    INPUTS, stream_decoder
+)

@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 from navtest.errors import TrialError
 from navtest.pathio import read_path_file
 from navtest.trial import Trial, load_trial, parse_trial, valid_id
+from tests.fuzz.fuzzing import CI_EXAMPLES, FAST_EXAMPLES, LONG_EXAMPLES
 
 GEOJSON = json.dumps(
     {
@@ -103,8 +104,8 @@ id = "r3"
 path = { kind = "polyline", vertices_m = [[0.0, 0.0], [10.0, 0.0]] }
 """
 
-FEW = 1500  # inputs per part (structured, mutated trial, mutated path files), default run
-MANY = 100_000
+# inputs per part (structured, mutated trial, mutated path files)
+FEW, CI, MANY = FAST_EXAMPLES, CI_EXAMPLES, LONG_EXAMPLES
 
 
 @pytest.fixture(scope="module")
@@ -346,7 +347,23 @@ def test_fuzz_trial_loader(world: Path, tmp_path: Path) -> None:
     _run(world, tmp_path, FEW)
 
 
+def _copy_paths(tmp_path: Path) -> None:
+    for name, text in PATH_FILES.items():
+        (tmp_path / name).write_text(text)
+    (tmp_path / "field").mkdir()
+    for name, text in AGO.items():
+        (tmp_path / "field" / name).write_text(text)
+
+
 @pytest.mark.slow
+@pytest.mark.timeout(1200)
+def test_fuzz_trial_loader_ci(world: Path, tmp_path: Path) -> None:
+    _copy_paths(tmp_path)
+    _run(world, tmp_path, CI)
+
+
+@pytest.mark.fuzz_long
+@pytest.mark.timeout(3600 * 4)
 def test_fuzz_trial_loader_long(world: Path, tmp_path: Path) -> None:
     for name, text in PATH_FILES.items():
         (tmp_path / name).write_text(text)
