@@ -653,3 +653,18 @@ def test_tum_values_out_of_range_name_the_row() -> None:
     assert ei.value.reason == "out_of_range"
     with pytest.raises(ParseError, match="int64 nanosecond"):
         parse_log_bytes(b"# timestamp lat lon h\n1e300 2 3 4 0 0 0 1\n", "t.tum")
+
+
+def test_enu_csv_row_without_up_lies_on_the_frame_plane() -> None:
+    """An empty up_m cell is the frame's plane, as a CSV without the column: the fix keeps its
+    east/north position instead of becoming NaN; an empty east is a fix without a position."""
+    from navtest.frame import LocalFrame, Origin
+
+    frame = LocalFrame(Origin(41.76, 123.42, 40.0))
+    data = b"t_s,east_m,north_m,up_m,quality\n100,1.0,2.0,0.0,4\n101,1.5,2.5,,4\n102,,3.0,0.1,4\n"
+    fixes, rep = parse_log_bytes(data, "enu.csv", frame=frame)
+    assert len(fixes) == 3 and not rep.errors
+    e, n, u = frame.to_enu(fixes.lat_deg[:2], fixes.lon_deg[:2], fixes.h_m[:2])
+    assert np.allclose(e, [1.0, 1.5], atol=1e-6) and np.allclose(n, [2.0, 2.5], atol=1e-6)
+    assert np.allclose(u, 0.0, atol=1e-6)
+    assert np.isnan(fixes.lat_deg[2])

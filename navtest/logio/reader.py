@@ -280,7 +280,9 @@ def parse_csv_bytes(
 
             t = int(get("t_ns")) if "t_ns" in cols else _csv_time_ns(get("t_s"))
             a, b = _csv_float(get(pa)), _csv_float(get(pb))
-            c = _csv_float(get(pc)) if pc in cols else (0.0 if enu else math.nan)
+            c = _csv_float(get(pc)) if pc in cols else math.nan
+            if enu and math.isnan(c):  # no up: on the frame's plane (NaN would void the fix)
+                c = 0.0
             q = _csv_quality(get("quality")) if "quality" in cols and get("quality").strip() else 4
             sats = int(_csv_float(get("sats"))) if get("sats").strip() else -1
             floats = {k: _csv_float(get(k)) for k in _CSV_FLOATS}
