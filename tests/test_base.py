@@ -25,6 +25,7 @@ import zenoh
 from pyrtcm import RTCMReader
 
 from navtest import keys, schema
+from navtest.proc import child_env
 from navtest.sources import strip_comment_header
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -84,7 +85,9 @@ class Procs:
 
     def start(self, name: str, *args: str) -> subprocess.Popen[bytes]:
         out = open(self.log_dir / f"{name}.log", "wb")  # noqa: SIM115 - owned by the process
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", "XDG_DATA_HOME": str(self.log_dir / "xdg")}
+        env = child_env(
+            {**os.environ, "PYTHONUNBUFFERED": "1", "XDG_DATA_HOME": str(self.log_dir / "xdg")}
+        )
         p = subprocess.Popen(
             [sys.executable, "-m", "navtest_cli.main", *args],
             cwd=ROOT,

@@ -21,6 +21,7 @@ import yaml
 
 from navtest.deploy.certs import init_certs
 from navtest.deploy.harness import RouterProcess
+from navtest.proc import child_env
 from navtest.trial import load_trial
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -95,6 +96,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Mapper, Ro
                 stdout=log,
                 stderr=subprocess.STDOUT,
                 cwd=tmp,
+                env=child_env(),
             )
         yield m, router
         dead = {n: p.returncode for n, p in procs.items() if p.poll() is not None}

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from navtest import recording
-from navtest.proc import pid_alive
+from navtest.proc import child_env, pid_alive
 from navtest.trial import load_trial
 from viewer.cli import DEMO_TRIAL
 
@@ -46,6 +46,7 @@ def test_demo_duration_reports_recording_no_leftovers(tmp_path: Path) -> None:
         stderr=subprocess.STDOUT,
         text=True,
         start_new_session=True,
+        env=child_env(),
     )
     try:
         stdout, _ = p.communicate(timeout=DURATION_S + 90)

@@ -20,6 +20,7 @@ import msgpack
 import pytest
 
 from evaluator.live_runs import evaluate_recording
+from navtest.proc import child_env
 from navtest.recording import read_recording
 from navtest.trial import load_trial
 
@@ -62,7 +63,7 @@ class Procs:
         log = open(self.logdir / f"{name}.log", "ab")  # noqa: SIM115 (owned by the process)
         p = subprocess.Popen(
             [*NAVTEST, *args], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            env=child_env({**os.environ, "PYTHONUNBUFFERED": "1"}),
         )  # fmt: skip
         self.procs[name] = p
         return p

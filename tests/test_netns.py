@@ -33,6 +33,7 @@ import pytest
 from navtest.deploy.certs import init_certs
 from navtest.deploy.harness import RouterProcess
 from navtest.deploy.router import client_config_dict, router_config_dict
+from navtest.proc import child_env
 from navtest.trial import load_trial
 
 pytestmark = [pytest.mark.slow, pytest.mark.netns, pytest.mark.timeout(420)]
@@ -154,6 +155,7 @@ class Topology:
             stderr=subprocess.STDOUT,
             text=True,
             cwd=self.tmp,
+            env=child_env(),
         )
         self.procs[name] = p
         return p

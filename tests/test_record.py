@@ -16,6 +16,7 @@ from typing import Any
 import pytest
 
 from navtest import keys, schema
+from navtest.proc import child_env
 from navtest.recording import read_recording
 from navtest.zconf import ZenohOptions, open_session, publisher_fix
 
@@ -28,7 +29,7 @@ def start_recorder(port: int, out: Path, *extra: str) -> subprocess.Popen[bytes]
         [*NAVTEST, "record", "--trial", "rec", "-o", str(out), "--flush-s", "0.5",
          "--no-default-endpoint", "--listen", f"tcp/127.0.0.1:{port}", *extra],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        env=child_env({**os.environ, "PYTHONUNBUFFERED": "1"}),
     )  # fmt: skip
 
 
