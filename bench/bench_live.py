@@ -18,7 +18,7 @@ Measured:
   bench's fixes carry t_gnss_ns = their publish time, and LiveMetrics names its last fix's
   time): how old the freshest fix in the live metrics is when a client gets them. The
   evaluator publishes a rover's live metrics right after reading the first fix of each of
-  the rover's live periods (evaluator/live.py, `_queue_if_fresh`), so this is transport +
+  the rover's live periods (evaluator/schedule.py, `LiveSchedule.released`), so this is transport +
   queueing + reception + the publication;
 - evaluator-side latency: the LiveMetrics' own t_pub_ns - the same fix's publication time:
   from the fix's publication to its effect on the live metrics the evaluator publishes

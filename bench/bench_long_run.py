@@ -91,7 +91,6 @@ def main() -> int:
                 ev.on_fix_sample(fix_keys[j], payloads[j], base + vt)
                 j += 1
             ev.step(base + vt)
-            ev.gc_tick(base + vt)  # the service loop's collector policy (evaluator.live)
             steps.append(time.perf_counter() - w0)
     st = np.array(steps) * 1e3
     # the evaluator's own time (handler + step; not the encoding of the test fixes) per tenth

@@ -13,9 +13,9 @@ asynchronous `get` on `navtest/<trial>/rover/<rover>/journal?from=..;to=..;after
 publish=1` (consolidation off: every chunk is a reply on the same key). At most one request per
 rover is outstanding; a gap not closed when its request ends is asked again after `backoff_s`,
 2x, 4x ..., and abandoned after `tries` requests (counted `backfill_failed`, logged). Replies
-are fed to `LiveEvaluator.on_fix_sample` like any sample on the fix key, and the batches the
-rover republishes on its fix key arrive through the subscription: both go through the normal
-dedupe (the second copy of each fix is a duplicate).
+go to the evaluator's normal path (`BackfillHost.backfill_reply`: validation, dedupe, reorder,
+late) like any sample on the fix key, and the batches the rover republishes on its fix key
+arrive through the subscription: the second copy of each fix is a duplicate.
 
 Revisions: a late fix (older than what was released) that falls in the span of a run whose
 final report was already published is kept for that run, for `revise_window_s` after the run
@@ -31,7 +31,8 @@ right at an automatic start or end can move that boundary by the missing fixes o
 final is still revised with every late fix inside the live run's span).
 
 Everything here runs on the evaluator's main loop, except the reply callbacks, which only put
-into a thread-safe queue.
+into a thread-safe queue. The manager knows the evaluator only as a `BackfillHost` and sends
+requests through a `Requester` (the service's Zenoh `get`; tests answer them in-process).
 """
 
 from __future__ import annotations
@@ -43,15 +44,16 @@ import queue
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
-from evaluator.live_runs import RunSlice, dedupe_sorted, rows_to_fixes
+from evaluator.live_runs import RunSlice, dedupe_sorted
+from evaluator.ordering import fix_columns
 from navtest import keys
 from navtest.fixes import FixArray
 from navtest.ratelog import RateLog
-from navtest.schema import BackfillRequest
+from navtest.schema import BackfillRequest, Fix
 
 log = logging.getLogger("navtest.evaluator")
 
@@ -61,8 +63,30 @@ BACKFILL_COUNTERS = (
     "backfill_errors", "late_into_final", "late_after_final", "revisions",
 )  # fmt: skip
 
-#: sends one request: (selector, on_reply(payload or None, error text or None), on_done)
+#: sends one request: (selector, on_reply(payload or None, error text or None), on_done);
+#: False when it could not be sent (no session yet, or closing)
 Requester = Callable[[str, Callable[[bytes | None, str | None], None], Callable[[], None]], bool]
+
+
+class BackfillHost(Protocol):
+    """What the manager needs of the evaluator."""
+
+    def backfill_reply(self, rover_id: str, payload: bytes, now: float) -> None:
+        """A reply payload (a FixBatch) of the rover's journal, to be taken like a sample on
+        its fix key (validation, dedupe, reorder, late fixes, revisions)."""
+
+    def revise(self, rover_id: str, sl: RunSlice, revision: int) -> None:
+        """Publish revision `revision` (1, 2, ...) of a finished run's final, evaluated on
+        `sl` (the run's fixes with the late ones)."""
+
+
+def no_requests(
+    _selector: str,
+    _on_reply: Callable[[bytes | None, str | None], None],
+    _on_done: Callable[[], None],
+) -> bool:
+    """A Requester with no transport: nothing is sent (the gap is asked again later)."""
+    return False
 
 
 @dataclass
@@ -157,7 +181,7 @@ class Finished:
     #: the loop's clock (s) when the manager first saw it (NaN until then)
     ended_mono: float = math.nan
     revision: int = 0
-    pending: list[tuple[Any, ...]] = field(default_factory=list)
+    pending: list[Fix] = field(default_factory=list)
     last_late_mono: float = -math.inf
 
     def contains(self, t_ns: int) -> bool:
@@ -260,9 +284,9 @@ class RoverBackfill:
         )
         self._wake()
 
-    def on_late(self, row: tuple[Any, ...]) -> None:
-        """A late fix (row: FixArray columns, then t_pub_ns) arrived: it may fill a gap."""
-        seq, t = row[11], row[0]
+    def on_late(self, f: Fix) -> None:
+        """A late fix arrived: it may fill a gap."""
+        seq, t = f.seq, f.t_gnss_ns
         for g in self.gaps:
             if g.covers(seq, t):
                 if seq in g.got:
@@ -285,13 +309,13 @@ class RoverBackfill:
                         )
                 return
 
-    def late_for_final(self, row: tuple[Any, ...], now: float) -> bool:
+    def late_for_final(self, fix: Fix, now: float) -> bool:
         """A late fix outside the open run: kept for the revision of the finished run whose
         span holds it (True), counted when that run's window has passed (True), else False."""
-        t = row[0]
+        t = fix.t_gnss_ns
         for f in reversed(self.finished):
             if f.contains(t):
-                f.pending.append(row)
+                f.pending.append(fix)
                 f.last_late_mono = now
                 self.count("late_into_final")
                 self._wake()
@@ -304,7 +328,7 @@ class RoverBackfill:
                     logging.WARNING,
                     "a late fix (seq %d) of run %d arrived after its revision window: counted, "
                     "the final stays as it is",
-                    row[11],
+                    fix.seq,
                     run,
                 )
                 return True
@@ -332,15 +356,24 @@ class RoverBackfill:
 
 
 class BackfillManager:
-    """Requests and revisions for every rover of a LiveEvaluator (see module doc). `tick` runs
-    on the main loop (from `step`); `finalized` is `_finalize`'s hook."""
+    """Requests and revisions for every rover of one evaluator (see module doc), of trial
+    `trial_name`. `tick` runs on the main loop; `finalized` is told of every final."""
 
-    def __init__(self, ev: Any, cfg: BackfillConfig, requester: Requester | None = None) -> None:
-        self.ev = ev
+    def __init__(
+        self,
+        host: BackfillHost,
+        cfg: BackfillConfig,
+        trial_name: str,
+        requester: Requester = no_requests,
+    ) -> None:
+        self.host = host
         self.cfg = cfg
-        #: sends a request (tests replace it); the default asks through the evaluator's session
-        self.requester: Requester = requester or self._zenoh_get
+        self.trial_name = trial_name
+        #: sends a request (the service's Zenoh `get`; tests replace it)
+        self.requester: Requester = requester
         self.totals: Counter[str] = Counter()
+        #: every rover adopted, and those with something to do
+        self.rovers: dict[str, RoverBackfill] = {}
         self.active: dict[str, RoverBackfill] = {}
         self._inbox: queue.SimpleQueue[tuple[str, Gap, bytes | None, str | None, bool]] = (
             queue.SimpleQueue()
@@ -352,43 +385,15 @@ class BackfillManager:
         rb.cfg = self.cfg
         rb.totals = self.totals
         rb.wake = self._wake
+        self.rovers[rb.id] = rb
 
     def _wake(self, rb: RoverBackfill) -> None:
         self.active[rb.id] = rb
 
     # ------------------------------------------------------------------ requests
-    def _zenoh_get(
-        self,
-        selector: str,
-        on_reply: Callable[[bytes | None, str | None], None],
-        on_done: Callable[[], None],
-    ) -> bool:
-        session = self.ev.session
-        if session is None:
-            return False
-        import zenoh
-
-        def cb(reply: Any) -> None:
-            try:
-                ok = reply.ok
-                if ok is not None:
-                    on_reply(ok.payload.to_bytes(), None)
-                else:
-                    on_reply(None, reply.err.payload.to_bytes().decode("utf-8", "replace"))
-            except Exception as e:  # a Zenoh callback must never raise
-                on_reply(None, f"internal: {type(e).__name__}: {e}")
-
-        session.get(
-            selector,
-            zenoh.handlers.Callback(cb, drop=on_done),
-            consolidation=zenoh.ConsolidationMode.NONE,
-            timeout=self.cfg.timeout_s,
-        )
-        return True
-
     def _send(self, rb: RoverBackfill, g: Gap, now: float) -> None:
         rid = rb.id
-        selector = f"{keys.rover_journal(self.ev.name, rid)}?{g.parameters()}"
+        selector = f"{keys.rover_journal(self.trial_name, rid)}?{g.parameters()}"
         inbox = self._inbox
 
         def on_reply(payload: bytes | None, err: str | None) -> None:
@@ -431,19 +436,14 @@ class BackfillManager:
     def _drain(self, now: float) -> None:
         if self._inbox.empty():
             return
-        fix_key = keys.rover_fix
-        name = self.ev.name
         while True:
             try:
                 rid, g, payload, err, done = self._inbox.get_nowait()
             except queue.Empty:
                 return
-            rb = self.active.get(rid)
+            rb = self.rovers.get(rid)
             if rb is None:
-                r = self.ev.rovers.get(rid)
-                if r is None:
-                    continue
-                rb = r.backfill
+                continue
             if done:
                 self._done(rb, g, now)
             elif err is not None:
@@ -452,16 +452,14 @@ class BackfillManager:
                     "reply_error", logging.WARNING, "backfill reply error: %s", err[:200]
                 )
             elif payload is not None:
-                # through the normal path: validation, dedupe, reorder, late, revisions
-                self.ev.on_fix_sample(fix_key(name, rid), payload, now)
+                self.host.backfill_reply(rid, payload, now)
 
     # ------------------------------------------------------------------ revisions
     def _revise(self, rb: RoverBackfill, f: Finished) -> None:
-        r = self.ev.rovers.get(rb.id)
-        rows, f.pending = f.pending, []
-        if r is None or not rows:
+        late, f.pending = f.pending, []
+        if not late:
             return
-        fx_new, tp_new = rows_to_fixes(rows)
+        fx_new, tp_new = fix_columns(late)
         old = f.slice
         fx = FixArray.concat([old.fixes, fx_new])
         tp = np.concatenate([old.t_pub_ns, tp_new])
@@ -480,12 +478,12 @@ class BackfillManager:
             len(old.fixes),
             len(fx),
         )
-        self.ev._finalize(r, f.slice, revision=f.revision)
+        self.host.revise(rb.id, f.slice, f.revision)
 
-    def finalized(self, r: Any, sl: RunSlice, revision: int) -> None:
-        """`_finalize`'s hook: a run's first final was published (revisions are tracked here)."""
+    def finalized(self, rb: RoverBackfill, sl: RunSlice, revision: int) -> None:
+        """A final of the rover was published: its first keeps the run for revisions."""
         if revision == 0 and self.cfg.revise_window_s > 0:
-            r.backfill.retain(sl)
+            rb.retain(sl)
 
     # ------------------------------------------------------------------ the loop
     def tick(self, now: float, *, force: bool = False) -> None:

@@ -5,7 +5,9 @@ of every fix. Real processes: tests/test_backfill_e2e.py."""
 
 from __future__ import annotations
 
+import dataclasses
 import logging
+import time
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +17,7 @@ import pytest
 from test_live import demo, sim_fixes, strip, unplugged_evaluator
 
 from evaluator.backfill import BackfillConfig, split_gap
-from evaluator.live import EvaluatorConfig, RoverLive, fix_row
+from evaluator.live import EvaluatorConfig, RoverLive
 from evaluator.live_runs import evaluate_recording
 from navtest import keys, schema
 from navtest.errors import ConfigError, SchemaError
@@ -231,13 +233,13 @@ def test_split_gap_pieces_and_parameters() -> None:
     assert g.covers(12, 1500) and not g.covers(12, 2000) and not g.covers(16, 1500)
 
 
-def _rows(fx: FixArray, seqs: np.ndarray[Any, Any]) -> list[tuple[Any, ...]]:
+def _fixes(fx: FixArray, seqs: np.ndarray[Any, Any]) -> list[schema.Fix]:
     out = []
     for i, s in enumerate(seqs.tolist()):
         d = fx.record(i)
         f = schema.Fix(rover="r2", seq=int(s), t_gnss_ns=int(d["t_ns"]), t_pub_ns=int(d["t_ns"]) + LAT,
                        lat_deg=float(d["lat_deg"]), lon_deg=float(d["lon_deg"]), quality=4)  # fmt: skip
-        out.append(fix_row(f))
+        out.append(f)
     return out
 
 
@@ -246,29 +248,31 @@ def test_gaps_after_reorder_window_and_restart_is_no_gap() -> None:
     fx = sim_fixes(trial, "r2", t0_ns=T0).take(slice(0, 120))
     # seqs: 0..39, (40..44 lost), 45..59, then the rover restarts: 0..59 again
     seqs = np.r_[np.arange(40), np.arange(45, 60), np.arange(60)]
-    rows = _rows(fx, seqs)
+    fixes = _fixes(fx, seqs)
     r = RoverLive("r2", trial.rover("r2"), trial, True, reorder_s=0.5)
     r.backfill.cfg = BackfillConfig(after_s=1.0)
+    wall = time.time_ns()
     now = 0.0
-    for row in rows:
+    for f in fixes:
         now += 0.1
-        r.arrive(row, now)
-        r.release(now, 0.5)
-    r.release(now + 1.0, 0.5)
+        r.order.arrive(f, now, wall)
+        r.order.release(now, 0.5)
+    r.order.release(now + 1.0, 0.5)
     assert [(g.lo, g.hi) for g in r.backfill.gaps] == [(40, 44)]
     g = r.backfill.gaps[0]
-    assert (g.after_t_ns, g.before_t_ns) == (rows[39][0], rows[40][0])
+    t39, t45 = fixes[39].t_gnss_ns, fixes[40].t_gnss_ns
+    assert (g.after_t_ns, g.before_t_ns) == (t39, t45)
     assert r.counts["seq_gaps"] == 1  # the restart (seq back to 0) is not a gap
     # the missing fixes arrive (late, GNSS times inside the bracket): the gap closes
-    t39, t45 = rows[39][0], rows[40][0]
     missing = [
-        (t39 + (s - 39) * (t45 - t39) // 6, *rows[39][1:11], s, rows[39][12]) for s in range(40, 45)
+        dataclasses.replace(fixes[39], seq=s, t_gnss_ns=t39 + (s - 39) * (t45 - t39) // 6)
+        for s in range(40, 45)
     ]
     g.requested = True  # as if asked for (the manager sets it when it sends the request)
-    r.arrive(missing[0], now)
+    r.order.arrive(missing[0], now, wall)
     assert r.backfill.gaps == [g] and g.got == {40}
-    for row in [*missing, *missing]:
-        r.arrive(row, now)
+    for f in [*missing, *missing]:
+        r.order.arrive(f, now, wall)
     assert r.backfill.gaps == [] and r.counts["backfill_fixes"] == 5
     assert r.counts["backfill_closed"] == 1
 

@@ -162,32 +162,37 @@ def test_auto_runs_live_chunks_equal_offline() -> None:
         assert snap is not None and snap["fixes"]["total"] > 0
 
 
-def _row(i: int, t0: int, lat: float = 41.76, seq: int | None = None) -> tuple[Any, ...]:
+def _fix(i: int, t0: int, lat: float = 41.76, seq: int | None = None) -> schema.Fix:
     t = t0 + i * 100_000_000
-    nan = float("nan")
-    return (t, lat, 123.42, 40.0, 4, 12, 0.8, nan, 1.0, 90.0, nan, i if seq is None else seq, t + 5)
+    return schema.Fix(
+        rover="r2", seq=i if seq is None else seq, t_gnss_ns=t, t_pub_ns=t + 5, lat_deg=lat,
+        lon_deg=123.42, h_m=40.0, quality=4, sats=12, hdop=0.8, speed_mps=1.0, course_deg=90.0,
+    )  # fmt: skip
 
 
 def test_rover_reorder_dedupe_late() -> None:
     trial = demo("whole")
     r = RoverLive("r2", trial.rover("r2"), trial, True, reorder_s=0.5)
+    o = r.order
     t0 = 1_780_272_000_000_000_000
+    wall = time.time_ns()
     now = 100.0
     for i in (0, 1, 2):
-        r.arrive(_row(i, t0), now)
-    r.arrive(_row(4, t0), now)  # 3 is missing: 4 waits
-    r.arrive(_row(5, t0), now)
-    assert [x[11] for x in r.released] == [0, 1, 2]
-    r.arrive(_row(3, t0), now + 0.1)  # the gap fills: 3, 4, 5 released in order
-    assert [x[11] for x in r.released] == [0, 1, 2, 3, 4, 5]
-    r.arrive(_row(5, t0), now + 0.1)  # duplicate
-    r.arrive(_row(8, t0), now + 0.2)  # 6, 7 lost for good
-    r.release(now + 0.3, 0.5)
-    assert r.released[-1][11] == 5
-    r.release(now + 0.8, 0.5)  # waited long enough
-    assert r.released[-1][11] == 8
+        assert o.arrive(_fix(i, t0), now, wall) == "released"
+    assert o.arrive(_fix(4, t0), now, wall) == "held"  # 3 is missing: 4 waits
+    o.arrive(_fix(5, t0), now, wall)
+    assert [x.seq for x in o.released] == [0, 1, 2]
+    o.arrive(_fix(3, t0), now + 0.1, wall)  # the gap fills: 3, 4, 5 released in order
+    assert [x.seq for x in o.released] == [0, 1, 2, 3, 4, 5]
+    assert o.arrive(_fix(5, t0), now + 0.1, wall) == "duplicate"
+    o.arrive(_fix(8, t0), now + 0.2, wall)  # 6, 7 lost for good
+    o.release(now + 0.3, 0.5)
+    assert o.released[-1].seq == 5
+    o.release(now + 0.8, 0.5)  # waited long enough
+    assert o.released[-1].seq == 8
     r.flush()
-    r.arrive(_row(6, t0), now + 1.0)  # arrives after 8 was released: late, joins its run
+    # arrives after 8 was released: late, joins its run
+    assert o.arrive(_fix(6, t0), now + 1.0, wall) == "late"
     assert r.counts["duplicates"] == 1 and r.counts["late"] == 1
     assert r.tracker is not None
     (sl,) = r.tracker.finish()
@@ -198,25 +203,27 @@ def test_rover_reorder_dedupe_late() -> None:
 def test_rover_restart_is_released_at_once_and_not_counted_as_reordering() -> None:
     trial = demo("whole")
     r = RoverLive("r2", trial.rover("r2"), trial, True, reorder_s=1.0)
+    o = r.order
     t0 = 1_780_272_000_000_000_000
+    wall = time.time_ns()
     now = 100.0
     for i in range(30):
-        r.arrive(_row(i, t0), now + 0.1 * i)
-    assert r.released[-1][11] == 29 and not r.heap
+        o.arrive(_fix(i, t0), now + 0.1 * i, wall)
+    assert o.released[-1].seq == 29 and not o.heap
     # the agent restarts: its seq begins again at 0 while GNSS time goes on
     for k in range(5):
-        r.arrive(_row(30 + k, t0, seq=k), now + 3.0 + 0.1 * k)
-        assert not r.heap and r.released[-1][11] == k  # released as it came, not held 1 s
+        o.arrive(_fix(30 + k, t0, seq=k), now + 3.0 + 0.1 * k, wall)
+        assert not o.heap and o.released[-1].seq == k  # released as it came, not held 1 s
     assert r.counts["seq_restarts"] == 1 and r.counts["reordered"] == 0
     # the new sequence is a sequence like any: a gap in it is held for the reorder window
-    r.arrive(_row(36, t0, seq=6), now + 3.6)
-    assert r.heap and r.released[-1][11] == 4
-    r.arrive(_row(35, t0, seq=5), now + 3.7)  # the missing one, out of order
-    assert not r.heap and [x[11] for x in r.released[-3:]] == [4, 5, 6]
+    o.arrive(_fix(36, t0, seq=6), now + 3.6, wall)
+    assert o.heap and o.released[-1].seq == 4
+    o.arrive(_fix(35, t0, seq=5), now + 3.7, wall)  # the missing one, out of order
+    assert not o.heap and [x.seq for x in o.released[-3:]] == [4, 5, 6]
     assert r.counts["reordered"] == 1 and r.counts["seq_restarts"] == 1
     # a fix older than the restart is late, whatever its seq
-    before = _row(29, t0, seq=99)
-    r.arrive((before[0] + 1, *before[1:]), now + 3.8)
+    before = _fix(29, t0, seq=99)
+    o.arrive(dataclasses.replace(before, t_gnss_ns=before.t_gnss_ns + 1), now + 3.8, wall)
     assert r.counts["late"] == 1 and r.counts["seq_restarts"] == 1
 
 
@@ -492,15 +499,7 @@ def test_auto_mode_service_equals_offline_without_network() -> None:
     wrong = schema.Control(rover="r1", action="start", t_pub_ns=1).encode()
     ev.on_fix_sample("navtest/demo/rover/r1/fix", wrong, base)
     assert ev.rejects == {"bad_rover_id": 1, "rover_mismatch": 1, "bad_version": 1, "wrong_type": 1}
-    # end of data, as the service's shutdown does it (without a session)
-    now = base + step_t + 10.0
-    for r in ev.rovers.values():
-        r.release(now, 0.0)
-        for sl in r.flush():
-            ev._finalize(r, sl)
-        assert r.tracker is not None
-        for sl in r.tracker.finish():
-            ev._finalize(r, sl)
+    ev._shutdown()  # end of data, as the service's shutdown does it (without a session)
     rec = Recording()
     for rid, fx in (("r1", r1), ("r5", r5)):
         rec.fixes[rid] = fx
@@ -550,8 +549,8 @@ def test_live_metrics_leave_right_after_the_fix_that_makes_them_due() -> None:
     # after the first + 0.4 k (GNSS time)
     t0 = int(fx.t_ns[0])
     assert np.diff(fx.t_ns[:8]).tolist() == [100_000_000] * 7
-    assert 0 <= ev.rovers["r1"].pub_phase_ns < 400_000_000  # from its id
-    ev.rovers["r1"].pub_phase_ns = (t0 + 350_000_000) % 400_000_000
+    assert 0 <= ev.rovers["r1"].pacing.phase_ns < 400_000_000  # from its id
+    ev.rovers["r1"].pacing.phase_ns = (t0 + 350_000_000) % 400_000_000
 
     def send(i: int, now: float) -> None:
         d = fx.record(i)
@@ -563,11 +562,11 @@ def test_live_metrics_leave_right_after_the_fix_that_makes_them_due() -> None:
         return int(msgpack.unpackb(ev._cache[live_key])["last_seq"])
 
     send(0, base)  # the first fix: due at once
-    assert [r.id for r in ev._due] == ["r1"]
-    assert ev.publish_due(base) == 1 and last_seq() == 0 and not ev._due
+    assert [r.id for r in ev.schedule.due] == ["r1"]
+    assert ev.publish_due(base) == 1 and last_seq() == 0 and not ev.schedule.due
     for i in range(1, 4):  # 0.1 .. 0.3 s: the same live period, only queued
         send(i, base + 0.1 * i)
-        assert not ev._due
+        assert not ev.schedule.due
     assert ev.publish_due(base + 0.3) == 0 and last_seq() == 0
     send(4, base + 0.4)  # the next period: due, and carries every fix so far
     assert ev.publish_due(base + 0.4) == 1 and last_seq() == 4
@@ -579,20 +578,20 @@ def test_live_metrics_leave_right_after_the_fix_that_makes_them_due() -> None:
     assert len(lm.recent_error_m) == 4 and lm.state == "running" and lm.last_seq == 4
     # quiet rover: nothing due until the step sees 0.48 s without live metrics
     ev.step(base + 0.85)
-    assert ev._cache[live_key] and last_seq() == 4 and ev.rovers["r1"].last_pub == base + 0.4
+    assert ev._cache[live_key] and last_seq() == 4 and ev.rovers["r1"].pacing.last_pub == base + 0.4
     ev.step(base + 0.89)
-    assert ev.rovers["r1"].last_pub == base + 0.89 and last_seq() == 4
-    assert ev.rovers["r1"].pub_fix_mono == base + 0.4  # that carried no new fix
-    assert ev.rovers["r1"].pub_fix_gnss_ns == t0 + 400_000_000
+    assert ev.rovers["r1"].pacing.last_pub == base + 0.89 and last_seq() == 4
+    assert ev.rovers["r1"].pacing.pub_fix_mono == base + 0.4  # that carried no new fix
+    assert ev.rovers["r1"].pacing.pub_fix_t_ns == t0 + 400_000_000
     # a fix after a seq gap waits in the reorder buffer (1 s): the step releases it; in GNSS
     # time it lies in the same live period as fix 4, 0.2 s after it, so it goes out with
     # the floor's next live metrics
     send(6, base + 0.95)
-    assert ev._held == {"r1": ev.rovers["r1"]} and not ev._due and last_seq() == 4
+    assert ev._held == {"r1": ev.rovers["r1"]} and not ev.schedule.due and last_seq() == 4
     ev.step(base + 1.5)
     assert last_seq() == 4 and ev._held  # still waiting (and published by the floor)
     ev.step(base + 1.96)
-    assert last_seq() == 4 and not ev._held and not ev._due
+    assert last_seq() == 4 and not ev._held and not ev.schedule.due
     ev.step(base + 1.99)
     assert last_seq() == 6
     # a slice limit leaves the rest queued, in the order they fell due (the other rovers
@@ -602,8 +601,8 @@ def test_live_metrics_leave_right_after_the_fix_that_makes_them_due() -> None:
         m = schema.Fix(rover=rid, seq=0, t_gnss_ns=d["t_ns"], t_pub_ns=d["t_ns"],
                        lat_deg=d["lat_deg"], lon_deg=d["lon_deg"], h_m=d["h_m"], quality=4)  # fmt: skip
         ev.on_fix_sample(keys.rover_fix("demo", rid), m.encode(), base + 2.5 + j * 0.01)
-    assert [r.id for r in ev._due] == ["r2", "r3", "r4"]
-    assert ev.publish_due(base + 2.55, limit=2) == 2 and [r.id for r in ev._due] == ["r4"]
+    assert [r.id for r in ev.schedule.due] == ["r2", "r3", "r4"]
+    assert ev.publish_due(base + 2.55, limit=2) == 2 and [r.id for r in ev.schedule.due] == ["r4"]
 
 
 def test_rovers_published_together_after_a_stall_fall_back_to_their_own_phases() -> None:
@@ -715,7 +714,7 @@ def test_fixes_jittering_around_the_start_of_a_live_period_never_wait_for_the_fl
     ev, _finals = unplugged_evaluator(EvaluatorConfig(trial=trial, live_hz=2.5))
     base = 800.0
     # periods start at the fixes' own moments (their GNSS times, about t0 + 0.1 s k)
-    ev.rovers["r1"].pub_phase_ns = (_T0_NS + round(offset_s * 1e9)) % 400_000_000
+    ev.rovers["r1"].pacing.phase_ns = (_T0_NS + round(offset_s * 1e9)) % 400_000_000
     arrive = {k: 0.1 * k + (0.002 if k % 2 else -0.002) for k in range(100)}
     # stamped as they arrive
     fixes = [(arrive[k], _T0_NS + round(arrive[k] * 1e9)) for k in range(100)]
@@ -742,7 +741,7 @@ def test_live_metrics_that_left_late_are_due_again_at_the_next_period_not_by_the
     ev, _finals = unplugged_evaluator(EvaluatorConfig(trial=trial, live_hz=2.5))
     base = 900.0
     # periods start 50 ms before every other fix
-    ev.rovers["r1"].pub_phase_ns = (_T0_NS + 350_000_000) % 400_000_000
+    ev.rovers["r1"].pacing.phase_ns = (_T0_NS + 350_000_000) % 400_000_000
     fixes = [(0.2 * k, _T0_NS + k * 200_000_000) for k in range(30)]
     # a stall: fix 10 (2.0 s) is read, and its live metrics leave, at 2.12 s
     out = _drive_r1(ev, base, fixes, range(0, 6_000), stalled=lambda s: 1.995 < s < 2.12)
@@ -785,49 +784,14 @@ def test_a_backlog_of_due_live_metrics_sends_the_fresh_first_and_still_drains_th
         first_fix(rid, base)  # due at once, and left waiting (a stall)
     for rid in ("v0", "v1"):
         first_fix(rid, base + 0.1)
-    assert [r.id for r in ev._due] == [*old, "v0", "v1"]
+    assert [r.id for r in ev.schedule.due] == [*old, "v0", "v1"]
 
     def published(now: float) -> list[str]:
-        return sorted(r.id for r in ev.rovers.values() if r.last_pub == now)
+        return sorted(r.id for r in ev.rovers.values() if r.pacing.last_pub == now)
 
     assert ev.publish_due(base + 0.105, limit=4) == 4
     assert published(base + 0.105) == ["u0", "u1", "v0", "v1"]
-    assert [r.id for r in ev._due] == old[2:]
+    assert [r.id for r in ev.schedule.due] == old[2:]
     assert ev.publish_due(base + 0.2, limit=4) == 4  # nothing fresh: the oldest
     assert published(base + 0.2) == ["u2", "u3", "u4", "u5"]
-    assert ev.publish_due(base + 0.3) == 4 and not ev._due  # no limit: every one
-
-
-def test_collector_policy_freezes_each_second_and_collects_fully_every_five_minutes() -> None:
-    """`gc_tick`: once a second what survived is frozen out of the collector's sight; every
-    5 minutes everything is unfrozen and collected once (cycles do not pile up)."""
-    import gc
-    import weakref
-
-    ev, _finals = unplugged_evaluator(EvaluatorConfig(trial=demo("whole")))
-    try:
-        gc.unfreeze()
-        ev.gc_tick(100.0)
-        assert gc.get_freeze_count() > 0
-        assert ev._next_freeze == 101.0 and ev._next_full_gc == 400.0
-        gc.unfreeze()
-        ev.gc_tick(100.5)  # not due yet: nothing happens
-        assert gc.get_freeze_count() == 0 and ev._next_freeze == 101.0
-
-        class Cycle:
-            def __init__(self) -> None:
-                self.me = self
-
-        c = Cycle()
-        alive = weakref.ref(c)
-        ev.gc_tick(101.0)  # frozen with the rest
-        del c
-        gc.collect()
-        assert alive() is not None  # a frozen cycle is out of the collector's reach
-        ev.gc_tick(102.0)
-        assert alive() is not None and ev._next_freeze == 103.0
-        ev.gc_tick(400.0)  # the full collection: everything unfrozen and collected once
-        assert alive() is None
-        assert ev._next_full_gc == 700.0 and ev._next_freeze == 401.0 and gc.get_freeze_count()
-    finally:
-        gc.unfreeze()
+    assert ev.publish_due(base + 0.3) == 4 and not ev.schedule.due  # no limit: every one

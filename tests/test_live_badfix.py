@@ -14,7 +14,7 @@ import msgpack
 import pytest
 from test_live import demo, sim_fixes, strip
 
-import evaluator.live as live_mod
+import evaluator.live_core as live_mod
 from evaluator.live import EvaluatorConfig, LiveEvaluator
 from evaluator.live_runs import RunTracker
 from navtest import keys, schema
@@ -306,7 +306,6 @@ def zero_fix_scenario() -> dict[str, Any]:
     }
 
 
-@pytest.mark.xfail(reason="needs engine outlier handling from h-metrics", strict=True)
 def test_a_fix_at_lat_0_lon_0_mid_run_costs_the_live_service_nothing() -> None:
     """The other rovers' live metrics keep their rate, r1's final is published, memory stays
     bounded. In a child process with a time limit: without the engine's outlier handling the
