@@ -206,6 +206,7 @@ class LiveEvaluator(LiveCore):
             self._pass_max_s = max(self._pass_max_s, time.monotonic() - t_pass)
             if now >= next_status:
                 self._publish_status()
+                self._save_state()
                 next_status = now + self.cfg.status_period_s
             if backlog and self.schedule.due:
                 continue  # (a backlog drains without pauses, whatever the fixes do)

@@ -82,6 +82,7 @@ def _cmd_evaluator(ns: argparse.Namespace) -> int:
         grace_s=ns.grace_s,
         evaluate_unknown=not ns.ignore_unknown,
         backfill=_backfill_config(ns),
+        state_path=Path(ns.state) if ns.state else None,
         **_bounds_config(ns),
     )
     ev = LiveEvaluator(cfg)
@@ -307,6 +308,13 @@ def register(sub: Any) -> None:
         "evaluators share a trial's rovers this way (default: all)",
     )
     p.add_argument("--out", default=None, metavar="DIR", help="write each run's report here")
+    p.add_argument(
+        "--state",
+        default=None,
+        metavar="FILE",
+        help="keep the open runs here; started again after a crash with the same command line, "
+        "the evaluator resumes them (their fixes come back from the rovers' journals)",
+    )
     p.add_argument(
         "--runs",
         choices=("auto", "control", "whole"),

@@ -32,6 +32,7 @@ import numpy as np
 from evaluator.backfill import BACKFILL_COUNTERS, BackfillConfig, BackfillManager
 from evaluator.live_rover import ACCEPTED, RATE_LIMITED, RoverLive
 from evaluator.live_runs import RunSlice, run_item
+from evaluator.live_state import RoverState, StateFile, resume, rover_state
 from evaluator.ordering import TIME_FUTURE, TIME_PAST, check_columns, fix_columns
 from evaluator.paths import match_many, path_model
 from evaluator.report_writer import ReportWriter
@@ -101,6 +102,9 @@ class EvaluatorConfig:
     #: rejected (`control_rate`) before decoding
     control_rate_hz: float = CONTROL_RATE_HZ
     control_burst: int = CONTROL_BURST
+    #: where the open runs are kept to resume them after a crash (evaluator.live_state);
+    #: None: not kept
+    state_path: Path | None = None
 
 
 def key_intersects(key_expr: str, key: str) -> bool:
@@ -169,6 +173,44 @@ class LiveCore:
         for spec in self.trial.rovers:
             if self._mine(spec.id):
                 self._rover(spec.id)
+        self._state: StateFile | None = None
+        #: (run, seq of its first fix) of each rover's open run, for the state file
+        self._first_seq: dict[str, tuple[int, int]] = {}
+        if cfg.state_path is not None:
+            self._state = StateFile(cfg.state_path, self.name, cfg.evaluator_id)
+            self._resume(self._state.load())
+
+    # ------------------------------------------------------------------ crash state
+    def _resume(self, states: dict[str, RoverState]) -> None:
+        """Open runs of an evaluator that did not stop cleanly (evaluator.live_state)."""
+        for rid, st in states.items():
+            r = self._rover(rid) if self._mine(rid) else None
+            if r is None:
+                continue
+            resume(r, st)
+            if st.open is not None:
+                log.info(
+                    "%s: run %d resumed (started by %s at GNSS %d ns); its fixes from seq %d "
+                    "are asked of the rover's journal", rid, st.open.run, st.open.started_by,
+                    st.open.t_start_ns, st.open.first_seq,
+                )  # fmt: skip
+
+    def _save_state(self) -> None:
+        """Rewrite the state file if the runs changed (once a second from the loop)."""
+        if self._state is None:
+            return
+        states: dict[str, RoverState] = {}
+        for rid, r in self.rovers.items():
+            st = rover_state(r, self._first_seq.get(rid))
+            if st is None:
+                continue
+            if st.open is not None:
+                self._first_seq[rid] = (st.open.run, st.open.first_seq)
+            states[rid] = st
+        try:
+            self._state.save(states)
+        except OSError as e:
+            self._failed("state", "*", None, e)
 
     # ------------------------------------------------------------------ outputs
     def _pub(self, key: str, reliable: bool = False) -> Any:
@@ -613,6 +655,8 @@ class LiveCore:
         except Exception as e:
             self._failed("shutdown", "*", None, e)
         self._publish_status()
+        if self._state is not None:
+            self._state.remove()  # every open run ended here: nothing to resume
 
 
 def _np_default(x: Any) -> Any:

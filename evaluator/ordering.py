@@ -114,6 +114,8 @@ class RoverOrder:
         #: the reorder buffer: (GNSS ns, seq, arrival s, tie-break, fix)
         self.heap: list[tuple[int, int, float, int, Fix]] = []
         self._tie = itertools.count()
+        #: whether a fix was released (or `expect`ed): seqs are counted from it
+        self.started = False
         self.last_seq = -1
         self.max_seq = -1
         #: GNSS time (ns) of the latest released fix
@@ -162,7 +164,7 @@ class RoverOrder:
             self.counts["reordered"] += 1  # arrived after a fix with a later seq
         else:
             self.max_seq = seq
-        if self.heap or (self.last_seq >= 0 and seq != self.last_seq + 1):
+        if self.heap or (self.started and seq != self.last_seq + 1):
             heapq.heappush(self.heap, (t, seq, now, next(self._tie), f))
             self.release(now)
             return HELD if self.heap else RELEASED
@@ -175,8 +177,9 @@ class RoverOrder:
             self.on_late(f, now)
 
     def _release(self, f: Fix, now: float) -> None:
-        if f.seq > self.last_seq + 1 and self.last_seq >= 0 and self.on_gap is not None:
+        if f.seq > self.last_seq + 1 and self.started and self.on_gap is not None:
             self.on_gap(self.last_seq, self.last_t, f.seq, f.t_gnss_ns, now)
+        self.started = True
         self.last_t = f.t_gnss_ns
         self.last_seq = f.seq
         self.last = f
@@ -200,13 +203,20 @@ class RoverOrder:
                 heapq.heappop(h)
                 self._late(f, now)
                 continue
-            if seq == self.last_seq + 1 or self.last_seq < 0 or now - arrived >= window:
+            if seq == self.last_seq + 1 or not self.started or now - arrived >= window:
                 heapq.heappop(h)
                 self._release(f, now)
                 out = True
             else:
                 break
         return out
+
+    def expect(self, first_seq: int, after_t_ns: int) -> None:
+        """Count the fixes from seq `first_seq`, GNSS time after `after_t_ns`, as missing
+        (a restarted evaluator's open run): the next fix released opens a gap from there."""
+        self.started = True
+        self.last_seq = self.max_seq = first_seq - 1
+        self.last_t = after_t_ns
 
     # ------------------------------------------------------------------ taking
     def take(self, limit_t_pub_ns: int | None = None) -> list[Fix]:
