@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from evaluator.live_rover import RoverLive
+from navtest.trial import ID_RE
 
 log = logging.getLogger("navtest.evaluator")
 
@@ -119,6 +120,8 @@ def from_json(d: Any, trial: str) -> dict[str, RoverState]:
     if not isinstance(rovers, dict):
         raise ValueError("expected a map 'rovers'")
     for rid, v in rovers.items():
+        if not isinstance(rid, str) or not ID_RE.match(rid):
+            raise ValueError(f"rover id {rid!r} is not a valid id")
         try:
             o = v["open"]
             op = None

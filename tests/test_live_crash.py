@@ -112,5 +112,7 @@ def test_a_state_file_of_another_trial_or_broken_is_ignored(tmp_path: Path) -> N
     assert StateFile(p, "demo", "e").load() == {}
     with pytest.raises(ValueError, match="rover 'r1'"):
         from_json({"schema": SCHEMA, "trial": "demo", "rovers": {"r1": {"open": None}}}, "demo")
+    with pytest.raises(ValueError, match="not a valid id"):
+        from_json({"schema": SCHEMA, "trial": "demo", "rovers": {"a/b": {}}}, "demo")
     ev, _finals = unplugged_evaluator(EvaluatorConfig(trial=trial, state_path=p))
     assert all(r.tracker is None or r.tracker.state == "idle" for r in ev.rovers.values())
