@@ -14,7 +14,7 @@ import msgpack
 import pytest
 from test_live import demo, sim_fixes, strip
 
-import evaluator.live as live_mod
+import evaluator.live_core as live_mod
 from evaluator.live import EvaluatorConfig, LiveEvaluator
 from evaluator.live_runs import RunTracker
 from navtest import keys, schema
