@@ -135,7 +135,7 @@ def trial_text(path_arg: str, rovers: list[str], out_dir: Path, name: str | None
         "# (start/stop messages) or whole. Offline each log is one run unless mode is auto.",
         "# [runs]",
         '# mode = "auto"',
-        "# Defaults derived from each rover's path (docs/metrics.md, \"Runs\"): the start",
+        '# Defaults derived from each rover\'s path (docs/metrics.md, "Runs"): the start',
         "# radius is 10 % of the path's length within 0.2-2 m; the moving threshold drives",
         "# the path in 200 s, within 0.02-0.2 m/s.",
         "# start_radius_m = 2.0",
