@@ -27,7 +27,7 @@ from test_base import ROOT, Collector, Procs, open_zenoh, procs, zargs
 
 from base_station.rtcmgen import msg_1005
 from navtest import keys, schema
-from navtest.proc import wait_until
+from navtest.proc import child_env, wait_until
 from navtest.recording import Recording, iter_messages
 from navtest.sources import gga_sentence
 
@@ -74,7 +74,7 @@ class Router:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "navtest_cli.main", "router", "--no-acl-log",
              "--listen", f"tcp/127.0.0.1:{self.port}"],
-            cwd=ROOT, stdout=out, stderr=subprocess.STDOUT,
+            cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, env=child_env(),
         )  # fmt: skip
         assert wait_until(lambda: _listening(self.port), 20), "router did not listen"
 
@@ -283,8 +283,14 @@ def test_serial_device_unplugged_and_plugged_back(
 # ----------------------------------------------------------------------------- NTRIP
 
 CASTER = """
-import socket, sys, threading, time
+import os, socket, sys, threading, time
 frame = bytes.fromhex(sys.argv[2])
+parent = os.getppid()
+def orphaned():  # the test run died: so do we
+    while os.getppid() == parent:
+        time.sleep(0.5)
+    os._exit(1)
+threading.Thread(target=orphaned, daemon=True).start()
 srv = socket.socket()
 srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
 srv.bind(("127.0.0.1", int(sys.argv[1])))
