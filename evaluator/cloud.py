@@ -32,8 +32,6 @@ MIN_AUTO_BIN_M = 0.001
 _SMALL_RUN = 2048
 #: samples kept as a sorted Python list before they join the numpy runs
 _TAIL_MAX = 256
-#: sample batches up to this size are summed in plain Python (see `add_floats`)
-_FEW = 16
 #: each SortedSamples gets its own tail and small-run sizes, spread over +-25 % of the above
 #: (a low-discrepancy sequence, so any set of instances covers the range evenly): a live
 #: evaluator holds two per rover, and rovers that start together would otherwise all reach
@@ -115,13 +113,6 @@ class SortedSamples:
             self._tail_sum = self._tail_lo = 0.0
             self._tail_lo_n = 0
         self._add_run(values)
-
-    def add_floats(self, values: list[float]) -> None:
-        """`add` for a few plain floats (no numpy on the way when they fit the tail)."""
-        if len(values) + len(self._tail) <= self._tail_max:
-            self._to_tail(values)
-            return
-        self.add(np.asarray(values, dtype=np.float64))
 
     def _to_tail(self, values: list[float]) -> None:
         tail, m = self._tail, self._tail_m
@@ -302,16 +293,13 @@ class CloudAccumulator:
         # as samples come (a live service asks for the same width at every snapshot); another
         # width is counted afresh from the sorted samples
         self._hist_w: float | None = None
-        self._hist_edges: list[float] = []
-        self._hist: list[int] = []
+        self._hist_edges: F64 = np.empty(0)
+        self._hist: npt.NDArray[np.int64] = np.zeros(11, dtype=np.int64)
 
     def add(self, x: F64) -> None:
         """Add samples (finite floats)."""
         k = int(x.size)
         if k == 0:
-            return
-        if k <= _FEW:
-            self.add_floats(x.tolist())
             return
         mean_b = float(x.sum()) / k
         d = x - mean_b
@@ -326,38 +314,7 @@ class CloudAccumulator:
         self.samples.add(x)
         if self._hist_w is not None:
             # bin of x = number of edges <= x (bins are half-open [lo, hi))
-            idx = np.searchsorted(np.asarray(self._hist_edges), x, side="right")
-            add = np.bincount(idx, minlength=11).tolist()
-            self._hist = [a + b for a, b in zip(self._hist, add, strict=True)]
-
-    def add_floats(self, xs: list[float]) -> None:
-        """`add` for a few plain floats: the same sums in Python, where numpy's per-call
-        overhead would cost more than the arithmetic."""
-        k = len(xs)
-        if k == 0:
-            return
-        mean_b = sum(xs) / k
-        m2_b = 0.0
-        sa = 0.0
-        ma = -math.inf
-        for v in xs:
-            d = v - mean_b
-            m2_b += d * d
-            a = abs(v)
-            sa += a
-            if a > ma:
-                ma = a
-        self._combine(k, mean_b, m2_b, sa, ma)
-        if self.circular:
-            for v in xs:
-                r = math.radians(v)
-                self._sin += math.sin(r)
-                self._cos += math.cos(r)
-        self.samples.add_floats(xs)
-        if self._hist_w is not None:
-            h, edges, br = self._hist, self._hist_edges, bisect.bisect_right
-            for v in xs:
-                h[br(edges, v)] += 1
+            self._hist += np.bincount(self._hist_edges.searchsorted(x, side="right"), minlength=11)
 
     def _combine(self, k: int, mean_b: float, m2_b: float, sum_abs: float, max_abs: float) -> None:
         # Chan et al.'s pairwise combination of (n, mean, M2): stable for any split
@@ -457,10 +414,11 @@ class CloudAccumulator:
         n = self.n
         if bin_width_m != self._hist_w:
             below = self.samples.count_below_list(edges)
-            self._hist = [b - a for a, b in zip([0, *below], [*below, n], strict=True)]
+            cum = np.array([0, *below, n], dtype=np.int64)
+            self._hist = cum[1:] - cum[:-1]
             self._hist_w = bin_width_m
-            self._hist_edges = edges
-        counts = list(self._hist)
+            self._hist_edges = np.array(edges)
+        counts: list[int] = self._hist.tolist()
         prob: list[float | None]
         prob = [None] * 11 if n == 0 else [float(c) / n for c in counts]
         return {

@@ -7,7 +7,6 @@ same per-point results as feeding it at once.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -18,8 +17,6 @@ I64 = npt.NDArray[np.int64]
 #: points closer than this (m) to the previous one are skipped for curvature and course
 #: (about the precision of an RTK fix: closer points give curvature and bearing of pure noise)
 MIN_STEP_M = 0.01
-#: inputs up to this many points take the plain-Python path of the same computation
-FEW = 16
 _EMPTY: F64 = np.empty(0)
 _NAN1: F64 = np.array([math.nan])
 #: the resampler fills a step between two fixes with at most this many points; a longer step
@@ -74,8 +71,9 @@ class StretchWindow:
     For point i: the latest earlier point j of the same stretch with t_j <= t_i - window; a
     point with no such j (the first `window_s` of a stretch) has none. A stretch ends where a
     fix below the quality threshold lies between two used ones, or where GNSS time goes back
-    (`brk`, the caller's), so a spell of float fixes is never spanned by a chord. Averaging over a second keeps receiver noise (about
-    1 cm per fix) from dominating speeds and headings of slow rovers logged at 5-20 Hz.
+    (`brk`, the caller's), so a spell of float fixes is never spanned by a chord. Averaging
+    over a second keeps receiver noise (about 1 cm per fix) from dominating speeds and
+    headings of slow rovers logged at 5-20 Hz.
     """
 
     def __init__(self, window_s: float = 1.0) -> None:
@@ -93,22 +91,6 @@ class StretchWindow:
         if m == 0:
             return _EMPTY, _EMPTY, _EMPTY, np.zeros(0, dtype=bool)
         h = int(self._t.size)
-        if not brk.any():
-            # one stretch continued (the common case): times increase, search them directly
-            tt = np.concatenate([self._t, t_ns]) if h else t_ns
-            ee = np.concatenate([self._e, east_m]) if h else east_m
-            nn = np.concatenate([self._n, north_m]) if h else north_m
-            j = tt.searchsorted(t_ns - self.window_ns, side="right") - 1
-            ok = j >= 0
-            jc = np.maximum(j, 0)
-            keep = max(0, int(tt.searchsorted(tt[-1] - self.window_ns, side="right")) - 1)
-            self._t, self._e, self._n = tt[keep:], ee[keep:], nn[keep:]
-            return (
-                east_m - ee[jc],
-                north_m - nn[jc],
-                (t_ns - tt[jc]).astype(np.float64) * 1e-9,
-                ok,
-            )
         sid = np.cumsum(brk)
         tt = np.concatenate([self._t, t_ns])
         ee = np.concatenate([self._e, east_m])
@@ -188,9 +170,9 @@ class Curvature:
 
     def __init__(self, min_step_m: float = MIN_STEP_M) -> None:
         self.min_step_m = min_step_m
-        # the last two kept points, as plain floats (both update forms continue from them)
-        self._kx: list[float] = []
-        self._ky: list[float] = []
+        # the last two kept points (a triple may span the previous update's points)
+        self._kx: F64 = _EMPTY
+        self._ky: F64 = _EMPTY
         self.sum_k2 = 0.0
         self.n = 0
 
@@ -198,45 +180,19 @@ class Curvature:
         """Add kept points (already thinned by the caller, or resampled ones)."""
         if x.size == 0:
             return
-        if x.size <= FEW:
-            self.update_floats(x.tolist(), y.tolist())
-            return
-        kx = np.concatenate([np.asarray(self._kx, dtype=np.float64), x])
-        ky = np.concatenate([np.asarray(self._ky, dtype=np.float64), y])
+        kx = np.concatenate((self._kx, x))
+        ky = np.concatenate((self._ky, y))
         if kx.size >= 3:
-            ax, bx, cx = kx[:-2], kx[1:-1], kx[2:]
-            ay, by, cy = ky[:-2], ky[1:-1], ky[2:]
-            ab = np.hypot(bx - ax, by - ay)
-            bc = np.hypot(cx - bx, cy - by)
-            ac = np.hypot(cx - ax, cy - ay)
+            ux, uy = kx[1:] - kx[:-1], ky[1:] - ky[:-1]  # chords a->b, then b->c
+            chord = np.hypot(ux, uy)
+            ab, bc = chord[:-1], chord[1:]
+            ac = np.hypot(kx[2:] - kx[:-2], ky[2:] - ky[:-2])
+            cross = ux[:-1] * uy[1:] - uy[:-1] * ux[1:]
             ok = (ab >= self.min_step_m) & (bc >= self.min_step_m) & (ac > 0)
-            cross = (bx - ax) * (cy - by) - (by - ay) * (cx - bx)
             k = 2.0 * cross[ok] / (ab[ok] * bc[ok] * ac[ok])
             self.sum_k2 += float((k * k).sum())
             self.n += int(k.size)
-        self._kx, self._ky = kx[-2:].tolist(), ky[-2:].tolist()
-
-    def update_floats(self, x: list[float], y: list[float]) -> None:
-        """`update` for a few plain floats: the same triples and formula, in Python (numpy's
-        per-call overhead dominates below ~20 points)."""
-        if not x:
-            return
-        kx = self._kx + x
-        ky = self._ky + y
-        lim = self.min_step_m
-        hyp = math.hypot
-        for i in range(len(kx) - 2):
-            ax, bx, cx = kx[i], kx[i + 1], kx[i + 2]
-            ay, by, cy = ky[i], ky[i + 1], ky[i + 2]
-            ab = hyp(bx - ax, by - ay)
-            bc = hyp(cx - bx, cy - by)
-            ac = hyp(cx - ax, cy - ay)
-            if ab >= lim and bc >= lim and ac > 0:
-                k = 2.0 * ((bx - ax) * (cy - by) - (by - ay) * (cx - bx)) / (ab * bc * ac)
-                self.sum_k2 += k * k
-                self.n += 1
-        self._kx = kx[-2:]
-        self._ky = ky[-2:]
+        self._kx, self._ky = kx[-2:], ky[-2:]
 
     def energy(self) -> float | None:
         """B_E = mean(k^2) (1/m^2), None without any valid triple."""
@@ -273,49 +229,39 @@ class Resampler:
     def update(self, x: F64, y: F64) -> tuple[F64, F64]:
         """The resampled points reached by these new polyline vertices (NaN marks a break)."""
         if x.size == 0:
-            return np.empty(0), np.empty(0)
-        if x.size <= FEW:
-            fx, fy = self.update_floats(x.tolist(), y.tolist())
-            if not fx:
-                return _EMPTY, _EMPTY
-            return np.array(fx), np.array(fy)
-        if self._last is None:
-            step = np.concatenate([[0.0], np.hypot(x[1:] - x[:-1], y[1:] - y[:-1])])
-        else:
-            px = np.concatenate([[self._last[0]], x[:-1]])
-            py = np.concatenate([[self._last[1]], y[:-1]])
-            step = np.hypot(x - px, y - py)
+            return _EMPTY, _EMPTY
+        # each vertex after the one before it (the first after the last one given, or after
+        # itself when the track starts here): step[i] leads to x[i]
+        lx, ly = (x[0], y[0]) if self._last is None else self._last
+        xx = np.concatenate(([lx], x))
+        yy = np.concatenate(([ly], y))
+        step = np.hypot(xx[1:] - xx[:-1], yy[1:] - yy[:-1])
         long = np.flatnonzero(step > self.max_step_m)
         if long.size == 0:
-            return self._piece(x, y)
+            return self._piece(xx, yy, step)
         xs: list[F64] = []
         ys: list[F64] = []
         a = 0
-        for i in long.tolist():
+        for i in [*long.tolist(), x.size]:
             if i > a:
-                rx, ry = self._piece(x[a:i], y[a:i])
+                rx, ry = self._piece(xx[a : i + 1], yy[a : i + 1], step[a:i])
                 xs.append(rx)
                 ys.append(ry)
+            if i == x.size:
+                break
             xs.append(_NAN1)
             ys.append(_NAN1)
             self._restart()
+            # the track starts afresh at vertex i: it follows itself
+            xx[i], yy[i], step[i] = xx[i + 1], yy[i + 1], 0.0
             a = i
-        rx, ry = self._piece(x[a:], y[a:])
-        xs.append(rx)
-        ys.append(ry)
         return np.concatenate(xs), np.concatenate(ys)
 
-    def _piece(self, x: F64, y: F64) -> tuple[F64, F64]:
-        """`update` of vertices with no step longer than `max_step_m`."""
-        if self._last is None:
-            xx, yy = x, y
-            s = np.cumsum(np.concatenate([[0.0], np.hypot((x[1:] - x[:-1]), (y[1:] - y[:-1]))]))
-        else:
-            xx = np.concatenate([[self._last[0]], x])
-            yy = np.concatenate([[self._last[1]], y])
-            s = np.cumsum(
-                np.concatenate([[self._s_end], np.hypot((xx[1:] - xx[:-1]), (yy[1:] - yy[:-1]))])
-            )
+    def _piece(self, xx: F64, yy: F64, step: F64) -> tuple[F64, F64]:
+        """`update` of the vertices xx[1:], which follow xx[0] by `step` (none longer than
+        `max_step_m`)."""
+        # arc length: one sequential sum, continued from the last piece
+        s = np.cumsum(np.concatenate(([self._s_end], step)))
         s_end = float(s[-1])
         if self._next_j * self.spacing_m > s_end:
             # no new resampled point yet (the common case for a few fixes at a time)
@@ -330,91 +276,14 @@ class Resampler:
         self._last = (float(xx[-1]), float(yy[-1]))
         self._s_end = s_end
         if tgt.size == 0:
-            return np.empty(0), np.empty(0)
+            return _EMPTY, _EMPTY
+        # between the last vertex before each target and the first at or past it
         idx = np.searchsorted(s, tgt, side="left")
-        at0 = idx == 0
-        # a single vertex so far: only the target at s = 0, which is that vertex
-        i1 = np.minimum(np.maximum(idx, 1), max(1, s.size - 1)) if s.size > 1 else idx
-        s0, s1 = (s[i1 - 1], s[i1]) if s.size > 1 else (s[idx], s[idx])
+        i1 = np.maximum(idx, 1)
+        s0, s1 = s[i1 - 1], s[i1]
         with np.errstate(divide="ignore", invalid="ignore"):
-            f = np.where(at0, 0.0, (tgt - s0) / (s1 - s0))
-        f = np.where(at0, 0.0, f)
-        base = np.where(at0, 0, i1 - 1)
-        nxt = np.where(at0, 0, i1)
-        rx = xx[base] + f * (xx[nxt] - xx[base])
-        ry = yy[base] + f * (yy[nxt] - yy[base])
-        return rx, ry
-
-    def update_floats(
-        self, x: Sequence[float], y: Sequence[float]
-    ) -> tuple[list[float], list[float]]:
-        """`update` for a few plain floats: the same arc length (one sequential sum), the same
-        interpolation and the same breaks, in Python."""
-        if not x:
-            return [], []
-        lim = self.max_step_m
-        hyp = math.hypot
-        prev = self._last
-        cut: list[int] = []
-        for i in range(len(x)):
-            if prev is not None and hyp(x[i] - prev[0], y[i] - prev[1]) > lim:
-                cut.append(i)
-            prev = (x[i], y[i])
-        if not cut:
-            return self._piece_floats(x, y)
-        rx: list[float] = []
-        ry: list[float] = []
-        a = 0
-        for i in cut:
-            if i > a:
-                px, py = self._piece_floats(x[a:i], y[a:i])
-                rx += px
-                ry += py
-            rx.append(math.nan)
-            ry.append(math.nan)
-            self._restart()
-            a = i
-        px, py = self._piece_floats(x[a:], y[a:])
-        return rx + px, ry + py
-
-    def _piece_floats(
-        self, x: Sequence[float], y: Sequence[float]
-    ) -> tuple[list[float], list[float]]:
-        """`update_floats` of vertices with no step longer than `max_step_m`."""
-        if self._last is None:
-            xx, yy = x, y
-            s = [0.0]
-        else:
-            xx = [self._last[0], *x]
-            yy = [self._last[1], *y]
-            s = [self._s_end]
-        acc = s[0]
-        hyp = math.hypot
-        for i in range(1, len(xx)):
-            acc += hyp(xx[i] - xx[i - 1], yy[i] - yy[i - 1])
-            s.append(acc)
-        s_end = acc
-        self._last = (xx[-1], yy[-1])
-        self._s_end = s_end
-        sp = self.spacing_m
-        rx: list[float] = []
-        ry: list[float] = []
-        j = self._next_j
-        idx = 0
-        last = len(s) - 1
-        while j * sp <= s_end:
-            tgt = j * sp
-            while s[idx] < tgt:  # first vertex at or past the target (searchsorted left)
-                idx += 1
-            if idx == 0:
-                rx.append(xx[0])
-                ry.append(yy[0])
-            else:
-                i1 = min(idx, last)
-                s0, s1 = s[i1 - 1], s[i1]
-                f = (tgt - s0) / (s1 - s0)
-                rx.append(xx[i1 - 1] + f * (xx[i1] - xx[i1 - 1]))
-                ry.append(yy[i1 - 1] + f * (yy[i1] - yy[i1 - 1]))
-            j += 1
-        self._next_j = j
+            f = (tgt - s0) / (s1 - s0)
+        f[idx == 0] = 0.0  # the track's first target: its first vertex
+        rx = xx[i1 - 1] + f * (xx[i1] - xx[i1 - 1])
+        ry = yy[i1 - 1] + f * (yy[i1] - yy[i1 - 1])
         return rx, ry

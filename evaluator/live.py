@@ -40,13 +40,14 @@ import numpy as np
 from evaluator.backfill import BACKFILL_COUNTERS, BackfillConfig, BackfillManager, RoverBackfill
 from evaluator.live_runs import (
     RECENT_ROWS,
+    Located,
     RunSlice,
     RunTracker,
     control_boundary_ns,
     rows_to_fixes,
     run_item,
 )
-from evaluator.paths import Match, match_many
+from evaluator.paths import match_many
 from evaluator.report_writer import ReportWriter
 from navtest import keys, schema
 from navtest.errors import NavtestError, SchemaError
@@ -411,21 +412,13 @@ class RoverLive:
             self.released = [r for r in self.released if r[12] >= limit_t_pub]
         return rows
 
-    def feed_rows(
-        self, rows: list[tuple[Any, ...]], east: list[float], north: list[float], mt: Match | None
-    ) -> list[RunSlice]:
-        """Feed released rows as they are, with their ENU (m) as lists and their path match,
-        computed by the caller (the same frame and path model as the engine's, so the
-        accumulator takes them as they are; the live path: `RunTracker.feed_rows`)."""
-        self._note(
-            [row[11] for row in rows],
-            east[-1],
-            north[-1],
-            None if mt is None else mt.error_m.tolist(),
-        )
+    def feed_located(self, fx: FixArray, tp: Any, loc: Located) -> list[RunSlice]:
+        """Feed released fixes with their ENU (m) and path match, computed by the caller
+        (the same frame and path model as the engine's, so the accumulator takes them)."""
+        self._note_located(fx, loc[0], loc[1], None if loc[2] is None else loc[2].error_m)
         if self.tracker is None:
             return []
-        return self.tracker.feed_rows(rows, east, north, mt)
+        return self.tracker.feed(fx, tp, loc)
 
     def _note_located(self, fx: FixArray, east: Any, north: Any, err: Any) -> None:
         self._note(
@@ -897,14 +890,10 @@ class LiveEvaluator:
                 batch.append((r, rows))
         if batch:
             # one ENU conversion for every due rover's new fixes (pyproj costs per call), and
-            # one path match per path kind (evaluator.paths.match_many); each rover gets its
-            # rows as they are and their ENU as plain floats (`RunTracker.feed_rows`: no
-            # columns are built per rover)
-            e_all, n_all, _u = self._frame.to_enu(
-                np.array([row[1] for row in rows_all], dtype=np.float64),
-                np.array([row[2] for row in rows_all], dtype=np.float64),
-                np.array([row[3] for row in rows_all], dtype=np.float64),
-            )
+            # one path match per path kind (evaluator.paths.match_many), on columns built
+            # once for every due rover; each rover gets its slice of them
+            fx_all, tp_all = rows_to_fixes(rows_all)
+            e_all, n_all, _u = self._frame.to_enu(fx_all.lat_deg, fx_all.lon_deg, fx_all.h_m)
             e_all, n_all = np.asarray(e_all), np.asarray(n_all)
             matches = match_many(
                 [self._models.get(r.id) for r, _rows in batch],
@@ -912,14 +901,13 @@ class LiveEvaluator:
                 n_all,
                 [len(rows) for _r, rows in batch],
             )
-            e_l: list[float] = e_all.tolist()
-            n_l: list[float] = n_all.tolist()
             pos = 0
             for (r, rows), mt in zip(batch, matches, strict=True):
-                a = pos
-                pos += len(rows)
+                part = slice(pos, pos + len(rows))
+                pos = part.stop
+                loc = (e_all[part], n_all[part], mt)
                 try:
-                    slices = r.feed_rows(rows, e_l[a:pos], n_l[a:pos], mt)
+                    slices = r.feed_located(fx_all.take(part), tp_all[part], loc)
                 except Exception as e:  # one rover's failure must not cost the others theirs
                     self._failed("live", r.id, None if r.tracker is None else r.tracker.run_no, e)
                     continue

@@ -70,55 +70,36 @@ class RunFixes:
     they were given (`add` keeps up to `_PENDING_PARTS` of them, then writes them into the
     chunk at once: one concatenation and one slice assignment per column for all of them
     instead of one assignment per addition; the fixes are stored once, and copied twice on
-    the way, which measured no slower than concatenating straight into the chunk).
-
-    The live evaluator adds row tuples (`add_rows`), which stay rows until the next write;
-    the arrays given to `add`, and the row lists given to `add_rows`, must not change
-    afterwards (nothing writes through FixArray's views; a released row list is handed over)."""
+    the way, which measured no slower than concatenating straight into the chunk). The
+    arrays given to `add` must not change afterwards (nothing writes through FixArray's
+    views)."""
 
     __slots__ = ("_cols", "_n", "_parts_max", "_pending", "_sealed", "_tp", "n")
-
-    #: additions not written yet: (fixes, publish times), or a list of row tuples (`add_rows`)
-    _pending: list[tuple[FixArray, I64] | list[tuple[Any, ...]]]
 
     def __init__(self) -> None:
         self._sealed: list[tuple[FixArray, I64]] = []
         self._cols: list[npt.NDArray[Any]] = []
         self._tp: I64 = np.zeros(0, dtype=np.int64)
         self._n = 0  # rows written into the open chunk
-        self._pending = []
+        #: additions not written yet: (fixes, publish times)
+        self._pending: list[tuple[FixArray, I64]] = []
         #: additions kept before the next write (the first: spread, see `_PENDING_PARTS`)
         self._parts_max = 1 + int(_PENDING_PARTS * spread_fraction(next(_RUNS))) % _PENDING_PARTS
         self.n = 0  # rows in all
 
     def add(self, fx: FixArray, tp: I64) -> None:
+        """Add fixes and their publish times (ns); a large addition is written at once, after
+        what waits."""
         k = len(fx)
         if k == 0:
             return
         self.n += k
-        if k >= _CHUNK_MIN:  # a large addition is written at once, after what waits
+        if k >= _CHUNK_MIN:
             self._write_pending()
             self._write(fx, tp)
             return
-        self._keep((fx, tp))
-
-    def add_rows(self, rows: list[tuple[Any, ...]]) -> None:
-        """`add` for fixes as row tuples (FixArray's columns in order, then t_pub_ns), kept
-        as they are until written: the rows of every addition in between become columns in
-        one conversion (the live path: no columns built per rover and publication)."""
-        k = len(rows)
-        if k == 0:
-            return
-        self.n += k
-        self._keep(rows, write=k >= _CHUNK_MIN)
-
-    def _keep(
-        self, part: tuple[FixArray, I64] | list[tuple[Any, ...]], write: bool = False
-    ) -> None:
-        """Keep an addition as given; write what is kept once `_parts_max` additions wait
-        (or now, with `write`)."""
-        self._pending.append(part)
-        if write or len(self._pending) >= self._parts_max:
+        self._pending.append((fx, tp))
+        if len(self._pending) >= self._parts_max:
             self._parts_max = _PENDING_PARTS
             self._write_pending()
 
@@ -127,12 +108,11 @@ class RunFixes:
         if not pend:
             return
         self._pending = []
-        parts = _columns_of(pend)
-        if len(parts) == 1:
-            self._write(*parts[0])
+        if len(pend) == 1:
+            self._write(*pend[0])
             return
-        fx = FixArray.concat([p[0] for p in parts])
-        self._write(fx, np.concatenate([p[1] for p in parts]))
+        fx = FixArray.concat([p[0] for p in pend])
+        self._write(fx, np.concatenate([p[1] for p in pend]))
 
     def _write(self, fx: FixArray, tp: I64) -> None:
         k = len(fx)
@@ -164,7 +144,7 @@ class RunFixes:
         """(fixes, publish times) chunks in order: views, which later `add`s leave as they are
         (they write past them or into a new chunk)."""
         written = [self._written()] if self._n else []
-        return [*self._sealed, *written, *_columns_of(self._pending)]
+        return [*self._sealed, *written, *self._pending]
 
     def arrays(self) -> tuple[FixArray, I64]:
         """Every fix and publish time, in the order added (copies)."""
@@ -179,26 +159,6 @@ class RunFixes:
         self._cols, self._tp, self._n = [], np.zeros(0, dtype=np.int64), 0
         self._pending = []
         self.n = len(fx)
-
-
-def _columns_of(
-    pend: list[tuple[FixArray, I64] | list[tuple[Any, ...]]],
-) -> list[tuple[FixArray, I64]]:
-    """Pending additions as (fixes, publish times), in order: consecutive row lists become
-    columns in one conversion."""
-    out: list[tuple[FixArray, I64]] = []
-    rows: list[tuple[Any, ...]] = []
-    for p in pend:
-        if type(p) is list:
-            rows += p
-            continue
-        if rows:
-            out.append(rows_to_fixes(rows))
-            rows = []
-        out.append(p)  # type: ignore[arg-type]
-    if rows:
-        out.append(rows_to_fixes(rows))
-    return out
 
 
 # ------------------------------------------------------------------------ pure helpers
@@ -452,30 +412,6 @@ class RunTracker:
         else:
             self._idle(g0, fx, tp)
         return out
-
-    def feed_rows(
-        self,
-        rows: list[tuple[Any, ...]],
-        east_m: list[float],
-        north_m: list[float],
-        match: Match | None,
-    ) -> list[RunSlice]:
-        """`feed` for fixes as row tuples (FixArray's columns in order, then t_pub_ns) with
-        their ENU (m) as lists and their path match, as the live evaluator has them. While a
-        run is open and no segmenter watches (the common live case) they stay rows: the run
-        keeps them (`RunFixes.add_rows`) and the accumulator takes them (`update_rows`); in
-        any other state they become columns and go through `feed`."""
-        o = self.open
-        if o is None or self.segmenter is not None or not rows:
-            fx, tp = rows_to_fixes(rows)
-            loc = (np.array(east_m, dtype=np.float64), np.array(north_m, dtype=np.float64), match)
-            return self.feed(fx, tp, loc)
-        self.fed += len(rows)
-        self.last_t_ns = int(rows[-1][0])
-        o.fixes.add_rows(rows)
-        if o.acc is not None and not o.acc_dirty:
-            o.acc.update_rows(rows, east_m, north_m, match)
-        return []
 
     def control(self, action: str, boundary_ns: int) -> list[RunSlice]:
         """A run control taking effect at GNSS time `boundary_ns`; returns finished runs.

@@ -39,14 +39,7 @@ import numpy as np
 import numpy.typing as npt
 
 from evaluator.cloud import AbsAccumulator, CloudAccumulator
-from evaluator.kinematics import (
-    FEW,
-    MIN_STEP_M,
-    Curvature,
-    Resampler,
-    StretchWindow,
-    thin_by_kept,
-)
+from evaluator.kinematics import MIN_STEP_M, Curvature, Resampler, StretchWindow, thin_by_kept
 from evaluator.outliers import OutlierFilter
 from evaluator.paths import Match, PathModel, bearing_deg, path_model, wrap_deg
 from evaluator.static import StaticCore
@@ -72,8 +65,6 @@ _PENDING_MAX = 4096
 SCHEMA = "navtest.report/1"
 _RANK_ORDER = (("rtk_fixed", 4), ("rtk_float", 3), ("dgps", 2), ("single", 1), ("invalid", 0))
 _NAME_OF_RANK = {r: name for name, r in _RANK_ORDER}
-#: rank of each GGA code, as navtest.quality.rank_of (index = code), for the few-fix path
-_RANK_OF_CODE: tuple[int, ...] = tuple(int(r) for r in rank_of(np.arange(10)))
 
 
 def _take_match(mt: Match, sel: npt.NDArray[Any]) -> Match:
@@ -88,23 +79,9 @@ def _f(x: float | None) -> float | None:
     return x if math.isfinite(x) else None
 
 
-#: a chunk of fixes waiting in `RunAccumulator._pending`: columns and (east_m, north_m,
-#: match) when the caller located them; or a list of row tuples and (east list, north list,
-#: match) (`RunAccumulator.update_rows`)
-_Pending = tuple[Any, Any]
-
-
-def _as_columns(p: _Pending) -> tuple[FixArray, tuple[F64, F64, Match | None] | None]:
-    """A pending chunk as columns (rows -> FixArray, ENU lists -> arrays)."""
-    rows, loc = p
-    if type(rows) is not list:
-        return p
-    e_l, n_l, mt = loc
-    return FixArray.from_values(list(zip(*rows, strict=False))), (
-        np.array(e_l, dtype=np.float64),
-        np.array(n_l, dtype=np.float64),
-        mt,
-    )
+#: fixes with their ENU east and north (m) and path match, when the caller located them
+#: (see `RunAccumulator.update`)
+Located = tuple[F64, F64, Match | None]
 
 
 class PathCore:
@@ -403,6 +380,25 @@ class PathCore:
         return out
 
 
+def _concat(
+    pend: list[tuple[FixArray, Located | None]],
+) -> tuple[FixArray, Located | None]:
+    """Pending chunks as one: their fixes, and their ENU and match when every chunk has them."""
+    fx = FixArray.concat([p[0] for p in pend])
+    locs = [p[1] for p in pend if p[1] is not None]
+    if len(locs) < len(pend):
+        return fx, None
+    mts = [x[2] for x in locs if x[2] is not None]
+    mt = None
+    if len(mts) == len(locs):
+        mt = Match(
+            np.concatenate([m.error_m for m in mts]),
+            np.concatenate([m.tangent_deg for m in mts]),
+            np.concatenate([m.s_m for m in mts]),
+        )
+    return fx, (np.concatenate([x[0] for x in locs]), np.concatenate([x[1] for x in locs]), mt)
+
+
 class RunAccumulator:
     """Streaming evaluation of one run of one rover; `snapshot()` == `evaluate_run` so far.
 
@@ -436,9 +432,8 @@ class RunAccumulator:
         self.kind = "static" if rover.static is not None else "path"
         self._path = PathCore(self.model, resample_m) if rover.static is None else None
         self._static = StaticCore(rover.static) if rover.static is not None else None
-        #: fixes given and not yet processed: columns (with the caller's ENU and match, or
-        #: None), or row tuples with their ENU as lists (`update_rows`)
-        self._pending: list[_Pending] = []
+        #: fixes given and not yet processed, with the caller's ENU and match (or None)
+        self._pending: list[tuple[FixArray, Located | None]] = []
         self._n_pending = 0
         self.total = 0
         self._by_q = {"rtk_fixed": 0, "rtk_float": 0, "dgps": 0, "single": 0, "invalid": 0}
@@ -477,62 +472,21 @@ class RunAccumulator:
         if self._n_pending >= _PENDING_MAX:
             self._flush()
 
-    def update_rows(
-        self,
-        rows: list[tuple[Any, ...]],
-        east_m: list[float],
-        north_m: list[float],
-        match: Match | None,
-    ) -> None:
-        """`update` for fixes as row tuples (FixArray's columns in order; anything after
-        them is ignored) with their ENU (m) as lists and their path match (None without a
-        path), as the live evaluator has them. A few at a time stay plain Python values all
-        the way (no columns built for them); otherwise they become columns when flushed."""
-        if not rows:
-            return
-        self._pending.append((rows, (east_m, north_m, match)))
-        self._n_pending += len(rows)
-        if self._n_pending >= _PENDING_MAX:
-            self._flush()
-
     def _flush(self) -> None:
         if not self._pending:
             return
-        pend = [_as_columns(p) for p in self._pending]
+        pend = self._pending
         self._pending = []
         self._n_pending = 0
-        if len(pend) == 1:
-            fx, loc = pend[0]
-        else:
-            fx = FixArray.concat([p[0] for p in pend])
-            loc = None
-            if all(p[1] is not None for p in pend):
-                locs = [p[1] for p in pend if p[1] is not None]
-                e_c = np.concatenate([x[0] for x in locs])
-                n_c = np.concatenate([x[1] for x in locs])
-                mts = [x[2] for x in locs]
-                mt_c = None
-                if all(x is not None for x in mts):
-                    mt_c = Match(
-                        np.concatenate([x.error_m for x in mts if x is not None]),
-                        np.concatenate([x.tangent_deg for x in mts if x is not None]),
-                        np.concatenate([x.s_m for x in mts if x is not None]),
-                    )
-                loc = (e_c, n_c, mt_c)
-        k = len(fx)
-        self.total += k
-        if k <= FEW:
-            valid_l, used_l = self._book_few(fx)
-            valid = np.asarray(valid_l, dtype=bool)
-            used = np.asarray(used_l, dtype=bool)
-        else:
-            valid, used = self._book(fx)
+        fx, loc = pend[0] if len(pend) == 1 else _concat(pend)
+        self.total += len(fx)
+        valid, used = self._book(fx)
         self._use(fx, loc, valid, used)
 
     def _use(
         self,
         fx: FixArray,
-        loc: tuple[F64, F64, Match | None] | None,
+        loc: Located | None,
         valid: npt.NDArray[np.bool_],
         used: npt.NDArray[np.bool_],
     ) -> None:
@@ -596,41 +550,6 @@ class RunAccumulator:
         has_pos = (ranks >= 1) & (np.abs(lat) <= 90.0) & (lon >= -180.0) & (lon <= 360.0)
         valid = has_pos & (self.outliers.update(t, lat, lon, has_pos) == 0)
         used: npt.NDArray[np.bool_] = valid & (ranks >= self.min_rank)
-        return valid, used
-
-    def _book_few(self, fx: FixArray) -> tuple[list[bool], list[bool]]:
-        """`_book` for a few fixes, in plain Python (same counts, same rules)."""
-        by_q = self._by_q
-        min_rank = self.min_rank
-        valid: list[bool] = []
-        used: list[bool] = []
-        last_t = self._last_t_ns
-        prev_seq = self._prev_seq
-        judge = self.outliers.update_lists
-        for t, q, sq, lat, lon in zip(
-            fx.t_ns.tolist(),
-            fx.quality.tolist(),
-            fx.seq.tolist(),
-            fx.lat_deg.tolist(),
-            fx.lon_deg.tolist(),
-            strict=True,
-        ):
-            r = _RANK_OF_CODE[q] if 0 <= q < len(_RANK_OF_CODE) else 0
-            by_q[_NAME_OF_RANK[r]] += 1
-            if sq >= 0:
-                if prev_seq is not None and sq - prev_seq > 1:
-                    self.seq_gaps += sq - prev_seq - 1
-                prev_seq = sq
-                self._last_seq = sq
-            if last_t is not None and t < last_t:
-                self.out_of_order += 1
-            last_t = t
-            has_pos = r >= 1 and abs(lat) <= 90.0 and -180.0 <= lon <= 360.0
-            ok = has_pos and judge((t,), (lat,), (lon,))[0] == 0
-            valid.append(ok)
-            used.append(ok and r >= min_rank)
-        self._prev_seq = prev_seq
-        self._last_t_ns = last_t
         return valid, used
 
     # ---------------------------------------------------------------- reading

@@ -32,8 +32,8 @@ enough at these thresholds), so the rule needs no local frame.
 
 from __future__ import annotations
 
+import bisect
 import math
-from collections.abc import Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -72,24 +72,25 @@ def empty_counts() -> dict[str, int]:
 
 def _dist_m(lat0: F64 | float, lon0: F64 | float, lat1: F64 | float, lon1: F64 | float) -> F64:
     """Approximate horizontal distance (m) between points given in degrees."""
-    dlat = (np.asarray(lat1) - lat0) * _RAD
-    dlon = np.asarray(lon1) - lon0
-    dlon = (dlon + 180.0) % 360.0 - 180.0
-    c = np.cos((np.asarray(lat1) + lat0) * (0.5 * _RAD))
-    return np.asarray(EARTH_RADIUS_M * np.hypot(dlat, dlon * _RAD * c), dtype=np.float64)
+    dlon = (np.subtract(lon1, lon0) + 180.0) % 360.0 - 180.0
+    c = np.cos(np.add(lat1, lat0) * (0.5 * _RAD))
+    return EARTH_RADIUS_M * np.hypot(np.subtract(lat1, lat0) * _RAD, dlon * _RAD * c)  # type: ignore[no-any-return]
 
 
-def _one(t0: int, la0: float, lo0: float, t: int, la: float, lo: float) -> int:
-    """Reason code of fix (t, la, lo) judged against the point (t0, la0, lo0)."""
-    dt = t - t0
-    if dt > _MAX_DT_NS or dt < -_MAX_DT_NS:
-        return TIME_JUMP
-    dlon = (lo - lo0 + 180.0) % 360.0 - 180.0
-    c = math.cos((la + la0) * (0.5 * _RAD))
-    d = EARTH_RADIUS_M * math.hypot((la - la0) * _RAD, dlon * _RAD * c)
-    if d > MAX_SPEED_MPS * abs(dt) * 1e-9 + JUMP_SLACK_M:
-        return POSITION_JUMP
-    return OK
+def _consistent(
+    t0: I64 | int,
+    la0: F64 | float,
+    lo0: F64 | float,
+    t: I64 | int,
+    la: F64 | float,
+    lo: F64 | float,
+) -> npt.NDArray[np.bool_]:
+    """Whether each fix (t, la, lo) passes the time and position tests against the point
+    (t0, la0, lo0) (arrays or single values)."""
+    dt = np.abs(np.subtract(t, t0))
+    return np.asarray(
+        (dt <= _MAX_DT_NS) & (_dist_m(la0, lo0, la, lo) <= MAX_SPEED_MPS * dt * 1e-9 + JUMP_SLACK_M)
+    )  # fmt: skip
 
 
 class OutlierFilter:
@@ -113,66 +114,63 @@ class OutlierFilter:
 
     def update(self, t_ns: I64, lat_deg: F64, lon_deg: F64, has_pos: npt.NDArray[np.bool_]) -> I8:
         """Reason codes (int8, 0 = not an outlier) of these fixes, in GNSS-time order after
-        the ones already given; `has_pos` marks the fixes with a position (the rest are 0)."""
-        m = int(t_ns.size)
-        codes = np.zeros(m, dtype=np.int8)
+        the ones already given; `has_pos` marks the fixes with a position (the rest are 0).
+
+        The rule runs fix by fix only where it must: each fix is first tested against the
+        fix with a position before it (the first against the anchor), in one vectorised
+        pass, and while the anchor is that fix and no streak is open, a fix that passes is
+        not an outlier; from a fix that fails until the rule is back in that state, the fixes
+        are judged one at a time against the anchor."""
+        codes = np.zeros(t_ns.size, dtype=np.int8)
         idx = np.flatnonzero(has_pos)
-        if idx.size == 0:
+        k = int(idx.size)
+        if k == 0:
             return codes
-        t = t_ns[idx]
-        la = lat_deg[idx]
-        lo = lon_deg[idx]
-        zero = (la == 0.0) & (lo == 0.0)
-        # fast path: every fix consistent with the one before it (and the first with the
-        # anchor) and no streak open -> none is an outlier, each becomes the anchor in turn
-        if self._streak == 0 and not zero.any():
-            if self._anchor is None:
-                pt, pla, plo = t[:-1], la[:-1], lo[:-1]
-                ct, cla, clo = t[1:], la[1:], lo[1:]
-            else:
-                a = self._anchor
-                pt = np.concatenate([[a[0]], t[:-1]])
-                pla = np.concatenate([[a[1]], la[:-1]])
-                plo = np.concatenate([[a[2]], lo[:-1]])
-                ct, cla, clo = t, la, lo
-            dt = ct - pt
-            ok = (np.abs(dt) <= _MAX_DT_NS) & (
-                _dist_m(pla, plo, cla, clo) <= MAX_SPEED_MPS * np.abs(dt) * 1e-9 + JUMP_SLACK_M
+        t, la, lo = t_ns[idx], lat_deg[idx], lon_deg[idx]
+        a = self._anchor
+        # passes[i]: fix i not at zero and consistent with fix i - 1 (fix 0: with the anchor)
+        passes = ~((la == 0.0) & (lo == 0.0))
+        if a is None:
+            cons = np.concatenate(
+                ([True], _consistent(t[:-1], la[:-1], lo[:-1], t[1:], la[1:], lo[1:]))
             )
-            if bool(ok.all()):
-                self._anchor = (int(t[-1]), float(la[-1]), float(lo[-1]))
-                return codes
-        out = self.update_lists(t.tolist(), la.tolist(), lo.tolist())
-        codes[idx] = out
+        else:
+            cons = _consistent(np.concatenate(([a[0]], t[:-1])), np.concatenate(([a[1]], la[:-1])),
+                               np.concatenate(([a[2]], lo[:-1])), t, la, lo)  # fmt: skip
+        fails = np.flatnonzero(~(passes & cons)).tolist()
+        # `clean`: the anchor is the fix before and no streak is open (passes[i] holds then)
+        clean = self._streak == 0
+        i = 0
+        while i < k:
+            if clean:
+                f = fails[bisect.bisect_left(fails, i)] if fails and fails[-1] >= i else k
+                if f > i:  # fixes i..f-1 pass: each is the anchor in turn
+                    self._anchor = (int(t[f - 1]), float(la[f - 1]), float(lo[f - 1]))
+                    i = f
+                    continue
+            code = self._judge(int(t[i]), float(la[i]), float(lo[i]))
+            codes[idx[i]] = code
+            clean = code == OK
+            i += 1
         return codes
 
-    def update_lists(
-        self, t_ns: Sequence[int], lat_deg: Sequence[float], lon_deg: Sequence[float]
-    ) -> list[int]:
-        """`update` on plain values of fixes that all have a position: the reason codes."""
-        out: list[int] = []
-        anchor, streak, last = self._anchor, self._streak, self._streak_last
-        counts = self.counts
-        for t, la, lo in zip(t_ns, lat_deg, lon_deg, strict=True):
-            if la == 0.0 and lo == 0.0:
-                code = ZERO_POSITION
-            elif anchor is None:
-                code = OK
-            else:
-                code = _one(anchor[0], anchor[1], anchor[2], t, la, lo)
-            if code == OK:
-                anchor = (t, la, lo)
-                streak, last = 0, None
-            elif code != ZERO_POSITION:
-                # a streak of outliers that agree with each other: a bad anchor, not bad fixes
-                consistent = last is None or _one(last[0], last[1], last[2], t, la, lo) == OK
-                streak = streak + 1 if consistent else 1
-                last = (t, la, lo)
-                if streak >= REANCHOR_AFTER:
-                    anchor, streak, last = (t, la, lo), 0, None
-                    code = OK
-            if code != OK:
-                counts[REASONS[code]] += 1
-            out.append(code)
-        self._anchor, self._streak, self._streak_last = anchor, streak, last
-        return out
+    def _judge(self, t: int, la: float, lo: float) -> int:
+        """The rule for one fix with a position (module doc): its reason code, and the
+        anchor and streak it leaves."""
+        if la == 0.0 and lo == 0.0:
+            code = ZERO_POSITION
+        elif self._anchor is None or bool(_consistent(*self._anchor, t, la, lo)):
+            self._anchor, self._streak, self._streak_last = (t, la, lo), 0, None
+            return OK
+        else:
+            code = TIME_JUMP if abs(t - self._anchor[0]) > _MAX_DT_NS else POSITION_JUMP
+            # a streak of outliers that agree with each other: a bad anchor, not bad fixes
+            last = self._streak_last
+            agree = last is None or bool(_consistent(*last, t, la, lo))
+            self._streak = self._streak + 1 if agree else 1
+            self._streak_last = (t, la, lo)
+            if self._streak >= REANCHOR_AFTER:
+                self._anchor, self._streak, self._streak_last = (t, la, lo), 0, None
+                return OK
+        self.counts[REASONS[code]] += 1
+        return code

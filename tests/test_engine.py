@@ -155,17 +155,14 @@ def test_cloud_accumulator_any_split_equals_direct(x: list[float], cuts: list[in
 def test_distribution_kept_up_to_date_equals_counting_afresh(
     x: list[float], cuts: list[int], widths: list[float]
 ) -> None:
-    """The table's counts kept up as samples come (few at a time, as floats, or many at a
-    time, as arrays) equal counting the samples afresh, whatever widths were asked between
-    the additions; samples right on an edge (half-open bins) included."""
+    """The table's counts kept up as samples come (a few or many at a time) equal counting
+    the samples afresh, whatever widths were asked between the additions; samples right on
+    an edge (half-open bins) included."""
     arr = np.array(x, dtype=np.float64)
     acc = CloudAccumulator()
     bounds = sorted({0, len(x), *[c for c in cuts if c <= len(x)]})
     for i, (a, b) in enumerate(itertools.pairwise(bounds)):
-        if i % 2:
-            acc.add_floats(arr[a:b].tolist())
-        else:
-            acc.add(arr[a:b])
+        acc.add(arr[a:b])
         w = widths[i % len(widths)]
         got = acc.distribution(w)["counts"]
         fresh = CloudAccumulator()
@@ -214,7 +211,7 @@ def test_sum_abs_dev_of_a_tail_fed_a_few_at_a_time_equals_brute_force(
     and after the tail is folded into the runs."""
     acc = SortedSamples()
     for a in range(0, len(x), chunk):
-        acc.add_floats(x[a : a + chunk])
+        acc.add(np.array(x[a : a + chunk], dtype=np.float64))
         seen = np.array(x[: a + chunk], dtype=np.float64)
         for m in (float(seen.mean()), jumps[(a // chunk) % len(jumps)], float(seen.mean())):
             want = float(np.abs(seen - m).sum())
@@ -551,11 +548,9 @@ def _degraded(fx: FixArray, seed: int) -> FixArray:
     seed=st.integers(0, 2**31 - 1),
     degraded=st.booleans(),
 )
-def test_streaming_from_located_rows_equals_batch(kind: str, seed: int, degraded: bool) -> None:
-    """As the live evaluator feeds it: row tuples a few at a time (now and then many), with
-    their ENU as lists and their path match (`update_rows`), a snapshot after most chunks.
-    The few-fix chunks stay plain Python values (`_flush_rows`); chunks with a fix not used
-    (float, single), many fixes, or chunks left pending together take the column path. The
+def test_streaming_located_few_at_a_time_equals_batch(kind: str, seed: int, degraded: bool) -> None:
+    """As the live evaluator feeds it: a few fixes at a time (now and then many), with their
+    ENU and path match, a snapshot after most chunks, on clean and on degraded runs. The
     result is the batch result, every path kind and the static rover."""
     rng = np.random.default_rng(seed)
     fx = _degraded(_RUNS[kind], seed) if degraded else _RUNS[kind]
@@ -563,17 +558,13 @@ def test_streaming_from_located_rows_equals_batch(kind: str, seed: int, degraded
     frame = TRIAL.frame()
     model = path_model(rover.path) if rover.path is not None else None
     acc = RunAccumulator(rover, TRIAL)
-    cols = [getattr(fx, k).tolist() for k in FixArray.__dataclass_fields__]
-    rows = list(zip(*cols, strict=True))
     a = 0
-    while a < len(rows):
-        b = min(len(rows), a + (int(rng.integers(1, 7)) if rng.random() < 0.9 else 60))
+    while a < len(fx):
+        b = min(len(fx), a + (int(rng.integers(1, 7)) if rng.random() < 0.9 else 60))
         part = fx.take(slice(a, b))
         e, nn, _u = frame.to_enu(part.lat_deg, part.lon_deg, part.h_m)
-        mt = None if model is None else model.match(np.asarray(e), np.asarray(nn))
-        acc.update_rows(
-            [(*r, 0) for r in rows[a:b]], np.asarray(e).tolist(), np.asarray(nn).tolist(), mt
-        )
+        e, nn = np.asarray(e), np.asarray(nn)
+        acc.update(part, e, nn, None if model is None else model.match(e, nn))
         if rng.random() < 0.8:
             acc.snapshot()
         a = b
@@ -729,7 +720,7 @@ def test_sorted_samples_fed_in_step_do_not_merge_together() -> None:
         big = 0
         for a in accs:
             before = max((r.size for r in a._runs), default=0)
-            a.add_floats(data[step].tolist())
+            a.add(data[step])
             after = max((r.size for r in a._runs), default=0)
             if after > before and after >= 4096:  # a merge into a run of >= 4096 samples
                 big += 1
@@ -793,37 +784,6 @@ def test_run_fixes_are_copied_once_stay_few_arrays_keep_order() -> None:
     assert store.n == 10 and len(store.parts()) == 1
     store.add(FixArray.from_columns(t_ns=np.array([10])), np.array([-10]))
     assert np.array_equal(store.arrays()[0].t_ns, np.arange(11))
-
-
-@settings(max_examples=30, deadline=None)
-@given(sizes=st.lists(st.tuples(st.booleans(), st.integers(1, 80)), min_size=1, max_size=120))
-def test_run_fixes_rows_and_columns_in_any_mix_keep_order(sizes: list[tuple[bool, int]]) -> None:
-    """The live path adds an open run's fixes as row tuples (`add_rows`: no columns built per
-    rover and publication), other paths as columns: in any mix, the run holds every fix
-    once, in the order added, column for column, before and after its writes."""
-    from evaluator.live_runs import RunFixes, rows_to_fixes
-
-    store = RunFixes()
-    k = 0
-    for as_rows, size in sizes:
-        t = list(range(k, k + size))
-        rows = [
-            (ti, 41.0 + ti * 1e-7, 123.0, 40.0, 4, 12, 0.9, 0.02, 1.5, 90.0, 1.0, ti, -ti)
-            for ti in t
-        ]
-        if as_rows:
-            store.add_rows(rows)
-        else:
-            store.add(*rows_to_fixes(rows))
-        k += size
-        assert store.n == k
-    fx, tp = store.arrays()
-    assert np.array_equal(fx.t_ns, np.arange(k)) and np.array_equal(fx.seq, np.arange(k))
-    assert np.array_equal(tp, -np.arange(k))
-    assert np.array_equal(fx.lat_deg, 41.0 + np.arange(k) * 1e-7)
-    assert fx.quality.dtype == np.int8 and bool((fx.quality == 4).all())
-    assert fx.sats.dtype == np.int16 and bool((fx.course_deg == 90.0).all())
-    assert sum(len(p[0]) for p in store.parts()) == k
 
 
 def test_run_fixes_of_runs_fed_in_step_write_at_different_additions() -> None:
