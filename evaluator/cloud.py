@@ -301,16 +301,16 @@ class CloudAccumulator:
         k = int(x.size)
         if k == 0:
             return
-        mean_b = float(x.sum()) / k
+        mean_b = float(np.add.reduce(x)) / k
         d = x - mean_b
         # multiply-and-sum, not a BLAS dot: deterministic whatever the thread count
-        m2_b = float((d * d).sum())
+        m2_b = float(np.add.reduce(d * d))
         ax = np.abs(x)
-        self._combine(k, mean_b, m2_b, float(ax.sum()), float(ax.max()))
+        self._combine(k, mean_b, m2_b, float(np.add.reduce(ax)), float(np.maximum.reduce(ax)))
         if self.circular:
             r = np.radians(x)
-            self._sin += float(np.sin(r).sum())
-            self._cos += float(np.cos(r).sum())
+            self._sin += float(np.add.reduce(np.sin(r)))
+            self._cos += float(np.add.reduce(np.cos(r)))
         self.samples.add(x)
         if self._hist_w is not None:
             # bin of x = number of edges <= x (bins are half-open [lo, hi))
@@ -451,9 +451,9 @@ class AbsAccumulator:
             return
         ax = np.abs(x)
         self.n += int(ax.size)
-        self.sum_abs += float(ax.sum())
-        self.sum_sq += float((ax * ax).sum())
-        self.max_abs = max(self.max_abs, float(ax.max()))
+        self.sum_abs += float(np.add.reduce(ax))
+        self.sum_sq += float(np.add.reduce(ax * ax))
+        self.max_abs = max(self.max_abs, float(np.maximum.reduce(ax)))
         self.samples.add(ax)
 
     def stats(self) -> dict[str, Any]:

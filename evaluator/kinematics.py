@@ -19,6 +19,9 @@ I64 = npt.NDArray[np.int64]
 MIN_STEP_M = 0.01
 _EMPTY: F64 = np.empty(0)
 _NAN1: F64 = np.array([math.nan])
+_ZERO1: F64 = np.zeros(1)
+#: the smallest positive double: a divisor that leaves every positive one as it is
+_TINY = 5e-324
 #: the resampler fills a step between two fixes with at most this many points; a longer step
 #: is a gap in the data, not a driven curve (and filling it would cost without bound)
 MAX_POINTS_PER_STEP = 256
@@ -91,34 +94,26 @@ class StretchWindow:
         if m == 0:
             return _EMPTY, _EMPTY, _EMPTY, np.zeros(0, dtype=bool)
         h = int(self._t.size)
-        sid = np.cumsum(brk)
-        tt = np.concatenate([self._t, t_ns])
-        ee = np.concatenate([self._e, east_m])
-        nn = np.concatenate([self._n, north_m])
-        ss = np.concatenate([np.zeros(h, dtype=sid.dtype), sid])
-        # a search key that increases across stretches (times only increase within one):
-        # each stretch's times from its first, laid end to end more than a window apart, so
-        # a window reaching back before its stretch lands in another one (and is refused)
-        starts = np.flatnonzero(np.concatenate([[True], ss[1:] != ss[:-1]]))
-        first_of = np.repeat(starts, np.diff(np.concatenate([starts, [tt.size]])))
-        rel = tt - tt[first_of]
-        span = np.maximum.reduceat(rel, starts) + self.window_ns + 1
-        base = np.concatenate([[0], np.cumsum(span)[:-1]])
-        key = rel + np.repeat(base, np.diff(np.concatenate([starts, [tt.size]])))
-        kn = key[h:]
-        j = np.searchsorted(key, kn - self.window_ns, side="right") - 1
-        jc = np.maximum(j, 0)
-        ok = (j >= 0) & (ss[jc] == ss[h:])
-        de = east_m - ee[jc]
-        dn = north_m - nn[jc]
-        dt_s = (t_ns - tt[jc]).astype(np.float64) * 1e-9
+        w = self.window_ns
+        tt = np.concatenate((self._t, t_ns))
+        ee = np.concatenate((self._e, east_m))
+        nn = np.concatenate((self._n, north_m))
+        # a search key that never decreases: time within a stretch, a step of more than a
+        # window from one stretch to the next, so a window reaching back before its stretch
+        # lands before the stretch's first point (`first`) and is refused
+        key = np.empty(h + m, dtype=np.int64)
+        key[0] = 0
+        np.subtract(tt[1:], tt[:-1], out=key[1:])
+        key[h:][brk] = w + 1  # (the history is one stretch: key[0] stays 0)
+        key[0] = 0
+        np.cumsum(key, out=key)
+        first = np.maximum.accumulate(np.where(brk, np.arange(h, h + m), 0))
+        j = key.searchsorted(key[h:] - w, side="right") - 1
         # keep the last stretch's points a future window may start at
-        first_last = int(starts[-1])
-        keep = max(
-            first_last, int(np.searchsorted(key, key[-1] - self.window_ns, side="right")) - 1
-        )
+        keep = max(int(first[-1]), int(key.searchsorted(key[-1] - w, side="right")) - 1)
         self._t, self._e, self._n = tt[keep:], ee[keep:], nn[keep:]
-        return de, dn, dt_s, ok
+        # (where j < first, j may be -1: its values are meaningless, as documented)
+        return east_m - ee[j], north_m - nn[j], (t_ns - tt[j]) * 1e-9, j >= first
 
 
 def thin_by_kept(
@@ -132,18 +127,16 @@ def thin_by_kept(
     keep = np.ones(m, dtype=bool)
     if m == 0:
         return keep
-    if last is None:
-        px = np.concatenate([[x[0]], x[:-1]])
-        py = np.concatenate([[y[0]], y[:-1]])
-    else:
-        px = np.concatenate([[last[0]], x[:-1]])
-        py = np.concatenate([[last[1]], y[:-1]])
-    short = np.hypot(x - px, y - py) < min_step_m
+    # each point after the one before it (the first after `last`, or after itself)
+    lx, ly = (x[:1], y[:1]) if last is None else (np.array(last[:1]), np.array(last[1:]))
+    xx = np.concatenate((lx, x))
+    yy = np.concatenate((ly, y))
+    short = np.hypot(xx[1:] - xx[:-1], yy[1:] - yy[:-1]) < min_step_m
     if last is None:
         short[0] = False
-    i0 = int(np.argmax(short)) if bool(short.any()) else m
-    if i0 == m:
+    if not short.any():
         return keep
+    i0 = int(np.argmax(short))
     xs, ys = x.tolist(), y.tolist()
     if i0 > 0:
         kx, ky = xs[i0 - 1], ys[i0 - 1]
@@ -190,7 +183,7 @@ class Curvature:
             cross = ux[:-1] * uy[1:] - uy[:-1] * ux[1:]
             ok = (ab >= self.min_step_m) & (bc >= self.min_step_m) & (ac > 0)
             k = 2.0 * cross[ok] / (ab[ok] * bc[ok] * ac[ok])
-            self.sum_k2 += float((k * k).sum())
+            self.sum_k2 += float(np.add.reduce(k * k))
             self.n += int(k.size)
         self._kx, self._ky = kx[-2:], ky[-2:]
 
@@ -217,13 +210,13 @@ class Resampler:
             )
         self.spacing_m = spacing_m
         self.max_step_m = MAX_POINTS_PER_STEP * spacing_m
-        self._last: tuple[float, float] | None = None
-        self._s_end = 0.0
-        self._next_j = 0
+        self._restart()
 
     def _restart(self) -> None:
-        self._last = None
-        self._s_end = 0.0
+        #: the last vertex (x, y, arrays of one; None before the first) and its arc length
+        self._last: tuple[F64, F64] | None = None
+        self._s_end: F64 = _ZERO1
+        #: index of the next resampled point (at arc length index x spacing)
         self._next_j = 0
 
     def update(self, x: F64, y: F64) -> tuple[F64, F64]:
@@ -232,13 +225,13 @@ class Resampler:
             return _EMPTY, _EMPTY
         # each vertex after the one before it (the first after the last one given, or after
         # itself when the track starts here): step[i] leads to x[i]
-        lx, ly = (x[0], y[0]) if self._last is None else self._last
-        xx = np.concatenate(([lx], x))
-        yy = np.concatenate(([ly], y))
+        lx, ly = (x[:1], y[:1]) if self._last is None else self._last
+        xx = np.concatenate((lx, x))
+        yy = np.concatenate((ly, y))
         step = np.hypot(xx[1:] - xx[:-1], yy[1:] - yy[:-1])
-        long = np.flatnonzero(step > self.max_step_m)
-        if long.size == 0:
+        if not np.maximum.reduce(step) > self.max_step_m:
             return self._piece(xx, yy, step)
+        long = (step > self.max_step_m).nonzero()[0]
         xs: list[F64] = []
         ys: list[F64] = []
         a = 0
@@ -261,29 +254,27 @@ class Resampler:
         """`update` of the vertices xx[1:], which follow xx[0] by `step` (none longer than
         `max_step_m`)."""
         # arc length: one sequential sum, continued from the last piece
-        s = np.cumsum(np.concatenate(([self._s_end], step)))
+        s = np.cumsum(np.concatenate((self._s_end, step)))
+        self._s_end = s[-1:]
+        self._last = (xx[-1:], yy[-1:])
         s_end = float(s[-1])
-        if self._next_j * self.spacing_m > s_end:
-            # no new resampled point yet (the common case for a few fixes at a time)
-            self._last = (float(xx[-1]), float(yy[-1]))
-            self._s_end = s_end
-            return _EMPTY, _EMPTY
-        j_hi = math.floor(s_end / self.spacing_m) + 1
-        j = np.arange(self._next_j, max(self._next_j, j_hi + 1), dtype=np.float64)
-        tgt = j * self.spacing_m
-        tgt = tgt[tgt <= s_end]
-        self._next_j += int(tgt.size)
-        self._last = (float(xx[-1]), float(yy[-1]))
-        self._s_end = s_end
-        if tgt.size == 0:
-            return _EMPTY, _EMPTY
-        # between the last vertex before each target and the first at or past it
-        idx = np.searchsorted(s, tgt, side="left")
-        i1 = np.maximum(idx, 1)
-        s0, s1 = s[i1 - 1], s[i1]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            f = (tgt - s0) / (s1 - s0)
-        f[idx == 0] = 0.0  # the track's first target: its first vertex
-        rx = xx[i1 - 1] + f * (xx[i1] - xx[i1 - 1])
-        ry = yy[i1 - 1] + f * (yy[i1] - yy[i1 - 1])
+        sp = self.spacing_m
+        j0 = self._next_j
+        if j0 * sp > s_end:
+            return _EMPTY, _EMPTY  # no new resampled point yet (often, a few fixes at a time)
+        j1 = math.floor(s_end / sp)  # the last target at or before s_end
+        while j1 * sp > s_end:
+            j1 -= 1
+        while (j1 + 1) * sp <= s_end:
+            j1 += 1
+        self._next_j = j1 + 1
+        tgt = np.arange(j0, j1 + 1, dtype=np.float64) * sp
+        # between the last vertex before each target and the first at or past it; s1 > s0
+        # but for the track's first target, at s0 = s1 = 0: its first vertex (f = 0)
+        i1 = np.maximum(s.searchsorted(tgt, side="left"), 1)
+        i0 = i1 - 1
+        s0 = s[i0]
+        f = (tgt - s0) / np.maximum(s[i1] - s0, _TINY)
+        rx = xx[i0] + f * (xx[i1] - xx[i0])
+        ry = yy[i0] + f * (yy[i1] - yy[i0])
         return rx, ry

@@ -65,6 +65,9 @@ _PENDING_MAX = 4096
 SCHEMA = "navtest.report/1"
 _RANK_ORDER = (("rtk_fixed", 4), ("rtk_float", 3), ("dgps", 2), ("single", 1), ("invalid", 0))
 _NAME_OF_RANK = {r: name for name, r in _RANK_ORDER}
+_NOT_FIXED = np.zeros(1, dtype=bool)
+#: a fix's east, north, time, receiver speed, used, at rtk_fixed (arrays of one)
+_Prev = tuple[F64, F64, I64, F64, npt.NDArray[np.bool_], npt.NDArray[np.bool_]]
 
 
 def _take_match(mt: Match, sel: npt.NDArray[Any]) -> Match:
@@ -101,11 +104,11 @@ class PathCore:
         self.t_first_ns: int | None = None
         self.t_last_ns: int | None = None
         self.t_last_used_ns: int | None = None
-        # the previous fix with a position: ENU, time, receiver speed, used
-        self._prev: tuple[float, float, int, float, bool] | None = None
+        #: the previous fix with a position: east, north, time, receiver speed, used, fixed
+        #: (arrays of one)
+        self._prev: _Prev | None = None
         #: an unused fix came after the latest used one (the next used fix starts a stretch)
         self._gap = False
-        self._last_used: tuple[float, float] | None = None
         self.length_m = 0.0
         self.length_bridged_m = 0.0
         self.sog_all = True
@@ -133,7 +136,6 @@ class PathCore:
         self._fixed_ns = 0
         self._t_first_fixed: int | None = None
         self._loss_t: int | None = None
-        self._prev_fixed: bool | None = None
         self.refix_s: list[float] = []
 
     def update(
@@ -143,7 +145,7 @@ class PathCore:
         n: F64,
         sog: F64,
         cog: F64,
-        rank: npt.NDArray[np.int64],
+        rank: npt.NDArray[np.int8],
         used: npt.NDArray[np.bool_],
         match: Match | None = None,
     ) -> None:
@@ -155,33 +157,31 @@ class PathCore:
             return
         if self.model is not None and match is None:
             match = self.model.match(e, n)
-        # ---- T, P_L over every fix with a position
+        fixed = rank >= _RANK_FIXED
+        # ---- T, P_L over every fix with a position: each fix after the one before it (the
+        # run's first after itself: a step of 0 m in 0 s)
+        first = self._prev is None
+        q: _Prev
         if self._prev is None:
             self.t_first_ns = int(t_ns[0])
-            pe = np.concatenate([[e[0]], e[:-1]])
-            pn = np.concatenate([[n[0]], n[:-1]])
-            pt = np.concatenate([[t_ns[0]], t_ns[:-1]])
-            pv = np.concatenate([[sog[0]], sog[:-1]])
-            pu = np.concatenate([[used[0]], used[:-1]])
+            q = (e[:1], n[:1], t_ns[:1], sog[:1], used[:1], _NOT_FIXED)
         else:
             q = self._prev
-            pe = np.concatenate([[q[0]], e[:-1]])
-            pn = np.concatenate([[q[1]], n[:-1]])
-            pt = np.concatenate([[q[2]], t_ns[:-1]])
-            pv = np.concatenate([[q[3]], sog[:-1]])
-            pu = np.concatenate([[q[4]], used[:-1]])
-        dist = np.hypot(e - pe, n - pn)
-        dt_ns = t_ns - pt
-        dt_s = dt_ns.astype(np.float64) * 1e-9
-        both = used & pu
-        with np.errstate(invalid="ignore"):
-            trap = 0.5 * (sog + pv) * dt_s
-        bridged = np.where(np.isfinite(trap), trap, dist)
-        step = np.where(both, dist, bridged)
-        if self._prev is None:
-            step[0] = 0.0
-        self.length_m += float(step.sum())
-        self.length_bridged_m += float(step[~both].sum())
+        ee = np.concatenate((q[0], e))
+        nn = np.concatenate((q[1], n))
+        tt = np.concatenate((q[2], t_ns))
+        uu = np.concatenate((q[4], used))
+        dist = np.hypot(ee[1:] - ee[:-1], nn[1:] - nn[:-1])
+        dt_ns = tt[1:] - tt[:-1]
+        both = uu[1:] & uu[:-1]
+        if both.all():  # steps between used fixes only: their distances
+            self.length_m += float(np.add.reduce(dist))
+        else:
+            vv = np.concatenate((q[3], sog))
+            trap = 0.5 * (vv[1:] + vv[:-1]) * (dt_ns * 1e-9)
+            step = np.where(both, dist, np.where(np.isfinite(trap), trap, dist))
+            self.length_m += float(np.add.reduce(step))
+            self.length_bridged_m += float(np.add.reduce(step[~both]))
         self.n_pos += m
         self.t_last_ns = int(t_ns[-1])
         # receiver speeds over the same fixes as T and P_L (a speed over ground does not
@@ -192,17 +192,16 @@ class PathCore:
             self.sog_all = False
         if n_fin:
             sf = sog if n_fin == m else sog[fin]
-            self.sog_max = max(self.sog_max, float(sf.max()))
-            self.sog_min = min(self.sog_min, float(sf.min()))
-        # ---- availability (every fix with a position)
-        fixed = rank >= _RANK_FIXED
-        pf = np.concatenate([[bool(self._prev_fixed)], fixed[:-1]])
-        # (the run's first fix has dt 0: paired with itself)
-        self._fixed_ns += int(dt_ns[pf].sum())
-        if self._t_first_fixed is None and bool(fixed.any()):
+            self.sog_max = max(self.sog_max, float(np.maximum.reduce(sf)))
+            self.sog_min = min(self.sog_min, float(np.minimum.reduce(sf)))
+        # ---- availability (every fix with a position); the time from a fixed fix to the next
+        ff = np.concatenate((q[5], fixed))
+        pf = ff[:-1]
+        self._fixed_ns += int(np.add.reduce(dt_ns[pf]))
+        if self._t_first_fixed is None and fixed.any():
             self._t_first_fixed = int(t_ns[int(np.argmax(fixed))])
-        change = np.flatnonzero(fixed != pf)
-        if self._prev_fixed is None and change.size and change[0] == 0:
+        change = (fixed != pf).nonzero()[0]
+        if first and change.size and change[0] == 0:
             change = change[1:]  # the run's first fix changes nothing
         for i in change.tolist():
             if fixed[i]:
@@ -211,14 +210,14 @@ class PathCore:
                 self._loss_t = None
             else:  # the fix before was rtk_fixed: a loss begins
                 self._loss_t = int(t_ns[i])
-        self._prev_fixed = bool(fixed[-1])
+        all_used = bool(used.all())
         # ---- errors of every fix by quality
         if match is not None:
             r0 = int(rank[0])
             one = bool((rank == r0).all())
             if (
                 one
-                and bool(used.all())
+                and all_used
                 and self._byq_shared in (None, r0)
                 and not (self._byq_shared is None and self.n_pos > m)
             ):
@@ -233,24 +232,29 @@ class PathCore:
                     acc = self.by_q.get(r)
                     if acc is None:
                         acc = self.by_q[r] = AbsAccumulator()
-                    acc.add(match.error_m[rank == r])
-        # ---- the used fixes
-        ui = np.flatnonzero(used)
-        k = int(ui.size)
-        # a stretch of used fixes ends at an unused one
+                    acc.add(match.error_m if one else match.error_m[rank == r])
+        # ---- the used fixes; a stretch of them ends at an unused one, and where GNSS time
+        # goes back (a window needs time order)
+        ui = None if all_used else used.nonzero()[0]
+        k = m if ui is None else int(ui.size)
         if k:
-            tu = t_ns[ui]
-            brk = np.concatenate([[self._gap or int(ui[0]) > 0], np.diff(ui) > 1])
-            # (and where GNSS time goes back: a window needs time order)
-            brk[1:] |= tu[1:] < tu[:-1]
-            if self.t_last_used_ns is not None and int(tu[0]) < self.t_last_used_ns:
-                brk[0] = True
-            self._use(t_ns[ui], e[ui], n[ui], sog[ui], cog[ui], brk,
-                      None if match is None else _take_match(match, ui))  # fmt: skip
-            self._gap = bool(ui[-1] < m - 1)
-        elif m:
+            sel: slice | npt.NDArray[np.intp] = slice(None) if ui is None else ui
+            tu = t_ns[sel]
+            brk = np.empty(k, dtype=bool)
+            brk[0] = (
+                self._gap
+                or (ui is not None and ui[0] > 0)
+                or (self.t_last_used_ns is not None and int(tu[0]) < self.t_last_used_ns)
+            )
+            np.less(tu[1:], tu[:-1], out=brk[1:])
+            if ui is not None:
+                brk[1:] |= (ui[1:] - ui[:-1]) > 1
+            mt = match if match is None or ui is None else _take_match(match, ui)
+            self._use(tu, e[sel], n[sel], sog[sel], cog[sel], brk, mt)
+            self._gap = ui is not None and bool(ui[-1] < m - 1)
+        else:
             self._gap = True
-        self._prev = (float(e[-1]), float(n[-1]), int(t_ns[-1]), float(sog[-1]), bool(used[-1]))
+        self._prev = (e[-1:], n[-1:], t_ns[-1:], sog[-1:], used[-1:], fixed[-1:])
 
     def _use(
         self, t_ns: I64, e: F64, n: F64, sog: F64, cog: F64, brk: npt.NDArray[np.bool_],
@@ -263,11 +267,11 @@ class PathCore:
         okv = ok & (dt_s > 0)
         if okv.any():
             v = disp[okv] / dt_s[okv]
-            self.pos_max = max(self.pos_max, float(v.max()))
-            self.pos_min = min(self.pos_min, float(v.min()))
+            self.pos_max = max(self.pos_max, float(np.maximum.reduce(v)))
+            self.pos_min = min(self.pos_min, float(np.minimum.reduce(v)))
         # raw curvature on the track thinned by distance from the previous kept point
         keep = thin_by_kept(e, n, self._kept_last, MIN_STEP_M)
-        ke, kn = e[keep], n[keep]
+        ke, kn = (e, n) if keep.all() else (e[keep], n[keep])
         if ke.size:
             self.curv.update(ke, kn)
             self.curv_points += int(ke.size)
@@ -278,7 +282,8 @@ class PathCore:
             self.err.add(mt.error_m)
             self.err_abs.add(mt.error_m)
             # course: receiver COG while moving, else the bearing over the speed window
-            use_cog = np.isfinite(cog) & ~(np.isfinite(sog) & (sog < COG_MIN_SPEED_MPS))
+            # (a NaN speed is not below the threshold: its course counts)
+            use_cog = np.isfinite(cog) & ~(sog < COG_MIN_SPEED_MPS)
             pos_ok = ok & (disp >= MIN_STEP_M)
             course = np.where(use_cog, cog, np.where(pos_ok, bearing_deg(de, dn), np.nan))
             okc = np.isfinite(course)
@@ -289,7 +294,6 @@ class PathCore:
             self.last_s_m = float(mt.s_m[-1])
         self.n_used += m
         self.t_last_used_ns = int(t_ns[-1])
-        self._last_used = (float(e[-1]), float(n[-1]))
 
     def heading_source(self) -> str | None:
         """'receiver', 'positions', 'mixed', or None without heading samples."""
@@ -480,64 +484,71 @@ class RunAccumulator:
         self._n_pending = 0
         fx, loc = pend[0] if len(pend) == 1 else _concat(pend)
         self.total += len(fx)
-        valid, used = self._book(fx)
-        self._use(fx, loc, valid, used)
+        rank, valid, used = self._book(fx)
+        self._use(fx, loc, rank, valid, used)
 
     def _use(
         self,
         fx: FixArray,
         loc: Located | None,
+        rank: npt.NDArray[np.int8],
         valid: npt.NDArray[np.bool_],
         used: npt.NDArray[np.bool_],
     ) -> None:
         """The booked chunk's fixes with a position that are not outliers (`valid`), marked
         `used`, into the path core; the used ones into the static core."""
-        vi = np.flatnonzero(valid)
-        if vi.size == 0:
-            return
-        every = vi.size == len(fx)
-        u = fx if every else fx.take(vi)
-        used_v = used if every else used[vi]
-        mt: Match | None = None
+        if not valid.all():
+            vi = valid.nonzero()[0]
+            if vi.size == 0:
+                return
+            fx, rank, used = fx.take(vi), rank[vi], used[vi]
+            if loc is not None:
+                loc = (loc[0][vi], loc[1][vi], None if loc[2] is None else _take_match(loc[2], vi))
         if loc is not None:
-            e, n = (loc[0], loc[1]) if every else (loc[0][vi], loc[1][vi])
-            if loc[2] is not None and self.model is not None:
-                mt = loc[2] if every else _take_match(loc[2], vi)
+            e, n = loc[0], loc[1]
+            mt = loc[2] if self.model is not None else None
         else:
-            e, n, _up = self.frame.to_enu(u.lat_deg, u.lon_deg, u.h_m)
+            e, n, _up = self.frame.to_enu(fx.lat_deg, fx.lon_deg, fx.h_m)
             e, n = np.asarray(e, dtype=np.float64), np.asarray(n, dtype=np.float64)
+            mt = None
         ok = np.isfinite(e) & np.isfinite(n)
-        if not bool(ok.all()):
+        if not ok.all():
             # a position pyproj cannot place (never seen with valid lat/lon): left out, counted
-            self.bad_positions += int(np.count_nonzero(~ok & used_v))
-            u, e, n, used_v = u.take(ok), e[ok], n[ok], used_v[ok]
+            self.bad_positions += int(np.count_nonzero(~ok & used))
+            fx, e, n, rank, used = fx.take(ok), e[ok], n[ok], rank[ok], used[ok]
             mt = None if mt is None else _take_match(mt, ok)
-            if len(u) == 0:
+            if len(fx) == 0:
                 return
         if self._path is not None:
-            rank = rank_of(u.quality).astype(np.int64)
-            self._path.update(u.t_ns, e, n, u.speed_mps, u.course_deg, rank, used_v, mt)
-        si = np.flatnonzero(used_v)
-        if si.size == 0:
+            self._path.update(fx.t_ns, e, n, fx.speed_mps, fx.course_deg, rank, used, mt)
+        if not used.any():
             return
         if self._static is not None:
-            us = u.take(si)
+            si = used.nonzero()[0]
+            us = fx.take(si)
             self._static.update(us.t_ns, e[si], n[si], us.speed_mps)
-        self._last_e, self._last_n = float(e[si[-1]]), float(n[si[-1]])
+        last = len(used) - 1 - int(np.argmax(used[::-1]))
+        self._last_e, self._last_n = float(e[last]), float(n[last])
 
-    def _book(self, fx: FixArray) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
-        """Counts by quality, sequence gaps, time order and outliers of new fixes; returns the
-        masks of the fixes with a position that are not outliers, and of the used ones."""
+    def _book(
+        self, fx: FixArray
+    ) -> tuple[npt.NDArray[np.int8], npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
+        """Counts by quality, sequence gaps, time order and outliers of new fixes; returns
+        their quality ranks (navtest.quality) and the masks of the fixes with a position that
+        are not outliers, and of the used ones."""
         ranks = rank_of(fx.quality)
         counts = np.bincount(ranks, minlength=5).tolist()
         for name, r in _RANK_ORDER:
             self._by_q[name] += counts[r]
-        seq = fx.seq[fx.seq >= 0]
+        seq = fx.seq
+        if not (seq >= 0).all():
+            seq = seq[seq >= 0]
         if seq.size:
-            chain = np.concatenate([[self._prev_seq], seq]) if self._prev_seq is not None else seq
-            self.seq_gaps += int(np.sum(np.maximum((chain[1:] - chain[:-1]) - 1, 0)))
-            self._prev_seq = int(seq[-1])
-            self._last_seq = int(seq[-1])
+            gaps = int(np.add.reduce(np.maximum(seq[1:] - seq[:-1] - 1, 0)))
+            if self._prev_seq is not None:
+                gaps += max(int(seq[0]) - self._prev_seq - 1, 0)
+            self.seq_gaps += gaps
+            self._prev_seq = self._last_seq = int(seq[-1])
         # the streaming form cannot reorder: count fixes that go back in GNSS time (the live
         # evaluator and build_report sort first) so the report says the figures are suspect
         t = fx.t_ns
@@ -550,7 +561,7 @@ class RunAccumulator:
         has_pos = (ranks >= 1) & (np.abs(lat) <= 90.0) & (lon >= -180.0) & (lon <= 360.0)
         valid = has_pos & (self.outliers.update(t, lat, lon, has_pos) == 0)
         used: npt.NDArray[np.bool_] = valid & (ranks >= self.min_rank)
-        return valid, used
+        return ranks, valid, used
 
     # ---------------------------------------------------------------- reading
     @property

@@ -70,23 +70,20 @@ def empty_counts() -> dict[str, int]:
     return {r: 0 for r in REASONS[1:]}
 
 
-def _dist_m(lat0: F64 | float, lon0: F64 | float, lat1: F64 | float, lon1: F64 | float) -> F64:
+#: a fix's (t_ns, lat_deg, lon_deg) as arrays of one
+_Point = tuple[I64, F64, F64]
+
+
+def _dist_m(lat0: F64, lon0: F64, lat1: F64, lon1: F64) -> F64:
     """Approximate horizontal distance (m) between points given in degrees."""
     dlon = (np.subtract(lon1, lon0) + 180.0) % 360.0 - 180.0
     c = np.cos(np.add(lat1, lat0) * (0.5 * _RAD))
     return EARTH_RADIUS_M * np.hypot(np.subtract(lat1, lat0) * _RAD, dlon * _RAD * c)  # type: ignore[no-any-return]
 
 
-def _consistent(
-    t0: I64 | int,
-    la0: F64 | float,
-    lo0: F64 | float,
-    t: I64 | int,
-    la: F64 | float,
-    lo: F64 | float,
-) -> npt.NDArray[np.bool_]:
+def _consistent(t0: I64, la0: F64, lo0: F64, t: I64, la: F64, lo: F64) -> npt.NDArray[np.bool_]:
     """Whether each fix (t, la, lo) passes the time and position tests against the point
-    (t0, la0, lo0) (arrays or single values)."""
+    (t0, la0, lo0) before it."""
     dt = np.abs(np.subtract(t, t0))
     return np.asarray(
         (dt <= _MAX_DT_NS) & (_dist_m(la0, lo0, la, lo) <= MAX_SPEED_MPS * dt * 1e-9 + JUMP_SLACK_M)
@@ -100,11 +97,11 @@ class OutlierFilter:
     __slots__ = ("_anchor", "_streak", "_streak_last", "counts")
 
     def __init__(self) -> None:
-        #: (t_ns, lat_deg, lon_deg) of the latest fix that was not an outlier
-        self._anchor: tuple[int, float, float] | None = None
+        #: (t_ns, lat_deg, lon_deg) of the latest fix that was not an outlier (arrays of one)
+        self._anchor: _Point | None = None
         #: consecutive mutually consistent outliers so far, and the latest of them
         self._streak = 0
-        self._streak_last: tuple[int, float, float] | None = None
+        self._streak_last: _Point | None = None
         self.counts = empty_counts()
 
     @property
@@ -122,22 +119,24 @@ class OutlierFilter:
         not an outlier; from a fix that fails until the rule is back in that state, the fixes
         are judged one at a time against the anchor."""
         codes = np.zeros(t_ns.size, dtype=np.int8)
-        idx = np.flatnonzero(has_pos)
-        k = int(idx.size)
+        every = bool(has_pos.all())
+        idx = None if every else has_pos.nonzero()[0]
+        t, la, lo = (
+            (t_ns, lat_deg, lon_deg) if idx is None else (t_ns[idx], lat_deg[idx], lon_deg[idx])
+        )
+        k = int(t.size)
         if k == 0:
             return codes
-        t, la, lo = t_ns[idx], lat_deg[idx], lon_deg[idx]
-        a = self._anchor
-        # passes[i]: fix i not at zero and consistent with fix i - 1 (fix 0: with the anchor)
-        passes = ~((la == 0.0) & (lo == 0.0))
-        if a is None:
-            cons = np.concatenate(
-                ([True], _consistent(t[:-1], la[:-1], lo[:-1], t[1:], la[1:], lo[1:]))
-            )
-        else:
-            cons = _consistent(np.concatenate(([a[0]], t[:-1])), np.concatenate(([a[1]], la[:-1])),
-                               np.concatenate(([a[2]], lo[:-1])), t, la, lo)  # fmt: skip
-        fails = np.flatnonzero(~(passes & cons)).tolist()
+        # passes[i]: fix i not at zero and consistent with fix i - 1 (fix 0: with the anchor,
+        # or with itself before the first anchor)
+        a = self._anchor or (t[:1], la[:1], lo[:1])
+        tt, aa, oo = (
+            np.concatenate((a[0], t)),
+            np.concatenate((a[1], la)),
+            np.concatenate((a[2], lo)),
+        )
+        passes = _consistent(tt[:-1], aa[:-1], oo[:-1], t, la, lo) & ((la != 0.0) | (lo != 0.0))
+        fails = (~passes).nonzero()[0].tolist()
         # `clean`: the anchor is the fix before and no streak is open (passes[i] holds then)
         clean = self._streak == 0
         i = 0
@@ -145,32 +144,33 @@ class OutlierFilter:
             if clean:
                 f = fails[bisect.bisect_left(fails, i)] if fails and fails[-1] >= i else k
                 if f > i:  # fixes i..f-1 pass: each is the anchor in turn
-                    self._anchor = (int(t[f - 1]), float(la[f - 1]), float(lo[f - 1]))
+                    self._anchor = (t[f - 1 : f], la[f - 1 : f], lo[f - 1 : f])
                     i = f
                     continue
-            code = self._judge(int(t[i]), float(la[i]), float(lo[i]))
-            codes[idx[i]] = code
+            code = self._judge((t[i : i + 1], la[i : i + 1], lo[i : i + 1]))
+            codes[i if idx is None else idx[i]] = code
             clean = code == OK
             i += 1
         return codes
 
-    def _judge(self, t: int, la: float, lo: float) -> int:
+    def _judge(self, p: _Point) -> int:
         """The rule for one fix with a position (module doc): its reason code, and the
         anchor and streak it leaves."""
-        if la == 0.0 and lo == 0.0:
+        a = self._anchor
+        if p[1].item() == 0.0 and p[2].item() == 0.0:
             code = ZERO_POSITION
-        elif self._anchor is None or bool(_consistent(*self._anchor, t, la, lo)):
-            self._anchor, self._streak, self._streak_last = (t, la, lo), 0, None
+        elif a is None or _consistent(*a, *p).item():
+            self._anchor, self._streak, self._streak_last = p, 0, None
             return OK
         else:
-            code = TIME_JUMP if abs(t - self._anchor[0]) > _MAX_DT_NS else POSITION_JUMP
+            code = TIME_JUMP if abs(p[0].item() - a[0].item()) > _MAX_DT_NS else POSITION_JUMP
             # a streak of outliers that agree with each other: a bad anchor, not bad fixes
             last = self._streak_last
-            agree = last is None or bool(_consistent(*last, t, la, lo))
+            agree = last is None or _consistent(*last, *p).item()
             self._streak = self._streak + 1 if agree else 1
-            self._streak_last = (t, la, lo)
+            self._streak_last = p
             if self._streak >= REANCHOR_AFTER:
-                self._anchor, self._streak, self._streak_last = (t, la, lo), 0, None
+                self._anchor, self._streak, self._streak_last = p, 0, None
                 return OK
         self.counts[REASONS[code]] += 1
         return code

@@ -26,6 +26,16 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from evaluator.path_index import (
+    PAIRS,
+    Bands,
+    SegmentGrid,
+    Segments,
+    crosses,
+    crossings_in,
+    nearest_in,
+    project,
+)
 from navtest.trial import CirclePath, LinePath, PathSpec, PolygonPath, PolylinePath, SinePath
 
 F64 = npt.NDArray[np.float64]
@@ -37,8 +47,6 @@ _BLOCK = 1 << 16
 # Up to this many (point, segment) pairs a polyline is matched by brute force; beyond, through
 # its segment grids (see PolylineModel._match_indexed). Both give the same values.
 _BRUTE_PAIRS = 1 << 20
-# candidate pairs handled per chunk of points in the indexed matcher (bounds its temporaries)
-_PAIRS = 1 << 22
 
 
 @dataclass(frozen=True)
@@ -239,121 +247,6 @@ class LineModel(PathModel):
         }
 
 
-class _SegmentGrid:
-    """Segments by uniform square cell (sparse: sorted cell keys, each with the ids of the
-    segments passing through it, in increasing order). A segment is cut into pieces no
-    longer than a cell and registered in every cell of each piece's bounding box (widened
-    by a hair against rounding): a superset of the cells it passes through."""
-
-    def __init__(self, ax: F64, ay: F64, dx: F64, dy: F64, cell_m: float) -> None:
-        self.cell_m = c = float(cell_m)
-        bx = ax + dx
-        by = ay + dy
-        self.x0 = float(min(ax.min(), bx.min()))
-        self.y0 = float(min(ay.min(), by.min()))
-        npc = np.maximum(1, np.ceil(np.hypot(dx, dy) / c)).astype(np.int64)
-        seg = np.repeat(np.arange(dx.shape[0]), npc)
-        piece = np.arange(seg.shape[0]) - np.repeat(np.cumsum(npc) - npc, npc)
-        f0 = piece / npc[seg]
-        f1 = (piece + 1) / npc[seg]
-        xa, xb = ax[seg] + f0 * dx[seg], ax[seg] + f1 * dx[seg]
-        ya, yb = ay[seg] + f0 * dy[seg], ay[seg] + f1 * dy[seg]
-        m = 1e-6 * c
-        ix_lo = np.floor((np.minimum(xa, xb) - m - self.x0) / c).astype(np.int64)
-        ix_hi = np.floor((np.maximum(xa, xb) + m - self.x0) / c).astype(np.int64)
-        iy_lo = np.floor((np.minimum(ya, yb) - m - self.y0) / c).astype(np.int64)
-        iy_hi = np.floor((np.maximum(ya, yb) + m - self.y0) / c).astype(np.int64)
-        # cell (ix, iy) -> key (ix + 2) * ny + (iy + 2): keys >= 0 for the cells around too
-        self.nx = int(ix_hi.max()) + 4
-        self.ny = int(iy_hi.max()) + 4
-        keys: list[npt.NDArray[np.int64]] = []
-        segs: list[npt.NDArray[np.int64]] = []
-        span_x = int((ix_hi - ix_lo).max()) + 1
-        span_y = int((iy_hi - iy_lo).max()) + 1
-        for ox in range(span_x):
-            for oy in range(span_y):
-                sel = (ix_lo + ox <= ix_hi) & (iy_lo + oy <= iy_hi)
-                keys.append((ix_lo[sel] + ox + 2) * self.ny + (iy_lo[sel] + oy + 2))
-                segs.append(seg[sel])
-        key = np.concatenate(keys)
-        sg = np.concatenate(segs)
-        order = np.lexsort((sg, key))
-        key, sg = key[order], sg[order]
-        keep = np.ones(key.shape, dtype=bool)
-        keep[1:] = (key[1:] != key[:-1]) | (sg[1:] != sg[:-1])
-        key, sg = key[keep], sg[keep]
-        self.keys, first = np.unique(key, return_index=True)
-        self.start = first.astype(np.int64)
-        self.count = np.diff(np.append(self.start, key.shape[0])).astype(np.int64)
-        self.segs = sg.astype(np.intp)
-
-    def candidates(
-        self, x: F64, y: F64
-    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], F64]:
-        """(start into `segs`, count) of the 2x2 cells around each point, shape (n, 4) (the
-        cells covering the square of half-width half a cell centred on the point), and the
-        distance (m) from each point to the edge of those cells (0 off the grid)."""
-        c = self.cell_m
-        gx = (x - self.x0) / c - 0.5
-        gy = (y - self.y0) / c - 0.5
-        inside = (gx > -3.0) & (gx < self.nx) & (gy > -3.0) & (gy < self.ny)
-        ix = np.where(inside, np.floor(gx), -10.0).astype(np.int64)
-        iy = np.where(inside, np.floor(gy), -10.0).astype(np.int64)
-        start = np.zeros((x.shape[0], 4), dtype=np.int64)
-        count = np.zeros((x.shape[0], 4), dtype=np.int64)
-        for j, (ox, oy) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
-            cx = ix + ox + 2
-            cy = iy + oy + 2
-            ok = inside & (cx >= 0) & (cx < self.nx) & (cy >= 0) & (cy < self.ny)
-            key = np.where(ok, cx * self.ny + cy, -1)
-            pos = np.minimum(np.searchsorted(self.keys, key), self.keys.shape[0] - 1)
-            hit = ok & (self.keys[pos] == key)
-            start[:, j] = np.where(hit, self.start[pos], 0)
-            count[:, j] = np.where(hit, self.count[pos], 0)
-        # the cells span [ix, ix + 2) in cell units, the point is at gx + 0.5
-        fx = gx - ix
-        fy = gy - iy
-        margin = np.where(
-            inside,
-            np.minimum(np.minimum(fx + 0.5, 1.5 - fx), np.minimum(fy + 0.5, 1.5 - fy)) * c,
-            0.0,
-        )
-        return start, count, margin
-
-
-class _Bands:
-    """The non-horizontal edges of a closed polyline by horizontal band (as many bands as
-    edges): an edge is in every band its y-range touches, so a point's band holds every
-    edge whose crossing condition (one end above the point, one not) can hold."""
-
-    def __init__(self, ay: F64, by: F64) -> None:
-        ylo = np.minimum(ay, by)
-        yhi = np.maximum(ay, by)
-        self.y0 = float(ylo.min())
-        span = float(yhi.max()) - self.y0
-        self.nb = max(1, ay.shape[0])
-        self.h = span / self.nb if span > 0 else 1.0
-        edges = np.flatnonzero(ay != by)
-        b_lo = np.floor((ylo[edges] - self.y0) / self.h).astype(np.int64)
-        b_hi = np.floor((yhi[edges] - self.y0) / self.h).astype(np.int64)
-        n = b_hi - b_lo + 1
-        seg = np.repeat(edges, n)
-        band = np.repeat(b_lo, n) + (np.arange(seg.shape[0]) - np.repeat(np.cumsum(n) - n, n))
-        order = np.lexsort((seg, band))
-        band, seg = band[order], seg[order]
-        self.segs = seg.astype(np.intp)
-        nbands = int(band.max()) + 1 if band.size else 1
-        self.count = np.bincount(band, minlength=nbands).astype(np.int64)
-        self.start = (np.cumsum(self.count) - self.count).astype(np.int64)
-
-    def candidates(self, y: F64) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
-        """(start into `segs`, count) of each point's band (count 0 outside every band)."""
-        g = (y - self.y0) / self.h
-        ok = (g >= 0.0) & (g < self.count.shape[0])
-        b = np.where(ok, np.floor(g), 0.0).astype(np.int64)
-        return np.where(ok, self.start[b], 0), np.where(ok, self.count[b], 0)
-
-
 class PolylineModel(PathModel):
     """Polyline of waypoints (vertex order = driving direction), open or closed.
 
@@ -376,8 +269,9 @@ class PolylineModel(PathModel):
         self.cum = np.concatenate([[0.0], np.cumsum(self.seg_len)])
         self.length_m = float(self.cum[-1])
         self.seg_bearing = bearing_deg(self.dx, self.dy)
-        self._grid_cache: list[_SegmentGrid] | None = None
-        self._band_cache: _Bands | None = None
+        self.segments = Segments(self.ax, self.ay, self.dx, self.dy, self.len2)
+        self._grid_cache: list[SegmentGrid] | None = None
+        self._band_cache: Bands | None = None
         if closed:
             # signed area > 0: vertices counter-clockwise, so left is inside (error < 0)
             area = 0.5 * float(
@@ -390,10 +284,7 @@ class PolylineModel(PathModel):
     def _match_block(self, x: F64, y: F64) -> tuple[F64, F64, F64]:
         px = x[:, None] - self.ax[None, :]
         py = y[:, None] - self.ay[None, :]
-        t = _clip((px * self.dx + py * self.dy) / self.len2, 0.0, 1.0)
-        qx = px - t * self.dx
-        qy = py - t * self.dy
-        d2 = qx * qx + qy * qy
+        t, d2 = project(px, py, self.dx, self.dy, self.len2)
         k = np.argmin(d2, axis=1)
         rows = np.arange(x.shape[0])
         dist = np.sqrt(d2[rows, k])
@@ -401,56 +292,17 @@ class PolylineModel(PathModel):
         s = self.cum[k] + tk * self.seg_len[k]
         if self.closed:
             # even-odd crossing test: robust for any simple (also non-convex) polygon
-            ay, by = self.ay[None, :], (self.ay + self.dy)[None, :]
-            yy = y[:, None]
-            cond = (ay > yy) != (by > yy)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                xint = self.ax[None, :] + (yy - ay) * self.dx[None, :] / (by - ay)
-            inside = (np.count_nonzero(cond & (x[:, None] < xint), axis=1) % 2) == 1
+            hit = crosses(x[:, None], y[:, None], self.ax, self.ay, self.ay + self.dy, self.dx)
+            inside = (np.count_nonzero(hit, axis=1) % 2) == 1
             err = np.where(inside, -dist, dist)
         else:
             cross = self.dx[k] * py[rows, k] - self.dy[k] * px[rows, k]
             err = np.sign(cross) * dist
         return err, self.seg_bearing[k], s
 
-    def _match_few(self, x: F64, y: F64) -> tuple[F64, F64, F64]:
-        """Nearest segment by a loop over the (few) segments with 1-D arrays: less memory
-        traffic than the (points x segments) block form."""
-        best = np.full(x.shape, np.inf)
-        k = np.zeros(x.shape, dtype=np.intp)
-        tk = np.zeros(x.shape)
-        crossings = np.zeros(x.shape, dtype=np.int64) if self.closed else None
-        for j in range(self.dx.shape[0]):
-            ax, ay, dx, dy = self.ax[j], self.ay[j], self.dx[j], self.dy[j]
-            px = x - ax
-            py = y - ay
-            t = _clip((px * dx + py * dy) / self.len2[j], 0.0, 1.0)
-            qx = px - t * dx
-            qy = py - t * dy
-            d2 = qx * qx + qy * qy
-            better = d2 < best
-            best = np.where(better, d2, best)
-            k = np.where(better, j, k)
-            tk = np.where(better, t, tk)
-            if crossings is not None and dy != 0.0:
-                by = ay + dy
-                cond = (ay > y) != (by > y)
-                xint = ax + (y - ay) * (dx / dy)
-                crossings += cond & (x < xint)
-        dist = np.sqrt(best)
-        s = self.cum[k] + tk * self.seg_len[k]
-        if crossings is not None:
-            err = np.where((crossings % 2) == 1, -dist, dist)
-        else:
-            cross = self.dx[k] * (y - self.ay[k]) - self.dy[k] * (x - self.ax[k])
-            err = np.sign(cross) * dist
-        return err, self.seg_bearing[k], s
-
     def match(self, east_m: F64, north_m: F64) -> Match:
         x = np.asarray(east_m, dtype=np.float64)
         y = np.asarray(north_m, dtype=np.float64)
-        if self.dx.shape[0] <= 32:
-            return Match(*self._match_few(x, y))
         if x.shape[0] * self.dx.shape[0] <= _BRUTE_PAIRS:
             return self.match_brute(x, y)
         return self._match_indexed(x, y)
@@ -465,14 +317,14 @@ class PolylineModel(PathModel):
         tan = np.empty(n)
         s = np.empty(n)
         # points per block: (points x segments) temporaries of at most ~_PAIRS entries
-        block = max(1, min(_BLOCK, _PAIRS // self.dx.shape[0]))
+        block = max(1, min(_BLOCK, PAIRS // self.dx.shape[0]))
         for i in range(0, n, block):
             j = min(n, i + block)
             err[i:j], tan[i:j], s[i:j] = self._match_block(x[i:j], y[i:j])
         return Match(err, tan, s)
 
     # -- indexed matching (long polylines, many points)
-    def _grids(self, x: F64, y: F64) -> list[_SegmentGrid]:
+    def _grids(self, x: F64, y: F64) -> list[SegmentGrid]:
         """The segment grids, finest first (built on first use, then kept).
 
         The finest cell is about the larger of the median segment and 2.5x the 90th
@@ -491,16 +343,16 @@ class PolylineModel(PathModel):
         cell = max(float(np.median(self.seg_len)), 2.5 * q90, extent / 65536.0)
         grids = []
         while True:
-            grids.append(_SegmentGrid(self.ax, self.ay, self.dx, self.dy, cell))
+            grids.append(SegmentGrid(self.ax, self.ay, self.dx, self.dy, cell))
             if cell >= 2.0 * extent:
                 break
             cell *= 4.0
         self._grid_cache = grids
         return grids
 
-    def _bands(self) -> _Bands:
+    def _bands(self) -> Bands:
         if self._band_cache is None:
-            self._band_cache = _Bands(self.ay, self.ay + self.dy)
+            self._band_cache = Bands(self.ay, self.ay + self.dy)
         return self._band_cache
 
     def _match_indexed(self, x: F64, y: F64) -> Match:
@@ -516,7 +368,7 @@ class PolylineModel(PathModel):
         for grid in self._grids(x, y):
             if not todo.size:
                 break
-            kk, d2, margin = self._nearest_in(grid, x[todo], y[todo])
+            kk, d2, margin = nearest_in(self.segments, grid, x[todo], y[todo])
             # exact when nearer than the edge of the queried cells (every segment nearer
             # passes through them), less a hair for rounding
             ok = (kk >= 0) & (np.sqrt(d2) < margin * (1.0 - 1e-9) - 1e-9 * grid.cell_m)
@@ -533,99 +385,17 @@ class PolylineModel(PathModel):
         xd, yd = x[done], y[done]
         px = xd - self.ax[kd]
         py = yd - self.ay[kd]
-        t = _clip((px * self.dx[kd] + py * self.dy[kd]) / self.len2[kd], 0.0, 1.0)
-        qx = px - t * self.dx[kd]
-        qy = py - t * self.dy[kd]
-        dist = np.sqrt(qx * qx + qy * qy)
+        t, d2k = project(px, py, self.dx[kd], self.dy[kd], self.len2[kd])
+        dist = np.sqrt(d2k)
         out_s[done] = self.cum[kd] + t * self.seg_len[kd]
         out_tan[done] = self.seg_bearing[kd]
         if self.closed:
-            inside = (self._crossings(xd, yd) % 2) == 1
+            inside = (crossings_in(self.segments, self._bands(), xd, yd) % 2) == 1
             out_err[done] = np.where(inside, -dist, dist)
         else:
             cross = self.dx[kd] * py - self.dy[kd] * px
             out_err[done] = np.sign(cross) * dist
         return Match(out_err, out_tan, out_s)
-
-    def _nearest_in(
-        self, grid: _SegmentGrid, x: F64, y: F64
-    ) -> tuple[npt.NDArray[np.intp], F64, F64]:
-        """(nearest candidate segment or -1, its squared distance, the distance from the
-        point to the edge of its queried cells) of each point among the segments of its
-        2x2 grid cells."""
-        n = x.shape[0]
-        k_out = np.full(n, -1, dtype=np.intp)
-        d2_out = np.full(n, np.inf)
-        start, count, margin = grid.candidates(x, y)  # (n, 4), (n, 4), (n,)
-        per_point = count.sum(axis=1)
-        cum = np.cumsum(per_point)
-        lo = 0
-        while lo < n:
-            # a chunk of points with at most ~_PAIRS candidate pairs (one point may exceed it)
-            base = cum[lo - 1] if lo else 0
-            hi = max(lo + 1, int(np.searchsorted(cum, base + _PAIRS, side="right")))
-            hi = min(hi, n)
-            cnt = count[lo:hi].ravel()
-            total = int(cnt.sum())
-            if total:
-                # position in the grid's lists of each (point, candidate) pair
-                first = np.cumsum(cnt) - cnt
-                at = np.repeat(start[lo:hi].ravel() - first, cnt) + np.arange(total)
-                seg = grid.segs[at]
-                pp = per_point[lo:hi]
-                pt = np.repeat(np.arange(hi - lo), pp)
-                px = np.repeat(x[lo:hi], pp) - self.ax[seg]
-                py = np.repeat(y[lo:hi], pp) - self.ay[seg]
-                sdx = self.dx[seg]
-                sdy = self.dy[seg]
-                t = _clip((px * sdx + py * sdy) / self.len2[seg], 0.0, 1.0)
-                qx = px - t * sdx
-                qy = py - t * sdy
-                d2 = qx * qx + qy * qy
-                has = np.flatnonzero(per_point[lo:hi] > 0)
-                offs = (np.cumsum(per_point[lo:hi]) - per_point[lo:hi])[has]
-                best = np.minimum.reduceat(d2, offs)
-                full = np.full(hi - lo, np.inf)
-                full[has] = best
-                # lowest segment index among the exact minima (np.argmin's tie rule)
-                kmin = np.minimum.reduceat(
-                    np.where(d2 == full[pt], seg, np.iinfo(np.intp).max), offs
-                )
-                k_out[lo + has] = kmin
-                d2_out[lo + has] = best
-            lo = hi
-        return k_out, d2_out, margin
-
-    def _crossings(self, x: F64, y: F64) -> npt.NDArray[np.int64]:
-        """Even-odd crossings of the ray from each point towards +east with the edges, by
-        the expressions of `_match_block`, among the edges of the point's horizontal band
-        (the only ones whose crossing condition can hold)."""
-        bands = self._bands()
-        n = x.shape[0]
-        out = np.zeros(n, dtype=np.int64)
-        start, count = bands.candidates(y)
-        cum = np.cumsum(count)
-        by_all = self.ay + self.dy
-        lo = 0
-        while lo < n:
-            base = cum[lo - 1] if lo else 0
-            hi = min(n, max(lo + 1, int(np.searchsorted(cum, base + _PAIRS, side="right"))))
-            cnt = count[lo:hi]
-            total = int(cnt.sum())
-            if total:
-                pt = np.repeat(np.arange(hi - lo), cnt)
-                first = np.cumsum(cnt) - cnt
-                seg = bands.segs[np.repeat(start[lo:hi], cnt) + (np.arange(total) - first[pt])]
-                yy = y[lo:hi][pt]
-                ay = self.ay[seg]
-                by = by_all[seg]
-                cond = (ay > yy) != (by > yy)
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    xint = self.ax[seg] + (yy - ay) * self.dx[seg] / (by - ay)
-                hit = cond & (x[lo:hi][pt] < xint)
-                out[lo:hi] = np.bincount(pt, weights=hit, minlength=hi - lo).astype(np.int64)
-            lo = hi
-        return out
 
     def _seg_of(self, s_m: F64) -> tuple[npt.NDArray[np.intp], F64]:
         s = _clip(np.asarray(s_m, dtype=np.float64), 0.0, self.length_m)

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from evaluator.paths import PathModel, PolylineModel, path_model, wrap_deg
+from evaluator.paths import PathModel, path_model, wrap_deg
 from navtest.trial import CirclePath, LinePath, PolygonPath, PolylinePath, SinePath
 
 
@@ -230,26 +230,6 @@ def test_lengths() -> None:
     x = np.linspace(0, 60, 600_001)
     y = 2 * np.sin(np.pi * x / 10)
     assert s.length_m == pytest.approx(float(np.sum(np.hypot(np.diff(x), np.diff(y)))), rel=1e-7)
-
-
-@pytest.mark.parametrize("closed", [False, True])
-def test_long_polyline_block_path_equals_segment_loop(closed: bool) -> None:
-    # > 32 segments uses the (points x segments) block form; both must agree exactly
-    rng = np.random.default_rng(9)
-    ang = np.sort(rng.uniform(0, 2 * math.pi, 60))
-    rad = rng.uniform(40, 60, 60)
-    pts = tuple(
-        (float(r * math.cos(a)), float(r * math.sin(a))) for a, r in zip(ang, rad, strict=True)
-    )
-    model = path_model(PolylinePath(pts, closed=closed))
-    assert isinstance(model, PolylineModel)
-    e = rng.uniform(-80, 80, 5000)
-    n = rng.uniform(-80, 80, 5000)
-    m = model.match(e, n)
-    err, tan, s = model._match_few(e, n)
-    np.testing.assert_allclose(m.error_m, err, atol=1e-12)
-    np.testing.assert_allclose(m.s_m, s, atol=1e-9)
-    np.testing.assert_allclose(m.tangent_deg, tan, atol=1e-12)
 
 
 @settings(max_examples=60, deadline=None)
