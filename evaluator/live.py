@@ -415,7 +415,8 @@ class RoverLive:
     def feed_located(self, fx: FixArray, tp: Any, loc: Located) -> list[RunSlice]:
         """Feed released fixes with their ENU (m) and path match, computed by the caller
         (the same frame and path model as the engine's, so the accumulator takes them)."""
-        self._note_located(fx, loc[0], loc[1], None if loc[2] is None else loc[2].error_m)
+        err = None if loc.match is None else loc.match.error_m
+        self._note_located(fx, loc.east_m, loc.north_m, err)
         if self.tracker is None:
             return []
         return self.tracker.feed(fx, tp, loc)
@@ -905,7 +906,7 @@ class LiveEvaluator:
             for (r, rows), mt in zip(batch, matches, strict=True):
                 part = slice(pos, pos + len(rows))
                 pos = part.stop
-                loc = (e_all[part], n_all[part], mt)
+                loc = Located(e_all[part], n_all[part], mt)
                 try:
                     slices = r.feed_located(fx_all.take(part), tp_all[part], loc)
                 except Exception as e:  # one rover's failure must not cost the others theirs

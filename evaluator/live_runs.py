@@ -36,6 +36,7 @@ import numpy.typing as npt
 
 from evaluator import live_engine
 from evaluator.cloud import spread_fraction
+from evaluator.metrics import Located as Located  # (the live service takes it from here)
 from evaluator.paths import Match
 from navtest.errors import NavtestError
 from navtest.fixes import COLUMNS, FixArray
@@ -215,17 +216,13 @@ def rows_to_fixes(rows: list[tuple[Any, ...]]) -> tuple[FixArray, I64]:
     return FixArray.from_values(cols), np.array(cols[len(COLS)], dtype=np.int64)
 
 
-#: ENU east and north (m) of fixes and their match to the rover's path (None without a path)
-Located = tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], Match | None]
-
-
 def _sub(loc: Located | None, sl: slice) -> Located | None:
     """The part of `loc` for the fixes selected by slice `sl`."""
     if loc is None:
         return None
-    mt = loc[2]
+    mt = loc.match
     sub_mt = None if mt is None else Match(mt.error_m[sl], mt.tangent_deg[sl], mt.s_m[sl])
-    return (loc[0][sl], loc[1][sl], sub_mt)
+    return Located(loc.east_m[sl], loc.north_m[sl], sub_mt)
 
 
 # ------------------------------------------------------------------------ the state machine
@@ -325,7 +322,7 @@ class RunTracker:
         o.fixes.add(fx, tp)
         if o.acc is not None and not o.acc_dirty:
             if loc is not None:
-                o.acc.update(fx, loc[0], loc[1], loc[2])
+                o.acc.update(fx, loc.east_m, loc.north_m, loc.match)
             else:
                 o.acc.update(fx)
 

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import copy
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -66,8 +66,17 @@ SCHEMA = "navtest.report/1"
 _RANK_ORDER = (("rtk_fixed", 4), ("rtk_float", 3), ("dgps", 2), ("single", 1), ("invalid", 0))
 _NAME_OF_RANK = {r: name for name, r in _RANK_ORDER}
 _NOT_FIXED = np.zeros(1, dtype=bool)
-#: a fix's east, north, time, receiver speed, used, at rtk_fixed (arrays of one)
-_Prev = tuple[F64, F64, I64, F64, npt.NDArray[np.bool_], npt.NDArray[np.bool_]]
+
+
+class _Prev(NamedTuple):
+    """The previous fix with a position (arrays of one)."""
+
+    east_m: F64
+    north_m: F64
+    t_ns: I64
+    speed_mps: F64
+    used: npt.NDArray[np.bool_]
+    fixed: npt.NDArray[np.bool_]
 
 
 def _take_match(mt: Match, sel: npt.NDArray[Any]) -> Match:
@@ -84,7 +93,13 @@ def _f(x: float | None) -> float | None:
 
 #: fixes with their ENU east and north (m) and path match, when the caller located them
 #: (see `RunAccumulator.update`)
-Located = tuple[F64, F64, Match | None]
+class Located(NamedTuple):
+    """Fixes' ENU east and north (m, trial frame) and their match to the rover's path (None
+    without a path), when the caller computed them."""
+
+    east_m: F64
+    north_m: F64
+    match: Match | None
 
 
 class PathCore:
@@ -164,20 +179,20 @@ class PathCore:
         q: _Prev
         if self._prev is None:
             self.t_first_ns = int(t_ns[0])
-            q = (e[:1], n[:1], t_ns[:1], sog[:1], used[:1], _NOT_FIXED)
+            q = _Prev(e[:1], n[:1], t_ns[:1], sog[:1], used[:1], _NOT_FIXED)
         else:
             q = self._prev
-        ee = np.concatenate((q[0], e))
-        nn = np.concatenate((q[1], n))
-        tt = np.concatenate((q[2], t_ns))
-        uu = np.concatenate((q[4], used))
+        ee = np.concatenate((q.east_m, e))
+        nn = np.concatenate((q.north_m, n))
+        tt = np.concatenate((q.t_ns, t_ns))
+        uu = np.concatenate((q.used, used))
         dist = np.hypot(ee[1:] - ee[:-1], nn[1:] - nn[:-1])
         dt_ns = tt[1:] - tt[:-1]
         both = uu[1:] & uu[:-1]
         if both.all():  # steps between used fixes only: their distances
             self.length_m += float(np.add.reduce(dist))
         else:
-            vv = np.concatenate((q[3], sog))
+            vv = np.concatenate((q.speed_mps, sog))
             trap = 0.5 * (vv[1:] + vv[:-1]) * (dt_ns * 1e-9)
             step = np.where(both, dist, np.where(np.isfinite(trap), trap, dist))
             self.length_m += float(np.add.reduce(step))
@@ -195,7 +210,7 @@ class PathCore:
             self.sog_max = max(self.sog_max, float(np.maximum.reduce(sf)))
             self.sog_min = min(self.sog_min, float(np.minimum.reduce(sf)))
         # ---- availability (every fix with a position); the time from a fixed fix to the next
-        ff = np.concatenate((q[5], fixed))
+        ff = np.concatenate((q.fixed, fixed))
         pf = ff[:-1]
         self._fixed_ns += int(np.add.reduce(dt_ns[pf]))
         if self._t_first_fixed is None and fixed.any():
@@ -254,7 +269,7 @@ class PathCore:
             self._gap = ui is not None and bool(ui[-1] < m - 1)
         else:
             self._gap = True
-        self._prev = (e[-1:], n[-1:], t_ns[-1:], sog[-1:], used[-1:], fixed[-1:])
+        self._prev = _Prev(e[-1:], n[-1:], t_ns[-1:], sog[-1:], used[-1:], fixed[-1:])
 
     def _use(
         self, t_ns: I64, e: F64, n: F64, sog: F64, cog: F64, brk: npt.NDArray[np.bool_],
@@ -392,7 +407,7 @@ def _concat(
     locs = [p[1] for p in pend if p[1] is not None]
     if len(locs) < len(pend):
         return fx, None
-    mts = [x[2] for x in locs if x[2] is not None]
+    mts = [x.match for x in locs if x.match is not None]
     mt = None
     if len(mts) == len(locs):
         mt = Match(
@@ -400,7 +415,8 @@ def _concat(
             np.concatenate([m.tangent_deg for m in mts]),
             np.concatenate([m.s_m for m in mts]),
         )
-    return fx, (np.concatenate([x[0] for x in locs]), np.concatenate([x[1] for x in locs]), mt)
+    east = np.concatenate([x.east_m for x in locs])
+    return fx, Located(east, np.concatenate([x.north_m for x in locs]), mt)
 
 
 class RunAccumulator:
@@ -469,7 +485,7 @@ class RunAccumulator:
         if len(fixes) == 0:
             return
         if east_m is not None and north_m is not None:
-            self._pending.append((fixes, (east_m, north_m, match)))
+            self._pending.append((fixes, Located(east_m, north_m, match)))
         else:
             self._pending.append((fixes, None))
         self._n_pending += len(fixes)
@@ -503,10 +519,11 @@ class RunAccumulator:
                 return
             fx, rank, used = fx.take(vi), rank[vi], used[vi]
             if loc is not None:
-                loc = (loc[0][vi], loc[1][vi], None if loc[2] is None else _take_match(loc[2], vi))
+                mt = None if loc.match is None else _take_match(loc.match, vi)
+                loc = Located(loc.east_m[vi], loc.north_m[vi], mt)
         if loc is not None:
-            e, n = loc[0], loc[1]
-            mt = loc[2] if self.model is not None else None
+            e, n = loc.east_m, loc.north_m
+            mt = loc.match if self.model is not None else None
         else:
             e, n, _up = self.frame.to_enu(fx.lat_deg, fx.lon_deg, fx.h_m)
             e, n = np.asarray(e, dtype=np.float64), np.asarray(n, dtype=np.float64)

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import bisect
 import math
+from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -70,8 +71,12 @@ def empty_counts() -> dict[str, int]:
     return {r: 0 for r in REASONS[1:]}
 
 
-#: a fix's (t_ns, lat_deg, lon_deg) as arrays of one
-_Point = tuple[I64, F64, F64]
+class _Point(NamedTuple):
+    """A fix's time and position (arrays of one)."""
+
+    t_ns: I64
+    lat_deg: F64
+    lon_deg: F64
 
 
 def _dist_m(lat0: F64, lon0: F64, lat1: F64, lon1: F64) -> F64:
@@ -129,12 +134,10 @@ class OutlierFilter:
             return codes
         # passes[i]: fix i not at zero and consistent with fix i - 1 (fix 0: with the anchor,
         # or with itself before the first anchor)
-        a = self._anchor or (t[:1], la[:1], lo[:1])
-        tt, aa, oo = (
-            np.concatenate((a[0], t)),
-            np.concatenate((a[1], la)),
-            np.concatenate((a[2], lo)),
-        )
+        a = self._anchor or _Point(t[:1], la[:1], lo[:1])
+        tt = np.concatenate((a.t_ns, t))
+        aa = np.concatenate((a.lat_deg, la))
+        oo = np.concatenate((a.lon_deg, lo))
         passes = _consistent(tt[:-1], aa[:-1], oo[:-1], t, la, lo) & ((la != 0.0) | (lo != 0.0))
         fails = (~passes).nonzero()[0].tolist()
         # `clean`: the anchor is the fix before and no streak is open (passes[i] holds then)
@@ -144,10 +147,10 @@ class OutlierFilter:
             if clean:
                 f = fails[bisect.bisect_left(fails, i)] if fails and fails[-1] >= i else k
                 if f > i:  # fixes i..f-1 pass: each is the anchor in turn
-                    self._anchor = (t[f - 1 : f], la[f - 1 : f], lo[f - 1 : f])
+                    self._anchor = _Point(t[f - 1 : f], la[f - 1 : f], lo[f - 1 : f])
                     i = f
                     continue
-            code = self._judge((t[i : i + 1], la[i : i + 1], lo[i : i + 1]))
+            code = self._judge(_Point(t[i : i + 1], la[i : i + 1], lo[i : i + 1]))
             codes[i if idx is None else idx[i]] = code
             clean = code == OK
             i += 1
@@ -157,13 +160,14 @@ class OutlierFilter:
         """The rule for one fix with a position (module doc): its reason code, and the
         anchor and streak it leaves."""
         a = self._anchor
-        if p[1].item() == 0.0 and p[2].item() == 0.0:
+        if p.lat_deg.item() == 0.0 and p.lon_deg.item() == 0.0:
             code = ZERO_POSITION
         elif a is None or _consistent(*a, *p).item():
             self._anchor, self._streak, self._streak_last = p, 0, None
             return OK
         else:
-            code = TIME_JUMP if abs(p[0].item() - a[0].item()) > _MAX_DT_NS else POSITION_JUMP
+            dt = p.t_ns.item() - a.t_ns.item()
+            code = TIME_JUMP if abs(dt) > _MAX_DT_NS else POSITION_JUMP
             # a streak of outliers that agree with each other: a bad anchor, not bad fixes
             last = self._streak_last
             agree = last is None or _consistent(*last, *p).item()

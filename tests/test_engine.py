@@ -340,8 +340,8 @@ def test_quality_filter_and_counts() -> None:
 @pytest.mark.parametrize("chunk", [3, 40])
 def test_positions_without_a_place_are_left_out_counted_and_the_rest_evaluated(chunk: int) -> None:
     """Fixes whose ENU (handed in by a live caller) is not finite are left out of the run,
-    counted and noted, in the few-fix path as in the vectorised one; the others are
-    evaluated as if those fixes were not there."""
+    counted and noted, fed a few at a time as many at a time; the others are evaluated as
+    if those fixes were not there."""
     rover = _rover("line")
     run = simulate_path_run(TRIAL, rover, speed_mps=1.0, rate_hz=5.0)
     fx = run.fixes

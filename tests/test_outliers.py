@@ -125,8 +125,8 @@ def test_zero_position_costs_no_more_than_a_good_fix() -> None:
 @pytest.mark.parametrize("n", [6, 40])
 def test_resampler_points_bounded_per_vertex_whatever_the_geometry(n: int) -> None:
     """A jump of 10,000 km between two vertices (a gap, or one a rule let through) adds no
-    points: the resampled track breaks there (NaN) and starts again at the next vertex; in
-    the plain-Python lane (few vertices) and the vectorised one alike."""
+    points: the resampled track breaks there (NaN) and starts again at the next vertex,
+    for a few vertices at a time as for many."""
     x = np.concatenate([np.arange(n // 2) * 0.3, 1e7 + np.arange(n - n // 2) * 0.3])
     rx, _ry = Resampler(0.5).update(x, np.zeros(n))
     assert rx.size <= MAX_POINTS_PER_STEP * n
