@@ -117,10 +117,10 @@ class StretchWindow:
 
 
 def thin_by_kept(
-    x: F64, y: F64, last: tuple[float, float] | None, min_step_m: float
+    x: F64, y: F64, last: tuple[F64, F64] | None, min_step_m: float
 ) -> npt.NDArray[np.bool_]:
     """Mask of the points kept when each point must be at least `min_step_m` from the
-    previously *kept* one (`last`, None before the first): dense slow logs keep every k-th
+    previously *kept* one (`last`, x and y arrays of one, None before the first): dense slow logs keep every k-th
     point instead of losing all of them. Vectorised where every step is long enough (each
     point is then kept); a plain loop only from the first short step on."""
     m = int(x.size)
@@ -128,7 +128,7 @@ def thin_by_kept(
     if m == 0:
         return keep
     # each point after the one before it (the first after `last`, or after itself)
-    lx, ly = (x[:1], y[:1]) if last is None else (np.array(last[:1]), np.array(last[1:]))
+    lx, ly = (x[:1], y[:1]) if last is None else last
     xx = np.concatenate((lx, x))
     yy = np.concatenate((ly, y))
     short = np.hypot(xx[1:] - xx[:-1], yy[1:] - yy[:-1]) < min_step_m
@@ -142,7 +142,7 @@ def thin_by_kept(
         kx, ky = xs[i0 - 1], ys[i0 - 1]
     else:
         assert last is not None
-        kx, ky = last
+        kx, ky = last[0].item(), last[1].item()
     hyp = math.hypot
     out = keep.tolist()
     for i in range(i0, m):
@@ -178,13 +178,14 @@ class Curvature:
         if kx.size >= 3:
             ux, uy = kx[1:] - kx[:-1], ky[1:] - ky[:-1]  # chords a->b, then b->c
             chord = np.hypot(ux, uy)
-            ab, bc = chord[:-1], chord[1:]
+            long = chord >= self.min_step_m
             ac = np.hypot(kx[2:] - kx[:-2], ky[2:] - ky[:-2])
-            cross = ux[:-1] * uy[1:] - uy[:-1] * ux[1:]
-            ok = (ab >= self.min_step_m) & (bc >= self.min_step_m) & (ac > 0)
-            k = 2.0 * cross[ok] / (ab[ok] * bc[ok] * ac[ok])
-            self.sum_k2 += float(np.add.reduce(k * k))
-            self.n += int(k.size)
+            ok = long[:-1] & long[1:] & (ac > 0)
+            # k / 2 = cross / (|ab| |bc| |ac|); a triple that does not count adds 0
+            den = np.where(ok, chord[:-1] * chord[1:] * ac, np.inf)
+            half_k = (ux[:-1] * uy[1:] - uy[:-1] * ux[1:]) / den
+            self.sum_k2 += 4.0 * float(np.add.reduce(half_k * half_k))
+            self.n += int(np.count_nonzero(ok))
         self._kx, self._ky = kx[-2:], ky[-2:]
 
     def energy(self) -> float | None:

@@ -40,7 +40,7 @@ import numpy.typing as npt
 
 from evaluator.cloud import AbsAccumulator, CloudAccumulator
 from evaluator.kinematics import MIN_STEP_M, Curvature, Resampler, StretchWindow, thin_by_kept
-from evaluator.outliers import OutlierFilter
+from evaluator.outliers import OutlierFilter, has_position
 from evaluator.paths import Match, PathModel, bearing_deg, path_model, wrap_deg
 from evaluator.static import StaticCore
 from navtest.fixes import FixArray
@@ -133,7 +133,7 @@ class PathCore:
         self.pos_min = math.inf
         self._window = StretchWindow(SPEED_WINDOW_S)
         self.curv = Curvature(MIN_STEP_M)
-        self._kept_last: tuple[float, float] | None = None
+        self._kept_last: tuple[F64, F64] | None = None
         self.curv_points = 0
         self.curv_rs = Curvature(MIN_STEP_M)
         self.resampler = Resampler(resample_m)
@@ -290,7 +290,7 @@ class PathCore:
         if ke.size:
             self.curv.update(ke, kn)
             self.curv_points += int(ke.size)
-            self._kept_last = (float(ke[-1]), float(kn[-1]))
+            self._kept_last = (ke[-1:], kn[-1:])
         rx, ry = self.resampler.update(e, n)
         self.curv_rs.update(rx, ry)
         if mt is not None:
@@ -575,7 +575,7 @@ class RunAccumulator:
         self.out_of_order += back
         self._last_t_ns = int(t[-1])
         lat, lon = fx.lat_deg, fx.lon_deg
-        has_pos = (ranks >= 1) & (np.abs(lat) <= 90.0) & (lon >= -180.0) & (lon <= 360.0)
+        has_pos = has_position(ranks, lat, lon)
         valid = has_pos & (self.outliers.update(t, lat, lon, has_pos) == 0)
         used: npt.NDArray[np.bool_] = valid & (ranks >= self.min_rank)
         return ranks, valid, used

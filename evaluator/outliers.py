@@ -66,6 +66,14 @@ _MAX_DT_NS = round(MAX_TIME_JUMP_S * 1e9)
 _RAD = math.pi / 180.0
 
 
+def has_position(rank: npt.NDArray[np.int8], lat_deg: F64, lon_deg: F64) -> npt.NDArray[np.bool_]:
+    """Which fixes have a position: quality rank (navtest.quality) not invalid, latitude and
+    longitude finite and in range."""
+    return np.asarray(
+        (rank >= 1) & (np.abs(lat_deg) <= 90.0) & (lon_deg >= -180.0) & (lon_deg <= 360.0)
+    )
+
+
 def empty_counts() -> dict[str, int]:
     """{reason: 0} for every outlier reason, in a fixed order (the report's `outliers`)."""
     return {r: 0 for r in REASONS[1:]}

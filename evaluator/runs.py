@@ -40,7 +40,7 @@ import numpy as np
 import numpy.typing as npt
 
 from evaluator.kinematics import WindowSpeed
-from evaluator.outliers import OutlierFilter
+from evaluator.outliers import OutlierFilter, has_position
 from evaluator.paths import PathModel, path_model
 from navtest.errors import EvaluationError
 from navtest.fixes import FixArray
@@ -289,10 +289,7 @@ def moving_speed_for(model: PathModel) -> float:
 
 
 def _valid_mask(fixes: FixArray) -> npt.NDArray[np.bool_]:
-    lat, lon = fixes.lat_deg, fixes.lon_deg
-    return np.asarray(
-        (rank_of(fixes.quality) >= 1) & (np.abs(lat) <= 90.0) & (lon >= -180.0) & (lon <= 360.0)
-    )
+    return has_position(rank_of(fixes.quality), fixes.lat_deg, fixes.lon_deg)
 
 
 def segment_runs(
