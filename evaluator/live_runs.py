@@ -37,7 +37,9 @@ import numpy.typing as npt
 from evaluator import live_engine
 from evaluator.cloud import spread_fraction
 from evaluator.metrics import Located as Located  # (the live service takes it from here)
+from evaluator.metrics import RunAccumulator
 from evaluator.paths import Match
+from evaluator.runs import RunSegmenter
 from navtest.errors import NavtestError
 from navtest.fixes import COLUMNS, FixArray
 from navtest.recording import ControlRecord, Recording
@@ -248,7 +250,7 @@ class _Open:
     started_by: str
     t_start_ns: int | None
     fixes: RunFixes = field(default_factory=RunFixes)
-    acc: Any = None
+    acc: RunAccumulator | None = None
     acc_dirty: bool = False
 
 
@@ -271,7 +273,7 @@ class RunTracker:
         if mode == "auto" and (spec is None or spec.path is None):
             mode = "whole"  # static and unknown rovers: the whole session is one run
         self.mode = mode
-        self.segmenter: Any = None
+        self.segmenter: RunSegmenter | None = None
         #: tracker index (fixes fed so far) of the segmenter's fix index 0
         self._seg_offset = 0
         if mode == "auto" and spec is not None:
@@ -305,7 +307,7 @@ class RunTracker:
             o.acc = self._new_acc(run)
         self.open = o
 
-    def _new_acc(self, run: int) -> Any:
+    def _new_acc(self, run: int) -> RunAccumulator | None:
         spec = self.spec if self.spec is not None else RoverSpec(id=self.rover_id)
         try:
             return live_engine.new_accumulator(spec, self.trial, run=run)

@@ -44,8 +44,10 @@ TWO_PI = 2.0 * math.pi
 # Points are matched against polyline segments in blocks of this many, so the
 # (points x segments) temporaries stay a few MB however long the log is.
 _BLOCK = 1 << 16
-# Up to this many (point, segment) pairs a polyline is matched by brute force; beyond, through
-# its segment grids (see PolylineModel._match_indexed). Both give the same values.
+# A polyline of up to _BRUTE_SEGMENTS segments, or up to _BRUTE_PAIRS (point, segment) pairs,
+# is matched by brute force; beyond, through its segment grids (PolylineModel._match_indexed),
+# which cost more per point than a few segments do. Both give the same values.
+_BRUTE_SEGMENTS = 32
 _BRUTE_PAIRS = 1 << 20
 
 
@@ -308,7 +310,8 @@ class PolylineModel(PathModel):
     def match(self, east_m: F64, north_m: F64) -> Match:
         x = np.asarray(east_m, dtype=np.float64)
         y = np.asarray(north_m, dtype=np.float64)
-        if x.shape[0] * self.dx.shape[0] <= _BRUTE_PAIRS:
+        nseg = self.dx.shape[0]
+        if nseg <= _BRUTE_SEGMENTS or x.shape[0] * nseg <= _BRUTE_PAIRS:
             return self.match_brute(x, y)
         return self._match_indexed(x, y)
 

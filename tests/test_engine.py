@@ -809,3 +809,72 @@ def test_run_fixes_of_runs_fed_in_step_write_at_different_additions() -> None:
     assert most <= 40, most
     # and every store holds its fixes in order
     assert all(np.array_equal(s.arrays()[0].t_ns, np.tile(np.arange(4), 200)) for s in stores[:5])
+
+
+# ------------------------------------------------------------------ kinematics, any split
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    steps_ms=st.lists(st.sampled_from([0, 50, 100, 200, 400, 1000, 1500, -300]), min_size=1,
+                      max_size=120),
+    breaks=st.lists(st.booleans(), min_size=120, max_size=120),
+    cuts=st.lists(st.integers(0, 120), max_size=15),
+)  # fmt: skip
+def test_speed_window_any_split_equals_its_definition(
+    steps_ms: list[int], breaks: list[bool], cuts: list[int]
+) -> None:
+    """StretchWindow fed in any chunks finds, for each point, the latest earlier point of
+    its stretch at least a window before it (none in a stretch's first second); a stretch
+    ends at a given break and where time goes back (as PathCore marks them)."""
+    from evaluator.kinematics import StretchWindow
+
+    n = len(steps_ms)
+    t = T0_NS + np.cumsum(np.array(steps_ms, dtype=np.int64) * 1_000_000)
+    brk = np.array(breaks[:n], dtype=bool)
+    brk[1:] |= t[1:] < t[:-1]
+    e = np.arange(n) * 1.5
+    nn = np.arange(n) * -0.5
+    w = 1_000_000_000
+    # the definition, point by point
+    want: list[int | None] = []
+    start = 0
+    for i in range(n):
+        if brk[i]:
+            start = i
+        js = [j for j in range(start, i) if t[j] <= t[i] - w]
+        want.append(js[-1] if js else None)
+    win = StretchWindow(1.0)
+    got: list[int | None] = []
+    for a, b in itertools.pairwise(sorted({0, n, *[c for c in cuts if c <= n]})):
+        de, _dn, dt_s, ok = win.update(t[a:b], e[a:b], nn[a:b], brk[a:b])
+        for i in range(a, b):
+            if not ok[i - a]:
+                got.append(None)
+                continue
+            j = round((e[i] - de[i - a]) / 1.5)
+            assert dt_s[i - a] == pytest.approx((t[i] - t[j]) * 1e-9)
+            got.append(j)
+    assert got == want
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    pts=st.lists(st.tuples(fl(-5, 5), fl(-5, 5)), min_size=0, max_size=60),
+    cuts=st.lists(st.integers(0, 60), max_size=12),
+)
+def test_curvature_any_split_equals_at_once(
+    pts: list[tuple[float, float]], cuts: list[int]
+) -> None:
+    """B_E over consecutive triples (both chords >= min_step) is the same fed in any chunks."""
+    from evaluator.kinematics import Curvature
+
+    x = np.array([p[0] for p in pts], dtype=np.float64)
+    y = np.array([p[1] for p in pts], dtype=np.float64)
+    whole = Curvature()
+    whole.update(x, y)
+    parts = Curvature()
+    for a, b in itertools.pairwise(sorted({0, len(pts), *[c for c in cuts if c <= len(pts)]})):
+        parts.update(x[a:b], y[a:b])
+    assert parts.n == whole.n
+    assert parts.sum_k2 == pytest.approx(whole.sum_k2, rel=1e-12, abs=1e-300)
