@@ -32,11 +32,8 @@ MIN_AUTO_BIN_M = 0.001
 _SMALL_RUN = 2048
 #: samples kept as a sorted Python list before they join the numpy runs
 _TAIL_MAX = 256
-#: each SortedSamples gets its own tail and small-run sizes, spread over +-25 % of the above
-#: (a low-discrepancy sequence, so any set of instances covers the range evenly): a live
-#: evaluator holds two per rover, and rovers that start together would otherwise all reach
-#: the same run merges in the same step - at ~30,000 samples a merge of ~2 ms in each of
-#: 2,000 accumulators, a multi-second stall of every rover's live metrics
+#: each SortedSamples gets its own tail and small-run sizes, spread over +-25 % of the above:
+#: rovers that start together must not all merge their runs in the same live step (a stall)
 _INSTANCES = itertools.count()
 _GOLDEN = 0.6180339887498949
 

@@ -48,7 +48,7 @@ from navtest.trial import RoverSpec, Trial
 log = logging.getLogger("navtest.evaluator")
 I64 = npt.NDArray[np.int64]
 COLS = tuple(COLUMNS)
-#: fixes kept after release so a late control can still reach back (rows)
+#: fixes kept after release so a late control can still reach back
 RECENT_ROWS = 4096
 #: an open run's fixes are written in place into chunks of columns, each chunk twice the
 #: size of the one before from _CHUNK_MIN rows up to _CHUNK_MAX: a fix is copied once, a run
@@ -56,13 +56,9 @@ RECENT_ROWS = 4096
 #: (np.empty: its pages are touched as it fills)
 _CHUNK_MIN = 64
 _CHUNK_MAX = 2048
-#: additions an open run keeps as given before writing them into its chunk (at 2.5 Hz of
-#: live metrics, ~13 s of a rover's fixes). A run's first write comes after 1 to
-#: `_PENDING_PARTS` additions, spread evenly over the runs (`spread_fraction`): with the same
-#: count for all, the runs of rovers that started together all wrote in the same live
-#: period, every 32 publications (measured at 1,000 rovers x 10 Hz: 130-170 ms of extra work
-#: within ~0.6 s every 12.8 s, the live metrics queued behind it). Spreading the count
-#: itself (+-25 %) was not enough: counts with common multiples met again
+#: additions an open run keeps as given before writing them into its chunk; a run's first
+#: write comes after 1 to 32 of them (`spread_fraction`), so that rovers that started
+#: together do not all write in the same live period (a stall of the live metrics)
 _PENDING_PARTS = 32
 _RUNS = itertools.count()
 
