@@ -41,13 +41,12 @@ from evaluator.metrics import RunAccumulator
 from evaluator.paths import Match
 from evaluator.runs import RunSegmenter
 from navtest.errors import NavtestError
-from navtest.fixes import COLUMNS, FixArray
+from navtest.fixes import COLUMN_NAMES, COLUMNS, FixArray
 from navtest.recording import ControlRecord, Recording
 from navtest.trial import RoverSpec, Trial
 
 log = logging.getLogger("navtest.evaluator")
 I64 = npt.NDArray[np.int64]
-COLS = tuple(COLUMNS)
 #: fixes kept after release so a late control can still reach back
 RECENT_ROWS = 4096
 #: an open run's fixes are written in place into chunks of columns, each chunk twice the
@@ -124,7 +123,7 @@ class RunFixes:
             self._tp = np.empty(cap, dtype=np.int64)
             n = 0
         e = n + k
-        for col, name in zip(self._cols, COLS, strict=True):
+        for col, name in zip(self._cols, COLUMN_NAMES, strict=True):
             col[n:e] = getattr(fx, name)
         self._tp[n:e] = tp
         self._n = e
@@ -204,14 +203,6 @@ def control_boundary_ns(t_gnss_ns: I64, t_pub_ns: I64, t_control_ns: int) -> int
     before = np.flatnonzero(t_pub_ns <= t_control_ns)
     i = int(before[-1]) if len(before) else int(np.flatnonzero(t_pub_ns > t_control_ns)[0])
     return int(t_gnss_ns[i]) + (int(t_control_ns) - int(t_pub_ns[i]))
-
-
-def rows_to_fixes(rows: list[tuple[Any, ...]]) -> tuple[FixArray, I64]:
-    """FixArray and publish times from row tuples (FixArray columns in order, then t_pub_ns)."""
-    if not rows:
-        return FixArray.empty(0), np.zeros(0, dtype=np.int64)
-    cols = list(zip(*rows, strict=True))
-    return FixArray.from_values(cols), np.array(cols[len(COLS)], dtype=np.int64)
 
 
 def _sub(loc: Located | None, sl: slice) -> Located | None:
