@@ -271,8 +271,8 @@ class SortedSamples:
 class CloudAccumulator:
     """Streaming cloud model + histogram of one sample stream (e.g. signed errors in m)."""
 
-    __slots__ = ("_cos", "_hist", "_hist_edges", "_hist_w", "_m2", "_mean", "_sin", "circular",
-                 "max_abs", "n", "samples", "sum_abs")  # fmt: skip
+    __slots__ = ("_cos", "_hist", "_hist_edges", "_hist_w", "_m2", "_mean", "_origin", "_sin",
+                 "circular", "max_abs", "n", "samples", "sum_abs")  # fmt: skip
 
     def __init__(self, circular: bool = False) -> None:
         #: samples are angles in degrees, wrapped to (-180, 180]: `stats` takes them about
@@ -280,7 +280,10 @@ class CloudAccumulator:
         self.circular = circular
         self._sin = 0.0
         self._cos = 0.0
+        #: the samples are kept less their first one (`_origin`): sums of |x - m| from prefix
+        #: sums then lose no digits when the samples sit far from 0 but close together
         self.samples = SortedSamples()
+        self._origin: float | None = None
         self.n = 0
         self._mean = 0.0
         self._m2 = 0.0
@@ -308,10 +311,14 @@ class CloudAccumulator:
             r = np.radians(x)
             self._sin += float(np.add.reduce(np.sin(r)))
             self._cos += float(np.add.reduce(np.cos(r)))
-        self.samples.add(x)
+        if self._origin is None:
+            self._origin = float(x[0])
+            self._hist_edges = self._hist_edges - self._origin
+        xs = x - self._origin
+        self.samples.add(xs)
         if self._hist_w is not None:
             # bin of x = number of edges <= x (bins are half-open [lo, hi))
-            self._hist += np.bincount(self._hist_edges.searchsorted(x, side="right"), minlength=11)
+            self._hist += np.bincount(self._hist_edges.searchsorted(xs, side="right"), minlength=11)
 
     def _combine(self, k: int, mean_b: float, m2_b: float, sum_abs: float, max_abs: float) -> None:
         # Chan et al.'s pairwise combination of (n, mean, M2): stable for any split
@@ -350,28 +357,30 @@ class CloudAccumulator:
             return out
         ex = self._mean
         m2 = self._m2
+        # (the samples' structure holds x - o: means and thresholds are moved by o for it)
+        o = self._origin if self._origin is not None else 0.0
         en_sum: float | None = None
         if self.circular:
             c = math.degrees(math.atan2(self._sin, self._cos))
             sm = self.samples
             if c >= 0.0:
-                thr, delta = c - 180.0, 360.0
+                thr, delta = c - 180.0 - o, 360.0
                 k, s_a = sm.count_sum_below(thr, inclusive=True)
             else:
-                thr, delta = c + 180.0, -360.0
+                thr, delta = c + 180.0 - o, -360.0
                 k_le, s_le = sm.count_sum_below(thr, inclusive=True)
                 k, s_a = n - k_le, sm.total() - s_le
             if k:
                 # the shifted set A: d' = d + delta there; mean, M2 and sum |d' - m| follow
                 mu = ex + delta * k / n
-                m2 = m2 + 2.0 * delta * (s_a - k * ex) + delta * delta * k * (n - k) / n
+                m2 = m2 + 2.0 * delta * (s_a - k * (ex - o)) + delta * delta * k * (n - k) / n
                 below = delta > 0.0
-                part_mu = self._abs_dev_part(mu, thr, below)
-                part_sh = self._abs_dev_part(mu - delta, thr, below)
-                en_sum = sm.sum_abs_dev(mu) - part_mu + part_sh
+                part_mu = self._abs_dev_part(mu - o, thr, below)
+                part_sh = self._abs_dev_part(mu - o - delta, thr, below)
+                en_sum = sm.sum_abs_dev(mu - o) - part_mu + part_sh
                 ex = mu
         if en_sum is None:
-            en_sum = self.samples.sum_abs_dev(ex)
+            en_sum = self.samples.sum_abs_dev(ex - o)
         en = SQRT_HALF_PI * en_sum / n
         s2 = max(m2, 0.0) / (n - 1)
         diff = s2 - en * en
@@ -410,11 +419,11 @@ class CloudAccumulator:
         edges, edges_m = _edges(bin_width_m)
         n = self.n
         if bin_width_m != self._hist_w:
-            below = self.samples.count_below_list(edges)
-            cum = np.array([0, *below, n], dtype=np.int64)
+            o = self._origin if self._origin is not None else 0.0
+            self._hist_edges = np.array(edges) - o
+            cum = np.array([0, *self.samples.count_below_list(self._hist_edges.tolist()), n])
             self._hist = cum[1:] - cum[:-1]
             self._hist_w = bin_width_m
-            self._hist_edges = np.array(edges)
         counts: list[int] = self._hist.tolist()
         prob: list[float | None]
         prob = [None] * 11 if n == 0 else [float(c) / n for c in counts]

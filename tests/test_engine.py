@@ -878,3 +878,21 @@ def test_curvature_any_split_equals_at_once(
         parts.update(x[a:b], y[a:b])
     assert parts.n == whole.n
     assert parts.sum_k2 == pytest.approx(whole.sum_k2, rel=1e-12, abs=1e-300)
+
+
+def test_cloud_of_samples_close_together_far_from_zero_keeps_its_digits() -> None:
+    """A heading error of ~5.37 deg that hardly varies (a straight line driven straight):
+    En (~4e-8) must not drown in the rounding of sums of the samples themselves. Each
+    accumulator keeps its samples in runs of its own sizes; the same samples must give the
+    same 10 digits (the live final and the re-evaluation print them) in every one of them."""
+    rng = np.random.default_rng(5)
+    x = 5.371479329 + rng.normal(0.0, 4e-8, 290)
+    m = float(np.mean(x))
+    en = math.sqrt(math.pi / 2) * float(np.mean(np.abs(x - m)))
+    for circular in (False, True):
+        got = set()
+        for _ in range(40):
+            acc = CloudAccumulator(circular=circular)
+            acc.add(x)
+            got.add(f"{acc.stats()['en']:.10g}")
+        assert got == {f"{en:.10g}"}
