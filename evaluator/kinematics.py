@@ -134,7 +134,7 @@ def thin_by_kept(
     short = np.hypot(xx[1:] - xx[:-1], yy[1:] - yy[:-1]) < min_step_m
     if last is None:
         short[0] = False
-    if not short.any():
+    if not np.count_nonzero(short):
         return keep
     i0 = int(np.argmax(short))
     xs, ys = x.tolist(), y.tolist()

@@ -189,7 +189,7 @@ class PathCore:
         dist = np.hypot(ee[1:] - ee[:-1], nn[1:] - nn[:-1])
         dt_ns = tt[1:] - tt[:-1]
         both = uu[1:] & uu[:-1]
-        if both.all():  # steps between used fixes only: their distances
+        if np.count_nonzero(both) == m:  # steps between used fixes only: their distances
             self.length_m += float(np.add.reduce(dist))
         else:
             vv = np.concatenate((q.speed_mps, sog))
@@ -213,7 +213,7 @@ class PathCore:
         ff = np.concatenate((q.fixed, fixed))
         pf = ff[:-1]
         self._fixed_ns += int(np.add.reduce(dt_ns[pf]))
-        if self._t_first_fixed is None and fixed.any():
+        if self._t_first_fixed is None and np.count_nonzero(fixed):
             self._t_first_fixed = int(t_ns[int(np.argmax(fixed))])
         change = (fixed != pf).nonzero()[0]
         if first and change.size and change[0] == 0:
@@ -225,11 +225,11 @@ class PathCore:
                 self._loss_t = None
             else:  # the fix before was rtk_fixed: a loss begins
                 self._loss_t = int(t_ns[i])
-        all_used = bool(used.all())
+        all_used = np.count_nonzero(used) == m
         # ---- errors of every fix by quality
         if match is not None:
             r0 = int(rank[0])
-            one = bool((rank == r0).all())
+            one = np.count_nonzero(rank == r0) == m
             if (
                 one
                 and all_used
@@ -280,13 +280,13 @@ class PathCore:
         de, dn, dt_s, ok = self._window.update(t_ns, e, n, brk)
         disp = np.hypot(de, dn)
         okv = ok & (dt_s > 0)
-        if okv.any():
+        if np.count_nonzero(okv):
             v = disp[okv] / dt_s[okv]
             self.pos_max = max(self.pos_max, float(np.maximum.reduce(v)))
             self.pos_min = min(self.pos_min, float(np.minimum.reduce(v)))
         # raw curvature on the track thinned by distance from the previous kept point
         keep = thin_by_kept(e, n, self._kept_last, MIN_STEP_M)
-        ke, kn = (e, n) if keep.all() else (e[keep], n[keep])
+        ke, kn = (e, n) if np.count_nonzero(keep) == m else (e[keep], n[keep])
         if ke.size:
             self.curv.update(ke, kn)
             self.curv_points += int(ke.size)
@@ -513,7 +513,7 @@ class RunAccumulator:
     ) -> None:
         """The booked chunk's fixes with a position that are not outliers (`valid`), marked
         `used`, into the path core; the used ones into the static core."""
-        if not valid.all():
+        if np.count_nonzero(valid) < len(fx):
             vi = valid.nonzero()[0]
             if vi.size == 0:
                 return
@@ -529,7 +529,7 @@ class RunAccumulator:
             e, n = np.asarray(e, dtype=np.float64), np.asarray(n, dtype=np.float64)
             mt = None
         ok = np.isfinite(e) & np.isfinite(n)
-        if not ok.all():
+        if np.count_nonzero(ok) < ok.size:
             # a position pyproj cannot place (never seen with valid lat/lon): left out, counted
             self.bad_positions += int(np.count_nonzero(~ok & used))
             fx, e, n, rank, used = fx.take(ok), e[ok], n[ok], rank[ok], used[ok]
@@ -538,7 +538,7 @@ class RunAccumulator:
                 return
         if self._path is not None:
             self._path.update(fx.t_ns, e, n, fx.speed_mps, fx.course_deg, rank, used, mt)
-        if not used.any():
+        if not np.count_nonzero(used):
             return
         if self._static is not None:
             si = used.nonzero()[0]
@@ -558,7 +558,7 @@ class RunAccumulator:
         for name, r in _RANK_ORDER:
             self._by_q[name] += counts[r]
         seq = fx.seq
-        if not (seq >= 0).all():
+        if np.count_nonzero(seq >= 0) < seq.size:
             seq = seq[seq >= 0]
         if seq.size:
             gaps = int(np.add.reduce(np.maximum(seq[1:] - seq[:-1] - 1, 0)))

@@ -132,7 +132,7 @@ class OutlierFilter:
         not an outlier; from a fix that fails until the rule is back in that state, the fixes
         are judged one at a time against the anchor."""
         codes = np.zeros(t_ns.size, dtype=np.int8)
-        every = bool(has_pos.all())
+        every = np.count_nonzero(has_pos) == has_pos.size
         idx = None if every else has_pos.nonzero()[0]
         t, la, lo = (
             (t_ns, lat_deg, lon_deg) if idx is None else (t_ns[idx], lat_deg[idx], lon_deg[idx])
