@@ -299,12 +299,17 @@ class PathCore:
             # course: receiver COG while moving, else the bearing over the speed window
             # (a NaN speed is not below the threshold: its course counts)
             use_cog = np.isfinite(cog) & ~(sog < COG_MIN_SPEED_MPS)
-            pos_ok = ok & (disp >= MIN_STEP_M)
-            course = np.where(use_cog, cog, np.where(pos_ok, bearing_deg(de, dn), np.nan))
-            okc = np.isfinite(course)
-            self.n_head_receiver += int(np.count_nonzero(use_cog))
-            self.n_head_positions += int(np.count_nonzero(okc & ~use_cog))
-            self.head.add(wrap_deg(course[okc] - mt.tangent_deg[okc]))
+            n_cog = int(np.count_nonzero(use_cog))
+            if n_cog == m:  # (no bearing needed)
+                dev = cog - mt.tangent_deg
+            else:
+                pos_ok = ok & (disp >= MIN_STEP_M)
+                course = np.where(use_cog, cog, np.where(pos_ok, bearing_deg(de, dn), np.nan))
+                okc = np.isfinite(course)
+                self.n_head_positions += int(np.count_nonzero(okc & ~use_cog))
+                dev = course[okc] - mt.tangent_deg[okc]
+            self.n_head_receiver += n_cog
+            self.head.add(wrap_deg(dev))
             self.last_error_m = float(mt.error_m[-1])
             self.last_s_m = float(mt.s_m[-1])
         self.n_used += m

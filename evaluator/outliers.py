@@ -64,6 +64,8 @@ REASONS: tuple[str, ...] = ("ok", "zero_position", "time_jump", "position_jump")
 
 _MAX_DT_NS = round(MAX_TIME_JUMP_S * 1e9)
 _RAD = math.pi / 180.0
+#: metres per degree of arc on the sphere
+_M_PER_DEG = EARTH_RADIUS_M * _RAD
 
 
 def has_position(rank: npt.NDArray[np.int8], lat_deg: F64, lon_deg: F64) -> npt.NDArray[np.bool_]:
@@ -89,18 +91,17 @@ class _Point(NamedTuple):
 
 def _dist_m(lat0: F64, lon0: F64, lat1: F64, lon1: F64) -> F64:
     """Approximate horizontal distance (m) between points given in degrees."""
-    dlon = (np.subtract(lon1, lon0) + 180.0) % 360.0 - 180.0
-    c = np.cos(np.add(lat1, lat0) * (0.5 * _RAD))
-    return EARTH_RADIUS_M * np.hypot(np.subtract(lat1, lat0) * _RAD, dlon * _RAD * c)  # type: ignore[no-any-return]
+    dlon = (lon1 - lon0 + 180.0) % 360.0 - 180.0
+    c = np.cos((lat1 + lat0) * (0.5 * _RAD))
+    return _M_PER_DEG * np.hypot(lat1 - lat0, dlon * c)  # type: ignore[no-any-return]
 
 
 def _consistent(t0: I64, la0: F64, lo0: F64, t: I64, la: F64, lo: F64) -> npt.NDArray[np.bool_]:
     """Whether each fix (t, la, lo) passes the time and position tests against the point
     (t0, la0, lo0) before it."""
-    dt = np.abs(np.subtract(t, t0))
-    return np.asarray(
-        (dt <= _MAX_DT_NS) & (_dist_m(la0, lo0, la, lo) <= MAX_SPEED_MPS * dt * 1e-9 + JUMP_SLACK_M)
-    )  # fmt: skip
+    dt = np.abs(t - t0)
+    reach_m = dt * (MAX_SPEED_MPS * 1e-9) + JUMP_SLACK_M
+    return (dt <= _MAX_DT_NS) & (_dist_m(la0, lo0, la, lo) <= reach_m)  # type: ignore[no-any-return]
 
 
 class OutlierFilter:
