@@ -32,13 +32,8 @@ MIN_AUTO_BIN_M = 0.001
 _SMALL_RUN = 2048
 #: samples kept as a sorted Python list before they join the numpy runs
 _TAIL_MAX = 256
-#: sample batches up to this size are summed in plain Python (see `add_floats`)
-_FEW = 16
-#: each SortedSamples gets its own tail and small-run sizes, spread over +-25 % of the above
-#: (a low-discrepancy sequence, so any set of instances covers the range evenly): a live
-#: evaluator holds two per rover, and rovers that start together would otherwise all reach
-#: the same run merges in the same step - at ~30,000 samples a merge of ~2 ms in each of
-#: 2,000 accumulators, a multi-second stall of every rover's live metrics
+#: each SortedSamples gets its own tail and small-run sizes, spread over +-25 % of the above:
+#: rovers that start together must not all merge their runs in the same live step (a stall)
 _INSTANCES = itertools.count()
 _GOLDEN = 0.6180339887498949
 
@@ -115,13 +110,6 @@ class SortedSamples:
             self._tail_sum = self._tail_lo = 0.0
             self._tail_lo_n = 0
         self._add_run(values)
-
-    def add_floats(self, values: list[float]) -> None:
-        """`add` for a few plain floats (no numpy on the way when they fit the tail)."""
-        if len(values) + len(self._tail) <= self._tail_max:
-            self._to_tail(values)
-            return
-        self.add(np.asarray(values, dtype=np.float64))
 
     def _to_tail(self, values: list[float]) -> None:
         tail, m = self._tail, self._tail_m
@@ -283,8 +271,8 @@ class SortedSamples:
 class CloudAccumulator:
     """Streaming cloud model + histogram of one sample stream (e.g. signed errors in m)."""
 
-    __slots__ = ("_cos", "_hist", "_hist_edges", "_hist_w", "_m2", "_mean", "_sin", "circular",
-                 "max_abs", "n", "samples", "sum_abs")  # fmt: skip
+    __slots__ = ("_cos", "_hist", "_hist_edges", "_hist_w", "_m2", "_mean", "_origin", "_sin",
+                 "circular", "max_abs", "n", "samples", "sum_abs")  # fmt: skip
 
     def __init__(self, circular: bool = False) -> None:
         #: samples are angles in degrees, wrapped to (-180, 180]: `stats` takes them about
@@ -292,7 +280,10 @@ class CloudAccumulator:
         self.circular = circular
         self._sin = 0.0
         self._cos = 0.0
+        #: the samples are kept less their first one (`_origin`): sums of |x - m| from prefix
+        #: sums then lose no digits when the samples sit far from 0 but close together
         self.samples = SortedSamples()
+        self._origin: float | None = None
         self.n = 0
         self._mean = 0.0
         self._m2 = 0.0
@@ -302,62 +293,32 @@ class CloudAccumulator:
         # as samples come (a live service asks for the same width at every snapshot); another
         # width is counted afresh from the sorted samples
         self._hist_w: float | None = None
-        self._hist_edges: list[float] = []
-        self._hist: list[int] = []
+        self._hist_edges: F64 = np.empty(0)
+        self._hist: npt.NDArray[np.int64] = np.zeros(11, dtype=np.int64)
 
     def add(self, x: F64) -> None:
         """Add samples (finite floats)."""
         k = int(x.size)
         if k == 0:
             return
-        if k <= _FEW:
-            self.add_floats(x.tolist())
-            return
-        mean_b = float(x.sum()) / k
+        mean_b = float(np.add.reduce(x)) / k
         d = x - mean_b
         # multiply-and-sum, not a BLAS dot: deterministic whatever the thread count
-        m2_b = float((d * d).sum())
+        m2_b = float(np.add.reduce(d * d))
         ax = np.abs(x)
-        self._combine(k, mean_b, m2_b, float(ax.sum()), float(ax.max()))
+        self._combine(k, mean_b, m2_b, float(np.add.reduce(ax)), float(np.maximum.reduce(ax)))
         if self.circular:
             r = np.radians(x)
-            self._sin += float(np.sin(r).sum())
-            self._cos += float(np.cos(r).sum())
-        self.samples.add(x)
+            self._sin += float(np.add.reduce(np.sin(r)))
+            self._cos += float(np.add.reduce(np.cos(r)))
+        if self._origin is None:
+            self._origin = float(x[0])
+            self._hist_edges = self._hist_edges - self._origin
+        xs = x - self._origin
+        self.samples.add(xs)
         if self._hist_w is not None:
             # bin of x = number of edges <= x (bins are half-open [lo, hi))
-            idx = np.searchsorted(np.asarray(self._hist_edges), x, side="right")
-            add = np.bincount(idx, minlength=11).tolist()
-            self._hist = [a + b for a, b in zip(self._hist, add, strict=True)]
-
-    def add_floats(self, xs: list[float]) -> None:
-        """`add` for a few plain floats: the same sums in Python, where numpy's per-call
-        overhead would cost more than the arithmetic."""
-        k = len(xs)
-        if k == 0:
-            return
-        mean_b = sum(xs) / k
-        m2_b = 0.0
-        sa = 0.0
-        ma = -math.inf
-        for v in xs:
-            d = v - mean_b
-            m2_b += d * d
-            a = abs(v)
-            sa += a
-            if a > ma:
-                ma = a
-        self._combine(k, mean_b, m2_b, sa, ma)
-        if self.circular:
-            for v in xs:
-                r = math.radians(v)
-                self._sin += math.sin(r)
-                self._cos += math.cos(r)
-        self.samples.add_floats(xs)
-        if self._hist_w is not None:
-            h, edges, br = self._hist, self._hist_edges, bisect.bisect_right
-            for v in xs:
-                h[br(edges, v)] += 1
+            self._hist += np.bincount(self._hist_edges.searchsorted(xs, side="right"), minlength=11)
 
     def _combine(self, k: int, mean_b: float, m2_b: float, sum_abs: float, max_abs: float) -> None:
         # Chan et al.'s pairwise combination of (n, mean, M2): stable for any split
@@ -396,28 +357,30 @@ class CloudAccumulator:
             return out
         ex = self._mean
         m2 = self._m2
+        # (the samples' structure holds x - o: means and thresholds are moved by o for it)
+        o = self._origin if self._origin is not None else 0.0
         en_sum: float | None = None
         if self.circular:
             c = math.degrees(math.atan2(self._sin, self._cos))
             sm = self.samples
             if c >= 0.0:
-                thr, delta = c - 180.0, 360.0
+                thr, delta = c - 180.0 - o, 360.0
                 k, s_a = sm.count_sum_below(thr, inclusive=True)
             else:
-                thr, delta = c + 180.0, -360.0
+                thr, delta = c + 180.0 - o, -360.0
                 k_le, s_le = sm.count_sum_below(thr, inclusive=True)
                 k, s_a = n - k_le, sm.total() - s_le
             if k:
                 # the shifted set A: d' = d + delta there; mean, M2 and sum |d' - m| follow
                 mu = ex + delta * k / n
-                m2 = m2 + 2.0 * delta * (s_a - k * ex) + delta * delta * k * (n - k) / n
+                m2 = m2 + 2.0 * delta * (s_a - k * (ex - o)) + delta * delta * k * (n - k) / n
                 below = delta > 0.0
-                part_mu = self._abs_dev_part(mu, thr, below)
-                part_sh = self._abs_dev_part(mu - delta, thr, below)
-                en_sum = sm.sum_abs_dev(mu) - part_mu + part_sh
+                part_mu = self._abs_dev_part(mu - o, thr, below)
+                part_sh = self._abs_dev_part(mu - o - delta, thr, below)
+                en_sum = sm.sum_abs_dev(mu - o) - part_mu + part_sh
                 ex = mu
         if en_sum is None:
-            en_sum = self.samples.sum_abs_dev(ex)
+            en_sum = self.samples.sum_abs_dev(ex - o)
         en = SQRT_HALF_PI * en_sum / n
         s2 = max(m2, 0.0) / (n - 1)
         diff = s2 - en * en
@@ -456,11 +419,12 @@ class CloudAccumulator:
         edges, edges_m = _edges(bin_width_m)
         n = self.n
         if bin_width_m != self._hist_w:
-            below = self.samples.count_below_list(edges)
-            self._hist = [b - a for a, b in zip([0, *below], [*below, n], strict=True)]
+            o = self._origin if self._origin is not None else 0.0
+            self._hist_edges = np.array(edges) - o
+            cum = np.array([0, *self.samples.count_below_list(self._hist_edges.tolist()), n])
+            self._hist = cum[1:] - cum[:-1]
             self._hist_w = bin_width_m
-            self._hist_edges = edges
-        counts = list(self._hist)
+        counts: list[int] = self._hist.tolist()
         prob: list[float | None]
         prob = [None] * 11 if n == 0 else [float(c) / n for c in counts]
         return {
@@ -493,9 +457,9 @@ class AbsAccumulator:
             return
         ax = np.abs(x)
         self.n += int(ax.size)
-        self.sum_abs += float(ax.sum())
-        self.sum_sq += float((ax * ax).sum())
-        self.max_abs = max(self.max_abs, float(ax.max()))
+        self.sum_abs += float(np.add.reduce(ax))
+        self.sum_sq += float(np.add.reduce(ax * ax))
+        self.max_abs = max(self.max_abs, float(np.maximum.reduce(ax)))
         self.samples.add(ax)
 
     def stats(self) -> dict[str, Any]:

@@ -31,7 +31,7 @@ import numpy as np
 
 from evaluator.backfill import BACKFILL_COUNTERS, BackfillConfig, BackfillManager
 from evaluator.live_rover import ACCEPTED, RATE_LIMITED, RoverLive
-from evaluator.live_runs import RunSlice, run_item
+from evaluator.live_runs import Located, RunSlice, run_item
 from evaluator.live_state import RoverState, StateFile, resume, rover_state
 from evaluator.ordering import TIME_FUTURE, TIME_PAST, check_columns, fix_columns
 from evaluator.paths import match_many, path_model
@@ -478,7 +478,7 @@ class LiveCore:
             sl = slice(pos, pos + k)
             pos += k
             try:
-                slices = r.feed(fx.take(sl), tp[sl], (e[sl], n[sl], mt))
+                slices = r.feed(fx.take(sl), tp[sl], Located(e[sl], n[sl], mt))
             except Exception as err:  # one rover's failure must not cost the others theirs
                 self._failed("live", r.id, r.run_no, err)
                 continue

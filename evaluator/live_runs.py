@@ -36,16 +36,18 @@ import numpy.typing as npt
 
 from evaluator import live_engine
 from evaluator.cloud import spread_fraction
+from evaluator.metrics import Located as Located  # (the live service takes it from here)
+from evaluator.metrics import RunAccumulator
 from evaluator.paths import Match
+from evaluator.runs import RunSegmenter
 from navtest.errors import NavtestError
-from navtest.fixes import COLUMNS, FixArray
+from navtest.fixes import COLUMN_NAMES, COLUMNS, FixArray
 from navtest.recording import ControlRecord, Recording
 from navtest.trial import RoverSpec, Trial
 
 log = logging.getLogger("navtest.evaluator")
 I64 = npt.NDArray[np.int64]
-COLS = tuple(COLUMNS)
-#: fixes kept after release so a late control can still reach back (rows)
+#: fixes kept after release so a late control can still reach back
 RECENT_ROWS = 4096
 #: an open run's fixes are written in place into chunks of columns, each chunk twice the
 #: size of the one before from _CHUNK_MIN rows up to _CHUNK_MAX: a fix is copied once, a run
@@ -53,13 +55,9 @@ RECENT_ROWS = 4096
 #: (np.empty: its pages are touched as it fills)
 _CHUNK_MIN = 64
 _CHUNK_MAX = 2048
-#: additions an open run keeps as given before writing them into its chunk (at 2.5 Hz of
-#: live metrics, ~13 s of a rover's fixes). A run's first write comes after 1 to
-#: `_PENDING_PARTS` additions, spread evenly over the runs (`spread_fraction`): with the same
-#: count for all, the runs of rovers that started together all wrote in the same live
-#: period, every 32 publications (measured at 1,000 rovers x 10 Hz: 130-170 ms of extra work
-#: within ~0.6 s every 12.8 s, the live metrics queued behind it). Spreading the count
-#: itself (+-25 %) was not enough: counts with common multiples met again
+#: additions an open run keeps as given before writing them into its chunk; a run's first
+#: write comes after 1 to 32 of them (`spread_fraction`), so that rovers that started
+#: together do not all write in the same live period (a stall of the live metrics)
 _PENDING_PARTS = 32
 _RUNS = itertools.count()
 
@@ -70,55 +68,36 @@ class RunFixes:
     they were given (`add` keeps up to `_PENDING_PARTS` of them, then writes them into the
     chunk at once: one concatenation and one slice assignment per column for all of them
     instead of one assignment per addition; the fixes are stored once, and copied twice on
-    the way, which measured no slower than concatenating straight into the chunk).
-
-    The live evaluator adds row tuples (`add_rows`), which stay rows until the next write;
-    the arrays given to `add`, and the row lists given to `add_rows`, must not change
-    afterwards (nothing writes through FixArray's views; a released row list is handed over)."""
+    the way, which measured no slower than concatenating straight into the chunk). The
+    arrays given to `add` must not change afterwards (nothing writes through FixArray's
+    views)."""
 
     __slots__ = ("_cols", "_n", "_parts_max", "_pending", "_sealed", "_tp", "n")
-
-    #: additions not written yet: (fixes, publish times), or a list of row tuples (`add_rows`)
-    _pending: list[tuple[FixArray, I64] | list[tuple[Any, ...]]]
 
     def __init__(self) -> None:
         self._sealed: list[tuple[FixArray, I64]] = []
         self._cols: list[npt.NDArray[Any]] = []
         self._tp: I64 = np.zeros(0, dtype=np.int64)
         self._n = 0  # rows written into the open chunk
-        self._pending = []
+        #: additions not written yet: (fixes, publish times)
+        self._pending: list[tuple[FixArray, I64]] = []
         #: additions kept before the next write (the first: spread, see `_PENDING_PARTS`)
         self._parts_max = 1 + int(_PENDING_PARTS * spread_fraction(next(_RUNS))) % _PENDING_PARTS
         self.n = 0  # rows in all
 
     def add(self, fx: FixArray, tp: I64) -> None:
+        """Add fixes and their publish times (ns); a large addition is written at once, after
+        what waits."""
         k = len(fx)
         if k == 0:
             return
         self.n += k
-        if k >= _CHUNK_MIN:  # a large addition is written at once, after what waits
+        if k >= _CHUNK_MIN:
             self._write_pending()
             self._write(fx, tp)
             return
-        self._keep((fx, tp))
-
-    def add_rows(self, rows: list[tuple[Any, ...]]) -> None:
-        """`add` for fixes as row tuples (FixArray's columns in order, then t_pub_ns), kept
-        as they are until written: the rows of every addition in between become columns in
-        one conversion (the live path: no columns built per rover and publication)."""
-        k = len(rows)
-        if k == 0:
-            return
-        self.n += k
-        self._keep(rows, write=k >= _CHUNK_MIN)
-
-    def _keep(
-        self, part: tuple[FixArray, I64] | list[tuple[Any, ...]], write: bool = False
-    ) -> None:
-        """Keep an addition as given; write what is kept once `_parts_max` additions wait
-        (or now, with `write`)."""
-        self._pending.append(part)
-        if write or len(self._pending) >= self._parts_max:
+        self._pending.append((fx, tp))
+        if len(self._pending) >= self._parts_max:
             self._parts_max = _PENDING_PARTS
             self._write_pending()
 
@@ -127,12 +106,11 @@ class RunFixes:
         if not pend:
             return
         self._pending = []
-        parts = _columns_of(pend)
-        if len(parts) == 1:
-            self._write(*parts[0])
+        if len(pend) == 1:
+            self._write(*pend[0])
             return
-        fx = FixArray.concat([p[0] for p in parts])
-        self._write(fx, np.concatenate([p[1] for p in parts]))
+        fx = FixArray.concat([p[0] for p in pend])
+        self._write(fx, np.concatenate([p[1] for p in pend]))
 
     def _write(self, fx: FixArray, tp: I64) -> None:
         k = len(fx)
@@ -145,7 +123,7 @@ class RunFixes:
             self._tp = np.empty(cap, dtype=np.int64)
             n = 0
         e = n + k
-        for col, name in zip(self._cols, COLS, strict=True):
+        for col, name in zip(self._cols, COLUMN_NAMES, strict=True):
             col[n:e] = getattr(fx, name)
         self._tp[n:e] = tp
         self._n = e
@@ -164,7 +142,7 @@ class RunFixes:
         """(fixes, publish times) chunks in order: views, which later `add`s leave as they are
         (they write past them or into a new chunk)."""
         written = [self._written()] if self._n else []
-        return [*self._sealed, *written, *_columns_of(self._pending)]
+        return [*self._sealed, *written, *self._pending]
 
     def arrays(self) -> tuple[FixArray, I64]:
         """Every fix and publish time, in the order added (copies)."""
@@ -179,26 +157,6 @@ class RunFixes:
         self._cols, self._tp, self._n = [], np.zeros(0, dtype=np.int64), 0
         self._pending = []
         self.n = len(fx)
-
-
-def _columns_of(
-    pend: list[tuple[FixArray, I64] | list[tuple[Any, ...]]],
-) -> list[tuple[FixArray, I64]]:
-    """Pending additions as (fixes, publish times), in order: consecutive row lists become
-    columns in one conversion."""
-    out: list[tuple[FixArray, I64]] = []
-    rows: list[tuple[Any, ...]] = []
-    for p in pend:
-        if type(p) is list:
-            rows += p
-            continue
-        if rows:
-            out.append(rows_to_fixes(rows))
-            rows = []
-        out.append(p)  # type: ignore[arg-type]
-    if rows:
-        out.append(rows_to_fixes(rows))
-    return out
 
 
 # ------------------------------------------------------------------------ pure helpers
@@ -247,25 +205,13 @@ def control_boundary_ns(t_gnss_ns: I64, t_pub_ns: I64, t_control_ns: int) -> int
     return int(t_gnss_ns[i]) + (int(t_control_ns) - int(t_pub_ns[i]))
 
 
-def rows_to_fixes(rows: list[tuple[Any, ...]]) -> tuple[FixArray, I64]:
-    """FixArray and publish times from row tuples (FixArray columns in order, then t_pub_ns)."""
-    if not rows:
-        return FixArray.empty(0), np.zeros(0, dtype=np.int64)
-    cols = list(zip(*rows, strict=True))
-    return FixArray.from_values(cols), np.array(cols[len(COLS)], dtype=np.int64)
-
-
-#: ENU east and north (m) of fixes and their match to the rover's path (None without a path)
-Located = tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], Match | None]
-
-
 def _sub(loc: Located | None, sl: slice) -> Located | None:
     """The part of `loc` for the fixes selected by slice `sl`."""
     if loc is None:
         return None
-    mt = loc[2]
+    mt = loc.match
     sub_mt = None if mt is None else Match(mt.error_m[sl], mt.tangent_deg[sl], mt.s_m[sl])
-    return (loc[0][sl], loc[1][sl], sub_mt)
+    return Located(loc.east_m[sl], loc.north_m[sl], sub_mt)
 
 
 # ------------------------------------------------------------------------ the state machine
@@ -291,7 +237,7 @@ class _Open:
     started_by: str
     t_start_ns: int | None
     fixes: RunFixes = field(default_factory=RunFixes)
-    acc: Any = None
+    acc: RunAccumulator | None = None
     acc_dirty: bool = False
 
 
@@ -314,7 +260,7 @@ class RunTracker:
         if mode == "auto" and (spec is None or spec.path is None):
             mode = "whole"  # static and unknown rovers: the whole session is one run
         self.mode = mode
-        self.segmenter: Any = None
+        self.segmenter: RunSegmenter | None = None
         #: tracker index (fixes fed so far) of the segmenter's fix index 0
         self._seg_offset = 0
         if mode == "auto" and spec is not None:
@@ -348,7 +294,7 @@ class RunTracker:
             o.acc = self._new_acc(run)
         self.open = o
 
-    def _new_acc(self, run: int) -> Any:
+    def _new_acc(self, run: int) -> RunAccumulator | None:
         spec = self.spec if self.spec is not None else RoverSpec(id=self.rover_id)
         try:
             return live_engine.new_accumulator(spec, self.trial, run=run)
@@ -365,7 +311,7 @@ class RunTracker:
         o.fixes.add(fx, tp)
         if o.acc is not None and not o.acc_dirty:
             if loc is not None:
-                o.acc.update(fx, loc[0], loc[1], loc[2])
+                o.acc.update(fx, loc.east_m, loc.north_m, loc.match)
             else:
                 o.acc.update(fx)
 
@@ -452,30 +398,6 @@ class RunTracker:
         else:
             self._idle(g0, fx, tp)
         return out
-
-    def feed_rows(
-        self,
-        rows: list[tuple[Any, ...]],
-        east_m: list[float],
-        north_m: list[float],
-        match: Match | None,
-    ) -> list[RunSlice]:
-        """`feed` for fixes as row tuples (FixArray's columns in order, then t_pub_ns) with
-        their ENU (m) as lists and their path match, as the live evaluator has them. While a
-        run is open and no segmenter watches (the common live case) they stay rows: the run
-        keeps them (`RunFixes.add_rows`) and the accumulator takes them (`update_rows`); in
-        any other state they become columns and go through `feed`."""
-        o = self.open
-        if o is None or self.segmenter is not None or not rows:
-            fx, tp = rows_to_fixes(rows)
-            loc = (np.array(east_m, dtype=np.float64), np.array(north_m, dtype=np.float64), match)
-            return self.feed(fx, tp, loc)
-        self.fed += len(rows)
-        self.last_t_ns = int(rows[-1][0])
-        o.fixes.add_rows(rows)
-        if o.acc is not None and not o.acc_dirty:
-            o.acc.update_rows(rows, east_m, north_m, match)
-        return []
 
     def control(self, action: str, boundary_ns: int) -> list[RunSlice]:
         """A run control taking effect at GNSS time `boundary_ns`; returns finished runs.

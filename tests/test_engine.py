@@ -155,17 +155,14 @@ def test_cloud_accumulator_any_split_equals_direct(x: list[float], cuts: list[in
 def test_distribution_kept_up_to_date_equals_counting_afresh(
     x: list[float], cuts: list[int], widths: list[float]
 ) -> None:
-    """The table's counts kept up as samples come (few at a time, as floats, or many at a
-    time, as arrays) equal counting the samples afresh, whatever widths were asked between
-    the additions; samples right on an edge (half-open bins) included."""
+    """The table's counts kept up as samples come (a few or many at a time) equal counting
+    the samples afresh, whatever widths were asked between the additions; samples right on
+    an edge (half-open bins) included."""
     arr = np.array(x, dtype=np.float64)
     acc = CloudAccumulator()
     bounds = sorted({0, len(x), *[c for c in cuts if c <= len(x)]})
     for i, (a, b) in enumerate(itertools.pairwise(bounds)):
-        if i % 2:
-            acc.add_floats(arr[a:b].tolist())
-        else:
-            acc.add(arr[a:b])
+        acc.add(arr[a:b])
         w = widths[i % len(widths)]
         got = acc.distribution(w)["counts"]
         fresh = CloudAccumulator()
@@ -214,7 +211,7 @@ def test_sum_abs_dev_of_a_tail_fed_a_few_at_a_time_equals_brute_force(
     and after the tail is folded into the runs."""
     acc = SortedSamples()
     for a in range(0, len(x), chunk):
-        acc.add_floats(x[a : a + chunk])
+        acc.add(np.array(x[a : a + chunk], dtype=np.float64))
         seen = np.array(x[: a + chunk], dtype=np.float64)
         for m in (float(seen.mean()), jumps[(a // chunk) % len(jumps)], float(seen.mean())):
             want = float(np.abs(seen - m).sum())
@@ -343,8 +340,8 @@ def test_quality_filter_and_counts() -> None:
 @pytest.mark.parametrize("chunk", [3, 40])
 def test_positions_without_a_place_are_left_out_counted_and_the_rest_evaluated(chunk: int) -> None:
     """Fixes whose ENU (handed in by a live caller) is not finite are left out of the run,
-    counted and noted, in the few-fix path as in the vectorised one; the others are
-    evaluated as if those fixes were not there."""
+    counted and noted, fed a few at a time as many at a time; the others are evaluated as
+    if those fixes were not there."""
     rover = _rover("line")
     run = simulate_path_run(TRIAL, rover, speed_mps=1.0, rate_hz=5.0)
     fx = run.fixes
@@ -551,11 +548,9 @@ def _degraded(fx: FixArray, seed: int) -> FixArray:
     seed=st.integers(0, 2**31 - 1),
     degraded=st.booleans(),
 )
-def test_streaming_from_located_rows_equals_batch(kind: str, seed: int, degraded: bool) -> None:
-    """As the live evaluator feeds it: row tuples a few at a time (now and then many), with
-    their ENU as lists and their path match (`update_rows`), a snapshot after most chunks.
-    The few-fix chunks stay plain Python values (`_flush_rows`); chunks with a fix not used
-    (float, single), many fixes, or chunks left pending together take the column path. The
+def test_streaming_located_few_at_a_time_equals_batch(kind: str, seed: int, degraded: bool) -> None:
+    """As the live evaluator feeds it: a few fixes at a time (now and then many), with their
+    ENU and path match, a snapshot after most chunks, on clean and on degraded runs. The
     result is the batch result, every path kind and the static rover."""
     rng = np.random.default_rng(seed)
     fx = _degraded(_RUNS[kind], seed) if degraded else _RUNS[kind]
@@ -563,17 +558,13 @@ def test_streaming_from_located_rows_equals_batch(kind: str, seed: int, degraded
     frame = TRIAL.frame()
     model = path_model(rover.path) if rover.path is not None else None
     acc = RunAccumulator(rover, TRIAL)
-    cols = [getattr(fx, k).tolist() for k in FixArray.__dataclass_fields__]
-    rows = list(zip(*cols, strict=True))
     a = 0
-    while a < len(rows):
-        b = min(len(rows), a + (int(rng.integers(1, 7)) if rng.random() < 0.9 else 60))
+    while a < len(fx):
+        b = min(len(fx), a + (int(rng.integers(1, 7)) if rng.random() < 0.9 else 60))
         part = fx.take(slice(a, b))
         e, nn, _u = frame.to_enu(part.lat_deg, part.lon_deg, part.h_m)
-        mt = None if model is None else model.match(np.asarray(e), np.asarray(nn))
-        acc.update_rows(
-            [(*r, 0) for r in rows[a:b]], np.asarray(e).tolist(), np.asarray(nn).tolist(), mt
-        )
+        e, nn = np.asarray(e), np.asarray(nn)
+        acc.update(part, e, nn, None if model is None else model.match(e, nn))
         if rng.random() < 0.8:
             acc.snapshot()
         a = b
@@ -729,7 +720,7 @@ def test_sorted_samples_fed_in_step_do_not_merge_together() -> None:
         big = 0
         for a in accs:
             before = max((r.size for r in a._runs), default=0)
-            a.add_floats(data[step].tolist())
+            a.add(data[step])
             after = max((r.size for r in a._runs), default=0)
             if after > before and after >= 4096:  # a merge into a run of >= 4096 samples
                 big += 1
@@ -795,37 +786,6 @@ def test_run_fixes_are_copied_once_stay_few_arrays_keep_order() -> None:
     assert np.array_equal(store.arrays()[0].t_ns, np.arange(11))
 
 
-@settings(max_examples=30, deadline=None)
-@given(sizes=st.lists(st.tuples(st.booleans(), st.integers(1, 80)), min_size=1, max_size=120))
-def test_run_fixes_rows_and_columns_in_any_mix_keep_order(sizes: list[tuple[bool, int]]) -> None:
-    """The live path adds an open run's fixes as row tuples (`add_rows`: no columns built per
-    rover and publication), other paths as columns: in any mix, the run holds every fix
-    once, in the order added, column for column, before and after its writes."""
-    from evaluator.live_runs import RunFixes, rows_to_fixes
-
-    store = RunFixes()
-    k = 0
-    for as_rows, size in sizes:
-        t = list(range(k, k + size))
-        rows = [
-            (ti, 41.0 + ti * 1e-7, 123.0, 40.0, 4, 12, 0.9, 0.02, 1.5, 90.0, 1.0, ti, -ti)
-            for ti in t
-        ]
-        if as_rows:
-            store.add_rows(rows)
-        else:
-            store.add(*rows_to_fixes(rows))
-        k += size
-        assert store.n == k
-    fx, tp = store.arrays()
-    assert np.array_equal(fx.t_ns, np.arange(k)) and np.array_equal(fx.seq, np.arange(k))
-    assert np.array_equal(tp, -np.arange(k))
-    assert np.array_equal(fx.lat_deg, 41.0 + np.arange(k) * 1e-7)
-    assert fx.quality.dtype == np.int8 and bool((fx.quality == 4).all())
-    assert fx.sats.dtype == np.int16 and bool((fx.course_deg == 90.0).all())
-    assert sum(len(p[0]) for p in store.parts()) == k
-
-
 def test_run_fixes_of_runs_fed_in_step_write_at_different_additions() -> None:
     """1,000 rovers' runs start together and get 4 fixes at every live publication: their
     stores must not all write their kept additions in the same publication (measured: 130-170
@@ -849,3 +809,90 @@ def test_run_fixes_of_runs_fed_in_step_write_at_different_additions() -> None:
     assert most <= 40, most
     # and every store holds its fixes in order
     assert all(np.array_equal(s.arrays()[0].t_ns, np.tile(np.arange(4), 200)) for s in stores[:5])
+
+
+# ------------------------------------------------------------------ kinematics, any split
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    steps_ms=st.lists(st.sampled_from([0, 50, 100, 200, 400, 1000, 1500, -300]), min_size=1,
+                      max_size=120),
+    breaks=st.lists(st.booleans(), min_size=120, max_size=120),
+    cuts=st.lists(st.integers(0, 120), max_size=15),
+)  # fmt: skip
+def test_speed_window_any_split_equals_its_definition(
+    steps_ms: list[int], breaks: list[bool], cuts: list[int]
+) -> None:
+    """StretchWindow fed in any chunks finds, for each point, the latest earlier point of
+    its stretch at least a window before it (none in a stretch's first second); a stretch
+    ends at a given break and where time goes back (as PathCore marks them)."""
+    from evaluator.kinematics import StretchWindow
+
+    n = len(steps_ms)
+    t = T0_NS + np.cumsum(np.array(steps_ms, dtype=np.int64) * 1_000_000)
+    brk = np.array(breaks[:n], dtype=bool)
+    brk[1:] |= t[1:] < t[:-1]
+    e = np.arange(n) * 1.5
+    nn = np.arange(n) * -0.5
+    w = 1_000_000_000
+    # the definition, point by point
+    want: list[int | None] = []
+    start = 0
+    for i in range(n):
+        if brk[i]:
+            start = i
+        js = [j for j in range(start, i) if t[j] <= t[i] - w]
+        want.append(js[-1] if js else None)
+    win = StretchWindow(1.0)
+    got: list[int | None] = []
+    for a, b in itertools.pairwise(sorted({0, n, *[c for c in cuts if c <= n]})):
+        de, _dn, dt_s, ok = win.update(t[a:b], e[a:b], nn[a:b], brk[a:b])
+        for i in range(a, b):
+            if not ok[i - a]:
+                got.append(None)
+                continue
+            j = round((e[i] - de[i - a]) / 1.5)
+            assert dt_s[i - a] == pytest.approx((t[i] - t[j]) * 1e-9)
+            got.append(j)
+    assert got == want
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    pts=st.lists(st.tuples(fl(-5, 5), fl(-5, 5)), min_size=0, max_size=60),
+    cuts=st.lists(st.integers(0, 60), max_size=12),
+)
+def test_curvature_any_split_equals_at_once(
+    pts: list[tuple[float, float]], cuts: list[int]
+) -> None:
+    """B_E over consecutive triples (both chords >= min_step) is the same fed in any chunks."""
+    from evaluator.kinematics import Curvature
+
+    x = np.array([p[0] for p in pts], dtype=np.float64)
+    y = np.array([p[1] for p in pts], dtype=np.float64)
+    whole = Curvature()
+    whole.update(x, y)
+    parts = Curvature()
+    for a, b in itertools.pairwise(sorted({0, len(pts), *[c for c in cuts if c <= len(pts)]})):
+        parts.update(x[a:b], y[a:b])
+    assert parts.n == whole.n
+    assert parts.sum_k2 == pytest.approx(whole.sum_k2, rel=1e-12, abs=1e-300)
+
+
+def test_cloud_of_samples_close_together_far_from_zero_keeps_its_digits() -> None:
+    """A heading error of ~5.37 deg that hardly varies (a straight line driven straight):
+    En (~4e-8) must not drown in the rounding of sums of the samples themselves. Each
+    accumulator keeps its samples in runs of its own sizes; the same samples must give the
+    same 10 digits (the live final and the re-evaluation print them) in every one of them."""
+    rng = np.random.default_rng(5)
+    x = 5.371479329 + rng.normal(0.0, 4e-8, 290)
+    m = float(np.mean(x))
+    en = math.sqrt(math.pi / 2) * float(np.mean(np.abs(x - m)))
+    for circular in (False, True):
+        got = set()
+        for _ in range(40):
+            acc = CloudAccumulator(circular=circular)
+            acc.add(x)
+            got.add(f"{acc.stats()['en']:.10g}")
+        assert got == {f"{en:.10g}"}
