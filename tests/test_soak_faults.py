@@ -5,8 +5,8 @@
 A router, a simulated base, N simulated rovers at 10 Hz (one process each, journaling), the
 live evaluator and the recorder, all clients of the router, run for NAVTEST_SOAK_S seconds
 (default 60) while a fault strikes every NAVTEST_SOAK_FAULT_S seconds (default 5), drawn with
-NAVTEST_SOAK_SEED: a rover or the base killed with `kill -9` and started again (same command
-line), a rover stalled (SIGSTOP for 2 s), garbage published on a rover's fix key and on the base's
+NAVTEST_SOAK_SEED: a rover, the base or the evaluator killed with `kill -9` and started again
+(same command line), a rover stalled (SIGSTOP for 2 s), garbage published on a rover's fix key and on the base's
 corrections key; once, midway, the router is killed with `kill -9` and restarted on its port.
 
 At the end (after a settling time for the backfill): every fix any rover journaled is in the
@@ -14,9 +14,10 @@ recording (0 lost), no process died that the test did not kill, and each process
 sampled every 2 s from RSS_FROM_S after it started (a restarted rover's series goes on with
 the new process), ends within 1.5 x (or 50 MB over) its first sample. The viewer (read-only)
 watches too unless NAVTEST_SOAK_VIEWER=0. The figures go to stdout and to soak.json in the
-test's directory. Not injected here: `kill -9` of the evaluator and of the recorder (their
-own recovery, `navtest recover`, is tested apart) and link cuts (need network namespaces:
-tests/test_netns.py)."""
+test's directory. The evaluator is killed with `kill -9` too and restarted with its `--state`
+file. Not injected here: `kill -9` of the recorder (it does not ask the journals for what it
+missed while down; its crash recovery, `navtest recover`, is tested apart) and link cuts (need
+network namespaces: tests/test_netns.py)."""
 
 from __future__ import annotations
 
@@ -118,11 +119,12 @@ def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
     base_args = ("base", "--trial", t, *zc)
     rover_args = {r: ("rover", "--sim", "--id", r, "--trial", t, "--journal", str(jdir), *zc)
                   for r in ids}  # fmt: skip
+    # the evaluator keeps its open runs in a state file: killed and restarted, it resumes them
+    ev_args = ("evaluator", "--trial", t, "--out", str(tmp_path / "reports"),
+               "--state", str(tmp_path / "evaluator.state"), *zc)  # fmt: skip
     live: dict[str, Any] = {
         "recorder": procs.start("recorder", "record", "--trial", t, "-o", str(rec_path), *zc),
-        "evaluator": procs.start(
-            "evaluator", "evaluator", "--trial", t, "--out", str(tmp_path / "reports"), *zc
-        ),
+        "evaluator": procs.start("evaluator", *ev_args),
         "base": procs.start("base", *base_args),
     }
     if VIEWER:
@@ -167,14 +169,20 @@ def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
             elif now >= next_fault:
                 next_fault = now + FAULT_S
                 kind = rng.choice(
-                    ("rover_kill9_restart", "rover_stall", "garbage", "base_kill9_restart")
-                )
+                    ("rover_kill9_restart", "rover_stall", "garbage", "base_kill9_restart",
+                     "evaluator_kill9_restart")
+                )  # fmt: skip
                 r = rng.choice(ids)
                 if kind == "base_kill9_restart":
                     os.kill(live["base"].pid, signal.SIGKILL)
                     live["base"].wait(10)
                     live["base"] = procs.start(f"base-{faults[kind]}", *base_args)
                     started["base"] = time.monotonic()
+                elif kind == "evaluator_kill9_restart":
+                    os.kill(live["evaluator"].pid, signal.SIGKILL)
+                    live["evaluator"].wait(10)
+                    live["evaluator"] = procs.start(f"evaluator-{faults[kind]}", *ev_args)
+                    started["evaluator"] = time.monotonic()
                 elif kind == "rover_kill9_restart":
                     os.kill(live[r].pid, signal.SIGKILL)
                     live[r].wait(10)
@@ -222,6 +230,7 @@ def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
         "garbage_recorded_on_fix_keys": junk,
         "garbage_published_on_fix_keys": junk_pub,
         "died_unplanned": died,
+        "final_reports": sorted(d.name for d in (tmp_path / "reports").glob("*-run*")),
         "rss_mb": {
             k: {
                 "first": round(v[0] / 1024, 1),
