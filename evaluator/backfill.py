@@ -51,9 +51,10 @@ import numpy as np
 from evaluator.live_runs import RunSlice, dedupe_sorted
 from evaluator.ordering import fix_columns
 from navtest import keys
+from navtest.backfill_query import BackfillRequest
 from navtest.fixes import FixArray
 from navtest.ratelog import RateLog
-from navtest.schema import BackfillRequest, Fix
+from navtest.schema import Fix
 
 log = logging.getLogger("navtest.evaluator")
 

@@ -53,8 +53,8 @@ from typing import Any
 import msgpack
 
 from navtest import keys, schema
+from navtest.backfill_query import BackfillRequest, parse_request
 from navtest.errors import ConfigError, SchemaError
-from navtest.schema import BackfillRequest, parse_request
 
 log = logging.getLogger("navtest.rover")
 

@@ -20,11 +20,11 @@ from evaluator.backfill import BackfillConfig, split_gap
 from evaluator.live import EvaluatorConfig, RoverLive
 from evaluator.live_runs import evaluate_recording
 from navtest import keys, schema
+from navtest.backfill_query import MAX_REQUEST_SPAN, BackfillRequest, parse_request
 from navtest.errors import ConfigError, SchemaError
 from navtest.fixes import FixArray
 from navtest.journal import Journal
 from navtest.recording import ControlRecord, Recording
-from navtest.schema import MAX_REQUEST_SPAN, BackfillRequest, parse_request
 from rover_agent.agent import encode_fix
 from rover_agent.backfill import (
     BackfillServer,

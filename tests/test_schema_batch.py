@@ -1,4 +1,4 @@
-"""`navtest.schema.decode_fixes` (many fix payloads at once) equals `schema.decode` on each:
+"""`navtest.fixdecode.decode_fixes` (many fix payloads at once) equals `schema.decode` on each:
 the same fixes, the same rejects with the same reasons, for any mix of value encodings."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from navtest import schema
+from navtest import fixdecode, schema
 
 T0 = 1_780_272_000_000_000_000
 
@@ -56,7 +56,7 @@ def test_decode_fixes_equals_decode(items: list[tuple[dict[str, Any], int, bool]
     ps.append(b"\xc1 not msgpack")
     ends = np.cumsum([len(p) for p in ps]).astype(np.int64)
     starts = ends - np.array([len(p) for p in ps], dtype=np.int64)
-    got = schema.decode_fixes(b"".join(ps), starts, ends)
+    got = fixdecode.decode_fixes(b"".join(ps), starts, ends)
     rejects = dict(got.rejects)
     rows: dict[int, tuple[str, int]] = {}
     for rover, idx in got.index.items():
@@ -111,7 +111,7 @@ def test_vectorised_rows_with_bad_values_get_the_schema_error() -> None:
     ps = [f.encode() for f in good] + [bytes(msgpack.packb(d)) for d in bad]
     assert len({len(p) for p in ps[:-1]}) == 1  # one layout: decoded in bulk
     ends = np.cumsum([len(p) for p in ps]).astype(np.int64)
-    got = schema.decode_fixes(b"".join(ps), ends - [len(p) for p in ps], ends)
+    got = fixdecode.decode_fixes(b"".join(ps), ends - [len(p) for p in ps], ends)
     assert len(got.fixes["r1"]) == 50
     assert [i for i, _e in got.rejects] == [50, 51, 52, 53]
     assert all(e.reason == "bad_field" for _i, e in got.rejects)

@@ -1,7 +1,7 @@
 """Recordings and journals decoded for evaluation: fixes per rover, controls, final reports.
 
-Every payload is decoded by `navtest.schema` (fixes in bulk by `schema.decode_fixes`, the
-rest by `schema.decode`); what fails is counted by the schema's reason (`fix_bad_field`,
+Every payload is decoded by `navtest.schema` (fixes in bulk by `navtest.fixdecode.decode_fixes`,
+the rest by `schema.decode`); what fails is counted by the schema's reason (`fix_bad_field`,
 `control_missing_field`, ...), with the file and the message's byte offset in its chunk.
 """
 
@@ -17,7 +17,7 @@ import msgpack
 import numpy as np
 import numpy.typing as npt
 
-from navtest import schema
+from navtest import fixdecode, schema
 from navtest.errors import SchemaError
 from navtest.fixes import FixArray
 from navtest.recording.convention import MESSAGE_ENCODING
@@ -86,7 +86,7 @@ class _FixBatches:
         self.parts.clear()
         self.size = 0
         start = np.concatenate(starts)
-        d = schema.decode_fixes(data, start, np.concatenate(ends))
+        d = fixdecode.decode_fixes(data, start, np.concatenate(ends))
         off_in = np.concatenate(offs)
         for i, e in d.rejects:
             where, pos = wheres[i]
@@ -102,7 +102,7 @@ class _FixBatches:
         payloads = [msgpack.packb(d) for d in items]
         data = b"".join(payloads)
         ends = np.cumsum([len(p) for p in payloads], dtype=np.int64)
-        d = schema.decode_fixes(data, ends - np.array([len(p) for p in payloads]), ends)
+        d = fixdecode.decode_fixes(data, ends - np.array([len(p) for p in payloads]), ends)
         for _i, e in d.rejects:
             self.rec.error(f"{reason}_{e.reason}", f"{where}: {e}")
         for rover, fx in d.fixes.items():
