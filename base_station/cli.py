@@ -107,7 +107,7 @@ def cmd_base(ns: argparse.Namespace) -> int:
     """Run the base station until SIGINT/SIGTERM (or the end of a --file with --exit-at-eof)."""
     from base_station.sim import SimBaseSource
     from base_station.station import BaseStation, rtcm_schedule
-    from navtest import sources, zconf
+    from navtest import ntrip, sources, zconf
     from navtest.errors import ConfigError, NavtestError
     from navtest.trial import ID_RE, resolve_trial
     from navtest.zlink import LinkWatch, SessionOpener
@@ -129,11 +129,13 @@ def cmd_base(ns: argparse.Namespace) -> int:
         def gga() -> bytes | None:
             import time
 
+            from navtest.logio.nmea_write import gga_sentence
+
             if gga_pos is None:
                 return None
-            return sources.gga_sentence(time.time(), gga_pos.lat_deg, gga_pos.lon_deg, gga_pos.h_m)
+            return gga_sentence(time.time(), gga_pos.lat_deg, gga_pos.lon_deg, gga_pos.h_m)
 
-        source = sources.NtripSource(ns.ntrip, gga_provider=gga, gga=ns.ntrip_gga)
+        source = ntrip.NtripSource(ns.ntrip, gga_provider=gga, gga=ns.ntrip_gga)
     elif ns.file:
         source = sources.FileSource(ns.file, rate=ns.rate, schedule=rtcm_schedule, loop=ns.loop)
     else:

@@ -43,9 +43,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from pauses import PauseProbe, describe
 
+from navtest.logio.nmea_write import nmea_checksum
 from navtest.pacing import Pacer
 from navtest.rtcm import RtcmFramer
-from navtest.sources import nmea_checksum
 
 ROOT = Path(__file__).resolve().parent.parent
 PORT = 17480

@@ -16,7 +16,7 @@ import numpy.typing as npt
 
 from evaluator.paths import PathModel, bearing_deg, path_model
 from navtest.fixes import FixArray
-from navtest.logio.nmea import nmea_epochs
+from navtest.logio.nmea_write import nmea_epochs
 from navtest.trial import PathSpec, RoverSpec, Trial
 
 F64 = npt.NDArray[np.float64]
@@ -292,7 +292,7 @@ def simulate_static(
 
 
 def nmea_log(fixes: FixArray, talker: str = "GN") -> bytes:
-    """An NMEA 0183 log of the fixes: one GGA and one RMC per fix (navtest.logio.nmea's
+    """An NMEA 0183 log of the fixes: one GGA and one RMC per fix (navtest.logio.nmea_write's
     writer: UTC time, date, SOG in knots and COG when present, checksummed, CRLF line ends).
     Ellipsoidal height goes in the GGA altitude with a zero geoid separation, so it reads
     back as the same height."""

@@ -27,7 +27,7 @@ import numpy as np
 
 from navtest.fixes import FixArray
 from navtest.frame import LocalFrame
-from navtest.logio.nmea import nmea_epochs
+from navtest.logio.nmea_write import nmea_epochs
 from navtest.pacing import Pacer
 from navtest.rtcm import CRC_LEN, HEADER_LEN, PREAMBLE, RtcmFramer, crc24q
 from navtest.sources import ByteSource

@@ -18,7 +18,9 @@ from pathlib import Path
 import pytest
 
 from navtest.errors import ConfigError, SourceError
-from navtest.sources import Backoff, ChunkedDecoder, NtripSource, NtripUrl, gga_sentence
+from navtest.logio.nmea_write import gga_sentence
+from navtest.ntrip import ChunkedDecoder, NtripSource, NtripUrl
+from navtest.sources import Backoff
 
 ROOT = Path(__file__).resolve().parent.parent
 

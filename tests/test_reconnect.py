@@ -27,9 +27,9 @@ from test_base import ROOT, Collector, Procs, open_zenoh, procs, zargs
 
 from base_station.rtcmgen import msg_1005
 from navtest import keys, schema
+from navtest.logio.nmea_write import gga_sentence
 from navtest.proc import child_env, wait_until
 from navtest.recording import Recording, iter_messages
-from navtest.sources import gga_sentence
 
 __all__ = ["procs"]  # the fixture, imported from test_base
 

@@ -12,13 +12,12 @@ from pathlib import Path
 import pytest
 
 from navtest.errors import ConfigError
+from navtest.logio.nmea_write import gga_sentence, nmea_checksum
 from navtest.sources import (
     Backoff,
     FileSource,
     SerialSource,
     TcpSource,
-    gga_sentence,
-    nmea_checksum,
     parse_host_port,
     strip_comment_header,
 )
