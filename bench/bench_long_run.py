@@ -60,7 +60,6 @@ def main() -> int:
     t0 = 1_780_272_000_000_000_000
     ticks = int(a.minutes * 60 * 10)
     gc.collect()
-    gc.freeze()
     base = time.monotonic()
     steps: list[float] = []
     per_slice = max(1, ticks // 10)
