@@ -61,10 +61,24 @@ class Recorder:
         self._stop.set()
 
     def _path(self) -> Path:
+        """The next file to write. An existing file is never overwritten (a recorder started
+        again with the same command line after a crash keeps the crashed file): the name
+        takes the next free number instead, `OUT.1.mcap`, `OUT.2.mcap`, ... (rotated files:
+        the next free `OUT-NNN.mcap`)."""
         out = self.cfg.output
+        suffix = out.suffix or ".mcap"
         if self.cfg.rotate_bytes is None and self.cfg.rotate_s is None:
-            return out
-        return out.with_name(f"{out.stem}-{len(self.files):03d}{out.suffix or '.mcap'}")
+            p, k = out, 0
+            while p.exists():
+                k += 1
+                p = out.with_name(f"{out.stem}.{k}{suffix}")
+        else:
+            k = len(self.files)
+            while (p := out.with_name(f"{out.stem}-{k:03d}{suffix}")).exists():
+                k += 1
+        if p != out and not self.files:
+            log.warning("%s exists (an earlier recording, kept): recording to %s", out, p)
+        return p
 
     def _open(self) -> RecordingWriter:
         p = self._path()

@@ -239,3 +239,21 @@ def test_record_rejects_bad_trial_name(tmp_path: Path, bad: str) -> None:
         cwd=ROOT, capture_output=True, text=True, timeout=30,
     )  # fmt: skip
     assert r.returncode == 2 and "--trial" in r.stderr
+
+
+def test_a_restarted_recorder_keeps_the_crashed_file(tmp_path: Path) -> None:
+    """Started again with the same command line (after a crash), the recorder writes the next
+    free name instead of truncating the earlier recording; rotated files go on numbering."""
+    from evaluator.recorder import Recorder, RecorderConfig
+
+    out = tmp_path / "day.mcap"
+    out.write_bytes(b"the crashed morning")
+    rec = Recorder(RecorderConfig(trial="rec", output=out, zenoh=ZenohOptions()))
+    assert rec._path() == tmp_path / "day.1.mcap"
+    (tmp_path / "day.1.mcap").write_bytes(b"x")
+    assert rec._path() == tmp_path / "day.2.mcap"
+    assert out.read_bytes() == b"the crashed morning"
+    for k in range(3):
+        (tmp_path / f"day-{k:03d}.mcap").write_bytes(b"x")
+    rot = Recorder(RecorderConfig(trial="rec", output=out, zenoh=ZenohOptions(), rotate_s=60.0))
+    assert rot._path() == tmp_path / "day-003.mcap"
