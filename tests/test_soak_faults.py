@@ -12,7 +12,10 @@ corrections key; once, midway, the router is killed with `kill -9` and restarted
 At the end (after a settling time for the backfill): every fix any rover journaled is in the
 recording (0 lost), no process died that the test did not kill, and each process's RSS,
 sampled every 2 s from RSS_FROM_S after it started (a restarted rover's series goes on with
-the new process), ends within 1.5 x (or 50 MB over) its first sample. The viewer (read-only)
+the new process), ends within 1.5 x (or 50 MB over) the sample in the middle of its series
+(the first half is warm-up: imports, the first final's figure library, Zenoh's buffers),
+judged for a series of at least 2 minutes (NAVTEST_SOAK_S of 300 or more; the 60 s default
+only reports it). The viewer (read-only)
 watches too unless NAVTEST_SOAK_VIEWER=0. The figures go to stdout and to soak.json in the
 test's directory. The evaluator is killed with `kill -9` too and restarted with its `--state`
 file. Not injected here: `kill -9` of the recorder (it does not ask the journals for what it
@@ -48,6 +51,8 @@ VIEWER = os.environ.get("NAVTEST_SOAK_VIEWER", "1") != "0"
 SETTLE_S = 20.0
 #: RSS is compared from this long after a process started (imports and warm-up before)
 RSS_FROM_S = 10.0
+#: a process's RSS is judged flat or not over at least this many samples (2 s apart)
+RSS_JUDGED_SAMPLES = 60
 
 
 def _rss_kb(pid: int) -> int | None:
@@ -234,6 +239,9 @@ def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
         "rss_mb": {
             k: {
                 "first": round(v[0] / 1024, 1),
+                # the middle of the series: warm-up (imports, the first final's figure
+                # library, Zenoh's buffers) is behind it; growth after it is a leak
+                "mid": round(v[len(v) // 2] / 1024, 1),
                 "peak": round(max(v) / 1024, 1),
                 "last": round(v[-1] / 1024, 1),
                 "samples": len(v),
@@ -247,9 +255,11 @@ def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
     assert not died, f"processes died that the test did not kill: {died}"
     assert journaled, "no fix journaled"
     assert not lost, f"{len(lost)} journaled fixes not in the recording: {dict(lost_by_rover)}"
+    # judged over at least 2 minutes of samples: a shorter series (the 60 s default run, a
+    # router restarted midway) is all warm-up, and is only reported
     grew = {
         k: v
         for k, v in report["rss_mb"].items()
-        if v["last"] > max(1.5 * v["first"], v["first"] + 50)
+        if v["samples"] >= RSS_JUDGED_SAMPLES and v["last"] > max(1.5 * v["mid"], v["mid"] + 50)
     }
     assert not grew, f"RSS grew: {grew}"
