@@ -20,7 +20,7 @@ from test_e2e import Procs, procs  # noqa: F401 (procs is a fixture)
 
 from evaluator.live_cli import send_control
 from navtest.proc import wait_until
-from navtest.zconf import ZenohOptions
+from navtest.zconf import ZenohOptions, open_session
 
 HUB = 17712
 Z = ["--no-default-endpoint", "--connect", f"tcp/127.0.0.1:{HUB}"]
@@ -37,16 +37,6 @@ id = "r1"
 path = { kind = "circle", center_m = [0.0, 0.0], radius_m = 10.0, direction = "ccw" }
 sim = { speed_mps = 2.0, rate_hz = 20.0, tracking_error_m = 0.05 }
 """
-
-
-def _session() -> Any:
-    import zenoh
-
-    c = zenoh.Config()
-    c.insert_json5("mode", '"peer"')
-    c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{HUB}"]))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(c)
 
 
 def _runs(out: Path) -> list[dict[str, Any]]:
@@ -77,7 +67,7 @@ def test_an_evaluator_killed_mid_run_resumes_it_with_the_final_of_one_never_stop
     procs.start("a", *a_args)
     procs.start("r1", "rover", "--sim", "--trial", tf, "--id", "r1", "--journal",
                 str(tmp_path / "j"), *Z)  # fmt: skip
-    sess = _session()
+    sess = open_session(OPTS)
     mx = threading.Lock()
     status: dict[str, dict[str, Any]] = {}
     seqs: list[int] = []

@@ -337,22 +337,18 @@ def _run(world: Path, tmp: Path, n: int) -> None:
     mutated_path()
 
 
-def test_fuzz_trial_loader(world: Path, tmp_path: Path) -> None:
+def _copy_paths(tmp_path: Path) -> None:
     """The seed trial references its path files relative to itself: copy them beside it."""
     for name, text in PATH_FILES.items():
         (tmp_path / name).write_text(text)
     (tmp_path / "field").mkdir()
     for name, text in AGO.items():
         (tmp_path / "field" / name).write_text(text)
+
+
+def test_fuzz_trial_loader(world: Path, tmp_path: Path) -> None:
+    _copy_paths(tmp_path)
     _run(world, tmp_path, FEW)
-
-
-def _copy_paths(tmp_path: Path) -> None:
-    for name, text in PATH_FILES.items():
-        (tmp_path / name).write_text(text)
-    (tmp_path / "field").mkdir()
-    for name, text in AGO.items():
-        (tmp_path / "field" / name).write_text(text)
 
 
 @pytest.mark.slow
@@ -365,11 +361,7 @@ def test_fuzz_trial_loader_ci(world: Path, tmp_path: Path) -> None:
 @pytest.mark.fuzz_long
 @pytest.mark.timeout(3600 * 4)
 def test_fuzz_trial_loader_long(world: Path, tmp_path: Path) -> None:
-    for name, text in PATH_FILES.items():
-        (tmp_path / name).write_text(text)
-    (tmp_path / "field").mkdir()
-    for name, text in AGO.items():
-        (tmp_path / "field" / name).write_text(text)
+    _copy_paths(tmp_path)
     _run(world, tmp_path, MANY)
 
 
