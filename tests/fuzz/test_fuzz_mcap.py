@@ -6,25 +6,24 @@ fixes, controls, a final report, LocationFix channels, a fix_batch). Each input 
 seed: cut anywhere, bits flipped, a chunk's bytes overwritten, a record's length or a chunk's
 declared size rewritten, bytes inserted. The reader may only count what it cannot read or
 raise NavtestError (a file that is not MCAP at all); any other exception is a finding.
-Derandomized, so CI is repeatable; the slow variant runs 100,000 inputs."""
+The three tiers (default run, CI, `make fuzz`) come from `fuzz_tests`."""
 
 from __future__ import annotations
 
+import atexit
+import shutil
 import struct
 import tempfile
-import time
 from collections.abc import Callable
 from pathlib import Path
 
 import msgpack
-import pytest
-from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from navtest import schema
 from navtest.errors import NavtestError
 from navtest.recording import RecordingWriter, iter_messages, read_recording
-from tests.fuzz.fuzzing import CI_EXAMPLES, FAST_EXAMPLES, LONG_EXAMPLES
+from tests.fuzz.fuzzing import fuzz_tests
 
 T0 = 1_780_272_000_000_000_000
 
@@ -113,10 +112,15 @@ def mutated(draw: Callable[..., object]) -> bytes:
     return bytes(data)
 
 
-def _read(path: Path, data: bytes, slowest: list[float]) -> None:
-    slowest[1] += 1
+_DIR = Path(tempfile.mkdtemp(prefix="navtest-fuzz-mcap-"))
+atexit.register(shutil.rmtree, _DIR, True)
+
+
+def mcap_reader(data: bytes) -> None:
+    """Read one mutated recording: it holds at most the seed's messages, and only
+    NavtestError (a file that is not MCAP at all) may escape."""
+    path = _DIR / "f.mcap"
     path.write_bytes(data)
-    t0 = time.perf_counter()
     try:
         rec = read_recording(path)
         assert sum(len(v) for v in rec.fixes.values()) <= 200
@@ -125,28 +129,11 @@ def _read(path: Path, data: bytes, slowest: list[float]) -> None:
                 pass
     except NavtestError:
         pass  # the documented error: not an MCAP file
-    slowest[0] = max(slowest[0], time.perf_counter() - t0)
 
 
-def _run(max_examples: int) -> tuple[float, int]:
-    """(the slowest input's seconds, inputs run) of `max_examples` mutated recordings."""
-    slowest = [0.0, 0.0]
-    with tempfile.TemporaryDirectory() as d:
-        path = Path(d) / "f.mcap"
-
-        @settings(
-            max_examples=max_examples,
-            derandomize=True,
-            deadline=None,
-            database=None,
-            suppress_health_check=list(HealthCheck),
-        )
-        @given(mutated())
-        def one(data: bytes) -> None:
-            _read(path, data, slowest)
-
-        one()
-    return slowest[0], int(slowest[1])
+test_fuzz_mcap_reader, test_fuzz_mcap_reader_ci, test_fuzz_mcap_reader_long = fuzz_tests(
+    mutated(), mcap_reader
+)
 
 
 def test_seeds_read_cleanly() -> None:
@@ -156,26 +143,3 @@ def test_seeds_read_cleanly() -> None:
             p.write_bytes(s)
             rec = read_recording(p)
             assert not rec.errors and rec.controls and rec.finals
-
-
-def test_fuzz_mcap_reader() -> None:
-    """Mutated recordings: nothing but NavtestError escapes."""
-    _run(FAST_EXAMPLES)
-
-
-@pytest.mark.slow
-@pytest.mark.timeout(1200)
-def test_fuzz_mcap_reader_ci() -> None:
-    """A few thousand mutated recordings (CI)."""
-    _run(CI_EXAMPLES)
-
-
-@pytest.mark.fuzz_long
-@pytest.mark.timeout(3600 * 4)
-def test_fuzz_mcap_reader_long() -> None:
-    """100,000 mutated recordings; prints the slowest input's time."""
-    t0 = time.perf_counter()
-    slowest, n = _run(LONG_EXAMPLES)
-    print(f"mcap fuzz: {n} inputs in {time.perf_counter() - t0:.0f} s, slowest {slowest:.3f} s")
-    assert n >= LONG_EXAMPLES
-    assert slowest < 5.0  # each input is a small file: seconds would be a runaway

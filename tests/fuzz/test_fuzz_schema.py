@@ -6,8 +6,7 @@ Two properties, over every registered message type:
   any shape, valid messages with one field replaced, truncated or bit-flipped encodings),
   and whatever `decode` accepts survives the round trip too.
 
-Seeded (`derandomize=True`): CI sees the same inputs every run. The default run is a few
-thousand inputs; the slow-marked variants run >= 100,000 each."""
+The three tiers (default run, CI, `make fuzz`) come from `tests.fuzz.fuzzing.fuzz_tests`."""
 
 from __future__ import annotations
 
@@ -18,12 +17,11 @@ from typing import Any, Union, get_args, get_origin
 
 import msgpack
 import pytest
-from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from navtest import schema
 from navtest.errors import SchemaError
-from tests.fuzz.fuzzing import CI_EXAMPLES, FAST_EXAMPLES, LONG_EXAMPLES
+from tests.fuzz.fuzzing import fuzz_tests
 
 TYPES = schema.message_types()
 _I64 = (1 << 63) - 1
@@ -179,56 +177,12 @@ def hostile(draw: st.DrawFn) -> bytes:
 
 # ------------------------------------------------------------------------ targets
 
-_FAST = settings(
-    max_examples=FAST_EXAMPLES, derandomize=True, deadline=None, database=None,
-    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
-)  # fmt: skip
-_CI = settings(_FAST, max_examples=CI_EXAMPLES)
-_LONG = settings(_FAST, max_examples=LONG_EXAMPLES)
-
-
-@_FAST
-@given(any_message)
-def test_every_valid_message_round_trips(m: schema.Message) -> None:
-    check_round_trip(m)
-
-
-@_FAST
-@given(hostile())
-def test_decode_raises_only_schema_error(payload: bytes) -> None:
-    check_decode(payload)
-
-
-@pytest.mark.slow
-@pytest.mark.timeout(1200)
-@_CI
-@given(any_message)
-def test_every_valid_message_round_trips_ci(m: schema.Message) -> None:
-    check_round_trip(m)
-
-
-@pytest.mark.slow
-@pytest.mark.timeout(1200)
-@_CI
-@given(hostile())
-def test_decode_raises_only_schema_error_ci(payload: bytes) -> None:
-    check_decode(payload)
-
-
-@pytest.mark.fuzz_long
-@pytest.mark.timeout(3600 * 4)
-@_LONG
-@given(any_message)
-def test_every_valid_message_round_trips_long(m: schema.Message) -> None:
-    check_round_trip(m)
-
-
-@pytest.mark.fuzz_long
-@pytest.mark.timeout(3600 * 4)
-@_LONG
-@given(hostile())
-def test_decode_raises_only_schema_error_long(payload: bytes) -> None:
-    check_decode(payload)
+test_every_valid_message_round_trips, test_round_trip_ci, test_round_trip_long = fuzz_tests(
+    any_message, check_round_trip
+)
+test_decode_raises_only_schema_error, test_decode_ci, test_decode_long = fuzz_tests(
+    hostile(), check_decode
+)
 
 
 def test_fix_batch_with_a_nan_in_an_item_is_refused_with_a_reason() -> None:

@@ -1,25 +1,27 @@
 """Fuzz target: the trial-file loader and the path files it reads (hypothesis, derandomized,
 so CI is repeatable). Only the documented error (TrialError; PathFileError is one) may
 escape: structured trials with wrong values of every type, byte-mutated trial files, and
-byte-mutated path files of every format. The default run does a few thousand inputs; the
-`slow` variant >= 100,000."""
+byte-mutated path files of every format: three targets, each in the three tiers of
+`fuzz_tests`."""
 
 from __future__ import annotations
 
+import atexit
 import json
 import math
+import shutil
+import tempfile
 import tomllib
 from pathlib import Path
 from typing import Any
 
 import pytest
-from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from navtest.errors import TrialError
 from navtest.pathio import read_path_file
 from navtest.trial import Trial, load_trial, parse_trial, valid_id
-from tests.fuzz.fuzzing import CI_EXAMPLES, FAST_EXAMPLES, LONG_EXAMPLES
+from tests.fuzz.fuzzing import fuzz_tests
 
 GEOJSON = json.dumps(
     {
@@ -104,21 +106,30 @@ id = "r3"
 path = { kind = "polyline", vertices_m = [[0.0, 0.0], [10.0, 0.0]] }
 """
 
-# inputs per part (structured, mutated trial, mutated path files)
-FEW, CI, MANY = FAST_EXAMPLES, CI_EXAMPLES, LONG_EXAMPLES
 
-
-@pytest.fixture(scope="module")
-def world(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    d = tmp_path_factory.mktemp("fuzz_trial")
-    for name, text in PATH_FILES.items():
-        (d / name).write_text(text)
-    (d / "field").mkdir()
-    for name, text in AGO.items():
-        (d / "field" / name).write_text(text)
+def _make_world() -> Path:
+    """A directory with the seed trial and clean path files (`t.toml` references them
+    beside itself), and `mut/`, where the mutated path files go: a mutated path file never
+    reaches a later input, so every input is repeatable on its own."""
+    d = Path(tempfile.mkdtemp(prefix="navtest-fuzz-trial-"))
+    atexit.register(shutil.rmtree, d, True)
+    for root in (d, d / "mut"):
+        (root / "field").mkdir(parents=True)
+        for name, text in PATH_FILES.items():
+            (root / name).write_text(text)
+        for name, text in AGO.items():
+            (root / "field" / name).write_text(text)
     (d / "t.toml").write_text(TRIAL)
     assert isinstance(load_trial(d / "t.toml"), Trial)  # the seed itself is valid
     return d
+
+
+WORLD = _make_world()
+
+
+@pytest.fixture(scope="module")
+def world() -> Path:
+    return WORLD
 
 
 def _one_line(e: Exception) -> None:
@@ -238,7 +249,9 @@ def _set(data: Any, key: tuple[Any, ...], value: Any) -> None:
         data[key[-1]] = value
 
 
-def _structured(world: Path, edits: list[tuple[int, Any]]) -> None:
+def trial_structured(edits: list[tuple[int, Any]]) -> None:
+    """A parsed seed trial with values of every type set at its keys."""
+    world = WORLD
     data = tomllib.loads(TRIAL)
     for i, v in edits:
         _set(data, _KEYS[i % len(_KEYS)], v)
@@ -268,8 +281,9 @@ _ops = st.lists(
 )
 
 
-def _mutated_trial(world: Path, tmp: Path, ops: list[tuple[int, int, bytes]]) -> None:
-    p = tmp / "t.toml"
+def trial_file(ops: list[tuple[int, int, bytes]]) -> None:
+    """The seed trial file, byte-mutated, beside clean path files."""
+    p = WORLD / "mut" / "t.toml"
     p.write_bytes(_mutate(TRIAL.encode(), ops))
     try:
         _check_trial(load_trial(p))
@@ -277,92 +291,33 @@ def _mutated_trial(world: Path, tmp: Path, ops: list[tuple[int, int, bytes]]) ->
         _one_line(e)
 
 
-def _mutated_path(world: Path, tmp: Path, which: int, ops: list[tuple[int, int, bytes]]) -> None:
-    names = [*PATH_FILES, *(f"field/{n}" for n in AGO)]
-    name = names[which % len(names)]
-    src = world / name
-    if name.startswith("field/"):
-        dst_dir = tmp / "field"
-        dst_dir.mkdir(exist_ok=True)
-        for n, text in AGO.items():
-            (dst_dir / n).write_text(text)
-        dst = dst_dir / name.split("/", 1)[1]
-        target: Path = dst_dir
-    else:
-        dst = tmp / name
-        target = dst
-    dst.write_bytes(_mutate(src.read_bytes(), ops))
+_NAMES = [*PATH_FILES, *(f"field/{n}" for n in AGO)]
+
+
+def path_file(which_ops: tuple[int, list[tuple[int, int, bytes]]]) -> None:
+    """One path file of every format (an AgOpenGPS field is a directory), byte-mutated."""
+    which, ops = which_ops
+    name = _NAMES[which % len(_NAMES)]
+    dst = WORLD / "mut" / name
+    dst.write_bytes(_mutate((WORLD / name).read_bytes(), ops))
     try:
-        read_path_file(target)
+        read_path_file(dst.parent if name.startswith("field/") else dst)
     except TrialError as e:
         _one_line(e)
+    finally:
+        dst.write_bytes((WORLD / name).read_bytes())
 
 
-def _run(world: Path, tmp: Path, n: int) -> None:
-    @settings(
-        max_examples=n,
-        derandomize=True,
-        deadline=None,
-        database=None,
-        suppress_health_check=list(HealthCheck),
-    )
-    @given(st.lists(st.tuples(st.integers(0, 200), _values), min_size=1, max_size=4))
-    def structured(edits: list[tuple[int, Any]]) -> None:
-        _structured(world, edits)
-
-    @settings(
-        max_examples=n,
-        derandomize=True,
-        deadline=None,
-        database=None,
-        suppress_health_check=list(HealthCheck),
-    )
-    @given(_ops)
-    def mutated_trial(ops: list[tuple[int, int, bytes]]) -> None:
-        _mutated_trial(world, tmp, ops)
-
-    @settings(
-        max_examples=n,
-        derandomize=True,
-        deadline=None,
-        database=None,
-        suppress_health_check=list(HealthCheck),
-    )
-    @given(st.integers(0, 100), _ops)
-    def mutated_path(which: int, ops: list[tuple[int, int, bytes]]) -> None:
-        _mutated_path(world, tmp, which, ops)
-
-    structured()
-    mutated_trial()
-    mutated_path()
-
-
-def _copy_paths(tmp_path: Path) -> None:
-    """The seed trial references its path files relative to itself: copy them beside it."""
-    for name, text in PATH_FILES.items():
-        (tmp_path / name).write_text(text)
-    (tmp_path / "field").mkdir()
-    for name, text in AGO.items():
-        (tmp_path / "field" / name).write_text(text)
-
-
-def test_fuzz_trial_loader(world: Path, tmp_path: Path) -> None:
-    _copy_paths(tmp_path)
-    _run(world, tmp_path, FEW)
-
-
-@pytest.mark.slow
-@pytest.mark.timeout(1200)
-def test_fuzz_trial_loader_ci(world: Path, tmp_path: Path) -> None:
-    _copy_paths(tmp_path)
-    _run(world, tmp_path, CI)
-
-
-@pytest.mark.fuzz_long
-@pytest.mark.timeout(3600 * 4)
-def test_fuzz_trial_loader_long(world: Path, tmp_path: Path) -> None:
-    _copy_paths(tmp_path)
-    _run(world, tmp_path, MANY)
+_edits = st.lists(st.tuples(st.integers(0, 200), _values), min_size=1, max_size=4)
+test_fuzz_trial_loader, test_fuzz_trial_loader_ci, test_fuzz_trial_loader_long = fuzz_tests(
+    _edits, trial_structured
+)
+test_fuzz_trial_file, test_fuzz_trial_file_ci, test_fuzz_trial_file_long = fuzz_tests(
+    _ops, trial_file
+)
+test_fuzz_path_file, test_fuzz_path_file_ci, test_fuzz_path_file_long = fuzz_tests(
+    st.tuples(st.integers(0, 100), _ops), path_file
+)
 
 
 @pytest.mark.parametrize("bad", ["r1\n", "r1\r\n", "\nr1", "r 1", "r1\x00", "", "-r1", "r" * 65])
