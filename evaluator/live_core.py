@@ -33,7 +33,7 @@ from evaluator.backfill import BACKFILL_COUNTERS, BackfillConfig, BackfillManage
 from evaluator.live_rover import ACCEPTED, RATE_LIMITED, RoverLive
 from evaluator.live_runs import Located, RunSlice, run_item
 from evaluator.live_state import RoverState, StateFile, resume, rover_state
-from evaluator.ordering import TIME_FUTURE, TIME_PAST, check_columns, fix_columns
+from evaluator.ordering import TIME_FUTURE, TIME_PAST, fix_columns
 from evaluator.paths import match_many, path_model
 from evaluator.report_writer import ReportWriter
 from evaluator.schedule import LiveSchedule
@@ -339,11 +339,6 @@ class LiveCore:
             self._reject(
                 "rover_mismatch", f"{key}: fix of rover {f.rover!r} on the key of {key_rover!r}"
             )
-            return True
-        try:
-            check_columns(f)
-        except SchemaError as e:
-            self._reject(e.reason, f"{key}: {e}")
             return True
         r = self._rover(f.rover)
         if r is None:

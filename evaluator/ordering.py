@@ -33,7 +33,6 @@ import numpy as np
 import numpy.typing as npt
 
 from evaluator.live_runs import RECENT_ROWS, control_boundary_ns
-from navtest.errors import SchemaError
 from navtest.fixes import COLUMNS, FixArray
 from navtest.schema import Fix
 
@@ -54,7 +53,6 @@ _GETTERS = [
     for col, (dt, fill) in COLUMNS.items()
 ]
 _T_PUB = attrgetter("t_pub_ns")
-_I64_MAX = (1 << 63) - 1
 
 
 def fix_columns(fixes: Sequence[Fix]) -> tuple[FixArray, I64]:
@@ -67,19 +65,6 @@ def fix_columns(fixes: Sequence[Fix]) -> tuple[FixArray, I64]:
             vals = [fill if v is None else v for v in vals]
         cols[col] = np.array(vals, dtype=dt)
     return FixArray(**cols), np.array(list(map(_T_PUB, fixes)), dtype=np.int64)
-
-
-def check_columns(f: Fix) -> None:
-    """Raise SchemaError (`out_of_range`) for a valid fix whose times, seq or satellite count
-    do not fit their FixArray columns (int64 nanoseconds, int64 counter, int16)."""
-    if f.t_gnss_ns > _I64_MAX or f.t_pub_ns > _I64_MAX or f.seq > _I64_MAX:
-        raise SchemaError(
-            "out_of_range",
-            f"fix: t_gnss_ns {f.t_gnss_ns}, t_pub_ns {f.t_pub_ns} or seq {f.seq} does not fit "
-            "int64 (expected nanoseconds since 1970, a counter)",
-        )
-    if f.sats is not None and not 0 <= f.sats < 1 << 15:
-        raise SchemaError("out_of_range", f"fix: sats {f.sats}, expected 0 to 32767")
 
 
 #: `on_gap(prev_seq, prev_t_ns, seq, t_ns, now)`: released fixes (prev_seq, prev_t_ns) and

@@ -10,13 +10,12 @@ its reason) for the rows it rejects.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from navtest.errors import SchemaError
-from navtest.schema import Fix, decode
+from navtest.schema import Fix, Range, decode
 
 if TYPE_CHECKING:
     import numpy as np
@@ -116,46 +115,16 @@ def _fix_value_column(mat: Any, pos: int, t: int, width: int) -> Any:
     return v.astype(np.int64)
 
 
-def _vector_check(name: str, chk: Callable[[Any], str | None], v: Any) -> Any:
-    """Rows whose value passes the field's validator `chk`, tested on the values in bulk:
-    range and sign validators are probed once for their bounds; any other validator runs on
-    each distinct value."""
+def _vector_check(chk: Callable[[Any], str | None], v: Any) -> Any:
+    """Rows whose value passes the field's check `chk`, tested on the values in bulk: a
+    `schema.Range` by its bounds, any other check on each distinct value."""
     import numpy as np
 
-    bounds = _probe_bounds(chk)
-    if bounds is not None:
-        lo, hi = bounds
-        return (v >= lo) & (v <= hi)
+    if isinstance(chk, Range):
+        return (v >= chk.lo) & (v <= chk.hi)
     uniq, inv = np.unique(v, return_inverse=True)
     ok_u = np.array([chk(x.item()) is None for x in uniq], dtype=bool)
     return ok_u[inv]
-
-
-_BOUNDS: dict[int, tuple[float, float] | None] = {}
-
-
-def _probe_bounds(chk: Callable[[Any], str | None]) -> tuple[float, float] | None:
-    """(lo, hi) when `chk` accepts exactly the closed interval [lo, hi] of the fix value
-    ranges we know (`_range`, `_nonneg`), else None."""
-    key = id(chk)
-    if key in _BOUNDS:
-        return _BOUNDS[key]
-    found: tuple[float, float] | None = None
-    for lo, hi in ((0.0, math.inf), (-90.0, 90.0), (-180.0, 360.0), (0.0, 9.0)):
-        probes_in = [lo, hi] if math.isfinite(hi) else [lo, 1e18]
-        probes_out = [math.nextafter(lo, -math.inf)]
-        if math.isfinite(hi):
-            probes_out.append(math.nextafter(hi, math.inf))
-        try:
-            if all(chk(x) is None for x in probes_in) and all(
-                chk(x) is not None for x in probes_out
-            ):
-                found = (lo, hi)
-                break
-        except Exception:  # a validator for another kind of value
-            break
-    _BOUNDS[key] = found
-    return found
 
 
 def _str_column(
@@ -179,20 +148,6 @@ def _str_column(
             good_u[k] = chk is None or chk(name) is None
         names.append(name)
     return names, inv.astype(np.int64), good_u[inv]
-
-
-def _too_large(f: Fix) -> str:
-    """Which field of a valid Fix does not fit its FixArray column."""
-    import numpy as np
-
-    from navtest.fixes import COLUMNS
-
-    for name, col in (("t_gnss_ns", "t_ns"), ("seq", "seq"), ("sats", "sats")):
-        v = getattr(f, name)
-        info = np.iinfo(np.dtype(COLUMNS[col][0]))
-        if v is not None and not info.min <= v <= info.max:
-            return f"field {name!r}: got {v}, expected a value in [{info.min}, {info.max}]"
-    return f"field 't_pub_ns': got {f.t_pub_ns}, expected a value below 2^63"
 
 
 def decode_fixes(
@@ -259,11 +214,8 @@ def decode_fixes(
                 ok &= v < 2**63 - 1  # clamped above: the general path says why
             if v.dtype == np.float64:
                 ok &= np.isfinite(v)
-            else:
-                info = np.iinfo(np.dtype(COLUMNS[to_col[name]][0] if name in to_col else np.int64))
-                ok &= (v >= info.min) & (v <= info.max)
-            if chk is not None:
-                ok &= _vector_check(name, chk, v)
+            if chk is not None:  # (the schema bounds every integer field to its column)
+                ok &= _vector_check(chk, v)
             vals[name] = v
         rover_names: list[str] = []
         inv = np.zeros(len(rows), dtype=np.int64)
@@ -291,15 +243,11 @@ def decode_fixes(
         except SchemaError as e:
             rejects.append((i, e))
             continue
-        try:
-            for name, col in to_col.items():
-                v = getattr(f, name)
-                if v is not None:
-                    cols[col][i] = v
-            t_pub[i] = f.t_pub_ns
-        except OverflowError:  # valid for the schema, too large for its column
-            rejects.append((i, SchemaError("bad_field", f"fix: {_too_large(f)}")))
-            continue
+        for name, col in to_col.items():
+            v = getattr(f, name)
+            if v is not None:
+                cols[col][i] = v
+        t_pub[i] = f.t_pub_ns
         by_rover.setdefault(f.rover, []).append(np.array([i], dtype=np.int64))
     fixes: dict[str, FixArray] = {}
     pubs: dict[str, npt.NDArray[np.int64]] = {}

@@ -36,15 +36,32 @@ M = TypeVar("M", bound="Message")
 _REGISTRY: dict[str, type[Message]] = {}
 
 
-def _range(lo: float, hi: float) -> Callable[[Any], str | None]:
-    def check(v: Any) -> str | None:
-        return None if lo <= v <= hi else f"a value in [{lo}, {hi}]"
+@dataclass(frozen=True, slots=True)
+class Range:
+    """A field check: the value lies in the closed interval [lo, hi] (ints compared exactly;
+    `navtest.fixdecode` reads the bounds to check many values at once)."""
 
-    return check
+    lo: float
+    hi: float
+
+    def __call__(self, v: Any) -> str | None:
+        if self.lo <= v <= self.hi:
+            return None
+        if self.hi == math.inf:
+            return f"a value >= {self.lo}"
+        return f"a value in [{self.lo}, {self.hi}]"
 
 
-def _nonneg(v: Any) -> str | None:
-    return None if v >= 0 else "a value >= 0"
+def _range(lo: float, hi: float) -> Range:
+    return Range(lo, hi)
+
+
+_nonneg = Range(0, math.inf)
+
+#: what the engine's integer columns hold (navtest.fixes.COLUMNS: times and seq int64, sats
+#: int16): a Fix outside them is refused here, so every decoder of fixes refuses it alike
+I64_MAX = (1 << 63) - 1
+I16_MAX = (1 << 15) - 1
 
 
 def _one_of(*choices: str) -> Callable[[Any], str | None]:
@@ -335,15 +352,15 @@ class Fix(Message):
 
     TYPE: ClassVar[str] = "fix"
     rover: str
-    seq: int = check(_nonneg)
-    t_gnss_ns: int = check(_nonneg)
-    t_pub_ns: int = check(_nonneg)
+    seq: int = check(_range(0, I64_MAX))
+    t_gnss_ns: int = check(_range(0, I64_MAX))
+    t_pub_ns: int = check(_range(0, I64_MAX))
     lat_deg: float = check(_range(-90.0, 90.0))
     lon_deg: float = check(_range(-180.0, 360.0))
     h_m: float = 0.0
     #: NMEA GGA quality: 0 invalid, 1 single, 2 DGPS, 4 RTK fixed, 5 RTK float, 6 DR
     quality: int = check(_range(0, 9), 0)
-    sats: int | None = None
+    sats: int | None = check(_range(0, I16_MAX), None)
     hdop: float | None = None
     h_acc_m: float | None = None
     speed_mps: float | None = None

@@ -279,6 +279,26 @@ def test_a_huge_payload_is_rejected_before_it_is_decoded() -> None:
     assert ev.rovers["r1"].counts["received"] == 0
 
 
+def test_values_beyond_the_engine_columns_are_refused_by_the_schema() -> None:
+    """A seq or time beyond int64, a satellite count beyond int16: `navtest.schema` refuses
+    them (bad_field, a single fix or an item of a backfill batch), saying what it got."""
+    trial = demo("whole")
+    ev, _finals, _sent = evaluator(trial)
+    t = time.time_ns()
+    ok = schema.Fix(rover="r1", seq=1, t_gnss_ns=t, t_pub_ns=t, lat_deg=41.7, lon_deg=123.4)
+    key = keys.rover_fix("demo", "r1")
+    for over in ({"seq": 1 << 63}, {"t_pub_ns": (1 << 64) - 1}, {"sats": 40_000}):
+        ev.on_fix_sample(key, msgpack.packb({**ok.to_dict(), **over}), 1.0)
+    batch = schema.FixBatch(rover="r1", t_pub_ns=t, fixes=[{**ok.to_dict(), "t_gnss_ns": 1 << 63}])
+    ev.on_fix_sample(key, batch.encode(), 1.0)
+    assert ev.rejects == {"bad_field": 3, "batch_bad_field": 1}
+    assert ev.rovers["r1"].counts["received"] == 0
+    with pytest.raises(
+        schema.SchemaError, match=r"'sats': got 40000, expected a value in \[0, 32767\]"
+    ):
+        schema.decode(msgpack.packb({**ok.to_dict(), "sats": 40_000}), schema.Fix)
+
+
 # ------------------------------------------------------------------- a fix at 0, 0
 
 

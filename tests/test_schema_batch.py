@@ -68,9 +68,7 @@ def test_decode_fixes_equals_decode(items: list[tuple[dict[str, Any], int, bool]
         except schema.SchemaError as e:
             assert i in rejects and rejects[i].reason == e.reason, (i, p)
             continue
-        if i in rejects:  # valid for the schema, too large for a FixArray column
-            assert rejects[i].reason == "bad_field" and "expected a value in" in str(rejects[i])
-            continue
+        assert i not in rejects, (i, rejects[i])  # the schema bounds every column
         rover, j = rows[i]
         fx = got.fixes[rover]
         assert rover == f.rover
@@ -116,3 +114,17 @@ def test_vectorised_rows_with_bad_values_get_the_schema_error() -> None:
     assert [i for i, _e in got.rejects] == [50, 51, 52, 53]
     assert all(e.reason == "bad_field" for _i, e in got.rejects)
     assert "lat_deg" in str(got.rejects[0][1]) and "sats" in str(got.rejects[3][1])
+
+
+def test_the_fix_schema_bounds_every_integer_field_to_its_column() -> None:
+    """Whatever `schema.decode` accepts fits the engine's columns (navtest.fixes.COLUMNS), so
+    no decoder needs a check of its own."""
+    from navtest.fixes import COLUMNS
+
+    column = {"t_gnss_ns": "t_ns", "t_pub_ns": "t_ns"}
+    for name, tp, _optional, chk, _d in schema.Fix._SPEC:
+        if tp is not int:
+            continue
+        info = np.iinfo(np.dtype(COLUMNS[column.get(name, name)][0]))
+        assert isinstance(chk, schema.Range), name
+        assert info.min <= chk.lo and chk.hi <= info.max, name
