@@ -32,8 +32,8 @@ MIN_AUTO_BIN_M = 0.001
 _SMALL_RUN = 2048
 #: samples kept as a sorted Python list before they join the numpy runs
 _TAIL_MAX = 256
-#: each SortedSamples gets its own tail and small-run sizes, spread over +-25 % of the above:
-#: rovers that start together must not all merge their runs in the same live step (a stall)
+#: each SortedSamples' tail and small-run sizes are spread over +-25 % of the above, or rovers
+#: started together all merge in one live step (test_sorted_samples_fed_in_step_do_not_merge_*)
 _INSTANCES = itertools.count()
 _GOLDEN = 0.6180339887498949
 

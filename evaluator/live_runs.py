@@ -55,9 +55,8 @@ RECENT_ROWS = 4096
 #: (np.empty: its pages are touched as it fills)
 _CHUNK_MIN = 64
 _CHUNK_MAX = 2048
-#: additions an open run keeps as given before writing them into its chunk; a run's first
-#: write comes after 1 to 32 of them (`spread_fraction`), so that rovers that started
-#: together do not all write in the same live period (a stall of the live metrics)
+#: additions an open run keeps before writing them; its first write after 1 to 32, or runs started
+#: together all write in one live period (test_run_fixes_of_runs_fed_in_step_write_at_different_*)
 _PENDING_PARTS = 32
 _RUNS = itertools.count()
 

@@ -9,6 +9,7 @@ import math
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -707,14 +708,9 @@ def test_papers_slow_circle_raw_be_is_noise_resampled_is_true() -> None:
     assert rep["speed_kmh"]["avg"] == pytest.approx(0.252, abs=0.01)
 
 
-def test_sorted_samples_fed_in_step_do_not_merge_together() -> None:
-    """A live evaluator holds two SortedSamples per rover, fed a few samples at a time in
-    step. Their big run merges (the cost that grows with the run) must fall in different
-    steps, not all in one (a stall of every rover's live metrics); the answers must not
-    depend on the run structure."""
-    rng = np.random.default_rng(3)
-    accs = [SortedSamples() for _ in range(40)]
-    data = rng.normal(0.0, 0.05, (2600, 4))
+def _worst_merge_step(accs: list[SortedSamples], data: npt.NDArray[np.float64]) -> int:
+    """The most accumulators that merged into a big run (>= 4096 samples) in one step, each
+    fed `data[step]` at every step."""
     worst = 0
     for step in range(data.shape[0]):
         big = 0
@@ -722,9 +718,28 @@ def test_sorted_samples_fed_in_step_do_not_merge_together() -> None:
             before = max((r.size for r in a._runs), default=0)
             a.add(data[step])
             after = max((r.size for r in a._runs), default=0)
-            if after > before and after >= 4096:  # a merge into a run of >= 4096 samples
+            if after > before and after >= 4096:
                 big += 1
         worst = max(worst, big)
+    return worst
+
+
+def test_sorted_samples_fed_in_step_do_not_merge_together(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A live evaluator holds two SortedSamples per rover, fed a few samples at a time in
+    step. Their big run merges (the cost that grows with the run) must fall in different
+    steps, not all in one (a stall of every rover's live metrics): without the per-instance
+    spread of sizes, every one merges in the same step. The answers must not depend on the
+    run structure."""
+    from evaluator import cloud
+
+    rng = np.random.default_rng(3)
+    data = rng.normal(0.0, 0.05, (2600, 4))
+    with monkeypatch.context() as mp:
+        mp.setattr(cloud, "spread_factor", lambda k: 1.0)
+        same = [SortedSamples() for _ in range(40)]
+        assert _worst_merge_step(same, data) == 40  # the effect the spread guards against
+    accs = [SortedSamples() for _ in range(40)]
+    worst = _worst_merge_step(accs, data)
     assert worst <= 4, f"{worst} of {len(accs)} accumulators merged big runs in one step"
     # every instance holds the same samples, whatever its run sizes
     allv = np.sort(data.ravel())
@@ -786,26 +801,38 @@ def test_run_fixes_are_copied_once_stay_few_arrays_keep_order() -> None:
     assert np.array_equal(store.arrays()[0].t_ns, np.arange(11))
 
 
-def test_run_fixes_of_runs_fed_in_step_write_at_different_additions() -> None:
-    """1,000 rovers' runs start together and get 4 fixes at every live publication: their
-    stores must not all write their kept additions in the same publication (measured: 130-170
-    ms of extra work within ~0.6 s every 32 publications), as the error samples' merges must
-    not (`test_sorted_samples_fed_in_step_do_not_merge_together`)."""
-    from evaluator.live_runs import RunFixes
-
-    stores = [RunFixes() for _ in range(1000)]
+def _most_writing(stores: list[Any], steps: int) -> int:
+    """The most RunFixes that wrote their kept additions in one step, 4 fixes each per step."""
     part = FixArray.from_columns(t_ns=np.arange(4, dtype=np.int64))
     tp = np.arange(4, dtype=np.int64)
     most = 0
-    for _ in range(200):
+    for _ in range(steps):
         writing = 0
         for st_ in stores:
             before = len(st_._pending)
             st_.add(part, tp)
             writing += len(st_._pending) < before + 1  # it wrote what it kept
         most = max(most, writing)
+    return most
+
+
+def test_run_fixes_of_runs_fed_in_step_write_at_different_additions(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """1,000 rovers' runs start together and get 4 fixes at every live publication: their
+    stores must not all write their kept additions in the same publication (measured: 130-170
+    ms of extra work within ~0.6 s every 32 publications), as the error samples' merges must
+    not (`test_sorted_samples_fed_in_step_do_not_merge_together`)."""
+    from evaluator import live_runs
+    from evaluator.live_runs import RunFixes
+
+    with monkeypatch.context() as mp:
+        mp.setattr(live_runs, "spread_fraction", lambda k: 0.0)
+        assert _most_writing([RunFixes() for _ in range(1000)], 40) == 1000  # without spread
+    stores = [RunFixes() for _ in range(1000)]
+    most = _most_writing(stores, 200)
     # first writes spread evenly over 1-32 additions, then every 32: ~1000 / 32 write in
-    # each publication (all 1,000 without the spread)
+    # each publication
     assert most <= 40, most
     # and every store holds its fixes in order
     assert all(np.array_equal(s.arrays()[0].t_ns, np.tile(np.arange(4), 200)) for s in stores[:5])
