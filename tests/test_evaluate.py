@@ -368,7 +368,7 @@ def test_time_plots_break_across_a_spell_below_quality(tmp_path: Path) -> None:
 def test_break_gaps_keeps_every_point_and_breaks_only_long_gaps(
     steps: list[float], t0: float
 ) -> None:
-    from evaluator.report import _GAP_FACTOR, _GAP_MIN_S, break_gaps
+    from evaluator.report_figures import _GAP_FACTOR, _GAP_MIN_S, break_gaps
 
     t = t0 + np.concatenate([[0.0], np.cumsum(steps)]) if steps else np.zeros(0)
     y = np.arange(t.size, dtype=np.float64)
