@@ -3,6 +3,7 @@ the model fed with messages (no browser, no Zenoh)."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import time
@@ -516,3 +517,37 @@ def test_view_markers_plots_labels_and_static_scene() -> None:
     pts = geometry.planned_points(spec.path)
     mid = (pts.min(axis=0) + pts.max(axis=0)) / 2
     assert look[:2] == pytest.approx(tuple(mid)) and pos[2] > 0
+
+
+def test_status_panels_show_each_links_state_reconnects_and_last_return() -> None:
+    """The rover's and the base's reconnect fields, fed as status messages into the model,
+    come out as one line each: state, count, and the time of the status whose count rose."""
+    from viewer import view
+
+    model = ViewerModel(load_trial(DEMO_TRIAL))
+    t0 = 1_780_322_400_000_000_000  # 2026-06-01 14:00:00 UTC
+    rover = schema.RoverStatus(
+        rover="r1", t_pub_ns=t0, source_reconnects=1, zenoh_state="connected"
+    )
+    model.handle(rover, t0)
+    # 131 s later the receiver link came back twice more; Zenoh still up
+    model.handle(dataclasses.replace(rover, t_pub_ns=t0 + 131 * 10**9, source_reconnects=3), t0)
+    rv = model.rovers["r1"]
+    line = view.rover_links_html(rv)
+    assert "receiver: connected, 3 reconnects, last 14:02:11 UTC · zenoh: connected" in line
+    assert panels.GREY in line and line in view.status_html(rv, t0, replay=False)
+
+    # a link down shows its last failure, in red; a count seen only once has no time
+    base = schema.BaseStatus(base="b1", t_pub_ns=t0, state="reconnecting", source_reconnects=2,
+                             source_error="caster refused: 401", zenoh_state="disconnected",
+                             zenoh_reconnects=1, zenoh_error="tcp/127.0.0.1:7447 lost")  # fmt: skip
+    model.handle(base, t0)
+    bline = view.base_links_html(model.bases["b1"], "b1")
+    assert (
+        "base b1 source: reconnecting (caster refused: 401), 2 reconnects · "
+        "zenoh: disconnected (tcp/127.0.0.1:7447 lost), 1 reconnect<" in bline
+    )
+    assert panels.RED in bline
+    summary = view.summary_html([], 0, 1, 0.0, 0, 0, 0, (bline,))
+    assert "caster refused" in summary
+    assert view.rover_links_html(model.rover("r9")) == ""  # no status yet

@@ -451,10 +451,11 @@ class ViewerApp:
         now = self.now_ns()
         if self._fleet is not None:
             self._fleet.content = view.fleet_html(self.model, now, self.replay_mode)
-        badges = []
+        badges, base_links = [], []
         for bid, bv in self.model.bases.items():
             badge, txt = view.base_state(bv, now, bid)
             badges.append(badge)
+            base_links.append(view.base_links_html(bv, bid))
             self.scene.set_base_text(bid, txt)
         if not self.model.bases:
             badges.append(panels.badge("base: not heard", panels.GREY))
@@ -466,6 +467,7 @@ class ViewerApp:
             sum(self.rejects.values()),
             self.layers.segment_count(),
             self.layers.node_count(),
+            tuple(base_links),
         )
         self._refresh_plots()
         if len(self.model.finals) != self._runs_listed:

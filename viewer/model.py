@@ -179,6 +179,8 @@ class RoverView:
     #: a Start/Stop the user clicked, until the evaluator's state shows it (action, t_ns)
     pending: tuple[str, int] | None = None
     listed: bool = True
+    #: link ("source", "zenoh") -> when it last came back (see `note_reconnects`)
+    reconnected_ns: dict[str, int] = field(default_factory=dict)
 
     def run_info(self, run: int) -> RunInfo:
         """The RunInfo of a run number (created on first mention)."""
@@ -197,6 +199,24 @@ class BaseView:
     rx_ns: int | None = None
     east_m: float | None = None
     north_m: float | None = None
+    #: link ("source", "zenoh") -> when it last came back (see `note_reconnects`)
+    reconnected_ns: dict[str, int] = field(default_factory=dict)
+
+
+def note_reconnects(
+    seen: dict[str, int],
+    prev: schema.RoverStatus | schema.BaseStatus | None,
+    m: schema.RoverStatus | schema.BaseStatus,
+) -> None:
+    """Record in `seen` (link -> ns since 1970) the publish time of a status whose reconnect
+    count went up since the previous one: the status carries counts, not times, so a return
+    before the viewer's first status of that process has no time."""
+    if prev is None:
+        return
+    if m.source_reconnects > prev.source_reconnects:
+        seen["source"] = m.t_pub_ns
+    if m.zenoh_reconnects > prev.zenoh_reconnects:
+        seen["zenoh"] = m.t_pub_ns
 
 
 class ViewerModel:
@@ -242,7 +262,9 @@ class ViewerModel:
         elif isinstance(msg, schema.FinalReport):
             self.on_final(msg)
         elif isinstance(msg, schema.RoverStatus):
-            self.rover(msg.rover).status = msg
+            rv = self.rover(msg.rover)
+            note_reconnects(rv.reconnected_ns, rv.status, msg)
+            rv.status = msg
         elif isinstance(msg, schema.BaseStatus):
             self.on_base(msg, rx_ns)
         elif isinstance(msg, schema.EvaluatorStatus):
@@ -310,6 +332,7 @@ class ViewerModel:
         bv = self.bases.get(m.base)
         if bv is None:
             bv = self.bases[m.base] = BaseView(m.base)
+        note_reconnects(bv.reconnected_ns, bv.status, m)
         bv.status = m
         bv.rx_ns = rx_ns
         if m.antenna_lat_deg is not None and m.antenna_lon_deg is not None:

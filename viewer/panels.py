@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import html
 import math
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -101,6 +102,30 @@ def badge(text: str, color: str) -> str:
     )
 
 
+#: link states of a status message that mean the link is down
+LINK_DOWN = ("reconnecting", "disconnected", "stopped")
+
+
+def link_text(name: str, state: str, reconnects: int, last_ns: int | None, error: str = "") -> str:
+    """One link of a process in a few words: "receiver: connected, 2 reconnects, last
+    14:02:11 UTC"; the last failure in brackets while the link is down; `last_ns` (ns since
+    1970) shown as UTC time of day, left out when unknown."""
+    txt = f"{name}: {state or 'unknown'}"
+    if state in LINK_DOWN and error:
+        txt += f" ({error[:60]})"
+    if reconnects:
+        txt += f", {reconnects} reconnect{'' if reconnects == 1 else 's'}"
+        if last_ns is not None:
+            txt += f", last {time.strftime('%H:%M:%S', time.gmtime(last_ns / 1e9))} UTC"
+    return txt
+
+
+def links_html(texts: list[str], down: bool) -> str:
+    """A process's links on one line (see `link_text`), red while one is down."""
+    color = RED if down else GREY
+    return f'<div style="color:{color}">{html.escape(" · ".join(texts))}</div>'
+
+
 def status_html(
     *,
     solution: str,
@@ -114,8 +139,10 @@ def status_html(
     evaluator_seen: bool,
     replay: bool = False,
     evaluator_age_s: float | None = None,
+    links: str = "",
 ) -> str:
-    """The status block of a rover panel: solution type, correction age, fix age, run state."""
+    """The status block of a rover panel: solution type, correction age, fix age, run state,
+    and `links` (HTML, `links_html`: the agent's receiver and Zenoh links)."""
     sol = badge(SOLUTION_LABEL.get(solution, solution), SOLUTION_COLOR.get(solution, GREY))
     age = "none" if corr_age_s is None else f"{corr_age_s:.1f} s"
     corr = badge(f"corr. age {age}", corr_age_color(corr_age_s))
@@ -144,7 +171,7 @@ def status_html(
     sat_txt = "" if sats is None else f" · {sats} sats"
     return (
         f'<div style="line-height:1.9;font-size:0.85em">{sol} {corr}{sat_txt}<br>'
-        f"{link} {rs}{extra}{unlisted}</div>"
+        f"{link} {rs}{extra}{unlisted}{links}</div>"
     )
 
 

@@ -147,6 +147,44 @@ def rover_desc(trial: Trial, rid: str) -> str:
     return path_desc(spec.path) if spec.path is not None else "static target"
 
 
+def _links(
+    st: schema.RoverStatus | schema.BaseStatus,
+    source: tuple[str, str],
+    seen: dict[str, int],
+) -> tuple[list[str], bool]:
+    """(`panels.link_text` of each link of a status, whether one is down): the source link
+    named and in the state `source` gives, the Zenoh link when the process tells it."""
+    name, state = source
+    texts = [
+        panels.link_text(name, state, st.source_reconnects, seen.get("source"), st.source_error)
+    ]
+    down = state in panels.LINK_DOWN
+    if st.zenoh_state or st.zenoh_reconnects:
+        zenoh = panels.link_text(
+            "zenoh", st.zenoh_state, st.zenoh_reconnects, seen.get("zenoh"), st.zenoh_error
+        )
+        texts.append(zenoh)
+        down = down or st.zenoh_state in panels.LINK_DOWN
+    return texts, down
+
+
+def rover_links_html(rv: RoverView) -> str:
+    """A rover agent's links on one line (receiver, Zenoh), "" before its first status."""
+    if rv.status is None:
+        return ""
+    texts, down = _links(rv.status, ("receiver", rv.status.link_state), rv.reconnected_ns)
+    return panels.links_html(texts, down)
+
+
+def base_links_html(bv: BaseView, bid: str) -> str:
+    """A base station's links on one line (its source: caster, serial port or TCP; Zenoh),
+    "" before its first status."""
+    if bv.status is None:
+        return ""
+    texts, down = _links(bv.status, (f"base {bid} source", bv.status.state), bv.reconnected_ns)
+    return panels.links_html(texts, down)
+
+
 def status_html(rv: RoverView, now_ns: int, replay: bool) -> str:
     """A rover's status block (solution, correction age, links, run state) at `now_ns`."""
     f = rv.last_fix
@@ -172,6 +210,7 @@ def status_html(rv: RoverView, now_ns: int, replay: bool) -> str:
         evaluator_seen=live is not None,
         evaluator_age_s=None if rv.live_rx_ns is None else (now_ns - rv.live_rx_ns) / 1e9,
         replay=replay,
+        links=rover_links_html(rv),
     )
 
 
@@ -254,16 +293,19 @@ def summary_html(
     rejected: int,
     segments: int,
     nodes: int,
+    base_links: tuple[str, ...] = (),
 ) -> str:
     """The summary line under the header: bases, rovers live, fixes/s, bad messages, and
-    what the browser draws for the tracks (its cost per frame grows with the segments)."""
+    what the browser draws for the tracks (its cost per frame grows with the segments);
+    `base_links`: each base's links (`base_links_html`) under its badge."""
     rej = (
         ""
         if not rejected
         else f' · <span style="color:{panels.RED}">{rejected} bad messages</span>'
     )
     return (
-        f'<div style="font-size:0.85em;line-height:1.8">{" ".join(badges)}<br>'
+        f'<div style="font-size:0.85em;line-height:1.8">{" ".join(badges)}'
+        f"{''.join(base_links) or '<br>'}"
         f"{live_n}/{rovers_n} rovers live · {fix_rate:.0f} fixes/s{rej}"
         f'<br><span style="color:{panels.GREY}">tracks: '
         f"{segments} segments in {nodes} nodes"
