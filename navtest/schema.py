@@ -229,7 +229,8 @@ def from_dict(d: Any, expect: type[M] | None = None) -> M:
         raise SchemaError("bad_version", f"{tname}: field 'v': got {ver!r}, expected {cls.VERSION}")
     kwargs: dict[str, Any] = {}
     for name, tp, optional, chk, has_default in cls._SPEC:
-        if name not in d or d[name] is None:
+        v = d.get(name)
+        if v is None:
             if optional or has_default:
                 if name in d and not optional:
                     raise SchemaError(
@@ -239,11 +240,16 @@ def from_dict(d: Any, expect: type[M] | None = None) -> M:
             raise SchemaError(
                 "missing_field", f"{tname}: field {name!r} is missing (expected {_type_name(tp)})"
             )
-        v = d[name]
-        try:
-            ok, cv = _type_ok(tp, v)
-        except OverflowError:  # (an int too large for a float)
-            ok, cv = False, v
+        tv = type(v)
+        if tv is tp and tp is not float:  # (the usual case, without a call: int, str, bool)
+            ok, cv = True, v
+        elif tv is float and tp is float:
+            ok, cv = math.isfinite(v), v
+        else:
+            try:
+                ok, cv = _type_ok(tp, v)
+            except OverflowError:  # (an int too large for a float)
+                ok, cv = False, v
         if not ok:
             expected = _type_name(tp)
             if not isinstance(v, bool) and isinstance(v, int | float) and tp is float:
