@@ -11,11 +11,14 @@ seq numbers repeat across restarts (rover_agent.backfill).
 Requests: a gap still open `after_s` (1 s) after its release is asked of the rover with an
 asynchronous `get` on `navtest/<trial>/rover/<rover>/journal?from=..;to=..;after=..;before=..;
 publish=1` (consolidation off: every chunk is a reply on the same key). At most one request per
-rover is outstanding; a gap not closed when its request ends is asked again after `backoff_s`,
-2x, 4x ..., and abandoned after `tries` requests (counted `backfill_failed`, logged). Replies
-go to the evaluator's normal path (`BackfillHost.backfill_reply`: validation, dedupe, reorder,
-late) like any sample on the fix key, and the batches the rover republishes on its fix key
-arrive through the subscription: the second copy of each fix is a duplicate.
+rover is outstanding (and at most `rate_hz` a second over every rover, when set); a gap not
+closed when its request ends is asked again after `backoff_s`, 2x, 4x ..., and abandoned after
+`tries` requests (counted `backfill_failed`, its fixes that never came `backfill_missing`,
+logged). Replies go to the evaluator's normal path (`BackfillHost.backfill_reply`: validation,
+dedupe, reorder, late) like any sample on the fix key, and the batches the rover republishes on
+its fix key arrive through the subscription: the second copy of each fix is a duplicate. The
+recorder (evaluator.recorder) runs the same manager with `republish` off: it writes the replies
+into the recording itself.
 
 Revisions: a late fix (older than what was released) that falls in the span of a run whose
 final report was already published is kept for that run, for `revise_window_s` after the run
@@ -53,7 +56,7 @@ from evaluator.ordering import fix_columns
 from navtest import keys
 from navtest.backfill_query import BackfillRequest
 from navtest.fixes import FixArray
-from navtest.ratelog import RateLog
+from navtest.ratelog import RateLog, TokenBucket
 from navtest.schema import Fix
 
 log = logging.getLogger("navtest.evaluator")
@@ -63,6 +66,9 @@ BACKFILL_COUNTERS = (
     "seq_gaps", "backfill_requested", "backfill_fixes", "backfill_closed", "backfill_failed",
     "backfill_errors", "late_into_final", "late_after_final", "revisions",
 )  # fmt: skip
+
+#: fixes of the gaps given up that never arrived (per rover only: not in BACKFILL_COUNTERS)
+MISSING = "backfill_missing"
 
 #: sends one request: (selector, on_reply(payload or None, error text or None), on_done);
 #: False when it could not be sent (no session yet, or closing)
@@ -79,6 +85,40 @@ class BackfillHost(Protocol):
     def revise(self, rover_id: str, sl: RunSlice, revision: int) -> None:
         """Publish revision `revision` (1, 2, ...) of a finished run's final, evaluated on
         `sl` (the run's fixes with the late ones)."""
+
+
+def zenoh_get(
+    session: Any,
+    selector: str,
+    on_reply: Callable[[bytes | None, str | None], None],
+    on_done: Callable[[], None],
+    timeout_s: float,
+) -> bool:
+    """Send one backfill request as a Zenoh `get` on `session` (every reply chunk on the same
+    key: no consolidation); `on_reply` gets each payload or error text, `on_done` the end.
+    Returns False when there is no session. The callbacks run on Zenoh's threads: they must
+    only hand over (the manager's queue)."""
+    if session is None:
+        return False
+    import zenoh
+
+    def cb(reply: Any) -> None:
+        try:
+            ok = reply.ok
+            if ok is not None:
+                on_reply(ok.payload.to_bytes(), None)
+            else:
+                on_reply(None, reply.err.payload.to_bytes().decode("utf-8", "replace"))
+        except Exception as e:  # a Zenoh callback must never raise
+            on_reply(None, f"internal: {type(e).__name__}: {e}")
+
+    session.get(
+        selector,
+        zenoh.handlers.Callback(cb, drop=on_done),
+        consolidation=zenoh.ConsolidationMode.NONE,
+        timeout=timeout_s,
+    )
+    return True
 
 
 def no_requests(
@@ -109,6 +149,11 @@ class BackfillConfig:
     max_gap: int = 100_000
     #: open gaps remembered per rover (the oldest is given up beyond)
     max_gaps: int = 1000
+    #: requests per second over every rover together (0: only one per rover at a time)
+    rate_hz: float = 0.0
+    #: ask the rover to republish its answer on its fix key (`publish=1`: the recorder and
+    #: viewers get it too); the recorder, which writes the replies itself, does not
+    republish: bool = True
     #: how long a finished run's fixes are kept for revisions
     revise_window_s: float = 300.0
     #: a revision waits this long after the latest late fix (one revision per backfill)
@@ -144,15 +189,15 @@ class Gap:
         """Whether a fix with this seq and GNSS time (ns) is one of the missing ones."""
         return self.lo <= seq <= self.hi and self.after_t_ns < t_ns < self.before_t_ns
 
-    def parameters(self) -> str:
+    def parameters(self, publish: bool = True) -> str:
         """Selector parameters asking for the seqs still missing (from the first to the last
-        of them) inside the gap's GNSS-time bracket, republished."""
+        of them) inside the gap's GNSS-time bracket, republished unless `publish` is False."""
         lo, hi = self.lo, self.hi
         while lo in self.got and lo < hi:
             lo += 1
         while hi in self.got and hi > lo:
             hi -= 1
-        return BackfillRequest(lo, hi, self.after_t_ns, self.before_t_ns, True).parameters()
+        return BackfillRequest(lo, hi, self.after_t_ns, self.before_t_ns, publish).parameters()
 
 
 def split_gap(
@@ -267,6 +312,7 @@ class RoverBackfill:
             old = next(g for g in self.gaps if g is not self.outstanding)
             self.gaps.remove(old)
             self.count("backfill_failed")
+            self.count(MISSING, old.size - len(old.got))
             self.log_limited(
                 "too_many_gaps",
                 logging.WARNING,
@@ -380,6 +426,7 @@ class BackfillManager:
             queue.SimpleQueue()
         )
         self._next_sweep = 0.0
+        self._bucket = TokenBucket(cfg.rate_hz, max(1.0, cfg.rate_hz)) if cfg.rate_hz > 0 else None
 
     def adopt(self, rb: RoverBackfill) -> None:
         """Configure a rover's state (called when the evaluator creates the rover)."""
@@ -394,7 +441,7 @@ class BackfillManager:
     # ------------------------------------------------------------------ requests
     def _send(self, rb: RoverBackfill, g: Gap, now: float) -> None:
         rid = rb.id
-        selector = f"{keys.rover_journal(self.trial_name, rid)}?{g.parameters()}"
+        selector = f"{keys.rover_journal(self.trial_name, rid)}?{g.parameters(self.cfg.republish)}"
         inbox = self._inbox
 
         def on_reply(payload: bytes | None, err: str | None) -> None:
@@ -504,6 +551,7 @@ class BackfillManager:
                         if g.tries >= cfg.tries:
                             rb.gaps.remove(g)
                             rb.count("backfill_failed")
+                            rb.count(MISSING, g.size - len(g.got))
                             rb.log_limited(
                                 "failed",
                                 logging.WARNING,
@@ -515,7 +563,7 @@ class BackfillManager:
                                 len(g.got),
                                 g.size,
                             )
-                        else:
+                        elif self._bucket is None or self._bucket.take(now):
                             self._send(rb, g, now)
                         break
             for f in list(rb.finished):

@@ -25,6 +25,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from evaluator.backfill import zenoh_get
 from evaluator.live_core import (
     ARRIVAL_COUNTERS,
     MAX_AHEAD_S,
@@ -87,30 +88,8 @@ class LiveEvaluator(LiveCore):
         on_reply: Callable[[bytes | None, str | None], None],
         on_done: Callable[[], None],
     ) -> bool:
-        """A backfill request as a Zenoh `get` (every reply chunk on the same key: no
-        consolidation); the callbacks only put into the manager's queue."""
-        session = self.session
-        if session is None:
-            return False
-        import zenoh
-
-        def cb(reply: Any) -> None:
-            try:
-                ok = reply.ok
-                if ok is not None:
-                    on_reply(ok.payload.to_bytes(), None)
-                else:
-                    on_reply(None, reply.err.payload.to_bytes().decode("utf-8", "replace"))
-            except Exception as e:  # a Zenoh callback must never raise
-                on_reply(None, f"internal: {type(e).__name__}: {e}")
-
-        session.get(
-            selector,
-            zenoh.handlers.Callback(cb, drop=on_done),
-            consolidation=zenoh.ConsolidationMode.NONE,
-            timeout=self.cfg.backfill.timeout_s,
-        )
-        return True
+        """A backfill request as a Zenoh `get` (evaluator.backfill.zenoh_get)."""
+        return zenoh_get(self.session, selector, on_reply, on_done, self.cfg.backfill.timeout_s)
 
     def _on_query(self, q: Any) -> None:
         import zenoh

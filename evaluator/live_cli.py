@@ -240,6 +240,8 @@ def _cmd_record(ns: argparse.Namespace) -> int:
         rotate_s=ns.rotate_min * 60.0 if ns.rotate_min else None,
         location_fix=not ns.no_location_fix,
     )
+    if ns.no_backfill:
+        cfg.backfill = None
     rec = Recorder(cfg)
     _install_signals(rec.stop)
     rc = rec.run()
@@ -456,6 +458,12 @@ def register(sub: Subcommands) -> None:
     )
     p.add_argument(
         "--no-location-fix", action="store_true", help="no Foxglove LocationFix channels"
+    )
+    p.add_argument(
+        "--no-backfill",
+        action="store_true",
+        help="do not ask the rovers' journals for fixes missing from the recording (seq gaps, "
+        "and the time since the last fix of the earlier files of this output name)",
     )
     add_zenoh_args(p)
 

@@ -175,6 +175,13 @@ def dedupe_sorted(fixes: FixArray, t_pub_ns: I64) -> tuple[FixArray, I64, int]:
     return fixes.take(idx), t_pub_ns[idx], int(len(t) - len(idx))
 
 
+def forward_gaps(seq: I64) -> I64:
+    """Indices i of fixes in GNSS-time order after which seqs are missing (`seq[i + 1] >
+    seq[i] + 1`; a seq that goes back is a rover restart, no gap). The offline sequence report
+    and the recorder's look at its earlier files both find gaps so."""
+    return np.flatnonzero(np.diff(seq) > 1)
+
+
 def sequence_report(seq: I64, *, max_gaps: int = 100) -> dict[str, Any]:
     """Sequence-number continuity of a run's fixes (in GNSS-time order): first and last seq,
     `missing` = fixes lost in forward gaps, `gaps` = [first missing, last missing] ranges (up
@@ -183,7 +190,7 @@ def sequence_report(seq: I64, *, max_gaps: int = 100) -> dict[str, Any]:
     if len(s) == 0:
         return {"first": None, "last": None, "missing": 0, "gaps": [], "gap_count": 0, "resets": 0}
     d = np.diff(s)
-    gi = np.flatnonzero(d > 1)
+    gi = forward_gaps(s)
     gaps = [[int(s[i] + 1), int(s[i + 1] - 1)] for i in gi[:max_gaps]]
     return {
         "first": int(s[0]),

@@ -6,22 +6,55 @@ to a per-rover Foxglove LocationFix channel. The chunk in progress is closed at 
 `flush_s` seconds, so a crash or `kill -9` loses at most that much; files rotate by size or
 time (`<stem>-NNN.mcap`). Payloads that are not valid msgpack maps are still recorded (on a
 schema-less channel of their key) and counted: a recorder never drops data it cannot read.
+
+Nothing lost while it was down or the network dropped fixes (`RecordGaps`): per rover the
+recorder follows the seqs of the fixes it records with the evaluator's own machinery (the
+reorder window and gaps of `evaluator.ordering.RoverOrder`, the requests of
+`evaluator.backfill.BackfillManager`: at most `max_request` seqs each, one per rover at a time,
+`rate_hz` a second over all rovers, `tries` requests with a doubling wait), and asks the
+rover's journal (`keys.rover_journal`, `navtest.backfill_query` parameters, without
+`publish=1`) for what is missing. Started again with the same command line after a crash, it
+first reads its earlier files of the same output name (`FILE.mcap`, `FILE.1.mcap`, ... or the
+rotated `FILE-NNN.mcap`; complete chunks of a crashed one): the gaps inside them and the span
+from the last fix of each rover to the first one it now receives are asked for too. Every fix
+of a reply is written on the rover's fix key as an individual `fix` message, as a live one
+(log time = when it came, publish time = its `t_pub_ns`; a fix already recorded in this run is
+not written again), so re-evaluation reads them like any other. Per rover it counts the gaps
+(`seq_gaps`, `gap_fixes` missing in them), the requests (`backfill_requested`), the fixes that
+came (`backfill_fixes`, `backfill_written`) and those it could not get (`backfill_failed` gaps,
+`backfill_missing` fixes); logged every `status_s` and at the end.
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import re
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import msgpack
 
-from navtest import keys
-from navtest.recording import DEFAULT_CHUNK_SIZE, RecordingWriter, peek_type
+from evaluator.backfill import (
+    MISSING,
+    BackfillConfig,
+    BackfillManager,
+    Requester,
+    RoverBackfill,
+    no_requests,
+    zenoh_get,
+)
+from evaluator.live_runs import RunSlice, dedupe_sorted, forward_gaps
+from evaluator.ordering import DUPLICATE, RoverOrder, check_columns
+from navtest import keys, schema
+from navtest.errors import NavtestError, SchemaError
+from navtest.recording import DEFAULT_CHUNK_SIZE, RecordingWriter, peek_type, read_recording
+from navtest.trial import ID_RE
 from navtest.zconf import ZenohOptions, open_session
 
 log = logging.getLogger("navtest.record")
@@ -40,6 +73,193 @@ class RecorderConfig:
     rotate_bytes: int | None = None
     rotate_s: float | None = None
     location_fix: bool = True
+    #: journal backfill of missing fixes (see module doc); None: none asked for
+    backfill: BackfillConfig | None = field(default_factory=lambda: recorder_backfill())
+    #: how long a fix out of seq order waits for the ones before it (s)
+    reorder_s: float = 1.0
+    #: rovers followed for gaps (ids come from the network: the rest are only recorded)
+    max_rovers: int = 1000
+    #: a line of backfill counters per rover that changed, at most this often (s)
+    status_s: float = 10.0
+
+
+def recorder_backfill() -> BackfillConfig:
+    """The recorder's backfill options: the evaluator's, without republication (it writes
+    the replies itself), no revisions, at most 20 requests a second."""
+    return BackfillConfig(republish=False, rate_hz=20.0, revise_window_s=0.0)
+
+
+#: per-rover counters of RecordGaps (its status and log lines)
+GAP_COUNTERS = (
+    "seq_gaps", "gap_fixes", "backfill_requested", "backfill_fixes", "backfill_written",
+    "backfill_closed", "backfill_failed", MISSING, "backfill_errors", "backfill_rejected",
+)  # fmt: skip
+
+
+class _Rover:
+    """One rover followed by RecordGaps: its arrival order and gaps."""
+
+    def __init__(self, rover_id: str, reorder_s: float) -> None:
+        self.counts: Counter[str] = Counter()
+        self.backfill = RoverBackfill(rover_id, self.counts)
+        self.order = RoverOrder(
+            self.counts, reorder_s=reorder_s, on_gap=self.on_gap, on_late=self.on_late
+        )
+        self.logged: dict[str, int] = {}
+
+    def on_gap(self, prev_seq: int, prev_t_ns: int, seq: int, t_ns: int, now: float) -> None:
+        self.counts["gap_fixes"] += seq - prev_seq - 1
+        self.backfill.on_gap(prev_seq, prev_t_ns, seq, t_ns, now)
+
+    def on_late(self, f: schema.Fix, _now: float) -> None:
+        if self.backfill.gaps:
+            self.backfill.on_late(f)
+
+
+class RecordGaps:
+    """Seq gaps per rover and their backfill into the recording (see module doc); no network
+    of its own: requests go through `requester`, fixes out through `write(key, payload, map,
+    log_time_ns)`. Called from the recorder's loop only (reply callbacks only queue)."""
+
+    def __init__(
+        self,
+        trial: str,
+        cfg: BackfillConfig,
+        write: Callable[[str, bytes, dict[str, Any], int], None],
+        requester: Requester = no_requests,
+        *,
+        reorder_s: float = 1.0,
+        max_rovers: int = 1000,
+    ) -> None:
+        self.trial = trial
+        self.write = write
+        self.reorder_s = reorder_s
+        self.max_rovers = max_rovers
+        self.rovers: dict[str, _Rover] = {}
+        #: fixes not followed, by reason (a bad fix, a rover beyond max_rovers)
+        self.untracked: Counter[str] = Counter()
+        self._held: dict[str, _Rover] = {}
+        self.manager = BackfillManager(self, cfg, trial, requester)
+        self._fix_key_prefix = f"{keys.trial_root(trial)}/rover/"
+
+    # ------------------------------------------------------------------ rovers
+    def _rover(self, rover_id: str) -> _Rover | None:
+        r = self.rovers.get(rover_id)
+        if r is None:
+            if len(self.rovers) >= self.max_rovers or not ID_RE.match(rover_id):
+                return None
+            r = self.rovers[rover_id] = _Rover(rover_id, self.reorder_s)
+            self.manager.adopt(r.backfill)
+        return r
+
+    def resume(self, fixes_by_rover: dict[str, tuple[Any, Any]], now: float) -> None:
+        """The fixes of the earlier files (rover -> (FixArray, publish times)): the gaps inside
+        them are asked for, and from each rover's last fix on, seqs count as missing until the
+        first fix received now (a gap to ask for when it is not the next seq)."""
+        for rid, (fx, tp) in fixes_by_rover.items():
+            r = self._rover(rid)
+            if r is None or len(fx) == 0:
+                continue
+            fx, _tp, _dups = dedupe_sorted(fx, tp)
+            seq, t = fx.seq, fx.t_ns
+            for i in forward_gaps(seq).tolist():
+                r.on_gap(int(seq[i]), int(t[i]), int(seq[i + 1]), int(t[i + 1]), now)
+            r.order.expect(int(seq[-1]) + 1, int(t[-1]))
+
+    # ------------------------------------------------------------------ fixes
+    def _arrive(self, r: _Rover, f: schema.Fix, now: float) -> str:
+        try:
+            check_columns(f)
+        except SchemaError as e:
+            self.untracked[e.reason] += 1
+            return e.reason
+        o = r.order
+        what = o.arrive(f, now, time.time_ns())
+        o.take()  # released fixes are only followed here, not kept
+        if o.heap:
+            self._held[f.rover] = r
+        return what
+
+    def on_sample(self, key: str, d: dict[str, Any], mtype: str, now: float) -> None:
+        """A recorded `fix` or `fix_batch` map on `key`: followed when on its rover's fix key."""
+        if not (key.startswith(self._fix_key_prefix) and key.endswith("/fix")):
+            return
+        rid = key[len(self._fix_key_prefix) : -len("/fix")]
+        items = [d] if mtype == "fix" else d.get("fixes")
+        if not isinstance(items, list):
+            return
+        r = self._rover(rid)
+        if r is None:
+            self.untracked["rover_not_followed"] += len(items)
+            return
+        for item in items:
+            try:
+                f = schema.from_dict(item, schema.Fix)
+            except SchemaError as e:
+                self.untracked[e.reason] += 1
+                continue
+            if f.rover != rid:
+                self.untracked["rover_mismatch"] += 1
+                continue
+            self._arrive(r, f, now)
+
+    def backfill_reply(self, rover_id: str, payload: bytes, now: float) -> None:
+        """A journal reply (evaluator.backfill.BackfillHost): its fixes into the recording."""
+        r = self.rovers.get(rover_id)
+        if r is None:
+            return
+        try:
+            batch = schema.decode(payload, schema.FixBatch)
+        except SchemaError as e:
+            r.backfill.count("backfill_rejected")
+            r.backfill.log_limited("bad_reply", logging.WARNING, "bad journal reply: %s", e)
+            return
+        key = keys.rover_fix(self.trial, rover_id)
+        for item in batch.fixes:
+            try:
+                f = schema.from_dict(item, schema.Fix)
+                if f.rover != rover_id:
+                    raise SchemaError("rover_mismatch", f"a fix of {f.rover!r}")
+            except SchemaError as e:
+                r.backfill.count("backfill_rejected")
+                r.backfill.log_limited("bad_item", logging.WARNING, "bad journal fix: %s", e)
+                continue
+            if self._arrive(r, f, now) == DUPLICATE:
+                continue
+            self.write(key, msgpack.packb(item), item, time.time_ns())
+            r.counts["backfill_written"] += 1
+
+    def revise(self, rover_id: str, sl: RunSlice, revision: int) -> None:
+        """(BackfillHost) The recorder evaluates no runs: nothing to revise."""
+
+    # ------------------------------------------------------------------ the loop
+    def tick(self, now: float) -> None:
+        """Release fixes whose reorder window passed (gaps are found then), feed replies,
+        send due requests."""
+        for rid, r in list(self._held.items()):
+            r.order.release(now)
+            r.order.take()
+            if not r.order.heap:
+                del self._held[rid]
+        self.manager.tick(now)
+
+    def status(self) -> dict[str, dict[str, int]]:
+        """rover -> its GAP_COUNTERS (rovers with any gap)."""
+        return {
+            rid: {k: int(r.counts.get(k, 0)) for k in GAP_COUNTERS}
+            for rid, r in sorted(self.rovers.items())
+            if r.counts.get("seq_gaps")
+        }
+
+    def changed(self) -> dict[str, dict[str, int]]:
+        """status() of the rovers whose counters changed since the last call."""
+        out = {}
+        for rid, st in self.status().items():
+            r = self.rovers[rid]
+            if st != r.logged:
+                r.logged = st
+                out[rid] = st
+        return out
 
 
 class Recorder:
@@ -55,6 +275,60 @@ class Recorder:
         self.ready = threading.Event()
         self._w: RecordingWriter | None = None
         self._opened = 0.0
+        self._session: Any = None
+        bf = cfg.backfill
+        self.gaps: RecordGaps | None = None
+        if bf is not None and bf.enabled:
+            self.gaps = RecordGaps(
+                cfg.trial, bf, self._write, self._request,
+                reorder_s=cfg.reorder_s, max_rovers=cfg.max_rovers,
+            )  # fmt: skip
+
+    def _request(
+        self,
+        selector: str,
+        on_reply: Callable[[bytes | None, str | None], None],
+        on_done: Callable[[], None],
+    ) -> bool:
+        """A journal backfill request (evaluator.backfill.zenoh_get)."""
+        assert self.cfg.backfill is not None
+        return zenoh_get(self._session, selector, on_reply, on_done, self.cfg.backfill.timeout_s)
+
+    def earlier_files(self) -> list[Path]:
+        """The files of this output name that exist already (an earlier run of the same
+        command line): `OUT.mcap`, `OUT.1.mcap`, ... up to the first free name, or every
+        rotated `OUT-NNN.mcap`."""
+        out = self.cfg.output
+        suffix = out.suffix or ".mcap"
+        if self.cfg.rotate_bytes is None and self.cfg.rotate_s is None:
+            found, p, k = [], out, 0
+            while p.exists():
+                found.append(p)
+                k += 1
+                p = out.with_name(f"{out.stem}.{k}{suffix}")
+            return found
+        pat = re.compile(re.escape(out.stem) + r"-[0-9]{3,}" + re.escape(suffix))
+        return sorted(p for p in out.parent.glob(f"{out.stem}-*{suffix}") if pat.fullmatch(p.name))
+
+    def resume(self, now: float) -> None:
+        """Follow on from the earlier files of this output name (see module doc): the last
+        fix of each rover and the gaps inside them are where the backfill starts."""
+        files = self.earlier_files()
+        if self.gaps is None or not files:
+            return
+        try:
+            rec = read_recording(files)
+        except NavtestError as e:  # unreadable: recorded anew, nothing asked for
+            log.warning("earlier recording not read (%s): no backfill from it", e)
+            return
+        self.gaps.resume({rid: (fx, rec.fix_t_pub_ns[rid]) for rid, fx in rec.fixes.items()}, now)
+        log.info(
+            "following on from %s: %d rovers, %d fixes%s",
+            ", ".join(str(p) for p in files),
+            len(rec.fixes),
+            sum(len(fx) for fx in rec.fixes.values()),
+            " (cut short: a crash)" if rec.truncated else "",
+        )
 
     def stop(self) -> None:
         """Finish the recording (the file is closed properly)."""
@@ -101,12 +375,20 @@ class Recorder:
 
     def write_sample(self, key: str, payload: bytes, log_time_ns: int) -> None:
         """Record one sample (public for tests)."""
-        w = self._w
-        assert w is not None
         try:
             d = msgpack.unpackb(payload, raw=False, strict_map_key=False)
         except Exception:
             d = None
+        mtype = peek_type(d)
+        self._write(key, payload, d, log_time_ns)
+        if self.gaps is not None and mtype in ("fix", "fix_batch"):
+            assert isinstance(d, dict)
+            self.gaps.on_sample(key, d, mtype, time.monotonic())
+
+    def _write(self, key: str, payload: bytes, d: Any, log_time_ns: int) -> None:
+        """Write one payload (`d`: its decoded map, or None when it is not msgpack)."""
+        w = self._w
+        assert w is not None
         mtype = peek_type(d)
         if mtype is None:
             self.rejects["not_a_navtest_message"] += 1
@@ -134,18 +416,33 @@ class Recorder:
                     if isinstance(item, dict):
                         w.write_location_fix(self.cfg.trial, item, log_time_ns)
 
+    def _log_gaps(self, final: bool = False) -> None:
+        """One line per rover whose backfill counters changed (at the end: every rover's)."""
+        if self.gaps is None:
+            return
+        st = self.gaps.status() if final else self.gaps.changed()
+        for rid, c in st.items():
+            log.info(
+                "%s%s: %d gaps (%d fixes missing), %d requests, %d fixes came (%d written), "
+                "%d gaps given up (%d fixes not got)",
+                "backfill totals " if final else "backfill ", rid, c["seq_gaps"],
+                c["gap_fixes"], c["backfill_requested"], c["backfill_fixes"],
+                c["backfill_written"], c["backfill_failed"], c[MISSING],
+            )  # fmt: skip
+
     def run(self) -> int:
         """Record until stop(); returns an exit code."""
         import zenoh
 
+        self.resume(time.monotonic())
         self._w = self._open()
-        session = open_session(self.cfg.zenoh)
+        session = self._session = open_session(self.cfg.zenoh)
         try:
             sub = session.declare_subscriber(
                 keys.trial_all(self.cfg.trial), zenoh.handlers.FifoChannel(1 << 16)
             )
             self.ready.set()
-            last_flush = time.monotonic()
+            last_flush = next_status = time.monotonic()
             while not self._stop.is_set():
                 n = 0
                 while n < 4096:
@@ -155,10 +452,15 @@ class Recorder:
                     self.write_sample(str(s.key_expr), s.payload.to_bytes(), time.time_ns())
                     n += 1
                 now = time.monotonic()
+                if self.gaps is not None:
+                    self.gaps.tick(now)
                 if now - last_flush >= self.cfg.flush_s:
                     self._w.flush()
                     last_flush = now
                     self._maybe_rotate(now)
+                if now >= next_status:
+                    next_status = now + self.cfg.status_s
+                    self._log_gaps()
                 if n == 0:
                     time.sleep(0.005)
             # drain what already arrived
@@ -167,9 +469,12 @@ class Recorder:
                 if s is None:
                     break
                 self.write_sample(str(s.key_expr), s.payload.to_bytes(), time.time_ns())
+            if self.gaps is not None:
+                self.gaps.tick(time.monotonic())  # replies already in
             with contextlib.suppress(Exception):
                 sub.undeclare()
         finally:
+            self._session = None
             with contextlib.suppress(Exception):
                 session.close()
             self._w.close()
@@ -177,4 +482,5 @@ class Recorder:
             log.warning(
                 "recorded %d payloads that are not navtest messages", sum(self.rejects.values())
             )
+        self._log_gaps(final=True)
         return 0

@@ -1,0 +1,255 @@
+"""The recorder fetches what it missed from the rovers' journals (issue 21): seq gaps it sees
+and, started again after a crash, the span since the last fix of its earlier files. In-process
+with the rover's own backfill server answering (no network), then with real processes on
+loopback: router, a simulated rover with a journal, a recorder killed with `kill -9` and
+started again with the same command line; at the end every journaled fix is in the union of
+the recording files. Zenoh ports: free ones of 127.0.0.1."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import msgpack
+from test_base import Procs, procs
+from test_reconnect import Router, _client_args, free_port
+
+from evaluator.backfill import BackfillConfig
+from evaluator.recorder import Recorder, RecorderConfig, RecordGaps, recorder_backfill
+from navtest import keys, schema
+from navtest.recording import Recording, iter_messages, read_recording
+from navtest.zconf import ZenohOptions
+from rover_agent.backfill import BackfillServer
+
+__all__ = ["procs"]  # the fixture, imported from test_base
+
+T0 = 1_780_272_000_000_000_000
+STEP = 100_000_000  # 10 Hz
+
+
+def fix(seq: int, rover: str = "r1", t0: int = T0) -> schema.Fix:
+    t = t0 + seq * STEP
+    return schema.Fix(rover=rover, seq=seq, t_gnss_ns=t, t_pub_ns=t + 20_000_000,
+                      lat_deg=41.76 + seq * 1e-6, lon_deg=123.42, quality=4)  # fmt: skip
+
+
+class Rig:
+    """RecordGaps with the rover's BackfillServer answering in-process (replies queued until
+    `serve()`), and what it writes."""
+
+    def __init__(self, cfg: BackfillConfig | None = None) -> None:
+        self.server = BackfillServer("t", "r1", keep=10_000)
+        self.written: list[dict[str, Any]] = []
+        self.selectors: list[str] = []
+        self.pending: list[tuple[str, Callable[..., None], Callable[[], None]]] = []
+        cfg = cfg or recorder_backfill()
+        cfg.after_s = cfg.backoff_s = 0.0
+        self.gaps = RecordGaps("t", cfg, self.write, self.request, reorder_s=0.2)
+
+    def write(self, key: str, payload: bytes, d: dict[str, Any], log_time_ns: int) -> None:
+        assert key == keys.rover_fix("t", "r1") and msgpack.unpackb(payload) == d
+        self.written.append(d)
+
+    def request(self, selector: str, on_reply: Any, on_done: Any) -> bool:
+        self.selectors.append(selector)
+        self.pending.append((selector.split("?", 1)[1], on_reply, on_done))
+        return True
+
+    def serve(self) -> None:
+        for params, on_reply, on_done in self.pending:
+            a = self.server.answer(params)
+            for b in a.batches:
+                on_reply(b, None)
+            on_done()
+        self.pending.clear()
+
+    def live(self, f: schema.Fix, now: float, *, deliver: bool = True) -> None:
+        """The rover makes fix f (kept for backfill); the recorder receives it if `deliver`."""
+        p = f.encode()
+        self.server.keep(f.seq, f.t_gnss_ns, p)
+        if deliver:
+            self.gaps.on_sample(keys.rover_fix("t", "r1"), msgpack.unpackb(p), "fix", now)
+
+
+def test_a_seq_gap_is_asked_of_the_journal_and_written_as_fixes() -> None:
+    rig = Rig()
+    for s in range(30):
+        rig.live(fix(s), s * 0.1, deliver=not 10 <= s < 20)
+    now = 3.0
+    for _ in range(3):
+        rig.gaps.tick(now)
+        rig.serve()
+        now += 0.1
+    rig.gaps.tick(now)
+    assert rig.selectors == [
+        f"navtest/t/rover/r1/journal?from=10;to=19;after={T0 + 9 * STEP};before={T0 + 20 * STEP}"
+    ]  # no publish=1: the recorder writes the replies itself
+    assert [d["seq"] for d in rig.written] == list(range(10, 20))
+    st = rig.gaps.status()["r1"]
+    assert st["seq_gaps"] == 1 and st["gap_fixes"] == 10 and st["backfill_requested"] == 1
+    assert st["backfill_fixes"] == st["backfill_written"] == 10
+    assert st["backfill_closed"] == 1 and st["backfill_failed"] == st["backfill_missing"] == 0
+
+
+def test_what_the_journal_lacks_is_asked_a_few_times_then_counted_missing() -> None:
+    rig = Rig()
+    for s in range(30):
+        f = fix(s)
+        if 10 <= s < 15:  # never journaled either (a rover killed before its flush)
+            continue
+        rig.live(f, s * 0.1, deliver=not 10 <= s < 20)
+    now = 3.0
+    for _ in range(40):
+        rig.gaps.tick(now)
+        rig.serve()
+        now += 0.1
+    st = rig.gaps.status()["r1"]
+    assert st["backfill_requested"] == 4 and st["backfill_failed"] == 1
+    assert st["backfill_written"] == 5 and st["backfill_missing"] == 5
+    assert sorted(d["seq"] for d in rig.written) == list(range(15, 20))
+
+
+def test_resume_asks_from_the_last_recorded_fix_and_inner_gaps() -> None:
+    """A restarted recorder: the earlier files hold seq 0-49 less 20-24; it receives from 70
+    on. It asks for 20-24 and for 50-69 (bracketed by the GNSS times around them)."""
+    rig = Rig()
+    for s in range(70):
+        rig.server.keep(s, fix(s).t_gnss_ns, fix(s).encode())
+    rec = Recording()
+    ff = [fix(s) for s in range(50) if not 20 <= s < 25]
+    from evaluator.ordering import fix_columns
+
+    fx, tp = fix_columns(ff)
+    rec.fixes["r1"], rec.fix_t_pub_ns["r1"] = fx, tp
+    rig.gaps.resume({"r1": (fx, tp)}, 0.0)
+    for s in range(70, 80):
+        rig.live(fix(s), 0.1 * (s - 70))
+    now = 2.0
+    for _ in range(10):
+        rig.gaps.tick(now)
+        rig.serve()
+        now += 0.1
+    assert sorted(d["seq"] for d in rig.written) == [*range(20, 25), *range(50, 70)]
+    st = rig.gaps.status()["r1"]
+    assert st["seq_gaps"] == 2 and st["gap_fixes"] == 25 and st["backfill_missing"] == 0
+
+
+def test_a_reply_fix_already_recorded_is_not_written_again() -> None:
+    rig = Rig()
+    for s in range(30):
+        rig.live(fix(s), s * 0.1, deliver=not 10 <= s < 20)
+    # the evaluator's backfill (publish=1) republished some of them on the fix key first
+    batch = schema.FixBatch(rover="r1", t_pub_ns=1, fixes=[fix(s).to_dict() for s in range(10, 15)])
+    rig.gaps.on_sample(keys.rover_fix("t", "r1"), msgpack.unpackb(batch.encode()), "fix_batch", 2.9)
+    now = 3.0
+    for _ in range(3):
+        rig.gaps.tick(now)
+        rig.serve()
+        now += 0.1
+    assert "from=15;to=19" in rig.selectors[0]
+    assert sorted(d["seq"] for d in rig.written) == list(range(15, 20))
+
+
+def test_bad_replies_and_other_rovers_are_counted_not_written() -> None:
+    rig = Rig()
+    for s in range(3):
+        rig.live(fix(s), s * 0.1)
+    rig.gaps.backfill_reply("r1", b"\xc1garbage", 1.0)
+    other = schema.FixBatch(rover="r1", t_pub_ns=1, fixes=[fix(5, rover="r2").to_dict()])
+    rig.gaps.backfill_reply("r1", other.encode(), 1.0)
+    rig.gaps.backfill_reply("nobody", other.encode(), 1.0)
+    assert rig.written == [] and rig.gaps.rovers["r1"].counts["backfill_rejected"] == 2
+    # ids from the network: only so many rovers are followed
+    small = RecordGaps("t", recorder_backfill(), rig.write, max_rovers=1)
+    small.on_sample(keys.rover_fix("t", "a"), fix(0, "a").to_dict(), "fix", 0.0)
+    small.on_sample(keys.rover_fix("t", "b"), fix(0, "b").to_dict(), "fix", 0.0)
+    assert list(small.rovers) == ["a"] and small.untracked["rover_not_followed"] == 1
+
+
+def test_earlier_files_are_the_chain_of_this_output_name(tmp_path: Path) -> None:
+    out = tmp_path / "day.mcap"
+    for name in ("day.mcap", "day.1.mcap", "day.3.mcap", "other.mcap", "day-000.mcap"):
+        (tmp_path / name).write_bytes(b"x")
+    rec = Recorder(RecorderConfig(trial="t", output=out, zenoh=ZenohOptions()))
+    assert rec.earlier_files() == [out, tmp_path / "day.1.mcap"]
+    rot = Recorder(RecorderConfig(trial="t", output=out, zenoh=ZenohOptions(), rotate_s=60.0))
+    (tmp_path / "day-001.mcap").write_bytes(b"x")
+    (tmp_path / "day-x.mcap").write_bytes(b"x")
+    assert rot.earlier_files() == [tmp_path / "day-000.mcap", tmp_path / "day-001.mcap"]
+
+
+# ----------------------------------------------------------------------------- processes
+
+TRIAL = """
+name = "rb"
+origin = { lat_deg = 41.7600, lon_deg = 123.4200, h_m = 40.0 }
+[[rover]]
+id = "r1"
+path = { kind = "circle", center_m = [0.0, 0.0], radius_m = 10.0 }
+sim = { speed_mps = 1.5, rate_hz = 10.0, tracking_error_m = 0.05 }
+"""
+
+
+def fix_times(paths: list[Path], topic: str) -> set[int]:
+    """GNSS times (ns) of the fixes (single or batched) on `topic` in these files."""
+    out: set[int] = set()
+    for p in paths:
+        if not p.exists():
+            continue
+        for m in iter_messages(p, Recording()):
+            if m.topic == topic:
+                d = msgpack.unpackb(m.data)
+                out |= {int(f["t_gnss_ns"]) for f in d.get("fixes", [d])}
+    return out
+
+
+def test_a_recorder_killed_and_restarted_gets_the_gap_from_the_journal(
+    procs: Procs, tmp_path: Path
+) -> None:
+    port = free_port()
+    (tmp_path / "rb.toml").write_text(TRIAL)
+    router = Router(port, tmp_path)
+    router.start()
+    zc = _client_args(port)
+    out = tmp_path / "rec.mcap"
+    rec_args = ("record", "--trial", "rb", "-o", str(out), "--flush-s", "0.3", *zc)
+    jdir = tmp_path / "journal"
+    try:
+        rec = procs.start("rec0", *rec_args)
+        rover = procs.start("r1", "rover", "--sim", "--id", "r1", "--trial",
+                            str(tmp_path / "rb.toml"), "--journal", str(jdir), *zc)  # fmt: skip
+        topic = keys.rover_fix("rb", "r1")
+        t_end = time.monotonic() + 30
+        while time.monotonic() < t_end and len(fix_times([out], topic)) < 30:
+            time.sleep(0.5)
+        assert len(fix_times([out], topic)) >= 30, procs.log("rec0")[-2000:]
+        os.kill(rec.pid, signal.SIGKILL)
+        rec.wait(10)
+        time.sleep(4.0)  # ~40 fixes the recorder never sees
+        procs.start("rec1", *rec_args)  # the same command line
+        time.sleep(6.0)
+        assert procs.stop(rover, 20) == 0
+        time.sleep(1.5)  # the rover's last fixes
+    finally:
+        procs.stop_all()
+        router.stop()
+    files = [out, tmp_path / "rec.1.mcap"]
+    assert files[1].exists() and not (tmp_path / "rec.2.mcap").exists()
+    assert read_recording(files[0]).truncated  # the crashed one, kept
+    journaled = fix_times(sorted(jdir.rglob("*.mcap")), topic)
+    recorded = fix_times(files, topic)
+    assert len(journaled) >= 100
+    lost = journaled - recorded
+    assert not lost, f"{len(lost)} of {len(journaled)} journaled fixes not recorded"
+    log = procs.log("rec1")
+    assert "following on from" in log, log[-2000:]
+    m = re.search(r"backfill totals r1: (\d+) gaps \((\d+) fixes missing\), (\d+) requests, "
+                  r"(\d+) fixes came \((\d+) written\)", log)  # fmt: skip
+    assert m, log[-2000:]
+    gaps, missing, _reqs, came, written = map(int, m.groups())
+    assert gaps >= 1 and missing >= 30 and written >= 30 and came >= written
