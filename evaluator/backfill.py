@@ -174,6 +174,10 @@ class Gap:
     got: set[int] = field(default_factory=set)
     tries: int = 0
     requested: bool = False
+    #: a span of unknown size (the tail of a rover's previous process run, `on_restart`): the
+    #: rover's first answer closes it (a bracketed answer holds all it has of the span)
+    open_end: bool = False
+    answered: bool = False
 
     @property
     def size(self) -> int:
@@ -312,7 +316,8 @@ class RoverBackfill:
             old = next(g for g in self.gaps if g is not self.outstanding)
             self.gaps.remove(old)
             self.count("backfill_failed")
-            self.count(MISSING, old.size - len(old.got))
+            if not old.open_end:
+                self.count(MISSING, old.size - len(old.got))
             self.log_limited(
                 "too_many_gaps",
                 logging.WARNING,
@@ -329,6 +334,30 @@ class RoverBackfill:
             seq - 1,
             n,
         )
+        self._wake()
+
+    def on_restart(
+        self, prev_seq: int, prev_t_ns: int, seq: int, t_ns: int, now: float, max_seqs: int
+    ) -> None:
+        """A fix (seq, t_ns) of a new process run of the rover (seq went back) follows the
+        latest one of the previous run (prev_seq, prev_t_ns): the fixes between them in GNSS
+        time may be missing from both runs, the previous one's tail (seqs from prev_seq + 1,
+        at most `max_seqs`, as many as the rover has: `open_end` gaps) and the new one's
+        head (seqs 0 to seq - 1, an ordinary gap)."""
+        cfg = self.cfg
+        if not cfg.enabled or t_ns <= prev_t_ns + 1:
+            return
+        if seq > 0:
+            self.on_gap(-1, prev_t_ns, seq, t_ns, now)
+        n = min(max_seqs, cfg.max_gap)
+        if n <= 0:
+            return
+        tail = split_gap(prev_seq, prev_t_ns, prev_seq + n + 1, t_ns, now + cfg.after_s,
+                         cfg.max_request)  # fmt: skip
+        for g in tail:
+            g.open_end = True
+        self.gaps += tail
+        self.count("restart_spans")
         self._wake()
 
     def on_late(self, f: Fix) -> None:
@@ -477,7 +506,10 @@ class BackfillManager:
     def _done(self, rb: RoverBackfill, g: Gap, now: float) -> None:
         if rb.outstanding is g:
             rb.outstanding = None
-        if g in rb.gaps:
+        if g.open_end and g.answered and g in rb.gaps:
+            rb.gaps.remove(g)  # all the rover has of the span came
+            rb.count("backfill_closed")
+        elif g in rb.gaps:
             # not closed by this request: ask again later (2x the wait each time)
             g.due = now + self.cfg.backoff_s * 2 ** max(0, g.tries - 1)
 
@@ -500,6 +532,7 @@ class BackfillManager:
                     "reply_error", logging.WARNING, "backfill reply error: %s", err[:200]
                 )
             elif payload is not None:
+                g.answered = True
                 self.host.backfill_reply(rid, payload, now)
 
     # ------------------------------------------------------------------ revisions
@@ -551,7 +584,8 @@ class BackfillManager:
                         if g.tries >= cfg.tries:
                             rb.gaps.remove(g)
                             rb.count("backfill_failed")
-                            rb.count(MISSING, g.size - len(g.got))
+                            if not g.open_end:  # (of an open-ended span: not known)
+                                rb.count(MISSING, g.size - len(g.got))
                             rb.log_limited(
                                 "failed",
                                 logging.WARNING,

@@ -16,7 +16,12 @@ rover's journal (`keys.rover_journal`, `navtest.backfill_query` parameters, with
 `publish=1`) for what is missing. Started again with the same command line after a crash, it
 first reads its earlier files of the same output name (`FILE.mcap`, `FILE.1.mcap`, ... or the
 rotated `FILE-NNN.mcap`; complete chunks of a crashed one): the gaps inside them and the span
-from the last fix of each rover to the first one it now receives are asked for too. Every fix
+from the last fix of each rover to the first one it now receives are asked for too. A rover
+first heard at seq 5 lost seqs 0-4 to the recording (the recorder started after it, or it had
+no link at first): they are asked for. Across a restart of the rover (its seq starts again at
+0) the fixes between the last one of its previous process run and the first of the new one in
+GNSS time are asked for: the previous run's tail as an open-ended span (seqs after its last,
+as many as the rover has in that time: `on_restart`) and the new run's head. Every fix
 of a reply is written on the rover's fix key as an individual `fix` message, as a live one
 (log time = when it came, publish time = its `t_pub_ns`; a fix already recorded in this run is
 not written again), so re-evaluation reads them like any other. Per rover it counts the gaps
@@ -89,10 +94,15 @@ def recorder_backfill() -> BackfillConfig:
     return BackfillConfig(republish=False, rate_hz=20.0, revise_window_s=0.0)
 
 
+#: the shortest interval between a rover's fixes (ns, 100 Hz) assumed where the number of seqs
+#: in a span is not known (the tail of a rover's previous process run)
+MIN_FIX_INTERVAL_NS = 10_000_000
+
 #: per-rover counters of RecordGaps (its status and log lines)
 GAP_COUNTERS = (
     "seq_gaps", "gap_fixes", "backfill_requested", "backfill_fixes", "backfill_written",
     "backfill_closed", "backfill_failed", MISSING, "backfill_errors", "backfill_rejected",
+    "seq_restarts", "restart_spans",
 )  # fmt: skip
 
 
@@ -106,6 +116,9 @@ class _Rover:
             self.counts, reorder_s=reorder_s, on_gap=self.on_gap, on_late=self.on_late
         )
         self.logged: dict[str, int] = {}
+        # seqs are counted from 0: a rover first heard at seq 5 lost 0-4 to the recorder
+        # (started after it, or the rover had no link at first); `resume` says otherwise
+        self.order.expect(0, 0)
 
     def on_gap(self, prev_seq: int, prev_t_ns: int, seq: int, t_ns: int, now: float) -> None:
         self.counts["gap_fixes"] += seq - prev_seq - 1
@@ -174,8 +187,14 @@ class RecordGaps:
             self.untracked[e.reason] += 1
             return e.reason
         o = r.order
+        prev_seq, prev_t, restarts = o.last_seq, o.last_t, r.counts["seq_restarts"]
         what = o.arrive(f, now, time.time_ns())
         o.take()  # released fixes are only followed here, not kept
+        if r.counts["seq_restarts"] > restarts and prev_t > 0:
+            # a new process run of the rover: the end of the previous one, and the start of
+            # this one, may have passed while the recorder was down or the link was
+            n = -(-(f.t_gnss_ns - prev_t) // MIN_FIX_INTERVAL_NS)
+            r.backfill.on_restart(prev_seq, prev_t, f.seq, f.t_gnss_ns, now, n)
         if o.heap:
             self._held[f.rover] = r
         return what
@@ -248,7 +267,7 @@ class RecordGaps:
         return {
             rid: {k: int(r.counts.get(k, 0)) for k in GAP_COUNTERS}
             for rid, r in sorted(self.rovers.items())
-            if r.counts.get("seq_gaps")
+            if r.counts.get("seq_gaps") or r.counts.get("restart_spans")
         }
 
     def changed(self) -> dict[str, dict[str, int]]:
@@ -424,10 +443,11 @@ class Recorder:
         for rid, c in st.items():
             log.info(
                 "%s%s: %d gaps (%d fixes missing), %d requests, %d fixes came (%d written), "
-                "%d gaps given up (%d fixes not got)",
+                "%d gaps given up (%d fixes not got); %d rover restarts (%d asked across)",
                 "backfill totals " if final else "backfill ", rid, c["seq_gaps"],
                 c["gap_fixes"], c["backfill_requested"], c["backfill_fixes"],
-                c["backfill_written"], c["backfill_failed"], c[MISSING],
+                c["backfill_written"], c["backfill_failed"], c[MISSING], c["seq_restarts"],
+                c["restart_spans"],
             )  # fmt: skip
 
     def run(self) -> int:

@@ -139,6 +139,44 @@ def test_resume_asks_from_the_last_recorded_fix_and_inner_gaps() -> None:
     assert st["seq_gaps"] == 2 and st["gap_fixes"] == 25 and st["backfill_missing"] == 0
 
 
+def test_a_rover_first_heard_after_its_start_is_asked_from_seq_0() -> None:
+    rig = Rig()
+    for s in range(20):
+        rig.live(fix(s), s * 0.1, deliver=s >= 5)
+    now = 3.0
+    for _ in range(3):
+        rig.gaps.tick(now)
+        rig.serve()
+        now += 0.1
+    assert rig.selectors == [
+        f"navtest/t/rover/r1/journal?from=0;to=4;after=0;before={T0 + 5 * STEP}"
+    ]
+    assert [d["seq"] for d in rig.written] == list(range(5))
+
+
+def test_across_a_rover_restart_the_tail_and_the_head_are_asked_for() -> None:
+    """Run A (seq 0-29) reached the recorder up to seq 19; run B (seq 0 again, 5 s later)
+    from seq 3: A's 20-29 (how many: not known to the recorder) and B's 0-2 are asked for."""
+    rig = Rig()
+    t_b = T0 + 35 * STEP
+    for s in range(30):
+        rig.live(fix(s), s * 0.1, deliver=s < 20)
+    for s in range(10):
+        rig.live(fix(s, t0=t_b), 3.5 + s * 0.1, deliver=s >= 3)
+    now = 5.0
+    for _ in range(5):
+        rig.gaps.tick(now)
+        rig.serve()
+        now += 0.1
+    got = sorted((d["t_gnss_ns"] - T0) // STEP for d in rig.written)
+    assert got == [*range(20, 30), 35, 36, 37], rig.selectors
+    st = rig.gaps.status()["r1"]
+    assert st["seq_restarts"] == 1 and st["restart_spans"] == 1
+    assert st["backfill_failed"] == 0 and not rig.gaps.rovers["r1"].backfill.gaps
+    # the tail's span: seqs from 20, bracketed by A's last fix received and B's first
+    assert any("from=20;to=" in x and f"before={t_b + 3 * STEP}" in x for x in rig.selectors)
+
+
 def test_a_reply_fix_already_recorded_is_not_written_again() -> None:
     rig = Rig()
     for s in range(30):

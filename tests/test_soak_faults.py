@@ -4,29 +4,32 @@
 
 A router, a simulated base, N simulated rovers at 10 Hz (one process each, journaling), the
 live evaluator and the recorder, all clients of the router, run for NAVTEST_SOAK_S seconds
-(default 60) while a fault strikes every NAVTEST_SOAK_FAULT_S seconds (default 5), drawn with
-NAVTEST_SOAK_SEED: a rover, the base or the evaluator killed with `kill -9` and started again
-(same command line), a rover stalled (SIGSTOP for 2 s), garbage published on a rover's fix key and on the base's
-corrections key; once, midway, the router is killed with `kill -9` and restarted on its port.
+(default 60) while a fault strikes every NAVTEST_SOAK_FAULT_S seconds (default 5): each kind
+once first (in an order drawn with NAVTEST_SOAK_SEED), then drawn at random: a rover, the
+base, the evaluator or the recorder killed with `kill -9` and started again (same command line;
+the recorder after RECORDER_DOWN_S, writing the next `soak.N.mcap`), a rover stalled (SIGSTOP
+for 2 s), a rover's link cut (each rover reaches the router through its own TCP proxy,
+tests/tcp_proxy.py: its connections closed and new ones refused for 3-8 s; the rover
+reconnects by itself and its journal fills the gap for the evaluator and the recorder),
+garbage published on a rover's fix key and on the base's corrections key; once, midway, the
+router is killed with `kill -9` and restarted on its port.
 
 At the end (after a settling time for the backfill): every fix any rover journaled is in the
-recording (0 lost), no process died that the test did not kill, and each process's RSS,
-sampled every 2 s from RSS_FROM_S after it started (a restarted rover's series goes on with
-the new process), ends within 1.5 x (or 50 MB over) the sample in the middle of its series
-(the first half is warm-up: imports, the first final's figure library, Zenoh's buffers),
-judged for a series of at least 2 minutes (NAVTEST_SOAK_S of 300 or more; the 60 s default
-only reports it). The viewer (read-only)
+recording (the union of `soak.mcap` and every `soak.N.mcap`; 0 lost), no process died that
+the test did not kill, and each process's RSS, sampled every 2 s from RSS_FROM_S after it
+started (a restarted process's series goes on with the new one), ends within 1.5 x (or 50 MB
+over) the sample in the middle of its series (the first half is warm-up: imports, the first
+final's figure library, Zenoh's buffers), judged for a series of at least 2 minutes
+(NAVTEST_SOAK_S of 300 or more; the 60 s default only reports it). The viewer (read-only)
 watches too unless NAVTEST_SOAK_VIEWER=0. The figures go to stdout and to soak.json in the
-test's directory. The evaluator is killed with `kill -9` too and restarted with its `--state`
-file. Not injected here: `kill -9` of the recorder (it does not ask the journals for what it
-missed while down; its crash recovery, `navtest recover`, is tested apart) and link cuts (need
-network namespaces: tests/test_netns.py)."""
+test's directory. The evaluator is restarted with its `--state` file."""
 
 from __future__ import annotations
 
 import json
 import os
 import random
+import re
 import signal
 import time
 from collections import Counter
@@ -35,6 +38,7 @@ from typing import Any
 
 import msgpack
 import pytest
+from tcp_proxy import TcpProxy
 from test_base import Procs, procs
 from test_reconnect import Router, _client, _client_args, free_port
 
@@ -53,6 +57,14 @@ SETTLE_S = 20.0
 RSS_FROM_S = 10.0
 #: a process's RSS is judged flat or not over at least this many samples (2 s apart)
 RSS_JUDGED_SAMPLES = 60
+#: how long a killed recorder stays down before it is started again (s)
+RECORDER_DOWN_S = 3.0
+#: how long a rover's link stays cut (s), drawn between these
+LINK_CUT_S = (3.0, 8.0)
+KINDS = (
+    "rover_kill9_restart", "rover_stall", "garbage", "base_kill9_restart",
+    "evaluator_kill9_restart", "recorder_kill9_restart", "rover_link_cut",
+)  # fmt: skip
 
 
 def _rss_kb(pid: int) -> int | None:
@@ -108,6 +120,27 @@ def _fix_keys(paths: list[Path], trial: str) -> tuple[set[tuple[str, int]], int]
     return found, junk
 
 
+_BACKFILL_LINE = re.compile(
+    r"backfill (?:totals )?(\S+): (\d+) gaps \((\d+) fixes missing\), (\d+) requests, (\d+) "
+    r"fixes came \((\d+) written\), (\d+) gaps given up \((\d+) fixes not got\)"
+)
+
+
+def _recorder_backfill(log_dir: Path) -> dict[str, int]:
+    """The recorders' backfill figures summed over their logs (each process's latest line per
+    rover: a recorder killed with `kill -9` wrote no totals, its periodic lines count)."""
+    out: Counter[str] = Counter()
+    for p in sorted(log_dir.glob("recorder*.log")):
+        last: dict[str, tuple[str, ...]] = {}
+        for m in _BACKFILL_LINE.finditer(p.read_text(errors="replace")):
+            last[m.group(1)] = m.groups()[1:]
+        for g in last.values():
+            gaps, missing, reqs, came, written, failed, not_got = map(int, g)
+            out.update(gaps=gaps, fixes_missing=missing, requests=reqs, fixes_came=came,
+                       fixes_written=written, gaps_given_up=failed, fixes_not_got=not_got)  # fmt: skip
+    return dict(out)
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(int(SOAK_S + SETTLE_S + 240))
 def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
@@ -122,13 +155,16 @@ def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
     zc = _client_args(port)
     t = str(trial_file)
     base_args = ("base", "--trial", t, *zc)
-    rover_args = {r: ("rover", "--sim", "--id", r, "--trial", t, "--journal", str(jdir), *zc)
-                  for r in ids}  # fmt: skip
+    # each rover through its own proxy, so that its link can be cut
+    proxies = {r: TcpProxy(port) for r in ids}
+    rover_args = {r: ("rover", "--sim", "--id", r, "--trial", t, "--journal", str(jdir),
+                      *_client_args(proxies[r].port)) for r in ids}  # fmt: skip
+    rec_args = ("record", "--trial", t, "-o", str(rec_path), *zc)
     # the evaluator keeps its open runs in a state file: killed and restarted, it resumes them
     ev_args = ("evaluator", "--trial", t, "--out", str(tmp_path / "reports"),
                "--state", str(tmp_path / "evaluator.state"), *zc)  # fmt: skip
     live: dict[str, Any] = {
-        "recorder": procs.start("recorder", "record", "--trial", t, "-o", str(rec_path), *zc),
+        "recorder": procs.start("recorder", *rec_args),
         "evaluator": procs.start("evaluator", *ev_args),
         "base": procs.start("base", *base_args),
     }
@@ -142,6 +178,10 @@ def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
     faults: Counter[str] = Counter()
     rss: dict[str, list[int]] = {"router": []}
     died: list[str] = []
+    #: processes killed and not yet started again: name -> when to start it
+    down: dict[str, float] = {}
+    order = list(KINDS)
+    rng.shuffle(order)
     z = _client(port)
     junk_pub = 0
     try:
@@ -162,8 +202,13 @@ def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
                     if kb is not None:
                         rss.setdefault(name, []).append(kb)
             for name, p in live.items():
-                if p.poll() is not None and name not in died:
+                if p.poll() is not None and name not in died and name not in down:
                     died.append(name)
+            for name, at in list(down.items()):
+                if now >= at:
+                    del down[name]
+                    live[name] = procs.start(f"{name}-{faults[name + '_kill9_restart']}", *rec_args)
+                    started[name] = time.monotonic()
             if not router_done and now - t0 >= SOAK_S / 2:
                 router_done = True
                 router.kill()
@@ -173,10 +218,7 @@ def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
                 faults["router_kill9_restart"] += 1
             elif now >= next_fault:
                 next_fault = now + FAULT_S
-                kind = rng.choice(
-                    ("rover_kill9_restart", "rover_stall", "garbage", "base_kill9_restart",
-                     "evaluator_kill9_restart")
-                )  # fmt: skip
+                kind = order.pop(0) if order else rng.choice(KINDS)
                 r = rng.choice(ids)
                 if kind == "base_kill9_restart":
                     os.kill(live["base"].pid, signal.SIGKILL)
@@ -193,6 +235,14 @@ def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
                     live[r].wait(10)
                     live[r] = procs.start(f"{r}-{faults[kind]}", *rover_args[r])
                     started[r] = time.monotonic()
+                elif kind == "recorder_kill9_restart":
+                    if "recorder" in down:
+                        continue  # already down: drawn again at the next fault
+                    os.kill(live["recorder"].pid, signal.SIGKILL)
+                    live["recorder"].wait(10)
+                    down["recorder"] = time.monotonic() + RECORDER_DOWN_S
+                elif kind == "rover_link_cut":
+                    proxies[r].cut(rng.uniform(*LINK_CUT_S))
                 elif kind == "rover_stall":
                     os.kill(live[r].pid, signal.SIGSTOP)
                     time.sleep(2.0)
@@ -204,6 +254,9 @@ def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
                     junk_pub += 2
                 faults[kind] += 1
             time.sleep(0.2)
+        for name in list(down):  # a recorder still down when the faults end
+            del down[name]
+            live[name] = procs.start(f"{name}-last", *rec_args)
         time.sleep(SETTLE_S)  # gaps found, asked for and republished
         for name, p in live.items():
             if p.poll() is not None and name not in died:
@@ -217,10 +270,14 @@ def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
                 if name == "base":
                     time.sleep(1.0)
         procs.stop_all()
+        for px in proxies.values():
+            px.close()
         router.stop()
 
     journaled, _ = _fix_keys(sorted(jdir.rglob("*.mcap")), "soak")
-    recorded, junk = _fix_keys([rec_path], "soak")
+    # a recorder started again writes soak.1.mcap, soak.2.mcap, ...: the recording is all of them
+    rec_files = [rec_path, *sorted(tmp_path.glob(f"{rec_path.stem}.*{rec_path.suffix}"))]
+    recorded, junk = _fix_keys(rec_files, "soak")
     lost = journaled - recorded
     lost_by_rover = Counter(r for r, _t in lost)
     report = {
@@ -228,10 +285,13 @@ def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
         "rovers": ROVERS,
         "seed": SEED,
         "faults": dict(faults),
+        "recording_files": len(rec_files),
+        "link_cuts_refused": sum(px.refused for px in proxies.values()),
         "fixes_journaled": len(journaled),
         "fixes_recorded": len(recorded & journaled),
         "fixes_lost": len(lost),
         "lost_by_rover": dict(lost_by_rover),
+        "recorder_backfill": _recorder_backfill(tmp_path),
         "garbage_recorded_on_fix_keys": junk,
         "garbage_published_on_fix_keys": junk_pub,
         "died_unplanned": died,
