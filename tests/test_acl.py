@@ -387,8 +387,9 @@ def test_queries_reach_the_evaluator_only_from_allowed_clients(pki: Path, tmp_pa
         # (egress `reply` to the evaluator, evaluator.query-delivery, is not enforced on
         # this path by zenoh 1.10: leaving it out still delivers, so it is not tested here)
         (("evaluator.query",), "evaluator", 0),
-        # nobody else may ask a rover's journal
-        ((), "recorder", 0),
+        # the recorder may too (the recording's backfill), nobody else
+        ((), "recorder", 5),
+        ((), "viewer", 0),
     ],
     ids=lambda v: (
         ",".join(v) if isinstance(v, tuple) and v else (v if isinstance(v, str) else None)
@@ -397,8 +398,8 @@ def test_queries_reach_the_evaluator_only_from_allowed_clients(pki: Path, tmp_pa
 def test_journal_backfill_query_through_router(
     pki: Path, tmp_path: Path, omit: tuple[str, ...], querier: str, expected: int
 ) -> None:
-    """The evaluator asks rover r1's journal (rover_agent.backfill) through the router; each
-    rule of the exchange is needed, and other principals get nothing."""
+    """The evaluator (and the recorder) ask rover r1's journal (rover_agent.backfill) through
+    the router; each rule of the exchange is needed, and other principals get nothing."""
     from navtest import schema
     from rover_agent.backfill import BackfillServer
 

@@ -10,7 +10,8 @@ Default permission is deny; each principal gets exactly what its process needs:
     evaluator    publishes  navtest/<t>/eval/** and navtest/<t>/evaluator/evaluator/**;
                  answers queries on both; subscribes navtest/<t>/**;
                  queries navtest/<t>/rover/*/journal (backfill of lost fixes)
-    recorder     subscribes navtest/<t>/** only
+    recorder     subscribes navtest/<t>/**; queries navtest/<t>/rover/*/journal (backfill of
+                 fixes missing from the recording); writes nothing
     viewer       subscribes navtest/<t>/**; publishes navtest/<t>/control/** only;
                  queries navtest/<t>/eval/**
     operator     publishes  navtest/<t>/control/**; queries and subscribes navtest/<t>/eval/**
@@ -109,7 +110,8 @@ def grants_for(trial: Trial, p: Principal) -> Grants:
             query=(keys.rover_journal(t, "*"),),
         )
     if p.role == "recorder":
-        return Grants(subscribe=(everything,))
+        # journal backfill of fixes missing from the recording (evaluator.recorder)
+        return Grants(subscribe=(everything,), query=(keys.rover_journal(t, "*"),))
     if p.role == "viewer":
         return Grants(
             publish=(keys.control_all(t),),
