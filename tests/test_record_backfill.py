@@ -22,6 +22,7 @@ from test_reconnect import Router, _client_args, free_port
 from evaluator.backfill import BackfillConfig
 from evaluator.recorder import Recorder, RecorderConfig, RecordGaps, recorder_backfill
 from navtest import keys, schema
+from navtest.proc import wait_until
 from navtest.recording import Recording, iter_messages, read_recording
 from navtest.zconf import ZenohOptions
 from rover_agent.backfill import BackfillServer
@@ -270,13 +271,15 @@ def test_a_recorder_killed_and_restarted_gets_the_gap_from_the_journal(
         rec.wait(10)
         time.sleep(4.0)  # ~40 fixes the recorder never sees
         procs.start("rec1", *rec_args)  # the same command line
-        time.sleep(6.0)
+        files = [out, tmp_path / "rec.1.mcap"]
+        down = fix_times(sorted(jdir.rglob("*.mcap")), topic)
+        # the restarted recorder gets what it missed (the rover's journal answers)
+        assert wait_until(lambda: down <= fix_times(files, topic), 30), procs.log("rec1")[-3000:]
         assert procs.stop(rover, 20) == 0
         time.sleep(1.5)  # the rover's last fixes
     finally:
         procs.stop_all()
         router.stop()
-    files = [out, tmp_path / "rec.1.mcap"]
     assert files[1].exists() and not (tmp_path / "rec.2.mcap").exists()
     assert read_recording(files[0]).truncated  # the crashed one, kept
     journaled = fix_times(sorted(jdir.rglob("*.mcap")), topic)
