@@ -257,7 +257,9 @@ class RoverBackfill:
     """Gaps and finished runs of one rover (held by evaluator.live.RoverLive). The hooks
     cost nothing per ordinary fix: RoverLive calls them only for a gap or a late fix."""
 
-    def __init__(self, rover_id: str, counts: Counter[str]) -> None:
+    def __init__(
+        self, rover_id: str, counts: Counter[str], logger: logging.Logger | None = None
+    ) -> None:
         self.id = rover_id
         self.counts = counts
         self.cfg = BackfillConfig()
@@ -269,7 +271,8 @@ class RoverBackfill:
         #: spans of finished runs whose fixes were let go (late fixes there are counted)
         self.expired: deque[tuple[int, int, bool, int]] = deque(maxlen=256)
         self.wake: Callable[[RoverBackfill], None] | None = None
-        self._ratelog = RateLog(log, 5.0, prefix=rover_id)
+        # (the recorder's lines go to its own logger)
+        self._ratelog = RateLog(logger or log, 5.0, prefix=rover_id)
 
     # ------------------------------------------------------------------ bookkeeping
     def count(self, key: str, n: int = 1) -> None:

@@ -111,7 +111,7 @@ class _Rover:
 
     def __init__(self, rover_id: str, reorder_s: float) -> None:
         self.counts: Counter[str] = Counter()
-        self.backfill = RoverBackfill(rover_id, self.counts)
+        self.backfill = RoverBackfill(rover_id, self.counts, log)
         self.order = RoverOrder(
             self.counts, reorder_s=reorder_s, on_gap=self.on_gap, on_late=self.on_late
         )
