@@ -210,6 +210,23 @@ def test_bad_replies_and_other_rovers_are_counted_not_written() -> None:
     assert list(small.rovers) == ["a"] and small.untracked["rover_not_followed"] == 1
 
 
+def test_requests_are_rate_limited_over_every_rover() -> None:
+    sent: list[str] = []
+    cfg = recorder_backfill()
+    cfg.rate_hz, cfg.after_s = 2.0, 0.0
+    gaps = RecordGaps("t", cfg, lambda *_a: None, lambda sel, _r, _d: sent.append(sel) or True)
+    for k in range(10):
+        rid = f"r{k}"
+        for s in (0, 1, 5):  # 2-4 missing
+            gaps.on_sample(keys.rover_fix("t", rid), fix(s, rid).to_dict(), "fix", 0.0)
+    now = 2.0
+    while now < 3.0:
+        gaps.tick(now)
+        now += 0.05
+    assert 2 <= len(sent) <= 4  # a burst of 2, then 2 a second
+    assert len({x.split("/")[3] for x in sent}) == len(sent)  # different rovers
+
+
 def test_earlier_files_are_the_chain_of_this_output_name(tmp_path: Path) -> None:
     out = tmp_path / "day.mcap"
     for name in ("day.mcap", "day.1.mcap", "day.3.mcap", "other.mcap", "day-000.mcap"):
