@@ -58,6 +58,7 @@ from evaluator.live_runs import RunSlice, dedupe_sorted, forward_gaps
 from evaluator.ordering import DUPLICATE, RoverOrder, check_columns
 from navtest import keys, schema
 from navtest.errors import NavtestError, SchemaError
+from navtest.ratelog import RateLog
 from navtest.recording import DEFAULT_CHUNK_SIZE, RecordingWriter, peek_type, read_recording
 from navtest.trial import ID_RE
 from navtest.zconf import ZenohOptions, open_session
@@ -295,6 +296,7 @@ class Recorder:
         self._w: RecordingWriter | None = None
         self._opened = 0.0
         self._session: Any = None
+        self._error_log = RateLog(log, 10.0)
         bf = cfg.backfill
         self.gaps: RecordGaps | None = None
         if bf is not None and bf.enabled:
@@ -402,7 +404,15 @@ class Recorder:
         self._write(key, payload, d, log_time_ns)
         if self.gaps is not None and mtype in ("fix", "fix_batch"):
             assert isinstance(d, dict)
-            self.gaps.on_sample(key, d, mtype, time.monotonic())
+            try:
+                self.gaps.on_sample(key, d, mtype, time.monotonic())
+            except Exception as e:  # following gaps must never cost the recording
+                self._gap_failed("on_sample", e)
+
+    def _gap_failed(self, where: str, e: Exception) -> None:
+        assert self.gaps is not None
+        self.gaps.untracked[f"internal_{where}"] += 1
+        self._error_log.hit(where, logging.ERROR, "backfill %s failed: %r", where, e)
 
     def _write(self, key: str, payload: bytes, d: Any, log_time_ns: int) -> None:
         """Write one payload (`d`: its decoded map, or None when it is not msgpack)."""
@@ -473,7 +483,10 @@ class Recorder:
                     n += 1
                 now = time.monotonic()
                 if self.gaps is not None:
-                    self.gaps.tick(now)
+                    try:
+                        self.gaps.tick(now)
+                    except Exception as e:  # (as above)
+                        self._gap_failed("tick", e)
                 if now - last_flush >= self.cfg.flush_s:
                     self._w.flush()
                     last_flush = now

@@ -43,6 +43,7 @@ from test_base import Procs, procs
 from test_reconnect import Router, _client, _client_args, free_port
 
 from navtest import keys
+from navtest.proc import wait_until
 from navtest.recording import Recording, iter_messages
 
 __all__ = ["procs"]  # the fixture, imported from test_base
@@ -172,6 +173,9 @@ def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
         live["viewer"] = procs.start(
             "viewer", "viewer", "--trial", t, "--port", str(free_port()), "--read-only", *zc
         )
+    # the recorder before the rovers (as a trial should): a rover's process run that no
+    # recorder ever saw is not known to any (a recorder asks only about the rovers it heard)
+    assert wait_until(rec_path.exists, 60), procs.log("recorder")[-2000:]
     for r in ids:
         live[r] = procs.start(r, *rover_args[r])
     started = dict.fromkeys(live, time.monotonic())
