@@ -110,7 +110,7 @@ def test_what_the_journal_lacks_is_asked_a_few_times_then_counted_missing() -> N
         rig.serve()
         now += 0.1
     st = rig.gaps.status()["r1"]
-    assert st["backfill_requested"] == 4 and st["backfill_failed"] == 1
+    assert st["backfill_requested"] == recorder_backfill().tries == 8 and st["backfill_failed"] == 1
     assert st["backfill_written"] == 5 and st["backfill_missing"] == 5
     assert sorted(d["seq"] for d in rig.written) == list(range(15, 20))
 
