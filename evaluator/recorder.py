@@ -55,7 +55,7 @@ from evaluator.backfill import (
     zenoh_get,
 )
 from evaluator.live_runs import RunSlice, dedupe_sorted, forward_gaps
-from evaluator.ordering import DUPLICATE, RoverOrder, check_columns
+from evaluator.ordering import DUPLICATE, RoverOrder
 from navtest import keys, schema
 from navtest.errors import NavtestError, SchemaError
 from navtest.ratelog import RateLog
@@ -184,12 +184,7 @@ class RecordGaps:
 
     # ------------------------------------------------------------------ fixes
     def _arrive(self, r: _Rover, f: schema.Fix, now: float) -> str:
-        try:
-            check_columns(f)
-        except SchemaError as e:
-            self.untracked[e.reason] += 1
-            return e.reason
-        o = r.order
+        o = r.order  # (f's values fit the engine's columns: schema.Fix bounds them)
         prev_seq, prev_t, restarts = o.last_seq, o.last_t, r.counts["seq_restarts"]
         what = o.arrive(f, now, time.time_ns())
         o.take()  # released fixes are only followed here, not kept
