@@ -48,6 +48,88 @@ def child_env(base: dict[str, str] | None = None) -> dict[str, str]:
     return env
 
 
+#: debugging aid, off by default: a directory where `memory_dump_from_env` writes its dumps
+MEMDUMP_ENV = "NAVTEST_MEMDUMP"
+#: seconds between two dumps (default 20)
+MEMDUMP_EVERY_ENV = "NAVTEST_MEMDUMP_S"
+
+
+def _malloc_figures() -> str:
+    """glibc's own view of the C heap (Zenoh's Rust side allocates there too): in use, free but
+    kept by malloc, mmapped; empty where there is no mallinfo2 (not glibc)."""
+    import ctypes
+
+    class MallInfo2(ctypes.Structure):
+        _fields_ = [
+            (n, ctypes.c_size_t)
+            for n in (
+                *("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks"),
+                *("uordblks", "fordblks", "keepcost"),
+            )
+        ]
+
+    try:
+        f = ctypes.CDLL("libc.so.6").mallinfo2
+    except (OSError, AttributeError):
+        return ""
+    f.restype = MallInfo2
+    m = f()
+    mb = 1 << 20
+    return (
+        f"malloc in use {m.uordblks / mb:.1f} MB, free kept {m.fordblks / mb:.1f} MB, "
+        f"mmapped {m.hblkhd / mb:.1f} MB"
+    )
+
+
+def memory_dump_from_env(name: str) -> threading.Thread | None:
+    """With $NAVTEST_MEMDUMP=DIR (a debugging aid, off by default): trace Python allocations
+    (tracemalloc) and append to DIR/<name>-<pid>.txt every $NAVTEST_MEMDUMP_S seconds (default
+    20) the RSS, glibc's heap figures, the traced Python heap, its 15 largest growths by source
+    line since the first dump and the 15 most numerous object types. Returns the daemon thread,
+    or None when the variable is unset."""
+    out_dir = os.environ.get(MEMDUMP_ENV)
+    if not out_dir:
+        return None
+    import gc
+    import tracemalloc
+    from collections import Counter
+
+    every_s = float(os.environ.get(MEMDUMP_EVERY_ENV, "20"))
+    path = Path(out_dir) / f"{name}-{os.getpid()}.txt"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tracemalloc.start(1)
+
+    def rss_mb() -> float:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+        return 0.0
+
+    def dump() -> None:
+        first: tracemalloc.Snapshot | None = None
+        t0 = time.monotonic()
+        while True:
+            time.sleep(every_s)
+            snap = tracemalloc.take_snapshot()
+            first = first or snap
+            traced, peak = tracemalloc.get_traced_memory()
+            types = Counter(type(o).__name__ for o in gc.get_objects())
+            lines = [
+                f"=== t {time.monotonic() - t0:.0f} s: RSS {rss_mb():.1f} MB; "
+                f"{_malloc_figures()}; Python traced {traced / 2**20:.1f} MB "
+                f"(peak {peak / 2**20:.1f} MB)",
+                "growth since the first dump:",
+                *(f"  {st}" for st in snap.compare_to(first, "lineno")[:15]),
+                "objects: " + ", ".join(f"{k} {n}" for k, n in types.most_common(15)),
+            ]
+            with path.open("a") as f:
+                f.write("\n".join(lines) + "\n")
+
+    t = threading.Thread(target=dump, name="navtest-memdump", daemon=True)
+    t.start()
+    return t
+
+
 def watch_parent(
     parent_pid: int, poll_s: float = ORPHAN_POLL_S, grace_s: float = ORPHAN_GRACE_S
 ) -> threading.Thread:

@@ -11,7 +11,7 @@ from collections.abc import Sequence
 from navtest import __version__
 from navtest.cliargs import add_actions
 from navtest.errors import NavtestError
-from navtest.proc import watch_parent_from_env
+from navtest.proc import memory_dump_from_env, watch_parent_from_env
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -63,6 +63,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for noisy in ("zenoh", "matplotlib", "websockets", "PIL", "asyncio"):
         logging.getLogger(noisy).setLevel(max(level, logging.WARNING))
     watch_parent_from_env()  # started by a navtest parent: stop cleanly if it dies (no orphans)
+    memory_dump_from_env(args.command)  # NAVTEST_MEMDUMP=DIR only (debugging)
     try:
         rc = args.func(args)
     except NavtestError as e:
