@@ -5,7 +5,8 @@ Embedded default (no flags): a peer on loopback with multicast scouting off. Eve
 tries to listen on the documented default endpoint DEFAULT_ENDPOINT (tcp/127.0.0.1:7447) and
 connects to it; the first process to start owns it and the others reach it (and, by gossip,
 each other). Each process also listens on an ephemeral loopback port so peers can link to it
-directly even when the default endpoint's owner exits.
+directly even when the default endpoint's owner exits. Without a configuration file, Zenoh's
+shared-memory transport is off (see `build_config_dict`).
 """
 
 from __future__ import annotations
@@ -123,6 +124,12 @@ def build_config_dict(opts: ZenohOptions) -> dict[str, Any]:
     if opts.config_file is None:
         d["scouting/multicast/enabled"] = False
         d["scouting/delay"] = 0
+        # Zenoh's implicit shared-memory transport gives every session that sends one message
+        # of 3 KB or more (a backfill batch, a final) a 16 MiB pool, and every process on the
+        # host that receives from it maps the pool: the router, recorder, evaluator and viewer
+        # each carried every rover's pool (20 rovers: +320 MB of RSS apiece, more with each
+        # restarted sender). navtest's traffic gains nothing from it; loopback TCP it is.
+        d["transport/shared_memory/enabled"] = False
     return d
 
 
