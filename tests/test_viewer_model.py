@@ -467,6 +467,23 @@ def test_intake_decodes_counts_bad_samples_and_keeps_order() -> None:
     assert "r2" not in model.rovers or len(model.rovers["r2"].track) == 0
 
 
+def test_intake_bounds_live_samples_waiting_for_the_tick() -> None:
+    from viewer.view import Intake
+
+    trial = load_trial(DEMO_TRIAL)
+    model = ViewerModel(trial)
+    intake = Intake(max_waiting=3)
+    key = "navtest/demo/rover/r1/fix"
+    taken = [
+        intake.offer(key, _fix(trial, "r1", i, float(i), 0.0).encode(), 10**18) for i in range(5)
+    ]
+    assert taken == [True, True, True, False, False]
+    assert intake.rejects == {"rover:inbox_full": 2}
+    intake.push(key, _fix(trial, "r1", 9, 9.0, 0.0).encode(), 10**18)  # replays: no bound
+    assert intake.drain(model) == 4
+    assert intake.offer(key, _fix(trial, "r1", 10, 10.0, 0.0).encode(), 10**18)
+
+
 def test_intake_counts_a_flood_of_bad_samples_in_one_log_line(
     caplog: pytest.LogCaptureFixture,
 ) -> None:

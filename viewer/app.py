@@ -158,8 +158,13 @@ class ViewerApp:
         return self.intake.rejects
 
     def push(self, key: str, payload: bytes, rx_ns: int | None = None) -> None:
-        """Enqueue a raw sample (thread-safe; called from Zenoh callbacks)."""
+        """Enqueue a raw sample (thread-safe; replays and the history query)."""
         self.intake.push(key, payload, time.time_ns() if rx_ns is None else rx_ns)
+
+    def offer(self, key: str, payload: bytes) -> bool:
+        """Enqueue a live sample from a Zenoh callback, refused and counted while the inbox is
+        full (view.Intake.offer); returns whether it was taken."""
+        return self.intake.offer(key, payload, time.time_ns())
 
     def apply(self, msg: schema.Message, rx_ns: int) -> None:
         """Apply one decoded message to the model."""

@@ -14,9 +14,12 @@ log = logging.getLogger("navtest.viewer")
 
 
 class Pushes(Protocol):
-    """Anything that takes raw samples (viewer.app.ViewerApp)."""
+    """Anything that takes raw samples (viewer.app.ViewerApp): `offer` for live ones (bounded),
+    `push` for the history query's."""
 
     def push(self, key: str, payload: bytes, rx_ns: int | None = None) -> None: ...
+
+    def offer(self, key: str, payload: bytes) -> bool: ...
 
 
 def subscribe(app: Pushes, session: Any, trial: str) -> list[Any]:
@@ -33,7 +36,7 @@ def subscribe(app: Pushes, session: Any, trial: str) -> list[Any]:
     ):
         subs.append(
             session.declare_subscriber(
-                key, lambda s: app.push(str(s.key_expr), s.payload.to_bytes())
+                key, lambda s: app.offer(str(s.key_expr), s.payload.to_bytes())
             )
         )
     return subs

@@ -36,6 +36,9 @@ F64 = npt.NDArray[np.float64]
 BASE_SILENT_S = 5.0
 #: a run request unanswered this long (s) is flagged "no answer from the evaluator"
 PENDING_WARN_S = 10.0
+#: live samples waiting for a tick at most (the evaluator's and recorder's FifoChannels hold
+#: as many): a stalled tick or a flood must not grow the inbox without bound
+MAX_WAITING = 1 << 16
 
 
 # ------------------------------------------------------------------------------ intake
@@ -45,8 +48,10 @@ class Intake:
     """Raw samples in (thread-safe `push`, from Zenoh callbacks or a replay), decoded and
     applied to a model by `drain`; bad samples are counted per "<kind>:<reason>"."""
 
-    def __init__(self) -> None:
+    def __init__(self, max_waiting: int = MAX_WAITING) -> None:
         self.inbox: queue.SimpleQueue[Sample] = queue.SimpleQueue()
+        #: `offer` refuses samples while this many wait
+        self.max_waiting = max_waiting
         self._reject_log = RateLog(log, 5.0)
         #: refused samples by "<kind>:<reason>" since the start
         self.rejects: dict[str, int] = self._reject_log.counts
@@ -54,8 +59,18 @@ class Intake:
         self.fix_count = 0
 
     def push(self, key: str, payload: bytes, rx_ns: int) -> None:
-        """Enqueue one raw sample (receipt time `rx_ns`, ns)."""
+        """Enqueue one raw sample (receipt time `rx_ns`, ns); no bound (a replay's seek feeds
+        a whole recording before it drains)."""
         self.inbox.put((key, payload, rx_ns))
+
+    def offer(self, key: str, payload: bytes, rx_ns: int) -> bool:
+        """Enqueue one live sample unless `max_waiting` already wait for the tick (then it is
+        counted as "<kind>:inbox_full"); returns whether it was taken."""
+        if self.inbox.qsize() >= self.max_waiting:
+            self.reject(key, "inbox_full", f"{self.max_waiting} samples wait for the viewer")
+            return False
+        self.inbox.put((key, payload, rx_ns))
+        return True
 
     def reject(self, key: str, reason: str, detail: str) -> None:
         """Count a refused sample; logged at most once per kind and reason every 5 s."""
