@@ -31,6 +31,7 @@ from typing import Any
 
 from evaluator.live_runs import assemble_report
 from navtest.fixes import FixArray
+from navtest.proc import watch_parent
 from navtest.trial import RoverSpec, Trial
 
 log = logging.getLogger("navtest.evaluator")
@@ -39,6 +40,11 @@ log = logging.getLogger("navtest.evaluator")
 FIGURE_BACKLOG = 32
 #: the all-runs report.json is rewritten at most this often (s) while runs keep coming
 SUMMARY_EVERY_S = 2.0
+#: the child exits this long (s) after its parent is gone, whatever it is doing: a parent
+#: killed in the middle of a `put` leaves half a job in the pipe, and the child (which holds
+#: the queue's write end too, so it never sees the end of the pipe) would wait for the rest
+#: forever (seen: orphaned writers of ~130 MB each after the soak's kill -9 of the evaluator)
+ORPHAN_GRACE_S = 30.0
 
 
 class ReportWriter:
@@ -100,12 +106,16 @@ class ReportWriter:
 # ------------------------------------------------------------------------------ the child
 
 
-def writer_main(q: Any, out_dir: str, trial: Trial, parent_pid: int) -> None:
+def writer_main(
+    q: Any, out_dir: str, trial: Trial, parent_pid: int, orphan_grace_s: float = ORPHAN_GRACE_S
+) -> None:
     """The child's loop: write each run's files, keep the all-runs report up to date."""
     # Ctrl-C and a TERM to the process group are for the parent, which ends the runs,
     # queues their files and only then tells this process to finish
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    # (its SIGTERM is ignored above: the exit after the grace is what ends an orphan)
+    watch_parent(parent_pid, grace_s=orphan_grace_s)
     # background work: the live evaluator (and the rest of the rig) comes first
     with contextlib.suppress(OSError):
         os.nice(10)

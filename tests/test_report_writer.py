@@ -109,3 +109,38 @@ def test_the_child_leaves_when_its_parent_is_gone(tmp_path: Path) -> None:
     p.join(20)
     assert p.exitcode == 0 and time.monotonic() - t0 < 15
     q.close()
+
+
+def test_an_orphan_stuck_on_half_a_job_exits_after_the_grace(tmp_path: Path) -> None:
+    """A parent killed in the middle of a `put` leaves half a job in the pipe; the child, which
+    holds the queue's write end too, would wait for the rest forever: it exits once its
+    parent has been gone for the grace (evaluator.report_writer.ORPHAN_GRACE_S)."""
+    import multiprocessing as mp
+    import struct
+    import subprocess
+    import sys
+
+    from evaluator.report_writer import writer_main
+
+    parent = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(
+        target=writer_main, args=(q, str(tmp_path), load_trial(DEMO), parent.pid, 1.0), daemon=True
+    )
+    p.start()
+    try:
+        # a message header announcing 1 MiB, then 100 bytes of it: what a kill -9 mid-put leaves
+        os.write(q._writer.fileno(), struct.pack("!i", 1 << 20) + b"x" * 100)
+        time.sleep(1.0)
+        parent.kill()
+        parent.wait(5)
+        p.join(30)
+        assert p.exitcode is not None, "the orphaned report writer is still waiting"
+    finally:
+        if p.is_alive():
+            p.kill()
+            p.join(5)
+        if parent.poll() is None:
+            parent.kill()
+            parent.wait(5)
