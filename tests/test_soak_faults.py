@@ -270,7 +270,9 @@ def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
         # the producers first, so that the recorder still takes their last fixes
         for name in (*ids, "base", "evaluator", "recorder"):
             if name in live:
-                procs.stop(live[name], 20)
+                # the evaluator publishes and writes every open run's final on its way out
+                # (about 1 s each on a loaded 2-core machine)
+                procs.stop(live[name], 20 + 5 * ROVERS if name == "evaluator" else 20)
                 if name == "base":
                     time.sleep(1.0)
         procs.stop_all()

@@ -568,3 +568,20 @@ def test_status_panels_show_each_links_state_reconnects_and_last_return() -> Non
     summary = view.summary_html([], 0, 1, 0.0, 0, 0, 0, (bline,))
     assert "caster refused" in summary
     assert view.rover_links_html(model.rover("r9")) == ""  # no status yet
+
+
+def test_a_restarted_rover_s_fixes_extend_its_track() -> None:
+    """A rover started again counts seq from 0: its new fixes (later GNSS times) are not
+    duplicates of the first run's, and a seq then names the newest fix that had it."""
+    trial = load_trial(DEMO_TRIAL)
+    m = ViewerModel(trial)
+    now = time.time_ns()
+    for i in range(10):
+        m.handle(_fix(trial, "r2", i, -60 + i * 0.5, -20.0), now)
+    m.handle(_fix(trial, "r2", 3, -60 + 3 * 0.5, -20.0), now)  # a duplicate delivery
+    for i in range(5):  # the restarted process, 60 s later
+        m.handle(_fix(trial, "r2", i, -50 + i * 0.5, -20.0, t0=10**18 + 60 * 10**9), now)
+    tr = m.rovers["r2"].track
+    assert len(tr) == 15
+    assert tr.index_of(2) == 12
+    assert tr.east_m.view[-1] == pytest.approx(-48.0, abs=1e-6)

@@ -87,8 +87,16 @@ class Track:
         return len(self.t_ns)
 
     def append(self, fixes: list[schema.Fix], frame: LocalFrame, rx_ns: int = 0) -> int:
-        """Append fixes (duplicates by seq are ignored); returns how many were new."""
-        new = [f for f in fixes if f.seq not in self._idx_by_seq]
+        """Append fixes (a fix whose seq and GNSS time were seen is a duplicate, ignored);
+        returns how many were new. A restarted rover counts seq from 0 again: its fixes are
+        new (their times differ), and a seq then names the newest fix that had it."""
+        t_seen = self.t_ns.raw
+        idx = self._idx_by_seq
+        new = []
+        for f in fixes:
+            i = idx.get(f.seq)
+            if i is None or t_seen[i] != f.t_gnss_ns:
+                new.append(f)
         if not new:
             return 0
         e, n, u = frame.to_enu(
