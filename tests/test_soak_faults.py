@@ -143,7 +143,7 @@ def _recorder_backfill(log_dir: Path) -> dict[str, int]:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(int(SOAK_S + SETTLE_S + 240))
+@pytest.mark.timeout(int(SOAK_S + SETTLE_S + 240 + 5 * ROVERS))
 def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
     rng = random.Random(SEED)
     port = free_port()
