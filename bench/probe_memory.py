@@ -19,7 +19,6 @@ import json
 import os
 import random
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -31,19 +30,11 @@ import msgpack
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+sys.path.insert(0, str(ROOT / "tests"))
+from test_reconnect import free_port, listening  # noqa: E402
+from test_soak_faults import write_trial  # noqa: E402  (the soak's trial: the probe reproduces it)
+
 from navtest.proc import child_env, wait_until  # noqa: E402
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _listening(port: int) -> bool:
-    with socket.socket() as s:
-        s.settimeout(0.2)
-        return s.connect_ex(("127.0.0.1", port)) == 0
 
 
 def _rss_kb(pid: int, field: str = "VmRSS") -> int | None:
@@ -60,29 +51,6 @@ def _rss_kb(pid: int, field: str = "VmRSS") -> int | None:
 def _kill9(p: subprocess.Popen[bytes]) -> None:
     os.kill(p.pid, signal.SIGKILL)
     p.wait(10)
-
-
-def _write_trial(path: Path, n: int) -> list[str]:
-    ids = [f"s{i}" for i in range(n)]
-    lines = [
-        'name = "soak"',
-        "origin = { lat_deg = 41.76, lon_deg = 123.42, h_m = 40.0 }",
-        'min_quality = "rtk_fixed"',
-        "[runs]",
-        'mode = "auto"',
-        "[base]",
-        'id = "b1"',
-    ]
-    for i, rid in enumerate(ids):
-        cx, cy = (i % 5) * 30.0, (i // 5) * 30.0
-        lines += [
-            "[[rover]]",
-            f'id = "{rid}"',
-            f'path = {{ kind = "circle", center_m = [{cx}, {cy}], radius_m = 10.0 }}',
-            "sim = { speed_mps = 1.5, rate_hz = 10.0, tracking_error_m = 0.05 }",
-        ]
-    path.write_text("\n".join(lines) + "\n")
-    return ids
 
 
 #: the soak's faults; router_kill9 happens once, midway
@@ -118,8 +86,8 @@ def main() -> int:
     work = Path(a.workdir or tempfile.mkdtemp(prefix="navtest-probe-"))
     work.mkdir(parents=True, exist_ok=True)
     trial = work / "probe.toml"
-    ids = _write_trial(trial, a.rovers)
-    port = _free_port()
+    ids = write_trial(trial, a.rovers)
+    port = free_port()
     zc = ["--mode", "client", "--no-default-endpoint", "--connect", f"tcp/127.0.0.1:{port}"]
     procs: dict[str, subprocess.Popen[bytes]] = {}
 
@@ -142,7 +110,7 @@ def main() -> int:
             start("router", a.router_cmd.format(port=port).split())
         else:
             start("router", [*nav, "router", "--no-acl-log", "--listen", f"tcp/127.0.0.1:{port}"])
-        return wait_until(lambda: _listening(port), 20)
+        return wait_until(lambda: listening(port), 20)
 
     if not start_router():
         print("router did not listen", file=sys.stderr)
@@ -157,7 +125,7 @@ def main() -> int:
         start("evaluator", [*nav, "evaluator", "--trial", t, "--out", str(work / "reports"),
                             "--state", str(work / "evaluator.state"), *zc], cextra)  # fmt: skip
     if "viewer" in consumers:
-        start("viewer", [*nav, "viewer", "--trial", t, "--port", str(_free_port()),
+        start("viewer", [*nav, "viewer", "--trial", t, "--port", str(free_port()),
                          "--read-only", *zc], cextra)  # fmt: skip
     start("base", [*nav, "base", "--trial", t, *zc])
     for i in range(0, len(ids), a.per_process):

@@ -41,7 +41,7 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _listening(port: int) -> bool:
+def listening(port: int) -> bool:
     with socket.socket() as s:
         s.settimeout(0.2)
         return s.connect_ex(("127.0.0.1", port)) == 0
@@ -76,7 +76,7 @@ class Router:
              "--listen", f"tcp/127.0.0.1:{self.port}"],
             cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, env=child_env(),
         )  # fmt: skip
-        assert wait_until(lambda: _listening(self.port), 20), "router did not listen"
+        assert wait_until(lambda: listening(self.port), 20), "router did not listen"
 
     def kill(self) -> None:
         assert self.proc is not None
@@ -325,7 +325,7 @@ def test_ntrip_caster_drops_and_returns(procs: Procs, tmp_path: Path) -> None:
 
     def start_caster() -> subprocess.Popen[bytes]:
         p = subprocess.Popen([sys.executable, "-c", CASTER, str(cport), frame.hex()])
-        assert wait_until(lambda: _listening(cport), 10), "caster did not listen"
+        assert wait_until(lambda: listening(cport), 10), "caster did not listen"
         return p
 
     z = open_zenoh(listen=f"tcp/127.0.0.1:{zport}")

@@ -78,7 +78,7 @@ def _rss_kb(pid: int) -> int | None:
     return None
 
 
-def _write_trial(path: Path, n: int) -> list[str]:
+def write_trial(path: Path, n: int) -> list[str]:
     ids = [f"s{i}" for i in range(n)]
     lines = [
         'name = "soak"',
@@ -148,7 +148,7 @@ def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
     rng = random.Random(SEED)
     port = free_port()
     trial_file = tmp_path / "soak.toml"
-    ids = _write_trial(trial_file, ROVERS)
+    ids = write_trial(trial_file, ROVERS)
     jdir = tmp_path / "journal"
     rec_path = tmp_path / "soak.mcap"
     router = Router(port, tmp_path)
