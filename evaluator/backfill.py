@@ -137,8 +137,9 @@ class BackfillConfig:
     enabled: bool = True
     #: how long a released gap stays open before it is asked for
     after_s: float = 1.0
-    #: requests per gap before it is abandoned
-    tries: int = 4
+    #: requests per gap before it is abandoned (8: about 2 minutes with the doubling wait,
+    #: so a rover out of reach for a link cut and a restart still fills its gaps)
+    tries: int = 8
     #: wait before the second request; doubled for each further one
     backoff_s: float = 1.0
     #: timeout of one request

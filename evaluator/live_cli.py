@@ -402,9 +402,10 @@ def register(sub: Subcommands) -> None:
     g.add_argument(
         "--backfill-tries",
         type=int,
-        default=4,
+        default=8,
         metavar="N",
-        help="requests per gap (back-off 1, 2, 4 s ...) before it is given up (default 4)",
+        help="requests per gap (back-off 1, 2, 4 s ...) before it is given up (default 8, "
+        "about 2 minutes)",
     )
     g.add_argument(
         "--revise-window-s",

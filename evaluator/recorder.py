@@ -94,7 +94,7 @@ def recorder_backfill() -> BackfillConfig:
     the replies itself), no revisions, at most 20 requests a second, and 8 tries (the waits
     between them double: about 2 minutes): a rover out of reach for a while (its link cut,
     killed and starting again) answers a later try."""
-    return BackfillConfig(republish=False, rate_hz=20.0, tries=8, revise_window_s=0.0)
+    return BackfillConfig(republish=False, rate_hz=20.0, revise_window_s=0.0)
 
 
 #: the shortest interval between a rover's fixes (ns, 100 Hz) assumed where the number of seqs
