@@ -159,6 +159,9 @@ class BackfillConfig:
     revise_window_s: float = 300.0
     #: a revision waits this long after the latest late fix (one revision per backfill)
     settle_s: float = 0.3
+    #: how long a stopping evaluator waits for the requests still being answered (a resumed
+    #: run's history, a gap) before it writes its finals
+    shutdown_wait_s: float = 30.0
 
 
 @dataclass(eq=False)
@@ -610,6 +613,15 @@ class BackfillManager:
             rb.expire(now)
             if not rb.busy:
                 del self.active[rid]
+
+    def answering(self) -> bool:
+        """Whether a rover is answering: a request out, or a gap asked before that will be
+        asked again (never without a network: nothing is ever asked)."""
+        tries = self.cfg.tries
+        return any(
+            rb.outstanding is not None or any(g.requested and g.tries < tries for g in rb.gaps)
+            for rb in self.active.values()
+        )
 
     def status(self) -> dict[str, int]:
         """Totals for the evaluator status: counters plus `gaps_open` now."""

@@ -119,12 +119,17 @@ def _backfill_config(ns: argparse.Namespace) -> Any:
         raise ConfigError(f"--backfill-after-s {ns.backfill_after_s}: expected >= 0")
     if not 1 <= ns.backfill_tries <= 100:
         raise ConfigError(f"--backfill-tries {ns.backfill_tries}: expected 1..100")
+    if ns.backfill_shutdown_wait_s < 0:
+        raise ConfigError(
+            f"--backfill-shutdown-wait-s {ns.backfill_shutdown_wait_s}: expected >= 0"
+        )
     if ns.revise_window_s < 0:
         raise ConfigError(f"--revise-window-s {ns.revise_window_s}: expected >= 0 (0: never)")
     return BackfillConfig(
         enabled=not ns.no_backfill,
         after_s=ns.backfill_after_s,
         tries=ns.backfill_tries,
+        shutdown_wait_s=ns.backfill_shutdown_wait_s,
         revise_window_s=ns.revise_window_s,
     )
 
@@ -406,6 +411,14 @@ def register(sub: Subcommands) -> None:
         metavar="N",
         help="requests per gap (back-off 1, 2, 4 s ...) before it is given up (default 8, "
         "about 2 minutes)",
+    )
+    g.add_argument(
+        "--backfill-shutdown-wait-s",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="on stop, wait at most this long for fixes the rovers' journals are still "
+        "sending before the finals are written (default 30 s)",
     )
     g.add_argument(
         "--revise-window-s",

@@ -635,8 +635,14 @@ class LiveCore:
     def _shutdown(self) -> None:
         """End of service: every rover's open run finished and its final published (each
         rover on its own: one's failure must not cost the others their finals)."""
-        # backfill replies that came in and revisions still settling go out first
+        # the fixes the rovers' journals are still sending (a resumed run's history, a gap)
+        # belong in the finals: wait for them, bounded; then replies that came in and
+        # revisions still settling go out first
         try:
+            until = time.monotonic() + self.cfg.backfill.shutdown_wait_s
+            while self._backfill.answering() and time.monotonic() < until:
+                self.step(time.monotonic())
+                time.sleep(0.02)
             self._backfill.tick(time.monotonic(), force=True)
         except Exception as e:
             self._failed("shutdown", "*", None, e)

@@ -392,3 +392,57 @@ def test_status_schema_carries_backfill_and_revision() -> None:
     d["revision"] = -1
     with pytest.raises(SchemaError):
         schema.from_dict(d, schema.FinalReport)
+
+
+def test_a_stopping_evaluator_waits_for_the_fixes_being_sent() -> None:
+    """A gap asked of the rover's journal (after a crash: a resumed run's whole history) is
+    still being answered when the evaluator stops: it waits for the answer (bounded by
+    `shutdown_wait_s`), so the final holds those fixes instead of a gap."""
+    import threading
+
+    trial = demo("control")
+    fx = sim_fixes(trial, "r2", t0_ns=T0, speed_mps=1.0, noise_m=0.02).take(slice(0, 300))
+    payloads = fix_payloads(fx, "r2")
+    withheld = set(range(150, 200))
+    srv = BackfillServer("demo", "r2", keep=10_000)
+    for s, p in enumerate(payloads):
+        srv.keep(s, int(fx.t_ns[s]), p)
+    asked: list[str] = []
+
+    def requester(selector: str, on_reply: Any, on_done: Any) -> bool:
+        params = selector.partition("?")[2]
+        asked.append(params)
+
+        def answer() -> None:  # the rover's journal takes its time (a loaded machine)
+            time.sleep(0.5)
+            for b in srv.answer(params).batches:
+                on_reply(b, None)
+            on_done()
+
+        threading.Thread(target=answer, daemon=True).start()
+        return True
+
+    cfg = BackfillConfig(after_s=1.0, revise_window_s=60.0, shutdown_wait_s=10.0)
+    ev, finals = unplugged_evaluator(EvaluatorConfig(trial=trial, reorder_s=0.5, backfill=cfg))
+    ev._backfill.requester = requester
+    t_pub = fx.t_ns + LAT
+    c_start = schema.Control(rover="r2", action="start", t_pub_ns=int(t_pub[10]) + 1, sender="t")
+    base = 1000.0
+    step_t = base
+    for i in range(len(payloads)):
+        arr = base + (int(t_pub[i]) - T0) / 1e9
+        while step_t < arr:
+            ev.step(step_t)
+            step_t += 0.01
+        if i not in withheld:
+            ev.on_fix_sample(keys.rover_fix("demo", "r2"), payloads[i], arr)
+        if i == 10:
+            ev.on_control_sample(keys.control("demo", "r2"), c_start.encode(), arr)
+    for _ in range(200):  # 2 s more of the loop: the gap is asked for
+        ev.step(step_t)
+        step_t += 0.01
+    assert asked and not finals
+    ev._shutdown()
+    assert len(finals) == 1
+    assert finals[0]["sequence"]["gaps"] == []
+    assert finals[0]["live"]["backfill_fixes"] == len(withheld)
