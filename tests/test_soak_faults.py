@@ -121,6 +121,32 @@ def _fix_keys(paths: list[Path], trial: str) -> tuple[set[tuple[str, int]], int]
     return found, junk
 
 
+_RESUMED = re.compile(r"(\S+): run (\d+) resumed \(started by \S+ at GNSS (\d+) ns\)")
+
+
+def _report_shortfall(
+    journaled: set[tuple[str, int]], reports: Path, log_dir: Path
+) -> dict[str, int]:
+    """Per final report (rover-runN): journaled fixes of its rover within the run that the
+    report does not count. The run starts at its first fix, or, for a run an evaluator
+    resumed after a crash, where the evaluator's log says it started (its history comes back
+    from the rover's journal: a report that lacks it starts later and counts fewer)."""
+    starts: dict[tuple[str, int], int] = {}
+    for p in sorted(log_dir.glob("evaluator*.log")):
+        for m in _RESUMED.finditer(p.read_text(errors="replace")):
+            starts[(m[1], int(m[2]))] = int(m[3])
+    times: dict[str, list[int]] = {}
+    for r, t in journaled:
+        times.setdefault(r, []).append(t)
+    out: dict[str, int] = {}
+    for f in sorted(reports.glob("*-run*/report.json")):
+        for run in json.loads(f.read_text())["runs"]:
+            lo = min(run["t_start_ns"], starts.get((run["rover"], run["run"]), run["t_start_ns"]))
+            n = sum(lo <= t <= run["t_end_ns"] for t in times.get(run["rover"], []))
+            out[f"{run['rover']}-run{run['run']}"] = n - run["fixes"]["total"]
+    return out
+
+
 _BACKFILL_LINE = re.compile(
     r"backfill (?:totals )?(\S+): (\d+) gaps \((\d+) fixes missing\), (\d+) requests, (\d+) "
     r"fixes came \((\d+) written\), (\d+) gaps given up \((\d+) fixes not got\)"
@@ -286,6 +312,7 @@ def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
     recorded, junk = _fix_keys(rec_files, "soak")
     lost = journaled - recorded
     lost_by_rover = Counter(r for r, _t in lost)
+    shortfall = _report_shortfall(journaled, tmp_path / "reports", tmp_path)
     report = {
         "duration_s": SOAK_S,
         "rovers": ROVERS,
@@ -302,6 +329,9 @@ def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
         "garbage_published_on_fix_keys": junk_pub,
         "died_unplanned": died,
         "final_reports": sorted(d.name for d in (tmp_path / "reports").glob("*-run*")),
+        # journaled fixes within a final's run that it does not count (0 each: every fix is
+        # in the reports too)
+        "report_shortfall": {k: v for k, v in shortfall.items() if v},
         "rss_mb": {
             k: {
                 "first": round(v[0] / 1024, 1),
@@ -321,6 +351,9 @@ def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
     assert not died, f"processes died that the test did not kill: {died}"
     assert journaled, "no fix journaled"
     assert not lost, f"{len(lost)} journaled fixes not in the recording: {dict(lost_by_rover)}"
+    with_final = {k.rsplit("-run", 1)[0] for k in shortfall}
+    assert with_final == set(ids), f"rovers without a final report: {set(ids) - with_final}"
+    assert not report["report_shortfall"], "journaled fixes missing from the final reports"
     # judged over at least 2 minutes of samples: a shorter series (the 60 s default run, a
     # router restarted midway) is all warm-up, and is only reported
     grew = {
