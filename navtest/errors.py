@@ -9,7 +9,13 @@ class NavtestError(Exception):
 
 
 class TrialError(NavtestError):
-    """A trial file is missing, unreadable, or has a wrong, missing or unknown key."""
+    """A trial file is missing, unreadable, or has a wrong, missing or unknown key.
+
+    Its message is one line (the CLI prints it as one): line breaks in the text it quotes (a
+    parser's own message, the bytes of a file) become spaces."""
+
+    def __init__(self, message: str = "") -> None:
+        super().__init__(" ".join(str(message).splitlines()))
 
 
 class ParseError(NavtestError):

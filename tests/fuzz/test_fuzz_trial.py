@@ -342,3 +342,15 @@ def test_numbers_beyond_float_range_are_trial_errors(world: Path) -> None:
     data["rover"][3]["path"]["vertices_m"][1] = [10**400, 0.0]
     with pytest.raises(TrialError, match="expected a finite number"):
         parse_trial(data, "t.toml", world)
+
+
+@pytest.mark.parametrize("data", [b'<\x00?xml version="1.0"?><kml/>', b"<kml>\x00</kml>"])
+def test_a_parser_message_with_a_line_break_is_one_line(tmp_path: Path, data: bytes) -> None:
+    """Found by fuzzing (CI tier, path files): libxml2's message for a NUL byte holds a line
+    break ("Invalid character: Char 0x0 out of allowed range\\n, line 1, ..."), and the
+    error quoted it: the CLI's one-line error became two."""
+    p = tmp_path / "m.kml"
+    p.write_bytes(data)
+    with pytest.raises(TrialError, match="invalid XML: Invalid character") as ei:
+        read_path_file(p)
+    _one_line(ei.value)
