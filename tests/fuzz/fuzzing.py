@@ -12,7 +12,8 @@ on every run, so CI is repeatable); `test_reader_long` (`@pytest.mark.fuzz_long`
 runs LONG_EXAMPLES in LONG_SHARDS shards, shard k seeded with k (repeatable too, and the shards
 can run in parallel: `pytest 'tests/fuzz/test_x.py::test_reader_long[3]'`). No example
 database. Each input must finish within
-MAX_INPUT_CPU_S of CPU time (CPU, not wall: the machines are shared). A run prints one line:
+MAX_INPUT_CPU_S of CPU time (CPU, not wall: the machines are shared; the lesser of two runs when
+the first is over). A run prints one line:
 target, inputs, seconds, slowest input. NAVTEST_FUZZ_EXAMPLES overrides FAST_EXAMPLES.
 """
 
@@ -67,10 +68,17 @@ def fuzz_tests(
     def run(n: int, shard: int | None = None) -> None:
         seen = {"inputs": 0, "worst_s": 0.0}
 
-        def one(x: T) -> None:
+        def cpu_s(x: T) -> float:
             t = time.process_time()
             check(x)
-            dt = time.process_time() - t
+            return time.process_time() - t
+
+        def one(x: T) -> None:
+            dt = cpu_s(x)
+            if dt > MAX_INPUT_CPU_S:
+                # once more: on a loaded VM one measurement can come out at 2x (seen at load
+                # 10-30 in `make fuzz`, fast on Hypothesis' replay); a slow input is slow twice
+                dt = min(dt, cpu_s(x))
             seen["inputs"] += 1
             seen["worst_s"] = max(seen["worst_s"], dt)
             assert dt <= MAX_INPUT_CPU_S, f"one input took {dt:.2f} s of CPU"
