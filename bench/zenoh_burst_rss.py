@@ -25,7 +25,9 @@ from pathlib import Path
 from typing import Any
 
 
-def _cfg(mode: str, port: int) -> Any:
+def zenoh_cfg(mode: str, port: int, shm: bool | None = None) -> Any:
+    """A loopback Zenoh config (router listening / client connecting on `port`); shared
+    memory off when `shm` is False (None: as the BURST_SHM environment variable says)."""
     import zenoh
 
     c = zenoh.Config()
@@ -33,7 +35,7 @@ def _cfg(mode: str, port: int) -> Any:
     ep = json.dumps([f"tcp/127.0.0.1:{port}"])
     c.insert_json5("listen/endpoints" if mode == "router" else "connect/endpoints", ep)
     c.insert_json5("scouting/multicast/enabled", "false")
-    if os.environ.get("BURST_SHM") == "0":
+    if shm is False or (shm is None and os.environ.get("BURST_SHM") == "0"):
         c.insert_json5("transport/shared_memory/enabled", "false")
     return c
 
@@ -41,7 +43,7 @@ def _cfg(mode: str, port: int) -> Any:
 def _role_router(port: int) -> None:
     import zenoh
 
-    s = zenoh.open(_cfg("router", port))
+    s = zenoh.open(zenoh_cfg("router", port))
     signal.sigwait({signal.SIGINT, signal.SIGTERM})
     s.close()
 
@@ -49,7 +51,7 @@ def _role_router(port: int) -> None:
 def _role_sub(port: int) -> None:
     import zenoh
 
-    s = zenoh.open(_cfg("client", port))
+    s = zenoh.open(zenoh_cfg("client", port))
     sub = s.declare_subscriber("burst/**", zenoh.handlers.FifoChannel(1 << 16))
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -66,7 +68,7 @@ def _role_sub(port: int) -> None:
 def _role_pub(port: int, n: int, size: int, per_burst: int, period_s: float) -> None:
     import zenoh
 
-    sessions = [zenoh.open(_cfg("client", port)) for _ in range(n)]
+    sessions = [zenoh.open(zenoh_cfg("client", port)) for _ in range(n)]
     pubs = [
         s.declare_publisher(
             f"burst/{i}",

@@ -9,7 +9,6 @@ prints its RSS growth per queued sample (shared memory off, as navtest's session
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import socket
@@ -19,17 +18,12 @@ import time
 from pathlib import Path
 from typing import Any
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from zenoh_burst_rss import zenoh_cfg
+
 
 def _cfg(mode: str, port: int) -> Any:
-    import zenoh
-
-    c = zenoh.Config()
-    c.insert_json5("mode", json.dumps(mode))
-    ep = json.dumps([f"tcp/127.0.0.1:{port}"])
-    c.insert_json5("listen/endpoints" if mode == "router" else "connect/endpoints", ep)
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("transport/shared_memory/enabled", "false")
-    return c
+    return zenoh_cfg(mode, port, shm=False)
 
 
 def _rss_mb() -> float:
