@@ -312,19 +312,30 @@ class Recorder:
         assert self.cfg.backfill is not None
         return zenoh_get(self._session, selector, on_reply, on_done, self.cfg.backfill.timeout_s)
 
+    def _name(self, k: int) -> Path:
+        """The k-th file name of this output: `OUT.mcap`, `OUT.1.mcap`, ... (k = 0, 1, ...), or
+        with rotation `OUT-000.mcap`, `OUT-001.mcap`, ..."""
+        out = self.cfg.output
+        suffix = out.suffix or ".mcap"
+        if self._rotating():
+            return out.with_name(f"{out.stem}-{k:03d}{suffix}")
+        return out if k == 0 else out.with_name(f"{out.stem}.{k}{suffix}")
+
+    def _rotating(self) -> bool:
+        return self.cfg.rotate_bytes is not None or self.cfg.rotate_s is not None
+
     def earlier_files(self) -> list[Path]:
         """The files of this output name that exist already (an earlier run of the same
         command line): `OUT.mcap`, `OUT.1.mcap`, ... up to the first free name, or every
         rotated `OUT-NNN.mcap`."""
         out = self.cfg.output
-        suffix = out.suffix or ".mcap"
-        if self.cfg.rotate_bytes is None and self.cfg.rotate_s is None:
-            found, p, k = [], out, 0
-            while p.exists():
+        if not self._rotating():
+            found, k = [], 0
+            while (p := self._name(k)).exists():
                 found.append(p)
                 k += 1
-                p = out.with_name(f"{out.stem}.{k}{suffix}")
             return found
+        suffix = out.suffix or ".mcap"
         pat = re.compile(re.escape(out.stem) + r"-[0-9]{3,}" + re.escape(suffix))
         return sorted(p for p in out.parent.glob(f"{out.stem}-*{suffix}") if pat.fullmatch(p.name))
 
@@ -357,19 +368,13 @@ class Recorder:
         again with the same command line after a crash keeps the crashed file): the name
         takes the next free number instead, `OUT.1.mcap`, `OUT.2.mcap`, ... (rotated files:
         the next free `OUT-NNN.mcap`)."""
-        out = self.cfg.output
-        suffix = out.suffix or ".mcap"
-        if self.cfg.rotate_bytes is None and self.cfg.rotate_s is None:
-            p, k = out, 0
-            while p.exists():
-                k += 1
-                p = out.with_name(f"{out.stem}.{k}{suffix}")
-        else:
-            k = len(self.files)
-            while (p := out.with_name(f"{out.stem}-{k:03d}{suffix}")).exists():
-                k += 1
-        if p != out and not self.files:
-            log.warning("%s exists (an earlier recording, kept): recording to %s", out, p)
+        k = len(self.files) if self._rotating() else 0
+        while (p := self._name(k)).exists():
+            k += 1
+        if p != self.cfg.output and not self.files:
+            log.warning(
+                "%s exists (an earlier recording, kept): recording to %s", self.cfg.output, p
+            )
         return p
 
     def _open(self) -> RecordingWriter:
