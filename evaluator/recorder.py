@@ -368,12 +368,12 @@ class Recorder:
         again with the same command line after a crash keeps the crashed file): the name
         takes the next free number instead, `OUT.1.mcap`, `OUT.2.mcap`, ... (rotated files:
         the next free `OUT-NNN.mcap`)."""
-        k = len(self.files) if self._rotating() else 0
+        k0 = k = len(self.files) if self._rotating() else 0
         while (p := self._name(k)).exists():
             k += 1
-        if p != self.cfg.output and not self.files:
+        if k > k0:
             log.warning(
-                "%s exists (an earlier recording, kept): recording to %s", self.cfg.output, p
+                "%s exists (an earlier recording, kept): recording to %s", self._name(k0), p
             )
         return p
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -257,3 +258,20 @@ def test_a_restarted_recorder_keeps_the_crashed_file(tmp_path: Path) -> None:
         (tmp_path / f"day-{k:03d}.mcap").write_bytes(b"x")
     rot = Recorder(RecorderConfig(trial="rec", output=out, zenoh=ZenohOptions(), rotate_s=60.0))
     assert rot._path() == tmp_path / "day-003.mcap"
+
+
+def test_a_fresh_rotated_recording_says_nothing_of_an_earlier_one(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Rotated files start at OUT-000.mcap: that the name is not OUT.mcap itself is no sign
+    of an earlier recording (the warning is for a name already taken)."""
+    from evaluator.recorder import Recorder, RecorderConfig
+
+    out = tmp_path / "day.mcap"
+    rot = Recorder(RecorderConfig(trial="rec", output=out, zenoh=ZenohOptions(), rotate_s=60.0))
+    with caplog.at_level(logging.WARNING, logger="navtest.record"):
+        assert rot._path() == tmp_path / "day-000.mcap"
+        assert not caplog.messages
+        (tmp_path / "day-000.mcap").write_bytes(b"x")
+        assert rot._path() == tmp_path / "day-001.mcap"
+    assert any("day-000.mcap exists" in m for m in caplog.messages)
