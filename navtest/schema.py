@@ -52,10 +52,6 @@ class Range:
         return f"a value in [{self.lo}, {self.hi}]"
 
 
-def _range(lo: float, hi: float) -> Range:
-    return Range(lo, hi)
-
-
 _nonneg = Range(0, math.inf)
 
 #: what the engine's integer columns hold (navtest.fixes.COLUMNS: times and seq int64, sats
@@ -358,15 +354,15 @@ class Fix(Message):
 
     TYPE: ClassVar[str] = "fix"
     rover: str
-    seq: int = check(_range(0, I64_MAX))
-    t_gnss_ns: int = check(_range(0, I64_MAX))
-    t_pub_ns: int = check(_range(0, I64_MAX))
-    lat_deg: float = check(_range(-90.0, 90.0))
-    lon_deg: float = check(_range(-180.0, 360.0))
+    seq: int = check(Range(0, I64_MAX))
+    t_gnss_ns: int = check(Range(0, I64_MAX))
+    t_pub_ns: int = check(Range(0, I64_MAX))
+    lat_deg: float = check(Range(-90.0, 90.0))
+    lon_deg: float = check(Range(-180.0, 360.0))
     h_m: float = 0.0
     #: NMEA GGA quality: 0 invalid, 1 single, 2 DGPS, 4 RTK fixed, 5 RTK float, 6 DR
-    quality: int = check(_range(0, 9), 0)
-    sats: int | None = check(_range(0, I16_MAX), None)
+    quality: int = check(Range(0, 9), 0)
+    sats: int | None = check(Range(0, I16_MAX), None)
     hdop: float | None = None
     h_acc_m: float | None = None
     speed_mps: float | None = None
