@@ -54,6 +54,21 @@ def break_gaps(t_s: Any, y: Any) -> tuple[F64, F64]:
     return np.insert(t, at, mid), np.insert(v, at, np.nan)
 
 
+def _over_time(
+    ax: Any, s: dict[str, Any], key: str, scale: float, ylabel: str, title: str,
+    zero_line: bool = True,
+) -> None:  # fmt: skip
+    """One panel of a series against the time since the first used fix (`scale` x its
+    values), broken at gaps; a line at 0 for a signed one."""
+    if key in s:
+        ax.plot(*break_gaps(s["t_s"], np.asarray(s[key], dtype=np.float64) * scale), lw=0.8)
+    if zero_line:
+        ax.axhline(0, color="k", lw=0.5)
+    ax.set_xlabel("time since first used fix (s)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+
+
 def figure_run(item: dict[str, Any], path: Path) -> None:
     """One PNG per run: planned vs actual path, error, distribution, speed, heading."""
     plt = _pyplot()
@@ -100,13 +115,7 @@ def figure_run(item: dict[str, Any], path: Path) -> None:
     ax.set_ylabel("north (m)")
     ax.set_title("planned vs actual path")
     ax.legend(loc="best", fontsize=8)
-    ax = axs[0, 1]
-    if "error_m" in s:
-        ax.plot(*break_gaps(s["t_s"], s["error_m"]), lw=0.8)
-    ax.axhline(0, color="k", lw=0.5)
-    ax.set_xlabel("time since first used fix (s)")
-    ax.set_ylabel("signed error (m)")
-    ax.set_title("position error over time")
+    _over_time(axs[0, 1], s, "error_m", 1.0, "signed error (m)", "position error over time")
     ax = axs[1, 0]
     d = item["distribution"]
     probs = [0.0 if v is None else v for v in d["probability"]]
@@ -116,19 +125,10 @@ def figure_run(item: dict[str, Any], path: Path) -> None:
     ax.set_xlabel(f"signed error (m), bins of {w:g} m (grey: tails)")
     ax.set_ylabel("probability")
     ax.set_title("error distribution")
-    ax = axs[1, 1]
-    if "speed_mps" in s:
-        ax.plot(*break_gaps(s["t_s"], np.asarray(s["speed_mps"]) * 3.6), lw=0.8)
-    ax.set_xlabel("time since first used fix (s)")
-    ax.set_ylabel(f"speed (km/h, {item['speed_source']})")
-    ax.set_title("speed over time")
-    ax = axs[2, 0]
-    if "heading_error_deg" in s:
-        ax.plot(*break_gaps(s["t_s"], s["heading_error_deg"]), lw=0.8)
-    ax.axhline(0, color="k", lw=0.5)
-    ax.set_xlabel("time since first used fix (s)")
-    ax.set_ylabel("heading deviation (deg)")
-    ax.set_title("heading minus path tangent over time")
+    _over_time(axs[1, 1], s, "speed_mps", 3.6, f"speed (km/h, {item['speed_source']})",
+               "speed over time", zero_line=False)  # fmt: skip
+    _over_time(axs[2, 0], s, "heading_error_deg", 1.0, "heading deviation (deg)",
+               "heading minus path tangent over time")  # fmt: skip
     ax = axs[2, 1]
     ax.axis("off")
     er = item["error_m"]
