@@ -6,7 +6,10 @@ fixes between are missing: a `Gap` of seqs `lo..hi` bracketed by the GNSS times 
 fixes around it. A `seq` that goes backwards is a rover restart (seq starts at 0 in every
 process run of the rover): it is no gap, and nothing is asked across it. The bracket goes with
 every request (`after=`/`before=`), so the rover answers only fixes of that span even when its
-seq numbers repeat across restarts (rover_agent.backfill).
+seq numbers repeat across restarts (rover_agent.backfill). A span whose seqs are not known (a
+resumed run's history after the evaluator's own restart: the rover may have restarted in it,
+counting from 0 again) is asked for by time alone (`after=..;before=..`, `on_span`), in pieces
+of at most `max_request` fixes at 100 Hz.
 
 Requests: a gap still open `after_s` (1 s) after its release is asked of the rover with an
 asynchronous `get` on `navtest/<trial>/rover/<rover>/journal?from=..;to=..;after=..;before=..;
@@ -66,6 +69,10 @@ BACKFILL_COUNTERS = (
     "seq_gaps", "backfill_requested", "backfill_fixes", "backfill_closed", "backfill_failed",
     "backfill_errors", "late_into_final", "late_after_final", "revisions",
 )  # fmt: skip
+
+#: the highest fix rate assumed where a span's number of fixes is not known (pieces of a
+#: request by time hold at most `max_request` fixes at this rate)
+MAX_FIX_RATE_HZ = 100
 
 #: fixes of the gaps given up that never arrived (per rover only: not in BACKFILL_COUNTERS)
 MISSING = "backfill_missing"
@@ -167,7 +174,8 @@ class BackfillConfig:
 @dataclass(eq=False)
 class Gap:
     """Missing seqs `lo..hi` of a rover between GNSS times `after_t_ns` and `before_t_ns`
-    (exclusive, ns); `got` holds the seqs that arrived since."""
+    (exclusive, ns); `got` holds the seqs that arrived since. A gap `by_time` is every fix
+    of the bracket whatever its seq (`lo`/`hi` unused, `got` holds GNSS times; `open_end`)."""
 
     lo: int
     hi: int
@@ -182,6 +190,7 @@ class Gap:
     #: rover's first answer closes it (a bracketed answer holds all it has of the span)
     open_end: bool = False
     answered: bool = False
+    by_time: bool = False
 
     @property
     def size(self) -> int:
@@ -190,16 +199,27 @@ class Gap:
 
     @property
     def complete(self) -> bool:
-        """Every missing fix arrived."""
-        return len(self.got) >= self.size
+        """Every missing fix arrived (a gap by time: only its answer says so)."""
+        return not self.by_time and len(self.got) >= self.size
 
     def covers(self, seq: int, t_ns: int) -> bool:
         """Whether a fix with this seq and GNSS time (ns) is one of the missing ones."""
-        return self.lo <= seq <= self.hi and self.after_t_ns < t_ns < self.before_t_ns
+        return (self.by_time or self.lo <= seq <= self.hi) and (
+            self.after_t_ns < t_ns < self.before_t_ns
+        )
+
+    def describe(self) -> str:
+        """`seq A-B` or `GNSS A-B ns`, for log lines."""
+        if self.by_time:
+            return f"GNSS {self.after_t_ns}-{self.before_t_ns} ns"
+        return f"seq {self.lo}-{self.hi}"
 
     def parameters(self, publish: bool = True) -> str:
         """Selector parameters asking for the seqs still missing (from the first to the last
-        of them) inside the gap's GNSS-time bracket, republished unless `publish` is False."""
+        of them) inside the gap's GNSS-time bracket, republished unless `publish` is False;
+        for a gap by time, every fix of the bracket."""
+        if self.by_time:
+            return BackfillRequest.between(self.after_t_ns, self.before_t_ns, publish).parameters()
         lo, hi = self.lo, self.hi
         while lo in self.got and lo < hi:
             lo += 1
@@ -328,10 +348,9 @@ class RoverBackfill:
             self.log_limited(
                 "too_many_gaps",
                 logging.WARNING,
-                "more than %d open gaps: gave up seq %d-%d",
+                "more than %d open gaps: gave up %s",
                 cfg.max_gaps,
-                old.lo,
-                old.hi,
+                old.describe(),
             )
         self.log_limited(
             "gap",
@@ -367,14 +386,38 @@ class RoverBackfill:
         self.count("restart_spans")
         self._wake()
 
+    def on_span(self, after_t_ns: int, before_t_ns: int, now: float) -> None:
+        """Every fix strictly between these GNSS times (ns) may be missing, whatever its seq
+        (ordering.RoverOrder.expect_after: a resumed run's history): asked for by time, in
+        pieces of at most `max_request` fixes at `MAX_FIX_RATE_HZ`."""
+        cfg = self.cfg
+        if not cfg.enabled or before_t_ns <= after_t_ns + 1:
+            return
+        step = max(1, cfg.max_request) * (10**9 // MAX_FIX_RATE_HZ)
+        lo = after_t_ns
+        while lo < before_t_ns - 1:
+            hi = min(before_t_ns, lo + step + 1)
+            self.gaps.append(Gap(0, -1, lo, hi, now + cfg.after_s, open_end=True, by_time=True))
+            lo = hi - 1  # (the brackets are exclusive: the pieces meet without a hole)
+        self.count("restart_spans")
+        self.log_limited(
+            "span",
+            logging.INFO,
+            "fixes of GNSS %d-%d ns missing (any seq): asked for by time",
+            after_t_ns,
+            before_t_ns,
+        )
+        self._wake()
+
     def on_late(self, f: Fix) -> None:
         """A late fix arrived: it may fill a gap."""
         seq, t = f.seq, f.t_gnss_ns
         for g in self.gaps:
             if g.covers(seq, t):
-                if seq in g.got:
+                key = t if g.by_time else seq
+                if key in g.got:
                     return
-                g.got.add(seq)
+                g.got.add(key)
                 if g.requested:
                     self.count("backfill_fixes")
                 if g.complete:
@@ -384,9 +427,8 @@ class RoverBackfill:
                         self.log_limited(
                             "closed",
                             logging.INFO,
-                            "backfill of seq %d-%d complete (%d fixes, %d request(s))",
-                            g.lo,
-                            g.hi,
+                            "backfill of %s complete (%d fixes, %d request(s))",
+                            g.describe(),
                             g.size,
                             g.tries,
                         )
@@ -502,9 +544,8 @@ class BackfillManager:
         rb.log_limited(
             "request",
             logging.INFO,
-            "asking the rover for seq %d-%d (try %d of %d): %s",
-            g.lo,
-            g.hi,
+            "asking the rover for %s (try %d of %d): %s",
+            g.describe(),
             g.tries,
             self.cfg.tries,
             selector,
@@ -596,13 +637,10 @@ class BackfillManager:
                             rb.log_limited(
                                 "failed",
                                 logging.WARNING,
-                                "backfill of seq %d-%d abandoned after %d requests (%d of %d "
-                                "fixes arrived)",
-                                g.lo,
-                                g.hi,
+                                "backfill of %s abandoned after %d requests (%d fixes arrived)",
+                                g.describe(),
                                 g.tries,
                                 len(g.got),
-                                g.size,
                             )
                         elif self._bucket is None or self._bucket.take(now):
                             self._send(rb, g, now)

@@ -72,6 +72,7 @@ class RoverLive:
             max_behind_ns=max_behind_ns,
             on_gap=self.backfill.on_gap,
             on_late=self._late,
+            on_span=self.backfill.on_span,
         )
         self.pacing = Pacing()
         self.controls: deque[PendingControl] = deque()

@@ -3,9 +3,11 @@
 Per rover with a run so far: how many runs it finished, and of its open run the number, how
 it started, its GNSS-time start and the seq of its first fix. The fixes are not in it: a
 restarted evaluator (the same command line) marks every fix of the open run as missing, so
-the first fix it then receives opens a seq gap from the run's first seq, which the journal
-backfill (evaluator.backfill) asks of the rover; those fixes arrive as late fixes and join the
-open run, and its final equals that of an evaluator that never stopped. Finished runs were
+the first fix it then receives opens a span from the run's GNSS-time start, which the journal
+backfill (evaluator.backfill) asks of the rover by time, whatever the seqs (the rover may have
+restarted within the run, counting from 0 again; the first seq is kept for the log); those
+fixes arrive as late fixes and join the open run, and its final equals that of an evaluator
+that never stopped. Finished runs were
 reported already and are not resumed; controls sent while the evaluator was down are not seen
 (`navtest run` repeats a control only for seconds). A run of the auto mode resumes as a run
 that ends by a control or at the end of the data (its segmenter's state is not kept).
@@ -82,7 +84,8 @@ def resume(r: RoverLive, st: RoverState) -> None:
     tr.control("start", o.t_start_ns)
     if tr.open is not None:
         tr.open.started_by = o.started_by
-    r.order.expect(o.first_seq, o.t_start_ns - 1)
+    # by time: the rover may have restarted within the run, counting its seqs from 0 again
+    r.order.expect_after(o.t_start_ns - 1)
 
 
 def to_json(trial: str, evaluator: str, rovers: dict[str, RoverState]) -> dict[str, Any]:

@@ -12,6 +12,9 @@ Rules, per rover:
   GNSS-time order (a seq still missing then is a gap, reported to `on_gap`);
 - a seq that goes back while GNSS time goes on is a restart of the rover's agent: released at
   once (`seq_restarts`), nothing earlier can still be on its way;
+- after `expect_after(t)` (a restarted evaluator's open run, a restarted recorder) the next
+  fix is released at once, and `on_span` is told of the GNSS-time span between `t` and it:
+  its fixes are missing whatever their seqs (the rover may have restarted meanwhile);
 - a fix no newer than what was released is `late`, handed to `on_late` (it still joins its
   run: the final report is computed from the run's fixes in time order);
 - a GNSS time more than `max_ahead_ns` past the wall clock, or more than `max_behind_ns`
@@ -70,6 +73,9 @@ def fix_columns(fixes: Sequence[Fix]) -> tuple[FixArray, I64]:
 #: `on_gap(prev_seq, prev_t_ns, seq, t_ns, now)`: released fixes (prev_seq, prev_t_ns) and
 #: (seq, t_ns) follow each other with seqs missing between
 OnGap = Callable[[int, int, int, int, float], None]
+#: `on_span(after_t_ns, before_t_ns, now)`: the fixes strictly between these GNSS times (ns)
+#: are missing, whatever their seqs (`RoverOrder.expect_after`)
+OnSpan = Callable[[int, int, float], None]
 #: `on_late(fix, now)`: a fix no newer than what was released arrived
 OnLate = Callable[[Fix, float], None]
 
@@ -87,6 +93,7 @@ class RoverOrder:
         max_behind_ns: int = 86_400 * 10**9,
         on_gap: OnGap | None = None,
         on_late: OnLate | None = None,
+        on_span: OnSpan | None = None,
     ) -> None:
         self.counts = counts
         self.reorder_s = reorder_s
@@ -94,6 +101,9 @@ class RoverOrder:
         self.max_behind_ns = max_behind_ns
         self.on_gap = on_gap
         self.on_late = on_late
+        self.on_span = on_span
+        #: `expect_after`'s time: the next release tells `on_span` of the span from it
+        self.span_after_t: int | None = None
         self.seen_new: set[int] = set()
         self.seen_old: set[int] = set()
         #: the reorder buffer: (GNSS ns, seq, arrival s, tie-break, fix)
@@ -164,6 +174,10 @@ class RoverOrder:
     def _release(self, f: Fix, now: float) -> None:
         if f.seq > self.last_seq + 1 and self.started and self.on_gap is not None:
             self.on_gap(self.last_seq, self.last_t, f.seq, f.t_gnss_ns, now)
+        if self.span_after_t is not None:
+            after, self.span_after_t = self.span_after_t, None
+            if self.on_span is not None and f.t_gnss_ns > after + 1:
+                self.on_span(after, f.t_gnss_ns, now)
         self.started = True
         self.last_t = f.t_gnss_ns
         self.last_seq = f.seq
@@ -198,10 +212,21 @@ class RoverOrder:
 
     def expect(self, first_seq: int, after_t_ns: int) -> None:
         """Count the fixes from seq `first_seq`, GNSS time after `after_t_ns`, as missing
-        (a restarted evaluator's open run): the next fix released opens a gap from there."""
+        (the seqs of a rover not heard before count from 0): the next fix released opens a
+        gap from there."""
         self.started = True
         self.last_seq = self.max_seq = first_seq - 1
         self.last_t = after_t_ns
+
+    def expect_after(self, after_t_ns: int) -> None:
+        """Count every fix after GNSS time `after_t_ns` as missing, whatever its seq (a
+        restarted evaluator's open run, a restarted recorder: the rover may have restarted
+        too, counting seqs from 0 again): the next fix is released at once and `on_span` is
+        told of the span up to it; earlier fixes are late."""
+        self.started = False
+        self.last_seq = self.max_seq = -1
+        self.last_t = after_t_ns
+        self.span_after_t = after_t_ns
 
     # ------------------------------------------------------------------ taking
     def take(self, limit_t_pub_ns: int | None = None) -> list[Fix]:

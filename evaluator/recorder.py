@@ -15,8 +15,9 @@ reorder window and gaps of `evaluator.ordering.RoverOrder`, the requests of
 rover's journal (`keys.rover_journal`, `navtest.backfill_query` parameters, without
 `publish=1`) for what is missing. Started again with the same command line after a crash, it
 first reads its earlier files of the same output name (`FILE.mcap`, `FILE.1.mcap`, ... or the
-rotated `FILE-NNN.mcap`; complete chunks of a crashed one): the gaps inside them and the span
-from the last fix of each rover to the first one it now receives are asked for too. A rover
+rotated `FILE-NNN.mcap`; complete chunks of a crashed one): the gaps inside them are asked for,
+and the span from the last fix of each rover to the first one it now receives by GNSS time
+(`after=..;before=..`: every fix of it, of whichever process run of the rover). A rover
 first heard at seq 5 lost seqs 0-4 to the recording (the recorder started after it, or it had
 no link at first): they are asked for. Across a restart of the rover (its seq starts again at
 0) the fixes between the last one of its previous process run and the first of the new one in
@@ -46,6 +47,7 @@ from typing import Any
 import msgpack
 
 from evaluator.backfill import (
+    MAX_FIX_RATE_HZ,
     MISSING,
     BackfillConfig,
     BackfillManager,
@@ -97,10 +99,6 @@ def recorder_backfill() -> BackfillConfig:
     return BackfillConfig(republish=False, rate_hz=20.0, revise_window_s=0.0)
 
 
-#: the shortest interval between a rover's fixes (ns, 100 Hz) assumed where the number of seqs
-#: in a span is not known (the tail of a rover's previous process run)
-MIN_FIX_INTERVAL_NS = 10_000_000
-
 #: per-rover counters of RecordGaps (its status and log lines)
 GAP_COUNTERS = (
     "seq_gaps", "gap_fixes", "backfill_requested", "backfill_fixes", "backfill_written",
@@ -116,7 +114,11 @@ class _Rover:
         self.counts: Counter[str] = Counter()
         self.backfill = RoverBackfill(rover_id, self.counts, log)
         self.order = RoverOrder(
-            self.counts, reorder_s=reorder_s, on_gap=self.on_gap, on_late=self.on_late
+            self.counts,
+            reorder_s=reorder_s,
+            on_gap=self.on_gap,
+            on_late=self.on_late,
+            on_span=self.backfill.on_span,
         )
         self.logged: dict[str, int] = {}
         # seqs are counted from 0: a rover first heard at seq 5 lost 0-4 to the recorder
@@ -170,8 +172,8 @@ class RecordGaps:
 
     def resume(self, fixes_by_rover: dict[str, tuple[Any, Any]], now: float) -> None:
         """The fixes of the earlier files (rover -> (FixArray, publish times)): the gaps inside
-        them are asked for, and from each rover's last fix on, seqs count as missing until the
-        first fix received now (a gap to ask for when it is not the next seq)."""
+        them are asked for, and every fix after each rover's last one up to the first received
+        now is asked for by GNSS time (whatever its seq: the rover may have restarted too)."""
         for rid, (fx, tp) in fixes_by_rover.items():
             r = self._rover(rid)
             if r is None or len(fx) == 0:
@@ -180,7 +182,8 @@ class RecordGaps:
             seq, t = fx.seq, fx.t_ns
             for i in forward_gaps(seq).tolist():
                 r.on_gap(int(seq[i]), int(t[i]), int(seq[i + 1]), int(t[i + 1]), now)
-            r.order.expect(int(seq[-1]) + 1, int(t[-1]))
+            # (by time: the rover may have restarted meanwhile, its seqs counting from 0)
+            r.order.expect_after(int(t[-1]))
 
     # ------------------------------------------------------------------ fixes
     def _arrive(self, r: _Rover, f: schema.Fix, now: float) -> str:
@@ -191,7 +194,7 @@ class RecordGaps:
         if r.counts["seq_restarts"] > restarts and prev_t > 0:
             # a new process run of the rover: the end of the previous one, and the start of
             # this one, may have passed while the recorder was down or the link was
-            n = -(-(f.t_gnss_ns - prev_t) // MIN_FIX_INTERVAL_NS)
+            n = -(-(f.t_gnss_ns - prev_t) * MAX_FIX_RATE_HZ // 10**9)
             r.backfill.on_restart(prev_seq, prev_t, f.seq, f.t_gnss_ns, now, n)
         if o.heap:
             self._held[f.rover] = r

@@ -4,9 +4,11 @@ The rover declares a queryable on `keys.rover_journal(trial, rover)`
 (`navtest/<trial>/rover/<rover>/journal`). A `get` with selector parameters
 
     from=<seq>;to=<seq>[;after=<t_gnss_ns>][;before=<t_gnss_ns>][;publish=1]
+    after=<t_gnss_ns>;before=<t_gnss_ns>[;publish=1]
 
-(`from`/`to` inclusive; `after`/`before` exclusive GNSS-time bounds, ns) is answered with the
-fixes it has in that range as `schema.FixBatch` replies of at most `MAX_FIXES_PER_REPLY` items,
+(`from`/`to` inclusive; `after`/`before` exclusive GNSS-time bounds, ns; the second form asks
+for every fix in the bracket, whatever its seq, the earliest `MAX_REQUEST_SPAN` of them) is
+answered with the fixes it has in that range, in GNSS-time order, as `schema.FixBatch` replies of at most `MAX_FIXES_PER_REPLY` items,
 each item exactly the map that was published (or would have been) as a `fix`. Nothing found: one
 empty FixBatch (so the asker knows the rover answered). Bad parameters: one error reply whose
 text starts with the reason (`missing_param: ...`, `bad_param: ...`, `bad_range: ...`); the rover
@@ -25,6 +27,9 @@ GNSS-time bounds `after`/`before` (the fixes that bracket the gap) make a reques
 only fixes inside them are returned, so a restarted rover never answers with another process
 run's fixes of the same seq, and a gap lost before a restart is still found in the older
 journal file. Without bounds the newest fix of each seq wins (ring, then newest file first).
+A span that may hold fixes of several process runs (a run a restarted evaluator resumes, the
+time a restarted recorder was down) is asked for by time alone: every fix in it, each of its
+process runs, keyed by (GNSS time, seq).
 
 A rover killed while it had no Zenoh link starts again with a new seq count, so no request
 reaches back to what its previous run journaled meanwhile: `undelivered` finds those fixes
@@ -53,7 +58,7 @@ from typing import Any
 import msgpack
 
 from navtest import keys, schema
-from navtest.backfill_query import BackfillRequest, parse_request
+from navtest.backfill_query import MAX_REQUEST_SPAN, BackfillRequest, parse_request
 from navtest.errors import ConfigError, SchemaError
 
 log = logging.getLogger("navtest.rover")
@@ -118,8 +123,9 @@ class FixRing:
             with self._mx:
                 self._d.append((seq, t_gnss_ns, payload))
 
-    def find(self, req: BackfillRequest) -> dict[int, bytes]:
-        """seq -> payload of the kept fixes that answer `req` (the newest of a repeated seq)."""
+    def find(self, req: BackfillRequest) -> dict[tuple[int, int], bytes]:
+        """(GNSS ns, seq) -> payload of the kept fixes that answer `req`: by seq, the newest
+        of a repeated seq; by time (`req.by_time`), every one in the bracket."""
         if not self.keep:
             return {}
         with self._mx:
@@ -130,17 +136,21 @@ class FixRing:
             # seqs are consecutive within one process run: jump to the first candidate
             # (a ring that is not consecutive, as after a seq reset, is scanned whole)
             contiguous = s_last - s0 == len(self._d) - 1
-            start = max(0, req.from_seq - s0) if contiguous else 0
-            if contiguous and start >= len(self._d):
-                return {}
+            start = 0
+            if contiguous and req.from_seq is not None:
+                start = max(0, req.from_seq - s0)
+                if start >= len(self._d):
+                    return {}
             items = list(islice(self._d, start, None))
-        out: dict[int, bytes] = {}
+        if req.by_time:
+            return {(t, seq): p for seq, t, p in items if req.admits(seq, t)}
+        newest: dict[int, tuple[int, bytes]] = {}
         for seq, t, p in items:
             if req.admits(seq, t):
-                out[seq] = p
-            elif contiguous and seq > req.to_seq:
+                newest[seq] = (t, p)
+            elif contiguous and req.to_seq is not None and seq > req.to_seq:
                 break
-        return out
+        return {(t, seq): p for seq, (t, p) in newest.items()}
 
 
 def journal_files(directory: Path | None) -> list[Path]:
@@ -152,26 +162,34 @@ def journal_files(directory: Path | None) -> list[Path]:
 
 
 def journal_find(
-    files: Iterable[Path], topic: str, req: BackfillRequest, want: set[int]
-) -> tuple[dict[int, bytes], dict[str, int]]:
-    """seq -> payload of journaled fixes on `topic` that answer `req`, for the seqs in `want`
-    (files in the order given; the first found of a seq wins). Every complete chunk of a file
-    cut short (or still being written) is used (navtest.recording's reader, as for recordings).
-    Returns (found, errors by reason: journal_truncated, journal_unreadable,
-    journal_bad_payload, journal_<reader reason>)."""
+    files: Iterable[Path],
+    topic: str,
+    req: BackfillRequest,
+    want: set[int] | None,
+    have: Iterable[tuple[int, int]] = (),
+) -> tuple[dict[tuple[int, int], bytes], dict[str, int]]:
+    """(GNSS ns, seq) -> payload of journaled fixes on `topic` that answer `req`: for the
+    seqs in `want` (the first found of a seq wins, files in the order given), or with `want`
+    None (a request by time) every fix in the bracket not in `have` ((GNSS ns, seq) already
+    found). Every complete chunk of a file cut short (or still being written) is used
+    (navtest.recording's reader, as for recordings). Returns (found, errors by reason:
+    journal_truncated, journal_unreadable, journal_bad_payload, journal_<reader reason>)."""
     from navtest.errors import NavtestError
     from navtest.recording import Recording, iter_messages
 
-    found: dict[int, bytes] = {}
+    found: dict[tuple[int, int], bytes] = {}
+    seen = set(have)
     errors: Counter[str] = Counter()
-    want32 = {s & 0xFFFFFFFF for s in want}
+    # (the journal's MCAP sequence is the fix's seq: a cheap filter before decoding)
+    want32 = None if want is None else {s & 0xFFFFFFFF for s in want}
+    left = set() if want is None else set(want)
     for path in files:
-        if len(found) >= len(want):
+        if want is not None and not left:
             break
         rec = Recording()
         try:
             for m in iter_messages(path, rec):
-                if m.sequence not in want32 or m.topic != topic:
+                if m.topic != topic or (want32 is not None and m.sequence not in want32):
                     continue
                 try:
                     d = msgpack.unpackb(m.data, raw=False)
@@ -179,14 +197,15 @@ def journal_find(
                 except Exception:
                     errors["journal_bad_payload"] += 1
                     continue
-                if (
-                    isinstance(seq, int)
-                    and isinstance(t, int)
-                    and seq in want
-                    and seq not in found
-                    and req.admits(seq, t)
-                ):
-                    found[seq] = bytes(m.data)
+                if not (isinstance(seq, int) and isinstance(t, int) and req.admits(seq, t)):
+                    continue
+                if want is None:
+                    if (t, seq) not in seen:
+                        seen.add((t, seq))
+                        found[(t, seq)] = bytes(m.data)
+                elif seq in left:
+                    left.discard(seq)
+                    found[(t, seq)] = bytes(m.data)
         except NavtestError:  # unreadable, or not an MCAP file
             errors["journal_unreadable"] += 1
         # the end of a file cut short or still being written: what came before (every
@@ -270,6 +289,7 @@ class BackfillServer:
         keep: int = DEFAULT_KEEP,
         journal_dir: Path | None = None,
         max_per_reply: int = MAX_FIXES_PER_REPLY,
+        max_answer: int = MAX_REQUEST_SPAN,
     ) -> None:
         self.trial = trial
         self.rover = rover
@@ -278,6 +298,8 @@ class BackfillServer:
         self.ring = FixRing(keep)
         self.journal_dir = journal_dir
         self.max_per_reply = max_per_reply
+        #: the most fixes one answer holds (only a request by time can ask for more)
+        self.max_answer = max_answer
         self.counts: Counter[str] = Counter()
         self._publish: Callable[[bytes], None] | None = None
         self._q: queue.Queue[Any] = queue.Queue(MAX_QUEUED)
@@ -299,25 +321,35 @@ class BackfillServer:
             return Answer(None, [], 0, f"{e.reason}: {e}")
         found = self.ring.find(req)
         n_ring = len(found)
-        want = set(range(req.from_seq, req.to_seq + 1)) - set(found)
+        want: set[int] | None = None
+        if req.from_seq is not None and req.to_seq is not None:
+            want = set(range(req.from_seq, req.to_seq + 1)) - {s for _t, s in found}
         n_journal = 0
-        if want and self.journal_dir is not None:
-            more, errs = journal_find(journal_files(self.journal_dir), self.key_fix, req, want)
+        if (want is None or want) and self.journal_dir is not None:
+            more, errs = journal_find(
+                journal_files(self.journal_dir), self.key_fix, req, want, found
+            )
             self.counts.update(errs)
             n_journal = len(more)
             found.update(more)
-        payloads = [found[s] for s in sorted(found)]
+        keys_t = sorted(found)  # GNSS-time order (seq order within a process run)
+        cut = ""
+        if len(keys_t) > self.max_answer:
+            self.counts["answers_cut"] += 1
+            cut = f", the earliest {self.max_answer} of {len(keys_t)}"
+            keys_t = keys_t[: self.max_answer]
+        payloads = [found[k] for k in keys_t]
         self.counts["requests"] += 1
         self.counts["fixes_from_ring"] += n_ring
         self.counts["fixes_from_journal"] += n_journal
         log.info(
-            "backfill %s: seq %d-%d: %d fixes (%d from memory, %d from the journal)%s",
+            "backfill %s: %s: %d fixes (%d from memory, %d from the journal)%s%s",
             self.rover,
-            req.from_seq,
-            req.to_seq,
+            req.describe(),
             len(payloads),
             n_ring,
             n_journal,
+            cut,
             ", republished" if req.publish and payloads else "",
         )
         batches = encode_batches(self.rover, payloads, max_per=self.max_per_reply)

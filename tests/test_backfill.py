@@ -67,11 +67,16 @@ def batch_maps(batches: list[bytes]) -> list[dict[str, Any]]:
 def test_parse_request_valid_forms() -> None:
     assert parse_request("from=3;to=9") == BackfillRequest(3, 9)
     r = parse_request("to=9;from=3;publish=1;after=100;before=200;future=x")
-    assert r == BackfillRequest(3, 9, 100, 200, True) and r.span == 7
+    assert r == BackfillRequest(3, 9, 100, 200, True)
     assert parse_request(r.parameters()) == r
     assert parse_request("from=0;to=0;publish=0").publish is False
     assert r.admits(3, 150) and not r.admits(3, 100) and not r.admits(3, 200)
     assert not r.admits(10, 150)
+    # by GNSS time alone: any seq inside the bracket
+    b = parse_request("after=100;before=200;publish=1")
+    assert b == BackfillRequest.between(100, 200, True) and b.by_time and not r.by_time
+    assert parse_request(b.parameters()) == b and b.parameters() == "after=100;before=200;publish=1"
+    assert b.admits(0, 150) and b.admits(10**9, 199) and not b.admits(5, 200)
 
 
 @pytest.mark.parametrize(
@@ -92,6 +97,11 @@ def test_parse_request_valid_forms() -> None:
         ("from=9;to=5", "bad_range"),
         (f"from=0;to={MAX_REQUEST_SPAN}", "bad_range"),
         ("from=1;to=5;after=10;before=10", "bad_range"),
+        ("after=10", "missing_param"),
+        ("before=10", "missing_param"),
+        ("from=1;after=10;before=20", "missing_param"),
+        ("after=20;before=10", "bad_range"),
+        ("after=x;before=10", "bad_param"),
     ],
 )
 def test_parse_request_rejects_malformed(params: str, reason: str) -> None:
@@ -119,13 +129,17 @@ def test_ring_is_bounded_and_finds_exact_payloads() -> None:
     for s, p in enumerate(payloads):
         ring.append(s, 1000 + s, p)
     assert len(ring) == 100
-    got = ring.find(BackfillRequest(140, 160))
-    assert sorted(got) == list(range(150, 161))  # 140..149 were let go
-    assert all(got[s] == payloads[s] for s in got)
+    got = ring.find(BackfillRequest(140, 160))  # (GNSS ns, seq) -> payload
+    assert sorted(got) == [(1000 + s, s) for s in range(150, 161)]  # 140..149 were let go
+    assert all(got[(t, s)] == payloads[s] for t, s in got)
     # GNSS times 1000 + seq: the bracket (1152, 1155) holds seqs 153 and 154
     assert sorted(ring.find(BackfillRequest(150, 160, after_t_ns=1152, before_t_ns=1155))) == [
-        153,
-        154,
+        (1153, 153),
+        (1154, 154),
+    ]
+    # by time alone: every kept fix of the bracket, whatever its seq
+    assert sorted(ring.find(BackfillRequest.between(1200, 1204))) == [
+        (1000 + s, s) for s in range(201, 204)
     ]
     assert ring.find(BackfillRequest(300, 400)) == {}
     assert FixRing(keep=0).find(BackfillRequest(0, 10)) == {}
@@ -196,6 +210,38 @@ def test_server_ring_then_journal_across_a_restart(tmp_path: Path) -> None:
     assert srv.answer("from=0;to=0").fixes == 1
 
 
+def test_a_request_by_time_gets_every_process_run_in_the_span(tmp_path: Path) -> None:
+    """A span across a restart of the rover (seqs 0..299, then 0..299 again): asked for by
+    time, the answer holds both process runs' fixes in it, in GNSS-time order, from the
+    journal of the old one and the ring of the new one; a span wider than the answer's limit
+    gets its earliest fixes, counted."""
+    fx = sim_fixes(demo("whole"), "r2", t0_ns=T0, speed_mps=0.5)
+    key = keys.rover_fix("demo", "r2")
+    old = fix_payloads(fx.take(slice(0, 300)), "r2")
+    new = fix_payloads(fx.take(slice(300, 600)), "r2")
+    _journal_run(tmp_path, old, T0, key)
+    _journal_run(tmp_path, new, T0 + 60_000_000_000, key)
+    srv = BackfillServer("demo", "r2", keep=100, journal_dir=tmp_path / "demo" / "r2")
+    for p in new:
+        d = msgpack.unpackb(p)
+        srv.keep(d["seq"], d["t_gnss_ns"], p)
+    t = fx.t_ns
+    a = srv.answer(f"after={t[249]};before={t[560]}")
+    assert a.error is None and a.request is not None and a.request.by_time
+    assert batch_maps(a.batches) == [msgpack.unpackb(p) for p in old[250:] + new[:260]]
+    # the new run's last 100 from memory, the rest from both journals
+    assert srv.counts["fixes_from_ring"] == 60 and srv.counts["fixes_from_journal"] == 250
+    # a bracket with nothing in it: one empty batch
+    a = srv.answer(f"after={T0 - 10**9};before={T0 - 1}")
+    assert a.fixes == 0 and batch_maps(a.batches) == []
+    srv2 = BackfillServer("demo", "r2", keep=1000, max_answer=100)
+    for i, p in enumerate(old):
+        srv2.keep(i, int(t[i]), p)
+    a = srv2.answer(f"after={t[0] - 1};before={t[299] + 1}")
+    assert batch_maps(a.batches) == [msgpack.unpackb(p) for p in old[:100]]
+    assert srv2.counts["answers_cut"] == 1
+
+
 def test_journal_cut_short_still_answers(tmp_path: Path) -> None:
     fx = sim_fixes(demo("whole"), "r2", t0_ns=T0, speed_mps=0.5)
     key = keys.rover_fix("demo", "r2")
@@ -210,13 +256,14 @@ def test_journal_cut_short_still_answers(tmp_path: Path) -> None:
     j.path.write_bytes(data[: len(data) * 2 // 3])  # a crash: the end is gone
     found, errors = journal_find([j.path], key, BackfillRequest(0, 399), set(range(400)))
     assert 50 < len(found) < 400 and errors.get("journal_truncated") == 1
-    assert sorted(found) == list(range(len(found)))  # every complete chunk, in order
-    assert all(found[s] == payloads[s] for s in found)
+    seqs = sorted(s for _t, s in found)
+    assert seqs == list(range(len(found)))  # every complete chunk, in order
+    assert all(found[k] == payloads[k[1]] for k in found)
     (tmp_path / "junk.mcap").write_bytes(b"not an mcap file at all")
     found2, errors2 = journal_find(
         [tmp_path / "junk.mcap", j.path], key, BackfillRequest(0, 9), set(range(10))
     )
-    assert sorted(found2) == list(range(10)) and errors2
+    assert sorted(s for _t, s in found2) == list(range(10)) and errors2
 
 
 # ------------------------------------------------------------------------- evaluator gaps

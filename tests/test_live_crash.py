@@ -42,18 +42,26 @@ def _evaluator(
     return ev, finals
 
 
-@pytest.mark.parametrize("mode", ["control", "whole"])
+@pytest.mark.parametrize(
+    ("mode", "rover_restart"), [("control", None), ("whole", None), ("control", 180), ("whole", 180)]
+)
 def test_a_restarted_evaluator_resumes_the_open_run_with_an_equal_final(
-    tmp_path: Path, mode: str
+    tmp_path: Path, mode: str, rover_restart: int | None
 ) -> None:
+    """`rover_restart`: the rover's agent restarts at that fix too, while the evaluator is
+    down, counting seqs from 0 again (its first fix the evaluator then receives has seq 50,
+    and seqs 0-49 are in the run twice: the history is asked for by time, not by seq)."""
     trial = demo(mode)
     fx = sim_fixes(trial, "r2", t0_ns=T0, speed_mps=1.0, noise_m=0.02).take(slice(0, 300))
     n = len(fx)
-    payloads = fix_payloads(fx, "r2")
+    cut = n if rover_restart is None else rover_restart
+    payloads = fix_payloads(fx.take(slice(0, cut)), "r2") + fix_payloads(
+        fx.take(slice(cut, n)), "r2"
+    )
     t_pub = fx.t_ns + LAT
     srv = BackfillServer("demo", "r2", keep=10_000)  # the rover's journal: every fix
-    for s, p in enumerate(payloads):
-        srv.keep(s, int(fx.t_ns[s]), p)
+    for i, p in enumerate(payloads):
+        srv.keep(i if i < cut else i - cut, int(fx.t_ns[i]), p)
     start = schema.Control(rover="r2", action="start", t_pub_ns=int(t_pub[10]) + 1, sender="t")
     stop = schema.Control(rover="r2", action="stop", t_pub_ns=int(t_pub[280]) + 1, sender="t")
     fix_key, ckey = keys.rover_fix("demo", "r2"), keys.control("demo", "r2")
@@ -78,7 +86,7 @@ def test_a_restarted_evaluator_resumes_the_open_run_with_an_equal_final(
     drive(ev0, range(n), 1000.0)
     ev0._shutdown()
     # the one that crashes after fix 150 (its state written once a second, as the loop does),
-    # is down for fixes 151-199, and starts again with the same state file
+    # is down for fixes 151-229, and starts again with the same state file
     ev1, finals1 = _evaluator(trial, state, srv)
     now = drive(ev1, range(0, 151), 1000.0)
     ev1._save_state()
@@ -91,7 +99,7 @@ def test_a_restarted_evaluator_resumes_the_open_run_with_an_equal_final(
     ev2, finals2 = _evaluator(trial, state, srv)
     tr = ev2.rovers["r2"].tracker
     assert tr is not None and tr.state == "running" and tr.run_no == 1
-    now = drive(ev2, range(200, n), now + 5.0)
+    now = drive(ev2, range(230, n), now + 5.0)
     for _ in range(300):  # 3 s more: the backfill's request and its replies
         ev2.step(now)
         now += 0.01

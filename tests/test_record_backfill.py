@@ -117,7 +117,7 @@ def test_what_the_journal_lacks_is_asked_a_few_times_then_counted_missing() -> N
 
 def test_resume_asks_from_the_last_recorded_fix_and_inner_gaps() -> None:
     """A restarted recorder: the earlier files hold seq 0-49 less 20-24; it receives from 70
-    on. It asks for 20-24 and for 50-69 (bracketed by the GNSS times around them)."""
+    on. It asks for 20-24 (a seq gap) and for every fix between 49 and 70 by GNSS time."""
     rig = Rig()
     for s in range(70):
         rig.server.keep(s, fix(s).t_gnss_ns, fix(s).encode())
@@ -137,7 +137,37 @@ def test_resume_asks_from_the_last_recorded_fix_and_inner_gaps() -> None:
         now += 0.1
     assert sorted(d["seq"] for d in rig.written) == [*range(20, 25), *range(50, 70)]
     st = rig.gaps.status()["r1"]
-    assert st["seq_gaps"] == 2 and st["gap_fixes"] == 25 and st["backfill_missing"] == 0
+    assert st["seq_gaps"] == 1 and st["gap_fixes"] == 5 and st["backfill_missing"] == 0
+    assert st["restart_spans"] == 1 and not rig.gaps.rovers["r1"].backfill.gaps
+    by_time = f"journal?after={fix(49).t_gnss_ns};before={fix(70).t_gnss_ns}"
+    assert any(x.endswith(by_time) for x in rig.selectors), rig.selectors
+
+
+def test_a_rover_restarted_while_the_recorder_was_down_is_asked_for_by_time() -> None:
+    """The earlier files hold seq 0-49 of the rover's process run A (which went on to 99);
+    the rover restarted (run B, seq 0 again) and the restarted recorder first hears B's seq
+    60: B's seqs 0-59 repeat A's, so only a request by time gets A's 50-99 and B's 0-59."""
+    rig = Rig()
+    t_b = T0 + 105 * STEP
+    run_a = [fix(s) for s in range(100)]
+    run_b = [fix(s, t0=t_b) for s in range(80)]
+    for f in run_a + run_b:
+        rig.server.keep(f.seq, f.t_gnss_ns, f.encode())
+    from evaluator.ordering import fix_columns
+
+    fx, tp = fix_columns(run_a[:50])
+    rig.gaps.resume({"r1": (fx, tp)}, 0.0)
+    for i, f in enumerate(run_b[60:]):
+        rig.gaps.on_sample(keys.rover_fix("t", "r1"), f.to_dict(), "fix", 0.1 * i)
+    now = 3.0
+    for _ in range(10):
+        rig.gaps.tick(now)
+        rig.serve()
+        now += 0.1
+    got = sorted((d["seq"], d["t_gnss_ns"]) for d in rig.written)
+    assert got == sorted((f.seq, f.t_gnss_ns) for f in run_a[50:] + run_b[:60])
+    st = rig.gaps.status()["r1"]
+    assert st["backfill_written"] == 110 and st["backfill_missing"] == 0
 
 
 def test_a_rover_first_heard_after_its_start_is_asked_from_seq_0() -> None:
