@@ -43,7 +43,8 @@ def _evaluator(
 
 
 @pytest.mark.parametrize(
-    ("mode", "rover_restart"), [("control", None), ("whole", None), ("control", 180), ("whole", 180)]
+    ("mode", "rover_restart"),
+    [("control", None), ("whole", None), ("control", 180), ("whole", 180)],
 )
 def test_a_restarted_evaluator_resumes_the_open_run_with_an_equal_final(
     tmp_path: Path, mode: str, rover_restart: int | None

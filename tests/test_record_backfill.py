@@ -331,13 +331,14 @@ def test_a_recorder_killed_and_restarted_gets_the_gap_from_the_journal(
     assert read_recording(files[0]).truncated  # the crashed one, kept
     journaled = fix_times(sorted(jdir.rglob("*.mcap")), topic)
     recorded = fix_times(files, topic)
-    assert len(journaled) >= 100
+    assert len(journaled) >= 70  # (30 before the kill, ~40 while it was down)
     lost = journaled - recorded
     assert not lost, f"{len(lost)} of {len(journaled)} journaled fixes not recorded"
     log = procs.log("rec1")
     assert "following on from" in log, log[-2000:]
     m = re.search(r"backfill totals r1: (\d+) gaps \((\d+) fixes missing\), (\d+) requests, "
-                  r"(\d+) fixes came \((\d+) written\)", log)  # fmt: skip
+                  r"(\d+) fixes came \((\d+) written\).* (\d+) spans asked for by time", log)  # fmt: skip
     assert m, log[-2000:]
-    gaps, missing, _reqs, came, written = map(int, m.groups())
-    assert gaps >= 1 and missing >= 30 and written >= 30 and came >= written
+    _gaps, _missing, _reqs, came, written, spans = map(int, m.groups())
+    # the span from its last recorded fix to the first it then heard, asked for by time
+    assert spans >= 1 and written >= 30 and came >= written

@@ -15,8 +15,9 @@ garbage published on a rover's fix key and on the base's corrections key; once, 
 router is killed with `kill -9` and restarted on its port.
 
 At the end (after a settling time for the backfill): every fix any rover journaled is in the
-recording (the union of `soak.mcap` and every `soak.N.mcap`; 0 lost), no process died that
-the test did not kill, and each process's RSS, sampled every 2 s from RSS_FROM_S after it
+recording (the union of `soak.mcap` and every `soak.N.mcap`; 0 lost) and in the final report
+of its run (a run the restarted evaluator resumed included), no process died that the test
+did not kill, and each process's RSS, sampled every 2 s from RSS_FROM_S after it
 started (a restarted process's series goes on with the new one), ends within 1.5 x (or 50 MB
 over) the sample in the middle of its series (the first half is warm-up: imports, the first
 final's figure library, Zenoh's buffers), judged for a series of at least 2 minutes
@@ -353,9 +354,10 @@ def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
     assert not lost, f"{len(lost)} journaled fixes not in the recording: {dict(lost_by_rover)}"
     with_final = {k.rsplit("-run", 1)[0] for k in shortfall}
     assert with_final == set(ids), f"rovers without a final report: {set(ids) - with_final}"
-    # report_shortfall is reported, not yet asserted: a run the evaluator resumed after a
-    # crash misses the fixes of an earlier process run of a rover restarted within it (the
-    # journal answers by seq, and a restarted rover counts seq from 0 again; issue 21)
+    # every journaled fix within a final's run is in it (a resumed run's history, a rover
+    # restarted within it, included)
+    short = {k: v for k, v in shortfall.items() if v}
+    assert not short, f"finals lacking journaled fixes of their runs: {short}"
     # judged over at least 2 minutes of samples: a shorter series (the 60 s default run, a
     # router restarted midway) is all warm-up, and is only reported
     grew = {
