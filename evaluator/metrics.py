@@ -200,7 +200,8 @@ class PathCore:
         self.n_pos += m
         self.t_last_ns = int(t_ns[-1])
         # receiver speeds over the same fixes as T and P_L (a speed over ground does not
-        # depend on the RTK solution), so P_L / T lies between their min and max
+        # depend on the RTK solution): P_L / T lies between their min and max up to the
+        # lengthening of P_L by position noise (docs/metrics.md)
         fin = np.isfinite(sog)
         n_fin = int(np.count_nonzero(fin))
         if n_fin < m:

@@ -322,6 +322,32 @@ def test_avg_speed_is_length_over_time_papers_identity() -> None:
     assert rep["heading_error_deg"]["max_abs"] < 1e-3
 
 
+@pytest.mark.parametrize(
+    ("speed_mps", "rate_hz", "corr_s", "lo", "hi"),
+    [
+        (1.5, 10.0, 0.0, 1.002, 1.008),  # 0.4 % long
+        (0.3, 10.0, 0.0, 1.08, 1.16),  # 12 %
+        (0.1, 10.0, 0.0, 1.8, 2.2),  # twice the distance driven
+        (0.3, 1.0, 0.0, 1.0, 1.004),
+        (0.3, 10.0, 5.0, 1.0, 1.006),  # noise correlated over 5 s
+    ],
+)
+def test_position_noise_lengthens_p_l_as_documented(
+    speed_mps: float, rate_hz: float, corr_s: float, lo: float, hi: float
+) -> None:
+    """docs/metrics.md: P_L is the sum of the steps between fixes, and white noise of 1 cm
+    per axis lengthens each by about sigma^2 / step: little for fast or sparse logs, twice
+    the distance for a slow, dense one. Known truth: the simulator's speed x T."""
+    rover = _rover("line")
+    run = simulate_path_run(
+        TRIAL, rover, speed_mps=speed_mps, rate_hz=rate_hz, noise_m=0.01, noise_corr_s=corr_s,
+        loops=0.5, seed=3,
+    )  # fmt: skip
+    rep = evaluate_run(run.fixes, rover, TRIAL)
+    ratio = rep["length_m"] / (speed_mps * rep["duration_s"])
+    assert lo <= ratio <= hi, ratio
+
+
 def test_quality_filter_and_counts() -> None:
     rover = _rover("line")
     run = simulate_path_run(TRIAL, rover, speed_mps=1.0, rate_hz=1.0)
