@@ -123,6 +123,15 @@ class FixRing:
             with self._mx:
                 self._d.append((seq, t_gnss_ns, payload))
 
+    def holds_since(self, t_gnss_ns: int | None) -> bool:
+        """Whether the ring holds every fix of this process run after GNSS time `t_gnss_ns`
+        (its oldest kept fix is no later): a span after it needs no journal, since no
+        earlier process run has fixes after the current one's start."""
+        if not self.keep or t_gnss_ns is None:
+            return False
+        with self._mx:
+            return bool(self._d) and self._d[0][1] <= t_gnss_ns
+
     def find(self, req: BackfillRequest) -> dict[tuple[int, int], bytes]:
         """(GNSS ns, seq) -> payload of the kept fixes that answer `req`: by seq, the newest
         of a repeated seq; by time (`req.by_time`), every one in the bracket."""
@@ -171,8 +180,9 @@ def journal_find(
     """(GNSS ns, seq) -> payload of journaled fixes on `topic` that answer `req`: for the
     seqs in `want` (the first found of a seq wins, files in the order given), or with `want`
     None (a request by time) every fix in the bracket not in `have` ((GNSS ns, seq) already
-    found). Every complete chunk of a file cut short (or still being written) is used
-    (navtest.recording's reader, as for recordings). Returns (found, errors by reason:
+    found; the files are read until one that starts at or before the span: older ones hold
+    only earlier fixes). Every complete chunk of a file cut short (or still being written) is
+    used (navtest.recording's reader, as for recordings). Returns (found, errors by reason:
     journal_truncated, journal_unreadable, journal_bad_payload, journal_<reader reason>)."""
     from navtest.errors import NavtestError
     from navtest.recording import Recording, iter_messages
@@ -187,6 +197,7 @@ def journal_find(
         if want is not None and not left:
             break
         rec = Recording()
+        t_first: int | None = None  # the file's earliest fix (GNSS ns)
         try:
             for m in iter_messages(path, rec):
                 if m.topic != topic or (want32 is not None and m.sequence not in want32):
@@ -197,6 +208,8 @@ def journal_find(
                 except Exception:
                     errors["journal_bad_payload"] += 1
                     continue
+                if isinstance(t, int) and (t_first is None or t < t_first):
+                    t_first = t
                 if not (isinstance(seq, int) and isinstance(t, int) and req.admits(seq, t)):
                     continue
                 if want is None:
@@ -215,6 +228,13 @@ def journal_find(
         for reason, n in rec.errors.items():
             if reason != "truncated":
                 errors[f"journal_{reason}"] += n
+        if (
+            want is None
+            and req.after_t_ns is not None
+            and t_first is not None
+            and t_first <= req.after_t_ns
+        ):
+            break  # (newest first: the older files hold only fixes before the span)
     return found, dict(errors)
 
 
@@ -324,8 +344,11 @@ class BackfillServer:
         want: set[int] | None = None
         if req.from_seq is not None and req.to_seq is not None:
             want = set(range(req.from_seq, req.to_seq + 1)) - {s for _t, s in found}
+            journal = bool(want)
+        else:  # by time: the journal only for what lies before the ring's oldest fix
+            journal = not self.ring.holds_since(req.after_t_ns)
         n_journal = 0
-        if (want is None or want) and self.journal_dir is not None:
+        if journal and self.journal_dir is not None:
             more, errs = journal_find(
                 journal_files(self.journal_dir), self.key_fix, req, want, found
             )

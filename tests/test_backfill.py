@@ -231,9 +231,20 @@ def test_a_request_by_time_gets_every_process_run_in_the_span(tmp_path: Path) ->
     assert batch_maps(a.batches) == [msgpack.unpackb(p) for p in old[250:] + new[:260]]
     # the new run's last 100 from memory, the rest from both journals
     assert srv.counts["fixes_from_ring"] == 60 and srv.counts["fixes_from_journal"] == 250
-    # a bracket with nothing in it: one empty batch
+    # within what the ring holds: the journal is not read
+    a = srv.answer(f"after={t[560]};before={t[590]}")
+    assert batch_maps(a.batches) == [msgpack.unpackb(p) for p in new[261:290]]
+    assert srv.counts["fixes_from_journal"] == 250 and srv.counts["fixes_from_ring"] == 89
+    # the old run's span: the files newest first, and none older than the one starting
+    # before the span (an unreadable file older than both is never opened)
+    (tmp_path / "demo" / "r2" / "0000-junk.mcap").write_bytes(b"not an mcap file")
+    a = srv.answer(f"after={t[100]};before={t[110]}")
+    assert batch_maps(a.batches) == [msgpack.unpackb(p) for p in old[101:110]]
+    assert "journal_unreadable" not in srv.counts
+    # a bracket with nothing in it: one empty batch (every file read, the junk counted)
     a = srv.answer(f"after={T0 - 10**9};before={T0 - 1}")
     assert a.fixes == 0 and batch_maps(a.batches) == []
+    assert srv.counts["journal_unreadable"] == 1
     srv2 = BackfillServer("demo", "r2", keep=1000, max_answer=100)
     for i, p in enumerate(old):
         srv2.keep(i, int(t[i]), p)
