@@ -21,8 +21,8 @@ did not kill, and each process's RSS, sampled every 2 s from RSS_FROM_S after it
 started (a restarted process's series goes on with the new one), ends within 1.5 x (or 50 MB
 over) the sample in the middle of its series (the first half is warm-up: imports, the first
 final's figure library, Zenoh's buffers), judged for a series of at least 2 minutes
-(NAVTEST_SOAK_S of 300 or more; the 60 s default only reports it). The viewer (read-only)
-watches too unless NAVTEST_SOAK_VIEWER=0. The figures go to stdout and to soak.json in the
+(NAVTEST_SOAK_S of 300 or more; the 60 s default only reports it). The viewer (read-only, a
+2-minute trail) watches too unless NAVTEST_SOAK_VIEWER=0. The figures go to stdout and to soak.json in the
 test's directory. The evaluator is restarted with its `--state` file."""
 
 from __future__ import annotations
@@ -198,7 +198,17 @@ def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
     }
     if VIEWER:
         live["viewer"] = procs.start(
-            "viewer", "viewer", "--trial", t, "--port", str(free_port()), "--read-only", *zc
+            # a 2-minute trail: its tracks stop growing within the soak (flat RSS is judged)
+            "viewer",
+            "viewer",
+            "--trial",
+            t,
+            "--port",
+            str(free_port()),
+            "--read-only",
+            "--trail-min",
+            "2",
+            *zc,
         )
     # the recorder before the rovers (as a trial should): a rover's process run that no
     # recorder ever saw is not known to any (a recorder asks only about the rovers it heard)

@@ -20,7 +20,7 @@ import pytest
 from navtest import keys, schema
 from navtest.trial import load_trial
 from navtest.zconf import ZenohOptions, open_session
-from viewer.app import ViewerApp
+from viewer.app import ViewerApp, ViewerOptions
 from viewer.cli import DEMO_TRIAL
 from viewer.link import control_sender, subscribe
 
@@ -215,6 +215,33 @@ def test_read_only_viewer_has_no_controls_and_publishes_nothing() -> None:
         s_view.close()
 
 
+def test_the_app_keeps_only_the_trail_of_each_track() -> None:
+    """ViewerApp with a 5 s trail, trimmed at every scene refresh: a rover's 60 s of fixes
+    at 10 Hz leave its track at the trail (plus one trim block), and the drawn nodes cover
+    only fixes the track still holds."""
+    trial = load_trial(DEMO_TRIAL)
+    opts = ViewerOptions(trail_s=5.0, trim_period_s=0.0, tick_s=0.0)
+    app = ViewerApp(trial, port=18622, options=opts, read_only=True)
+    try:
+        lat, lon = trial.frame().to_geodetic([0.0], [0.0])[:2]
+        t0 = time.time_ns()
+        for s in range(600):
+            f = schema.Fix(rover="r1", seq=s, t_gnss_ns=t0 + s * 100_000_000, t_pub_ns=t0,
+                           lat_deg=float(lat[0]) + s * 1e-7, lon_deg=float(lon[0]), quality=4)  # fmt: skip
+            app.apply(f, t0)
+            if s % 50 == 49:
+                app.tick()
+        tr = app.model.rovers["r1"].track
+        assert 50 <= len(tr) <= 50 + 256 + 50
+        assert int(tr.seq.view[-1]) == 599
+        for lv in app.layers.levels:
+            for c in lv:
+                for a, b in c.ranges.values():
+                    assert 0 <= a < b <= len(tr)
+    finally:
+        app.stop()
+
+
 def _run_cli(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "navtest_cli.main", "viewer", *args],
@@ -228,6 +255,8 @@ def _run_cli(*args: str) -> subprocess.CompletedProcess[str]:
 def test_cli_errors_are_one_line(tmp_path: Path) -> None:
     r = _run_cli("--trial", str(tmp_path / "missing.toml"), "--no-default-endpoint")
     assert r.returncode == 2 and "missing.toml" in r.stderr and "Traceback" not in r.stderr
+    r = _run_cli("--trial", "demo", "--trail-min", "-1", "--no-default-endpoint")
+    assert r.returncode == 2 and "--trail-min -1" in r.stderr and "Traceback" not in r.stderr
     r = _run_cli("--trial", "somename", "--no-default-endpoint")
     assert r.returncode == 2 and "needs the trial file" in r.stderr, r.stderr
     bad = tmp_path / "bad.mcap"

@@ -585,3 +585,58 @@ def test_a_restarted_rover_s_fixes_extend_its_track() -> None:
     assert len(tr) == 15
     assert tr.index_of(2) == 12
     assert tr.east_m.view[-1] == pytest.approx(-48.0, abs=1e-6)
+
+
+def test_a_long_trial_keeps_only_the_trail_and_its_nodes() -> None:
+    """Three rovers at 1 Hz for 2 hours of GNSS time, trimmed to a 10-minute trail every
+    10 s as the app does: each track keeps at most the trail (plus the trim's slack), its
+    columns' memory shrinks with it, errors still land by seq, the nodes' index ranges stay
+    inside the tracks, and the scene's nodes stay bounded instead of growing with the run."""
+    trial = load_trial(DEMO_TRIAL)
+    m = ViewerModel(trial)
+    lay = TrackLayers("/t", fanout=4, tolerances_m=(0.0, 0.1, 0.5))
+    rovers = ["r1", "r2", "r3"]
+    trail_s = 600.0
+    live: set[str] = set()
+    max_len = max_nodes = 0
+    for tick in range(720):  # 10 s of fixes a tick
+        for s in range(tick * 10, (tick + 1) * 10):
+            ang = s * 0.01
+            for k, rid in enumerate(rovers):
+                f = _fix(trial, rid, s, 8 * math.cos(ang) + 30 * k, 8 * math.sin(ang))
+                m.handle(dataclasses.replace(f, t_gnss_ns=10**18 + s * 10**9), 0)
+        tracks = {r: m.rovers[r].track for r in rovers}
+        ops = lay.update(tracks, {r: len(tracks[r]) for r in rovers}, 0, 0.3, min_new=5)
+        for rid, k in m.trim(trail_s).items():
+            ops += lay.shift(rid, k)
+        for o in ops:
+            if o.op == "add":
+                live.add(o.name)
+            else:
+                live.discard(o.name)
+        assert live == {c.name for lv in lay.levels for c in lv if c.segments}
+        for r in rovers:
+            tr = tracks[r]
+            assert 0 <= lay.drawn_upto[r] <= len(tr)
+            for lv in lay.levels:
+                for c in lv:
+                    a, b = c.ranges.get(r, (0, 1))
+                    assert 0 <= a < b <= len(tr)
+        max_len = max(max_len, max(len(tracks[r]) for r in rovers))
+        max_nodes = max(max_nodes, lay.node_count())
+    tr = m.rovers["r1"].track
+    newest = int(tr.t_ns.view[-1])
+    assert newest - int(tr.t_ns.view[0]) <= (trail_s + 256 + 10) * 1e9
+    assert max_len <= trail_s + 256 + 10  # the trail and the trim's block, not 2 h (7,200)
+    assert tr.t_ns.raw.shape[0] <= 4 * max_len  # the backing arrays shrank too
+    assert max_nodes <= 3 + 3 + 12, max_nodes  # bounded by the trail, not by the run
+    # errors still find their fixes by seq after the indices moved
+    last = int(tr.seq.view[-1])
+    assert tr.set_errors([last, 5], [0.01, 0.02]) == 1  # seq 5 was forgotten
+    assert tr.error_m.view[tr.index_of(last)] == 0.01
+    # a 1 s trail at 10 Hz: the fixes more than 1 s before the newest go in one block
+    m2 = ViewerModel(trial)
+    for s in range(3000):
+        m2.handle(_fix(trial, "r1", s, s * 0.1, 0.0), 0)
+    assert m2.trim(1.0) == {"r1": 2989} and len(m2.rovers["r1"].track) == 11
+    assert m2.trim(1.0) == {}  # nothing more to forget

@@ -65,6 +65,11 @@ class ViewerOptions:
     plot_points: int = 600
     #: marker size (m); 0 = automatic from the trial area
     marker_m: float = 0.0
+    #: each rover's track keeps this much GNSS time (s) before its newest fix, so a viewer
+    #: watching a week of trials stays bounded (~330 bytes a fix); 0 = keep every fix
+    trail_s: float = 3600.0
+    #: how often the tracks are trimmed to trail_s (s)
+    trim_period_s: float = 10.0
 
 
 class _RoverGui:
@@ -118,6 +123,7 @@ class ViewerApp:
         self._shown_run: tuple[str, int] | None = None
         self._selected: str | None = trial.rovers[0].id if trial.rovers else None
         self._last_flush = 0.0
+        self._last_trim = 0.0
         self._known: set[str] = set()
         # at most one new track node per second with many rovers (each holds all rovers' news)
         self._flush_s = 1.0 if len(trial.rovers) > MANY_ROVERS else 0.0
@@ -392,7 +398,20 @@ class ViewerApp:
                 self._rate_t0, self._rate_n0 = t, self.intake.fix_count
                 self._refresh_gui()
 
+    def _trim(self) -> None:
+        """Forget fixes older than the trail (ViewerOptions.trail_s) and their scene nodes."""
+        t = time.monotonic()
+        if self.opts.trail_s <= 0 or t - self._last_trim < self.opts.trim_period_s:
+            return
+        self._last_trim = t
+        ops = []
+        for rid, k in self.model.trim(self.opts.trail_s).items():
+            ops += self.layers.shift(rid, k)
+        if ops:
+            self.scene.apply_ops(ops)
+
     def _refresh_scene(self) -> None:
+        self._trim()
         now = self.now_ns()
         upto: dict[str, int] = {}
         newest_rx = 0

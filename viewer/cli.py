@@ -65,6 +65,14 @@ def register(sub: Subcommands) -> None:
         "changeable in the page)",
     )
     p.add_argument(
+        "--trail-min",
+        type=float,
+        default=60.0,
+        help="each rover's track shows (and the viewer keeps) this many minutes before its "
+        "newest fix (default 60: memory stays bounded over days of trials, about 330 bytes "
+        "a fix); 0 keeps every fix",
+    )
+    p.add_argument(
         "--read-only",
         action="store_true",
         help="a public screen: no Start/Stop buttons and no control messages ever sent "
@@ -95,9 +103,11 @@ def run(ns: argparse.Namespace) -> int:
         raise ConfigError(f"--port {ns.port}: expected 1..65535")
     if not ns.error_range_m > 0:
         raise ConfigError(f"--error-range-m {ns.error_range_m}: expected a number > 0")
+    if not 0 <= ns.trail_min <= 1e6:
+        raise ConfigError(f"--trail-min {ns.trail_min}: expected minutes >= 0 (0: every fix)")
     trial = load_viewer_trial(ns.trial)
     require_free_port(ns.host, ns.port)  # viser would silently move to the next port
-    opts = ViewerOptions(error_limit_m=ns.error_range_m)
+    opts = ViewerOptions(error_limit_m=ns.error_range_m, trail_s=ns.trail_min * 60.0)
     stop = threading.Event()
 
     def on_signal(_sig: int, _frame: Any) -> None:

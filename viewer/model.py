@@ -49,6 +49,21 @@ class _Grow:
         self._a[self._n : need] = v
         self._n = need
 
+    def drop_first(self, k: int) -> None:
+        """Remove the first k values (the backing array shrinks when mostly empty)."""
+        k = min(k, self._n)
+        if k <= 0:
+            return
+        rest = self._n - k
+        if self._a.shape[0] > 256 and self._a.shape[0] > 4 * rest:
+            b = np.full(max(256, 2 * rest), self._fill, dtype=self._a.dtype)
+            b[:rest] = self._a[k : self._n]
+            self._a = b
+        else:
+            self._a[:rest] = self._a[k : self._n]
+            self._a[rest : self._n] = self._fill
+        self._n = rest
+
     @property
     def view(self) -> npt.NDArray[Any]:
         return self._a[: self._n]
@@ -116,6 +131,27 @@ class Track:
         self.error_m.extend(np.full(len(new), np.nan))
         self.rx_ns.extend(np.full(len(new), rx_ns))
         return len(new)
+
+    def columns(self) -> tuple[_Grow, ...]:
+        """Every column."""
+        return (self.t_ns, self.seq, self.east_m, self.north_m, self.up_m, self.quality,
+                self.speed_mps, self.course_deg, self.error_m, self.rx_ns)  # fmt: skip
+
+    def older_than(self, t_cut_ns: int) -> int:
+        """How many fixes from the first on (arrival order) have a GNSS time before t_cut_ns."""
+        t = self.t_ns.view
+        if t.size == 0:
+            return 0
+        newer = t >= t_cut_ns
+        return int(np.argmax(newer)) if newer.any() else int(t.size)
+
+    def drop_first(self, k: int) -> None:
+        """Forget the first k fixes (arrival order): indices then count from the next one."""
+        if k <= 0:
+            return
+        for c in self.columns():
+            c.drop_first(k)
+        self._idx_by_seq = {int(s): i for i, s in enumerate(self.seq.view.tolist())}
 
     def set_errors(self, seqs: Iterable[int], errors_m: Iterable[float]) -> int:
         """Record the evaluator's signed error of fixes by seq; returns how many matched."""
@@ -347,6 +383,21 @@ class ViewerModel:
             e, n, _u = self.frame.to_enu([m.antenna_lat_deg], [m.antenna_lon_deg], None)
             bv.east_m, bv.north_m = float(e[0]), float(n[0])
 
+    def trim(self, trail_s: float, *, slack: float = 0.125) -> dict[str, int]:
+        """Forget each rover's fixes more than trail_s (GNSS time) before its newest, once
+        they are more than `slack` of what it keeps (so a trim moves a block, not a fix at a
+        time); returns how many each rover lost (its indices moved down by as many)."""
+        out: dict[str, int] = {}
+        for rid, rv in self.rovers.items():
+            tr = rv.track
+            if rv.last_fix is None or len(tr) == 0:
+                continue
+            k = tr.older_than(rv.last_fix.t_gnss_ns - int(trail_s * 1e9))
+            if k > 0 and k >= max(256, slack * (len(tr) - k)):
+                tr.drop_first(k)
+                out[rid] = k
+        return out
+
     def run_fix_range(self, rid: str, run: int) -> tuple[int, int] | None:
         """Index range [i0, i1) of a run's fixes in the rover's track: from the report's own
         time span when it carries one, else from the live messages' seq bookkeeping."""
@@ -551,6 +602,30 @@ class TrackLayers:
             ops += [NodeOp("remove", c.name) for c in lv]
             self.levels[level] = []
             ops += self._add(level + 1, tracks, merged, min_rank, limit_m)
+        return ops
+
+    def shift(self, rid: str, k: int) -> list[NodeOp]:
+        """A rover's first k fixes were forgotten (`Track.drop_first`): its index ranges move
+        down by k; a node left with nothing of any rover's is removed (what a node still
+        draws of forgotten fixes goes at its next merge)."""
+        ops: list[NodeOp] = []
+        if rid in self.drawn_upto:
+            self.drawn_upto[rid] = max(0, self.drawn_upto[rid] - k)
+        for lv in self.levels:
+            keep = []
+            for c in lv:
+                r = c.ranges.get(rid)
+                if r is not None:
+                    a, b = max(0, r[0] - k), max(0, r[1] - k)
+                    if b > a:
+                        c.ranges[rid] = (a, b)
+                    else:
+                        del c.ranges[rid]
+                if c.ranges:
+                    keep.append(c)
+                else:
+                    ops.append(NodeOp("remove", c.name))
+            lv[:] = keep
         return ops
 
     def rebuild(self, tracks: Mapping[str, Track], min_rank: int, limit_m: float) -> list[NodeOp]:
