@@ -14,6 +14,8 @@ from typing import Any
 import msgpack
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from test_live import demo, sim_fixes, strip, unplugged_evaluator
 
 from evaluator.backfill import BackfillConfig, split_gap
@@ -108,6 +110,29 @@ def test_parse_request_rejects_malformed(params: str, reason: str) -> None:
     with pytest.raises(SchemaError) as ei:
         parse_request(params)
     assert ei.value.reason == reason
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.sampled_from(["from", "to", "after", "before", "publish", "x", ""]),
+            st.one_of(st.integers(-5, 2**64).map(str), st.text(max_size=8)),
+        ),
+        max_size=6,
+    ).map(lambda kv: ";".join(f"{k}={v}" for k, v in kv))
+    | st.text(max_size=60)
+)
+def test_parse_request_raises_only_schema_errors(params: str) -> None:
+    """Whatever a peer puts in the selector: a request that round-trips, or SchemaError."""
+    try:
+        r = parse_request(params)
+    except SchemaError as e:
+        assert e.reason in ("missing_param", "bad_param", "bad_range")
+        return
+    assert parse_request(r.parameters()) == r
+    assert r.by_time or (r.from_seq is not None and r.to_seq is not None)
+    assert not r.by_time or (r.after_t_ns is not None and r.before_t_ns is not None)
 
 
 def test_drop_seq_ranges() -> None:
