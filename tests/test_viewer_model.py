@@ -640,3 +640,30 @@ def test_a_long_trial_keeps_only_the_trail_and_its_nodes() -> None:
         m2.handle(_fix(trial, "r1", s, s * 0.1, 0.0), 0)
     assert m2.trim(1.0) == {"r1": 2989} and len(m2.rovers["r1"].track) == 11
     assert m2.trim(1.0) == {}  # nothing more to forget
+
+
+def test_rovers_not_in_the_trial_are_capped() -> None:
+    """Rover ids come from the network: a peer inventing 1,000 of them gets 64 followed (each
+    a track and a panel), the rest counted `rover_cap`, and the trial's rovers go on."""
+    trial = load_trial(DEMO_TRIAL)
+    m = ViewerModel(trial)
+    listed = len(m.rovers)
+    for k in range(1000):
+        m.handle(_fix(trial, f"bogus{k}", 1, 0.0, 0.0), 0)
+        m.handle(schema.LiveMetrics(rover=f"bogus{k}", run=0, state="idle", t_pub_ns=1), 0)
+    assert len(m.rovers) == listed + 64
+    assert m.counts["rover_cap"] == 2 * (1000 - 64)
+    m.handle(_fix(trial, "r1", 1, 1.0, 2.0), 0)
+    m.handle(_fix(trial, "bogus3", 2, 1.0, 2.0), 0)  # one already followed goes on too
+    assert len(m.rovers["r1"].track) == 1 and len(m.rovers["bogus3"].track) == 2
+    # the live path (Intake, fixes batched per rover): the same cap, among the rejects
+    from viewer.view import Intake
+
+    m2, intake = ViewerModel(trial), Intake()
+    for k in range(200):
+        key = f"navtest/demo/rover/x{k}/fix"
+        intake.push(key, _fix(trial, f"x{k}", 1, 0.0, 0.0).encode(), 10**18)
+    intake.push("navtest/demo/rover/r1/fix", _fix(trial, "r1", 1, 0.0, 0.0).encode(), 10**18)
+    assert intake.drain(m2) == 201
+    assert len(m2.rovers) == listed + 64 and intake.rejects == {"rover:rover_cap": 136}
+    assert len(m2.rovers["r1"].track) == 1

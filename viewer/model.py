@@ -263,12 +263,19 @@ def note_reconnects(
         seen["zenoh"] = m.t_pub_ns
 
 
+#: rovers not in the trial the viewer follows at most (ids come from the network: each gets a
+#: track and a panel); messages of further ones are counted `rover_cap` and dropped
+MAX_UNLISTED_ROVERS = 64
+
+
 class ViewerModel:
     """State of the whole trial as heard on the wire. `handle()` takes any decoded message;
     the viewer app reads the state at its own pace."""
 
-    def __init__(self, trial: Trial) -> None:
+    def __init__(self, trial: Trial, *, max_unlisted: int = MAX_UNLISTED_ROVERS) -> None:
         self.trial = trial
+        self.max_unlisted = max_unlisted
+        self._unlisted = 0
         self.frame = trial.frame()
         self.min_rank = trial.min_rank
         self.rovers: dict[str, RoverView] = {r.id: RoverView(r.id) for r in trial.rovers}
@@ -278,11 +285,17 @@ class ViewerModel:
         #: evaluator's EvaluatorStatus, if any
         self.evaluator: schema.EvaluatorStatus | None = None
 
+    def follows(self, rid: str) -> bool:
+        """Whether messages of this rover are taken: a trial rover, one followed already, or
+        a new one while fewer than `max_unlisted` rovers not in the trial are followed."""
+        return rid in self.rovers or self._unlisted < self.max_unlisted
+
     def rover(self, rid: str) -> RoverView:
         """The view of a rover; a rover the trial does not list is added (and marked)."""
         rv = self.rovers.get(rid)
         if rv is None:
             rv = self.rovers[rid] = RoverView(rid, listed=False)
+            self._unlisted += 1
         return rv
 
     def _count(self, what: str) -> None:
@@ -290,6 +303,10 @@ class ViewerModel:
 
     def handle(self, msg: schema.Message, rx_ns: int) -> None:
         """Apply one message received at rx_ns (ns since epoch, wall clock or recording time)."""
+        rid = getattr(msg, "rover", None)
+        if isinstance(rid, str) and not self.follows(rid):
+            self._count("rover_cap")  # (Intake counts it among the rejects first)
+            return
         if isinstance(msg, schema.Fix):
             self.add_fixes(msg.rover, [msg], rx_ns)
         elif isinstance(msg, schema.FixBatch):

@@ -84,6 +84,13 @@ class Intake:
             detail,
         )
 
+    def _capped(self, key: str, rid: str, model: ViewerModel) -> None:
+        self.reject(
+            key, "rover_cap",
+            f"rover {rid!r} is not in the trial and {model.max_unlisted} such rovers are "
+            "followed already",
+        )  # fmt: skip
+
     def drain(self, model: ViewerModel, limit: int = 200_000) -> int:
         """Decode and apply up to `limit` queued samples to `model`; returns how many were
         taken. Consecutive fixes of a rover are converted to ENU in one batch (one pyproj call
@@ -94,6 +101,10 @@ class Intake:
 
         def flush() -> None:
             for rid, (fixes, rx) in pending.items():
+                if not model.follows(rid):
+                    for _f in fixes:
+                        self._capped(f"navtest/-/rover/{rid}/fix", rid, model)
+                    continue
                 self.fix_count += len(fixes)
                 try:
                     model.add_fixes(rid, fixes, rx)
@@ -123,6 +134,9 @@ class Intake:
                 pending[msg.rover] = (lst, rx)
                 continue
             flush()
+            if isinstance(rid, str) and not model.follows(rid):
+                self._capped(key, rid, model)
+                continue
             try:
                 model.handle(msg, rx)
             except Exception as e:  # a bug for one message must not stop the viewer
