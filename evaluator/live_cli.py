@@ -244,7 +244,10 @@ def _cmd_record(ns: argparse.Namespace) -> int:
         rotate_bytes=int(ns.rotate_mb * 1024 * 1024) if ns.rotate_mb else None,
         rotate_s=ns.rotate_min * 60.0 if ns.rotate_min else None,
         location_fix=not ns.no_location_fix,
+        resume_window_s=ns.resume_window_min * 60.0,
     )
+    if not 0 < ns.resume_window_min <= 1e6:
+        raise ConfigError(f"--resume-window-min {ns.resume_window_min}: expected minutes > 0")
     if ns.no_backfill:
         cfg.backfill = None
     rec = Recorder(cfg)
@@ -478,6 +481,14 @@ def register(sub: Subcommands) -> None:
         action="store_true",
         help="do not ask the rovers' journals for fixes missing from the recording (seq gaps, "
         "and the time since the last fix of the earlier files of this output name)",
+    )
+    p.add_argument(
+        "--resume-window-min",
+        type=float,
+        default=60.0,
+        help="started again, read this many minutes of the earlier files (before their last "
+        "chunk) for each rover's last fix and the gaps to ask for (default 60; older chunks "
+        "are passed over, so a restart after days of recording stays quick)",
     )
     add_zenoh_args(p)
 

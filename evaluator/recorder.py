@@ -15,7 +15,9 @@ reorder window and gaps of `evaluator.ordering.RoverOrder`, the requests of
 rover's journal (`keys.rover_journal`, `navtest.backfill_query` parameters, without
 `publish=1`) for what is missing. Started again with the same command line after a crash, it
 first reads its earlier files of the same output name (`FILE.mcap`, `FILE.1.mcap`, ... or the
-rotated `FILE-NNN.mcap`; complete chunks of a crashed one): the gaps inside them are asked for,
+rotated `FILE-NNN.mcap`; complete chunks of a crashed one; only their last `resume_window_s`,
+an hour, of log time: older chunks are passed over unread, so a restart after days of
+recording costs what the last hour does): the gaps inside them are asked for,
 and the span from the last fix of each rover to the first one it now receives by GNSS time
 (`after=..;before=..`: every fix of it, of whichever process run of the rover). A rover
 first heard at seq 5 lost seqs 0-4 to the recording (the recorder started after it, or it had
@@ -61,7 +63,13 @@ from evaluator.ordering import DUPLICATE, RoverOrder
 from navtest import keys, schema
 from navtest.errors import NavtestError, SchemaError
 from navtest.ratelog import RateLog
-from navtest.recording import DEFAULT_CHUNK_SIZE, RecordingWriter, peek_type, read_recording
+from navtest.recording import (
+    DEFAULT_CHUNK_SIZE,
+    RecordingWriter,
+    last_log_time_ns,
+    peek_type,
+    read_recording,
+)
 from navtest.trial import ID_RE
 from navtest.zconf import ZenohOptions, open_session
 
@@ -89,6 +97,10 @@ class RecorderConfig:
     max_rovers: int = 1000
     #: a line of backfill counters per rover that changed, at most this often (s)
     status_s: float = 10.0
+    #: started again, it reads this much of its earlier files (s of log time before their
+    #: last chunk; chunks before it are passed over unread), so a restart after days of
+    #: recording costs what the last hour does: its gaps inside and each rover's last fix
+    resume_window_s: float = 3600.0
 
 
 def recorder_backfill() -> BackfillConfig:
@@ -349,16 +361,20 @@ class Recorder:
         if self.gaps is None or not files:
             return
         try:
-            rec = read_recording(files)
+            t_last = last_log_time_ns(files)
+            since = None if t_last is None else t_last - int(self.cfg.resume_window_s * 1e9)
+            rec = read_recording(files, since_log_ns=since)
         except NavtestError as e:  # unreadable: recorded anew, nothing asked for
             log.warning("earlier recording not read (%s): no backfill from it", e)
             return
         self.gaps.resume({rid: (fx, rec.fix_t_pub_ns[rid]) for rid, fx in rec.fixes.items()}, now)
         log.info(
-            "following on from %s: %d rovers, %d fixes%s",
+            "following on from %s: %d rovers, %d fixes of their last %g s%s%s",
             ", ".join(str(p) for p in files),
             len(rec.fixes),
             sum(len(fx) for fx in rec.fixes.values()),
+            self.cfg.resume_window_s,
+            f" ({rec.chunks_skipped} older chunks passed over)" if rec.chunks_skipped else "",
             " (cut short: a crash)" if rec.truncated else "",
         )
 

@@ -269,6 +269,54 @@ def test_earlier_files_are_the_chain_of_this_output_name(tmp_path: Path) -> None
     assert rot.earlier_files() == [tmp_path / "day-000.mcap", tmp_path / "day-001.mcap"]
 
 
+def test_a_restart_reads_only_the_last_hour_of_the_earlier_files(tmp_path: Path) -> None:
+    """An earlier recording of 3 hours (1 Hz, a chunk a minute, cut short by a crash) with a
+    gap in its first hour and one in its last: the restarted recorder passes the first two
+    hours' chunks over unread (from their headers), asks for the last hour's gap and for
+    the span after the last fix, not for the old gap (its process asked for that)."""
+    from navtest.recording import RecordingWriter, last_log_time_ns
+
+    out = tmp_path / "day.mcap"
+    w = RecordingWriter(out)
+    key = keys.rover_fix("t", "r1")
+    step = 1_000_000_000
+    for s in range(3 * 3600):
+        if s in (600, 601, 10_000, 10_001):
+            continue  # the two gaps
+        f = fix(s, t0=T0 - 0).to_dict()
+        f["t_gnss_ns"] = T0 + s * step
+        w.write(key, msgpack.packb(f), msg_type="fix", log_time_ns=T0 + s * step)
+        if s % 60 == 59:
+            w.flush()
+    w.flush()
+    w._file.close()  # a crash: no summary, no footer
+    assert last_log_time_ns([out]) == T0 + (3 * 3600 - 1) * step
+    rec = read_recording([out], since_log_ns=T0 + 7200 * step)
+    assert rec.chunks_skipped >= 119 and len(rec.fixes["r1"]) <= 3600 + 60
+    assert int(rec.fixes["r1"].t_ns[-1]) == T0 + (3 * 3600 - 1) * step
+
+    asked: list[str] = []
+
+    def requester(selector: str, _on_reply: Any, _on_done: Any) -> bool:
+        asked.append(selector.split("?", 1)[1])
+        return True
+
+    cfg = RecorderConfig(trial="t", output=out, zenoh=ZenohOptions(), resume_window_s=3600.0)
+    r = Recorder(cfg)
+    assert r.gaps is not None
+    r.gaps.manager.requester = requester
+    r.resume(0.0)
+    assert r.gaps.rovers["r1"].counts["seq_gaps"] == 1  # the last hour's, not the first's
+    late = fix(3 * 3600 + 20)
+    r.gaps.on_sample(key, {**late.to_dict(), "t_gnss_ns": T0 + (3 * 3600 + 20) * step}, "fix", 1.0)
+    for k in range(30):
+        r.gaps.tick(2.0 + k)
+    assert any("from=10000;to=10001" in a for a in asked), asked
+    assert not any("from=600;" in a for a in asked), asked
+    t_end = T0 + (3 * 3600 - 1) * step
+    assert any(a.startswith(f"after={t_end};") for a in asked), asked
+
+
 # ----------------------------------------------------------------------------- processes
 
 TRIAL = """

@@ -15,7 +15,13 @@ from navtest.recording.convention import (
     schema_name,
 )
 from navtest.recording.decode import ControlRecord, Recording, read_fixes, read_recording
-from navtest.recording.reader import MAX_CHUNK_BYTES, RawMessage, ReadLog, iter_messages
+from navtest.recording.reader import (
+    MAX_CHUNK_BYTES,
+    RawMessage,
+    ReadLog,
+    iter_messages,
+    last_log_time_ns,
+)
 from navtest.recording.writer import RecordingWriter
 
 __all__ = [
@@ -28,6 +34,7 @@ __all__ = [
     "Recording",
     "RecordingWriter",
     "iter_messages",
+    "last_log_time_ns",
     "location_fix_json",
     "location_fix_topic",
     "peek_type",

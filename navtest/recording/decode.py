@@ -141,8 +141,11 @@ def _decode_other(
 _OTHER_DECODED = ("navtest.fix_batch", "navtest.control", "navtest.final")
 
 
-def read_recording(paths: str | Path | Sequence[str | Path]) -> Recording:
-    """Read a recording or journal (one file, several rotated files, or a folder of them).
+def read_recording(
+    paths: str | Path | Sequence[str | Path], *, since_log_ns: int | None = None
+) -> Recording:
+    """Read a recording or journal (one file, several rotated files, or a folder of them);
+    with `since_log_ns`, only chunks with messages logged at or after it (ns).
 
     Returns a Recording: fixes per rover (from `fix` and `fix_batch` messages, validated;
     file order), controls, finals, per-topic counts and errors by reason. Never raises for
@@ -151,7 +154,7 @@ def read_recording(paths: str | Path | Sequence[str | Path]) -> Recording:
     rec = Recording()
     fixes = _FixBatches(rec)
     for p in expand(paths):
-        r = McapReader(p, rec)
+        r = McapReader(p, rec, since_log_ns=since_log_ns)
         where = str(p)
         for m in r.regions():
             rec.messages += len(m)

@@ -46,6 +46,7 @@ _REC_HEAD = struct.Struct("<BQ")
 _MSG_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 _MSG_HEAD_LEN = _MSG_HEAD.size  # 22
 _CHUNK_HEAD = struct.Struct("<QQQI")  # start, end, uncompressed size, uncompressed crc
+_CHUNK_TIMES = struct.Struct("<QQ")  # a chunk's message start and end log times
 
 
 class RecordError(Exception):
@@ -61,6 +62,8 @@ class ReadLog:
     error_examples: list[str] = field(default_factory=list)
     truncated: bool = False
     chunks: int = 0
+    #: chunks passed over unread (ending before a reader's `since_log_ns`)
+    chunks_skipped: int = 0
     messages: int = 0
     paths: list[str] = field(default_factory=list)
 
@@ -161,9 +164,23 @@ class McapReader:
     """Reads one MCAP file; `regions()` yields the messages of every readable data region in
     file order; `schemas` and `channels` fill as their records are met."""
 
-    def __init__(self, path: str | Path, log: ReadLog | None = None) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        log: ReadLog | None = None,
+        *,
+        since_log_ns: int | None = None,
+        times_only: bool = False,
+    ) -> None:
         self.path = Path(path)
         self.log = log if log is not None else ReadLog()
+        #: the messages of chunks that all have log times before this (ns) are passed over
+        #: (their schema and channel records are still taken; messages outside chunks are
+        #: always read); with `times_only` those chunks are not even decompressed
+        self.since_log_ns = since_log_ns
+        self.times_only = times_only
+        #: the latest message end time of the chunks met (ns; None before the first)
+        self.last_chunk_end_ns: int | None = None
         self.schemas: dict[int, SchemaInfo] = {}
         self.channels: dict[int, ChannelInfo] = {}
         #: end of the last complete record (what a recovery keeps), bytes from the start
@@ -314,8 +331,33 @@ class McapReader:
                 except RecordError as e:
                     self._bad("bad_record", pos, f"header record of {ln} bytes: {e}")
             elif op == OP_CHUNK:
+                c_end = _CHUNK_TIMES.unpack_from(mm, pos + 9)[1] if ln >= 16 else None
+                if c_end is not None:
+                    le = self.last_chunk_end_ns
+                    self.last_chunk_end_ns = c_end if le is None else max(le, c_end)
+                since = self.since_log_ns
+                skip = since is not None and c_end is not None and c_end < since
+                if skip:
+                    cids, after = self._index_channels(mm, end, size)
+                    known = bool(cids) and all(c in self.channels for c in cids)
+                if skip and (self.times_only or known):
+                    # passed over unread (its messages' channels are known already)
+                    if not self.times_only:
+                        self.log.chunks_skipped += 1
+                    pos = self.good_end = after
+                    continue
                 region = self._decompress(mm[pos + 9 : end], pos)
                 index, end = self._message_index(mm, end, size)
+                if skip:
+                    # passed over, but it declares channels first used in it (a writer puts
+                    # their records in that chunk): only those records are taken
+                    if region is not None and (
+                        not index or self._indexed(region, index, pos) is None
+                    ):
+                        self._scan(region, pos)
+                    self.log.chunks_skipped += 1
+                    pos = self.good_end = end
+                    continue
                 if region is not None:
                     msgs = self._indexed(region, index, pos) if index else None
                     if msgs is None:
@@ -333,6 +375,18 @@ class McapReader:
         msgs = self._scan(region, pos)
         if len(msgs):
             yield msgs
+
+    def _index_channels(self, mm: mmap.mmap, q: int, size: int) -> tuple[list[int], int]:
+        """The channels of the Message Index records right after a chunk (their offsets not
+        read), and the file position after them."""
+        cids: list[int] = []
+        while q + 15 <= size:
+            op, ln = _REC_HEAD.unpack_from(mm, q)
+            if op != OP_MESSAGE_INDEX or ln < 6 or q + 9 + ln > size:
+                break
+            cids.append(struct.unpack_from("<H", mm, q + 9)[0])
+            q += 9 + ln
+        return cids, q
 
     def _message_index(self, mm: mmap.mmap, q: int, size: int) -> tuple[dict[int, I64], int]:
         """The Message Index records right after a chunk: channel -> message offsets in the
@@ -424,6 +478,19 @@ def _le(buf: npt.NDArray[np.uint8], pos: I64, width: int) -> I64:
     n = max(len(buf) - width + 1, 0)
     win = np.ndarray(shape=(n,), dtype=f"<u{width}", buffer=buf, strides=(1,))
     return win[pos].astype(np.int64)
+
+
+def last_log_time_ns(paths: str | Path | Sequence[str | Path]) -> int | None:
+    """The latest chunk end log time (ns) of these files, from the chunk headers alone
+    (nothing decompressed); None when no chunk has one. Raises NavtestError as `regions`."""
+    best: int | None = None
+    for p in expand(paths):
+        r = McapReader(p, ReadLog(), since_log_ns=(1 << 64), times_only=True)
+        for _m in r.regions():  # (only messages outside chunks come out)
+            pass
+        if r.last_chunk_end_ns is not None:
+            best = r.last_chunk_end_ns if best is None else max(best, r.last_chunk_end_ns)
+    return best
 
 
 def expand(paths: str | Path | Sequence[str | Path]) -> list[Path]:
