@@ -187,7 +187,8 @@ def test_soak_with_random_faults(procs: Procs, tmp_path: Path) -> None:
     proxies = {r: TcpProxy(port) for r in ids}
     rover_args = {r: ("rover", "--sim", "--id", r, "--trial", t, "--journal", str(jdir),
                       *_client_args(proxies[r].port)) for r in ids}  # fmt: skip
-    rec_args = ("record", "--trial", t, "-o", str(rec_path), *zc)
+    # (a 5-minute resume window: a restart late in the soak passes its earlier chunks over)
+    rec_args = ("record", "--trial", t, "-o", str(rec_path), "--resume-window-min", "5", *zc)
     # the evaluator keeps its open runs in a state file: killed and restarted, it resumes them
     ev_args = ("evaluator", "--trial", t, "--out", str(tmp_path / "reports"),
                "--state", str(tmp_path / "evaluator.state"), *zc)  # fmt: skip
