@@ -604,7 +604,8 @@ def test_a_long_trial_keeps_only_the_trail_and_its_nodes() -> None:
             ang = s * 0.01
             for k, rid in enumerate(rovers):
                 f = _fix(trial, rid, s, 8 * math.cos(ang) + 30 * k, 8 * math.sin(ang))
-                m.handle(dataclasses.replace(f, t_gnss_ns=10**18 + s * 10**9), 0)
+                t = 10**18 + s * 10**9
+                m.handle(dataclasses.replace(f, t_gnss_ns=t), t)  # (arriving as made)
         tracks = {r: m.rovers[r].track for r in rovers}
         ops = lay.update(tracks, {r: len(tracks[r]) for r in rovers}, 0, 0.3, min_new=5)
         for rid, k in m.trim(trail_s).items():
@@ -637,9 +638,14 @@ def test_a_long_trial_keeps_only_the_trail_and_its_nodes() -> None:
     # a 1 s trail at 10 Hz: the fixes more than 1 s before the newest go in one block
     m2 = ViewerModel(trial)
     for s in range(3000):
-        m2.handle(_fix(trial, "r1", s, s * 0.1, 0.0), 0)
+        m2.handle(_fix(trial, "r1", s, s * 0.1, 0.0), 10**18 + s * 100_000_000)
     assert m2.trim(1.0) == {"r1": 2989} and len(m2.rovers["r1"].track) == 11
     assert m2.trim(1.0) == {}  # nothing more to forget
+    # a fix dated years ahead (a week-number rollover) does not empty the track: the trail
+    # counts by arrival
+    bad = dataclasses.replace(_fix(trial, "r1", 3000, 0.0, 0.0), t_gnss_ns=10**18 + 10**17)
+    m2.handle(bad, 10**18 + 3000 * 100_000_000)
+    assert m2.trim(1.0) == {} and len(m2.rovers["r1"].track) == 12
 
 
 def test_rovers_not_in_the_trial_are_capped() -> None:

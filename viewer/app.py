@@ -65,8 +65,9 @@ class ViewerOptions:
     plot_points: int = 600
     #: marker size (m); 0 = automatic from the trial area
     marker_m: float = 0.0
-    #: each rover's track keeps this much GNSS time (s) before its newest fix, so a viewer
-    #: watching a week of trials stays bounded (~330 bytes a fix); 0 = keep every fix
+    #: each rover's track keeps the fixes that arrived in the last trail_s (s) before its
+    #: latest, so a viewer watching a week of trials stays bounded (~330 bytes a fix);
+    #: 0 = keep every fix
     trail_s: float = 3600.0
     #: how often the tracks are trimmed to trail_s (s)
     trim_period_s: float = 10.0

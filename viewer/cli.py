@@ -68,9 +68,9 @@ def register(sub: Subcommands) -> None:
         "--trail-min",
         type=float,
         default=60.0,
-        help="each rover's track shows (and the viewer keeps) this many minutes before its "
-        "newest fix (default 60: memory stays bounded over days of trials, about 330 bytes "
-        "a fix); 0 keeps every fix",
+        help="each rover's track shows (and the viewer keeps) the fixes that arrived in the "
+        "last this many minutes (default 60: memory stays bounded over days of trials, about "
+        "330 bytes a fix); 0 keeps every fix",
     )
     p.add_argument(
         "--read-only",

@@ -137,13 +137,13 @@ class Track:
         return (self.t_ns, self.seq, self.east_m, self.north_m, self.up_m, self.quality,
                 self.speed_mps, self.course_deg, self.error_m, self.rx_ns)  # fmt: skip
 
-    def older_than(self, t_cut_ns: int) -> int:
-        """How many fixes from the first on (arrival order) have a GNSS time before t_cut_ns."""
-        t = self.t_ns.view
-        if t.size == 0:
+    def arrived_before(self, rx_cut_ns: int) -> int:
+        """How many fixes from the first on (arrival order) arrived before rx_cut_ns."""
+        rx = self.rx_ns.view
+        if rx.size == 0:
             return 0
-        newer = t >= t_cut_ns
-        return int(np.argmax(newer)) if newer.any() else int(t.size)
+        newer = rx >= rx_cut_ns
+        return int(np.argmax(newer)) if newer.any() else int(rx.size)
 
     def drop_first(self, k: int) -> None:
         """Forget the first k fixes (arrival order): indices then count from the next one."""
@@ -401,15 +401,16 @@ class ViewerModel:
             bv.east_m, bv.north_m = float(e[0]), float(n[0])
 
     def trim(self, trail_s: float, *, slack: float = 0.125) -> dict[str, int]:
-        """Forget each rover's fixes more than trail_s (GNSS time) before its newest, once
-        they are more than `slack` of what it keeps (so a trim moves a block, not a fix at a
+        """Forget each rover's fixes that arrived more than trail_s before its latest one
+        (arrival, not GNSS time: a fix dated years ahead must not empty the track), once they
+        are more than `slack` of what it keeps (so a trim moves a block, not a fix at a
         time); returns how many each rover lost (its indices moved down by as many)."""
         out: dict[str, int] = {}
         for rid, rv in self.rovers.items():
             tr = rv.track
-            if rv.last_fix is None or len(tr) == 0:
+            if len(tr) == 0:
                 continue
-            k = tr.older_than(rv.last_fix.t_gnss_ns - int(trail_s * 1e9))
+            k = tr.arrived_before(int(tr.rx_ns.view[-1]) - int(trail_s * 1e9))
             if k > 0 and k >= max(256, slack * (len(tr) - k)):
                 tr.drop_first(k)
                 out[rid] = k
