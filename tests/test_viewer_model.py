@@ -646,6 +646,10 @@ def test_a_long_trial_keeps_only_the_trail_and_its_nodes() -> None:
     bad = dataclasses.replace(_fix(trial, "r1", 3000, 0.0, 0.0), t_gnss_ns=10**18 + 10**17)
     m2.handle(bad, 10**18 + 3000 * 100_000_000)
     assert m2.trim(1.0) == {} and len(m2.rovers["r1"].track) == 12
+    # ... nor freeze its marker: the next real fix moves it
+    assert m2.rovers["r1"].last_fix is not None and m2.rovers["r1"].last_fix.seq == 2999
+    m2.handle(_fix(trial, "r1", 3001, 5.0, 0.0), 10**18 + 3001 * 100_000_000)
+    assert m2.rovers["r1"].last_fix.seq == 3001 and m2.counts["marker_time_ahead"] == 1
 
 
 def test_rovers_not_in_the_trial_are_capped() -> None:

@@ -28,6 +28,9 @@ F64 = npt.NDArray[np.float64]
 
 #: consecutive fixes further apart than this in GNSS time are not joined by a track segment
 GAP_S = 3.0
+#: the marker does not follow a fix dated more than this after its arrival (ns; a day, as
+#: the evaluator's bound on GNSS time ahead of its clock)
+MAX_AHEAD_NS = 86_400 * 10**9
 
 
 class _Grow:
@@ -339,6 +342,13 @@ class ViewerModel:
             return
         rv = self.rover(rid)
         rv.track.append(fixes, self.frame, rx_ns)
+        if rx_ns > 0:
+            # a fix dated far past its arrival (a week-number rollover, a bad first fix) is
+            # drawn but not followed: the marker would stay on it for good
+            fixes = [f for f in fixes if f.t_gnss_ns <= rx_ns + MAX_AHEAD_NS]
+            if not fixes:
+                self._count("marker_time_ahead")
+                return
         newest = max(fixes, key=lambda f: f.t_gnss_ns)
         prev = rv.last_fix
         if prev is not None and newest.t_gnss_ns < prev.t_gnss_ns:
