@@ -1,5 +1,6 @@
 """Fuzz target: the MCAP reader used by re-evaluation (`navtest.recording.read_recording`,
-`iter_messages`) on truncated, bit-flipped and chunk-corrupted recordings.
+`iter_messages`, and a restarted recorder's `last_log_time_ns` + `since_log_ns` read) on
+truncated, bit-flipped and chunk-corrupted recordings.
 
 Seeds are real recordings in the recorder's convention (zstd, lz4 and uncompressed chunks,
 fixes, controls, a final report, LocationFix channels, a fix_batch). Each input mutates one
@@ -22,7 +23,7 @@ from hypothesis import strategies as st
 
 from navtest import schema
 from navtest.errors import NavtestError
-from navtest.recording import RecordingWriter, iter_messages, read_recording
+from navtest.recording import RecordingWriter, iter_messages, last_log_time_ns, read_recording
 from tests.fuzz.fuzzing import fuzz_tests
 
 T0 = 1_780_272_000_000_000_000
@@ -127,6 +128,11 @@ def mcap_reader(data: bytes) -> None:
         if len(data) % 4 == 0:  # the message iterator (replay, journal) shares the walk
             for _m in iter_messages(path):
                 pass
+        elif len(data) % 4 == 1:  # a restarted recorder's read: older chunks passed over
+            t = last_log_time_ns(path)
+            if t is not None:
+                part = read_recording(path, since_log_ns=t)
+                assert sum(len(v) for v in part.fixes.values()) <= 200
     except NavtestError:
         pass  # the documented error: not an MCAP file
 
