@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def _fix(trial: Any, rover: str, seq: int, e: float, n: float, q: int = 4) -> schema.Fix:
     lat, lon, h = trial.frame().to_geodetic([e], [n], [0.0])
-    t = 1_800_000_000 * 10**9 + seq * 200_000_000
+    t = 1_760_000_000 * 10**9 + seq * 200_000_000  # (in the past: the marker follows it)
     return schema.Fix(
         rover=rover,
         seq=seq,
