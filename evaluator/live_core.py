@@ -191,8 +191,8 @@ class LiveCore:
             if st.open is not None:
                 log.info(
                     "%s: run %d resumed (started by %s at GNSS %d ns); its fixes since then (from "
-                    "seq %d, or of a restart) are asked of the rover's journal by time", rid, st.open.run, st.open.started_by,
-                    st.open.t_start_ns, st.open.first_seq,
+                    "seq %d, or of a restart) are asked of the rover's journal by time",
+                    rid, st.open.run, st.open.started_by, st.open.t_start_ns, st.open.first_seq,
                 )  # fmt: skip
 
     def _save_state(self) -> None:

@@ -474,8 +474,8 @@ class Recorder:
         for rid, c in st.items():
             log.info(
                 "%s%s: %d gaps (%d fixes missing), %d requests, %d fixes came (%d written), "
-                "%d gaps given up (%d fixes not got); %d rover restarts, %d spans asked for by time "
-                "or across a restart",
+                "%d gaps given up (%d fixes not got); %d rover restarts, %d spans asked for by "
+                "time or across a restart",
                 "backfill totals " if final else "backfill ", rid, c["seq_gaps"],
                 c["gap_fixes"], c["backfill_requested"], c["backfill_fixes"],
                 c["backfill_written"], c["backfill_failed"], c[MISSING], c["seq_restarts"],

@@ -8,9 +8,10 @@ The rover declares a queryable on `keys.rover_journal(trial, rover)`
 
 (`from`/`to` inclusive; `after`/`before` exclusive GNSS-time bounds, ns; the second form asks
 for every fix in the bracket, whatever its seq, the earliest `MAX_REQUEST_SPAN` of them) is
-answered with the fixes it has in that range, in GNSS-time order, as `schema.FixBatch` replies of at most `MAX_FIXES_PER_REPLY` items,
-each item exactly the map that was published (or would have been) as a `fix`. Nothing found: one
-empty FixBatch (so the asker knows the rover answered). Bad parameters: one error reply whose
+answered with the fixes it has in that range, in GNSS-time order, as `schema.FixBatch`
+replies of at most `MAX_FIXES_PER_REPLY` items, each item exactly the map that was published
+(or would have been) as a `fix`. Nothing found: one empty FixBatch (so the asker knows the
+rover answered). Bad parameters: one error reply whose
 text starts with the reason (`missing_param: ...`, `bad_param: ...`, `bad_range: ...`); the rover
 never stops for them. With `publish=1` the same batches also go out on the rover's own fix key
 with the reliable BLOCK publisher, so the recorder and viewers get the backfill too (and the

@@ -385,7 +385,8 @@ def test_a_recorder_killed_and_restarted_gets_the_gap_from_the_journal(
     log = procs.log("rec1")
     assert "following on from" in log, log[-2000:]
     m = re.search(r"backfill totals r1: (\d+) gaps \((\d+) fixes missing\), (\d+) requests, "
-                  r"(\d+) fixes came \((\d+) written\).* (\d+) spans asked for by time", log)  # fmt: skip
+                  r"(\d+) fixes came \((\d+) written\).* (\d+) spans asked for by time",
+                  log)  # fmt: skip
     assert m, log[-2000:]
     _gaps, _missing, _reqs, came, written, spans = map(int, m.groups())
     # the span from its last recorded fix to the first it then heard, asked for by time

@@ -22,8 +22,8 @@ started (a restarted process's series goes on with the new one), ends within 1.5
 over) the sample in the middle of its series (the first half is warm-up: imports, the first
 final's figure library, Zenoh's buffers), judged for a series of at least 2 minutes
 (NAVTEST_SOAK_S of 300 or more; the 60 s default only reports it). The viewer (read-only, a
-2-minute trail) watches too unless NAVTEST_SOAK_VIEWER=0. The figures go to stdout and to soak.json in the
-test's directory. The evaluator is restarted with its `--state` file."""
+2-minute trail) watches too unless NAVTEST_SOAK_VIEWER=0. The figures go to stdout and to
+soak.json in the test's directory. The evaluator is restarted with its `--state` file."""
 
 from __future__ import annotations
 

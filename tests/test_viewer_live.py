@@ -227,7 +227,8 @@ def test_the_app_keeps_only_the_trail_of_each_track() -> None:
         t0 = time.time_ns()
         for s in range(600):
             f = schema.Fix(rover="r1", seq=s, t_gnss_ns=t0 + s * 100_000_000, t_pub_ns=t0,
-                           lat_deg=float(lat[0]) + s * 1e-7, lon_deg=float(lon[0]), quality=4)  # fmt: skip
+                           lat_deg=float(lat[0]) + s * 1e-7, lon_deg=float(lon[0]),
+                           quality=4)  # fmt: skip
             app.apply(f, t0 + s * 100_000_000)  # (arriving as made)
             if s % 50 == 49:
                 app.tick()
