@@ -304,12 +304,19 @@ class ViewerModel:
     def _count(self, what: str) -> None:
         self.counts[what] = self.counts.get(what, 0) + 1
 
-    def handle(self, msg: schema.Message, rx_ns: int) -> None:
-        """Apply one message received at rx_ns (ns since epoch, wall clock or recording time)."""
+    def _admit(self, rid: str) -> bool:
+        """`follows(rid)`; a refusal is counted `rover_cap`."""
+        if self.follows(rid):
+            return True
+        self._count("rover_cap")
+        return False
+
+    def handle(self, msg: schema.Message, rx_ns: int) -> bool:
+        """Apply one message received at rx_ns (ns since epoch, wall clock or recording time);
+        False when it was not taken: a rover beyond `max_unlisted` (counted `rover_cap`)."""
         rid = getattr(msg, "rover", None)
-        if isinstance(rid, str) and not self.follows(rid):
-            self._count("rover_cap")  # (Intake counts it among the rejects first)
-            return
+        if isinstance(rid, str) and not self._admit(rid):
+            return False
         if isinstance(msg, schema.Fix):
             self.add_fixes(msg.rover, [msg], rx_ns)
         elif isinstance(msg, schema.FixBatch):
@@ -335,13 +342,22 @@ class ViewerModel:
             self.evaluator = msg
         else:
             self._count(f"ignored:{msg.TYPE}")
+        return True
 
-    def add_fixes(self, rid: str, fixes: list[schema.Fix], rx_ns: int) -> None:
-        """Append fixes of a rover; the marker follows the newest by GNSS time."""
+    def add_fixes(self, rid: str, fixes: list[schema.Fix], rx_ns: int) -> bool:
+        """Append fixes of a rover; the marker follows the newest by GNSS time. False when
+        they were not taken: a rover beyond `max_unlisted` (counted `rover_cap`)."""
         if not fixes:
-            return
+            return True
+        if not self._admit(rid):
+            return False
         rv = self.rover(rid)
         rv.track.append(fixes, self.frame, rx_ns)
+        self._move_marker(rv, fixes, rx_ns)
+        return True
+
+    def _move_marker(self, rv: RoverView, fixes: list[schema.Fix], rx_ns: int) -> None:
+        """The marker to the newest of these fixes by GNSS time, when it is the newest."""
         if rx_ns > 0:
             # a fix dated far past its arrival (a week-number rollover, a bad first fix) is
             # drawn but not followed: the marker would stay on it for good

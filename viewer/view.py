@@ -101,16 +101,15 @@ class Intake:
 
         def flush() -> None:
             for rid, (fixes, rx) in pending.items():
-                if not model.follows(rid):
-                    for _f in fixes:
-                        self._capped(f"navtest/-/rover/{rid}/fix", rid, model)
-                    continue
-                self.fix_count += len(fixes)
                 try:
-                    model.add_fixes(rid, fixes, rx)
+                    if not model.add_fixes(rid, fixes, rx):
+                        for _f in fixes:
+                            self._capped(f"navtest/-/rover/{rid}/fix", rid, model)
+                        continue
                 except Exception as e:  # a bug for one batch must not stop the viewer
                     self.reject(f"navtest/-/rover/{rid}/fix", "apply_failed", repr(e))
                     log.exception("applying fixes of %s failed", rid)
+                self.fix_count += len(fixes)
             pending.clear()
 
         while n < limit:
@@ -134,11 +133,9 @@ class Intake:
                 pending[msg.rover] = (lst, rx)
                 continue
             flush()
-            if isinstance(rid, str) and not model.follows(rid):
-                self._capped(key, rid, model)
-                continue
             try:
-                model.handle(msg, rx)
+                if not model.handle(msg, rx) and isinstance(rid, str):
+                    self._capped(key, rid, model)
             except Exception as e:  # a bug for one message must not stop the viewer
                 self.reject(key, "apply_failed", repr(e))
                 log.exception("applying %s from %s failed", msg.TYPE, key)
