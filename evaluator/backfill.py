@@ -209,10 +209,10 @@ class Gap:
         )
 
     def describe(self) -> str:
-        """`seq A-B` or `GNSS A-B ns`, for log lines."""
+        """The whole gap as `BackfillRequest.describe` writes it, for log lines."""
         if self.by_time:
-            return f"GNSS {self.after_t_ns}-{self.before_t_ns} ns"
-        return f"seq {self.lo}-{self.hi}"
+            return BackfillRequest.between(self.after_t_ns, self.before_t_ns).describe()
+        return BackfillRequest(self.lo, self.hi).describe()
 
     def parameters(self, publish: bool = True) -> str:
         """Selector parameters asking for the seqs still missing (from the first to the last

@@ -56,7 +56,7 @@ class BackfillRequest:
 
     def describe(self) -> str:
         """What it asks for, for log lines: `seq A-B` or `GNSS A-B ns`."""
-        if self.from_seq is None or self.to_seq is None:
+        if self.by_time:
             return f"GNSS {self.after_t_ns}-{self.before_t_ns} ns"
         return f"seq {self.from_seq}-{self.to_seq}"
 
