@@ -27,7 +27,9 @@ def register(sub: Subcommands) -> None:
         ),
     )
     p.add_argument("recordings", nargs="*", metavar="FILE.mcap", help="MCAP recordings or journals")
-    p.add_argument("--trial", metavar="TRIAL.toml", help="trial file")
+    p.add_argument(
+        "--trial", metavar="TRIAL.toml", help='trial file, or "demo" for the embedded demo trial'
+    )
     p.add_argument(
         "--path",
         metavar="FILE[#FEATURE]",
@@ -106,7 +108,7 @@ def _evaluate(ns: argparse.Namespace) -> int:
     from evaluator.offline import evaluate_inputs, input_error_lines, parse_log_arg, parse_split
     from evaluator.report import render_markdown, summary_text, write_json, write_report
     from navtest.errors import ConfigError
-    from navtest.trial import load_trial
+    from navtest.trial import require_trial
 
     logs = [parse_log_arg(x) for x in ns.log]
     if not logs and not ns.recordings:
@@ -120,7 +122,7 @@ def _evaluate(ns: argparse.Namespace) -> int:
             raise ConfigError("--path evaluates --log files; give recordings with --trial")
         trial = trial_from_path(ns.path, [r for r, _p in logs])
     else:
-        trial = load_trial(ns.trial)
+        trial = require_trial(ns.trial, "navtest evaluate")
     if ns.ros_gbas_quality:
         import dataclasses
 

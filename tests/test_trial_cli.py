@@ -243,3 +243,37 @@ def test_live_evaluator_trial_from_path(mission: Path) -> None:
     assert ns.path.endswith("#lane") and ns.path_rover == ["r7"]
     t = trial_from_path(ns.path, ns.path_rover, name="field1")
     assert t.name == "field1" and t.rover("r7") is not None
+
+
+def test_evaluate_takes_the_demo_shorthand(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`--trial demo` is the embedded demo trial here too, as for the live processes; a bare
+    name (no file) is one line naming what evaluate needs."""
+    from navtest.trial import DEMO_TRIAL_PATH
+
+    demo = load_trial(DEMO_TRIAL_PATH)
+    run = simulate_path_run(demo, demo.rover("r2"), noise_m=0.01, seed=3)
+    log = tmp_path / "r2.nmea"
+    log.write_bytes(nmea_log(run.fixes))
+    out = tmp_path / "out"
+    assert main(["evaluate", "--trial", "demo", "--log", f"r2={log}", "--out", str(out)]) == 0
+    by_file = main(
+        [
+            "evaluate",
+            "--trial",
+            str(DEMO_TRIAL_PATH),
+            "--log",
+            f"r2={log}",
+            "--out",
+            str(tmp_path / "o2"),
+        ]
+    )
+    assert by_file == 0
+    a = json.loads(next(out.glob("*.json")).read_text())
+    b = json.loads(next((tmp_path / "o2").glob("*.json")).read_text())
+    assert a["runs"][0]["length_m"] == b["runs"][0]["length_m"] > 0
+    capsys.readouterr()
+    assert main(["evaluate", "--trial", "nosuchtrial", "--log", f"r2={log}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "navtest evaluate needs the trial file" in err[0]
