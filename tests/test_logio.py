@@ -80,6 +80,8 @@ CAPTURES = {
     "pyrtcm/pygpsdata-MIXED-RTCM3BADCRC.log": ("nmea+ubx+rtcm3", 1, {"invalid": 1}, {"bad_crc": 1}),
     "pyrtcm/pygpsdata-RTCM3.log": ("nmea+ubx+rtcm3", 1, {"invalid": 1}, {}),
     "pyrtcm/pygpsdata-1230.bin": ("rtcm3", 0, {}, {}),
+    # a walking Pixel 6, Android GnssLogger's "NMEA,<sentence>,<unix ms>" lines
+    "nmea-others/gnss_lib_py_pixel6.nmea": ("nmea", 48, {"single": 48}, {}),
 }
 
 
@@ -443,7 +445,13 @@ SYNTH = _synthetic_log()
 @settings(max_examples=25, deadline=None)
 @given(
     which=st.sampled_from(
-        ["synthetic", "gpsd/ublox-zed-f9r.log", "gpsd/nmea-rtk.log", "pyubx2/pygpsdata-MIXED.log"]
+        [
+            "synthetic",
+            "gpsd/ublox-zed-f9r.log",
+            "gpsd/nmea-rtk.log",
+            "pyubx2/pygpsdata-MIXED.log",
+            "nmea-others/gnss_lib_py_pixel6.nmea",
+        ]
     ),
     cuts=st.lists(st.integers(min_value=0, max_value=200_000), max_size=30),
 )
@@ -668,3 +676,31 @@ def test_enu_csv_row_without_up_lies_on_the_frame_plane() -> None:
     assert np.allclose(e, [1.0, 1.5], atol=1e-6) and np.allclose(n, [2.0, 2.5], atol=1e-6)
     assert np.allclose(u, 0.0, atol=1e-6)
     assert np.isnan(fixes.lat_deg[2])
+
+
+def test_gnsslogger_lines_are_their_sentences_and_malformed_ones_counted() -> None:
+    """Android GnssLogger writes "NMEA,<sentence>,<unix ms>": such a line is its sentence.
+    Only that exact prefix and a time of digits are taken off; anything else about such a
+    line is judged by the sentence rules, and a time suffix without the prefix stays a
+    truncated sentence."""
+    s = [gga(f"1200{i:02d}.00").rstrip() for i in range(6)]
+    bad_ck = bytearray(s[3])
+    bad_ck[-2:] = b"00"
+    data = b"".join(
+        [
+            b"NMEA," + s[0] + b",1699400577561\n",
+            b"NMEA," + s[1] + b",1699400577562\r\n",
+            b"NMEA," + s[2] + b"\n",  # no time: the sentence alone
+            b"NMEA," + bytes(bad_ck) + b",1699400577564\n",  # bad_checksum
+            b"NMEA," + s[4] + b",16994x0577565\n",  # a time that is not digits: truncated
+            s[5] + b",1699400577566\n",  # no prefix: truncated
+            b"NMEX," + s[5] + b",1699400577566\n",  # another prefix: garbage + truncated
+        ]
+    )
+    fixes, rep = parse_log_bytes(data, "phone.nmea")
+    assert [round(t / 1e9) % 60 for t in fixes.t_ns.tolist()] == [0, 1, 2]
+    assert rep.errors == {"bad_checksum": 1, "truncated": 3, "garbage_bytes": len(b"NMEX,")}
+    assert rep.messages == {"GGA": 3}
+    dec = StreamDecoder("phone.nmea", max_pending=None, date_fallback="epoch")
+    recs = dec.feed(data) + dec.flush()
+    assert len(recs) == 3 and dec.errors == Counter(rep.errors)

@@ -16,7 +16,8 @@ or the line end, trailing spaces/tabs/CR/NUL removed; it ends in '*hh' [truncate
 address is 3-10 of [A-Z0-9] [bad_header]; the XOR of the bytes between '$' and '*' is hh
 [bad_checksum]. Standard types we take nothing from are counted; others are rejected
 [unknown_sentence, proprietary_sentence]. A line longer than MAX_LINE is rejected whole
-[line_too_long].
+[line_too_long]. A line of Android's GnssLogger, "NMEA,<sentence>,<unix ms>", is its
+sentence: the prefix is no garbage and the ",<unix ms>" after the '*hh' is no part of it.
 """
 
 from __future__ import annotations
@@ -186,6 +187,50 @@ def _rstrip(
     return hi
 
 
+#: the line prefix of Android GnssLogger's NMEA records ("NMEA,<sentence>,<unix ms>")
+LOGGER_PREFIX = b"NMEA,"
+_DIGIT = np.zeros(256, dtype=bool)
+_DIGIT[list(b"0123456789")] = True
+
+
+def _wrapped_lines(
+    buf: npt.NDArray[np.uint8], starts: npt.NDArray[np.int64], pre_end: npt.NDArray[np.int64]
+) -> npt.NDArray[np.bool_]:
+    """Which lines are GnssLogger NMEA records: exactly `LOGGER_PREFIX` before the line's
+    first '$' (`pre_end`)."""
+    k = len(LOGGER_PREFIX)
+    out = pre_end - starts == k
+    idx = np.flatnonzero(out)
+    if idx.size:
+        got = buf[starts[idx, None] + np.arange(k)]
+        out[idx] = (got == np.frombuffer(LOGGER_PREFIX, dtype=np.uint8)).all(axis=1)
+    return np.asarray(out)
+
+
+def _cut_logger_time(
+    buf: npt.NDArray[np.uint8],
+    dpos: npt.NDArray[np.int64],
+    li: npt.NDArray[np.int64],
+    star: npt.NDArray[np.int64],
+    seg_end: npt.NDArray[np.int64],
+    wrapped: npt.NDArray[np.bool_],
+) -> npt.NDArray[np.int64]:
+    """seg_end of the last sentence of each wrapped line moved back to its '*hh' when the
+    rest is ",<digits>" (the logger's time); any other ending is left for the framing rules."""
+    j = np.flatnonzero(wrapped[li] & (star >= 0) & (seg_end - star > 4))
+    if j.size:
+        last = np.ones(dpos.size, dtype=bool)
+        last[:-1] = li[1:] != li[:-1]
+        j = j[last[j] & (buf[np.minimum(star[j] + 3, buf.shape[0] - 1)] == 44)]
+    if j.size:
+        digits = np.concatenate(([0], np.cumsum(_DIGIT[buf], dtype=np.int64)))
+        a, b = star[j] + 4, seg_end[j]
+        j = j[digits[b] - digits[a] == b - a]
+        seg_end = seg_end.copy()
+        seg_end[j] = star[j] + 3
+    return seg_end
+
+
 def parse_lines(
     buf: npt.NDArray[np.uint8], starts: npt.NDArray[np.int64], ends: npt.NDArray[np.int64]
 ) -> TextParse:
@@ -219,7 +264,10 @@ def parse_lines(
         first = np.ones(dpos.size, dtype=bool)
         first[1:] = li[1:] != li[:-1]
         pre_end[li[first]] = dpos[first]
-    g_lines = np.flatnonzero(pre_end > starts)
+    # Android's GnssLogger writes each sentence as "NMEA,<sentence>,<unix ms>": its prefix
+    # is no garbage, and its time after the '*hh' is cut off the sentence (below)
+    wrapped = _wrapped_lines(buf, starts, pre_end)
+    g_lines = np.flatnonzero((pre_end > starts) & ~wrapped)
     g_pos = starts[g_lines]
     g_n = np.zeros(g_lines.size, dtype=np.int64)
     if g_lines.size:
@@ -236,6 +284,8 @@ def parse_lines(
     k = np.searchsorted(spos, seg_end) - 1
     star = np.where(k >= 0, spos[np.maximum(k, 0)] if spos.size else -1, -1)
     star = np.where(star > dpos, star, -1)
+    if wrapped.any():
+        seg_end = _cut_logger_time(buf, dpos, li, star, seg_end, wrapped)
     ok = np.ones(dpos.size, dtype=bool)
     bad = (star < 0) | (seg_end - star < 3)
     for j in np.flatnonzero(bad).tolist():
