@@ -16,6 +16,15 @@ from evaluator.report_markdown import fmt_num
 F64 = npt.NDArray[np.float64]
 
 
+def _legend(ax: Any) -> None:
+    """A legend of the labelled artists, or a note that there is nothing to show (a run
+    without used fixes): no matplotlib warning on stderr either way."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="best", fontsize=8)
+    else:
+        ax.text(0.5, 0.5, "no fix to show", transform=ax.transAxes, ha="center", va="center")
+
+
 def _pyplot() -> Any:
     """matplotlib.pyplot on the Agg backend (files only, no display)."""
     import matplotlib
@@ -114,7 +123,7 @@ def figure_run(item: dict[str, Any], path: Path) -> None:
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
     ax.set_title("planned vs actual path")
-    ax.legend(loc="best", fontsize=8)
+    _legend(ax)
     _over_time(axs[0, 1], s, "error_m", 1.0, "signed error (m)", "position error over time")
     ax = axs[1, 0]
     d = item["distribution"]
@@ -169,7 +178,7 @@ def figure_static(item: dict[str, Any], path: Path) -> None:
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
     ax.set_title(f"rover {item['rover']}: static test, {item['arrivals']} arrivals")
-    ax.legend(loc="best", fontsize=8)
+    _legend(ax)
     fig.savefig(path, dpi=90)
     plt.close(fig)
 
