@@ -704,3 +704,14 @@ def test_gnsslogger_lines_are_their_sentences_and_malformed_ones_counted() -> No
     dec = StreamDecoder("phone.nmea", max_pending=None, date_fallback="epoch")
     recs = dec.feed(data) + dec.flush()
     assert len(recs) == 3 and dec.errors == Counter(rep.errors)
+
+
+@pytest.mark.filterwarnings("error")
+@pytest.mark.parametrize("field", ["99999999999999999999", "9" * 400, "nan", "-1"])
+def test_a_quality_beyond_int64_is_a_bad_field_without_a_cast_warning(field: str) -> None:
+    """A GGA quality of 20 digits read as a float beyond int64: its sentence is rejected
+    (bad_field) and no NaN or huge float is cast into an integer column on the way (numpy's
+    "invalid value encountered in cast", met by the fuzzer)."""
+    bad = nmea(f"GNGGA,120001.00,4134.49795459,N,09345.0,W,{field},10,0.9,1.0,M,0.0,M,,")
+    fixes, rep = parse_log_bytes(gga("120000.00") + bad + gga("120002.00"), "q.log")
+    assert fixes.quality.tolist() == [4, 4] and rep.errors == {"bad_field": 1}

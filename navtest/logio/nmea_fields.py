@@ -25,6 +25,7 @@ from navtest.logio.records import (
     K_GST,
     K_RMC,
     K_VTG,
+    REC_COLUMNS,
     Records,
     days_from_civil,
     empty_records,
@@ -34,6 +35,9 @@ KNOT_MPS = 1852.0 / 3600.0
 KMH_MPS = 1.0 / 3.6
 #: the largest |altitude| or |geoid separation| a GGA may give (m)
 MAX_HEIGHT_M = 100_000.0
+
+#: each record column's missing value
+_REC_FILL = {name: fill for name, _dt, fill in REC_COLUMNS}
 
 _NUM_RE = re.compile(rb"[+-]?(?:\d+\.?\d*|\.\d+)\Z")
 
@@ -391,7 +395,13 @@ def take_records(
     recs["kind"][:] = kind
 
     def put(col: str, slot: str, v: Any = None) -> None:
-        recs[col][spans[slot][0]] = val[slot] if v is None else v
+        x = val[slot] if v is None else v
+        dst = recs[col]
+        if dst.dtype.kind == "i" and x.dtype.kind == "f":
+            # a NaN, infinite or huge value (of a sentence rejected above) gets the column's
+            # missing value, not whatever a cast to int64 makes of it
+            x = np.where(np.abs(x) < 2.0**62, x, _REC_FILL[col])
+        dst[spans[slot][0]] = x
 
     put("tod_ms", "gga_tod")
     put("tod_ms", "rmc_tod")
