@@ -181,10 +181,11 @@ class Curvature:
             long = chord >= self.min_step_m
             ac = np.hypot(kx[2:] - kx[:-2], ky[2:] - ky[:-2])
             ok = long[:-1] & long[1:] & (ac > 0)
-            # k / 2 = cross / (|ab| |bc| |ac|); a triple that does not count adds 0
+            # k / 2 = cross / (|ab| |bc| |ac|); a triple that does not count adds nothing,
+            # also where it spans the resampler's NaN break (its cross product is NaN)
             den = np.where(ok, chord[:-1] * chord[1:] * ac, np.inf)
             half_k = (ux[:-1] * uy[1:] - uy[:-1] * ux[1:]) / den
-            self.sum_k2 += 4.0 * float(np.add.reduce(half_k * half_k))
+            self.sum_k2 += 4.0 * float(np.add.reduce(half_k * half_k, where=ok))
             self.n += int(np.count_nonzero(ok))
         self._kx, self._ky = kx[-2:], ky[-2:]
 

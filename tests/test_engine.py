@@ -949,3 +949,29 @@ def test_cloud_of_samples_close_together_far_from_zero_keeps_its_digits() -> Non
             acc.add(x)
             got.add(f"{acc.stats()['en']:.10g}")
         assert got == {f"{en:.10g}"}
+
+
+@pytest.mark.parametrize("chunk", [1, 7, 10_000])
+def test_a_gap_in_the_data_leaves_resampled_curvature_a_number(chunk: int) -> None:
+    """A circle of radius 1 km driven at 5 m/s, 10 Hz, with 120 s of it missing (a chord of
+    ~591 m between two fixes, beyond the resampler's 256 spacings of 2 m): the resampled
+    track breaks there (a NaN point) and B_E on it stays 1/r^2, in any chunks. It was NaN
+    for the rest of the run: the triples spanning the break added NaN to the sum."""
+    from evaluator.metrics import PathCore
+
+    r_m, v, hz = 1000.0, 5.0, 10.0
+    t_s = np.arange(0.0, 320.0, 1.0 / hz)
+    t_s = t_s[(t_s < 100.0) | (t_s >= 220.0)]
+    a = v * t_s / r_m
+    e, n = r_m * np.cos(a), r_m * np.sin(a)
+    t_ns = np.round(t_s * 1e9).astype(np.int64)
+    nan = np.full(t_ns.size, np.nan)
+    pc = PathCore(None, 2.0)
+    for i in range(0, t_ns.size, chunk):
+        s = slice(i, i + chunk)
+        k = t_ns[s].size
+        pc.update(t_ns[s], e[s], n[s], nan[s], nan[s], np.full(k, 4, np.int8), np.ones(k, bool))
+    got = pc.result(None)
+    assert 512.0 == pc.resampler.max_step_m < 2 * r_m * math.sin(0.3)
+    assert got["curvature_energy_resampled"] == pytest.approx(1 / r_m**2, rel=0.01)
+    assert got["curvature_energy"] == pytest.approx(1 / r_m**2, rel=0.01)
