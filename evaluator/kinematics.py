@@ -90,67 +90,145 @@ class StretchWindow:
     ) -> tuple[F64, F64, F64, npt.NDArray[np.bool_]]:
         """(d_east_m, d_north_m, dt_s, ok) from each new point's window start to it; `brk[i]`
         says a stretch ends before point i. Where not ok the other values are meaningless."""
-        m = int(t_ns.size)
-        if m == 0:
-            return _EMPTY, _EMPTY, _EMPTY, np.zeros(0, dtype=bool)
-        h = int(self._t.size)
-        w = self.window_ns
-        tt = np.concatenate((self._t, t_ns))
-        ee = np.concatenate((self._e, east_m))
-        nn = np.concatenate((self._n, north_m))
-        # a search key that never decreases: time within a stretch, a step of more than a
-        # window from one stretch to the next, so a window reaching back before its stretch
-        # lands before the stretch's first point (`first`) and is refused
-        key = np.empty(h + m, dtype=np.int64)
-        key[0] = 0
-        np.subtract(tt[1:], tt[:-1], out=key[1:])
-        key[h:][brk] = w + 1  # (the history is one stretch: key[0] stays 0)
-        key[0] = 0
-        np.cumsum(key, out=key)
-        first = np.maximum.accumulate(np.where(brk, np.arange(h, h + m), 0))
-        j = key.searchsorted(key[h:] - w, side="right") - 1
-        # keep the last stretch's points a future window may start at
-        keep = max(int(first[-1]), int(key.searchsorted(key[-1] - w, side="right")) - 1)
-        self._t, self._e, self._n = tt[keep:], ee[keep:], nn[keep:]
-        # (where j < first, j may be -1: its values are meaningless, as documented)
-        return east_m - ee[j], north_m - nn[j], (t_ns - tt[j]) * 1e-9, j >= first
+        return stretch_windows([self], t_ns, east_m, north_m, brk, [int(t_ns.size)])
+
+
+def segments(counts: list[int]) -> tuple[I64, I64]:
+    """(starts, ends) of consecutive segments (rows of several tracks) of these sizes."""
+    cnt = np.asarray(counts, dtype=np.int64)
+    ends = cnt.cumsum()
+    return ends - cnt, ends
+
+
+def stretch_windows(
+    wins: list[StretchWindow],
+    t_ns: I64,
+    east_m: F64,
+    north_m: F64,
+    brk: npt.NDArray[np.bool_],
+    counts: list[int],
+) -> tuple[F64, F64, F64, npt.NDArray[np.bool_]]:
+    """`StretchWindow.update` of several windows at once (one numpy pass for all): the new
+    points of window i are the next `counts[i]` rows of the arrays (a count may be 0)."""
+    m = int(t_ns.size)
+    if m == 0:
+        return _EMPTY, _EMPTY, _EMPTY, np.zeros(0, dtype=bool)
+    w = wins[0].window_ns
+    starts, ends = segments(counts)
+    st, en = starts.tolist(), ends.tolist()
+    # each window's history, then its new points
+    pt: list[I64] = []
+    pe: list[F64] = []
+    pn: list[F64] = []
+    hist = []
+    for win, a, b in zip(wins, st, en, strict=True):
+        pt += (win._t, t_ns[a:b])
+        pe += (win._e, east_m[a:b])
+        pn += (win._n, north_m[a:b])
+        hist.append(win._t.size)
+    tt = np.concatenate(pt)
+    ee = np.concatenate(pe)
+    nn = np.concatenate(pn)
+    h = np.asarray(hist, dtype=np.int64)
+    cnt = ends - starts
+    base = (h + cnt).cumsum() - (h + cnt)  # where each window's rows begin
+    new_pos = np.arange(m, dtype=np.int64) + (base + h - starts).repeat(cnt)
+    # a search key that never decreases: time within a stretch, a step of more than a
+    # window from one stretch (or window) to the next, so a window reaching back before its
+    # stretch lands before the stretch's first point (`first`) and is refused
+    key = np.empty(tt.size, dtype=np.int64)
+    key[0] = 0
+    np.subtract(tt[1:], tt[:-1], out=key[1:])
+    starts_row = np.zeros(tt.size, dtype=bool)
+    starts_row[new_pos[brk]] = True
+    starts_row[base[(h + cnt) > 0]] = True  # (each history is one stretch)
+    key[starts_row] = w + 1
+    key.cumsum(out=key)
+    first_all = np.maximum.accumulate(np.where(starts_row, np.arange(tt.size), 0))
+    kn = key[new_pos]
+    j = key.searchsorted(kn - w, side="right") - 1
+    first = first_all[new_pos]
+    # keep each window's last stretch's points a future window may start at
+    last = (base + h + cnt - 1)[cnt > 0]
+    keep = np.maximum(first_all[last], key.searchsorted(key[last] - w, side="right") - 1)
+    for win, a, b in zip(
+        [x for x, c in zip(wins, cnt.tolist(), strict=True) if c], keep.tolist(),
+        (last + 1).tolist(), strict=True,
+    ):  # fmt: skip
+        win._t, win._e, win._n = tt[a:b], ee[a:b], nn[a:b]
+    # (where j < first, j may be -1: its values are meaningless, as documented)
+    return east_m - ee[j], north_m - nn[j], (t_ns - tt[j]) * 1e-9, j >= first
 
 
 def thin_by_kept(
-    x: F64, y: F64, last: tuple[F64, F64] | None, min_step_m: float
+    x: F64, y: F64, last: tuple[float, float] | None, min_step_m: float
 ) -> npt.NDArray[np.bool_]:
     """Mask of the points kept when each point must be at least `min_step_m` from the
-    previously *kept* one (`last`, x and y arrays of one, None before the first): dense slow logs keep every k-th
-    point instead of losing all of them. Vectorised where every step is long enough (each
-    point is then kept); a plain loop only from the first short step on."""
+    previously *kept* one (`last`, None before the first): dense slow logs keep every k-th
+    point instead of losing all of them (`thin_many` of one track)."""
+    return thin_many([last], x, y, [int(x.size)], min_step_m)[0]
+
+
+def thin_many(
+    lasts: list[tuple[float, float] | None],
+    x: F64,
+    y: F64,
+    counts: list[int],
+    min_step_m: float,
+) -> tuple[npt.NDArray[np.bool_], list[tuple[float, float] | None]]:
+    """`thin_by_kept` of several tracks at once: track i's points are the next `counts[i]`
+    rows, its last kept point `lasts[i]`. Returns the mask and each track's new last kept
+    point. Vectorised where every step is long enough (each point is then kept); a plain
+    loop only over a track's points from its first short step on."""
     m = int(x.size)
     keep = np.ones(m, dtype=bool)
     if m == 0:
-        return keep
-    # each point after the one before it (the first after `last`, or after itself)
-    lx, ly = (x[:1], y[:1]) if last is None else last
-    xx = np.concatenate((lx, x))
-    yy = np.concatenate((ly, y))
-    short = np.hypot(xx[1:] - xx[:-1], yy[1:] - yy[:-1]) < min_step_m
-    if last is None:
-        short[0] = False
-    if not np.count_nonzero(short):
-        return keep
-    i0 = int(np.argmax(short))
-    xs, ys = x.tolist(), y.tolist()
-    if i0 > 0:
-        kx, ky = xs[i0 - 1], ys[i0 - 1]
-    else:
-        assert last is not None
-        kx, ky = last[0].item(), last[1].item()
-    hyp = math.hypot
-    out = keep.tolist()
-    for i in range(i0, m):
-        if hyp(xs[i] - kx, ys[i] - ky) >= min_step_m:
-            kx, ky = xs[i], ys[i]
-        else:
-            out[i] = False
-    return np.asarray(out, dtype=bool)
+        return keep, list(lasts)
+    starts, ends = segments(counts)
+    st, en = starts.tolist(), ends.tolist()
+    # each point after the one before it (a track's first after its last kept point, or
+    # after itself)
+    x0, y0 = x[np.minimum(starts, m - 1)].tolist(), y[np.minimum(starts, m - 1)].tolist()
+    lx = [p[0] if p is not None else a for p, a in zip(lasts, x0, strict=True)]
+    ly = [p[1] if p is not None else a for p, a in zip(lasts, y0, strict=True)]
+    px = np.empty(m)
+    py = np.empty(m)
+    px[1:], py[1:] = x[:-1], y[:-1]
+    nz = [i for i, c in enumerate(counts) if c]
+    px[starts[nz]] = [lx[i] for i in nz]
+    py[starts[nz]] = [ly[i] for i in nz]
+    short = np.hypot(x - px, y - py) < min_step_m
+    short[[st[i] for i in nz if lasts[i] is None]] = False
+    out = list(lasts)
+    sh = np.flatnonzero(short)
+    if sh.size:
+        xs, ys = x.tolist(), y.tolist()
+        keep_l = keep.tolist()
+        hyp = math.hypot
+        k = 0
+        sh_l = sh.tolist()
+        for i in nz:
+            a, b = st[i], en[i]
+            while k < len(sh_l) and sh_l[k] < a:
+                k += 1
+            if k == len(sh_l) or sh_l[k] >= b:
+                continue
+            i0 = sh_l[k]
+            kx, ky = (xs[i0 - 1], ys[i0 - 1]) if i0 > a else (lx[i], ly[i])
+            for r in range(i0, b):
+                if hyp(xs[r] - kx, ys[r] - ky) >= min_step_m:
+                    kx, ky = xs[r], ys[r]
+                else:
+                    keep_l[r] = False
+            out[i] = (kx, ky)
+        keep = np.asarray(keep_l, dtype=bool)
+    # a track whose last point was kept ends there
+    last_kept = keep[ends[nz] - 1].tolist()
+    xe, ye = x[ends[nz] - 1].tolist(), y[ends[nz] - 1].tolist()
+    for i, kept, a, b in zip(nz, last_kept, xe, ye, strict=True):
+        if kept:
+            out[i] = (a, b)
+    return keep, out
 
 
 class Curvature:
@@ -171,27 +249,53 @@ class Curvature:
 
     def update(self, x: F64, y: F64) -> None:
         """Add kept points (already thinned by the caller, or resampled ones)."""
-        if x.size == 0:
-            return
-        kx = np.concatenate((self._kx, x))
-        ky = np.concatenate((self._ky, y))
-        if kx.size >= 3:
-            ux, uy = kx[1:] - kx[:-1], ky[1:] - ky[:-1]  # chords a->b, then b->c
-            chord = np.hypot(ux, uy)
-            long = chord >= self.min_step_m
-            ac = np.hypot(kx[2:] - kx[:-2], ky[2:] - ky[:-2])
-            ok = long[:-1] & long[1:] & (ac > 0)
-            # k / 2 = cross / (|ab| |bc| |ac|); a triple that does not count adds nothing,
-            # also where it spans the resampler's NaN break (its cross product is NaN)
-            den = np.where(ok, chord[:-1] * chord[1:] * ac, np.inf)
-            half_k = (ux[:-1] * uy[1:] - uy[:-1] * ux[1:]) / den
-            self.sum_k2 += 4.0 * float(np.add.reduce(half_k * half_k, where=ok))
-            self.n += int(np.count_nonzero(ok))
-        self._kx, self._ky = kx[-2:], ky[-2:]
+        curvatures([self], x, y, [int(x.size)])
 
     def energy(self) -> float | None:
         """B_E = mean(k^2) (1/m^2), None without any valid triple."""
         return self.sum_k2 / self.n if self.n else None
+
+
+def curvatures(curvs: list[Curvature], x: F64, y: F64, counts: list[int]) -> None:
+    """`Curvature.update` of several tracks at once (one numpy pass for all): track i's new
+    points are the next `counts[i]` rows (a count may be 0)."""
+    if x.size == 0:
+        return
+    min_step = curvs[0].min_step_m
+    starts, ends = segments(counts)
+    px: list[F64] = []
+    py: list[F64] = []
+    rows = []
+    for c, a, b in zip(curvs, starts.tolist(), ends.tolist(), strict=True):
+        px += (c._kx, x[a:b])
+        py += (c._ky, y[a:b])
+        rows.append(c._kx.size + b - a)
+    kx = np.concatenate(px)
+    ky = np.concatenate(py)
+    nrow = np.asarray(rows, dtype=np.int64)
+    seg = np.arange(len(curvs)).repeat(nrow)
+    if kx.size >= 3:
+        ux, uy = kx[1:] - kx[:-1], ky[1:] - ky[:-1]  # chords a->b, then b->c
+        chord = np.hypot(ux, uy)
+        long = chord >= min_step
+        ac = np.hypot(kx[2:] - kx[:-2], ky[2:] - ky[:-2])
+        # a triple of one track whose chords are both long enough
+        ok = long[:-1] & long[1:] & (ac > 0) & (seg[2:] == seg[:-2])
+        # k / 2 = cross / (|ab| |bc| |ac|); a triple that does not count adds nothing,
+        # also where it spans the resampler's NaN break (its cross product is NaN)
+        den = np.where(ok, chord[:-1] * chord[1:] * ac, np.inf)
+        half_k = (ux[:-1] * uy[1:] - uy[:-1] * ux[1:]) / den
+        k2 = np.where(ok, half_k * half_k, 0.0)
+        sums = np.bincount(seg[2:], weights=k2, minlength=len(curvs)).tolist()
+        ns = np.bincount(seg[2:][ok], minlength=len(curvs)).tolist()
+        for c, s2, n in zip(curvs, sums, ns, strict=True):
+            c.sum_k2 += 4.0 * s2
+            c.n += n
+    # each track's last two kept points (a triple may span this update's points)
+    end = nrow.cumsum()
+    for c, e, r in zip(curvs, end.tolist(), rows, strict=True):
+        if r:
+            c._kx, c._ky = kx[max(e - r, e - 2) : e], ky[max(e - r, e - 2) : e]
 
 
 class Resampler:

@@ -29,6 +29,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from evaluator import live_engine
 from evaluator.backfill import BACKFILL_COUNTERS, BackfillConfig, BackfillManager
 from evaluator.live_rover import ACCEPTED, RATE_LIMITED, RoverLive
 from evaluator.live_runs import Located, RunSlice, run_item
@@ -444,6 +445,10 @@ class LiveCore:
         if not due:
             return 0
         self._feed([(r, r.order.take(r.control_limit_ns())) for r in due])
+        # every due rover's new fixes through the engine in one pass (numpy costs per call)
+        live_engine.flush_many(
+            [a for r in due if r.tracker is not None and (a := r.tracker.live_accumulator)]
+        )
         # payloads first, then every put back to back: a put that finds Zenoh's transmit
         # thread idle wakes it (a syscall), the ones right behind it usually do not
         out: list[tuple[str, bytes]] = []

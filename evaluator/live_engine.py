@@ -8,6 +8,7 @@ from typing import Any
 
 from evaluator.metrics import RunAccumulator
 from evaluator.metrics import evaluate_run as _evaluate_run
+from evaluator.metrics import flush_many as flush_many
 from evaluator.report import write_report as _write_report
 from evaluator.runs import RunSegmenter
 from navtest.fixes import FixArray

@@ -463,13 +463,23 @@ class RunTracker:
         return [self._end("end", self.last_t_ns)]
 
     # --------------------------------------------------------------------- live view
+    @property
+    def live_accumulator(self) -> RunAccumulator | None:
+        """The open run's streaming accumulator, when its next `snapshot` reads it as it is
+        (the live service flushes those of every due rover together: metrics.flush_many)."""
+        o = self.open
+        if o is None or o.acc is None or o.acc_dirty:
+            return None
+        return o.acc
+
     def snapshot(self) -> dict[str, Any] | None:
         """The open run's metrics so far (engine streaming form), or None when idle."""
         o = self.open
         if o is None or o.acc is None:
             return None
-        if o.acc_dirty:
-            # late fixes or a split: rebuild from the run's fixes once (rare)
+        if o.acc_dirty or o.acc.broken is not None:
+            # late fixes or a split, or a batch that failed (metrics.flush_many): rebuild
+            # from the run's fixes once (rare; alone, so a failure is this run's only)
             fx, tp = o.fixes.arrays()
             fx, tp, _ = dedupe_sorted(fx, tp)
             o.fixes.replace(fx, tp)

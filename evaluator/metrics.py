@@ -5,7 +5,9 @@
 fixes at once; feeding them in any chunks (down to one fix) gives the same report up to
 floating-point summation order (~1e-12 relative), which a property test checks. Each fix is
 processed once (vectorised per chunk, with a few carried points); the cloud-model samples sit
-in sorted runs so a snapshot costs O(log^2 n), not a pass over the history.
+in sorted runs so a snapshot costs O(log^2 n), not a pass over the history. Several runs'
+pending fixes are processed in one pass (`flush_many`; an accumulator alone is a batch of
+one): the booking here, the path metrics in evaluator.path_core.
 
 Per run of a path rover (all in the trial ENU frame, metres, seconds, degrees; the exact
 definitions are in docs/metrics.md):
@@ -31,17 +33,16 @@ definitions are in docs/metrics.md):
 
 from __future__ import annotations
 
-import copy
-import math
+from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
 
-from evaluator.cloud import AbsAccumulator, CloudAccumulator
-from evaluator.kinematics import MIN_STEP_M, Curvature, Resampler, StretchWindow, thin_by_kept
+from evaluator.kinematics import segments
 from evaluator.outliers import OutlierFilter, has_position
-from evaluator.paths import Match, PathModel, bearing_deg, path_model, wrap_deg
+from evaluator.path_core import RANK_ORDER, PathCore, Rows, update_cores
+from evaluator.paths import Match, path_model
 from evaluator.static import StaticCore
 from navtest.fixes import FixArray
 from navtest.quality import rank_of
@@ -52,43 +53,14 @@ I64 = npt.NDArray[np.int64]
 
 #: arc-length spacing (m) of the resampled track for `curvature_energy_resampled`
 DEFAULT_RESAMPLE_M = 0.5
-#: receiver course over ground is ignored below this speed over ground (m/s): at a standstill
-#: receivers report a course of noise (or hold the last one)
-COG_MIN_SPEED_MPS = 0.01
-#: speeds and bearings from positions are taken over at least this many seconds (s)
-SPEED_WINDOW_S = 1.0
-#: quality rank of rtk_fixed (navtest.quality.rank_of)
-_RANK_FIXED = 4
 #: pending fixes are processed in one vectorised pass once this many have queued up
 _PENDING_MAX = 4096
 
 SCHEMA = "navtest.report/1"
-_RANK_ORDER = (("rtk_fixed", 4), ("rtk_float", 3), ("dgps", 2), ("single", 1), ("invalid", 0))
-_NAME_OF_RANK = {r: name for name, r in _RANK_ORDER}
-_NOT_FIXED = np.zeros(1, dtype=bool)
-
-
-class _Prev(NamedTuple):
-    """The previous fix with a position (arrays of one)."""
-
-    east_m: F64
-    north_m: F64
-    t_ns: I64
-    speed_mps: F64
-    used: npt.NDArray[np.bool_]
-    fixed: npt.NDArray[np.bool_]
 
 
 def _take_match(mt: Match, sel: npt.NDArray[Any]) -> Match:
     return Match(mt.error_m[sel], mt.tangent_deg[sel], mt.s_m[sel])
-
-
-def _f(x: float | None) -> float | None:
-    """A JSON-safe float: None for None, NaN or infinity."""
-    if x is None:
-        return None
-    x = float(x)
-    return x if math.isfinite(x) else None
 
 
 #: fixes with their ENU east and north (m) and path match, when the caller located them
@@ -100,309 +72,6 @@ class Located(NamedTuple):
     east_m: F64
     north_m: F64
     match: Match | None
-
-
-class PathCore:
-    """Streaming metrics of a run along a planned path (or of a bare track when path is None).
-
-    Fed the run's fixes that have a position and are not outliers (`update`), each marked used
-    (at or above the quality threshold) or not: T, P_L (with its bridged part) and the
-    availability figures span all of them; speeds, curvature, the cloud models and the
-    distribution use the used ones; the per-quality errors each quality's own fixes."""
-
-    def __init__(self, model: PathModel | None, resample_m: float) -> None:
-        self.model = model
-        self.resample_m = resample_m
-        self.n_used = 0
-        self.n_pos = 0
-        #: first and last fix with a position (T), and the last used one
-        self.t_first_ns: int | None = None
-        self.t_last_ns: int | None = None
-        self.t_last_used_ns: int | None = None
-        #: the previous fix with a position: east, north, time, receiver speed, used, fixed
-        #: (arrays of one)
-        self._prev: _Prev | None = None
-        #: an unused fix came after the latest used one (the next used fix starts a stretch)
-        self._gap = False
-        self.length_m = 0.0
-        self.length_bridged_m = 0.0
-        self.sog_all = True
-        self.sog_max = -math.inf
-        self.sog_min = math.inf
-        self.pos_max = -math.inf
-        self.pos_min = math.inf
-        self._window = StretchWindow(SPEED_WINDOW_S)
-        self.curv = Curvature(MIN_STEP_M)
-        self._kept_last: tuple[F64, F64] | None = None
-        self.curv_points = 0
-        self.curv_rs = Curvature(MIN_STEP_M)
-        self.resampler = Resampler(resample_m)
-        self.err = CloudAccumulator()
-        self.err_abs = AbsAccumulator()
-        self.by_q: dict[int, AbsAccumulator] = {}
-        #: the quality whose per-quality figures are `err_abs` itself (see `update`)
-        self._byq_shared: int | None = None
-        self.head = CloudAccumulator(circular=True)
-        self.n_head_receiver = 0
-        self.n_head_positions = 0
-        self.last_error_m: float | None = None
-        self.last_s_m: float | None = None
-        # availability: time (ns) at rtk_fixed, first fixed fix, start of the open loss
-        self._fixed_ns = 0
-        self._t_first_fixed: int | None = None
-        self._loss_t: int | None = None
-        self.refix_s: list[float] = []
-
-    def update(
-        self,
-        t_ns: I64,
-        e: F64,
-        n: F64,
-        sog: F64,
-        cog: F64,
-        rank: npt.NDArray[np.int8],
-        used: npt.NDArray[np.bool_],
-        match: Match | None = None,
-    ) -> None:
-        """Add fixes with a position in GNSS-time order: times (ns), ENU (m), SOG (m/s), COG
-        (deg), quality rank (navtest.quality), whether each is used, and optionally their
-        match to the path (`model.match(e, n)`, when the caller has it)."""
-        m = int(t_ns.size)
-        if m == 0:
-            return
-        if self.model is not None and match is None:
-            match = self.model.match(e, n)
-        fixed = rank >= _RANK_FIXED
-        # ---- T, P_L over every fix with a position: each fix after the one before it (the
-        # run's first after itself: a step of 0 m in 0 s)
-        first = self._prev is None
-        q: _Prev
-        if self._prev is None:
-            self.t_first_ns = int(t_ns[0])
-            q = _Prev(e[:1], n[:1], t_ns[:1], sog[:1], used[:1], _NOT_FIXED)
-        else:
-            q = self._prev
-        ee = np.concatenate((q.east_m, e))
-        nn = np.concatenate((q.north_m, n))
-        tt = np.concatenate((q.t_ns, t_ns))
-        uu = np.concatenate((q.used, used))
-        dist = np.hypot(ee[1:] - ee[:-1], nn[1:] - nn[:-1])
-        dt_ns = tt[1:] - tt[:-1]
-        both = uu[1:] & uu[:-1]
-        if np.count_nonzero(both) == m:  # steps between used fixes only: their distances
-            self.length_m += float(np.add.reduce(dist))
-        else:
-            vv = np.concatenate((q.speed_mps, sog))
-            trap = 0.5 * (vv[1:] + vv[:-1]) * (dt_ns * 1e-9)
-            step = np.where(both, dist, np.where(np.isfinite(trap), trap, dist))
-            self.length_m += float(np.add.reduce(step))
-            self.length_bridged_m += float(np.add.reduce(step[~both]))
-        self.n_pos += m
-        self.t_last_ns = int(t_ns[-1])
-        # receiver speeds over the same fixes as T and P_L (a speed over ground does not
-        # depend on the RTK solution): P_L / T lies between their min and max up to the
-        # lengthening of P_L by position noise (docs/metrics.md)
-        fin = np.isfinite(sog)
-        n_fin = int(np.count_nonzero(fin))
-        if n_fin < m:
-            self.sog_all = False
-        if n_fin:
-            sf = sog if n_fin == m else sog[fin]
-            self.sog_max = max(self.sog_max, float(np.maximum.reduce(sf)))
-            self.sog_min = min(self.sog_min, float(np.minimum.reduce(sf)))
-        # ---- availability (every fix with a position); the time from a fixed fix to the next
-        ff = np.concatenate((q.fixed, fixed))
-        pf = ff[:-1]
-        self._fixed_ns += int(np.add.reduce(dt_ns[pf]))
-        if self._t_first_fixed is None and np.count_nonzero(fixed):
-            self._t_first_fixed = int(t_ns[int(np.argmax(fixed))])
-        change = (fixed != pf).nonzero()[0]
-        if first and change.size and change[0] == 0:
-            change = change[1:]  # the run's first fix changes nothing
-        for i in change.tolist():
-            if fixed[i]:
-                if self._loss_t is not None:
-                    self.refix_s.append((int(t_ns[i]) - self._loss_t) * 1e-9)
-                self._loss_t = None
-            else:  # the fix before was rtk_fixed: a loss begins
-                self._loss_t = int(t_ns[i])
-        all_used = np.count_nonzero(used) == m
-        # ---- errors of every fix by quality
-        if match is not None:
-            r0 = int(rank[0])
-            one = np.count_nonzero(rank == r0) == m
-            if (
-                one
-                and all_used
-                and self._byq_shared in (None, r0)
-                and not (self._byq_shared is None and self.n_pos > m)
-            ):
-                # every fix so far used and of one quality: its figures are error_m's own
-                # (`err_abs`), shared until another quality or an unused fix comes
-                self._byq_shared = r0
-            else:
-                if self._byq_shared is not None:
-                    self.by_q[self._byq_shared] = copy.deepcopy(self.err_abs)
-                    self._byq_shared = None
-                for r in [r0] if one else np.unique(rank).tolist():
-                    acc = self.by_q.get(r)
-                    if acc is None:
-                        acc = self.by_q[r] = AbsAccumulator()
-                    acc.add(match.error_m if one else match.error_m[rank == r])
-        # ---- the used fixes; a stretch of them ends at an unused one, and where GNSS time
-        # goes back (a window needs time order)
-        ui = None if all_used else used.nonzero()[0]
-        k = m if ui is None else int(ui.size)
-        if k:
-            sel: slice | npt.NDArray[np.intp] = slice(None) if ui is None else ui
-            tu = t_ns[sel]
-            brk = np.empty(k, dtype=bool)
-            brk[0] = (
-                self._gap
-                or (ui is not None and ui[0] > 0)
-                or (self.t_last_used_ns is not None and int(tu[0]) < self.t_last_used_ns)
-            )
-            np.less(tu[1:], tu[:-1], out=brk[1:])
-            if ui is not None:
-                brk[1:] |= (ui[1:] - ui[:-1]) > 1
-            mt = match if match is None or ui is None else _take_match(match, ui)
-            self._use(tu, e[sel], n[sel], sog[sel], cog[sel], brk, mt)
-            self._gap = ui is not None and bool(ui[-1] < m - 1)
-        else:
-            self._gap = True
-        self._prev = _Prev(e[-1:], n[-1:], t_ns[-1:], sog[-1:], used[-1:], fixed[-1:])
-
-    def _use(
-        self, t_ns: I64, e: F64, n: F64, sog: F64, cog: F64, brk: npt.NDArray[np.bool_],
-        mt: Match | None,
-    ) -> None:  # fmt: skip
-        m = int(t_ns.size)
-        # speeds and bearings from positions over the window
-        de, dn, dt_s, ok = self._window.update(t_ns, e, n, brk)
-        disp = np.hypot(de, dn)
-        okv = ok & (dt_s > 0)
-        if np.count_nonzero(okv):
-            v = disp[okv] / dt_s[okv]
-            self.pos_max = max(self.pos_max, float(np.maximum.reduce(v)))
-            self.pos_min = min(self.pos_min, float(np.minimum.reduce(v)))
-        # raw curvature on the track thinned by distance from the previous kept point
-        keep = thin_by_kept(e, n, self._kept_last, MIN_STEP_M)
-        ke, kn = (e, n) if np.count_nonzero(keep) == m else (e[keep], n[keep])
-        if ke.size:
-            self.curv.update(ke, kn)
-            self.curv_points += int(ke.size)
-            self._kept_last = (ke[-1:], kn[-1:])
-        rx, ry = self.resampler.update(e, n)
-        self.curv_rs.update(rx, ry)
-        if mt is not None:
-            self.err.add(mt.error_m)
-            self.err_abs.add(mt.error_m)
-            # course: receiver COG while moving, else the bearing over the speed window
-            # (a NaN speed is not below the threshold: its course counts)
-            use_cog = np.isfinite(cog) & ~(sog < COG_MIN_SPEED_MPS)
-            n_cog = int(np.count_nonzero(use_cog))
-            if n_cog == m:  # (no bearing needed)
-                dev = cog - mt.tangent_deg
-            else:
-                pos_ok = ok & (disp >= MIN_STEP_M)
-                course = np.where(use_cog, cog, np.where(pos_ok, bearing_deg(de, dn), np.nan))
-                okc = np.isfinite(course)
-                self.n_head_positions += int(np.count_nonzero(okc & ~use_cog))
-                dev = course[okc] - mt.tangent_deg[okc]
-            self.n_head_receiver += n_cog
-            self.head.add(wrap_deg(dev))
-            self.last_error_m = float(mt.error_m[-1])
-            self.last_s_m = float(mt.s_m[-1])
-        self.n_used += m
-        self.t_last_used_ns = int(t_ns[-1])
-
-    def heading_source(self) -> str | None:
-        """'receiver', 'positions', 'mixed', or None without heading samples."""
-        r, p = self.n_head_receiver, self.n_head_positions
-        if r + p == 0:
-            return None
-        if p == 0:
-            return "receiver"
-        return "positions" if r == 0 else "mixed"
-
-    def result(self, bin_width_m: float | None) -> dict[str, Any]:
-        """The metric part of a run report item (see module doc)."""
-        duration = None
-        if self.t_first_ns is not None and self.t_last_ns is not None:
-            duration = (self.t_last_ns - self.t_first_ns) * 1e-9
-        receiver = self.n_pos > 0 and self.sog_all
-        vmax, vmin = (self.sog_max, self.sog_min) if receiver else (self.pos_max, self.pos_min)
-        avg = self.length_m / duration if duration else None
-        speed_mps = {"max": _f(vmax), "min": _f(vmin), "avg": _f(avg)}
-        speed_kmh = {k: (None if v is None else v * 3.6) for k, v in speed_mps.items()}
-        ttf = None
-        if self._t_first_fixed is not None and self.t_first_ns is not None:
-            ttf = (self._t_first_fixed - self.t_first_ns) * 1e-9
-        out: dict[str, Any] = {
-            "t_start_ns": self.t_first_ns,
-            "t_end_ns": self.t_last_ns,
-            "speed_source": "receiver" if receiver else "positions",
-            "speed_window_s": SPEED_WINDOW_S,
-            "heading_source": self.heading_source(),
-            "duration_s": duration,
-            "length_m": self.length_m,
-            "length_bridged_m": self.length_bridged_m,
-            "speed_kmh": speed_kmh,
-            "speed_mps": speed_mps,
-            "curvature_energy": self.curv.energy(),
-            "curvature_points": self.curv_points,
-            "curvature_energy_resampled": self.curv_rs.energy(),
-            "curvature_resample_m": self.resample_m,
-            "availability": {
-                "fixed_share": (
-                    self._fixed_ns / (self.t_last_ns - self.t_first_ns)
-                    if self.t_first_ns is not None
-                    and self.t_last_ns is not None
-                    and self.t_last_ns > self.t_first_ns
-                    else None
-                ),
-                "time_to_first_fixed_s": ttf,
-                "refix_s": list(self.refix_s),
-            },
-        }
-        es = self.err.stats()
-        ea = self.err_abs.stats()
-        out["error_m"] = {
-            "n": es["n"],
-            "max": es["max_abs"],
-            "mean_abs": es["mean_abs"],
-            "rms": ea["rms"] if es["n"] >= 2 else None,
-            "p50_abs": ea["p50_abs"] if es["n"] >= 2 else None,
-            "p95_abs": ea["p95_abs"] if es["n"] >= 2 else None,
-            "ex": es["ex"],
-            "en": es["en"],
-            "he": es["he"],
-            "he_clamped": es["he_clamped"],
-            "he_abs": es["he_abs"],
-        }
-        byq: dict[str, Any] = {}
-        accs = dict(self.by_q)
-        if self._byq_shared is not None:
-            accs[self._byq_shared] = self.err_abs
-        for r in sorted(accs, reverse=True):
-            if r <= 0:
-                continue
-            st = accs[r].stats()
-            byq[_NAME_OF_RANK[r]] = {k: st[k] for k in ("n", "mean_abs", "rms", "p95_abs", "max")}
-        out["by_quality_error_m"] = byq
-        hs = self.head.stats()
-        out["heading_error_deg"] = {
-            "n": hs["n"],
-            "max_abs": hs["max_abs"],
-            "mean_abs": hs["mean_abs"],
-            "ex": hs["ex"],
-            "en": hs["en"],
-            "he": hs["he"],
-            "he_clamped": hs["he_clamped"],
-            "he_abs": hs["he_abs"],
-        }
-        out["distribution"] = self.err.distribution(bin_width_m)
-        return out
 
 
 def _concat(
@@ -473,6 +142,9 @@ class RunAccumulator:
         self.bad_positions = 0
         #: the outlier rule (evaluator.outliers) over this run's fixes with a position
         self.outliers = OutlierFilter()
+        #: what a `flush_many` of several accumulators raised (this one's state may be
+        #: incomplete since): raised by every read (see `flush_many`)
+        self.broken: Exception | None = None
 
     # ---------------------------------------------------------------- feeding
     def update(
@@ -499,92 +171,9 @@ class RunAccumulator:
             self._flush()
 
     def _flush(self) -> None:
-        if not self._pending:
-            return
-        pend = self._pending
-        self._pending = []
-        self._n_pending = 0
-        fx, loc = pend[0] if len(pend) == 1 else _concat(pend)
-        self.total += len(fx)
-        rank, valid, used = self._book(fx)
-        self._use(fx, loc, rank, valid, used)
-
-    def _use(
-        self,
-        fx: FixArray,
-        loc: Located | None,
-        rank: npt.NDArray[np.int8],
-        valid: npt.NDArray[np.bool_],
-        used: npt.NDArray[np.bool_],
-    ) -> None:
-        """The booked chunk's fixes with a position that are not outliers (`valid`), marked
-        `used`, into the path core; the used ones into the static core."""
-        if np.count_nonzero(valid) < len(fx):
-            vi = valid.nonzero()[0]
-            if vi.size == 0:
-                return
-            fx, rank, used = fx.take(vi), rank[vi], used[vi]
-            if loc is not None:
-                mt = None if loc.match is None else _take_match(loc.match, vi)
-                loc = Located(loc.east_m[vi], loc.north_m[vi], mt)
-        if loc is not None:
-            e, n = loc.east_m, loc.north_m
-            mt = loc.match if self.model is not None else None
-        else:
-            e, n, _up = self.frame.to_enu(fx.lat_deg, fx.lon_deg, fx.h_m)
-            e, n = np.asarray(e, dtype=np.float64), np.asarray(n, dtype=np.float64)
-            mt = None
-        ok = np.isfinite(e) & np.isfinite(n)
-        if np.count_nonzero(ok) < ok.size:
-            # a position pyproj cannot place (never seen with valid lat/lon): left out, counted
-            self.bad_positions += int(np.count_nonzero(~ok & used))
-            fx, e, n, rank, used = fx.take(ok), e[ok], n[ok], rank[ok], used[ok]
-            mt = None if mt is None else _take_match(mt, ok)
-            if len(fx) == 0:
-                return
-        if self._path is not None:
-            self._path.update(fx.t_ns, e, n, fx.speed_mps, fx.course_deg, rank, used, mt)
-        if not np.count_nonzero(used):
-            return
-        if self._static is not None:
-            si = used.nonzero()[0]
-            us = fx.take(si)
-            self._static.update(us.t_ns, e[si], n[si], us.speed_mps)
-        last = len(used) - 1 - int(np.argmax(used[::-1]))
-        self._last_e, self._last_n = float(e[last]), float(n[last])
-
-    def _book(
-        self, fx: FixArray
-    ) -> tuple[npt.NDArray[np.int8], npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
-        """Counts by quality, sequence gaps, time order and outliers of new fixes; returns
-        their quality ranks (navtest.quality) and the masks of the fixes with a position that
-        are not outliers, and of the used ones."""
-        ranks = rank_of(fx.quality)
-        counts = np.bincount(ranks, minlength=5).tolist()
-        for name, r in _RANK_ORDER:
-            self._by_q[name] += counts[r]
-        seq = fx.seq
-        if np.count_nonzero(seq >= 0) < seq.size:
-            seq = seq[seq >= 0]
-        if seq.size:
-            gaps = int(np.add.reduce(np.maximum(seq[1:] - seq[:-1] - 1, 0)))
-            if self._prev_seq is not None:
-                gaps += max(int(seq[0]) - self._prev_seq - 1, 0)
-            self.seq_gaps += gaps
-            self._prev_seq = self._last_seq = int(seq[-1])
-        # the streaming form cannot reorder: count fixes that go back in GNSS time (the live
-        # evaluator and build_report sort first) so the report says the figures are suspect
-        t = fx.t_ns
-        back = int(np.count_nonzero(t[1:] < t[:-1]))
-        if self._last_t_ns is not None and t[0] < self._last_t_ns:
-            back += 1
-        self.out_of_order += back
-        self._last_t_ns = int(t[-1])
-        lat, lon = fx.lat_deg, fx.lon_deg
-        has_pos = has_position(ranks, lat, lon)
-        valid = has_pos & (self.outliers.update(t, lat, lon, has_pos) == 0)
-        used: npt.NDArray[np.bool_] = valid & (ranks >= self.min_rank)
-        return ranks, valid, used
+        if self.broken is not None:
+            raise self.broken
+        flush_many([self])
 
     # ---------------------------------------------------------------- reading
     @property
@@ -674,6 +263,182 @@ class RunAccumulator:
         item.update(self._path.result(self.bin_width_m))
         item["notes"] = notes
         return item
+
+
+def flush_many(accs: Sequence[RunAccumulator]) -> None:
+    """Process the pending fixes of several accumulators (runs of different rovers) in one
+    vectorised pass over all of them: booking, then the path cores (evaluator.path_core)
+    and static cores. `RunAccumulator` flushes itself as a batch of one; the live evaluator
+    calls this with every rover whose live metrics are due, a few fixes each, where numpy's
+    cost per call would otherwise be paid per rover.
+
+    A failure (a bug: the steps are pure numpy on validated fixes) is raised when the batch
+    is one accumulator; in a larger batch it is kept in every accumulator of it (`broken`),
+    whose reads raise it from then on, so that each caller learns it for its own run
+    (evaluator.live_runs rebuilds such a run from its fixes, alone)."""
+    busy = [a for a in accs if a._pending and a.broken is None]
+    if not busy:
+        return
+    chunks: list[tuple[FixArray, Located | None]] = []
+    for a in busy:
+        pend = a._pending
+        a._pending = []
+        a._n_pending = 0
+        chunks.append(pend[0] if len(pend) == 1 else _concat(pend))
+    counts = [len(c[0]) for c in chunks]
+    fx = chunks[0][0] if len(chunks) == 1 else FixArray.concat([c[0] for c in chunks])
+    try:
+        rank, valid, used = _book_many(busy, fx, counts)
+        _use_many(busy, chunks, fx, rank, valid, used, counts)
+    except Exception as e:
+        if len(busy) == 1:
+            raise
+        for a in busy:
+            a.broken = e
+
+
+def _book_many(
+    accs: list[RunAccumulator], fx: FixArray, counts: list[int]
+) -> tuple[npt.NDArray[np.int8], npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
+    """Counts by quality, sequence gaps, time order and outliers of the new fixes of each
+    accumulator (the next `counts[i]` >= 1 rows of `fx`); returns their quality ranks
+    (navtest.quality) and the masks of the fixes with a position that are not outliers, and
+    of the used ones."""
+    n_acc = len(accs)
+    starts, ends = segments(counts)
+    st_l, en_l = starts.tolist(), ends.tolist()
+    seg = np.arange(n_acc).repeat(counts)
+    ranks = rank_of(fx.quality)
+    by_q = np.bincount(seg * 5 + ranks, minlength=5 * n_acc).reshape(n_acc, 5).tolist()
+    # sequence gaps over the fixes that have a seq, within each accumulator's
+    seq = fx.seq
+    has = seq >= 0
+    s, g = (seq, seg) if np.count_nonzero(has) == seq.size else (seq[has], seg[has])
+    same = g[1:] == g[:-1]
+    step = np.where(same, np.maximum(s[1:] - s[:-1] - 1, 0), 0)
+    gaps = np.bincount(g[1:], weights=step, minlength=n_acc).tolist()
+    head = np.flatnonzero(np.concatenate(([True], ~same))) if s.size else np.zeros(0, np.int64)
+    tail = np.concatenate((head[1:] - 1, [s.size - 1])) if s.size else head
+    seq_of = dict(
+        zip(g[head].tolist(), zip(s[head].tolist(), s[tail].tolist(), strict=True), strict=True)
+    )
+    # the streaming form cannot reorder: count fixes that go back in GNSS time (the live
+    # evaluator and build_report sort first) so the report says the figures are suspect
+    t = fx.t_ns
+    back = np.flatnonzero((t[1:] < t[:-1]) & (seg[1:] == seg[:-1]))
+    n_back = np.bincount(seg[1:][back], minlength=n_acc).tolist()
+    t_first, t_last = t[starts].tolist(), t[ends - 1].tolist()
+    lat, lon = fx.lat_deg, fx.lon_deg
+    has_pos = has_position(ranks, lat, lon)
+    codes = np.empty(t.size, dtype=np.int8)
+    for i, a in enumerate(accs):
+        sl = slice(st_l[i], en_l[i])
+        codes[sl] = a.outliers.update(t[sl], lat[sl], lon[sl], has_pos[sl])
+        for name, r in RANK_ORDER:
+            a._by_q[name] += by_q[i][r]
+        if i in seq_of:
+            first, last = seq_of[i]
+            gap = int(gaps[i])
+            if a._prev_seq is not None:
+                gap += max(first - a._prev_seq - 1, 0)
+            a.seq_gaps += gap
+            a._prev_seq = a._last_seq = last
+        ob = n_back[i]
+        if a._last_t_ns is not None and t_first[i] < a._last_t_ns:
+            ob += 1
+        a.out_of_order += ob
+        a._last_t_ns = t_last[i]
+        a.total += counts[i]
+    valid = has_pos & (codes == 0)
+    min_rank = np.asarray([a.min_rank for a in accs], dtype=np.int8).repeat(counts)
+    used: npt.NDArray[np.bool_] = valid & (ranks >= min_rank)
+    return ranks, valid, used
+
+
+def _use_many(
+    accs: list[RunAccumulator],
+    chunks: list[tuple[FixArray, Located | None]],
+    fx: FixArray,
+    rank: npt.NDArray[np.int8],
+    valid: npt.NDArray[np.bool_],
+    used: npt.NDArray[np.bool_],
+    counts: list[int],
+) -> None:
+    """The booked fixes with a position that are not outliers (`valid`), marked `used`, into
+    the path cores (all in one `update_cores`); the used ones into the static cores."""
+    n_acc = len(accs)
+    # ENU and path match of every fix: the caller's where given (they must be what this
+    # computes), else the frame's here; a match to compute is NaN until then
+    es: list[F64] = []
+    ns: list[F64] = []
+    ms: list[tuple[F64, F64, F64]] = []
+    todo: list[int] = []
+    for i, (a, (f, loc)) in enumerate(zip(accs, chunks, strict=True)):
+        if loc is not None:
+            es.append(loc.east_m)
+            ns.append(loc.north_m)
+        else:
+            e_i, n_i, _u = a.frame.to_enu(f.lat_deg, f.lon_deg, f.h_m)
+            es.append(np.asarray(e_i, dtype=np.float64))
+            ns.append(np.asarray(n_i, dtype=np.float64))
+        mt = loc.match if loc is not None else None
+        if mt is None or a.model is None:
+            ms.append(tuple(np.full(counts[i], np.nan) for _ in range(3)))  # type: ignore[arg-type]
+            if a.model is not None:
+                todo.append(i)
+        else:
+            ms.append((mt.error_m, mt.tangent_deg, mt.s_m))
+    one = n_acc == 1
+    e = es[0] if one else np.concatenate(es)
+    n = ns[0] if one else np.concatenate(ns)
+    err, tan, s_m = ms[0] if one else tuple(np.concatenate([m[k] for m in ms]) for k in range(3))
+    starts, _ends = segments(counts)
+    seg = np.arange(n_acc).repeat(counts)
+    # a position pyproj cannot place (never seen with valid lat/lon): left out, counted
+    placed = np.isfinite(e) & np.isfinite(n)
+    keep = valid & placed
+    if np.count_nonzero(keep) < keep.size:
+        unplaced = np.bincount(seg[valid & ~placed & used], minlength=n_acc).tolist()
+        for a, k in zip(accs, unplaced, strict=True):
+            a.bad_positions += k
+    rows = Rows(fx.t_ns, e, n, fx.speed_mps, fx.course_deg, rank, used, err, tan, s_m)
+    kept = np.add.reduceat(keep.view(np.int8), starts, dtype=np.int64).tolist()
+    if sum(kept) < keep.size:
+        rows = rows.take(keep)
+    r_starts, r_ends = segments(kept)
+    rs_l, re_l = r_starts.tolist(), r_ends.tolist()
+    for i in todo:  # matched here, on the fixes kept
+        a, b = rs_l[i], re_l[i]
+        if b > a:
+            model = accs[i].model
+            assert model is not None
+            mt = model.match(rows.east_m[a:b], rows.north_m[a:b])
+            # (into the NaN arrays made above, or their copies: never the caller's)
+            rows.error_m[a:b], rows.tangent_deg[a:b] = mt.error_m, mt.tangent_deg
+            rows.s_m[a:b] = mt.s_m
+    paths = [i for i in range(n_acc) if kept[i] and accs[i]._path is not None]
+    if paths:
+        prow = rows
+        if len(paths) < sum(1 for k in kept if k):
+            is_path = np.asarray([accs[i]._path is not None for i in range(n_acc)]).repeat(kept)
+            prow = rows.take(is_path)
+        cores = [accs[i]._path for i in paths]
+        update_cores(cores, prow, [kept[i] for i in paths])  # type: ignore[arg-type]
+    # the used fixes: static cores, and each run's latest used position
+    ui = np.flatnonzero(rows.used)
+    if ui.size == 0:
+        return
+    last = np.searchsorted(ui, r_ends) - 1
+    for i, a in enumerate(accs):
+        ra, rb = rs_l[i], re_l[i]
+        li = int(last[i])
+        if rb == ra or li < 0 or ui[li] < ra:
+            continue  # no used fix of this run
+        if a._static is not None:
+            si = ui[np.searchsorted(ui, ra) : li + 1]
+            a._static.update(rows.t_ns[si], rows.east_m[si], rows.north_m[si], rows.speed_mps[si])
+        j = int(ui[li])
+        a._last_e, a._last_n = float(rows.east_m[j]), float(rows.north_m[j])
 
 
 def evaluate_run(

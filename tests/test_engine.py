@@ -957,7 +957,7 @@ def test_a_gap_in_the_data_leaves_resampled_curvature_a_number(chunk: int) -> No
     ~591 m between two fixes, beyond the resampler's 256 spacings of 2 m): the resampled
     track breaks there (a NaN point) and B_E on it stays 1/r^2, in any chunks. It was NaN
     for the rest of the run: the triples spanning the break added NaN to the sum."""
-    from evaluator.metrics import PathCore
+    from evaluator.path_core import PathCore
 
     r_m, v, hz = 1000.0, 5.0, 10.0
     t_s = np.arange(0.0, 320.0, 1.0 / hz)
@@ -975,3 +975,73 @@ def test_a_gap_in_the_data_leaves_resampled_curvature_a_number(chunk: int) -> No
     assert 512.0 == pc.resampler.max_step_m < 2 * r_m * math.sin(0.3)
     assert got["curvature_energy_resampled"] == pytest.approx(1 / r_m**2, rel=0.01)
     assert got["curvature_energy"] == pytest.approx(1 / r_m**2, rel=0.01)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), located=st.booleans())
+def test_runs_flushed_together_in_any_grouping_equal_each_alone(seed: int, located: bool) -> None:
+    """`metrics.flush_many`: the live evaluator flushes every due rover together. Runs of
+    every path kind, the static rover and a rover not in the trial, degraded, fed a few
+    fixes at a time and flushed in random groups (a run is in a group only when it has
+    pending fixes, and some wait several rounds), give each run's batch result."""
+    from evaluator.metrics import flush_many
+
+    rng = np.random.default_rng(seed)
+    kinds = sorted(_RUNS)
+    runs = {k: _degraded(_RUNS[k], seed + i) for i, k in enumerate(kinds)}
+    runs["stranger"] = _RUNS["line"]
+    specs = {k: _rover(k) for k in kinds} | {"stranger": RoverSpec("stranger")}
+    frame = TRIAL.frame()
+    accs = {k: RunAccumulator(specs[k], TRIAL) for k in runs}
+    pos = dict.fromkeys(runs, 0)
+    while any(pos[k] < len(runs[k]) for k in runs):
+        for k, fx in runs.items():
+            if pos[k] >= len(fx) or rng.random() < 0.3:
+                continue
+            b = min(len(fx), pos[k] + int(rng.integers(1, 8)))
+            part = fx.take(slice(pos[k], b))
+            pos[k] = b
+            if located:
+                e, nn, _u = frame.to_enu(part.lat_deg, part.lon_deg, part.h_m)
+                e, nn = np.asarray(e), np.asarray(nn)
+                p = specs[k].path
+                accs[k].update(part, e, nn, None if p is None else path_model(p).match(e, nn))
+            else:
+                accs[k].update(part)
+        group = [a for a in accs.values() if rng.random() < 0.7]
+        flush_many(group)
+    for k, fx in runs.items():
+        _assert_close(evaluate_run(fx, specs[k], TRIAL), accs[k].snapshot())
+
+
+def test_a_failure_in_a_flushed_group_is_each_runs_own(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A failure while flushing several runs together (a bug: the steps are pure numpy) is
+    kept by each of them; the live run tracker rebuilds each from its fixes alone, so only
+    the run that fails alone reports it and the others' metrics are whole."""
+    from evaluator import metrics as m
+    from evaluator.live_runs import RunTracker
+
+    real = m._use_many
+
+    def failing(accs: list[RunAccumulator], *args: Any) -> None:
+        if any(a.rover.id == "circle" for a in accs):
+            raise RuntimeError("a bug met by rover circle's fixes")
+        real(accs, *args)
+
+    monkeypatch.setattr(m, "_use_many", failing)
+    trial = _trial(runs=RunOptions(mode="whole"))
+    kinds = ("circle", "line", "static")
+    trackers = {k: RunTracker(k, trial.rover(k), trial, live=True) for k in kinds}
+    for k, tr in trackers.items():
+        fx = _RUNS[k]
+        tr.feed(fx, fx.t_ns)
+    accs = [tr.live_accumulator for tr in trackers.values()]
+    assert all(a is not None for a in accs)
+    m.flush_many([a for a in accs if a is not None])
+    assert all(a is not None and isinstance(a.broken, RuntimeError) for a in accs)
+    with pytest.raises(RuntimeError, match="rover circle"):
+        trackers["circle"].snapshot()
+    for k in ("line", "static"):
+        got = trackers[k].snapshot()
+        assert got is not None
+        _assert_close(evaluate_run(_RUNS[k], _rover(k), trial), got)
