@@ -40,7 +40,7 @@ import numpy as np
 import numpy.typing as npt
 
 from evaluator.kinematics import segments
-from evaluator.outliers import OutlierFilter, has_position
+from evaluator.outliers import OutlierFilter, has_position, outlier_codes
 from evaluator.path_core import RANK_ORDER, PathCore, Rows, update_cores
 from evaluator.paths import Match, path_model
 from evaluator.static import StaticCore
@@ -306,7 +306,6 @@ def _book_many(
     of the used ones."""
     n_acc = len(accs)
     starts, ends = segments(counts)
-    st_l, en_l = starts.tolist(), ends.tolist()
     seg = np.arange(n_acc).repeat(counts)
     ranks = rank_of(fx.quality)
     by_q = np.bincount(seg * 5 + ranks, minlength=5 * n_acc).reshape(n_acc, 5).tolist()
@@ -330,10 +329,8 @@ def _book_many(
     t_first, t_last = t[starts].tolist(), t[ends - 1].tolist()
     lat, lon = fx.lat_deg, fx.lon_deg
     has_pos = has_position(ranks, lat, lon)
-    codes = np.empty(t.size, dtype=np.int8)
+    codes = outlier_codes([a.outliers for a in accs], t, lat, lon, has_pos, counts)
     for i, a in enumerate(accs):
-        sl = slice(st_l[i], en_l[i])
-        codes[sl] = a.outliers.update(t[sl], lat[sl], lon[sl], has_pos[sl])
         for name, r in RANK_ORDER:
             a._by_q[name] += by_q[i][r]
         if i in seq_of:

@@ -126,44 +126,8 @@ class OutlierFilter:
     def update(self, t_ns: I64, lat_deg: F64, lon_deg: F64, has_pos: npt.NDArray[np.bool_]) -> I8:
         """Reason codes (int8, 0 = not an outlier) of these fixes, in GNSS-time order after
         the ones already given; `has_pos` marks the fixes with a position (the rest are 0).
-
-        The rule runs fix by fix only where it must: each fix is first tested against the
-        fix with a position before it (the first against the anchor), in one vectorised
-        pass, and while the anchor is that fix and no streak is open, a fix that passes is
-        not an outlier; from a fix that fails until the rule is back in that state, the fixes
-        are judged one at a time against the anchor."""
-        codes = np.zeros(t_ns.size, dtype=np.int8)
-        every = np.count_nonzero(has_pos) == has_pos.size
-        idx = None if every else has_pos.nonzero()[0]
-        t, la, lo = (
-            (t_ns, lat_deg, lon_deg) if idx is None else (t_ns[idx], lat_deg[idx], lon_deg[idx])
-        )
-        k = int(t.size)
-        if k == 0:
-            return codes
-        # passes[i]: fix i not at zero and consistent with fix i - 1 (fix 0: with the anchor,
-        # or with itself before the first anchor)
-        a = self._anchor or _Point(t[:1], la[:1], lo[:1])
-        tt = np.concatenate((a.t_ns, t))
-        aa = np.concatenate((a.lat_deg, la))
-        oo = np.concatenate((a.lon_deg, lo))
-        passes = _consistent(tt[:-1], aa[:-1], oo[:-1], t, la, lo) & ((la != 0.0) | (lo != 0.0))
-        fails = (~passes).nonzero()[0].tolist()
-        # `clean`: the anchor is the fix before and no streak is open (passes[i] holds then)
-        clean = self._streak == 0
-        i = 0
-        while i < k:
-            if clean:
-                f = fails[bisect.bisect_left(fails, i)] if fails and fails[-1] >= i else k
-                if f > i:  # fixes i..f-1 pass: each is the anchor in turn
-                    self._anchor = _Point(t[f - 1 : f], la[f - 1 : f], lo[f - 1 : f])
-                    i = f
-                    continue
-            code = self._judge(_Point(t[i : i + 1], la[i : i + 1], lo[i : i + 1]))
-            codes[i if idx is None else idx[i]] = code
-            clean = code == OK
-            i += 1
-        return codes
+        (`outlier_codes` of this one filter.)"""
+        return outlier_codes([self], t_ns, lat_deg, lon_deg, has_pos, [int(t_ns.size)])
 
     def _judge(self, p: _Point) -> int:
         """The rule for one fix with a position (module doc): its reason code, and the
@@ -187,3 +151,75 @@ class OutlierFilter:
                 return OK
         self.counts[REASONS[code]] += 1
         return code
+
+
+def outlier_codes(
+    filters: list[OutlierFilter],
+    t_ns: I64,
+    lat_deg: F64,
+    lon_deg: F64,
+    has_pos: npt.NDArray[np.bool_],
+    counts: list[int],
+) -> I8:
+    """`OutlierFilter.update` of several filters at once: filter i's fixes are the next
+    `counts[i]` rows.
+
+    The rule runs fix by fix only where it must: each fix is first tested against the fix
+    with a position before it of its filter (its first against the anchor), in one
+    vectorised pass over all filters, and while the anchor is that fix and no streak is
+    open, a fix that passes is not an outlier; from a fix that fails until the rule is back
+    in that state, a filter's fixes are judged one at a time against its anchor."""
+    codes = np.zeros(t_ns.size, dtype=np.int8)
+    idx = np.flatnonzero(has_pos)
+    k = int(idx.size)
+    if k == 0:
+        return codes
+    every = k == t_ns.size
+    t, la, lo = (t_ns, lat_deg, lon_deg) if every else (t_ns[idx], lat_deg[idx], lon_deg[idx])
+    ends = np.cumsum(np.asarray(counts, dtype=np.int64))
+    # each filter's rows among those with a position
+    p_ends = ends if every else np.searchsorted(idx, ends)
+    p_starts = np.concatenate(([0], p_ends[:-1]))
+    ps_l, pe_l = p_starts.tolist(), p_ends.tolist()
+    live = [i for i in range(len(filters)) if pe_l[i] > ps_l[i]]
+    # passes[r]: fix r not at zero and consistent with the fix before it (a filter's first:
+    # with its anchor, or with itself before its first anchor)
+    a_t = np.empty(k, dtype=np.int64)
+    a_la = np.empty(k)
+    a_lo = np.empty(k)
+    a_t[1:], a_la[1:], a_lo[1:] = t[:-1], la[:-1], lo[:-1]
+    heads = [ps_l[i] for i in live]
+    anchors = [filters[i]._anchor for i in live]
+    a_t[heads] = [a.t_ns.item() if a else t.item(h) for a, h in zip(anchors, heads, strict=True)]
+    a_la[heads] = [
+        a.lat_deg.item() if a else la.item(h) for a, h in zip(anchors, heads, strict=True)
+    ]
+    a_lo[heads] = [
+        a.lon_deg.item() if a else lo.item(h) for a, h in zip(anchors, heads, strict=True)
+    ]
+    passes = _consistent(a_t, a_la, a_lo, t, la, lo) & ((la != 0.0) | (lo != 0.0))
+    fails = (~passes).nonzero()[0].tolist()
+    for i in live:
+        f = filters[i]
+        a, b = ps_l[i], pe_l[i]
+        lo_f = bisect.bisect_left(fails, a)
+        if f._streak == 0 and (lo_f == len(fails) or fails[lo_f] >= b):
+            # every fix passes: each is the anchor in turn
+            f._anchor = _Point(t[b - 1 : b], la[b - 1 : b], lo[b - 1 : b])
+            continue
+        # `clean`: the anchor is the fix before and no streak is open (passes[r] holds then)
+        clean = f._streak == 0
+        r = a
+        while r < b:
+            if clean:
+                nxt = fails[bisect.bisect_left(fails, r)] if fails and fails[-1] >= r else b
+                nxt = min(nxt, b)
+                if nxt > r:  # fixes r..nxt-1 pass: each is the anchor in turn
+                    f._anchor = _Point(t[nxt - 1 : nxt], la[nxt - 1 : nxt], lo[nxt - 1 : nxt])
+                    r = nxt
+                    continue
+            code = f._judge(_Point(t[r : r + 1], la[r : r + 1], lo[r : r + 1]))
+            codes[r if every else idx[r]] = code
+            clean = code == OK
+            r += 1
+    return codes
