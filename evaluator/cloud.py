@@ -297,28 +297,8 @@ class CloudAccumulator:
         self._hist: npt.NDArray[np.int64] = np.zeros(11, dtype=np.int64)
 
     def add(self, x: F64) -> None:
-        """Add samples (finite floats)."""
-        k = int(x.size)
-        if k == 0:
-            return
-        mean_b = float(np.add.reduce(x)) / k
-        d = x - mean_b
-        # multiply-and-sum, not a BLAS dot: deterministic whatever the thread count
-        m2_b = float(np.add.reduce(d * d))
-        ax = np.abs(x)
-        self._combine(k, mean_b, m2_b, float(np.add.reduce(ax)), float(np.maximum.reduce(ax)))
-        if self.circular:
-            r = np.radians(x)
-            self._sin += float(np.add.reduce(np.sin(r)))
-            self._cos += float(np.add.reduce(np.cos(r)))
-        if self._origin is None:
-            self._origin = float(x[0])
-            self._hist_edges = self._hist_edges - self._origin
-        xs = x - self._origin
-        self.samples.add(xs)
-        if self._hist_w is not None:
-            # bin of x = number of edges <= x (bins are half-open [lo, hi))
-            self._hist += np.bincount(self._hist_edges.searchsorted(xs, side="right"), minlength=11)
+        """Add samples (finite floats): `cloud_add_many` of this one."""
+        cloud_add_many([self], x, [int(x.size)])
 
     def _combine(self, k: int, mean_b: float, m2_b: float, sum_abs: float, max_abs: float) -> None:
         # Chan et al.'s pairwise combination of (n, mean, M2): stable for any split
@@ -452,15 +432,9 @@ class AbsAccumulator:
         self.max_abs = -math.inf
 
     def add(self, x: F64) -> None:
-        """Add samples (finite floats; their absolute values are kept)."""
-        if x.size == 0:
-            return
-        ax = np.abs(x)
-        self.n += int(ax.size)
-        self.sum_abs += float(np.add.reduce(ax))
-        self.sum_sq += float(np.add.reduce(ax * ax))
-        self.max_abs = max(self.max_abs, float(np.maximum.reduce(ax)))
-        self.samples.add(ax)
+        """Add samples (finite floats; their absolute values are kept): `abs_add_many` of
+        this one."""
+        abs_add_many([self], x, [int(x.size)])
 
     def stats(self) -> dict[str, Any]:
         """{"n", "mean_abs", "rms", "p50_abs", "p95_abs", "max"}; figures None when n == 0."""
@@ -480,6 +454,88 @@ class AbsAccumulator:
         }
         self._cached = (n, out)
         return dict(out)
+
+
+def _nonempty(counts: list[int]) -> tuple[list[int], npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+    """Of consecutive segments of these sizes: the indices of the non-empty ones, their
+    sizes and where they start."""
+    cnt = np.asarray(counts, dtype=np.int64)
+    nz = np.flatnonzero(cnt)
+    return nz.tolist(), cnt[nz], (cnt.cumsum() - cnt)[nz]
+
+
+def cloud_add_many(accs: list[CloudAccumulator], x: F64, counts: list[int]) -> None:
+    """Add samples (finite floats) to several accumulators at once: accumulator i's are the
+    next `counts[i]` values of `x` (one numpy pass for the sums of all; each keeps its own
+    sorted samples)."""
+    if x.size == 0:
+        return
+    nz, cnt, starts = _nonempty(counts)
+    seg = np.arange(len(nz)).repeat(cnt)
+    k_l = cnt.tolist()
+    sums = np.add.reduceat(x, starts)
+    mean_b = sums / cnt
+    d = x - mean_b[seg]
+    # multiply-and-sum, not a BLAS dot: deterministic whatever the thread count
+    m2_b = np.add.reduceat(d * d, starts).tolist()
+    ax = np.abs(x)
+    s_abs = np.add.reduceat(ax, starts).tolist()
+    m_abs = np.maximum.reduceat(ax, starts).tolist()
+    mean_l = mean_b.tolist()
+    group = [accs[i] for i in nz]
+    if any(a.circular for a in group):
+        r = np.radians(x)
+        sins = np.add.reduceat(np.sin(r), starts).tolist()
+        coss = np.add.reduceat(np.cos(r), starts).tolist()
+    firsts = x[starts].tolist()
+    for a, f in zip(group, firsts, strict=True):
+        if a._origin is None:
+            a._origin = f
+            a._hist_edges = a._hist_edges - f
+    xs = x - np.asarray([a._origin for a in group]).repeat(cnt)
+    hist = [j for j, a in enumerate(group) if a._hist_w is not None]
+    counts_h: list[list[int]] = []
+    if hist:
+        # bin of x = number of edges <= x (bins are half-open [lo, hi))
+        edges = np.stack([group[j]._hist_edges for j in hist])
+        slot = np.full(len(group), -1)
+        slot[hist] = np.arange(len(hist))
+        rs = slot[seg]
+        rows = np.flatnonzero(rs >= 0)
+        bins = np.count_nonzero(edges[rs[rows]] <= xs[rows, None], axis=1)
+        counts_h = (
+            np.bincount(rs[rows] * 11 + bins, minlength=11 * len(hist)).reshape(-1, 11).tolist()
+        )
+    st_l = starts.tolist()
+    at_h = dict(zip(hist, counts_h, strict=True))
+    for j, a in enumerate(group):
+        a._combine(k_l[j], mean_l[j], m2_b[j], s_abs[j], m_abs[j])
+        if a.circular:
+            a._sin += sins[j]
+            a._cos += coss[j]
+        a.samples.add(xs[st_l[j] : st_l[j] + k_l[j]])
+        if j in at_h:
+            a._hist += np.asarray(at_h[j], dtype=np.int64)
+
+
+def abs_add_many(accs: list[AbsAccumulator], x: F64, counts: list[int]) -> None:
+    """`AbsAccumulator.add` of several accumulators at once (accumulator i's samples are the
+    next `counts[i]` values of `x`)."""
+    if x.size == 0:
+        return
+    nz, cnt, starts = _nonempty(counts)
+    ax = np.abs(x)
+    s_abs = np.add.reduceat(ax, starts).tolist()
+    s_sq = np.add.reduceat(ax * ax, starts).tolist()
+    m_abs = np.maximum.reduceat(ax, starts).tolist()
+    st_l, k_l = starts.tolist(), cnt.tolist()
+    for j, i in enumerate(nz):
+        a = accs[i]
+        a.n += k_l[j]
+        a.sum_abs += s_abs[j]
+        a.sum_sq += s_sq[j]
+        a.max_abs = max(a.max_abs, m_abs[j])
+        a.samples.add(ax[st_l[j] : st_l[j] + k_l[j]])
 
 
 @functools.lru_cache(maxsize=64)

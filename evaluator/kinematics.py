@@ -19,7 +19,6 @@ I64 = npt.NDArray[np.int64]
 MIN_STEP_M = 0.01
 _EMPTY: F64 = np.empty(0)
 _NAN1: F64 = np.array([math.nan])
-_ZERO1: F64 = np.zeros(1)
 #: the smallest positive double: a divisor that leaves every positive one as it is
 _TINY = 5e-324
 #: the resampler fills a step between two fixes with at most this many points; a longer step
@@ -319,34 +318,32 @@ class Resampler:
         self._restart()
 
     def _restart(self) -> None:
-        #: the last vertex (x, y, arrays of one; None before the first) and its arc length
-        self._last: tuple[F64, F64] | None = None
-        self._s_end: F64 = _ZERO1
+        #: the last vertex (x, y; None before the first) and its arc length
+        self._last: tuple[float, float] | None = None
+        self._s_end = 0.0
         #: index of the next resampled point (at arc length index x spacing)
         self._next_j = 0
 
     def update(self, x: F64, y: F64) -> tuple[F64, F64]:
-        """The resampled points reached by these new polyline vertices (NaN marks a break)."""
-        if x.size == 0:
-            return _EMPTY, _EMPTY
-        # each vertex after the one before it (the first after the last one given, or after
-        # itself when the track starts here): step[i] leads to x[i]
-        lx, ly = (x[:1], y[:1]) if self._last is None else self._last
-        xx = np.concatenate((lx, x))
-        yy = np.concatenate((ly, y))
-        step = np.hypot(xx[1:] - xx[:-1], yy[1:] - yy[:-1])
-        if not np.maximum.reduce(step) > self.max_step_m:
-            return self._piece(xx, yy, step)
+        """The resampled points reached by these new polyline vertices (NaN marks a break):
+        `resample_many` of this one."""
+        rx, ry, _k = resample_many([self], x, y, [int(x.size)])
+        return rx, ry
+
+    def _update_long(self, xx: F64, yy: F64, step: F64) -> tuple[F64, F64]:
+        """`update` of the vertices xx[1:] (following xx[0] by `step`) where some step is
+        longer than `max_step_m`: the track breaks there and starts afresh."""
+        m = int(step.size)
         long = (step > self.max_step_m).nonzero()[0]
         xs: list[F64] = []
         ys: list[F64] = []
         a = 0
-        for i in [*long.tolist(), x.size]:
+        for i in [*long.tolist(), m]:
             if i > a:
-                rx, ry = self._piece(xx[a : i + 1], yy[a : i + 1], step[a:i])
+                rx, ry, _k = _pieces([self], [xx[a : i + 1]], [yy[a : i + 1]], [step[a:i]])
                 xs.append(rx)
                 ys.append(ry)
-            if i == x.size:
+            if i == m:
                 break
             xs.append(_NAN1)
             ys.append(_NAN1)
@@ -356,31 +353,108 @@ class Resampler:
             a = i
         return np.concatenate(xs), np.concatenate(ys)
 
-    def _piece(self, xx: F64, yy: F64, step: F64) -> tuple[F64, F64]:
-        """`update` of the vertices xx[1:], which follow xx[0] by `step` (none longer than
-        `max_step_m`)."""
-        # arc length: one sequential sum, continued from the last piece
-        s = np.cumsum(np.concatenate((self._s_end, step)))
-        self._s_end = s[-1:]
-        self._last = (xx[-1:], yy[-1:])
-        s_end = float(s[-1])
-        sp = self.spacing_m
-        j0 = self._next_j
-        if j0 * sp > s_end:
-            return _EMPTY, _EMPTY  # no new resampled point yet (often, a few fixes at a time)
-        j1 = math.floor(s_end / sp)  # the last target at or before s_end
-        while j1 * sp > s_end:
-            j1 -= 1
-        while (j1 + 1) * sp <= s_end:
-            j1 += 1
-        self._next_j = j1 + 1
-        tgt = np.arange(j0, j1 + 1, dtype=np.float64) * sp
-        # between the last vertex before each target and the first at or past it; s1 > s0
-        # but for the track's first target, at s0 = s1 = 0: its first vertex (f = 0)
-        i1 = np.maximum(s.searchsorted(tgt, side="left"), 1)
-        i0 = i1 - 1
-        s0 = s[i0]
-        f = (tgt - s0) / np.maximum(s[i1] - s0, _TINY)
-        rx = xx[i0] + f * (xx[i1] - xx[i0])
-        ry = yy[i0] + f * (yy[i1] - yy[i0])
-        return rx, ry
+
+def resample_many(
+    rs: list[Resampler], x: F64, y: F64, counts: list[int]
+) -> tuple[F64, F64, list[int]]:
+    """`Resampler.update` of several tracks at once: track i's new vertices are the next
+    `counts[i]` rows. Returns the resampled points of all, in track order, and how many are
+    each track's."""
+    if x.size == 0:
+        return _EMPTY, _EMPTY, [0] * len(rs)
+    starts, ends = segments(counts)
+    st_l, en_l = starts.tolist(), ends.tolist()
+    # each vertex after the one before it (a track's first after its last one, or after
+    # itself when the track starts here): step[i] leads to x[i]
+    nz = [i for i, c in enumerate(counts) if c]
+    x0, y0 = x[starts[nz]].tolist(), y[starts[nz]].tolist()
+    px = np.empty(x.size)
+    py = np.empty(y.size)
+    px[1:], py[1:] = x[:-1], y[:-1]
+    lasts = [rs[i]._last for i in nz]
+    px[starts[nz]] = [p[0] if p is not None else a for p, a in zip(lasts, x0, strict=True)]
+    py[starts[nz]] = [p[1] if p is not None else a for p, a in zip(lasts, y0, strict=True)]
+    step = np.hypot(x - px, y - py)
+    longest = np.maximum.reduceat(step, starts[nz]).tolist()
+    plain = [i for i, mx in zip(nz, longest, strict=True) if not mx > rs[i].max_step_m]
+    out: dict[int, tuple[F64, F64]] = {}
+    if plain:
+        xx = [np.concatenate((px[st_l[i] : st_l[i] + 1], x[st_l[i] : en_l[i]])) for i in plain]
+        yy = [np.concatenate((py[st_l[i] : st_l[i] + 1], y[st_l[i] : en_l[i]])) for i in plain]
+        rx, ry, k = _pieces(
+            [rs[i] for i in plain], xx, yy, [step[st_l[i] : en_l[i]] for i in plain]
+        )
+        at = 0
+        for i, n in zip(plain, k, strict=True):
+            out[i] = (rx[at : at + n], ry[at : at + n])
+            at += n
+    for i in nz:
+        if i not in out:
+            a, b = st_l[i], en_l[i]
+            xx1 = np.concatenate((px[a : a + 1], x[a:b]))
+            yy1 = np.concatenate((py[a : a + 1], y[a:b]))
+            out[i] = rs[i]._update_long(xx1, yy1, step[a:b].copy())
+    parts = [out[i] for i in range(len(rs)) if i in out]
+    if not parts:
+        return _EMPTY, _EMPTY, [0] * len(rs)
+    return (
+        np.concatenate([p[0] for p in parts]),
+        np.concatenate([p[1] for p in parts]),
+        [out[i][0].size if i in out else 0 for i in range(len(rs))],
+    )
+
+
+def _pieces(
+    rs: list[Resampler], xx: list[F64], yy: list[F64], step: list[F64]
+) -> tuple[F64, F64, list[int]]:
+    """The resampled points of vertices xx[i][1:], which follow xx[i][0] by step[i] (none
+    longer than `max_step_m`), for each track i at once. Each track's arc length is one
+    sequential sum continued from its last piece: a row of a padded 2-D cumulative sum (the
+    padding adds exact zeros), so no split changes it."""
+    n_r = len(rs)
+    k = np.asarray([a.size for a in step], dtype=np.int64)
+    width = int(k.max()) + 1
+    col = np.arange(width)
+    fill = col[None, :] <= k[:, None]  # row i: its s_end, then its k[i] steps
+    s2 = np.zeros((n_r, width))
+    s2[fill] = np.concatenate(
+        [v for r, st in zip(rs, step, strict=True) for v in ((r._s_end,), st)]
+    )
+    s = s2.cumsum(axis=1)
+    x2 = np.zeros((n_r, width))
+    y2 = np.zeros((n_r, width))
+    x2[fill] = np.concatenate(xx)
+    y2[fill] = np.concatenate(yy)
+    rows = np.arange(n_r)
+    s_end = s[rows, k]
+    sp = np.asarray([r.spacing_m for r in rs])
+    j0 = np.asarray([r._next_j for r in rs], dtype=np.int64)
+    # the last target at or before s_end (floor, corrected where a product rounds across)
+    j1 = np.floor(s_end / sp).astype(np.int64)
+    for _ in range(2):
+        j1 -= j1 * sp > s_end
+        j1 += (j1 + 1) * sp <= s_end
+    n_t = np.maximum(j1 - j0 + 1, 0)
+    for r, se, lx, ly, j in zip(
+        rs, s_end.tolist(), x2[rows, k].tolist(), y2[rows, k].tolist(), (j1 + 1).tolist(),
+        strict=True,
+    ):  # fmt: skip
+        r._s_end = se
+        r._last = (lx, ly)
+        if j > r._next_j:
+            r._next_j = j
+    tot = int(n_t.sum())
+    if tot == 0:
+        return _EMPTY, _EMPTY, [0] * n_r
+    row = rows.repeat(n_t)
+    first = n_t.cumsum() - n_t
+    tgt = (j0.repeat(n_t) + np.arange(tot) - first.repeat(n_t)).astype(np.float64) * sp[row]
+    # between the last vertex before each target and the first at or past it; s1 > s0 but
+    # for the track's first target, at s0 = s1 = 0: its first vertex (f = 0)
+    i1 = np.maximum(np.count_nonzero(s[row] < tgt[:, None], axis=1), 1)
+    i0 = i1 - 1
+    s0 = s[row, i0]
+    f = (tgt - s0) / np.maximum(s[row, i1] - s0, _TINY)
+    rx = x2[row, i0] + f * (x2[row, i1] - x2[row, i0])
+    ry = y2[row, i0] + f * (y2[row, i1] - y2[row, i0])
+    return rx, ry, n_t.tolist()

@@ -20,13 +20,14 @@ from typing import Any, NamedTuple
 import numpy as np
 import numpy.typing as npt
 
-from evaluator.cloud import AbsAccumulator, CloudAccumulator
+from evaluator.cloud import AbsAccumulator, CloudAccumulator, abs_add_many, cloud_add_many
 from evaluator.kinematics import (
     MIN_STEP_M,
     Curvature,
     Resampler,
     StretchWindow,
     curvatures,
+    resample_many,
     segments,
     stretch_windows,
     thin_many,
@@ -407,7 +408,6 @@ def _use(cores: list[PathCore], rows: Rows, brk: npt.NDArray[np.bool_], counts: 
     begins."""
     t, e, n, sog, cog = rows[:5]
     starts, ends = segments(counts)
-    st_l, en_l = starts.tolist(), ends.tolist()
     # speeds and bearings from positions over the window
     de, dn, dt_s, ok = stretch_windows([c._window for c in cores], t, e, n, brk, counts)
     disp = np.hypot(de, dn)
@@ -423,13 +423,8 @@ def _use(cores: list[PathCore], rows: Rows, brk: npt.NDArray[np.bool_], counts: 
         [c.curv for c in cores], e if all_kept else e[keep], n if all_kept else n[keep], n_keep
     )
     # the resampled track (one arc length per run, continued exactly across updates)
-    rs = [c.resampler.update(e[a:b], n[a:b]) for c, a, b in zip(cores, st_l, en_l, strict=True)]
-    curvatures(
-        [c.curv_rs for c in cores],
-        np.concatenate([r[0] for r in rs]),
-        np.concatenate([r[1] for r in rs]),
-        [r[0].size for r in rs],
-    )
+    rx, ry, n_rs = resample_many([c.resampler for c in cores], e, n, counts)
+    curvatures([c.curv_rs for c in cores], rx, ry, n_rs)
     # course: receiver COG while moving, else the bearing over the speed window (a NaN speed
     # is not below the threshold: its course counts)
     use_cog = np.isfinite(cog) & ~(sog < COG_MIN_SPEED_MPS)
@@ -445,24 +440,29 @@ def _use(cores: list[PathCore], rows: Rows, brk: npt.NDArray[np.bool_], counts: 
     last_err = rows.error_m[ends - 1].tolist()
     last_s = rows.s_m[ends - 1].tolist()
     t_last = t[ends - 1].tolist()
-    err = rows.error_m
+    # the errors and heading errors of the runs along a path, into their accumulators
+    matched = [c.model is not None for c in cores]
+    err, okh = rows.error_m, okc
+    if not all(matched):
+        on_path = np.asarray(matched).repeat(counts)
+        err, okh = err[on_path], okc & on_path
+    pc = [c for c, m in zip(cores, matched, strict=True) if m]
+    m_counts = [k for k, m in zip(counts, matched, strict=True) if m]
+    cloud_add_many([c.err for c in pc], err, m_counts)
+    abs_add_many([c.err_abs for c in pc], err, m_counts)
+    h_counts = [k for k, m in zip(n_okc, matched, strict=True) if m]
+    cloud_add_many([c.head for c in pc], dev[okh], h_counts)
     for i, c in enumerate(cores):
-        m, a, b = counts[i], st_l[i], en_l[i]
         if n_keep[i]:
             c.curv_points += n_keep[i]
         c._kept_last = kept_last[i]
         if not math.isnan(vmax[i]):
             c.pos_max = max(c.pos_max, vmax[i])
             c.pos_min = min(c.pos_min, vmin[i])
-        if c.model is not None:
-            ei = err[a:b]
-            c.err.add(ei)
-            c.err_abs.add(ei)
+        if matched[i]:
             c.n_head_positions += n_posc[i]
             c.n_head_receiver += n_cog[i]
-            di = dev[a:b]
-            c.head.add(di if n_okc[i] == m else di[okc[a:b]])
             c.last_error_m = last_err[i]
             c.last_s_m = last_s[i]
-        c.n_used += m
+        c.n_used += counts[i]
         c.t_last_used_ns = t_last[i]
