@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import reprlib
 import types
 import typing
@@ -201,7 +202,7 @@ def _nonfinite_field(d: dict[Any, Any]) -> str | None:
 
 #: how a msgpack float64 / float32 whose exponent is all ones (NaN, inf) or nearly so begins:
 #: payloads holding none of these need no search for non-finite numbers (the usual case)
-_NONFINITE_MARKS = (b"\xcb\x7f", b"\xcb\xff", b"\xca\x7f", b"\xca\xff")
+_NONFINITE_MARKS = re.compile(rb"[\xca\xcb][\x7f\xff]")
 
 
 def _type_name(tp: Any) -> str:
@@ -278,7 +279,7 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = Non
         raise SchemaError(
             "not_msgpack", f"payload of {len(payload)} bytes is not msgpack: {e}"
         ) from e
-    if isinstance(d, dict) and any(m in b for m in _NONFINITE_MARKS):
+    if isinstance(d, dict) and _NONFINITE_MARKS.search(b):
         name = _nonfinite_field(d)
         if name is not None:
             raise SchemaError(

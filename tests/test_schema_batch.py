@@ -3,10 +3,12 @@ the same fixes, the same rejects with the same reasons, for any mix of value enc
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import msgpack
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -128,3 +130,20 @@ def test_the_fix_schema_bounds_every_integer_field_to_its_column() -> None:
         info = np.iinfo(np.dtype(COLUMNS[column.get(name, name)][0]))
         assert isinstance(chk, schema.Range), name
         assert info.min <= chk.lo and chk.hi <= info.max, name
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+@pytest.mark.parametrize("single", [False, True])
+def test_non_finite_numbers_are_refused_as_float64_and_float32(value: float, single: bool) -> None:
+    """A NaN or infinity, packed as msgpack float64 or float32 (0xcb / 0xca, then an exponent
+    of all ones), in a field or inside a nested map, is a bad_field naming the field."""
+    from navtest.errors import SchemaError
+
+    fix = {"type": "fix", "v": 1, "rover": "r1", "seq": 1, "t_gnss_ns": 1, "t_pub_ns": 1,
+           "lat_deg": 41.7, "lon_deg": 123.4, "hdop": value}  # fmt: skip
+    batch = {"type": "fix_batch", "v": 1, "rover": "r1", "t_pub_ns": 1, "fixes": [fix]}
+    for msg, field in ((fix, "hdop"), (batch, "fixes")):
+        payload = msgpack.packb(msg, use_single_float=single)
+        with pytest.raises(SchemaError) as e:
+            schema.decode(payload)
+        assert e.value.reason == "bad_field" and repr(field) in str(e.value)
