@@ -502,7 +502,10 @@ def cloud_add_many(accs: list[CloudAccumulator], x: F64, counts: list[int]) -> N
         slot[hist] = np.arange(len(hist))
         rs = slot[seg]
         rows = np.flatnonzero(rs >= 0)
-        bins = np.count_nonzero(edges[rs[rows]] <= xs[rows, None], axis=1)
+        which, xr = rs[rows], xs[rows]
+        bins = np.zeros(rows.size, dtype=np.int64)
+        for col in edges.T:  # (10 edges: no sample x edge matrix)
+            bins += col[which] <= xr
         counts_h = (
             np.bincount(rs[rows] * 11 + bins, minlength=11 * len(hist)).reshape(-1, 11).tolist()
         )

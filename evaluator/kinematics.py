@@ -24,6 +24,8 @@ _TINY = 5e-324
 #: the resampler fills a step between two fixes with at most this many points; a longer step
 #: is a gap in the data, not a driven curve (and filling it would cost without bound)
 MAX_POINTS_PER_STEP = 256
+#: tracks of more new vertices than this are resampled alone, not padded into a batch
+PAD_ROW_MAX = 64
 
 
 class WindowSpeed:
@@ -378,16 +380,13 @@ def resample_many(
     longest = np.maximum.reduceat(step, starts[nz]).tolist()
     plain = [i for i, mx in zip(nz, longest, strict=True) if not mx > rs[i].max_step_m]
     out: dict[int, tuple[F64, F64]] = {}
-    if plain:
-        xx = [np.concatenate((px[st_l[i] : st_l[i] + 1], x[st_l[i] : en_l[i]])) for i in plain]
-        yy = [np.concatenate((py[st_l[i] : st_l[i] + 1], y[st_l[i] : en_l[i]])) for i in plain]
-        rx, ry, k = _pieces(
-            [rs[i] for i in plain], xx, yy, [step[st_l[i] : en_l[i]] for i in plain]
-        )
-        at = 0
-        for i, n in zip(plain, k, strict=True):
-            out[i] = (rx[at : at + n], ry[at : at + n])
-            at += n
+    # the short tracks in one padded batch, each long one (a backlog, a file) alone: the
+    # padding stays within PAD_ROW_MAX columns a track
+    groups = [[i for i in plain if counts[i] <= PAD_ROW_MAX]]
+    groups += [[i] for i in plain if counts[i] > PAD_ROW_MAX]
+    for group in groups:
+        if group:
+            _plain_pieces(rs, group, px, py, x, y, step, st_l, en_l, out)
     for i in nz:
         if i not in out:
             a, b = st_l[i], en_l[i]
@@ -402,6 +401,43 @@ def resample_many(
         np.concatenate([p[1] for p in parts]),
         [out[i][0].size if i in out else 0 for i in range(len(rs))],
     )
+
+
+def _plain_pieces(
+    rs: list[Resampler],
+    plain: list[int],
+    px: F64,
+    py: F64,
+    x: F64,
+    y: F64,
+    step: F64,
+    st_l: list[int],
+    en_l: list[int],
+    out: dict[int, tuple[F64, F64]],
+) -> None:
+    """`_pieces` of the tracks `plain` (no long step), each after its previous vertex."""
+    xx = [np.concatenate((px[st_l[i] : st_l[i] + 1], x[st_l[i] : en_l[i]])) for i in plain]
+    yy = [np.concatenate((py[st_l[i] : st_l[i] + 1], y[st_l[i] : en_l[i]])) for i in plain]
+    rx, ry, k = _pieces([rs[i] for i in plain], xx, yy, [step[st_l[i] : en_l[i]] for i in plain])
+    at = 0
+    for i, n in zip(plain, k, strict=True):
+        out[i] = (rx[at : at + n], ry[at : at + n])
+        at += n
+
+
+def _count_below(s: F64, row: I64, tgt: F64, k: I64) -> I64:
+    """For each target, the number of values of its row of `s` (sorted within its first
+    k[row] + 1 columns) below it: a binary search of all targets at once."""
+    lo = np.zeros(tgt.size, dtype=np.int64)
+    hi = k[row] + 1
+    while True:
+        open_ = lo < hi
+        if not open_.any():
+            return lo
+        mid = (lo + hi) // 2
+        below = open_ & (s[row, np.minimum(mid, s.shape[1] - 1)] < tgt)
+        lo = np.where(below, mid + 1, lo)
+        hi = np.where(open_ & ~below, mid, hi)
 
 
 def _pieces(
@@ -451,7 +487,7 @@ def _pieces(
     tgt = (j0.repeat(n_t) + np.arange(tot) - first.repeat(n_t)).astype(np.float64) * sp[row]
     # between the last vertex before each target and the first at or past it; s1 > s0 but
     # for the track's first target, at s0 = s1 = 0: its first vertex (f = 0)
-    i1 = np.maximum(np.count_nonzero(s[row] < tgt[:, None], axis=1), 1)
+    i1 = np.maximum(_count_below(s, row, tgt, k), 1)
     i0 = i1 - 1
     s0 = s[row, i0]
     f = (tgt - s0) / np.maximum(s[row, i1] - s0, _TINY)

@@ -200,3 +200,42 @@ def test_streaming_with_outliers_equals_batch(cuts: list[int], ones: bool) -> No
         else:
             acc.update(fx.take(slice(a, b)))
     _close(public_report({"x": batch})["x"], public_report({"x": acc.snapshot()})["x"], 1e-9)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    sizes=st.lists(st.integers(0, 150), min_size=1, max_size=6),
+    rounds=st.integers(1, 4),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_tracks_resampled_together_equal_each_alone(
+    sizes: list[int], rounds: int, seed: int
+) -> None:
+    """`resample_many`: several tracks in one call (short ones padded into one batch, those
+    of more than PAD_ROW_MAX vertices alone, gaps beyond 256 spacings breaking a track) give
+    exactly each track's own points, round after round."""
+    from evaluator.kinematics import resample_many
+
+    rng = np.random.default_rng(seed)
+    together = [Resampler(0.5) for _ in sizes]
+    alone = [Resampler(0.5) for _ in sizes]
+    pos = [0.0] * len(sizes)
+    for _ in range(rounds):
+        xs, ys, counts = [], [], []
+        for i, k in enumerate(sizes):
+            steps = rng.uniform(0.0, 2.0, k)
+            if k > 3 and rng.random() < 0.3:
+                steps[k // 2] = 400.0
+            x = pos[i] + np.cumsum(steps)
+            pos[i] = float(x[-1]) if k else pos[i]
+            xs.append(x)
+            ys.append(np.sin(x / 7.0))
+            counts.append(k)
+        rx, ry, got = resample_many(together, np.concatenate(xs), np.concatenate(ys), counts)
+        at = 0
+        for i in range(len(sizes)):
+            wx, wy = alone[i].update(xs[i], ys[i])
+            assert got[i] == wx.size
+            np.testing.assert_array_equal(rx[at : at + got[i]], wx)
+            np.testing.assert_array_equal(ry[at : at + got[i]], wy)
+            at += got[i]
