@@ -425,19 +425,13 @@ def _plain_pieces(
         at += n
 
 
-def _count_below(s: F64, row: I64, tgt: F64, k: I64) -> I64:
-    """For each target, the number of values of its row of `s` (sorted within its first
-    k[row] + 1 columns) below it: a binary search of all targets at once."""
-    lo = np.zeros(tgt.size, dtype=np.int64)
-    hi = k[row] + 1
-    while True:
-        open_ = lo < hi
-        if not open_.any():
-            return lo
-        mid = (lo + hi) // 2
-        below = open_ & (s[row, np.minimum(mid, s.shape[1] - 1)] < tgt)
-        lo = np.where(below, mid + 1, lo)
-        hi = np.where(open_ & ~below, mid, hi)
+def _count_below(s: F64, row: I64, tgt: F64) -> I64:
+    """For each target, the number of values of its row of `s` (sorted) below it. One row
+    (a long track, resampled alone): a search; a batch of short rows (at most PAD_ROW_MAX + 1
+    columns): one comparison of each target with its row, bounded by that width."""
+    if s.shape[0] == 1:
+        return s[0].searchsorted(tgt, side="left")
+    return np.count_nonzero(s[row] < tgt[:, None], axis=1)
 
 
 def _pieces(
@@ -487,7 +481,7 @@ def _pieces(
     tgt = (j0.repeat(n_t) + np.arange(tot) - first.repeat(n_t)).astype(np.float64) * sp[row]
     # between the last vertex before each target and the first at or past it; s1 > s0 but
     # for the track's first target, at s0 = s1 = 0: its first vertex (f = 0)
-    i1 = np.maximum(_count_below(s, row, tgt, k), 1)
+    i1 = np.maximum(_count_below(s, row, tgt), 1)
     i0 = i1 - 1
     s0 = s[row, i0]
     f = (tgt - s0) / np.maximum(s[row, i1] - s0, _TINY)
