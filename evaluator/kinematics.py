@@ -430,8 +430,8 @@ def _count_below(s: F64, row: I64, tgt: F64) -> I64:
     (a long track, resampled alone): a search; a batch of short rows (at most PAD_ROW_MAX + 1
     columns): one comparison of each target with its row, bounded by that width."""
     if s.shape[0] == 1:
-        return s[0].searchsorted(tgt, side="left")
-    return np.count_nonzero(s[row] < tgt[:, None], axis=1)
+        return np.asarray(s[0].searchsorted(tgt, side="left"), dtype=np.int64)
+    return np.asarray(np.count_nonzero(s[row] < tgt[:, None], axis=1), dtype=np.int64)
 
 
 def _pieces(
