@@ -22,6 +22,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from evaluator.kinematics import segments
+
 F64 = npt.NDArray[np.float64]
 SQRT_HALF_PI = math.sqrt(math.pi / 2.0)
 #: the 1-2-5 series used for automatic bin widths
@@ -461,7 +463,7 @@ def _nonempty(counts: list[int]) -> tuple[list[int], npt.NDArray[np.int64], npt.
     sizes and where they start."""
     cnt = np.asarray(counts, dtype=np.int64)
     nz = np.flatnonzero(cnt)
-    return nz.tolist(), cnt[nz], (cnt.cumsum() - cnt)[nz]
+    return nz.tolist(), cnt[nz], segments(counts)[0][nz]
 
 
 def cloud_add_many(accs: list[CloudAccumulator], x: F64, counts: list[int]) -> None:

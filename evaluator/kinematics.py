@@ -161,15 +161,6 @@ def stretch_windows(
     return east_m - ee[j], north_m - nn[j], (t_ns - tt[j]) * 1e-9, j >= first
 
 
-def thin_by_kept(
-    x: F64, y: F64, last: tuple[float, float] | None, min_step_m: float
-) -> npt.NDArray[np.bool_]:
-    """Mask of the points kept when each point must be at least `min_step_m` from the
-    previously *kept* one (`last`, None before the first): dense slow logs keep every k-th
-    point instead of losing all of them (`thin_many` of one track)."""
-    return thin_many([last], x, y, [int(x.size)], min_step_m)[0]
-
-
 def thin_many(
     lasts: list[tuple[float, float] | None],
     x: F64,
@@ -177,9 +168,11 @@ def thin_many(
     counts: list[int],
     min_step_m: float,
 ) -> tuple[npt.NDArray[np.bool_], list[tuple[float, float] | None]]:
-    """`thin_by_kept` of several tracks at once: track i's points are the next `counts[i]`
-    rows, its last kept point `lasts[i]`. Returns the mask and each track's new last kept
-    point. Vectorised where every step is long enough (each point is then kept); a plain
+    """Mask of the points kept when each point must be at least `min_step_m` from the
+    previously *kept* one of its track (dense slow logs keep every k-th point instead of
+    losing all of them), for several tracks at once: track i's points are the next
+    `counts[i]` rows, its last kept point `lasts[i]` (None before the first). Returns the
+    mask and each track's new last kept point. Vectorised where every step is long enough (each point is then kept); a plain
     loop only over a track's points from its first short step on."""
     m = int(x.size)
     keep = np.ones(m, dtype=bool)

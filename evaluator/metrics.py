@@ -59,10 +59,6 @@ _PENDING_MAX = 4096
 SCHEMA = "navtest.report/1"
 
 
-def _take_match(mt: Match, sel: npt.NDArray[Any]) -> Match:
-    return Match(mt.error_m[sel], mt.tangent_deg[sel], mt.s_m[sel])
-
-
 #: fixes with their ENU east and north (m) and path match, when the caller located them
 #: (see `RunAccumulator.update`)
 class Located(NamedTuple):

@@ -39,6 +39,8 @@ from typing import NamedTuple
 import numpy as np
 import numpy.typing as npt
 
+from evaluator.kinematics import segments
+
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
 I8 = npt.NDArray[np.int8]
@@ -176,7 +178,7 @@ def outlier_codes(
         return codes
     every = k == t_ns.size
     t, la, lo = (t_ns, lat_deg, lon_deg) if every else (t_ns[idx], lat_deg[idx], lon_deg[idx])
-    ends = np.cumsum(np.asarray(counts, dtype=np.int64))
+    _starts, ends = segments(counts)
     # each filter's rows among those with a position
     p_ends = ends if every else np.searchsorted(idx, ends)
     p_starts = np.concatenate(([0], p_ends[:-1]))

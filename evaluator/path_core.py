@@ -291,12 +291,9 @@ def update_cores(cores: list[PathCore], rows: Rows, counts: list[int]) -> None:
     smin = np.fmin.reduceat(sog, starts).tolist()
     # ---- availability (every fix with a position); the time from a fixed fix to the next
     fixed_ns = np.add.reduceat(np.where(pf, dt_ns, 0), starts).tolist()
+    # each run's first fixed fix, if it has one (between its start and end)
     fi = np.flatnonzero(fixed)
-    k = np.searchsorted(fi, starts)
-    first_fixed = (
-        np.where(k < fi.size, fi[np.minimum(k, max(fi.size - 1, 0))], -1) if fi.size else None
-    )
-    ff_l = None if first_fixed is None else first_fixed.tolist()
+    ff_l = fi[np.minimum(fi.searchsorted(starts), fi.size - 1)].tolist() if fi.size else []
     n_used = np.add.reduceat(used.view(np.int8), starts, dtype=np.int64).tolist()
     rmin = np.minimum.reduceat(rank, starts).tolist()
     rmax = np.maximum.reduceat(rank, starts).tolist()
@@ -315,7 +312,7 @@ def update_cores(cores: list[PathCore], rows: Rows, counts: list[int]) -> None:
             c.sog_max = max(c.sog_max, smax[i])
             c.sog_min = min(c.sog_min, smin[i])
         c._fixed_ns += fixed_ns[i]
-        if c._t_first_fixed is None and ff_l is not None and st_l[i] <= ff_l[i] < en_l[i]:
+        if c._t_first_fixed is None and ff_l and st_l[i] <= ff_l[i] < en_l[i]:
             c._t_first_fixed = int(t[ff_l[i]])
     change = np.flatnonzero(fixed != pf)
     if change.size:
@@ -388,17 +385,16 @@ def update_cores(cores: list[PathCore], rows: Rows, counts: list[int]) -> None:
         active = su[fj].tolist()
         _use(
             [cores[ci] for ci in active],
-            rows.take(ui),
+            rows if ui.size == t.size else rows.take(ui),
             brk,
             [n_used[ci] for ci in active],
         )
         for ci, lu in zip(active, last_u, strict=True):
             cores[ci]._gap = lu < en_l[ci] - 1
-    has_used = {int(x) for x in np.flatnonzero(np.asarray(n_used) > 0).tolist()}
     e1, n1, t1 = e[ends - 1].tolist(), n[ends - 1].tolist(), t_last
     v1, u1, f1 = sog[ends - 1].tolist(), used[ends - 1].tolist(), fixed[ends - 1].tolist()
     for i, c in enumerate(cores):
-        if i not in has_used:
+        if n_used[i] == 0:
             c._gap = True
         c._prev = (e1[i], n1[i], t1[i], v1[i], u1[i], f1[i])
 
