@@ -80,8 +80,8 @@ class SortedSamples:
         #: after the runs change
         self._lin: tuple[float, float, int, float] | None = None
         self._tail: list[float] = []
-        #: every sample of the runs as one sorted array, built by the first `kth` after the
-        #: runs changed (None until then)
+        #: every sample of the runs as one sorted array, built by the first `kth` and kept
+        #: up to date by every run added after it (None until then)
         self._merged: F64 | None = None
         #: the tail's sum, and where the last `sum_abs_dev` split it: the `_tail_lo_n` samples
         #: below `_tail_m` (a prefix of the sorted tail) and their sum, kept up to date as
@@ -130,6 +130,12 @@ class SortedSamples:
     def _add_run(self, values: F64) -> None:
         run = np.sort(np.asarray(values, dtype=np.float64))
         self.n += run.size
+        merged = self._merged
+        if merged is not None:
+            # the new samples merged into the one sorted array `kth` reads: a copy, not the
+            # re-sort of every sample the next `kth` would otherwise pay (O(n) per fold of
+            # the tail, not O(n log n): a run of hours folds thousands of times)
+            self._merged = np.insert(merged, merged.searchsorted(run, side="right"), run)
         # merge equal-sized runs (doubling sizes), and always fold small pieces into the last
         # run while it is small: few runs keep the queries cheap when samples come in ones
         while self._runs and (
@@ -143,7 +149,6 @@ class SortedSamples:
         self._prefix.append(np.concatenate([[0.0], np.cumsum(run)]))
         self._at.append(0)
         self._lin = None
-        self._merged = None
 
     def count_below_list(self, edges: list[float]) -> list[int]:
         """Number of samples strictly less than each edge (plain ints)."""
@@ -223,10 +228,15 @@ class SortedSamples:
         return sum(pre.item(-1) for pre in self._prefix) + self._tail_sum
 
     def kth(self, k: int) -> float:
-        """The k-th smallest sample (0-based): the runs merged once into one sorted array
-        (kept until the runs change, which happens every ~`_TAIL_MAX` samples), then the k-th
-        of two sorted sequences (that array and the short tail) by a binary search over how
-        many tail samples come first: O(log tail) once merged."""
+        """The k-th smallest sample (0-based)."""
+        return self.kth_and_next(k)[0]
+
+    def kth_and_next(self, k: int) -> tuple[float, float]:
+        """The k-th and (k+1)-th smallest samples (0-based; the second inf when k is the
+        last): the runs merged once into one sorted array (kept up to date as runs are added,
+        every ~`_TAIL_MAX` samples), then the k-th of two sorted sequences (that array and
+        the short tail) by a binary search over how many tail samples come first:
+        O(log tail) once merged; the next is the smaller of the two that follow."""
         if not 0 <= k < self.n:
             raise IndexError(f"rank {k} outside 0..{self.n - 1}")
         a = self._merged
@@ -246,7 +256,9 @@ class SortedSamples:
             else:
                 x = a.item(i - 1) if i > 0 else -math.inf
                 y = b[j - 1] if j > 0 else -math.inf
-                return float(max(x, y))
+                nx = a.item(i) if i < na else math.inf
+                ny = b[j] if j < nb else math.inf
+                return float(max(x, y)), float(min(nx, ny))
 
     def quantile(self, q: float) -> float | None:
         """numpy's default (linear) percentile q in [0, 1] of the samples; None when empty."""
@@ -256,10 +268,9 @@ class SortedSamples:
         pos = q * (n - 1)
         i = math.floor(pos)
         f = pos - i
-        a = self.kth(i)
+        a, b = self.kth_and_next(i)
         if f == 0.0 or i + 1 >= n:
             return a
-        b = self.kth(i + 1)
         # numpy's lerp: exact at both ends
         return b - (b - a) * (1.0 - f) if f >= 0.5 else a + (b - a) * f
 

@@ -84,6 +84,9 @@ class Message:
     _SPEC: ClassVar[
         tuple[tuple[str, Any, bool, Callable[[Any], str | None] | None, bool], ...]
     ] = ()
+    #: whether a field takes values of any type (free-form maps: `decode` checks their
+    #: numbers are finite; `from_dict` checks those of every typed field)
+    _FREE_FORM: ClassVar[bool] = False
 
     def encode(self) -> bytes:
         """msgpack bytes of this message with its envelope."""
@@ -117,10 +120,17 @@ def register(cls: type[M]) -> type[M]:
         )
         spec.append((f.name, tp, optional, f.metadata.get("check"), has_default))
     cls._SPEC = tuple(spec)
+    cls._FREE_FORM = any(_holds_any(s[1]) for s in spec)
     if cls.TYPE in _REGISTRY:
         raise RuntimeError(f"duplicate message type {cls.TYPE}")
     _REGISTRY[cls.TYPE] = cls
     return cls
+
+
+def _holds_any(tp: Any) -> bool:
+    """Whether a field type lets values of any type in (`Any` at some depth): numbers there
+    are not checked by `from_dict`, so `decode` searches them for NaN and infinity."""
+    return tp is Any or any(_holds_any(a) for a in get_args(tp))
 
 
 def _type_ok(tp: Any, v: Any) -> tuple[bool, Any]:
@@ -257,8 +267,8 @@ def from_dict(d: Any, expect: type[M] | None = None) -> M:
                 "bad_field",
                 f"{tname}: field {name!r}: got {type(v).__name__} {_short(v)}, expected {expected}",
             )
-        if chk is not None:
-            why = chk(cv)
+        if chk is not None and (type(chk) is not Range or not chk.lo <= cv <= chk.hi):
+            why = chk(cv)  # (a Range compared inline first: a call costs more than the test)
             if why:
                 raise SchemaError(
                     "bad_field", f"{tname}: field {name!r}: got {_short(cv)}, expected {why}"
@@ -279,7 +289,11 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = Non
         raise SchemaError(
             "not_msgpack", f"payload of {len(payload)} bytes is not msgpack: {e}"
         ) from e
-    if isinstance(d, dict) and _NONFINITE_MARKS.search(b):
+    # typed fields' numbers are checked by from_dict; free-form maps are searched here (keys
+    # a message does not have are ignored, whatever they hold)
+    tname = d.get("type") if isinstance(d, dict) else None
+    cls = _REGISTRY.get(tname) if isinstance(tname, str) else None
+    if cls is not None and cls._FREE_FORM and _NONFINITE_MARKS.search(b):
         name = _nonfinite_field(d)
         if name is not None:
             raise SchemaError(

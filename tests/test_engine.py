@@ -219,6 +219,36 @@ def test_sum_abs_dev_of_a_tail_fed_a_few_at_a_time_equals_brute_force(
             assert acc.sum_abs_dev(m) == pytest.approx(want, rel=1e-9, abs=1e-9), (a, m)
 
 
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    n=st.integers(1, 3000),
+    chunks=st.lists(st.integers(1, 700), min_size=1, max_size=6),
+    qs=st.lists(st.floats(0.0, 1.0), min_size=1, max_size=4),
+)  # fmt: skip
+def test_order_statistics_between_additions_equal_numpy(
+    seed: int, n: int, chunks: list[int], qs: list[float]
+) -> None:
+    """kth, kth_and_next and quantile asked between additions (the sorted array they read
+    is merged with each new run, not rebuilt), ties included, equal numpy's on the samples
+    so far, whatever the chunks: a few at a time into the tail, or many at once."""
+    arr = np.round(np.random.default_rng(seed).normal(0.0, 1.0, n), 2)  # (ties)
+    acc = SortedSamples()
+    a, step = 0, 0
+    while a < n:
+        b = a + chunks[step % len(chunks)]
+        acc.add(arr[a:b])
+        a, step = b, step + 1
+        seen = np.sort(arr[:a])
+        m = seen.size
+        for k in {0, m // 3, m - 1}:
+            got, nxt = acc.kth_and_next(k)
+            assert got == seen[k] and acc.kth(k) == seen[k]
+            assert nxt == (seen[k + 1] if k + 1 < m else math.inf)
+        for q in qs:
+            assert acc.quantile(q) == pytest.approx(float(np.percentile(seen, 100 * q)), abs=1e-12)
+
+
 def test_sum_abs_dev_between_two_samples_reuses_the_runs_linear_form() -> None:
     """Over the runs, sum |x - m| is a m + b between two consecutive samples: a query whose m
     stays there (the running mean, moving little) reuses it, and the answer is the direct

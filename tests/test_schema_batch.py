@@ -147,3 +147,15 @@ def test_non_finite_numbers_are_refused_as_float64_and_float32(value: float, sin
         with pytest.raises(SchemaError) as e:
             schema.decode(payload)
         assert e.value.reason == "bad_field" and repr(field) in str(e.value)
+
+
+def test_keys_a_message_does_not_have_are_ignored_whatever_they_hold() -> None:
+    """Typed fields' numbers are checked by the field (a NaN in `hdop` is a bad_field, above);
+    a key the message does not have is ignored, a NaN in it too (forward compatible), so
+    `decode` searches for non-finite numbers only in messages with free-form maps."""
+    fix = {"type": "fix", "v": 1, "rover": "r1", "seq": 1, "t_gnss_ns": 1, "t_pub_ns": 1,
+           "lat_deg": 41.7, "lon_deg": 123.4, "future_key": [math.nan, {"x": math.inf}]}  # fmt: skip
+    f = schema.decode(msgpack.packb(fix))
+    assert isinstance(f, schema.Fix) and f.lat_deg == 41.7
+    assert not schema.Fix._FREE_FORM and schema.FixBatch._FREE_FORM
+    assert schema.LiveMetrics._FREE_FORM  # (its metrics map)
