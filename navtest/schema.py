@@ -128,9 +128,12 @@ def register(cls: type[M]) -> type[M]:
 
 
 def _holds_any(tp: Any) -> bool:
-    """Whether a field type lets values of any type in (`Any` at some depth): numbers there
-    are not checked by `from_dict`, so `decode` searches them for NaN and infinity."""
-    return tp is Any or any(_holds_any(a) for a in get_args(tp))
+    """Whether a field type lets values of any type in (`Any` at some depth, or a bare
+    `dict` / `list` / `tuple`): numbers there are not checked by `from_dict`, so `decode`
+    searches them for NaN and infinity."""
+    if tp is Any or tp in (dict, list, tuple):
+        return True
+    return any(_holds_any(a) for a in get_args(tp))
 
 
 def _type_ok(tp: Any, v: Any) -> tuple[bool, Any]:

@@ -159,3 +159,5 @@ def test_keys_a_message_does_not_have_are_ignored_whatever_they_hold() -> None:
     assert isinstance(f, schema.Fix) and f.lat_deg == 41.7
     assert not schema.Fix._FREE_FORM and schema.FixBatch._FREE_FORM
     assert schema.LiveMetrics._FREE_FORM  # (its metrics map)
+    assert schema._holds_any(dict) and schema._holds_any(list[dict[str, Any]])
+    assert not schema._holds_any(dict[str, float]) and not schema._holds_any(float | None)
