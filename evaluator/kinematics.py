@@ -172,8 +172,9 @@ def thin_many(
     previously *kept* one of its track (dense slow logs keep every k-th point instead of
     losing all of them), for several tracks at once: track i's points are the next
     `counts[i]` rows, its last kept point `lasts[i]` (None before the first). Returns the
-    mask and each track's new last kept point. Vectorised where every step is long enough (each point is then kept); a plain
-    loop only over a track's points from its first short step on."""
+    mask and each track's new last kept point. Vectorised where every step is long enough
+    (each point is then kept); a plain loop only over a track's points from its first short
+    step on."""
     m = int(x.size)
     keep = np.ones(m, dtype=bool)
     if m == 0:
@@ -383,9 +384,10 @@ def resample_many(
     for i in nz:
         if i not in out:
             a, b = st_l[i], en_l[i]
-            xx1 = np.concatenate((px[a : a + 1], x[a:b]))
-            yy1 = np.concatenate((py[a : a + 1], y[a:b]))
-            out[i] = rs[i]._update_long(xx1, yy1, step[a:b].copy())
+            # (copies: it restarts the track in place at each long step)
+            out[i] = rs[i]._update_long(
+                _after_prev(px, x, a, b), _after_prev(py, y, a, b), step[a:b].copy()
+            )
     parts = [out[i] for i in range(len(rs)) if i in out]
     if not parts:
         return _EMPTY, _EMPTY, [0] * len(rs)
@@ -409,13 +411,18 @@ def _plain_pieces(
     out: dict[int, tuple[F64, F64]],
 ) -> None:
     """`_pieces` of the tracks `plain` (no long step), each after its previous vertex."""
-    xx = [np.concatenate((px[st_l[i] : st_l[i] + 1], x[st_l[i] : en_l[i]])) for i in plain]
-    yy = [np.concatenate((py[st_l[i] : st_l[i] + 1], y[st_l[i] : en_l[i]])) for i in plain]
+    xx = [_after_prev(px, x, st_l[i], en_l[i]) for i in plain]
+    yy = [_after_prev(py, y, st_l[i], en_l[i]) for i in plain]
     rx, ry, k = _pieces([rs[i] for i in plain], xx, yy, [step[st_l[i] : en_l[i]] for i in plain])
     at = 0
     for i, n in zip(plain, k, strict=True):
         out[i] = (rx[at : at + n], ry[at : at + n])
         at += n
+
+
+def _after_prev(prev: F64, v: F64, a: int, b: int) -> F64:
+    """A track's new vertices v[a:b] after the one before its first (`prev[a]`)."""
+    return np.concatenate((prev[a : a + 1], v[a:b]))
 
 
 def _count_below(s: F64, row: I64, tgt: F64) -> I64:
