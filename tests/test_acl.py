@@ -221,6 +221,23 @@ class Counter:
             return len({p for p in self.payloads if p.startswith(prefix)})
 
 
+def _wait_quiet(
+    c: Counter, prefix: bytes, n: int, quiet_s: float = 1.0, max_s: float = 10.0
+) -> None:
+    """Until `c` holds `n` samples starting with `prefix`, or none more came for `quiet_s`."""
+    t_end = time.monotonic() + max_s
+    seen, t_last = -1, time.monotonic()
+    while time.monotonic() < t_end:
+        k = c.count(prefix)
+        if k == n:
+            return
+        if k != seen:
+            seen, t_last = k, time.monotonic()
+        elif time.monotonic() > t_last + quiet_s:
+            return
+        time.sleep(0.02)
+
+
 _PORT = iter(range(17720, 17750))
 
 
@@ -263,8 +280,17 @@ def _scenario(
                 ),
                 publisher_detection=True,
             )
+            # the cached samples must be past the router before the advanced subscriber exists,
+            # or they reach it as live puts and pass for history: a plain subscriber of the
+            # reader's session sees them go by, and once it has seen all 10 or none for 1 s
+            # (the publisher may drop them before it knows of it), none is left in flight
+            passed = Counter()
+            s0 = sub_s.declare_subscriber(keys.base_status("demo"), passed)
+            probe = base.declare_publisher(keys.base_status("demo", "base1"))
+            wait_until(lambda: bool(probe.matching_status), 10.0)
             for i in range(10):
                 status_pub.put(b"cached-%d" % i)
+            _wait_quiet(passed, b"cached", 10)
             fix_pub = rover.declare_publisher(keys.rover_fix("demo", "r1"))
             plain, advanced = Counter(), Counter()
             s1 = sub_s.declare_subscriber(keys.rover_fix("demo"), plain)
@@ -278,8 +304,6 @@ def _scenario(
             )
             # wait until the router has told the publishers about the subscriptions (a loaded
             # machine takes longer than any fixed sleep), then for history to be fetched
-            probe = base.declare_publisher(keys.base_status("demo", "base1"))
-            wait_until(lambda: bool(probe.matching_status), 10.0)
             if "r1.publish-delivery" not in omit:
                 wait_until(lambda: bool(fix_pub.matching_status), 10.0)
             time.sleep(0.5)
@@ -296,6 +320,7 @@ def _scenario(
                     break
                 time.sleep(0.05)
             time.sleep(0.2)
+            s0.undeclare()
             s1.undeclare()
             s2.undeclare()  # type: ignore[no-untyped-call]
             return {
