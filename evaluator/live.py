@@ -115,6 +115,9 @@ class LiveEvaluator(LiveCore):
             self._reports.start()
         self.session = open_session(self.cfg.zenoh)
         try:
+            # Zenoh caches a sample's route on its key's resource, which only a declared key
+            # has: the trial's fix keys declared here halve Zenoh's receive CPU per fix
+            known = [self.session.declare_keyexpr(keys.rover_fix(self.name, r)) for r in self.rovers]
             sub = self.session.declare_subscriber(self.fix_key, zenoh.handlers.FifoChannel(1 << 16))
             csub = self.session.declare_subscriber(
                 self.control_key, zenoh.handlers.FifoChannel(1024)
@@ -135,6 +138,9 @@ class LiveEvaluator(LiveCore):
             for x in (sub, csub, qbl, qst):
                 with contextlib.suppress(Exception):
                     x.undeclare()
+            for k in known:
+                with contextlib.suppress(Exception):
+                    self.session.undeclare(k)
         finally:
             with contextlib.suppress(Exception):
                 self.session.close()
