@@ -223,6 +223,15 @@ class SortedSamples:
             tot += sum(tail[:i])
         return cnt, tot
 
+    def bounds(self) -> tuple[float, float]:
+        """The smallest and the largest sample ((inf, -inf) when empty)."""
+        tail = self._tail
+        lo = min([r.item(0) for r in self._runs], default=math.inf)
+        hi = max([r.item(-1) for r in self._runs], default=-math.inf)
+        if tail:
+            lo, hi = min(lo, tail[0]), max(hi, tail[-1])
+        return lo, hi
+
     def total(self) -> float:
         """The sum of every sample."""
         return sum(pre.item(-1) for pre in self._prefix) + self._tail_sum
@@ -356,13 +365,18 @@ class CloudAccumulator:
         if self.circular:
             c = math.degrees(math.atan2(self._sin, self._cos))
             sm = self.samples
+            # (none beyond the threshold, the usual case, is read off the extremes)
+            lo, hi = sm.bounds()
+            k, s_a = 0, 0.0
             if c >= 0.0:
                 thr, delta = c - 180.0 - o, 360.0
-                k, s_a = sm.count_sum_below(thr, inclusive=True)
+                if lo <= thr:
+                    k, s_a = sm.count_sum_below(thr, inclusive=True)
             else:
                 thr, delta = c + 180.0 - o, -360.0
-                k_le, s_le = sm.count_sum_below(thr, inclusive=True)
-                k, s_a = n - k_le, sm.total() - s_le
+                if hi > thr:
+                    k_le, s_le = sm.count_sum_below(thr, inclusive=True)
+                    k, s_a = n - k_le, sm.total() - s_le
             if k:
                 # the shifted set A: d' = d + delta there; mean, M2 and sum |d' - m| follow
                 mu = ex + delta * k / n

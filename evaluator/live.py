@@ -117,7 +117,9 @@ class LiveEvaluator(LiveCore):
         try:
             # Zenoh caches a sample's route on its key's resource, which only a declared key
             # has: the trial's fix keys declared here halve Zenoh's receive CPU per fix
-            known = [self.session.declare_keyexpr(keys.rover_fix(self.name, r)) for r in self.rovers]
+            known = [
+                self.session.declare_keyexpr(keys.rover_fix(self.name, r)) for r in self.rovers
+            ]
             sub = self.session.declare_subscriber(self.fix_key, zenoh.handlers.FifoChannel(1 << 16))
             csub = self.session.declare_subscriber(
                 self.control_key, zenoh.handlers.FifoChannel(1024)

@@ -981,6 +981,39 @@ def test_cloud_of_samples_close_together_far_from_zero_keeps_its_digits() -> Non
         assert got == {f"{en:.10g}"}
 
 
+@settings(max_examples=40, deadline=None)
+@given(
+    centre=st.floats(-180.0, 180.0),
+    spread=st.floats(0.5, 60.0),
+    n=st.integers(2, 900),
+    chunk=st.sampled_from([1, 3, 50, 10_000]),
+    seed=st.integers(0, 2**16),
+)
+def test_circular_cloud_equals_numpy_about_the_circular_mean(
+    centre: float, spread: float, n: int, chunk: int, seed: int
+) -> None:
+    """Angles about any centre (near +-180 too, on either side of it), in any chunks: Ex, En
+    and S^2 of a circular accumulator equal numpy's over the samples unwrapped about their
+    circular mean, whether or not some of them wrap (its shortcut when none does)."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(centre, spread / 3.0, n)
+    d = d - 360.0 * np.ceil((d - 180.0) / 360.0)  # wrapped to (-180, 180]
+    acc = CloudAccumulator(circular=True)
+    for i in range(0, n, chunk):
+        acc.add(d[i : i + chunk])
+        acc.stats()  # (queries between additions, as the live snapshots make them)
+    c = math.degrees(math.atan2(np.sin(np.radians(d)).sum(), np.cos(np.radians(d)).sum()))
+    w = d - c
+    u = c + (w - 360.0 * np.ceil((w - 180.0) / 360.0))
+    ex = float(u.mean())
+    got = acc.stats()
+    assert got["ex"] == pytest.approx(ex - 360.0 * math.ceil((ex - 180.0) / 360.0), abs=1e-9)
+    assert got["en"] == pytest.approx(
+        math.sqrt(math.pi / 2) * float(np.abs(u - ex).mean()), rel=1e-9, abs=1e-9
+    )
+    assert got["s2"] == pytest.approx(float(u.var(ddof=1)), rel=1e-9, abs=1e-9)
+
+
 @pytest.mark.parametrize("chunk", [1, 7, 10_000])
 def test_a_gap_in_the_data_leaves_resampled_curvature_a_number(chunk: int) -> None:
     """A circle of radius 1 km driven at 5 m/s, 10 Hz, with 120 s of it missing (a chord of
