@@ -818,6 +818,7 @@ def main() -> int:
     _ = zenoh
     watch = LiveWatch(PORT)
     ok = True
+    ok_100 = False
     procs: list[subprocess.Popen[bytes]] = []
     try:
         out = None
@@ -847,6 +848,8 @@ def main() -> int:
                   f"(the queueing model): {len(fair)} of {len(reps)}; p99 < 50 ms in "
                   f"{met_ev} of them on the evaluator side, {met_sub} at the subscriber")  # fmt: skip
         ok &= sustained(r) and r["latency_ms_p99"] < 50.0 and r["cpu_cores"][0] < 1.0
+        # the terms of issue 22 (one way through): the p99 may rise to 100 ms
+        ok_100 = sustained(r) and r["latency_ms_p99"] < 100.0 and r["cpu_cores"][0] < 1.0
         # the ceiling: the most fixes/s evaluated with every rover's live metrics still at
         # >= 2 Hz (the target's own terms); a rate that keeps up with the fixes but not with
         # the live rate is reported beside it, not as the ceiling
@@ -894,6 +897,7 @@ def main() -> int:
         hub.close()
     print(("PASS" if ok else "FAIL") + ": >= 2 Hz live for every rover, p99 < 50 ms, < 1 core at "
           f"{a.rovers * a.rate:.0f} fixes/s")  # fmt: skip
+    print(("PASS" if ok_100 else "FAIL") + ": the same with p99 < 100 ms (issue 22's terms)")
     return 0 if ok else 1
 
 
