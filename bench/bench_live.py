@@ -428,10 +428,12 @@ def print_loop(statuses: list[dict[str, Any]]) -> None:
         t0 = loops[0][0]
         lag = [lp.get("input_lag_max_ms", 0.0) for _t, lp in loops]
         pas = [lp.get("pass_max_ms", 0.0) for _t, lp in loops]
+        npass = [lp.get("passes", 0) for _t, lp in loops]
         late = [f"{(t - t0) / 1e9:.0f} s: lag {lp['input_lag_max_ms']:.0f}, pass "
                 f"{lp['pass_max_ms']:.0f}, due {lp.get('due_max', 0):.0f}"
                 for t, lp in loops if lp.get("input_lag_max_ms", 0.0) >= 50.0]  # fmt: skip
-        print(f"    evaluator {eid} loop, per second over {len(loops)} s: longest pass "
+        print(f"    evaluator {eid} loop, per second over {len(loops)} s: passes "
+              f"{statistics.median(npass):.0f} (median), longest pass "
               f"{max(pas):.1f} ms (median {statistics.median(pas):.1f}), newest fix read "
               f"at most {max(lag):.1f} ms old (median {statistics.median(lag):.1f}); "
               f"seconds >= 50 ms: {'; '.join(late) or 'none'}")  # fmt: skip
