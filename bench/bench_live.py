@@ -849,9 +849,10 @@ def main() -> int:
             print(f"windows whose stalls allowed p99 <= 50 ms at the evaluator's measured load "
                   f"(the queueing model): {len(fair)} of {len(reps)}; p99 < 50 ms in "
                   f"{met_ev} of them on the evaluator side, {met_sub} at the subscriber")  # fmt: skip
-        ok &= sustained(r) and r["latency_ms_p99"] < 50.0 and r["cpu_cores"][0] < 1.0
+        kept_up = sustained(r) and r["cpu_cores"][0] < 1.0
+        ok &= kept_up and r["latency_ms_p99"] < 50.0
         # the terms of issue 22 (one way through): the p99 may rise to 100 ms
-        ok_100 = sustained(r) and r["latency_ms_p99"] < 100.0 and r["cpu_cores"][0] < 1.0
+        ok_100 = kept_up and r["latency_ms_p99"] < 100.0
         # the ceiling: the most fixes/s evaluated with every rover's live metrics still at
         # >= 2 Hz (the target's own terms); a rate that keeps up with the fixes but not with
         # the live rate is reported beside it, not as the ceiling

@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from evaluator import metrics
 from evaluator.cloud import CloudAccumulator, SortedSamples, auto_bin_width, cloud_model
 from evaluator.metrics import RunAccumulator, evaluate_run
-from evaluator.paths import path_model
+from evaluator.paths import path_model, wrap_deg
 from evaluator.report import public_report
 from evaluator.runs import RunSegmenter, segment_runs
 from evaluator.synthetic import T0_NS, simulate_path_run, simulate_static
@@ -997,17 +997,16 @@ def test_circular_cloud_equals_numpy_about_the_circular_mean(
     circular mean, whether or not some of them wrap (its shortcut when none does)."""
     rng = np.random.default_rng(seed)
     d = rng.normal(centre, spread / 3.0, n)
-    d = d - 360.0 * np.ceil((d - 180.0) / 360.0)  # wrapped to (-180, 180]
+    d = wrap_deg(d)
     acc = CloudAccumulator(circular=True)
     for i in range(0, n, chunk):
         acc.add(d[i : i + chunk])
         acc.stats()  # (queries between additions, as the live snapshots make them)
     c = math.degrees(math.atan2(np.sin(np.radians(d)).sum(), np.cos(np.radians(d)).sum()))
-    w = d - c
-    u = c + (w - 360.0 * np.ceil((w - 180.0) / 360.0))
+    u = c + wrap_deg(d - c)
     ex = float(u.mean())
     got = acc.stats()
-    assert got["ex"] == pytest.approx(ex - 360.0 * math.ceil((ex - 180.0) / 360.0), abs=1e-9)
+    assert got["ex"] == pytest.approx(float(wrap_deg(np.array([ex]))[0]), abs=1e-9)
     assert got["en"] == pytest.approx(
         math.sqrt(math.pi / 2) * float(np.abs(u - ex).mean()), rel=1e-9, abs=1e-9
     )
